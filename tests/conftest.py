@@ -1,0 +1,41 @@
+"""Shared fixtures: an rclpy context per test, headless rendering."""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+
+import pytest
+
+
+@pytest.fixture
+def ros_context():
+    """A fresh rclpy context for one test, shut down afterwards (nodes made on it die with it)."""
+    import rclpy
+
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    try:
+        yield ctx
+    finally:
+        if ctx.ok():
+            rclpy.shutdown(context=ctx)
+
+
+@pytest.fixture
+def executor(ros_context):
+    """A multi-threaded executor on the test's context, spinning on a background thread."""
+    import threading
+
+    from rclpy.executors import MultiThreadedExecutor
+
+    ex = MultiThreadedExecutor(num_threads=4, context=ros_context)
+    t = threading.Thread(target=ex.spin, daemon=True)
+    t.start()
+    try:
+        yield ex
+    finally:
+        ex.shutdown(timeout_sec=2.0)
+        t.join(timeout=5.0)

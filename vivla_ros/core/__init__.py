@@ -1,0 +1,1 @@
+"""ROS-free cores of the nodes (smoothing, kinematics, safety, demo processing). No rclpy imports here."""

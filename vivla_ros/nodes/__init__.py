@@ -1,0 +1,1 @@
+"""rclpy nodes: one Node subclass per file, wiring parameters/topics/QoS to a ROS-free core."""
