@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
-from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig, Synchronization
+from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig, Synchronization, Trajectory
 
 from vivla_ros import constants as C
 
@@ -152,6 +152,7 @@ class ChunkExecutor:
         self._otg = Ruckig(NDOF, cfg.cycle_s)
         self._inp = InputParameter(NDOF)
         self._out = OutputParameter(NDOF)
+        self._check_traj = Trajectory(NDOF)  # scratch trajectory for the position-limit check
         self._inp.synchronization = Synchronization.Time
         self.state = State.UNINITIALISED
         self.stats = ExecutorStats()
@@ -439,10 +440,10 @@ class ChunkExecutor:
 
     def _within_limits_after_calc(self) -> bool:
         """Compute the trajectory for the current input and check its position extrema against the limits."""
-        traj_ok = self._otg.calculate(self._inp, self._out.trajectory)
+        traj_ok = self._otg.calculate(self._inp, self._check_traj)
         if traj_ok not in (Result.Working, Result.Finished):
             return False
-        ext = self._out.trajectory.position_extrema
+        ext = self._check_traj.position_extrema
         lo = np.array([e.min for e in ext])
         hi = np.array([e.max for e in ext])
         return bool(np.all(lo >= self.q_min) and np.all(hi <= self.q_max))
