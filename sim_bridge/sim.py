@@ -1,0 +1,543 @@
+"""``FrankaSim``: the MuJoCo simulated Franka (a strict stand-in for the real robot). No rclpy, no torch.
+
+Control, as Franka's joint impedance controller (libfranka ``joint_impedance_control`` example):
+
+    tau = Kp (q_cmd - q) + Kd (dq_cmd - dq) + bias(q, dq)        (bias = gravity + Coriolis, data.qfrc_bias)
+    tau = clip(tau, -TAU_MAX, TAU_MAX)                            (87 Nm joints 1-4, 12 Nm joints 5-7)
+
+applied through ``data.qfrc_applied`` between ``mj_step1`` and ``mj_step2`` at the 1 ms physics step. The
+gripper follows a width command (two finger position actuators, 0..0.04 m each), rate limited to
+``GRIPPER_SPEED_MAX``.
+
+Command stream semantics (libfranka): every command is one 1 kHz control cycle. ``set_command`` queues a
+command (bounded FIFO); each ``step`` consumes at most one. When none is queued the last command is held
+(zero-order hold) without an error. Each consumed command is checked against Franka's limits, with the
+velocity / acceleration / jerk *implied by consecutive commands* (finite differences at 1 ms):
+
+* ``joint_motion_generator_position_limits_violation``: q_cmd outside [Q_MIN, Q_MAX]
+* ``joint_motion_generator_velocity_limits_violation``: |dq_cmd| or the implied velocity above DQ_MAX
+* ``joint_motion_generator_velocity_discontinuity``: implied acceleration above DDQ_MAX
+* ``joint_motion_generator_acceleration_discontinuity``: implied jerk above DDDQ_MAX
+* ``joint_motion_generator_start_pose_invalid``: the first command of a stream (after reset, clear_error
+  or a pause longer than ``SimConfig.stream_gap_s``) further than ``start_tolerance`` from the measured q;
+  that command starts the stream at rest (zero implied velocity/acceleration), as a libfranka motion does.
+
+A violation puts the arm in an error state (``error`` holds the reason); the arm then holds still (PD to
+the measured position at the time of the error, zero velocity) and ignores commands until ``reset()`` or
+``clear_error()``. Same seed and same command sequence give the same trajectory (determinism).
+
+Other embodiments (``ur5``, ``allegro_hand``) have position actuators on all joints and no limit checks:
+drive them with ``set_joint_targets`` (and ``set_mocap_pose`` for the floating hand) to render videos.
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+
+from sim_bridge.scene import Scene, SceneConfig, build_scene, segmentation_label_map
+from sim_bridge.tasks import DEFAULT_TASK, Layout, ObjectSpec, SuccessTracker, TaskSpec, get_task, sample_layout
+from vivla_ros import constants as C
+
+Q_MIN = np.array(C.Q_MIN)
+Q_MAX = np.array(C.Q_MAX)
+DQ_MAX = np.array(C.DQ_MAX)
+DDQ_MAX = np.array(C.DDQ_MAX)
+DDDQ_MAX = np.array(C.DDDQ_MAX)
+TAU_MAX = np.array(C.TAU_MAX)
+N_ARM = len(C.ARM_JOINTS)
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Control and checking parameters of the simulated Franka."""
+
+    #: joint stiffness, Nm/rad (libfranka joint impedance example)
+    kp: tuple[float, ...] = (600.0, 600.0, 600.0, 600.0, 250.0, 150.0, 50.0)
+    #: joint damping, Nm s/rad
+    kd: tuple[float, ...] = (50.0, 50.0, 50.0, 50.0, 30.0, 25.0, 15.0)
+    #: check each command against Franka's limits (libfranka reflexes); off only for debugging
+    check_limits: bool = True
+    #: relative tolerance on the velocity / acceleration / jerk limits
+    limit_tolerance: float = 0.02
+    #: absolute tolerance on the position limits, rad
+    position_tolerance: float = 1e-4
+    #: the first command of a stream must be this close to the measured joint positions, rad
+    start_tolerance: float = 0.02
+    #: a pause in the command stream longer than this (sim seconds) starts a new stream
+    stream_gap_s: float = 0.05
+    #: most commands queued ahead of the physics (a full queue drops the oldest, which then trips a check)
+    max_queued_commands: int = 200
+    #: evaluate the task's success predicate every this many physics steps
+    success_period_steps: int = 10
+    #: initial arm configuration after reset
+    q_home: tuple[float, ...] = C.Q_HOME
+    #: initial gripper width after reset, m
+    gripper_home: float = C.GRIPPER_WIDTH_MAX
+    #: scene appearance and embodiment
+    scene: SceneConfig = field(default_factory=SceneConfig)
+
+    def __post_init__(self) -> None:
+        for f in ("kp", "kd", "q_home"):
+            v = getattr(self, f)
+            if len(v) != N_ARM or not all(math.isfinite(x) for x in v):
+                raise ValueError(f"SimConfig.{f} needs {N_ARM} finite numbers, got {v!r}")
+        if any(x <= 0 for x in self.kp) or any(x < 0 for x in self.kd):
+            raise ValueError(f"SimConfig gains must be positive, got kp={self.kp!r} kd={self.kd!r}")
+        if not all(lo <= q <= hi for lo, q, hi in zip(C.Q_MIN, self.q_home, C.Q_MAX)):
+            raise ValueError(f"SimConfig.q_home must lie within the joint limits, got {self.q_home!r}")
+        if not 0.0 <= self.limit_tolerance <= 1.0:
+            raise ValueError(f"SimConfig.limit_tolerance must be in [0, 1], got {self.limit_tolerance!r}")
+        if self.position_tolerance < 0 or self.start_tolerance <= 0:
+            raise ValueError(f"SimConfig tolerances must be positive, got position={self.position_tolerance!r} "
+                             f"start={self.start_tolerance!r}")
+        if self.stream_gap_s <= 0:
+            raise ValueError(f"SimConfig.stream_gap_s must be > 0, got {self.stream_gap_s!r}")
+        if self.max_queued_commands < 1:
+            raise ValueError(f"SimConfig.max_queued_commands must be >= 1, got {self.max_queued_commands!r}")
+        if self.success_period_steps < 1:
+            raise ValueError(f"SimConfig.success_period_steps must be >= 1, got {self.success_period_steps!r}")
+        if not 0.0 <= self.gripper_home <= C.GRIPPER_WIDTH_MAX:
+            raise ValueError(f"SimConfig.gripper_home must be in [0, {C.GRIPPER_WIDTH_MAX}], got {self.gripper_home!r}")
+
+
+@dataclass
+class SimState:
+    """A snapshot of the sim (copies, safe to keep)."""
+
+    #: sim time, s
+    time: float
+    #: joint names, in the order of q/dq/effort (panda: 7 arm + 2 finger joints)
+    names: tuple[str, ...]
+    #: measured joint positions
+    q: np.ndarray
+    #: measured joint velocities
+    dq: np.ndarray
+    #: applied joint efforts (arm: commanded torque after clipping, fingers: actuator force)
+    effort: np.ndarray
+    #: the arm command being tracked (last consumed, or the hold position in error)
+    q_cmd: np.ndarray
+    #: error reason, or None
+    error: str | None
+    #: object name -> (position (3,), quaternion wxyz (4,))
+    objects: dict[str, tuple[np.ndarray, np.ndarray]]
+    #: TCP (grasp point) position (3,)
+    tcp: np.ndarray
+    #: gripper opening, m
+    gripper_width: float
+    #: task solved
+    success: bool
+    #: fraction of the task's steps done
+    progress: float
+
+
+class FrankaSim:
+    """The simulated Franka in a task scene. Not thread-safe: drive it from one thread."""
+
+    def __init__(self, task: TaskSpec | str = DEFAULT_TASK, seed: int = 0, config: SimConfig | None = None):
+        self.config = config or SimConfig()
+        self._kp = np.array(self.config.kp)
+        self._kd = np.array(self.config.kd)
+        self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
+        self._queue: collections.deque[tuple[np.ndarray, np.ndarray]] = collections.deque()
+        self.scene: Scene | None = None
+        self.reset(task, seed)
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def model(self) -> mujoco.MjModel:
+        return self.scene.model
+
+    @property
+    def task(self) -> TaskSpec:
+        return self.scene.task
+
+    @property
+    def layout(self) -> Layout:
+        return self.scene.layout
+
+    @property
+    def embodiment(self) -> str:
+        return self.scene.embodiment
+
+    @property
+    def is_panda(self) -> bool:
+        return self.embodiment == "panda"
+
+    @property
+    def joint_names(self) -> tuple[str, ...]:
+        return self.scene.joint_names
+
+    @property
+    def time(self) -> float:
+        return float(self.data.time)
+
+    @property
+    def error(self) -> str | None:
+        return self._error
+
+    @property
+    def cameras(self) -> tuple[str, ...]:
+        return tuple(self.model.camera(i).name for i in range(self.model.ncam))
+
+    # ------------------------------------------------------------------ reset
+    def reset(self, task: TaskSpec | str | None = None, seed: int | None = None) -> None:
+        """Restore the scene for ``task`` and ``seed`` (defaults: the current ones); clears any error."""
+        task_spec = get_task(task) if isinstance(task, str) else (task or (self.scene.task if self.scene else get_task(DEFAULT_TASK)))
+        self.seed = int(seed if seed is not None else getattr(self, "seed", 0))
+        layout = sample_layout(task_spec, self.seed)
+        if self.scene is None or self.scene.task.name != task_spec.name:
+            self._close_renderers()
+            self.scene = build_scene(task_spec, self.seed, self.config.scene, layout=layout)
+            self._index_model()
+        else:
+            self.scene.layout = layout
+            self._apply_layout_to_model(layout)
+        m = self.model
+        self.data = mujoco.MjData(m)
+        mujoco.mj_resetData(m, self.data)
+        for o in layout.objects:  # free objects start at the layout's pose
+            if o.spec.kind == "object":
+                adr = self._obj_qpos[o.spec.name]
+                self.data.qpos[adr:adr + 3] = o.position
+                self.data.qpos[adr + 3:adr + 7] = (math.cos(o.yaw / 2), 0.0, 0.0, math.sin(o.yaw / 2))
+        if self.is_panda:
+            self.data.qpos[self._arm_qpos] = self.config.q_home
+            w = self.config.gripper_home / 2
+            self.data.qpos[self._finger_qpos] = w
+            self.data.ctrl[self._finger_act] = w
+            self._gripper_target = self.config.gripper_home
+            self._gripper_ctrl = self.config.gripper_home
+        else:
+            self.data.ctrl[:] = self.data.qpos[self._joint_qpos]
+        mujoco.mj_forward(m, self.data)
+        self._error: str | None = None
+        self._queue.clear()
+        q = np.array(self.config.q_home, dtype=float)
+        self._q_cmd = q.copy()
+        self._dq_cmd = np.zeros(N_ARM)
+        self._effort = np.zeros(len(self.joint_names))
+        self._restart_stream()
+        self._steps = 0
+        self.tracker = SuccessTracker(self.task)
+        self.tracker.update(self)
+
+    def _index_model(self) -> None:
+        m = self.model
+        jid = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n)  # noqa: E731
+        self._joint_qpos = np.array([m.jnt_qposadr[jid(n)] for n in self.joint_names])
+        self._joint_dof = np.array([m.jnt_dofadr[jid(n)] for n in self.joint_names])
+        self._obj_qpos = {}
+        self._obj_body = {}
+        for o in self.scene.layout.objects:
+            self._obj_body[o.spec.name] = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, o.spec.name)
+            if o.spec.kind == "object":
+                self._obj_qpos[o.spec.name] = int(m.jnt_qposadr[jid(f"{o.spec.name}_joint")])
+        self._robot_bodies = np.zeros(m.nbody, dtype=bool)
+        self._robot_bodies[list(self.scene.robot_body_ids)] = True
+        self._seg_map = segmentation_label_map(self.scene)
+        if self.is_panda:
+            self._arm_qpos = self._joint_qpos[:N_ARM]
+            self._arm_dof = self._joint_dof[:N_ARM]
+            self._finger_qpos = self._joint_qpos[N_ARM:]
+            self._finger_dof = self._joint_dof[N_ARM:]
+            self._finger_act = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, f"finger{i}") for i in (1, 2)])
+            self._tcp_site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "tcp")
+            if tuple(self.joint_names) != C.ALL_JOINTS:
+                raise RuntimeError(f"panda scene joints {self.joint_names} differ from constants.ALL_JOINTS")
+
+    def _apply_layout_to_model(self, layout: Layout) -> None:
+        m = self.model
+        for o in layout.objects:
+            b = self._obj_body[o.spec.name]
+            m.body_pos[b] = o.position
+            m.body_quat[b] = (math.cos(o.yaw / 2), 0.0, 0.0, math.sin(o.yaw / 2))
+            g = m.body_geomadr[b]
+            m.geom_rgba[g] = o.rgba
+
+    def _restart_stream(self) -> None:
+        self._stream_fresh = True
+        self._last_cmd_time = -math.inf
+        self._prev_q = self._q_cmd.copy()
+        self._prev_v = np.zeros(N_ARM)
+        self._prev_a = np.zeros(N_ARM)
+
+    def clear_error(self) -> None:
+        """Leave the error state (libfranka ``automaticErrorRecovery``): hold the current pose, new stream."""
+        if self._error is None:
+            return
+        self._error = None
+        self._queue.clear()
+        self._q_cmd = self.data.qpos[self._arm_qpos].copy()
+        self._dq_cmd = np.zeros(N_ARM)
+        self._restart_stream()
+
+    # ------------------------------------------------------------------ commands
+    def set_command(self, q, dq=None) -> None:
+        """Queue one arm command (7 positions, rad; 7 velocities, rad/s; default zero velocity).
+
+        Raises ValueError for a malformed command (wrong length, NaN/inf): such a command is not queued.
+        Commands in the error state are dropped (the arm holds still until reset/clear_error).
+        """
+        if not self.is_panda:
+            raise RuntimeError(f"set_command drives the panda; use set_joint_targets for {self.embodiment!r}")
+        q = np.asarray(q, dtype=float).reshape(-1)
+        dq = np.zeros(N_ARM) if dq is None else np.asarray(dq, dtype=float).reshape(-1)
+        if q.shape != (N_ARM,) or dq.shape != (N_ARM,):
+            raise ValueError(f"arm command needs {N_ARM} positions and {N_ARM} velocities, got {q.size} and {dq.size}")
+        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(dq))):
+            raise ValueError(f"arm command has non-finite values: q={q.tolist()} dq={dq.tolist()}")
+        if self._error is not None:
+            return
+        if len(self._queue) >= self.config.max_queued_commands:
+            self._queue.popleft()
+        self._queue.append((q, dq))
+
+    @property
+    def queued_commands(self) -> int:
+        return len(self._queue)
+
+    def set_gripper(self, width: float) -> None:
+        """Gripper width command, m (clipped to 0..GRIPPER_WIDTH_MAX); the fingers move at <= GRIPPER_SPEED_MAX."""
+        if not self.is_panda:
+            raise RuntimeError(f"set_gripper drives the panda hand, not {self.embodiment!r}")
+        width = float(width)
+        if not math.isfinite(width):
+            raise ValueError(f"gripper width must be finite, got {width!r}")
+        self._gripper_target = min(max(width, 0.0), C.GRIPPER_WIDTH_MAX)
+
+    def set_joint_targets(self, q) -> None:
+        """Position targets for all joints of a non-panda embodiment (ur5, allegro_hand), in joint_names order."""
+        if self.is_panda:
+            raise RuntimeError("set_joint_targets is for the other embodiments; the panda takes set_command")
+        q = np.asarray(q, dtype=float).reshape(-1)
+        if q.shape != (len(self.joint_names),) or not np.all(np.isfinite(q)):
+            raise ValueError(f"need {len(self.joint_names)} finite joint targets, got {q.tolist()}")
+        self.data.ctrl[:] = q
+
+    def set_mocap_pose(self, pos, quat=None) -> None:
+        """Pose of the floating hand's mocap body (world frame; quaternion wxyz)."""
+        if self.model.nmocap < 1:
+            raise RuntimeError(f"embodiment {self.embodiment!r} has no mocap body")
+        self.data.mocap_pos[0] = np.asarray(pos, dtype=float)
+        if quat is not None:
+            q = np.asarray(quat, dtype=float)
+            self.data.mocap_quat[0] = q / np.linalg.norm(q)
+
+    def set_joint_positions(self, q) -> None:
+        """Teleport the embodiment's joints (kinematic rendering; not for the panda's control loop)."""
+        q = np.asarray(q, dtype=float).reshape(-1)
+        self.data.qpos[self._joint_qpos] = q
+        self.data.qvel[self._joint_dof] = 0.0
+        if not self.is_panda:
+            self.data.ctrl[:] = q
+        mujoco.mj_forward(self.model, self.data)
+
+    # ------------------------------------------------------------------ limit checks
+    def _consume_command(self) -> None:
+        if self._error is not None or not self._queue:
+            return
+        q, dq = self._queue.popleft()
+        t = self.data.time
+        if t - self._last_cmd_time > self.config.stream_gap_s + 1e-9:
+            self._stream_fresh = True
+        self._last_cmd_time = t
+        if self.config.check_limits:
+            reason = self._check(q, dq)
+            if reason is not None:
+                self._enter_error(reason)
+                return
+        self._q_cmd, self._dq_cmd = q, dq
+
+    def _check(self, q: np.ndarray, dq: np.ndarray) -> str | None:
+        cfg = self.config
+        tol = 1.0 + cfg.limit_tolerance
+        dt = C.CONTROL_PERIOD_S
+        bad = np.flatnonzero((q < Q_MIN - cfg.position_tolerance) | (q > Q_MAX + cfg.position_tolerance))
+        if bad.size:
+            j = bad[0]
+            return (f"joint_motion_generator_position_limits_violation: {C.ARM_JOINTS[j]} q={q[j]:.4f} outside "
+                    f"[{Q_MIN[j]:.4f}, {Q_MAX[j]:.4f}]")
+        bad = np.flatnonzero(np.abs(dq) > DQ_MAX * tol)
+        if bad.size:
+            j = bad[0]
+            return f"joint_motion_generator_velocity_limits_violation: {C.ARM_JOINTS[j]} dq={dq[j]:.4f} > {DQ_MAX[j]}"
+        if self._stream_fresh:
+            q_meas = self.data.qpos[self._arm_qpos]
+            err = np.abs(q - q_meas)
+            if np.any(err > cfg.start_tolerance):
+                j = int(np.argmax(err))
+                return (f"joint_motion_generator_start_pose_invalid: first command of a stream is {err[j]:.4f} rad "
+                        f"from the measured {C.ARM_JOINTS[j]} (tolerance {cfg.start_tolerance})")
+            self._stream_fresh = False
+            self._prev_q, self._prev_v, self._prev_a = q.copy(), np.zeros(N_ARM), np.zeros(N_ARM)
+            return None
+        v = (q - self._prev_q) / dt
+        a = (v - self._prev_v) / dt
+        jerk = (a - self._prev_a) / dt
+        for values, limit, name in ((v, DQ_MAX, "velocity_limits_violation"), (a, DDQ_MAX, "velocity_discontinuity"),
+                                    (jerk, DDDQ_MAX, "acceleration_discontinuity")):
+            bad = np.flatnonzero(np.abs(values) > limit * tol)
+            if bad.size:
+                j = bad[0]
+                what = {"velocity_limits_violation": "implied velocity", "velocity_discontinuity": "implied acceleration",
+                        "acceleration_discontinuity": "implied jerk"}[name]
+                return (f"joint_motion_generator_{name}: {C.ARM_JOINTS[j]} {what} {values[j]:.4g} exceeds {limit[j]:.4g} "
+                        f"(consecutive commands at {1 / dt:.0f} Hz)")
+        self._prev_q, self._prev_v, self._prev_a = q.copy(), v, a
+        return None
+
+    def _enter_error(self, reason: str) -> None:
+        self._error = reason
+        self._queue.clear()
+        self._q_cmd = self.data.qpos[self._arm_qpos].copy()
+        self._dq_cmd = np.zeros(N_ARM)
+
+    def inject_error(self, reason: str) -> None:
+        """Put the arm in the error state from outside (e.g. a malformed stream detected by the node)."""
+        if self.is_panda and self._error is None:
+            self._enter_error(reason)
+
+    # ------------------------------------------------------------------ stepping
+    def step(self, n: int = 1) -> None:
+        """Advance ``n`` physics steps of 1 ms; each consumes at most one queued command."""
+        m, d = self.model, self.data
+        for _ in range(int(n)):
+            mujoco.mj_step1(m, d)
+            if self.is_panda:
+                self._consume_command()
+                q = d.qpos[self._arm_qpos]
+                dq = d.qvel[self._arm_dof]
+                tau = self._kp * (self._q_cmd - q) + self._kd * (self._dq_cmd - dq) + d.qfrc_bias[self._arm_dof]
+                tau = np.clip(tau, -TAU_MAX, TAU_MAX)
+                d.qfrc_applied[self._arm_dof] = tau
+                d.qfrc_applied[self._finger_dof] = d.qfrc_bias[self._finger_dof]
+                step = C.GRIPPER_SPEED_MAX * m.opt.timestep
+                self._gripper_ctrl += float(np.clip(self._gripper_target - self._gripper_ctrl, -step, step))
+                d.ctrl[self._finger_act] = self._gripper_ctrl / 2
+                self._effort[:N_ARM] = tau
+            mujoco.mj_step2(m, d)
+            if self.is_panda:
+                self._effort[N_ARM:] = d.actuator_force[self._finger_act]
+            else:
+                self._effort[:] = d.qfrc_actuator[self._joint_dof]
+            self._steps += 1
+            if self._steps % self.config.success_period_steps == 0:
+                self.tracker.update(self)
+
+    # ------------------------------------------------------------------ WorldView (for task predicates)
+    def object_position(self, name: str) -> np.ndarray:
+        return self.data.xpos[self._obj_body[name]].copy()
+
+    def object_spec(self, name: str) -> ObjectSpec:
+        return self.task.object(name)
+
+    def tcp_position(self) -> np.ndarray:
+        if self.is_panda:
+            return self.data.site_xpos[self._tcp_site].copy()
+        return self.data.xpos[max(self.scene.robot_body_ids)].copy()
+
+    def gripper_width(self) -> float:
+        return float(self.data.qpos[self._finger_qpos].sum()) if self.is_panda else 0.0
+
+    def _contact_bodies(self):
+        d, m = self.data, self.model
+        n = d.ncon
+        if n == 0:
+            return np.zeros(0, int), np.zeros(0, int)
+        g1 = d.contact.geom1[:n] if hasattr(d.contact, "geom1") else np.array([d.contact[i].geom1 for i in range(n)])
+        g2 = d.contact.geom2[:n] if hasattr(d.contact, "geom2") else np.array([d.contact[i].geom2 for i in range(n)])
+        return m.geom_bodyid[g1], m.geom_bodyid[g2]
+
+    def robot_touches(self, name: str) -> bool:
+        b = self._obj_body[name]
+        b1, b2 = self._contact_bodies()
+        return bool(np.any((b1 == b) & self._robot_bodies[b2]) or np.any((b2 == b) & self._robot_bodies[b1]))
+
+    def in_contact(self, a: str, b: str) -> bool:
+        ba, bb = self._obj_body[a], self._obj_body[b]
+        b1, b2 = self._contact_bodies()
+        return bool(np.any((b1 == ba) & (b2 == bb)) or np.any((b1 == bb) & (b2 == ba)))
+
+    def task_success(self) -> bool:
+        """The task's success predicate (stateful: sequences must happen in order), updated now."""
+        self.tracker.update(self)
+        return self.tracker.success
+
+    # ------------------------------------------------------------------ state
+    def state(self) -> SimState:
+        d = self.data
+        objects = {o.spec.name: (d.xpos[self._obj_body[o.spec.name]].copy(), d.xquat[self._obj_body[o.spec.name]].copy())
+                   for o in self.layout.objects}
+        return SimState(time=float(d.time), names=self.joint_names, q=d.qpos[self._joint_qpos].copy(),
+                        dq=d.qvel[self._joint_dof].copy(), effort=self._effort.copy(),
+                        q_cmd=self._q_cmd.copy() if self.is_panda else d.ctrl.copy(), error=self._error,
+                        objects=objects, tcp=self.tcp_position(), gripper_width=self.gripper_width(),
+                        success=self.tracker.success, progress=self.tracker.progress())
+
+    # ------------------------------------------------------------------ rendering
+    def _renderer(self, width: int, height: int) -> mujoco.Renderer:
+        key = (int(width), int(height))
+        r = self._renderers.get(key)
+        if r is None:
+            lim = self.config.scene.max_render_size
+            if not (1 <= key[0] <= lim and 1 <= key[1] <= lim):
+                raise ValueError(f"render size {key} outside 1..{lim} (SceneConfig.max_render_size)")
+            r = mujoco.Renderer(self.model, height=key[1], width=key[0])
+            self._renderers[key] = r
+        return r
+
+    def _camera(self, camera: str) -> int:
+        cid = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+        if cid < 0:
+            raise ValueError(f"unknown camera {camera!r}; this scene has {self.cameras}")
+        return cid
+
+    def render(self, camera: str = "agentview", width: int = 128, height: int = 128) -> np.ndarray:
+        """RGB image, uint8 [height, width, 3]."""
+        cid = self._camera(camera)
+        r = self._renderer(width, height)
+        r.update_scene(self.data, camera=cid)
+        return r.render().copy()
+
+    def render_segmentation(self, camera: str = "agentview", width: int = 128,
+                            height: int = 128) -> tuple[np.ndarray, tuple[str, ...]]:
+        """Per-pixel label ids int32 [height, width] and the labels (id -> name: background, table, robot,
+        then the task objects by name): the ground-truth grounding masks for ViSA-Flow in sim."""
+        cid = self._camera(camera)
+        r = self._renderer(width, height)
+        r.enable_segmentation_rendering()
+        try:
+            r.update_scene(self.data, camera=cid)
+            seg = r.render()
+        finally:
+            r.disable_segmentation_rendering()
+        objid, objtype = seg[..., 0], seg[..., 1]
+        labels = np.zeros(objid.shape, dtype=np.int32)
+        is_geom = (objtype == int(mujoco.mjtObj.mjOBJ_GEOM)) & (objid >= 0)
+        labels[is_geom] = self._seg_map[objid[is_geom]]
+        return labels, self.scene.labels
+
+    def camera_fovy(self, camera: str) -> float:
+        return float(self.model.cam_fovy[self._camera(camera)])
+
+    def _close_renderers(self) -> None:
+        for r in self._renderers.values():
+            try:
+                r.close()
+            except Exception:  # noqa: BLE001 - closing a GL context at teardown must not raise
+                pass
+        self._renderers.clear()
+
+    def close(self) -> None:
+        self._close_renderers()
+
+    def __del__(self):  # pragma: no cover - best effort
+        try:
+            self._close_renderers()
+        except Exception:  # noqa: BLE001
+            pass
