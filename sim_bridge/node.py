@@ -1,0 +1,466 @@
+"""``SimNode``: the rclpy wrapper of ``FrankaSim`` (``vivla node sim`` / ``ros2 run vivla sim``).
+
+Publishes (names from ``vivla_ros.constants``):
+
+* ``/joint_states`` sensor_msgs/JointState, all 9 joints (position, velocity, effort), ``joint_state_rate`` Hz
+  of sim time (default 250), reliable depth 10.
+* ``/camera/{agentview,wrist}/image_raw`` sensor_msgs/Image rgb8 and ``.../camera_info``, ``camera_rate`` Hz
+  (default 30), sensor-data QoS (best effort).
+* ``/clock`` rosgraph_msgs/Clock, sim time, every ``clock_period_steps`` physics steps (best effort).
+* ``/sim/task_success`` std_msgs/Bool (reliable, transient local: late joiners get the latest), 10 Hz.
+* ``/franka/error`` std_msgs/String: the arm's error reason, "" when it is fine (reliable, transient local;
+  published on every change and once a second).
+
+Subscribes ``/franka/joint_command`` (sensor_msgs/JointState: position and, optionally, velocity for the 7
+arm joints, matched by name; reliable depth 100: publish with the default reliable QoS) and
+``/franka/gripper_command`` (std_msgs/Float64, width in m). Malformed commands (unknown or missing names,
+wrong lengths, NaN/inf) are logged and ignored: they never reach the arm. Each valid command is one 1 kHz
+control cycle for the sim's libfranka-style limit checks (see ``sim_bridge.sim``).
+
+Services: ``/sim/reset`` (std_srvs/Trigger; rebuilds the scene from the ``task`` and ``seed`` parameters and
+clears any error) and ``/sim/clear_error`` (std_srvs/Trigger; leaves the error state, keeps the scene).
+
+Physics, rendering and publishing run on one dedicated thread (one GL context), stepping 1 ms per step;
+``real_time_factor`` paces it (1 = real time, 2 = twice as fast, 0 = as fast as possible), ``lockstep``
+instead advances one step per received joint command (deterministic runs over DDS for tests/eval).
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import math
+import sys
+import threading
+import time
+
+import numpy as np
+import rclpy
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import CameraInfo, Image, JointState
+from std_msgs.msg import Bool, Float64, String
+from std_srvs.srv import Trigger
+
+from sim_bridge.scene import EMBODIMENTS, SceneConfig
+from sim_bridge.sim import FrankaSim, SimConfig
+from sim_bridge.tasks import DEFAULT_TASK, TASKS
+from vivla_ros import constants as C
+
+#: QoS of the command subscriptions: reliable, deep enough for bursts of 1 kHz commands
+COMMAND_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+#: QoS of /joint_states
+STATE_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+#: QoS of latched status topics (task success, arm error)
+LATCHED_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+#: QoS of /clock (as rclpy's TimeSource subscribes: best effort)
+CLOCK_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)
+#: image and camera_info QoS
+IMAGE_QOS = qos_profile_sensor_data
+
+CAMERA_TOPICS = {"agentview": (C.TOPIC_AGENTVIEW_IMAGE, C.TOPIC_AGENTVIEW_INFO),
+                 "wrist": (C.TOPIC_WRIST_IMAGE, C.TOPIC_WRIST_INFO)}
+SERVICE_SIM_CLEAR_ERROR = getattr(C, "SERVICE_SIM_CLEAR_ERROR", "/sim/clear_error")
+
+# name -> (default, description, extra descriptor fields)
+PARAMETERS: dict[str, tuple[object, str, dict]] = {
+    "task": (DEFAULT_TASK, f"task of the suite (sim_bridge.tasks): one of {sorted(TASKS)}; applied by /sim/reset", {}),
+    "seed": (0, "layout seed; applied by /sim/reset", {}),
+    "embodiment": ("panda", f"robot at the table: one of {EMBODIMENTS} (read at start only)", {"read_only": True}),
+    "joint_state_rate": (250.0, "Hz of sim time for /joint_states (>= 100 for the controller)",
+                         {"floating_point_range": [FloatingPointRange(from_value=1.0, to_value=1000.0)]}),
+    "camera_rate": (30.0, "Hz of sim time for the camera images; 0 disables the cameras",
+                    {"floating_point_range": [FloatingPointRange(from_value=0.0, to_value=200.0)]}),
+    "image_width": (128, "camera image width, px", {"integer_range": [IntegerRange(from_value=16, to_value=640)]}),
+    "image_height": (128, "camera image height, px", {"integer_range": [IntegerRange(from_value=16, to_value=640)]}),
+    "real_time_factor": (1.0, "sim speed vs wall clock: 1 real time, >1 faster, 0 as fast as possible",
+                         {"floating_point_range": [FloatingPointRange(from_value=0.0, to_value=1000.0)]}),
+    "lockstep": (False, "advance one 1 ms step per received joint command (ignores real_time_factor)",
+                 {"read_only": True}),
+    "clock_period_steps": (1, "publish /clock every this many physics steps; 0 disables /clock",
+                           {"integer_range": [IntegerRange(from_value=0, to_value=1000)]}),
+    "success_rate": (10.0, "Hz of sim time for /sim/task_success",
+                     {"floating_point_range": [FloatingPointRange(from_value=0.1, to_value=1000.0)]}),
+    "check_limits": (True, "libfranka-style limit checks on every command (off only for debugging)", {}),
+}
+
+
+class SimNode(Node):
+    """The simulated Franka as a ROS 2 node.
+
+    Constructor convention of every vivla node (see ``vivla_ros.bringup``): keyword-only ``context`` and
+    ``parameter_overrides`` (a list of ``rclpy.parameter.Parameter``), forwarded to ``rclpy.node.Node``.
+    """
+
+    def __init__(self, *, node_name: str = C.NODE_SIM, context=None, parameter_overrides=None, **kwargs):
+        super().__init__(node_name, context=context, parameter_overrides=parameter_overrides, **kwargs)
+        for name, (default, description, extra) in PARAMETERS.items():
+            self.declare_parameter(name, default, ParameterDescriptor(description=description, **extra))
+        self._params = {name: self.get_parameter(name).value for name in PARAMETERS}
+        self._validate(self._params)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+
+        embodiment = self._params["embodiment"]
+        cfg = SimConfig(check_limits=bool(self._params["check_limits"]), scene=SceneConfig(embodiment=embodiment))
+        self.sim = FrankaSim(self._params["task"], int(self._params["seed"]), cfg)
+        self._lock = threading.Lock()  # guards the inboxes and the request slots below
+        self._commands: collections.deque = collections.deque(maxlen=1000)
+        self._command_event = threading.Event()
+        self._gripper: float | None = None
+        self._request: tuple[str, threading.Event, list] | None = None
+        self._rejected = 0
+
+        self.pub_joint_states = self.create_publisher(JointState, C.TOPIC_JOINT_STATES, STATE_QOS)
+        self.pub_clock = self.create_publisher(Clock, C.TOPIC_CLOCK, CLOCK_QOS)
+        self.pub_success = self.create_publisher(Bool, C.TOPIC_TASK_SUCCESS, LATCHED_QOS)
+        self.pub_error = self.create_publisher(String, C.TOPIC_ARM_ERROR, LATCHED_QOS)
+        self.pub_images = {}
+        for cam in self.sim.cameras:
+            if cam in CAMERA_TOPICS:
+                img_topic, info_topic = CAMERA_TOPICS[cam]
+                self.pub_images[cam] = (self.create_publisher(Image, img_topic, IMAGE_QOS),
+                                        self.create_publisher(CameraInfo, info_topic, IMAGE_QOS))
+
+        group = MutuallyExclusiveCallbackGroup()
+        self.create_subscription(JointState, C.TOPIC_JOINT_COMMAND, self._on_joint_command, COMMAND_QOS,
+                                 callback_group=group)
+        self.create_subscription(Float64, C.TOPIC_GRIPPER_COMMAND, self._on_gripper_command, COMMAND_QOS,
+                                 callback_group=group)
+        services = MutuallyExclusiveCallbackGroup()
+        self.create_service(Trigger, C.SERVICE_SIM_RESET, self._on_reset, callback_group=services)
+        self.create_service(Trigger, SERVICE_SIM_CLEAR_ERROR, self._on_clear_error, callback_group=services)
+
+        self._arm_index = {n: i for i, n in enumerate(self.sim.joint_names[:len(C.ARM_JOINTS)] if self.sim.is_panda
+                                                      else self.sim.joint_names)}
+        self._running = True
+        self._thread = threading.Thread(target=self._loop, name="vivla_sim_physics", daemon=True)
+        self._thread.start()
+        self.get_logger().info(
+            f"sim up: task={self.sim.task.name} seed={self.sim.seed} embodiment={embodiment} "
+            f"rtf={self._params['real_time_factor']} lockstep={self._params['lockstep']} "
+            f"image={self._params['image_width']}x{self._params['image_height']}@{self._params['camera_rate']}Hz")
+
+    # ------------------------------------------------------------------ parameters
+    @staticmethod
+    def _validate(p: dict) -> None:
+        if p["task"] not in TASKS:
+            raise ValueError(f"parameter task={p['task']!r} is not a task; known: {sorted(TASKS)}")
+        if p["embodiment"] not in EMBODIMENTS:
+            raise ValueError(f"parameter embodiment={p['embodiment']!r} not one of {EMBODIMENTS}")
+
+    def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
+        new = dict(self._params)
+        for p in params:
+            new[p.name] = p.value
+        try:
+            self._validate(new)
+        except ValueError as exc:
+            return SetParametersResult(successful=False, reason=str(exc))
+        self._params = new
+        return SetParametersResult(successful=True)
+
+    # ------------------------------------------------------------------ callbacks (short: validate, enqueue)
+    def _reject(self, why: str) -> None:
+        self._rejected += 1
+        self.get_logger().error(f"ignored command: {why}", throttle_duration_sec=1.0)
+
+    def _on_joint_command(self, msg: JointState) -> None:
+        names = list(msg.name)
+        n = len(self._arm_index)
+        if len(names) != n or set(names) != set(self._arm_index):
+            unknown = sorted(set(names) - set(self._arm_index))
+            missing = sorted(set(self._arm_index) - set(names))
+            self._reject(f"joint names must be the {n} arm joints {list(self._arm_index)}; unknown={unknown} "
+                         f"missing={missing}")
+            return
+        if len(msg.position) != n or len(msg.velocity) not in (0, n):
+            self._reject(f"need {n} positions and 0 or {n} velocities, got {len(msg.position)} and {len(msg.velocity)}")
+            return
+        order = [self._arm_index[name] for name in names]
+        q = np.empty(n)
+        q[order] = msg.position
+        dq = np.zeros(n)
+        if len(msg.velocity):
+            dq[order] = msg.velocity
+        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(dq))):
+            self._reject(f"non-finite values in position={list(msg.position)} velocity={list(msg.velocity)}")
+            return
+        self._commands.append((q, dq))
+        self._command_event.set()
+
+    def _on_gripper_command(self, msg: Float64) -> None:
+        width = float(msg.data)
+        if not math.isfinite(width):
+            self._reject(f"gripper width {width!r} is not finite")
+            return
+        if not 0.0 <= width <= C.GRIPPER_WIDTH_MAX:
+            self.get_logger().warn(f"gripper width {width:.4f} clipped to [0, {C.GRIPPER_WIDTH_MAX}]",
+                                   throttle_duration_sec=1.0)
+        self._gripper = min(max(width, 0.0), C.GRIPPER_WIDTH_MAX)
+
+    def _run_on_sim_thread(self, what: str, timeout_s: float = 10.0) -> tuple[bool, str]:
+        done = threading.Event()
+        result: list = []
+        with self._lock:
+            if self._request is not None:
+                return False, "another request is in progress"
+            self._request = (what, done, result)
+        self._command_event.set()
+        if not done.wait(timeout_s):
+            return False, f"{what} timed out after {timeout_s}s"
+        return result[0]
+
+    def _on_reset(self, request, response):
+        response.success, response.message = self._run_on_sim_thread("reset")
+        return response
+
+    def _on_clear_error(self, request, response):
+        response.success, response.message = self._run_on_sim_thread("clear_error")
+        return response
+
+    # ------------------------------------------------------------------ the sim thread
+    def _handle_request(self) -> None:
+        with self._lock:
+            req, self._request = self._request, None
+        if req is None:
+            return
+        what, done, result = req
+        try:
+            if what == "reset":
+                task, seed = self._params["task"], int(self._params["seed"])
+                self.sim.reset(task, seed)
+                self._commands.clear()
+                self._gripper = None
+                self._next = {k: self.sim.time for k in self._next}
+                msg = f"reset to task={task} seed={seed}"
+            else:
+                was = self.sim.error
+                self.sim.clear_error()
+                self._commands.clear()
+                msg = f"cleared error: {was}" if was else "no error to clear"
+            result.append((True, msg))
+            self.get_logger().info(msg)
+        except Exception as exc:  # noqa: BLE001 - a failed reset must answer the service, not kill the thread
+            result.append((False, f"{what} failed: {exc}"))
+            self.get_logger().error(f"{what} failed: {exc}")
+        finally:
+            done.set()
+
+    def _feed_commands(self, limit: int | None = None) -> int:
+        fed = 0
+        while self._commands and (limit is None or fed < limit):
+            q, dq = self._commands.popleft()
+            if self.sim.is_panda:
+                self.sim.set_command(q, dq)
+            else:
+                self.sim.set_joint_targets(q)
+            fed += 1
+        if self._gripper is not None and self.sim.is_panda:
+            self.sim.set_gripper(self._gripper)
+            self._gripper = None
+        return fed
+
+    def _loop(self) -> None:
+        try:
+            self._loop_inner()
+        except Exception as exc:  # noqa: BLE001 - report, do not die silently
+            if self._running:
+                self.get_logger().fatal(f"sim thread crashed: {exc!r}")
+                raise
+
+    def _loop_inner(self) -> None:
+        self._next = {"js": 0.0, "cam": 0.0, "success": 0.0}
+        last_error: str | None = "<unset>"
+        last_error_pub = -math.inf
+        last_success: bool | None = None
+        wall0, sim0 = time.monotonic(), self.sim.time
+        last_idle_pub = 0.0
+        dt = C.SIM_TIMESTEP_S
+        while self._running:
+            self._handle_request()
+            p = self._params
+            lockstep = bool(p["lockstep"])
+            if lockstep:
+                if not self._commands:
+                    self._command_event.wait(0.05)
+                    self._command_event.clear()
+                    now = time.monotonic()
+                    if now - last_idle_pub > 0.1:  # keep late subscribers fed while waiting for commands
+                        self._publish_joint_states()
+                        last_idle_pub = now
+                    if not self._commands:
+                        continue
+                self._feed_commands(limit=1)
+            else:
+                self._feed_commands()
+            self.sim.step(1)
+            t = self.sim.time
+            steps = int(round(t / dt))
+            cps = int(p["clock_period_steps"])
+            if cps and steps % cps == 0:
+                self.pub_clock.publish(Clock(clock=_stamp(t)))
+            if t + 1e-9 >= self._next["js"]:
+                self._publish_joint_states()
+                self._next["js"] = t + 1.0 / p["joint_state_rate"]
+            if p["camera_rate"] > 0 and self.pub_images and t + 1e-9 >= self._next["cam"]:
+                self._publish_images(int(p["image_width"]), int(p["image_height"]))
+                self._next["cam"] = t + 1.0 / p["camera_rate"]
+            if t + 1e-9 >= self._next["success"]:
+                success = self.sim.task_success()
+                self.pub_success.publish(Bool(data=bool(success)))
+                if success and not last_success:
+                    self.get_logger().info(f"task {self.sim.task.name} solved at t={t:.3f}s")
+                last_success = success
+                self._next["success"] = t + 1.0 / p["success_rate"]
+            err = self.sim.error
+            now = time.monotonic()
+            if err != last_error or now - last_error_pub > 1.0:
+                if err != last_error and err:
+                    self.get_logger().error(f"arm error: {err}")
+                self.pub_error.publish(String(data=err or ""))
+                last_error, last_error_pub = err, now
+            # pacing
+            rtf = float(p["real_time_factor"])
+            if not lockstep and rtf > 0:
+                target = wall0 + (t - sim0) / rtf
+                delay = target - time.monotonic()
+                if delay > 0.0003:
+                    time.sleep(delay)
+                elif delay < -0.2:  # too far behind (heavy rendering, busy CPU): do not try to catch up
+                    wall0, sim0 = time.monotonic(), t
+            elif lockstep or rtf == 0:
+                wall0, sim0 = time.monotonic(), t
+
+    def _publish_joint_states(self) -> None:
+        st = self.sim.state()
+        msg = JointState()
+        msg.header.stamp = _stamp(st.time)
+        msg.name = list(st.names)
+        msg.position = st.q.tolist()
+        msg.velocity = st.dq.tolist()
+        msg.effort = st.effort.tolist()
+        self.pub_joint_states.publish(msg)
+
+    def _publish_images(self, width: int, height: int) -> None:
+        stamp = _stamp(self.sim.time)
+        for cam, (pub_img, pub_info) in self.pub_images.items():
+            rgb = self.sim.render(cam, width, height)
+            img = Image()
+            img.header.stamp = stamp
+            img.header.frame_id = f"{cam}_optical_frame"
+            img.height, img.width = rgb.shape[0], rgb.shape[1]
+            img.encoding = "rgb8"
+            img.is_bigendian = 0
+            img.step = rgb.shape[1] * 3
+            img.data = rgb.tobytes()
+            pub_img.publish(img)
+            pub_info.publish(camera_info(img.header, width, height, self.sim.camera_fovy(cam)))
+
+    # ------------------------------------------------------------------ teardown
+    def destroy_node(self):
+        self._running = False
+        self._command_event.set()
+        if self._thread.is_alive() and threading.current_thread() is not self._thread:
+            self._thread.join(timeout=5.0)
+        self.sim.close()
+        return super().destroy_node()
+
+
+def _stamp(t: float):
+    from builtin_interfaces.msg import Time
+
+    sec = int(math.floor(t))
+    return Time(sec=sec, nanosec=int(round((t - sec) * 1e9)) % 1_000_000_000)
+
+
+def camera_info(header, width: int, height: int, fovy_deg: float) -> CameraInfo:
+    """Pinhole intrinsics of a MuJoCo camera (square pixels, principal point at the centre)."""
+    f = 0.5 * height / math.tan(math.radians(fovy_deg) / 2)
+    cx, cy = (width - 1) / 2, (height - 1) / 2
+    info = CameraInfo()
+    info.header = header
+    info.width, info.height = width, height
+    info.distortion_model = "plumb_bob"
+    info.d = [0.0] * 5
+    info.k = [f, 0.0, cx, 0.0, f, cy, 0.0, 0.0, 1.0]
+    info.r = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
+    info.p = [f, 0.0, cx, 0.0, 0.0, f, cy, 0.0, 0.0, 0.0, 1.0, 0.0]
+    return info
+
+
+# ---------------------------------------------------------------------- command line
+_CLI_PARAMS = ("task", "seed", "embodiment", "joint_state_rate", "camera_rate", "image_width", "image_height",
+               "real_time_factor")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--task", help=f"task (default {DEFAULT_TASK}): {', '.join(sorted(TASKS))}")
+    parser.add_argument("--seed", type=int, help="layout seed (default 0)")
+    parser.add_argument("--embodiment", choices=EMBODIMENTS, help="robot at the table (default panda)")
+    parser.add_argument("--joint-state-rate", dest="joint_state_rate", type=float, help="Hz (default 250)")
+    parser.add_argument("--camera-rate", dest="camera_rate", type=float, help="Hz (default 30; 0 = no cameras)")
+    parser.add_argument("--image-width", dest="image_width", type=int, help="px (default 128)")
+    parser.add_argument("--image-height", dest="image_height", type=int, help="px (default 128)")
+    parser.add_argument("--real-time-factor", dest="real_time_factor", type=float,
+                        help="1 real time (default), >1 faster, 0 as fast as possible")
+    parser.add_argument("--lockstep", action="store_true", default=None, help="one physics step per joint command")
+    parser.add_argument("--ros-args", dest="ros_args", nargs=argparse.REMAINDER, default=[],
+                        help="ROS arguments, e.g. --ros-args -p task:=push_red_to_green -r __ns:=/robot1")
+
+
+def overrides_from_args(args: argparse.Namespace) -> list[Parameter]:
+    out = []
+    for name in _CLI_PARAMS + ("lockstep",):
+        value = getattr(args, name, None)
+        if value is not None:
+            out.append(Parameter(name, value=value))
+    return out
+
+
+def run_node(node_cls, ros_args: list[str], parameter_overrides: list[Parameter] | None = None, **node_kwargs) -> int:
+    """Init rclpy with ``ros_args``, build ``node_cls`` and spin it until Ctrl-C / SIGTERM; return an exit code."""
+    context = rclpy.Context()
+    rclpy.init(args=["vivla", "--ros-args", *ros_args] if ros_args else ["vivla"], context=context)
+    node = None
+    executor = MultiThreadedExecutor(num_threads=4, context=context)
+    try:
+        node = node_cls(context=context, parameter_overrides=parameter_overrides or [], **node_kwargs)
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except ValueError as exc:
+        print(f"vivla node: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        executor.shutdown(timeout_sec=2.0)
+        if node is not None:
+            node.destroy_node()
+        if context.ok():
+            rclpy.shutdown(context=context)
+    return 0
+
+
+def main(args: argparse.Namespace | None = None) -> int:
+    """``vivla node sim [options] [--ros-args ...]``; with no ``args`` (``ros2 run vivla sim``) it reads sys.argv."""
+    if args is None:
+        argv = sys.argv[1:]
+        if "--ros-args" in argv:
+            i = argv.index("--ros-args")
+            cli, ros = argv[:i], argv[i + 1:]
+        else:
+            cli, ros = argv, []
+        parser = argparse.ArgumentParser(prog="sim", description="MuJoCo simulated Franka node")
+        add_arguments(parser)
+        args = parser.parse_args(cli)
+        args.ros_args = ros
+    return run_node(SimNode, list(args.ros_args or []), overrides_from_args(args))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
