@@ -1,0 +1,85 @@
+"""Input stages: images -> ViT patch tokens -> (spatial masking) -> pooled frame tokens; demo temporal masking.
+
+The vision encoder is a ``models.vit.ViT`` (ViSA-Flow's phi: flow amplification of the frames is preprocessing done
+before this module, so raw or amplified frames enter the same way). Demo frames and both agent cameras share it.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+
+from models.vit import ViT, sincos_1d
+
+from .config import ViVLAConfig
+from .heads import AttentionPool
+
+
+def keep_indices(B: int, N: int, ratio: float, device, generator: torch.Generator | None = None) -> torch.Tensor:
+    """Random subset of round(N * (1 - ratio)) (>= 1) of N positions per row, sorted: [B, N_keep] long."""
+    n_keep = max(1, int(round(N * (1.0 - ratio))))
+    noise = torch.rand(B, N, generator=generator, device="cpu").to(device)
+    return torch.sort(torch.argsort(noise, dim=1)[:, :n_keep], dim=1).values
+
+
+class FrameEncoder(nn.Module):
+    """[B, 3, H, W] in [0, 1] -> pooled frame tokens [B, P, D] (optionally dropping patch tokens first)."""
+
+    def __init__(self, cfg: ViVLAConfig):
+        super().__init__()
+        self.vision = ViT(cfg.vision)
+        self.pool = AttentionPool(cfg.vision.dim, cfg.dim, cfg.tokens_per_frame, cfg.heads)
+        self.slot = nn.Parameter(torch.randn(cfg.tokens_per_frame, cfg.dim) * 0.02)  # which pooled token of a frame
+
+    def patch_tokens(self, frames: torch.Tensor) -> torch.Tensor:
+        return self.vision.forward_features(frames)  # [B, Np, Dv]
+
+    def forward(self, frames: torch.Tensor, space_ratio: float = 0.0, generator: torch.Generator | None = None
+                ) -> torch.Tensor:
+        tok = self.patch_tokens(frames)  # [B, Np, Dv]
+        if space_ratio > 0:  # spatial masking on the encoder's output tokens (paper: after the vision encoder)
+            idx = keep_indices(tok.shape[0], tok.shape[1], space_ratio, tok.device, generator)  # [B, Ns]
+            tok = torch.gather(tok, 1, idx[..., None].expand(-1, -1, tok.shape[-1]))  # [B, Ns, Dv]
+        return self.pool(tok) + self.slot  # [B, P, D]
+
+
+class DemoEncoder(nn.Module):
+    """Demo video -> tokens with absolute time encodings of the kept frames (temporal-spatial masking).
+
+    The FrameEncoder is passed in (shared with the agent cameras, registered once on the model).
+    """
+
+    def __init__(self, cfg: ViVLAConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.demo_type = nn.Parameter(torch.randn(cfg.dim) * 0.02)
+
+    def forward(self, frames: FrameEncoder, demo: torch.Tensor, time: torch.Tensor, time_ratio: float = 0.0,
+                space_ratio: float = 0.0, generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """demo [B, T, 3, H, W], time [B, T] (original frame index) -> (tokens [B, Tk*P, D], kept time [B, Tk])"""
+        B, T = demo.shape[:2]
+        if time_ratio > 0:  # temporal masking: drop frames, keep the original time stamps of the kept ones
+            idx = keep_indices(B, T, time_ratio, demo.device, generator)  # [B, Tk]
+            demo = torch.gather(demo, 1, idx[:, :, None, None, None].expand(-1, -1, *demo.shape[2:]))
+            time = torch.gather(time, 1, idx)
+        Tk = demo.shape[1]
+        tok = frames(demo.flatten(0, 1), space_ratio, generator)  # [B*Tk, P, D]
+        tok = tok.view(B, Tk, -1, self.cfg.dim) + self.demo_type
+        tok = tok + sincos_1d(time, self.cfg.dim)[:, :, None]  # absolute time encoding [B, Tk, 1, D]
+        return tok.flatten(1, 2), time  # [B, Tk*P, D], [B, Tk]
+
+
+class ObservationEncoder(nn.Module):
+    """agentview + wrist frames (shared FrameEncoder) and normalised proprioception -> [B, 2P+1, D]."""
+
+    def __init__(self, cfg: ViVLAConfig):
+        super().__init__()
+        self.camera = nn.Parameter(torch.randn(2, cfg.dim) * 0.02)  # agentview, wrist
+        self.proprio = nn.Sequential(nn.Linear(cfg.proprio_dim, cfg.dim), nn.GELU(), nn.Linear(cfg.dim, cfg.dim))
+
+    def forward(self, frames: FrameEncoder, agentview: torch.Tensor, wrist: torch.Tensor, proprio_n: torch.Tensor
+                ) -> torch.Tensor:
+        B = agentview.shape[0]
+        cams = frames(torch.cat([agentview, wrist], 0)).view(2, B, -1, self.camera.shape[1])  # [2, B, P, D]
+        cams = cams + self.camera[:, None, None]
+        return torch.cat([cams[0], cams[1], self.proprio(proprio_n)[:, None]], dim=1)  # [B, 2P+1, D]
