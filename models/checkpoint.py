@@ -89,8 +89,9 @@ def load_checkpoint(directory: str | os.PathLike) -> tuple[dict[str, torch.Tenso
         raise CheckpointError(f"{cpath} is not valid JSON: {exc}") from exc
     if not isinstance(doc, dict) or doc.get("format") != FORMAT or not isinstance(doc.get("config"), dict):
         raise CheckpointError(f"{cpath} is not a {FORMAT} config (need keys format={FORMAT!r}, config)")
-    if int(doc.get("version", 0)) > VERSION:
-        raise CheckpointError(f"{cpath} has version {doc.get('version')}, this code reads up to {VERSION}")
+    version = doc.get("version", 0)
+    if not isinstance(version, int) or isinstance(version, bool) or version > VERSION:
+        raise CheckpointError(f"{cpath} has version {version!r}, this code reads integer versions up to {VERSION}")
     try:
         state = load(wpath.read_bytes())
     except (OSError, SafetensorError, ValueError, RuntimeError) as exc:
