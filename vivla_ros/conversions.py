@@ -110,6 +110,9 @@ def image_msg_to_array(msg: Any, *, max_width: int = MAX_IMAGE_SIDE, max_height:
         raise ImageValidationError(f"step mismatch: step={step} pads rows by more than 4096 bytes (width*channels={row})")
     data = _as_uint8(msg.data)
     if data.size != step * height:
+        if data.size % height == 0 and data.size // height >= row:
+            raise ImageValidationError(
+                f"step mismatch: step={step} but len(data)/height={data.size}/{height}={data.size // height}")
         raise ImageValidationError(
             f"data size mismatch: len(data)={data.size} != step*height={step}*{height}={step * height}")
     img = data.reshape(height, step)[:, :row].reshape(height, width, channels)

@@ -1,0 +1,300 @@
+"""The ingest node over real DDS: topic demos, file/bag demos, bad inputs refused while it keeps serving."""
+
+from __future__ import annotations
+
+import json
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("rclpy")
+
+from rclpy.node import Node  # noqa: E402
+from std_msgs.msg import String, UInt8MultiArray  # noqa: E402
+
+from vivla_ros import constants as C  # noqa: E402
+from vivla_ros.conversions import (array_to_compressed_msg, array_to_image_msg,  # noqa: E402
+                                   multiarray_to_processed_demo)
+from vivla_ros.core.demo_processing import PROCESSED_LABELS  # noqa: E402
+from vivla_ros.nodes.ingest_node import (CONTROL_QOS, PROCESSED_QOS, STATUS_QOS, IngestNode,  # noqa: E402
+                                         video_qos)
+from vivla_ros.testing import wait_until  # noqa: E402
+
+VIDEO_FPS = 20.0
+FAST = {"preprocess": "identity", "end_settle_s": 0.3, "end_gap_s": 0.0}
+
+
+def make_frames(n: int = 24, h: int = 48, w: int = 64, seed: int = 0) -> np.ndarray:
+    """Smooth moving-blob frames (compress well, differ from each other). uint8 [n, h, w, 3]."""
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[0:h, 0:w]
+    base = rng.integers(40, 200, size=3)
+    out = []
+    for i in range(n):
+        cx, cy = 8 + i * (w - 16) / max(1, n - 1), h / 2 + 10 * np.sin(i / 3)
+        blob = np.exp(-((xx - cx) ** 2 + (yy - cy) ** 2) / 40.0)
+        img = base[None, None, :] * (0.5 + 0.5 * xx[..., None] / w) + 255 * blob[..., None] * np.array([1, .3, .1])
+        out.append(np.clip(img, 0, 255).astype(np.uint8))
+    return np.stack(out)
+
+
+def stamp_ns(i: int, t0_ns: int = 1_000_000_000, fps: float = VIDEO_FPS) -> int:
+    return t0_ns + int(round(i * 1e9 / fps))
+
+
+class Operator:
+    """A client node: publishes frames/control, collects /demo/status and /demo/processed."""
+
+    def __init__(self, context, executor):
+        self.node = Node("test_operator", context=context)
+        self.video = self.node.create_publisher(type(array_to_image_msg(np.zeros((2, 2, 3), np.uint8))),
+                                                C.TOPIC_DEMO_VIDEO, video_qos())
+        from sensor_msgs.msg import CompressedImage
+        self.compressed = self.node.create_publisher(CompressedImage, C.TOPIC_DEMO_VIDEO_COMPRESSED, video_qos())
+        self.control = self.node.create_publisher(String, C.TOPIC_DEMO_CONTROL, CONTROL_QOS)
+        self.lock = threading.Lock()
+        self.status: list[dict] = []
+        self.processed: list[UInt8MultiArray] = []
+        self.node.create_subscription(String, C.TOPIC_DEMO_STATUS, self._on_status, STATUS_QOS)
+        self.node.create_subscription(UInt8MultiArray, C.TOPIC_DEMO_PROCESSED, self._on_processed, PROCESSED_QOS)
+        executor.add_node(self.node)
+
+    def _on_status(self, msg):
+        with self.lock:
+            self.status.append(json.loads(msg.data))
+
+    def _on_processed(self, msg):
+        with self.lock:
+            self.processed.append(msg)
+
+    def events(self, event: str) -> list[dict]:
+        with self.lock:
+            return [s for s in self.status if s["event"] == event]
+
+    def wait_matched(self):
+        wait_until(lambda: self.video.get_subscription_count() > 0 and self.control.get_subscription_count() > 0
+                   and self.compressed.get_subscription_count() > 0, 10.0, what="ingest subscriptions")
+
+    def send_control(self, cmd: str):
+        self.control.publish(String(data=cmd))
+
+    def publish_demo(self, frames: np.ndarray, encoding: str = "rgb8", stamps=None, compressed: str | None = None,
+                     control: bool = True):
+        if control:
+            self.send_control("start")
+            from rclpy.duration import Duration
+            assert self.control.wait_for_all_acked(Duration(seconds=5.0)), "'start' not acknowledged"
+
+        for i, f in enumerate(frames):
+            st = stamps[i] if stamps is not None else stamp_ns(i)
+            if compressed:
+                self.compressed.publish(array_to_compressed_msg(f, compressed, stamp=st))
+            else:
+                self.video.publish(array_to_image_msg(f, encoding, stamp=st))
+        if control:
+            self.send_control("end")
+
+    def wait_event(self, event: str, n: int = 1, timeout: float = 15.0):
+        wait_until(lambda: len(self.events(event)) >= n, timeout, what=f"{n} '{event}' status message(s)")
+        return self.events(event)[n - 1]
+
+    def wait_processed(self, n: int, timeout: float = 15.0) -> UInt8MultiArray:
+        wait_until(lambda: len(self.processed) >= n, timeout, what=f"{n} processed demo(s)")
+        with self.lock:
+            return self.processed[n - 1]
+
+
+@pytest.fixture
+def stack(ros_context, executor):
+    nodes = []
+
+    def make(**params):
+        node = IngestNode(context=ros_context, parameter_overrides={**FAST, **params})
+        executor.add_node(node)
+        nodes.append(node)
+        op = Operator(ros_context, executor)
+        nodes.append(op.node)
+        op.wait_matched()
+        return node, op
+
+    yield make
+    for n in nodes:
+        executor.remove_node(n)
+        n.destroy_node()
+
+
+def test_topic_demo_is_processed_and_latched(stack):
+    node, op = stack()
+    frames = make_frames(24)
+    op.publish_demo(frames, "bgr8")
+    msg = op.wait_processed(1)
+    assert [d.label for d in msg.layout.dim] == list(PROCESSED_LABELS)
+    # 24 frames at 20 fps span 1.15 s -> 12 frames at 10 fps, 128x128, RGB + mask
+    assert [d.size for d in msg.layout.dim] == [12, 128, 128, 4]
+    assert msg.layout.dim[0].stride == 12 * 128 * 128 * 4
+    published = op.wait_event("published")
+    demo = multiarray_to_processed_demo(msg)
+    assert published["demo_id"] == demo.demo_id and published["n_frames"] == 12
+    assert published["n_input_frames"] == 24 and published["n_refused_frames"] == 0
+    assert [e["event"] for e in op.status][:3] == ["started", "accepted", "processing"]
+    # the frames are the input's (every other frame, resized): not blank, close to a resize of frame 2k
+    import cv2
+    ref = cv2.resize(frames[4], (128, 128), interpolation=cv2.INTER_LINEAR)
+    assert np.abs(demo.frames[2].astype(int) - ref.astype(int)).mean() < 2.0
+    # latched: a late subscriber gets the demo
+    late = []
+    sub_node = Node("late_subscriber", context=node.context)
+    sub_node.create_subscription(UInt8MultiArray, C.TOPIC_DEMO_PROCESSED, late.append, PROCESSED_QOS)
+    from rclpy.executors import SingleThreadedExecutor
+    ex = SingleThreadedExecutor(context=node.context)
+    ex.add_node(sub_node)
+    try:
+        wait_until(lambda: len(late) == 1, 10.0, executor=ex, what="latched processed demo")
+    finally:
+        ex.shutdown()
+        sub_node.destroy_node()
+    assert multiarray_to_processed_demo(late[0]).demo_id == demo.demo_id
+
+
+def _write_ffv1(path: Path, frames: np.ndarray, fps: float) -> None:
+    import cv2
+
+    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"FFV1"), fps, (frames.shape[2], frames.shape[1]))
+    assert vw.isOpened(), "OpenCV cannot write FFV1 here"
+    for f in frames:
+        vw.write(np.ascontiguousarray(f[:, :, ::-1]))
+    vw.release()
+
+
+def _write_bag(path: Path, frames: np.ndarray, encoding: str = "rgb8") -> None:
+    from rclpy.serialization import serialize_message
+    from rosbags.rosbag2 import Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    with Writer(path, version=8) as w:
+        conn = w.add_connection(C.TOPIC_DEMO_VIDEO, "sensor_msgs/msg/Image", typestore=ts)
+        for i, f in enumerate(frames):
+            t = stamp_ns(i, t0_ns=5_000_000_000)
+            w.write(conn, t, serialize_message(array_to_image_msg(f, encoding, stamp=t)))
+
+
+def test_file_and_bag_demos_match_topic_demo(stack, tmp_path):
+    from rcl_interfaces.srv import SetParameters  # noqa: F401  (set_parameters via the node API)
+    from rclpy.parameter import Parameter
+    from std_srvs.srv import Trigger
+
+    frames = make_frames(20, seed=3)
+    video = tmp_path / "demo.avi"
+    _write_ffv1(video, frames, VIDEO_FPS)
+    bag = tmp_path / "demo_bag"
+    _write_bag(bag, frames, "bgr8")
+
+    node, op = stack()
+    op.publish_demo(frames)
+    topic_demo = multiarray_to_processed_demo(op.wait_processed(1))
+
+    # the video file: named by the parameter (set at run time) -> loaded
+    result = node.set_parameters([Parameter("demo_file", value=str(video))])[0]
+    assert result.successful, result.reason
+    file_demo = multiarray_to_processed_demo(op.wait_processed(2))
+    # FFV1 is lossless: the same frames -> the same processed demo
+    assert file_demo.demo_id == topic_demo.demo_id
+    assert op.events("published")[1]["source"].startswith("file:")
+
+    # the bag: through the /demo/load service
+    node.set_parameters([Parameter("demo_file", value=str(bag))])
+    op.wait_processed(3)
+    client = op.node.create_client(Trigger, C.SERVICE_DEMO_LOAD)
+    assert client.wait_for_service(timeout_sec=5.0)
+    future = client.call_async(Trigger.Request())
+    wait_until(future.done, 20.0, what="/demo/load response")
+    assert future.result().success, future.result().message
+    bag_demo = multiarray_to_processed_demo(op.wait_processed(4))
+    assert bag_demo.demo_id == topic_demo.demo_id
+    assert op.events("published")[-1]["source"].startswith("bag:")
+
+    # a missing file is refused by the parameter callback, with a reason
+    bad = node.set_parameters([Parameter("demo_file", value=str(tmp_path / "nope.mp4"))])[0]
+    assert not bad.successful and "does not exist" in bad.reason
+
+
+def test_bad_inputs_refused_node_keeps_serving(stack):
+    from sensor_msgs.msg import CompressedImage, Image
+
+    node, op = stack(max_frames=16, overflow="refuse")
+    frames = make_frames(12, seed=1)
+
+    def refused_reasons():
+        return [e["reason"] for e in op.events("frame_refused")]
+
+    op.send_control("start")
+    wait_until(lambda: len(op.events("started")) == 1, 5.0, what="started")
+    good = array_to_image_msg(frames[0], "rgb8", stamp=stamp_ns(0))
+    op.video.publish(good)
+    # wrong encoding
+    bad = array_to_image_msg(frames[1], "rgb8", stamp=stamp_ns(1))
+    bad.encoding = "32FC1"
+    op.video.publish(bad)
+    # step mismatch
+    bad = array_to_image_msg(frames[1], "rgb8", stamp=stamp_ns(1))
+    bad.step = bad.step + 3
+    op.video.publish(bad)
+    # zero-size image
+    op.video.publish(Image(encoding="rgb8", width=0, height=0, step=0))
+    # garbage compressed data
+    op.compressed.publish(CompressedImage(format="jpeg", data=b"\xff\xd8\xff" + bytes(range(256)) * 4))
+    op.compressed.publish(CompressedImage(format="png", data=b"not a png at all"))
+    # non-monotonic stamp (earlier than frame 0)
+    op.video.publish(array_to_image_msg(frames[1], "rgb8", stamp=stamp_ns(0) - 1000))
+    # unknown control string
+    op.send_control("launch the missiles")
+    wait_until(lambda: len(refused_reasons()) >= 6 and op.events("control_refused"), 10.0,
+               what="six frame refusals and a control refusal")
+    reasons = " | ".join(refused_reasons())
+    for needle in ("unsupported encoding '32FC1'", "step mismatch", "zero-size image", "garbage compressed data",
+                   "non-monotonic stamp"):
+        assert needle in reasons, (needle, reasons)
+    assert "unknown control" in op.events("control_refused")[0]["reason"]
+    # the rest of this demo is fine: it is still published, with the refusals counted
+    for i in range(1, 12):
+        op.video.publish(array_to_image_msg(frames[i], "rgb8", stamp=stamp_ns(i)))
+    op.send_control("end")
+    published = op.wait_event("published")
+    assert published["n_refused_frames"] == 6 and published["n_input_frames"] == 18
+
+    # an oversized video (more than max_frames with overflow=refuse) is refused as a whole
+    op.publish_demo(make_frames(24, seed=2))
+    refused = op.wait_event("refused")
+    assert "oversized video" in refused["reason"]
+    # non-monotonic stamps with on_non_monotonic=refuse_demo refuse the demo
+    from rclpy.parameter import Parameter
+    assert node.set_parameters([Parameter("on_non_monotonic", value="refuse_demo")])[0].successful
+    stamps = [stamp_ns(i) for i in range(8)]
+    stamps[5] = stamps[3]
+    op.publish_demo(frames[:8], stamps=stamps)
+    refused = op.wait_event("refused", 2)
+    assert "non-monotonic stamp" in refused["reason"]
+    # a bad parameter value is refused with the value quoted
+    res = node.set_parameters([Parameter("overflow", value="explode")])[0]
+    assert not res.successful and "'explode'" in res.reason
+    # and a good demo afterwards still works (jpeg this time)
+    op.publish_demo(frames, compressed="jpeg")
+    published = op.wait_event("published", 2)
+    assert published["n_frames"] == 6 and published["n_refused_frames"] == 0
+    assert node.processed_count == 2
+
+
+def test_clear_and_gap_end(stack):
+    node, op = stack(end_gap_s=0.5)
+    frames = make_frames(10)
+    op.publish_demo(frames, control=False)  # no start/end: the first frame starts, the gap ends it
+    first = op.wait_processed(1)
+    assert first.layout.dim[0].size == 5
+    assert "end_gap_s" in op.events("accepted")[0]["reason"]
+    op.send_control("clear")
+    cleared = op.wait_processed(2)
+    assert cleared.layout.dim[0].size == 0 and multiarray_to_processed_demo(cleared) is None
+    op.wait_event("cleared")

@@ -1,0 +1,616 @@
+"""Demo-video ingestion node (``vivla node ingest``).
+
+Topics (names from ``vivla_ros.constants``)
+
+==========================  =============================  ==========================================
+``/demo/video``             in  sensor_msgs/Image            rgb8 / bgr8 / mono8 frames of the demo
+``/demo/video/compressed``  in  sensor_msgs/CompressedImage  jpeg / png frames of the demo
+``/demo/control``           in  std_msgs/String              ``start``, ``end``, ``clear``
+``/demo/processed``         out std_msgs/UInt8MultiArray     [frame, height, width, channel=4]: RGB of
+                                                             the ViSA-Flow amplified frame + flow mask;
+                                                             reliable, transient local, depth 1 (latched)
+``/demo/status``            out std_msgs/String (JSON)       what was accepted/refused and why;
+                                                             reliable, transient local, depth 10
+``/demo/load``              srv std_srvs/Trigger             load the file named by parameter demo_file
+==========================  =============================  ==========================================
+
+Demo life cycle
+- ``start`` begins a demo (discarding one in progress, except frames received less than
+  ``end_settle_s`` before it: those belong to the new demo); without ``start`` the first frame begins
+  one (unless ``require_start``). ``end`` ends it after ``end_settle_s`` (frames and control travel on
+  different topics and DDS does not order across topics: frames still in flight are included); a gap of
+  ``end_gap_s`` without frames ends it too. The demo is then validated, resampled to ``fps``, resized,
+  preprocessed (ViSA-Flow) on a worker thread and published on ``/demo/processed``.
+- ``clear`` discards the demo in progress and publishes an empty array (frame size 0) on
+  ``/demo/processed``: latched consumers then know there is no demo (see
+  ``vivla_ros.conversions.multiarray_to_processed_demo``, which returns None for it).
+- A file (video, or rosbag2 folder / .db3 / .mcap) is loaded when parameter ``demo_file`` is set (at
+  start or at run time) or when ``/demo/load`` is called; it goes through the same assembler.
+
+Status JSON (``/demo/status``): ``{"event": ..., "reason": ..., "source": ..., ...}`` with event one of
+``started``, ``restarted``, ``frame_refused``, ``control_refused``, ``accepted``, ``refused``,
+``processing``, ``published``, ``cleared``, ``ended``; ``published`` adds ``demo_id``, ``n_frames``,
+``fps``, ``height``, ``width``, ``n_input_frames``, ``n_refused_frames``, ``n_dropped_frames``,
+``preprocessor``.
+
+QoS of the frame topics: demo frames must not be lost, so the subscriptions are reliable with a deep
+history (``video_depth``, keep last). A reliable subscription does not match a best-effort publisher
+(e.g. a camera driver with the sensor-data profile); for those, set ``video_reliability:=best_effort``
+(a best-effort subscription matches both kinds of publisher, but then delivery is best effort).
+
+Threads: subscription callbacks only put messages on a bounded queue (``queue_size``; when full the
+oldest frame is dropped and counted, control messages are kept); an assembler thread converts and
+validates frames; a processing thread runs resampling + ViSA-Flow + publishing, so the node keeps
+serving (frames of the next demo, control, service, status) while a demo is processed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import os
+import threading
+import time
+from typing import Any
+
+import rclpy
+from rcl_interfaces.msg import ParameterDescriptor, ParameterType, SetParametersResult
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import CompressedImage, Image
+from std_msgs.msg import String, UInt8MultiArray
+from std_srvs.srv import Trigger
+
+from vivla_ros import constants as C
+from vivla_ros.conversions import (ImageValidationError, compressed_msg_to_array, empty_processed_multiarray,
+                                   image_msg_to_array, processed_demo_to_multiarray, stamp_to_ns)
+from vivla_ros.core.demo_processing import (DemoAssembler, DemoConfig, DemoRefused, FileLimits, FrameRefused,
+                                            Preprocessor, RawDemo, check_demo_path, load_demo_file,
+                                            make_preprocessor, process_demo)
+
+CONTROL_COMMANDS = ("start", "end", "clear")
+
+# name -> (default, description); the type follows the default
+PARAMETERS: dict[str, tuple[Any, str]] = {
+    "fps": (10.0, "policy frame rate the demo is resampled to (Hz)"),
+    "height": (128, "policy image height (px)"),
+    "width": (128, "policy image width (px)"),
+    "resize_mode": ("stretch", "stretch (whole frame) or crop (centre crop to the aspect ratio first)"),
+    "max_frames": (600, "bound on frames held while a demo is assembled"),
+    "max_bytes": (64 * 1024 * 1024, "bound on bytes of frames held while a demo is assembled"),
+    "max_duration_s": (120.0, "a demo whose stamps span more than this is refused (s)"),
+    "max_output_frames": (256, "bound on frames of the processed demo"),
+    "min_frames": (2, "a demo with fewer accepted frames is refused"),
+    "overflow": ("subsample", "too many frames: subsample (uniform, bounded memory) or refuse"),
+    "on_non_monotonic": ("drop_frame", "a frame whose stamp is not after the previous: drop_frame or refuse_demo"),
+    "max_image_side": (4096, "frames with a larger width or height are refused (px)"),
+    "max_compressed_bytes": (32 * 1024 * 1024, "CompressedImage payloads larger than this are refused (bytes)"),
+    "end_gap_s": (2.0, "a demo ends after this long without frames (s; 0 disables)"),
+    "end_settle_s": (0.2, "after 'end', frames arriving within this time still belong to the demo (s)"),
+    "require_start": (False, "frames outside a demo are refused instead of starting one"),
+    "preprocess": ("visaflow", "preprocessing stage: visaflow or identity"),
+    "demo_file": ("", "video file or rosbag2 to load as the demo (set at run time to load)"),
+    "bag_topic": (C.TOPIC_DEMO_VIDEO, "image topic read from a rosbag2 demo file"),
+    "file_fps": (0.0, "frame rate for a video file's stamps (0: the container's rate)"),
+    "allowed_root": ("", "when set, demo files must lie inside this folder"),
+    "max_file_bytes": (2 * 1024 ** 3, "demo files larger than this are refused (bytes)"),
+    "max_file_frames": (100_000, "demo files with more frames than this are refused"),
+    "load_timeout_s": (120.0, "how long /demo/load waits for the result before answering (s)"),
+    "video_reliability": ("reliable", "QoS reliability of the frame subscriptions: reliable or best_effort"),
+    "video_depth": (100, "QoS history depth of the frame subscriptions"),
+    "queue_size": (256, "bound on messages waiting for the assembler thread (oldest frame dropped)"),
+}
+READ_ONLY = ("video_reliability", "video_depth", "queue_size")
+CONFIG_FIELDS = ("fps", "height", "width", "resize_mode", "max_frames", "max_bytes", "max_duration_s",
+                 "max_output_frames", "min_frames", "overflow", "on_non_monotonic", "max_image_side")
+FILE_FIELDS = ("max_file_bytes", "max_file_frames", "allowed_root")
+
+STATUS_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                        durability=DurabilityPolicy.TRANSIENT_LOCAL, history=HistoryPolicy.KEEP_LAST)
+PROCESSED_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                           durability=DurabilityPolicy.TRANSIENT_LOCAL, history=HistoryPolicy.KEEP_LAST)
+CONTROL_QOS = QoSProfile(depth=20, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.VOLATILE, history=HistoryPolicy.KEEP_LAST)
+
+
+def video_qos(reliability: str = "reliable", depth: int = 100) -> QoSProfile:
+    """QoS of the demo frame topics (publishers should use the same: reliable, keep last ``depth``)."""
+    rel = ReliabilityPolicy.RELIABLE if reliability == "reliable" else ReliabilityPolicy.BEST_EFFORT
+    return QoSProfile(depth=int(depth), reliability=rel, durability=DurabilityPolicy.VOLATILE,
+                      history=HistoryPolicy.KEEP_LAST)
+
+
+_PTYPES = {bool: ParameterType.PARAMETER_BOOL, int: ParameterType.PARAMETER_INTEGER,
+           float: ParameterType.PARAMETER_DOUBLE, str: ParameterType.PARAMETER_STRING}
+
+
+class _EventQueue:
+    """Bounded FIFO of (kind, payload); when full, the oldest *frame* is dropped (control is kept)."""
+
+    def __init__(self, maxlen: int):
+        self.maxlen = int(maxlen)
+        self._items: collections.deque = collections.deque()
+        self._cond = threading.Condition()
+        self.dropped_frames = 0
+
+    def put(self, kind: str, payload: Any) -> bool:
+        with self._cond:
+            if len(self._items) >= self.maxlen:
+                for i, (k, _) in enumerate(self._items):
+                    if k == "frame":
+                        del self._items[i]
+                        self.dropped_frames += 1
+                        break
+                else:
+                    if kind == "frame" or len(self._items) >= 2 * self.maxlen:
+                        return False  # full of control messages: refuse the new one
+            self._items.append((kind, payload))
+            self._cond.notify()
+            return True
+
+    def get(self, timeout: float) -> tuple[str, Any] | None:
+        with self._cond:
+            if not self._items:
+                self._cond.wait(timeout)
+            return self._items.popleft() if self._items else None
+
+    def take_dropped(self) -> int:
+        with self._cond:
+            n, self.dropped_frames = self.dropped_frames, 0
+            return n
+
+    def __len__(self) -> int:
+        with self._cond:
+            return len(self._items)
+
+
+class IngestNode(Node):
+    """The demo-video ingestion node (see the module docstring)."""
+
+    def __init__(self, context=None, parameter_overrides=None, *, preprocessor: Preprocessor | None = None,
+                 node_name: str = C.NODE_INGEST, **kw):
+        if isinstance(parameter_overrides, dict):
+            parameter_overrides = [Parameter(k, value=v) for k, v in parameter_overrides.items()]
+        super().__init__(node_name, context=context, parameter_overrides=parameter_overrides, **kw)
+        for name, (default, description) in PARAMETERS.items():
+            self.declare_parameter(name, default, ParameterDescriptor(
+                description=description, type=_PTYPES[type(default)], read_only=name in READ_ONLY))
+        self._lock = threading.RLock()
+        self._status_lock = threading.Lock()
+        self._config = self._build_config({})  # raises ValueError on bad overrides: refuse to start
+        self._limits = self._build_limits({})
+        self._preprocessor = preprocessor if preprocessor is not None else make_preprocessor(self._p("preprocess"))
+
+        self._pub_status = self.create_publisher(String, C.TOPIC_DEMO_STATUS, STATUS_QOS)
+        self._pub_processed = self.create_publisher(UInt8MultiArray, C.TOPIC_DEMO_PROCESSED, PROCESSED_QOS)
+
+        self._queue = _EventQueue(self._p("queue_size"))
+        self._jobs: collections.deque = collections.deque()
+        self._jobs_cond = threading.Condition()
+        self._stop = threading.Event()
+        # assembler-thread state
+        self._assembler: DemoAssembler | None = None
+        self._discarding = False
+        self._pending_end: float | None = None
+        self._implicit_start_t: float | None = None  # receive time of the first frame of an implicit start
+        self._last_frame_t = 0.0
+        self._dropped_in_demo = 0
+        self._generation = 0  # bumped by 'clear': jobs of older generations are not published
+        self.processed_count = 0  # demos published (for tests/bench)
+
+        self._cb_in = MutuallyExclusiveCallbackGroup()
+        self._cb_srv = MutuallyExclusiveCallbackGroup()
+        vq = video_qos(self._p("video_reliability"), self._p("video_depth"))
+        self.create_subscription(Image, C.TOPIC_DEMO_VIDEO, self._on_image, vq, callback_group=self._cb_in)
+        self.create_subscription(CompressedImage, C.TOPIC_DEMO_VIDEO_COMPRESSED, self._on_compressed, vq,
+                                 callback_group=self._cb_in)
+        self.create_subscription(String, C.TOPIC_DEMO_CONTROL, self._on_control, CONTROL_QOS,
+                                 callback_group=self._cb_in)
+        self.create_service(Trigger, C.SERVICE_DEMO_LOAD, self._on_load, callback_group=self._cb_srv)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+
+        self._threads = [threading.Thread(target=self._assemble_loop, name="ingest-assemble", daemon=True),
+                         threading.Thread(target=self._process_loop, name="ingest-process", daemon=True)]
+        for t in self._threads:
+            t.start()
+        demo_file = self._p("demo_file")
+        if demo_file:
+            self._schedule_file(demo_file)
+        self.get_logger().info(
+            f"ingest node ready: fps={self._config.fps:g}, {self._config.width}x{self._config.height}, "
+            f"preprocess={getattr(self._preprocessor, 'name', '?')}, video QoS {self._p('video_reliability')}")
+
+    # ------------------------------------------------------------------ parameters
+    def _p(self, name: str):
+        return self.get_parameter(name).value
+
+    def _build_config(self, changes: dict) -> DemoConfig:
+        vals = {k: changes.get(k, self._p(k)) for k in CONFIG_FIELDS}
+        return DemoConfig(**vals)
+
+    def _build_limits(self, changes: dict) -> FileLimits:
+        vals = {k: changes.get(k, self._p(k)) for k in FILE_FIELDS}
+        return FileLimits(**vals)
+
+    def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
+        changes = {p.name: p.value for p in params}
+        try:
+            if "preprocess" in changes:
+                make_preprocessor(changes["preprocess"])  # validates the name
+            for name in ("end_gap_s", "end_settle_s", "load_timeout_s", "file_fps"):
+                if name in changes and not (isinstance(changes[name], float) and 0.0 <= changes[name] < 1e6):
+                    raise ValueError(f"{name}={changes[name]!r} must be a number in [0, 1e6)")
+            if "max_compressed_bytes" in changes and not changes["max_compressed_bytes"] > 0:
+                raise ValueError(f"max_compressed_bytes={changes['max_compressed_bytes']!r} must be > 0")
+            config = self._build_config(changes)
+            limits = self._build_limits(changes)
+            if changes.get("demo_file"):
+                check_demo_path(changes["demo_file"], limits)
+        except (ValueError, TypeError) as exc:
+            reason = getattr(exc, "reason", str(exc))
+            self.get_logger().warning(f"parameter change refused: {reason}")
+            return SetParametersResult(successful=False, reason=reason)
+        with self._lock:
+            self._config, self._limits = config, limits
+            if "preprocess" in changes and changes["preprocess"] != getattr(self._preprocessor, "name", None):
+                self._preprocessor = make_preprocessor(changes["preprocess"])
+        if changes.get("demo_file"):
+            self._schedule_file(changes["demo_file"])
+        return SetParametersResult(successful=True)
+
+    # ------------------------------------------------------------------ status
+    def _status(self, event: str, reason: str = "", **fields) -> None:
+        payload = {"event": event, "reason": reason, **fields,
+                   "stamp": round(self.get_clock().now().nanoseconds * 1e-9, 6)}
+        msg = String(data=json.dumps(payload, default=str))
+        with self._status_lock:
+            try:
+                self._pub_status.publish(msg)
+            except Exception:  # context shutting down
+                pass
+        log = self.get_logger()
+        if event in ("frame_refused", "control_refused"):
+            log.warning(f"{event}: {reason}", throttle_duration_sec=1.0)
+        elif event == "refused":
+            log.error(f"demo refused: {reason}")
+        else:
+            log.info(f"{event}" + (f": {reason}" if reason else ""))
+
+    # ------------------------------------------------------------------ callbacks (short: enqueue only)
+    def _enqueue_frame(self, kind: str, msg) -> None:
+        recv_ns = self.get_clock().now().nanoseconds
+        self._last_frame_t = now = time.monotonic()
+        self._queue.put("frame", (kind, msg, recv_ns, now))
+
+    def _on_image(self, msg: Image) -> None:
+        self._enqueue_frame("raw", msg)
+
+    def _on_compressed(self, msg: CompressedImage) -> None:
+        self._enqueue_frame("compressed", msg)
+
+    def _on_control(self, msg: String) -> None:
+        if not self._queue.put("control", (msg.data, time.monotonic())):
+            self._status("control_refused", "control queue full")
+
+    def _on_load(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        path = self._p("demo_file")
+        if not path:
+            response.success, response.message = False, "parameter demo_file is empty: set it to a video or rosbag2"
+            self._status("refused", response.message, source="file")
+            return response
+        done = self._schedule_file(path)
+        if done is None:
+            response.success, response.message = False, "load refused (see /demo/status)"
+            return response
+        if not done["event"].wait(timeout=float(self._p("load_timeout_s"))):
+            response.success, response.message = False, f"still processing {path!r} (result on /demo/status)"
+            return response
+        response.success, response.message = done["ok"], done["message"]
+        return response
+
+    # ------------------------------------------------------------------ assembler thread
+    def _assemble_loop(self) -> None:
+        while not self._stop.is_set():
+            item = self._queue.get(timeout=0.05)
+            try:
+                if item is not None:
+                    kind, payload = item
+                    if kind == "frame":
+                        self._handle_frame(*payload)
+                    else:
+                        self._handle_control(*payload)
+                    continue
+                self._check_end()
+            except Exception as exc:  # never let the thread die
+                self.get_logger().error(f"ingest assembler error: {exc!r}")
+
+    def _check_end(self) -> None:
+        now = time.monotonic()
+        if self._pending_end is not None and now >= self._pending_end:
+            self._pending_end = None
+            self._finalize("end")
+            return
+        gap = float(self._p("end_gap_s"))
+        if gap > 0 and (self._assembler is not None or self._discarding) and now - self._last_frame_t > gap:
+            if self._assembler is not None and not self._assembler.empty:
+                self._finalize(f"no frames for end_gap_s={gap:g} s")
+            elif self._discarding:
+                self._discarding = False
+
+    def _start_demo(self, explicit: bool, t: float) -> None:
+        with self._lock:
+            config = self._config
+        asm = self._assembler
+        if explicit and asm is not None and self._implicit_start_t is not None \
+                and t - self._implicit_start_t <= float(self._p("end_settle_s")):
+            # frames and control travel on different topics: frames published just after 'start' may
+            # be handled before it; they belong to this demo
+            self._implicit_start_t = None
+            self._status("started", f"'start' joined {asm.n_input} frame(s) that arrived just before it",
+                         source="topic")
+            return
+        if asm is not None and not asm.empty:
+            self._status("restarted", f"'start' discarded a demo in progress ({asm.n_input} frames)")
+        self._implicit_start_t = None if explicit else t
+        self._assembler = DemoAssembler(config, source="topic")
+        self._discarding = False
+        self._pending_end = None
+        self._queue.take_dropped()
+        self._dropped_in_demo = 0
+        self._status("started", "" if explicit else "first frame without 'start'", source="topic")
+
+    def _handle_frame(self, kind: str, msg, recv_ns: int, t: float) -> None:
+        dropped = self._queue.take_dropped()
+        if self._discarding:
+            return
+        if self._assembler is None:
+            if self._p("require_start"):
+                self._status("frame_refused", "frame outside a demo: send 'start' on "
+                             f"{C.TOPIC_DEMO_CONTROL} first (require_start is true)")
+                return
+            self._start_demo(explicit=False, t=t)
+        asm = self._assembler
+        self._dropped_in_demo += dropped
+        side = asm.config.max_image_side
+        try:
+            if kind == "raw":
+                rgb = image_msg_to_array(msg, max_width=side, max_height=side)
+            else:
+                rgb = compressed_msg_to_array(msg, max_width=side, max_height=side,
+                                              max_bytes=int(self._p("max_compressed_bytes")))
+            stamp = stamp_to_ns(msg.header.stamp)
+            asm.add_frame(rgb, stamp if stamp > 0 else recv_ns)
+        except (ImageValidationError, FrameRefused) as exc:
+            if isinstance(exc, ImageValidationError):
+                asm.note_refused(str(exc))
+            self._status("frame_refused", str(exc), topic=C.TOPIC_DEMO_VIDEO if kind == "raw"
+                         else C.TOPIC_DEMO_VIDEO_COMPRESSED, n_input_frames=asm.n_input,
+                         n_refused_frames=asm.n_refused)
+        except DemoRefused as exc:
+            self._status("refused", exc.reason, source="topic", n_input_frames=asm.n_input,
+                         n_refused_frames=asm.n_refused)
+            self._assembler = None
+            self._discarding = True  # the rest of this video is ignored until end/start/clear/gap
+            self._pending_end = None
+
+    def _handle_control(self, data: str, t: float) -> None:
+        cmd = str(data).strip().lower()
+        if cmd not in CONTROL_COMMANDS:
+            shown = repr(data if len(data) <= 64 else data[:64] + "...")
+            self._status("control_refused", f"unknown control {shown} (accepted: {', '.join(CONTROL_COMMANDS)})")
+            return
+        if cmd == "start":
+            if self._pending_end is not None:  # an 'end' still settling: finish that demo first
+                self._pending_end = None
+                self._finalize("end")
+            self._start_demo(explicit=True, t=t)
+        elif cmd == "end":
+            if self._assembler is not None:
+                self._pending_end = t + float(self._p("end_settle_s"))
+            elif self._discarding:
+                self._discarding = False
+                self._status("ended", "end of a refused demo")
+            else:
+                self._status("control_refused", "'end' without a demo in progress")
+        else:  # clear
+            self._assembler = None
+            self._discarding = False
+            self._pending_end = None
+            with self._lock:
+                self._generation += 1
+                config = self._config
+            with self._jobs_cond:
+                self._jobs.clear()
+            try:
+                self._pub_processed.publish(empty_processed_multiarray(config.height, config.width))
+            except Exception:
+                pass
+            self._status("cleared", "demo discarded; empty array published on " + C.TOPIC_DEMO_PROCESSED)
+
+    def _finalize(self, why: str) -> None:
+        asm = self._assembler
+        self._assembler = None
+        if asm is None:
+            return
+        dropped = self._dropped_in_demo + self._queue.take_dropped()
+        try:
+            raw = asm.finish()
+        except DemoRefused as exc:
+            self._status("refused", exc.reason, source="topic", ended_by=why)
+            return
+        self._status("accepted", f"ended by {why}", source="topic", n_input_frames=raw.n_input_frames,
+                     n_held_frames=int(raw.frames.shape[0]), n_refused_frames=raw.n_refused_frames,
+                     n_dropped_frames=dropped, keep_every=raw.keep_every)
+        self._submit({"kind": "raw", "raw": raw, "config": asm.config, "dropped": dropped})
+
+    # ------------------------------------------------------------------ processing thread
+    def _submit(self, job: dict) -> None:
+        with self._lock:
+            job["generation"] = self._generation
+        with self._jobs_cond:
+            while len(self._jobs) >= 2:  # bounded: the oldest waiting demo is superseded
+                old = self._jobs.popleft()
+                self._status("refused", "superseded by a newer demo while processing",
+                             source=old.get("path", "topic"))
+                self._finish_job(old, False, "superseded by a newer demo")
+            self._jobs.append(job)
+            self._jobs_cond.notify()
+
+    def _schedule_file(self, path: str) -> dict | None:
+        with self._lock:
+            limits, config = self._limits, self._config
+        try:
+            p = check_demo_path(path, limits)
+        except DemoRefused as exc:
+            self._status("refused", exc.reason, source=f"file:{path}")
+            return None
+        done = {"event": threading.Event(), "ok": False, "message": ""}
+        self._submit({"kind": "file", "path": str(p), "config": config, "limits": limits, "done": done,
+                      "dropped": 0})
+        return done
+
+    @staticmethod
+    def _finish_job(job: dict, ok: bool, message: str) -> None:
+        done = job.get("done")
+        if done is not None:
+            done["ok"], done["message"] = ok, message
+            done["event"].set()
+
+    def _process_loop(self) -> None:
+        while not self._stop.is_set():
+            with self._jobs_cond:
+                if not self._jobs:
+                    self._jobs_cond.wait(0.1)
+                if not self._jobs:
+                    continue
+                job = self._jobs.popleft()
+            try:
+                self._run_job(job)
+            except Exception as exc:  # a bug or a preprocessor failure: report, keep serving
+                self._status("refused", f"processing failed: {exc!r}", source=job.get("path", "topic"))
+                self._finish_job(job, False, f"processing failed: {exc!r}")
+
+    def _run_job(self, job: dict) -> None:
+        config: DemoConfig = job["config"]
+        if job["kind"] == "file":
+            source = job["path"]
+            self._status("processing", f"loading {source}", source=f"file:{source}")
+            fps = float(self._p("file_fps")) or None
+            try:
+                raw: RawDemo = load_demo_file(source, config, limits=job["limits"], topic=self._p("bag_topic"),
+                                              fps=fps)
+            except DemoRefused as exc:
+                self._status("refused", exc.reason, source=f"file:{source}")
+                self._finish_job(job, False, exc.reason)
+                return
+        else:
+            raw = job["raw"]
+            self._status("processing", "", source=raw.source, n_frames_in=int(raw.frames.shape[0]))
+        with self._lock:
+            pre = self._preprocessor
+        try:
+            demo = process_demo(raw, config, pre)
+        except DemoRefused as exc:
+            self._status("refused", exc.reason, source=raw.source)
+            self._finish_job(job, False, exc.reason)
+            return
+        with self._lock:
+            stale = job["generation"] != self._generation
+        if stale:
+            self._status("refused", "cleared while processing", source=raw.source, demo_id=demo.demo_id)
+            self._finish_job(job, False, "cleared while processing")
+            return
+        self._pub_processed.publish(processed_demo_to_multiarray(demo))
+        self.processed_count += 1
+        self.last_demo = demo
+        self._status("published", "", n_dropped_frames=int(job.get("dropped", 0)), **demo.summary())
+        self._finish_job(job, True, f"published demo {demo.demo_id}: {demo.n_frames} frames at {demo.fps:g} fps")
+
+    # ------------------------------------------------------------------ teardown
+    def destroy_node(self):
+        self._stop.set()
+        with self._jobs_cond:
+            self._jobs_cond.notify_all()
+        for t in self._threads:
+            t.join(timeout=5.0)
+        return super().destroy_node()
+
+
+# ---------------------------------------------------------------------- CLI
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--demo-file", default=None, help="video file or rosbag2 to load at start")
+    parser.add_argument("--fps", type=float, default=None, help="policy frame rate (Hz, default 10)")
+    parser.add_argument("--preprocess", choices=("visaflow", "identity"), default=None,
+                        help="preprocessing stage (default visaflow)")
+    parser.add_argument("-p", "--param", action="append", default=[], metavar="NAME=VALUE",
+                        help="any node parameter (repeatable), e.g. -p end_gap_s=3.0")
+
+
+def _parse_value(text: str, default: Any) -> Any:
+    if isinstance(default, bool):
+        if text.lower() not in ("true", "false", "1", "0"):
+            raise ValueError(f"expected true/false, got {text!r}")
+        return text.lower() in ("true", "1")
+    return type(default)(text)
+
+
+def overrides_from_args(args) -> dict:
+    """CLI arguments -> parameter overrides dict."""
+    out: dict[str, Any] = {}
+    for item in getattr(args, "param", []) or []:
+        name, sep, value = item.partition("=")
+        if not sep or name not in PARAMETERS:
+            raise SystemExit(f"vivla node ingest: bad -p {item!r} (known parameters: {', '.join(PARAMETERS)})")
+        out[name] = _parse_value(value, PARAMETERS[name][0])
+    if getattr(args, "demo_file", None):
+        out["demo_file"] = args.demo_file
+    if getattr(args, "fps", None) is not None:
+        out["fps"] = float(args.fps)
+    if getattr(args, "preprocess", None):
+        out["preprocess"] = args.preprocess
+    return out
+
+
+def _spin(node: Node, context) -> None:
+    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+
+    ex = MultiThreadedExecutor(num_threads=4, context=context)
+    ex.add_node(node)
+    try:
+        ex.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        ex.shutdown(timeout_sec=2.0)
+        node.destroy_node()
+
+
+def main(args=None) -> int:
+    """``vivla node ingest`` (args from argparse) or ``ros2 run`` style (args None: sys.argv)."""
+    import sys
+
+    if args is None or isinstance(args, list):
+        rclpy.init(args=sys.argv if args is None else args)
+        overrides: dict = {}
+    else:
+        overrides = overrides_from_args(args)
+        rclpy.init()
+    context = rclpy.get_default_context()
+    try:
+        try:
+            node = IngestNode(context=context, parameter_overrides=overrides)
+        except ValueError as exc:
+            print(f"vivla node ingest: {exc}", file=sys.stderr)
+            return 2
+        _spin(node, context)
+    finally:
+        if context.ok():
+            rclpy.shutdown(context=context)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
