@@ -1,0 +1,199 @@
+"""``vivla train policy``: train the ViVLA policy (pre-training, or post-training with LoRA on the backbone).
+
+    vivla train policy --data synthetic --steps 500 --out runs/policy
+    vivla train policy --data synthetic --steps 200 --out runs/policy --resume          # continue from runs/policy/last
+    vivla train policy --data synthetic --init runs/policy/last --post-train --out runs/post
+
+Writes ``<out>/last/`` (policy checkpoint + ``optimizer/``), ``<out>/step_<N>/`` every ``--ckpt-every`` steps and
+``<out>/metrics.jsonl`` (one JSON object per logged step). Checkpoint meta: command, seed, git revision, step,
+data, normalisation statistics. ``--data synthetic`` uses ``models.policy.synthetic``; any other value is a dataset
+path opened by ``open_dataset`` (a torch Dataset of dict samples, see ``models.policy.data``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", default="synthetic", help="'synthetic' or a dataset path")
+    p.add_argument("--out", default="runs/policy", help="output directory (checkpoints, metrics.jsonl)")
+    p.add_argument("--steps", type=int, default=500, help="optimisation steps (total, including resumed ones)")
+    p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--lr", type=float, default=3e-4, help="AdamW learning rate (paper: 2e-5 constant, 7B model)")
+    p.add_argument("--weight-decay", type=float, default=0.01)
+    p.add_argument("--warmup", type=int, default=20, help="linear warm-up steps, then constant")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N")
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    p.add_argument("--preset", choices=("tiny", "paper"), default="tiny")
+    p.add_argument("--config", default=None, help="JSON file or string of ViVLAConfig overrides")
+    p.add_argument("--decoding", choices=("parallel", "autoregressive"), default=None)
+    p.add_argument("--num-samples", type=int, default=512, help="synthetic dataset size")
+    p.add_argument("--log-every", type=int, default=10)
+    p.add_argument("--ckpt-every", type=int, default=250)
+    p.add_argument("--resume", action="store_true", help="continue from <out>/last")
+    p.add_argument("--init", default=None, help="start from this policy checkpoint")
+    p.add_argument("--post-train", action="store_true", help="LoRA on the backbone + full action decoder only")
+    p.add_argument("--lora-rank", type=int, default=8)
+    p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
+
+
+def git_revision() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5,
+                              cwd=Path(__file__).resolve().parent).stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def open_dataset(spec: str, cfg, num_samples: int, seed: int):
+    if spec == "synthetic":
+        from models.policy.synthetic import SyntheticConfig, SyntheticPairs
+
+        lz = cfg.num_latent_tokens
+        return SyntheticPairs(SyntheticConfig(num_samples=num_samples, img_size=cfg.vision.img_size,
+                                              chunk_size=cfg.chunk_size, codebook_size=cfg.codebook_size,
+                                              num_latent_tokens=lz, demo_frames=min(8, cfg.max_demo_frames),
+                                              seed=seed))
+    path = Path(spec)
+    if not path.exists():
+        raise FileNotFoundError(f"dataset {spec!r} does not exist (use --data synthetic or a dataset path)")
+    try:
+        from models.policy_dataset import open_policy_dataset  # provided by the data pipeline
+    except ImportError as exc:
+        raise RuntimeError(f"no dataset reader for {spec!r}: models.policy_dataset is not available ({exc})") from exc
+    return open_policy_dataset(path, cfg)
+
+
+# ------------------------------------------------------------------------------------------------ optimizer state
+def save_optimizer(opt, directory: Path, step: int) -> None:
+    import torch
+
+    from models.checkpoint import save_checkpoint
+
+    sd = opt.state_dict()
+    tensors = {}
+    for pid, st in sd["state"].items():
+        for k, v in st.items():
+            tensors[f"state.{pid}.{k}"] = v if isinstance(v, torch.Tensor) else torch.tensor(v)
+    save_checkpoint(directory, tensors, {"param_groups": sd["param_groups"]}, {"kind": "optimizer", "step": step})
+
+
+def load_optimizer(opt, directory: Path) -> None:
+    from models.checkpoint import load_checkpoint
+
+    tensors, config, _ = load_checkpoint(directory)
+    state: dict = {}
+    for name, v in tensors.items():
+        _, pid, k = name.split(".", 2)
+        state.setdefault(int(pid), {})[k] = v
+    opt.load_state_dict({"state": state, "param_groups": config["param_groups"]})
+
+
+# ------------------------------------------------------------------------------------------------ main
+def build_config(args):
+    from models.policy.config import ViVLAConfig
+
+    over = {}
+    if args.config:
+        text = Path(args.config).read_text() if Path(args.config).is_file() else args.config
+        over = json.loads(text)
+    if args.decoding:
+        over["decoding"] = args.decoding
+    return ViVLAConfig.paper(**over) if args.preset == "paper" else ViVLAConfig.tiny(**over)
+
+
+def main(args) -> int:
+    import torch
+    from torch.utils.data import DataLoader
+
+    from models.policy.data import collate, dataset_statistics, to_model
+    from models.policy.io import load_policy, save_policy
+    from models.policy.losses import compute_losses
+    from models.policy.model import ViVLA
+
+    torch.set_num_threads(max(1, args.threads))
+    torch.manual_seed(args.seed)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    last = out / "last"
+    start_step = 0
+    if args.resume:
+        if not (last / "config.json").is_file():
+            print(f"vivla train policy: --resume but {last} has no checkpoint", file=sys.stderr)
+            return 2
+        model, meta = load_policy(last, args.device)
+        start_step = int(meta.get("step", 0))
+    elif args.init:
+        model, _ = load_policy(args.init, args.device)
+    else:
+        model = ViVLA(build_config(args)).to(args.device)
+    cfg = model.cfg
+    if args.decoding and cfg.decoding != args.decoding:
+        cfg.decoding = args.decoding
+    dataset = open_dataset(args.data, cfg, args.num_samples, args.seed)
+    if not args.resume and not args.init:
+        acts, props = dataset_statistics(dataset)
+        model.set_normalization(acts, props)
+    if args.post_train:
+        trainable = model.post_training_mode(args.lora_rank)
+        print(f"post-training: {len(trainable)} trainable tensors (LoRA on the backbone + action decoder)")
+    params = [p for p in model.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=args.lr, weight_decay=args.weight_decay)
+    if args.resume and (last / "optimizer" / "config.json").is_file():
+        load_optimizer(opt, last / "optimizer")
+    gen = torch.Generator().manual_seed(args.seed * 100003 + start_step)
+    loader = DataLoader(dataset, batch_size=args.batch_size, shuffle=True, collate_fn=collate, drop_last=True,
+                        generator=torch.Generator().manual_seed(args.seed + start_step), num_workers=0)
+    meta = {"command": " ".join(sys.argv), "seed": args.seed, "git_revision": git_revision(), "data": args.data,
+            "post_train": bool(args.post_train)}
+
+    def checkpoint(step: int) -> None:
+        m = dict(meta, step=step)
+        for d in (out / f"step_{step:06d}", last) if step % args.ckpt_every == 0 else (last,):
+            save_policy(model, d, m)
+            save_optimizer(opt, d / "optimizer", step)
+
+    try:
+        from tqdm import tqdm
+    except ImportError:  # pragma: no cover
+        tqdm = None
+    bar = tqdm(total=args.steps, initial=start_step, disable=args.no_progress or tqdm is None, desc="policy",
+               dynamic_ncols=True) if tqdm else None
+    model.train()
+    step, t0 = start_step, time.time()
+    with open(out / "metrics.jsonl", "a") as log:
+        while step < args.steps:
+            for batch in loader:
+                if step >= args.steps:
+                    break
+                lr = args.lr * min(1.0, (step + 1) / max(1, args.warmup))
+                for g in opt.param_groups:
+                    g["lr"] = lr
+                inp, tg = to_model(batch, args.device)
+                loss, m = compute_losses(model, inp, tg, generator=gen)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                gn = torch.nn.utils.clip_grad_norm_(params, 1.0)
+                opt.step()
+                step += 1
+                if step % args.log_every == 0 or step == args.steps:
+                    m.update(step=step, lr=lr, grad_norm=float(gn), elapsed_s=round(time.time() - t0, 2))
+                    log.write(json.dumps(m) + "\n")
+                    log.flush()
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix(loss=f"{m['loss']:.3f}")
+                if step % args.ckpt_every == 0:
+                    checkpoint(step)
+    if bar is not None:
+        bar.close()
+    checkpoint(step)
+    print(json.dumps({"step": step, "loss": m["loss"] if step > start_step else None, "out": str(out)}))
+    return 0
