@@ -114,8 +114,10 @@ class ViVLAPolicy:
         self._cache.clear()
 
     # ---------------------------------------------------------------- the call
-    def predict_chunk(self, demo, observation: dict, instruction: str | None = None, demo_key: str | None = None
-                      ) -> ChunkPrediction:
+    def predict_chunk(self, demo, observation: dict, instruction: str | None = None, demo_key: str | None = None,
+                      counts: dict | None = None) -> ChunkPrediction:
+        """One chunk. ``counts`` ({"demo_lat": n, "agent_lat": n, "act": n}) overrides the START predictions
+        (benchmarks, or callers that know the block lengths); by default the model decides n."""
         t0 = time.perf_counter()
         if not isinstance(observation, dict):
             raise ValueError(f"observation must be a dict, got {type(observation).__name__}")
@@ -132,7 +134,7 @@ class ViVLAPolicy:
             cached = False
             if demo is not None:
                 inp.demo_tokens, inp.demo_token_time, inp.demo_len, cached = self._demo_tokens(demo, demo_key)
-            out = self.model.decode(inp, self.decoding)
+            out = self.model.decode(inp, self.decoding, counts)
             chunk = out.actions[0].double().cpu().numpy()
             lz = self.cfg.num_latent_tokens
             dl = None
