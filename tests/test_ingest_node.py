@@ -94,6 +94,9 @@ class Operator:
             else:
                 self.video.publish(array_to_image_msg(f, encoding, stamp=st))
         if control:
+            from rclpy.duration import Duration
+            pub = self.compressed if compressed else self.video
+            assert pub.wait_for_all_acked(Duration(seconds=5.0)), "frames not acknowledged"
             self.send_control("end")
 
     def wait_event(self, event: str, n: int = 1, timeout: float = 15.0):
@@ -138,7 +141,9 @@ def test_topic_demo_is_processed_and_latched(stack):
     demo = multiarray_to_processed_demo(msg)
     assert published["demo_id"] == demo.demo_id and published["n_frames"] == 12
     assert published["n_input_frames"] == 24 and published["n_refused_frames"] == 0
-    assert [e["event"] for e in op.status][:3] == ["started", "accepted", "processing"]
+    # (a frame may be handled before 'start': then 'start' joins it and says so in a second 'started')
+    events = [e["event"] for e in op.status if e["event"] != "started"]
+    assert op.status[0]["event"] == "started" and events[:3] == ["accepted", "processing", "published"]
     # the frames are the input's (every other frame, resized): not blank, close to a resize of frame 2k
     import cv2
     ref = cv2.resize(frames[4], (128, 128), interpolation=cv2.INTER_LINEAR)
@@ -277,6 +282,7 @@ def test_bad_inputs_refused_node_keeps_serving(stack):
     op.publish_demo(frames[:8], stamps=stamps)
     refused = op.wait_event("refused", 2)
     assert "non-monotonic stamp" in refused["reason"]
+    op.wait_event("ended")  # the rest of the refused demo is ignored until its 'end'
     # a bad parameter value is refused with the value quoted
     res = node.set_parameters([Parameter("overflow", value="explode")])[0]
     assert not res.successful and "'explode'" in res.reason

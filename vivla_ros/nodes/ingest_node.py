@@ -194,8 +194,10 @@ class IngestNode(Node):
         # assembler-thread state
         self._assembler: DemoAssembler | None = None
         self._discarding = False
+        self._discard_until = None
         self._pending_end: float | None = None
-        self._implicit_start_t: float | None = None  # receive time of the first frame of an implicit start
+        self._implicit_start_t: float | None = None
+        self._discard_until: float | None = None  # after 'end' of a refused demo: frames until then are its own  # receive time of the first frame of an implicit start
         self._last_frame_t = 0.0
         self._dropped_in_demo = 0
         self._generation = 0  # bumped by 'clear': jobs of older generations are not published
@@ -339,6 +341,7 @@ class IngestNode(Node):
                 self._finalize(f"no frames for end_gap_s={gap:g} s")
             elif self._discarding:
                 self._discarding = False
+                self._discard_until = None
 
     def _start_demo(self, explicit: bool, t: float) -> None:
         with self._lock:
@@ -357,6 +360,7 @@ class IngestNode(Node):
         self._implicit_start_t = None if explicit else t
         self._assembler = DemoAssembler(config, source="topic")
         self._discarding = False
+        self._discard_until = None
         self._pending_end = None
         self._queue.take_dropped()
         self._dropped_in_demo = 0
@@ -365,7 +369,10 @@ class IngestNode(Node):
     def _handle_frame(self, kind: str, msg, recv_ns: int, t: float) -> None:
         dropped = self._queue.take_dropped()
         if self._discarding:
-            return
+            if self._discard_until is None or t <= self._discard_until:
+                return  # the rest of a refused demo (frames in flight after its 'end' included)
+            self._discarding = False
+            self._discard_until = None
         if self._assembler is None:
             if self._p("require_start"):
                 self._status("frame_refused", "frame outside a demo: send 'start' on "
@@ -394,6 +401,9 @@ class IngestNode(Node):
                          n_refused_frames=asm.n_refused)
             self._assembler = None
             self._discarding = True  # the rest of this video is ignored until end/start/clear/gap
+            if self._pending_end is not None:  # its 'end' came already: frames until the settle time are its own
+                self._discard_until = self._pending_end
+                self._status("ended", "end of a refused demo")
             self._pending_end = None
 
     def _handle_control(self, data: str, t: float) -> None:
@@ -411,13 +421,14 @@ class IngestNode(Node):
             if self._assembler is not None:
                 self._pending_end = t + float(self._p("end_settle_s"))
             elif self._discarding:
-                self._discarding = False
+                self._discard_until = t + float(self._p("end_settle_s"))
                 self._status("ended", "end of a refused demo")
             else:
                 self._status("control_refused", "'end' without a demo in progress")
         else:  # clear
             self._assembler = None
             self._discarding = False
+            self._discard_until = None
             self._pending_end = None
             with self._lock:
                 self._generation += 1
