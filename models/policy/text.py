@@ -26,7 +26,8 @@ class ByteTokenizer:
     def encode(self, text: str | None) -> list[int]:
         if not text:
             return []
-        ids = [BOS] + [b + BYTE_OFFSET for b in text.encode("utf-8")]
+        # only the first max_len characters can matter (each is >= 1 byte); a lone surrogate becomes b"?"
+        ids = [BOS] + [b + BYTE_OFFSET for b in text[: self.max_len].encode("utf-8", errors="replace")]
         return ids[: self.max_len]
 
     def batch(self, texts: list[str | None]) -> tuple[torch.Tensor, torch.Tensor]:

@@ -33,6 +33,8 @@ from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ru
 from vivla_ros import constants as C
 
 NDOF = len(C.ARM_JOINTS)
+#: rad beyond the position limits that a measured joint may read (encoder noise, overshoot); further out is a fault
+MEASURED_LIMIT_SLACK = 0.05
 
 
 # ---------------------------------------------------------------- config
@@ -202,6 +204,11 @@ class ChunkExecutor:
         """Feed the measured arm state. Initialises the executor the first time; returns True on a resync."""
         q = np.asarray(q_measured, float).reshape(NDOF)
         if not np.all(np.isfinite(q)):
+            return False
+        if np.any(q < self.q_min - MEASURED_LIMIT_SLACK) or np.any(q > self.q_max + MEASURED_LIMIT_SLACK):
+            # a sensor fault (no arm can be there): never resync to it, never command it
+            self.last_reason = (f"measured state ignored: outside the joint limits by more than "
+                                f"{MEASURED_LIMIT_SLACK} rad ({[float(f'{v:.4g}') for v in q]})")
             return False
         if self.state == State.UNINITIALISED:
             self.reset(q, now, gripper_width)
