@@ -101,10 +101,12 @@ def _top(layout: Layout, name: str) -> tuple[np.ndarray, float]:
 
 
 def plan_task(task: TaskSpec, layout: Layout, start: np.ndarray, embodiment: str = "panda",
-              config: PlanConfig | None = None, positions: dict[str, np.ndarray] | None = None) -> list[Waypoint]:
+              config: PlanConfig | None = None, positions: dict[str, np.ndarray] | None = None,
+              from_step: int = 0) -> list[Waypoint]:
     """Waypoints for the tool point, from ``start`` (3,), solving ``task`` in ``layout``.
 
-    ``positions`` (object name -> current (3,) position) overrides the layout's (e.g. the live sim state).
+    ``positions`` (object name -> current (3,) position) overrides the layout's (e.g. the live sim state);
+    ``from_step`` skips the task steps already done (re-planning after a failed push).
     Raises ValueError for a task this expert cannot do with ``embodiment``.
     """
     cfg = config or PlanConfig()
@@ -133,7 +135,7 @@ def plan_task(task: TaskSpec, layout: Layout, start: np.ndarray, embodiment: str
         cur = p
 
     picked: str | None = None
-    for step in task.steps:
+    for step in task.steps[from_step:]:
         if isinstance(step, Touch):
             p, z = pos(step.obj), top(step.obj)
             go([p[0], p[1], z + cfg.hover], gripper=closed, label=f"above {step.obj}")
@@ -178,6 +180,11 @@ def plan_task(task: TaskSpec, layout: Layout, start: np.ndarray, embodiment: str
         else:  # pragma: no cover - new condition types need a primitive here
             raise ValueError(f"no expert primitive for condition {step!r}")
     return out
+
+
+def replannable(task: TaskSpec, from_step: int) -> bool:
+    """Whether the remaining steps can simply be planned again from the live state (touch / push only)."""
+    return all(isinstance(s, (Touch, PushedTo)) for s in task.steps[from_step:])
 
 
 def min_jerk(s: np.ndarray) -> np.ndarray:

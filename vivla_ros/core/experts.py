@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from sim_bridge.experts import ArmIK, PlanConfig, Waypoint, densify, plan_task
+from sim_bridge.experts import ArmIK, PlanConfig, Waypoint, densify, plan_task, replannable
 from sim_bridge.robots import urdf_path
 from vivla_ros import constants as C
 from vivla_ros.core.smoothing import Chunk, ChunkExecutor, ExecutorConfig, State
@@ -225,6 +225,19 @@ class HandDriver(_Driver):
         qs[:, :3] = pts
         return Chunk(stamp=now, times=times, positions=qs, source="expert", chunk_id=chunk_id)
 
+    def set_yaw(self, yaw: float) -> None:
+        """Turn the hand about the vertical (before the episode): a push leads with the flat of the fingers."""
+        mj, d = self._mj, self.sim.data
+        if not hasattr(self, "_quat0"):
+            self._quat0 = d.mocap_quat[0].copy()
+        qz = np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])
+        quat = np.zeros(4)
+        mj.mju_mulQuat(quat, qz, self._quat0)
+        self.sim.set_mocap_pose(d.mocap_pos[0].copy(), quat)
+        mj.mj_forward(self.sim.model, d)
+        self.offset = d.xpos[self.tip] - d.mocap_pos[0]
+        self.executor.reset(np.concatenate([d.xpos[self.tip], np.zeros(NDOF - 3)]), self.sim.time)
+
     def apply(self, q, dq) -> None:
         self.sim.set_mocap_pose(q[:3] - self.offset)
 
@@ -236,11 +249,12 @@ def make_driver(sim, ik_dt: float = 0.05) -> _Driver:
 # ------------------------------------------------------------------------------------------ runner
 def run_expert(sim, record_hz: float = 10.0, image_size: int = 64, cameras: tuple[str, ...] | None = None,
                plan_config: PlanConfig | None = None, tail_s: float = 0.4, ik_dt: float = 0.05,
-               record: bool = True, driver: _Driver | None = None) -> ExpertEpisode:
+               record: bool = True, driver: _Driver | None = None, retries: int = 2) -> ExpertEpisode:
     """Run the scripted expert on ``sim`` (already ``reset`` to the task and seed) and record it.
 
     Raises :class:`ExpertFailure` when planning/IK fails or the sim reports a limit error; an episode that runs
-    but does not solve the task comes back with ``success=False``.
+    but does not solve the task comes back with ``success=False``. Touch/push steps that did not succeed are
+    planned again from the live object positions up to ``retries`` times (a closed-loop expert).
     """
     driver = driver or make_driver(sim, ik_dt)
     ex = driver.executor
@@ -250,6 +264,13 @@ def run_expert(sim, record_hz: float = 10.0, image_size: int = 64, cameras: tupl
     if period < 1:
         raise ValueError(f"record_hz {record_hz} exceeds the 1 kHz control rate")
     plan = plan_task(sim.task, sim.layout, driver.tool_point_cmd(), sim.embodiment, plan_config)
+    if isinstance(driver, HandDriver):
+        push = next((w for w in plan if w.stop_when is not None), None)
+        if push is not None:
+            obj, goal, _ = push.stop_when
+            d = sim.object_position(goal) - sim.object_position(obj)
+            driver.set_yaw(math.atan2(d[1], d[0]))
+            plan = plan_task(sim.task, sim.layout, driver.tool_point_cmd(), sim.embodiment, plan_config)
     frames: dict[str, list] = {c: [] for c in cameras}
     qs, fingers, tcps, cmds = [], [], [], []
     tick = 0
@@ -277,7 +298,8 @@ def run_expert(sim, record_hz: float = 10.0, image_size: int = 64, cameras: tupl
         if success_step is None and sim.tracker.success:
             success_step = tick
 
-    for k, wp in enumerate(plan):
+    def execute(plan, k0):
+      for k, wp in enumerate(plan, start=k0):
         chunk = driver.segment_chunk(wp, sim.time, k)
         ok, why = ex.set_chunk(chunk, sim.time)
         if not ok:
@@ -296,6 +318,18 @@ def run_expert(sim, record_hz: float = 10.0, image_size: int = 64, cameras: tupl
                     stopped = True
         else:
             raise ExpertFailure(f"segment {k} ({wp.label}) did not finish within {limit} ms")
+      return k0 + len(plan)
+
+    k = execute(plan, 0)
+    labels = [w.label for w in plan]
+    for _ in range(retries):
+        if sim.task_success() or not replannable(sim.task, sim.tracker.stage):
+            break
+        live = {o.spec.name: sim.object_position(o.spec.name) for o in sim.layout.objects}
+        plan = plan_task(sim.task, sim.layout, driver.tool_point_cmd(), sim.embodiment, plan_config, positions=live,
+                         from_step=sim.tracker.stage)
+        labels += ["retry: " + w.label for w in plan]
+        k = execute(plan, k)
     for _ in range(int(tail_s / C.CONTROL_PERIOD_S)):
         tick_once()
     success = bool(sim.task_success())
@@ -304,4 +338,4 @@ def run_expert(sim, record_hz: float = 10.0, image_size: int = 64, cameras: tupl
                          images=images, joint_pos=np.asarray(qs, np.float32), gripper=np.asarray(fingers, np.float32),
                          tcp=np.asarray(tcps, np.float32), commands=np.asarray(cmds, np.float32) if cmds else None,
                          dt=period * C.CONTROL_PERIOD_S, success_step=success_step,
-                         info={"plan": [w.label for w in plan], "ticks": tick})
+                         info={"plan": labels, "ticks": tick})

@@ -1,0 +1,341 @@
+"""``vivla datagen``: scripted expert episodes in sim -> a robomimic-style HDF5 dataset of expert-agent material.
+
+    vivla datagen --out data/sim --episodes 40 --seed 0 --embodiments panda,ur5,allegro_hand --workers 2
+
+For every SEEN task (``sim_bridge.tasks``, ``split == "seen"``) and embodiment, ``--episodes`` successful
+scripted-expert episodes (``vivla_ros.core.experts``: Cartesian plan from the layout, Pinocchio IK, the
+controller's Ruckig ChunkExecutor at 1 kHz into ``FrankaSim`` with its libfranka limit checks), each in its own
+layout (seed). Failed episodes are dropped (and counted). Unseen tasks are refused: they never enter training
+data; ``vivla eval`` renders their expert demos on the fly.
+
+Format: robomimic-style HDF5, one file per task (``<out>/train/<task>.hdf5``). Why: it is the format of
+robomimic / LIBERO, the benchmark the ViVLA paper evaluates on (section V-A), so robot-learning users know the
+``data/demo_i/{obs/..., actions}`` layout and can open it with plain h5py or robomimic's tooling; one file per
+task makes resuming and parallel workers trivial (a worker owns a file) and keeps the seen/unseen split a
+matter of which files exist. Per demo::
+
+    data/demo_<i>/obs/agentview  uint8 [T, S, S, 3]   third-person camera (every embodiment)
+    data/demo_<i>/obs/wrist      uint8 [T, S, S, 3]   wrist camera (panda)
+    data/demo_<i>/obs/joint_pos  float32 [T, n]       measured joints (panda: 7 arm joints; ur5: 6; hand: 16)
+    data/demo_<i>/obs/gripper    float32 [T]          finger position = half the gripper width, m (0 without)
+    data/demo_<i>/obs/tcp        float32 [T, 3]       tool point, m
+    data/demo_<i>/actions        float32 [T, 8]       (panda) the command at t + 1/rate: 7 joint targets (rad)
+                                                      + finger position (m), the /vivla/action_chunk convention
+    attrs: embodiment, seed, success, complete, num_samples, task, instruction, dt
+    mask/<embodiment>            names of that embodiment's demos (robomimic filter keys)
+    file attrs: format, task, instruction, split, family, image_size, control_hz, env_args (JSON)
+
+Beside it: ``<out>/stats.json`` (per-dimension mean/std/min/max of the panda actions and proprio; the policy
+stores its own normalisation from these samples in its checkpoint) and ``<out>/manifest.json``.
+Episodes are recorded at 10 Hz (the policy's action rate); chunks of k future actions are cut at training time
+(``models.dataset.PolicyDataset``). Resumable: a demo is written (with ``complete=True``) only after it ran, and
+a rerun skips every (embodiment, episode) already present.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+FORMAT = "vivla-robomimic-hdf5"
+EMBODIMENTS = ("panda", "ur5", "allegro_hand")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", required=True, help="dataset directory (created; resumed if it exists)")
+    p.add_argument("--episodes", type=int, default=30, help="successful episodes per task and embodiment")
+    p.add_argument("--seed", type=int, default=0, help="base seed (layout seeds derive from it)")
+    p.add_argument("--tasks", default="seen", help="comma-separated task names, or 'seen' (all seen tasks)")
+    p.add_argument("--families", default="touch,push,lift,pick_place", help="task families to include")
+    p.add_argument("--embodiments", default="panda,ur5,allegro_hand", help="comma-separated embodiments")
+    p.add_argument("--workers", type=int, default=1, help="parallel processes (one task file each)")
+    p.add_argument("--image-size", type=int, default=64, help="square image size (the tiny models' 64)")
+    p.add_argument("--rate", type=float, default=10.0, help="recording / action rate, Hz")
+    p.add_argument("--max-attempts", type=float, default=2.0,
+                   help="give up on a (task, embodiment) after episodes * this many attempts")
+    p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
+
+
+def git_revision() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5,
+                              cwd=Path(__file__).resolve().parent).stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def episode_seed(base: int, embodiment: str, attempt: int) -> int:
+    """Layout seed of an attempt: disjoint ranges per embodiment, so one task's demos never share a layout."""
+    return int(base) * 100_000 + EMBODIMENTS.index(embodiment) * 10_000 + int(attempt)
+
+
+def resolve_tasks(spec: str, families: str) -> list[str]:
+    from sim_bridge.tasks import get_task, task_names
+
+    fams = {f.strip() for f in families.split(",") if f.strip()}
+    names = task_names("seen") if spec in ("seen", "all", "") else [t.strip() for t in spec.split(",") if t.strip()]
+    out = []
+    for n in names:
+        t = get_task(n)
+        if t.split != "seen":
+            raise ValueError(f"task {n!r} is held out (split={t.split!r}): unseen tasks never enter training data; "
+                             f"`vivla eval` renders their demos on the fly")
+        if t.family in fams:
+            out.append(n)
+    if not out:
+        raise ValueError(f"no seen task left for tasks={spec!r} families={families!r}")
+    return out
+
+
+# ------------------------------------------------------------------------------------------ one task file
+def _existing(path: Path) -> dict[str, set[int]]:
+    """embodiment -> attempt indices already complete (or tried and failed) in the file."""
+    import h5py
+
+    done: dict[str, set[int]] = {}
+    if not path.is_file():
+        return done
+    with h5py.File(path, "r") as h:
+        for name in h.get("data", {}):
+            a = h["data"][name].attrs
+            if bool(a.get("complete", False)):
+                done.setdefault(str(a["embodiment"]), set()).add(int(a["attempt"]))
+        for emb, lst in json.loads(h.attrs.get("failed_attempts", "{}")).items():
+            done.setdefault(emb, set()).update(int(x) for x in lst)
+    return done
+
+
+def _count_success(path: Path) -> dict[str, int]:
+    import h5py
+
+    out: dict[str, int] = {}
+    if not path.is_file():
+        return out
+    with h5py.File(path, "r") as h:
+        for name in h.get("data", {}):
+            a = h["data"][name].attrs
+            if bool(a.get("complete", False)) and bool(a.get("success", False)):
+                out[str(a["embodiment"])] = out.get(str(a["embodiment"]), 0) + 1
+    return out
+
+
+def write_demo(h, ep, attempt: int, instruction: str) -> str:
+    data = h.require_group("data")
+    idx = int(h.attrs.get("next_demo", 0))
+    name = f"demo_{idx}"
+    if name in data:  # a half-written demo of a killed run
+        del data[name]
+    g = data.create_group(name)
+    obs = g.create_group("obs")
+    kw = dict(compression="lzf", shuffle=True)
+    for cam, frames in ep.images.items():
+        obs.create_dataset(cam, data=frames, chunks=(1,) + frames.shape[1:], **kw)
+    obs.create_dataset("joint_pos", data=ep.joint_pos.astype(np.float32))
+    obs.create_dataset("gripper", data=ep.gripper.astype(np.float32))
+    obs.create_dataset("tcp", data=ep.tcp.astype(np.float32))
+    if ep.actions is not None:
+        g.create_dataset("actions", data=ep.actions)
+    g.attrs.update({"embodiment": ep.embodiment, "seed": ep.seed, "attempt": attempt, "success": bool(ep.success),
+                    "num_samples": ep.length, "task": ep.task, "instruction": instruction, "dt": ep.dt})
+    g.attrs["complete"] = True  # last: a demo without it is ignored and rewritten
+    h.attrs["next_demo"] = idx + 1
+    mask = h.require_group("mask")
+    key = ep.embodiment
+    names = [n.decode() if isinstance(n, bytes) else str(n) for n in mask[key][()]] if key in mask else []
+    if key in mask:
+        del mask[key]
+    mask.create_dataset(key, data=np.array(names + [name], dtype="S"))
+    h.flush()
+    return name
+
+
+def generate_task(job: dict, progress=None) -> dict:
+    """Fill ``<out>/train/<task>.hdf5`` up to ``episodes`` successful demos per embodiment. Returns counts."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    import h5py
+
+    from sim_bridge.experts import supported
+    from sim_bridge.scene import SceneConfig
+    from sim_bridge.sim import FrankaSim, SimConfig
+    from sim_bridge.tasks import get_task
+    from vivla_ros.core.experts import ExpertFailure, run_expert
+
+    task = get_task(job["task"])
+    path = Path(job["out"]) / "train" / f"{task.name}.hdf5"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    done = _existing(path)
+    have = _count_success(path)
+    stats = {"task": task.name, "written": 0, "failed": 0, "skipped_unsupported": []}
+    with h5py.File(path, "a") as h:
+        h.attrs.update({"format": FORMAT, "task": task.name, "instruction": task.instruction, "split": task.split,
+                        "family": task.family, "image_size": job["image_size"], "control_hz": job["rate"],
+                        "env_args": json.dumps({"env_name": "vivla-mujoco", "task": task.name,
+                                                "sim": "sim_bridge.sim.FrankaSim"})})
+        failed = json.loads(h.attrs.get("failed_attempts", "{}"))
+        for emb in job["embodiments"]:
+            if not supported(task, emb):
+                stats["skipped_unsupported"].append(emb)
+                if progress is not None:
+                    progress(job["episodes"])
+                continue
+            sim = FrankaSim(task, episode_seed(job["seed"], emb, 0), SimConfig(scene=SceneConfig(embodiment=emb)))
+            n_ok = have.get(emb, 0)
+            if progress is not None and n_ok:
+                progress(min(n_ok, job["episodes"]))
+            attempt = 0
+            max_attempts = int(job["episodes"] * job["max_attempts"]) + 2
+            while n_ok < job["episodes"] and attempt < max_attempts:
+                if attempt in done.get(emb, set()):
+                    attempt += 1
+                    continue
+                seed = episode_seed(job["seed"], emb, attempt)
+                sim.reset(task, seed)
+                try:
+                    ep = run_expert(sim, record_hz=job["rate"], image_size=job["image_size"])
+                    ok = ep.success
+                except ExpertFailure as exc:
+                    ok, ep = False, None
+                    stats.setdefault("errors", []).append(f"{emb} seed {seed}: {exc}")
+                if ok:
+                    write_demo(h, ep, attempt, task.instruction)
+                    n_ok += 1
+                    stats["written"] += 1
+                    if progress is not None:
+                        progress(1)
+                else:
+                    failed.setdefault(emb, []).append(attempt)
+                    h.attrs["failed_attempts"] = json.dumps(failed)
+                    stats["failed"] += 1
+                attempt += 1
+            if n_ok < job["episodes"] and progress is not None:
+                progress(job["episodes"] - n_ok)
+            sim.close()
+    return stats
+
+
+def _worker(job_queue, result_queue) -> None:
+    import queue as q
+
+    while True:
+        try:
+            job = job_queue.get_nowait()
+        except q.Empty:
+            return
+        try:
+            res = generate_task(job, progress=lambda n: result_queue.put(("progress", n)))
+            result_queue.put(("done", res))
+        except Exception as exc:  # noqa: BLE001 - reported to the parent, which fails the run
+            result_queue.put(("error", f"{job['task']}: {type(exc).__name__}: {exc}"))
+
+
+# ------------------------------------------------------------------------------------------ statistics
+def compute_stats(out: Path) -> dict:
+    """Per-dimension statistics of the panda actions and proprio of every successful demo in ``out/train``."""
+    import h5py
+
+    acts, props, lens = [], [], {}
+    for f in sorted((out / "train").glob("*.hdf5")):
+        with h5py.File(f, "r") as h:
+            for name in h.get("data", {}):
+                g = h["data"][name]
+                a = g.attrs
+                if not (a.get("complete") and a.get("success")):
+                    continue
+                emb = str(a["embodiment"])
+                lens.setdefault(emb, []).append(int(a["num_samples"]))
+                if "actions" in g:
+                    acts.append(g["actions"][()])
+                    props.append(np.concatenate([g["obs/joint_pos"][()], g["obs/gripper"][()][:, None]], 1))
+
+    def summary(x: list[np.ndarray]) -> dict:
+        if not x:
+            return {}
+        a = np.concatenate(x).astype(np.float64)
+        return {"mean": a.mean(0).tolist(), "std": a.std(0).tolist(), "min": a.min(0).tolist(),
+                "max": a.max(0).tolist(), "count": int(a.shape[0])}
+
+    return {"actions": summary(acts), "proprio": summary(props),
+            "action_names": [f"panda_joint{i}" for i in range(1, 8)] + ["panda_finger_joint1"],
+            "episode_length": {e: {"episodes": len(v), "mean": float(np.mean(v)), "min": int(min(v)),
+                                   "max": int(max(v))} for e, v in lens.items()}}
+
+
+# ------------------------------------------------------------------------------------------ main
+def main(args) -> int:
+    out = Path(args.out)
+    try:
+        tasks = resolve_tasks(args.tasks, args.families)
+    except ValueError as exc:
+        print(f"vivla datagen: {exc}", file=sys.stderr)
+        return 2
+    embs = [e.strip() for e in args.embodiments.split(",") if e.strip()]
+    bad = [e for e in embs if e not in EMBODIMENTS]
+    if bad or args.episodes < 1 or args.image_size < 16 or args.workers < 1:
+        print(f"vivla datagen: bad arguments (embodiments {bad} unknown; need episodes >= 1, image-size >= 16, "
+              f"workers >= 1)", file=sys.stderr)
+        return 2
+    out.mkdir(parents=True, exist_ok=True)
+    jobs = [{"task": t, "out": str(out), "episodes": args.episodes, "seed": args.seed, "embodiments": embs,
+             "image_size": args.image_size, "rate": args.rate, "max_attempts": args.max_attempts} for t in tasks]
+    total = len(jobs) * len(embs) * args.episodes
+    try:
+        from tqdm import tqdm
+    except ImportError:  # pragma: no cover
+        tqdm = None
+    bar = tqdm(total=total, desc="datagen", unit="ep", disable=args.no_progress or tqdm is None, dynamic_ncols=True)
+    t0 = time.time()
+    results, errors = [], []
+    if args.workers == 1:
+        for job in jobs:
+            try:
+                results.append(generate_task(job, progress=bar.update))
+            except Exception as exc:  # noqa: BLE001
+                errors.append(f"{job['task']}: {type(exc).__name__}: {exc}")
+    else:
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")
+        jq, rq = ctx.Queue(), ctx.Queue()
+        for j in jobs:
+            jq.put(j)
+        procs = [ctx.Process(target=_worker, args=(jq, rq), daemon=True) for _ in range(min(args.workers, len(jobs)))]
+        for p in procs:
+            p.start()
+        finished = 0
+        while finished < len(jobs):
+            try:
+                kind, val = rq.get(timeout=5.0)
+            except Exception:  # noqa: BLE001 - queue.Empty: check the workers are alive
+                if not any(p.is_alive() for p in procs):
+                    errors.append("workers exited before finishing every task")
+                    break
+                continue
+            if kind == "progress":
+                bar.update(val)
+            elif kind == "done":
+                results.append(val)
+                finished += 1
+            else:
+                errors.append(val)
+                finished += 1
+        for p in procs:
+            p.join(timeout=10)
+    bar.close()
+    stats = compute_stats(out)
+    (out / "stats.json").write_text(json.dumps(stats, indent=1))
+    manifest = {"format": FORMAT, "command": "vivla " + " ".join(sys.argv[1:]) if sys.argv else "vivla datagen",
+                "git_revision": git_revision(), "seed": args.seed, "episodes_per_task_embodiment": args.episodes,
+                "tasks": tasks, "embodiments": embs, "image_size": args.image_size, "rate_hz": args.rate,
+                "results": results, "errors": errors, "wall_s": round(time.time() - t0, 1)}
+    (out / "manifest.json").write_text(json.dumps(manifest, indent=1))
+    print(json.dumps({"out": str(out), "tasks": len(tasks), "written": sum(r["written"] for r in results),
+                      "failed": sum(r["failed"] for r in results), "errors": errors,
+                      "episodes": stats["episode_length"], "wall_s": manifest["wall_s"]}))
+    return 1 if errors else 0
