@@ -1,0 +1,338 @@
+"""ControllerNode over real DDS: activation on the arm state, the 1 kHz stream, rejections with reasons,
+e-stop, an external lifecycle manager, Cartesian targets, and end to end with the MuJoCo sim node.
+
+The nodes here spin on a SingleThreadedExecutor of the test's context: rclpy's MultiThreadedExecutor cannot
+take a 1 kHz subscription in the same process on this machine (it dropped about half of the commands).
+Every test runs in its own ROS domain so that nodes of parallel runs never see each other.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import threading
+
+import numpy as np
+import pytest
+
+from vivla_ros import constants as C
+from vivla_ros.testing import wait_until
+
+DT = C.CONTROL_PERIOD_S
+
+
+@pytest.fixture(autouse=True)
+def private_domain(monkeypatch):
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(120 + os.getpid() % 100))
+
+
+@pytest.fixture
+def spin(ros_context):
+    """A SingleThreadedExecutor on the test's context, spinning on a thread; yields add(node)."""
+    from rclpy.executors import SingleThreadedExecutor
+
+    ex = SingleThreadedExecutor(context=ros_context)
+    nodes = []
+    t = threading.Thread(target=ex.spin, daemon=True)
+    started = []
+
+    def add(node):
+        nodes.append(node)
+        ex.add_node(node)
+        if not started:
+            t.start()
+            started.append(True)
+        return node
+
+    yield add
+    ex.shutdown(timeout_sec=2.0)
+    for n in reversed(nodes):
+        n.destroy_node()
+    if started:
+        t.join(timeout=5.0)
+
+
+class Arm:
+    """Test-side helper node: records commands and status, optionally echoes commands as joint states."""
+
+    def __init__(self, context, loopback: bool = True, publish_states: bool = True):
+        import rclpy
+        from geometry_msgs.msg import PoseStamped
+        from sensor_msgs.msg import JointState
+        from std_msgs.msg import Bool, Float64, String
+        from trajectory_msgs.msg import JointTrajectory
+
+        self.node = rclpy.create_node("controller_test_arm", context=context)
+        self.lock = threading.Lock()
+        self.stamps: list[float] = []
+        self.positions: list[list[float]] = []
+        self.velocities: list[list[float]] = []
+        self.status: list[dict] = []
+        self.gripper: list[float] = []
+        self.q = np.array(C.Q_HOME)
+        self.loopback = loopback
+        self.publish_states = publish_states
+        self.node.create_subscription(JointState, C.TOPIC_JOINT_COMMAND, self._on_cmd, 2000)
+        self.node.create_subscription(String, C.TOPIC_CONTROLLER_STATUS, self._on_status, 50)
+        self.node.create_subscription(Float64, C.TOPIC_GRIPPER_COMMAND, lambda m: self.gripper.append(m.data), 100)
+        self.js_pub = self.node.create_publisher(JointState, C.TOPIC_JOINT_STATES, 10)
+        self.chunk_pub = self.node.create_publisher(JointTrajectory, C.TOPIC_ACTION_CHUNK, 10)
+        self.pose_pub = self.node.create_publisher(PoseStamped, C.TOPIC_TARGET_POSE, 10)
+        self.estop_pub = self.node.create_publisher(Bool, C.TOPIC_ESTOP, 10)
+        self.node.create_timer(0.01, self._publish_state)
+
+    def _on_cmd(self, msg):
+        with self.lock:
+            self.stamps.append(msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9)
+            self.positions.append(list(msg.position))
+            self.velocities.append(list(msg.velocity))
+        if self.loopback:
+            self.q = np.array(msg.position)
+
+    def _on_status(self, msg):
+        self.status.append(json.loads(msg.data))
+
+    def _publish_state(self):
+        from sensor_msgs.msg import JointState
+
+        if not self.publish_states:
+            return
+        m = JointState()
+        m.name = list(C.ALL_JOINTS)
+        m.position = [float(x) for x in self.q] + [0.04, 0.04]
+        self.js_pub.publish(m)
+
+    def commands(self):
+        with self.lock:
+            return np.array(self.stamps), np.array(self.positions), np.array(self.velocities)
+
+    def n(self) -> int:
+        with self.lock:
+            return len(self.stamps)
+
+    def send_chunk(self, times, positions, names=C.CHUNK_JOINTS, gripper=0.04):
+        from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+        msg = JointTrajectory()
+        msg.joint_names = list(names)
+        for t, q in zip(times, positions):
+            p = JointTrajectoryPoint()
+            vals = [float(x) for x in q]
+            p.positions = vals + [gripper] if len(names) == len(vals) + 1 else vals
+            p.time_from_start.sec = int(t)
+            p.time_from_start.nanosec = int(round((t - int(t)) * 1e9))
+            msg.points.append(p)
+        self.chunk_pub.publish(msg)
+
+    def last_status(self) -> dict:
+        return self.status[-1] if self.status else {}
+
+
+def assert_stream_within_limits(P: np.ndarray, scale: float = 1.0) -> None:
+    v = np.diff(P, axis=0) / DT
+    a = np.diff(v, axis=0) / DT
+    j = np.diff(a, axis=0) / DT
+    for x, lim, what in ((v, C.DQ_MAX, "velocity"), (a, C.DDQ_MAX, "acceleration"), (j, C.DDDQ_MAX, "jerk")):
+        ratio = float(np.max(np.abs(x) / np.array(lim)))
+        assert ratio <= scale * 1.001, f"{what} of the received command stream reached {ratio:.3f} x the limit"
+
+
+def make_controller(ros_context, **params):
+    from rclpy.parameter import Parameter
+
+    from vivla_ros.nodes.controller_node import ControllerNode
+
+    return ControllerNode(context=ros_context, parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])
+
+
+def wait_active(arm, ctrl, timeout=15.0):
+    wait_until(lambda: ctrl.lifecycle_state == "active" and arm.n() > 50, timeout, what="controller active + commands")
+
+
+# ---------------------------------------------------------------- tests
+
+
+def test_activates_on_joint_state_and_streams_every_millisecond(ros_context, spin):
+    arm = Arm(ros_context)
+    arm.publish_states = False
+    ctrl = spin(make_controller(ros_context))
+    spin(arm.node)
+    wait_until(lambda: arm.status, 10.0, what="a status message")
+    import time
+
+    time.sleep(0.3)
+    assert ctrl.lifecycle_state == "unconfigured" and arm.n() == 0, "commands before the arm state was known"
+    assert arm.last_status()["lifecycle"] == "unconfigured"
+    arm.publish_states = True
+    wait_active(arm, ctrl)
+    n0 = arm.n()
+    wait_until(lambda: arm.n() > n0 + 500, 15.0, what="500 more commands")
+    T, P, V = arm.commands()
+    gaps = np.round(np.diff(T) / DT).astype(int)
+    assert np.all(gaps == 1), f"command stamps are not one per millisecond: gaps {sorted(set(gaps.tolist()))}"
+    assert np.allclose(P, C.Q_HOME, atol=1e-12) and np.all(V == 0)
+    wait_until(lambda: arm.last_status().get("lifecycle") == "active", 5.0, what="active status")
+    assert arm.last_status()["state"] == "holding"
+
+
+def test_chunk_executed_bad_chunks_reported_and_node_keeps_serving(ros_context, spin):
+    arm = Arm(ros_context)
+    ctrl = spin(make_controller(ros_context, watchdog_timeout=5.0))
+    spin(arm.node)
+    wait_active(arm, ctrl)
+    home = np.array(C.Q_HOME)
+    # NaN
+    bad = home.copy()
+    bad[2] = float("nan")
+    arm.send_chunk([0.2], [bad])
+    wait_until(lambda: "NaN" in arm.last_status().get("last_rejection", ""), 5.0, what="NaN rejection in status")
+    # unknown joint names
+    arm.send_chunk([0.2], [home], names=list(C.ARM_JOINTS[:6]) + ["elbow_joint", C.GRIPPER_CHANNEL])
+    wait_until(lambda: "unknown joint names" in arm.last_status().get("last_rejection", ""), 5.0,
+               what="unknown-joint rejection in status")
+    # non-increasing times
+    arm.send_chunk([0.2, 0.2], [home, home])
+    wait_until(lambda: "strictly increasing" in arm.last_status().get("last_rejection", ""), 5.0,
+               what="time rejection in status")
+    assert ctrl.lifecycle_state == "active"
+    # still serving: a valid chunk is executed
+    n0 = arm.n()
+    target = home + np.array([0.3, -0.2, 0.25, 0.3, -0.3, 0.25, 0.4])
+    pts = [home + (target - home) * f for f in (0.25, 0.5, 0.75, 1.0)]
+    arm.send_chunk([0.2, 0.4, 0.6, 0.8], pts, gripper=0.01)
+    wait_until(lambda: arm.n() > n0 and np.allclose(arm.commands()[1][-1], target, atol=1e-6), 15.0,
+               what="commands reaching the chunk's last point")
+    T, P, _ = arm.commands()
+    assert np.all(np.round(np.diff(T) / DT) == 1), "a command was lost"
+    assert_stream_within_limits(P[n0 - 3:], scale=0.5)
+    wait_until(lambda: arm.gripper and abs(arm.gripper[-1] - 0.02) < 1e-6, 5.0, what="gripper width 0.02")
+
+
+def test_estop_stops_and_holds_until_released(ros_context, spin):
+    from std_msgs.msg import Bool
+
+    arm = Arm(ros_context)
+    ctrl = spin(make_controller(ros_context, watchdog_timeout=10.0))
+    spin(arm.node)
+    wait_active(arm, ctrl)
+    home = np.array(C.Q_HOME)
+    far = home + np.array([0.5, 0.4, -0.5, 0.6, 0.6, -0.4, 1.0])  # TCP stays inside the workspace box
+    arm.send_chunk([2.0], [far])
+    wait_until(lambda: np.max(np.abs(arm.commands()[2][-1])) > 0.3, 10.0, what="the arm moving")
+    arm.estop_pub.publish(Bool(data=True))
+    wait_until(lambda: arm.last_status().get("state") == "estop", 5.0, what="estop state")
+    wait_until(lambda: np.all(arm.commands()[2][-1] == 0), 5.0, what="zero commanded velocity")
+    T, P, _ = arm.commands()
+    assert_stream_within_limits(P, scale=1.0)
+    held = P[-1].copy()
+    arm.send_chunk([0.5], [home])
+    wait_until(lambda: "e-stop" in arm.last_status().get("last_rejection", ""), 5.0, what="chunk refused in e-stop")
+    n0 = arm.n()
+    wait_until(lambda: arm.n() > n0 + 200, 10.0, what="commands while held")
+    assert np.allclose(arm.commands()[1][n0:], held, atol=0), "moved while the e-stop was engaged"
+    arm.estop_pub.publish(Bool(data=False))
+    wait_until(lambda: arm.last_status().get("state") == "holding", 5.0, what="holding after release")
+    arm.send_chunk([0.8], [home])
+    wait_until(lambda: np.allclose(arm.commands()[1][-1], home, atol=1e-6), 15.0, what="moving again after release")
+
+
+def test_without_autostart_an_external_lifecycle_manager_activates_it(ros_context, spin):
+    import time
+
+    from lifecycle_msgs.msg import Transition
+    from lifecycle_msgs.srv import ChangeState, GetState
+
+    arm = Arm(ros_context)
+    ctrl = spin(make_controller(ros_context, autostart=False))
+    spin(arm.node)
+    wait_until(lambda: ctrl._q_meas is not None, 10.0, what="joint states at the controller")
+    time.sleep(0.3)
+    assert arm.n() == 0 and ctrl.lifecycle_state == "unconfigured"
+    change = arm.node.create_client(ChangeState, f"/{C.NODE_CONTROLLER}/change_state")
+    get = arm.node.create_client(GetState, f"/{C.NODE_CONTROLLER}/get_state")
+    assert change.wait_for_service(timeout_sec=10.0)
+    for tid in (Transition.TRANSITION_CONFIGURE, Transition.TRANSITION_ACTIVATE):
+        fut = change.call_async(ChangeState.Request(transition=Transition(id=tid)))
+        wait_until(fut.done, 10.0, what=f"transition {tid}")
+        assert fut.result().success
+    fut = get.call_async(GetState.Request())
+    wait_until(fut.done, 10.0, what="get_state")
+    assert fut.result().current_state.label == "active"
+    wait_until(lambda: arm.n() > 100, 10.0, what="commands after external activation")
+
+
+def test_cartesian_target_through_ik_and_unreachable_target_refused(ros_context, spin):
+    import pinocchio as pin
+    from geometry_msgs.msg import PoseStamped
+
+    from vivla_ros.core.kinematics import PandaKinematics
+
+    arm = Arm(ros_context)
+    ctrl = spin(make_controller(ros_context, watchdog_timeout=10.0))
+    spin(arm.node)
+    wait_active(arm, ctrl)
+    kin = PandaKinematics()
+    goal = kin.fk(np.array(C.Q_HOME) + np.array([0.2, 0.15, -0.1, 0.2, 0.1, -0.1, 0.3]))
+
+    def pose(T, frame=C.BASE_FRAME):
+        msg = PoseStamped()
+        msg.header.frame_id = frame
+        q = pin.Quaternion(T.rotation)
+        msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = map(float, T.translation)
+        msg.pose.orientation.x, msg.pose.orientation.y, msg.pose.orientation.z, msg.pose.orientation.w = (
+            float(q.x), float(q.y), float(q.z), float(q.w))
+        return msg
+
+    arm.pose_pub.publish(pose(goal))
+
+    def reached():
+        T = kin.fk(arm.commands()[1][-1])
+        return np.linalg.norm(T.translation - goal.translation) < 1e-3 and \
+            np.linalg.norm(pin.log3(T.rotation.T @ goal.rotation)) < 0.01
+
+    wait_until(reached, 15.0, what="the commanded TCP at the target pose")
+    far = pin.SE3(goal.rotation, np.array([2.0, 0.0, 0.4]))
+    arm.pose_pub.publish(pose(far))
+    wait_until(lambda: "target" in arm.last_status().get("last_rejection", "") and
+               "outside the workspace" in arm.last_status().get("last_rejection", ""), 5.0,
+               what="far target refused")
+    arm.pose_pub.publish(pose(goal, frame="camera_link"))
+    wait_until(lambda: "camera_link" in arm.last_status().get("last_rejection", ""), 5.0, what="frame refused")
+    assert ctrl.lifecycle_state == "active"
+
+
+def test_end_to_end_with_the_sim_node_chunk_executed_without_limit_trip(ros_context, spin):
+    pytest.importorskip("mujoco")
+    from rclpy.parameter import Parameter
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import String
+
+    from sim_bridge.node import SimNode
+
+    # lockstep: the sim advances one 1 ms step per command; the controller runs on the sim's /clock and streams
+    # at most sim_lead_time ahead of it, so every command is consumed in order whatever the machine's load
+    sim = spin(SimNode(context=ros_context, parameter_overrides=[
+        Parameter("camera_rate", value=0.0), Parameter("lockstep", value=True)]))
+    arm = Arm(ros_context, loopback=False, publish_states=False)  # the sim is the arm here
+    measured: list[np.ndarray] = []
+    errors: list[str] = []
+    arm.node.create_subscription(JointState, C.TOPIC_JOINT_STATES,
+                                 lambda m: measured.append(np.array(m.position[:7])), 50)
+    latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    arm.node.create_subscription(String, C.TOPIC_ARM_ERROR, lambda m: errors.append(m.data), latched)
+    ctrl = spin(make_controller(ros_context, watchdog_timeout=10.0, use_sim_time=True))
+    spin(arm.node)
+    wait_active(arm, ctrl, timeout=30.0)
+    start = measured[-1].copy()
+    target = start + np.array([0.4, 0.3, -0.3, 0.4, 0.3, -0.3, 0.5])
+    pts = [start + (target - start) * f for f in (0.2, 0.4, 0.6, 0.8, 1.0)]
+    arm.send_chunk([0.3, 0.6, 0.9, 1.2, 1.5], pts)
+    wait_until(lambda: np.max(np.abs(measured[-1] - target)) < 0.02, 40.0,
+               what="the simulated arm reaching the chunk's target")
+    assert sim.sim.error is None, f"sim limit check tripped: {sim.sim.error}"
+    assert errors and all(e == "" for e in errors), f"arm error published: {[e for e in errors if e]}"
+    assert arm.last_status().get("arm_error", "") == ""
+    # the commands the sim consumed were continuous
+    _, P, _ = arm.commands()
+    assert_stream_within_limits(P, scale=0.5)

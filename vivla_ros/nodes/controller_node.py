@@ -1,0 +1,502 @@
+"""The Franka controller node: action chunks / Cartesian targets -> Ruckig-smoothed 1 kHz joint commands.
+
+A lifecycle (managed) node. In: ``/vivla/action_chunk`` (trajectory_msgs/JointTrajectory, ros2_control
+convention; ``panda_finger_joint1`` = gripper channel, finger position = half the width), ``/franka/target_pose``
+(geometry_msgs/PoseStamped in ``panda_link0``, solved with Pinocchio IK), ``/joint_states``, ``/franka/estop``
+(std_msgs/Bool). Out: ``/franka/joint_command`` (sensor_msgs/JointState, position + velocity, 1 kHz, only while
+active), ``/franka/gripper_command`` (std_msgs/Float64, width in m), ``/franka/controller_status`` (std_msgs/String,
+JSON) and ``/diagnostics``.
+
+The command stream starts only once the arm state is known: ``on_activate`` fails without a joint state, and
+with ``autostart`` (default) the node configures and activates itself on the first joint state; with
+``autostart:=false`` an external lifecycle manager drives it (``ros2 lifecycle set /vivla_controller ...``).
+The 1 kHz loop is a dedicated thread paced by the node clock (sim time when ``use_sim_time``): every elapsed
+millisecond yields exactly one command, late cycles are caught up in a burst (the robot consumes one per ms).
+Bad input is logged, reported on the status topic with its reason, and ignored; the arm keeps its last
+safe motion.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import threading
+import time
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import PoseStamped
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Bool, Float64, String
+from trajectory_msgs.msg import JointTrajectory
+
+from vivla_ros import constants as C
+from vivla_ros.core.kinematics import PandaKinematics
+from vivla_ros.core.safety import ChunkValidator, SafetyConfig, WorkspaceGuard, workspace_violation
+from vivla_ros.core.smoothing import ChunkExecutor, ExecutorConfig, State
+
+#: commands queued for a slow subscriber before the oldest is dropped (a dropped command trips libfranka)
+COMMAND_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST, depth=200,
+                         durability=DurabilityPolicy.VOLATILE)
+#: chunks / targets / e-stop: reliable, a few queued (the newest chunk preempts anyway)
+INPUT_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST, depth=10)
+STATUS_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST, depth=10)
+#: the arm's latched error topic (reliable, transient local, as the sim publishes it)
+LATCHED_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST, depth=1,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+#: most cycles computed back to back to catch up after a stall; beyond, the clock is re-anchored
+MAX_BURST = 200
+
+
+def _desc(description: str, type_: int, lo: float | None = None, hi: float | None = None,
+          step: float = 0.0, read_only: bool = False) -> ParameterDescriptor:
+    d = ParameterDescriptor(description=description, type=type_, read_only=read_only)
+    if lo is not None and type_ == ParameterType.PARAMETER_DOUBLE:
+        d.floating_point_range = [FloatingPointRange(from_value=float(lo), to_value=float(hi), step=step)]
+    elif lo is not None and type_ == ParameterType.PARAMETER_INTEGER:
+        d.integer_range = [IntegerRange(from_value=int(lo), to_value=int(hi), step=1)]
+    return d
+
+
+class ControllerNode(LifecycleNode):
+    """Ruckig-smoothed 1 kHz Franka controller (lifecycle node ``vivla_controller``)."""
+
+    #: bring-up waits for a publisher on these
+    READY_TOPICS = (C.TOPIC_CONTROLLER_STATUS,)
+
+    def __init__(self, *, context=None, parameter_overrides=None, node_name: str = C.NODE_CONTROLLER, **kwargs) -> None:
+        super().__init__(node_name, context=context, parameter_overrides=parameter_overrides or [], **kwargs)
+        D, B, I, S, DA = (ParameterType.PARAMETER_DOUBLE, ParameterType.PARAMETER_BOOL, ParameterType.PARAMETER_INTEGER,
+                          ParameterType.PARAMETER_STRING, ParameterType.PARAMETER_DOUBLE_ARRAY)
+        p = self.declare_parameter
+        p("autostart", True, _desc("configure + activate on the first joint state (false: wait for a lifecycle manager)", B))
+        p("safety_factor", 0.5, _desc("fraction of the Franka velocity/acceleration/jerk limits used for motion", D, 0.01, 1.0))
+        p("estop_factor", 1.0, _desc("fraction of the Franka acceleration/jerk limits used to brake on e-stop", D, 0.1, 1.0))
+        p("watchdog_timeout", 1.0, _desc("s without a valid chunk/target before a moving arm is stopped (0 = off)", D, 0.0, 60.0))
+        p("resync_tolerance", 0.25, _desc("rad between measured and commanded joints that forces a resync", D, 0.01, 3.0))
+        p("max_points", 256, _desc("most points a chunk may hold", I, 1, 100000))
+        p("out_of_limits", "reject", _desc("positions outside the joint limits: 'clamp' them or 'reject' the chunk", S))
+        p("check_workspace", True, _desc("check end-effector waypoints and the streamed command against the box", B))
+        p("workspace_min", list(C.WORKSPACE_MIN), _desc("m, workspace box lower corner (x, y, z) in panda_link0", DA))
+        p("workspace_max", list(C.WORKSPACE_MAX), _desc("m, workspace box upper corner (x, y, z) in panda_link0", DA))
+        p("table_height", C.TABLE_HEIGHT, _desc("m, table top z in panda_link0", D, -2.0, 2.0))
+        p("table_margin", 0.01, _desc("m, clearance the end effector keeps above the table", D, 0.0, 0.5))
+        p("sim_lead_time", 0.02, _desc("s; with use_sim_time, stream at most this far ahead of /clock (flow control: "
+                                       "a lockstep sim advances one step per command)", D, 0.001, 0.5))
+        p("status_rate", 10.0, _desc("Hz, status topic rate (diagnostics at 1 Hz)", D, 0.1, 100.0))
+        self._lock = threading.Lock()  # guards the executor (1 kHz thread vs callbacks)
+        self._q_meas: np.ndarray | None = None
+        self._gripper_meas: float | None = None
+        self._t_meas = 0.0
+        self._executor_core: ChunkExecutor | None = None
+        self._validator: ChunkValidator | None = None
+        self._kin: PandaKinematics | None = None
+        self._safety_cfg: SafetyConfig | None = None
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._lifecycle = "unconfigured"
+        self._chunk_seq = 0
+        self._last_rejection = ""
+        self._arm_error = ""
+        self._loop = {"cycles": 0, "bursts": 0, "reanchors": 0, "rate_hz": 0.0, "max_burst": 0}
+        self._autostarting = False
+        self._in_group = ReentrantCallbackGroup()
+        self._slow_group = MutuallyExclusiveCallbackGroup()  # IK and validation off the joint-state path
+        self._status_pub = self.create_publisher(String, C.TOPIC_CONTROLLER_STATUS, STATUS_QOS)
+        self._diag_pub = self.create_publisher(DiagnosticArray, C.TOPIC_DIAGNOSTICS, STATUS_QOS)
+        self.create_subscription(JointState, C.TOPIC_JOINT_STATES, self._on_joint_state, qos_profile_sensor_data,
+                                 callback_group=self._in_group)
+        self.create_subscription(JointTrajectory, C.TOPIC_ACTION_CHUNK, self._on_chunk, INPUT_QOS,
+                                 callback_group=self._slow_group)
+        self.create_subscription(PoseStamped, C.TOPIC_TARGET_POSE, self._on_target_pose, INPUT_QOS,
+                                 callback_group=self._slow_group)
+        self.create_subscription(Bool, C.TOPIC_ESTOP, self._on_estop, INPUT_QOS, callback_group=self._in_group)
+        self._estop_requested = False
+        # the arm's own error state (sim / robot driver: std_msgs/String, "" = fine), reported in status/diagnostics
+        self.create_subscription(String, C.TOPIC_ARM_ERROR, self._on_arm_error, LATCHED_QOS,
+                                 callback_group=self._in_group)
+        self._cmd_pub = self.create_lifecycle_publisher(JointState, C.TOPIC_JOINT_COMMAND, COMMAND_QOS)
+        self._grip_pub = self.create_lifecycle_publisher(Float64, C.TOPIC_GRIPPER_COMMAND, INPUT_QOS)
+        timer_group = MutuallyExclusiveCallbackGroup()
+        self._status_timer = self.create_timer(1.0 / float(self.get_parameter("status_rate").value),
+                                               self.publish_status, callback_group=timer_group)
+        self._diag_timer = self.create_timer(1.0, self._publish_diagnostics, callback_group=timer_group)
+        self._autostart_timer = None
+        self.get_logger().info("controller ready (unconfigured); waiting for the arm state on "
+                               f"{C.TOPIC_JOINT_STATES}" + ("" if self.get_parameter("autostart").value
+                                                             else " and a lifecycle manager"))
+
+    # ------------------------------------------------------------ lifecycle
+
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        try:
+            gp = lambda n: self.get_parameter(n).value  # noqa: E731
+            ex_cfg = ExecutorConfig(safety_factor=float(gp("safety_factor")), estop_factor=float(gp("estop_factor")),
+                                    watchdog_timeout_s=float(gp("watchdog_timeout")),
+                                    resync_tolerance=float(gp("resync_tolerance")))
+            self._safety_cfg = SafetyConfig(max_points=int(gp("max_points")), out_of_limits=str(gp("out_of_limits")),
+                                            check_workspace=bool(gp("check_workspace")),
+                                            workspace_min=tuple(float(x) for x in gp("workspace_min")),
+                                            workspace_max=tuple(float(x) for x in gp("workspace_max")),
+                                            table_height=float(gp("table_height")),
+                                            table_margin=float(gp("table_margin")))
+            self._kin = PandaKinematics()
+            guard_kin = PandaKinematics()  # own Pinocchio data: the 1 kHz thread never shares it with callbacks
+            self._validator = ChunkValidator(self._safety_cfg, self._kin)
+            self._executor_core = ChunkExecutor(ex_cfg, guard=WorkspaceGuard(guard_kin, self._safety_cfg,
+                                                                               ex_cfg.safety_factor))
+        except (ValueError, RuntimeError, FileNotFoundError) as exc:
+            self.get_logger().error(f"configure failed: {exc}")
+            self._last_rejection = f"configure failed: {exc}"
+            return TransitionCallbackReturn.FAILURE
+        self._lifecycle = "inactive"
+        self.get_logger().info(f"configured: safety_factor={ex_cfg.safety_factor}, watchdog={ex_cfg.watchdog_timeout_s}s, "
+                               f"out_of_limits={self._safety_cfg.out_of_limits}")
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        if self._q_meas is None:
+            self.get_logger().error("activate refused: no joint state received yet (the arm state must be known)")
+            self._last_rejection = "activate refused: no joint state yet"
+            return TransitionCallbackReturn.FAILURE
+        with self._lock:
+            self._executor_core.reset(self._q_meas, self._now(), self._gripper_meas)
+            if self._estop_requested:
+                self._executor_core.set_estop(True)
+        ret = super().on_activate(state)
+        if ret != TransitionCallbackReturn.SUCCESS:
+            return ret
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._control_loop, name="vivla_controller_1khz", daemon=True)
+        self._thread.start()
+        self._lifecycle = "active"
+        self.get_logger().info(f"active: streaming {C.TOPIC_JOINT_COMMAND} at {1 / C.CONTROL_PERIOD_S:.0f} Hz "
+                               f"from q={np.round(self._q_meas, 3).tolist()}")
+        self.publish_status()
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._stop_loop()
+        with self._lock:
+            if self._executor_core is not None:
+                self._executor_core.deactivate()
+        self._lifecycle = "inactive"
+        self.get_logger().info("deactivated: command stream stopped")
+        return super().on_deactivate(state)
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._stop_loop()
+        self._executor_core = self._validator = self._kin = None
+        self._lifecycle = "unconfigured"
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._stop_loop()
+        self._lifecycle = "finalized"
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_error(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._stop_loop()
+        self._lifecycle = "unconfigured"
+        return TransitionCallbackReturn.SUCCESS
+
+    def destroy_node(self):
+        self._stop_loop()
+        return super().destroy_node()
+
+    @property
+    def lifecycle_state(self) -> str:
+        return self._lifecycle
+
+    # ------------------------------------------------------------ 1 kHz loop
+
+    def _now(self) -> float:
+        return self.get_clock().now().nanoseconds * 1e-9
+
+    def _stop_loop(self) -> None:
+        self._stop.set()
+        t = self._thread
+        if t is not None and t is not threading.current_thread():
+            t.join(timeout=2.0)
+        self._thread = None
+
+    def _control_loop(self) -> None:
+        """One command per millisecond of the node clock; late cycles are caught up back to back.
+
+        Wall clock: command ``t`` is sent once the clock reaches ``t``. Sim time (``use_sim_time``): up to
+        ``sim_lead_time`` ahead of /clock, so a sim that steps per command (lockstep) always has a few queued and
+        a sim that runs on its own never gets more than it consumes.
+        """
+        dt = C.CONTROL_PERIOD_S
+        sim_time = bool(self.get_parameter("use_sim_time").value)
+        lead = float(self.get_parameter("sim_lead_time").value) if sim_time else 0.0
+        msg = JointState()
+        msg.name = list(C.ARM_JOINTS)
+        grip = Float64()
+        last_grip = math.nan
+        t_next = self._now()
+        rate_t0, rate_n = time.monotonic(), 0
+        try:
+            while not self._stop.is_set():
+                now = self._now()
+                horizon = now + lead
+                if horizon < t_next - lead - 0.5:  # clock jumped back (sim reset): re-anchor
+                    t_next = now
+                    self._loop["reanchors"] += 1
+                if horizon < t_next:
+                    time.sleep(min(t_next - horizon, dt) if not sim_time else 2e-4)
+                    continue
+                n = 0
+                while t_next <= horizon and n < MAX_BURST and not self._stop.is_set():
+                    with self._lock:
+                        core = self._executor_core
+                        if core is None or not core.initialised:
+                            break
+                        q, dq = core.update(t_next)
+                        width = core.gripper_width
+                    msg.header.stamp.sec = int(t_next)
+                    msg.header.stamp.nanosec = int(round((t_next - int(t_next)) * 1e9)) % 1_000_000_000
+                    msg.position = q.tolist()
+                    msg.velocity = dq.tolist()
+                    self._cmd_pub.publish(msg)
+                    n += 1
+                    self._loop["cycles"] += 1
+                    if abs(width - last_grip) > 1e-6 or self._loop["cycles"] % 100 == 0:
+                        grip.data = float(width)
+                        self._grip_pub.publish(grip)
+                        last_grip = width
+                    t_next += dt
+                if n > 1:
+                    self._loop["bursts"] += 1
+                    self._loop["max_burst"] = max(self._loop["max_burst"], n)
+                if t_next <= horizon - dt * MAX_BURST:
+                    t_next = now  # stalled beyond the burst budget: skip (the robot held the last command)
+                    self._loop["reanchors"] += 1
+                rate_n += n
+                el = time.monotonic() - rate_t0
+                if el >= 1.0:
+                    self._loop["rate_hz"] = rate_n / el
+                    rate_t0, rate_n = time.monotonic(), 0
+        except Exception as exc:  # context shut down under us, or a bug: never leave silently
+            if self.context.ok():
+                self.get_logger().error(f"1 kHz loop stopped: {exc!r}")
+
+    # ------------------------------------------------------------ inputs
+
+    def _on_joint_state(self, msg: JointState) -> None:
+        try:
+            idx = [msg.name.index(j) for j in C.ARM_JOINTS]
+            q = np.array([msg.position[i] for i in idx], float)
+        except (ValueError, IndexError):
+            return  # a joint state without the arm joints (another robot, a gripper driver)
+        if not np.all(np.isfinite(q)):
+            self.get_logger().warn("joint state with NaN/inf ignored", throttle_duration_sec=5.0)
+            return
+        width = None
+        if all(f in msg.name for f in C.FINGER_JOINTS):
+            try:
+                width = sum(msg.position[msg.name.index(f)] for f in C.FINGER_JOINTS)
+            except IndexError:
+                width = None
+        self._q_meas, self._gripper_meas, self._t_meas = q, width, self._now()
+        core = self._executor_core
+        if core is not None and self._lifecycle == "active":
+            with self._lock:
+                resynced = core.observe(q, self._now(), width)
+            if resynced:
+                self.get_logger().warn(core.last_reason)
+        elif self._lifecycle == "unconfigured" and self.get_parameter("autostart").value and not self._autostarting:
+            self._autostarting = True
+            # transitions run from a one-shot timer, not inside this subscription callback
+            self._autostart_timer = self.create_timer(0.0, self._autostart, callback_group=self._slow_group)
+
+    def _autostart(self) -> None:
+        if self._autostart_timer is not None:
+            self._autostart_timer.cancel()
+            self.destroy_timer(self._autostart_timer)
+            self._autostart_timer = None
+        if self._lifecycle == "unconfigured":
+            self.trigger_configure()
+        if self._lifecycle == "inactive":
+            self.trigger_activate()
+
+    def _reject(self, reason: str) -> None:
+        self._last_rejection = reason
+        self.get_logger().error(f"rejected: {reason}")
+        core = self._executor_core
+        if core is not None:
+            with self._lock:
+                core.note_rejection(reason)
+        self.publish_status()
+
+    def _on_chunk(self, msg: JointTrajectory) -> None:
+        self._chunk_seq += 1
+        seq = self._chunk_seq
+        if self._lifecycle != "active" or self._validator is None:
+            self._reject(f"chunk {seq} ignored: controller is {self._lifecycle}")
+            return
+        stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+        now = self._now()
+        if stamp == 0.0:
+            stamp = now
+        times = [p.time_from_start.sec + p.time_from_start.nanosec * 1e-9 for p in msg.points]
+        v = self._validator.validate(list(msg.joint_names), times, [list(p.positions) for p in msg.points],
+                                     [list(p.velocities) for p in msg.points], stamp=stamp, chunk_id=seq)
+        if not v.ok:
+            self._reject(f"chunk {seq}: {v.reason}")
+            return
+        if v.clamped:
+            self.get_logger().warn(f"chunk {seq}: positions clamped into the joint limits", throttle_duration_sec=2.0)
+        with self._lock:
+            ok, reason = self._executor_core.set_chunk(v.chunk, self._now())
+        if not ok:
+            self._reject(f"chunk {seq}: {reason}")
+
+    def _on_target_pose(self, msg: PoseStamped) -> None:
+        self._chunk_seq += 1
+        seq = self._chunk_seq
+        if self._lifecycle != "active" or self._kin is None:
+            self._reject(f"target {seq} ignored: controller is {self._lifecycle}")
+            return
+        frame = msg.header.frame_id
+        if frame not in ("", C.BASE_FRAME):
+            self._reject(f"target {seq}: frame '{frame}' not supported, give the pose in {C.BASE_FRAME}")
+            return
+        import pinocchio as pin
+
+        p, o = msg.pose.position, msg.pose.orientation
+        quat = np.array([o.x, o.y, o.z, o.w], float)
+        pos = np.array([p.x, p.y, p.z], float)
+        if not (np.all(np.isfinite(quat)) and np.all(np.isfinite(pos))) or np.linalg.norm(quat) < 1e-6:
+            self._reject(f"target {seq}: pose has NaN/inf or a zero quaternion")
+            return
+        quat /= np.linalg.norm(quat)
+        target = pin.SE3(pin.Quaternion(quat[3], quat[0], quat[1], quat[2]).toRotationMatrix(), pos)
+        why = workspace_violation(pos, self._safety_cfg) if self._safety_cfg.check_workspace else ""
+        if why:
+            self._reject(f"target {seq}: {why}")
+            return
+        with self._lock:
+            seed = self._executor_core.q.copy()
+        res = self._kin.ik(target, seed)
+        if not res.success:
+            self._reject(f"target {seq}: {res.reason}")
+            return
+        with self._lock:
+            ok, reason = self._executor_core.set_target(res.q, self._now(), source="target_pose", chunk_id=seq)
+        if not ok:
+            self._reject(f"target {seq}: {reason}")
+        else:
+            self.get_logger().info(f"target {seq}: IK ok ({1e3 * res.pos_error:.3f} mm, {res.iterations} iterations)")
+
+    def _on_estop(self, msg: Bool) -> None:
+        engaged = bool(msg.data)
+        if engaged and not self._estop_requested:
+            self.get_logger().error("E-STOP engaged: braking as fast as the limits allow, then holding")
+        elif not engaged and self._estop_requested:
+            self.get_logger().warn("e-stop released")
+        self._estop_requested = engaged
+        core = self._executor_core
+        if core is not None:
+            with self._lock:
+                core.set_estop(engaged)
+        self.publish_status()
+
+    def _on_arm_error(self, msg: String) -> None:
+        if msg.data != self._arm_error:
+            if msg.data:
+                self.get_logger().error(f"arm reports an error: {msg.data}")
+            self._arm_error = msg.data
+
+    # ------------------------------------------------------------ status
+
+    def status_dict(self) -> dict:
+        core = self._executor_core
+        base = {"lifecycle": self._lifecycle, "state": State.UNINITIALISED, "estop": self._estop_requested,
+                "active_chunk": None, "last_rejection": self._last_rejection, "last_reason": "",
+                "arm_error": self._arm_error, "loop": dict(self._loop), "stats": {}}
+        if core is not None:
+            with self._lock:
+                s = core.status()
+            base.update(state=s["state"], active_chunk=s["active_chunk"], last_reason=s["last_reason"],
+                        stats=s["stats"])
+        if self._lifecycle != "active":
+            base["state"] = f"{self._lifecycle}:{base['state']}"
+        return base
+
+    def publish_status(self) -> None:
+        try:
+            self._status_pub.publish(String(data=json.dumps(self.status_dict())))
+        except Exception:  # context shutting down
+            pass
+
+    def _publish_diagnostics(self) -> None:
+        s = self.status_dict()
+        st = DiagnosticStatus(name=f"{C.NODE_CONTROLLER}: controller", hardware_id="franka_panda")
+        if s["arm_error"] or s["estop"]:
+            st.level, st.message = DiagnosticStatus.ERROR, s["arm_error"] or "e-stop engaged"
+        elif self._lifecycle != "active":
+            st.level, st.message = DiagnosticStatus.WARN, f"{self._lifecycle}: waiting for the arm state"
+        elif s["stats"].get("watchdog_stops") or s["last_rejection"]:
+            st.level, st.message = DiagnosticStatus.WARN, s["last_rejection"] or s["last_reason"]
+        else:
+            st.level, st.message = DiagnosticStatus.OK, s["state"]
+        vals = {"state": s["state"], "command_rate_hz": f"{s['loop']['rate_hz']:.1f}",
+                "bursts": str(s["loop"]["bursts"]), "reanchors": str(s["loop"]["reanchors"])}
+        vals.update({k: str(v) for k, v in s["stats"].items()})
+        st.values = [KeyValue(key=k, value=v) for k, v in vals.items()]
+        arr = DiagnosticArray(status=[st])
+        arr.header.stamp = self.get_clock().now().to_msg()
+        try:
+            self._diag_pub.publish(arr)
+        except Exception:
+            pass
+
+
+# ---------------------------------------------------------------- entry points
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--no-autostart", action="store_true",
+                        help="wait for an external lifecycle manager instead of activating on the first joint state")
+    parser.add_argument("--safety-factor", type=float, default=None, help="fraction of the Franka limits (default 0.5)")
+
+
+def overrides_from_args(args) -> list:
+    from rclpy.parameter import Parameter
+
+    out = []
+    if getattr(args, "no_autostart", False):
+        out.append(Parameter("autostart", Parameter.Type.BOOL, False))
+    if getattr(args, "safety_factor", None) is not None:
+        out.append(Parameter("safety_factor", Parameter.Type.DOUBLE, float(args.safety_factor)))
+    return out
+
+
+def main(args=None) -> int:
+    """``vivla node controller [--no-autostart] [--ros-args ...]``; with no ``args`` (ros2 run) it reads sys.argv."""
+    import argparse
+    import sys
+
+    from vivla_ros.bringup import run_node
+
+    if args is None:
+        argv = sys.argv[1:]
+        i = argv.index("--ros-args") if "--ros-args" in argv else len(argv)
+        parser = argparse.ArgumentParser(prog="controller", description="Ruckig-smoothed 1 kHz Franka controller")
+        add_arguments(parser)
+        args = parser.parse_args(argv[:i])
+        args.ros_args = argv[i:]
+    ros_args = list(getattr(args, "ros_args", None) or [])
+    if ros_args[:1] == ["--ros-args"]:
+        ros_args = ros_args[1:]
+    return run_node(ControllerNode, ros_args, overrides_from_args(args))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
