@@ -56,7 +56,7 @@ class ViVLAConfig:
     w_latent: float = 1.0  # weight of the latent action cross-entropy (Eq. 9)
     w_action: float = 1.0  # weight of the L1 robot-action loss
     w_start: float = 0.1  # weight of the START-token (block length) cross-entropy
-    w_progress: float = 0.1  # weight of the progress loss (BCE on the sigmoid output)
+    w_progress: float = 0.1  # weight of the progress loss (MSE of the sigmoid output)
     w_localization: float = 0.1  # weight of the temporal localization cross-entropy
     w_flow: float = 0.1  # weight of the future-flow head's loss (when future_flow is on)
     future_flow: bool = False  # auxiliary head: predict the coarse motion (frame difference) to the next agent frame

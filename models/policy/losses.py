@@ -6,7 +6,8 @@ observations and instruction alone), otherwise the full task (demo latents, agen
 training, temporal and spatial masking ratios are drawn from U[0, mask_*_max].
 
 Losses: latent action cross-entropy over all predicted codes (Eq. 9, averaged over tokens), L1 on the normalised
-action chunk, START-token cross-entropy (the block lengths n), progress BCE, temporal localization cross-entropy
+action chunk, START-token cross-entropy (the block lengths n), progress MSE on the sigmoid output (can reach 0, unlike BCE
+on soft targets), temporal localization cross-entropy
 (auxiliary pass) and, when enabled, the future-flow MSE.
 """
 
@@ -110,7 +111,7 @@ def compute_losses(model: ViVLA, inp: PolicyInputs, targets: PolicyTargets, mode
     m["loss_start"] = l_start.item()
     # ---- progress
     if out["progress_logit"] is not None and targets.progress is not None:
-        l_prog = F.binary_cross_entropy_with_logits(out["progress_logit"], targets.progress.float())
+        l_prog = F.mse_loss(torch.sigmoid(out["progress_logit"]), targets.progress.float())
         terms.append(cfg.w_progress * l_prog)
         m["loss_progress"] = l_prog.item()
     # ---- temporal localization (auxiliary pass on the same demo tokens)

@@ -232,17 +232,18 @@ class ViVLA(nn.Module):
         const = self.special.weight[qid] + self.block_type.weight[KINDS.index(kind)]
         return const + self.query_positions(kind, n, demo_len)  # [B, n, D]
 
-    def token_embeddings(self, kind: str, values: torch.Tensor, demo_len: torch.Tensor, offset: int = 0
-                         ) -> torch.Tensor:
+    def token_embeddings(self, kind: str, values: torch.Tensor, demo_len: torch.Tensor, offset: int = 0,
+                         block_n: int | None = None) -> torch.Tensor:
         """AR variant: embeddings of given tokens (codes [B, m] or normalised actions [B, m, A]) at positions
-        offset..offset+m-1 of their block."""
+        offset..offset+m-1 of their block of block_n tokens (default offset + m)."""
         m = values.shape[1]
+        block_n = block_n or offset + m
         if kind == "act":
             content = self.ar_action_in(values)
             pos = sincos_1d(torch.arange(offset, offset + m, device=values.device), self.cfg.dim)[None]
         else:
             content = self.special(values)  # LACT_code embeddings (ids 0..K-1)
-            pos = self.query_positions(kind, offset + m, demo_len)[:, offset:]
+            pos = self.query_positions(kind, block_n, demo_len)[:, offset: offset + m]
         return content + self.block_type.weight[KINDS.index(kind)] + pos
 
     def block_embeddings(self, kind: str, n: int, demo_len: torch.Tensor, teacher: torch.Tensor | None = None
@@ -367,7 +368,7 @@ class ViVLA(nn.Module):
             else:
                 tok = self.latent_head(h).argmax(-1, keepdim=True)  # [B, 1]
             outs.append(tok)
-            h = self._extend(st, self.token_embeddings(kind, tok, st.demo_len, offset=i), g, use_cache,
+            h = self._extend(st, self.token_embeddings(kind, tok, st.demo_len, offset=i, block_n=n), g, use_cache,
                              causal=True)[:, -1]
         st.h_prev = h
         return torch.cat(outs, 1)

@@ -1,0 +1,346 @@
+"""ViVLA policy: shapes, no leakage of parallel decoding, overfitting, checkpoints, AR variant, inference API."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from models.policy.config import ViVLAConfig
+from models.policy.data import collate, to_model
+from models.policy.inference import ViVLAPolicy
+from models.policy.losses import compute_losses, localization_target, plan_for
+from models.policy.lora import LoRALinear
+from models.policy.model import ViVLA
+from models.policy.sequence import attention_mask
+from models.policy.synthetic import SyntheticConfig, SyntheticPairs
+
+torch.set_num_threads(1)
+
+
+def small_cfg(**kw) -> ViVLAConfig:
+    base = dict(dim=64, depth=2, heads=4, max_n=32, tokens_per_frame=2)
+    base.update(kw)
+    return ViVLAConfig(**base)
+
+
+def batch(n=4, seed=0, instruction="", **kw):
+    ds = SyntheticPairs(SyntheticConfig(num_samples=n, seed=seed, instruction=instruction, **kw))
+    return to_model(collate([ds[i] for i in range(n)]))
+
+
+@pytest.fixture(scope="module")
+def data():
+    return batch(4)
+
+
+# ------------------------------------------------------------------------------------------------ config
+@pytest.mark.parametrize("field,value", [("mask_time_max", 0.7), ("p_demo_only", 1.5), ("backbone", "gpt"),
+                                         ("decoding", "beam"), ("chunk_size", 0), ("dim", 130)])
+def test_config_rejects_bad_values_quoting_them(field, value):
+    with pytest.raises(ValueError, match=repr(value) if isinstance(value, str) else str(value)):
+        ViVLAConfig(**{field: value})
+
+
+def test_config_json_round_trip():
+    cfg = ViVLAConfig.paper()
+    back = ViVLAConfig.from_dict(json.loads(json.dumps(cfg.to_dict())))
+    assert back == cfg and back.vision.dim == 768
+
+
+# ------------------------------------------------------------------------------------------------ shapes
+@pytest.mark.parametrize("with_demo", [True, False])
+@pytest.mark.parametrize("instruction", ["", "push the red block"])
+@pytest.mark.parametrize("masking", [True, False])
+def test_shapes_for_every_input_combination(with_demo, instruction, masking):
+    torch.manual_seed(0)
+    cfg = small_cfg()
+    model = ViVLA(cfg).train()
+    inp, tg = batch(3, instruction=instruction)
+    if not with_demo:
+        inp.demo = inp.demo_time = inp.demo_len = None
+    B, K, k, A = 3, cfg.codebook_size, cfg.chunk_size, cfg.action_dim
+    modes = ["full", "demo_only", "no_demo"] if with_demo else ["no_demo"]
+    for mode in modes:
+        loss, m = compute_losses(model, inp, tg, mode=mode, masking=masking)
+        assert torch.isfinite(loss) and m["mode_" + mode] == 1.0
+        loss.backward()
+        out = model.forward_outputs(inp, plan_for(model, mode, tg), mode, time_ratio=0.5 if masking else 0.0,
+                                    space_ratio=0.5 if masking else 0.0)
+        if mode != "no_demo":
+            assert out["demo_lat_logits"].shape == (B, tg.demo_latents[0].numel(), K)
+        if mode != "demo_only":
+            assert out["agent_lat_logits"].shape == (B, cfg.num_latent_tokens, K)
+            assert out["act"].shape == (B, k, A)
+            assert out["progress_logit"].shape == (B,)
+        else:
+            assert "act" not in out and out["progress_logit"] is None
+        if with_demo and mode != "no_demo":
+            Tk = out["info"]["demo_time"].shape[1]
+            assert out["info"]["demo_tokens"].shape == (B, Tk * cfg.tokens_per_frame, cfg.dim)
+            if not masking:
+                assert Tk == inp.demo.shape[1]  # no frame dropped without masking
+    model.eval()
+    dec = model.decode(inp, counts={"demo_lat": 16, "agent_lat": 4, "act": k})
+    assert dec.actions.shape == (B, k, A) and dec.agent_latents.shape == (B, 4)
+    assert (dec.demo_latents is not None) == with_demo
+    assert ((dec.progress >= 0) & (dec.progress <= 1)).all()
+
+
+def test_masking_keeps_original_time_codes():
+    torch.manual_seed(0)
+    model = ViVLA(small_cfg())
+    inp, _ = batch(2)
+    gen = torch.Generator().manual_seed(3)
+    tok, t = model.encode_demo(inp.demo, inp.demo_time, time_ratio=0.5, space_ratio=0.5, generator=gen)
+    assert t.shape == (2, 4) and tok.shape == (2, 4 * 2, 64)
+    assert (t[:, 1:] > t[:, :-1]).all() and t.max() <= 7 and t.dtype == torch.float32
+    assert not torch.equal(t[0], torch.arange(4.0))  # real frame indices, not renumbered 0..3 (seeded draw)
+
+
+def test_mixed_instructions_in_one_batch():
+    model = ViVLA(small_cfg()).eval()
+    inp, tg = batch(2)
+    inp.instruction = ["open the drawer", None]
+    loss, _ = compute_losses(model, inp, tg, mode="full", masking=False)
+    assert torch.isfinite(loss)
+
+
+# ------------------------------------------------------------------------------------------------ no leakage
+def perturbed(tg, cfg):
+    g = torch.Generator().manual_seed(123)
+    t = type(tg)(**vars(tg))
+    t.demo_latents = torch.randint(0, cfg.codebook_size, tg.demo_latents.shape, generator=g)
+    t.agent_latents = torch.randint(0, cfg.codebook_size, tg.agent_latents.shape, generator=g)
+    t.actions = tg.actions + torch.randn(tg.actions.shape, generator=g)
+    return t
+
+
+@pytest.mark.parametrize("decoding,leaks", [("parallel", False), ("autoregressive", True)])
+def test_ground_truth_actions_do_not_leak_into_parallel_outputs(data, decoding, leaks):
+    """Changing the ground-truth latent/action inputs must not change a parallel-decoded batch's outputs; the
+    teacher-forced AR variant (the control) does change, which shows the check can detect leakage."""
+    torch.manual_seed(0)
+    cfg = small_cfg(decoding=decoding)
+    model = ViVLA(cfg).eval()
+    inp, tg = data
+    plan = plan_for(model, "full", tg)
+    a = model.forward_outputs(inp, plan, "full", targets=tg)
+    b = model.forward_outputs(inp, plan, "full", targets=perturbed(tg, cfg))
+    keys = ("demo_lat_logits", "agent_lat_logits", "act")
+    same = all(torch.equal(a[k], b[k]) for k in keys) and all(
+        torch.equal(x[2], y[2]) for x, y in zip(a["start_logits"], b["start_logits"]))
+    assert same != leaks
+    assert torch.equal(a["h_eop"], b["h_eop"])  # the prefix never sees any block, in either variant
+
+
+def test_attention_pattern():
+    seg = torch.tensor([0, 0, 0, 1, 1, 1, 2, 2])
+    valid = torch.ones(1, 8, dtype=torch.bool)
+    valid[0, 2] = False  # a padding key
+    par = attention_mask(seg, valid, causal_blocks=False)[0]
+    ar = attention_mask(seg, valid, causal_blocks=True)[0]
+    assert not par[:3, 3:].any()  # prefix never attends to a START / query token
+    assert par[3:, :2].all() and not par[3:, 2].any()  # blocks read the prefix, not its padding
+    assert par[3:6, 3:6].all() and not par[3:6, 6:].any()  # bidirectional inside a block, blind to later ones
+    assert par[6:, 3:].all()  # the action block reads the latent block
+    assert not ar[3, 4] and ar[4, 3] and ar[5, 4] and not ar[6, 7]  # AR: causal inside a block
+    assert par[2, 2]  # even a padding token sees itself (no empty row)
+
+
+def test_prefix_encoding_independent_of_decoded_blocks(data):
+    torch.manual_seed(0)
+    model = ViVLA(small_cfg()).eval()
+    inp, tg = data
+    a = model.forward_outputs(inp, [("agent_lat", 4)], "full")["h_eop"]
+    b = model.forward_outputs(inp, plan_for(model, "full", tg), "full")["h_eop"]
+    torch.testing.assert_close(a, b, rtol=0, atol=1e-5)
+
+
+# ------------------------------------------------------------------------------------------------ learning
+def test_overfits_a_handful_of_pairs():
+    torch.manual_seed(0)
+    cfg = small_cfg()
+    model = ViVLA(cfg)
+    inp, tg = batch(4, seed=1)
+    model.set_normalization(tg.actions.flatten(0, 1), inp.proprio)
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    model.train()
+    first = None
+    for step in range(200):
+        loss, m = compute_losses(model, inp, tg, mode="full", masking=False)
+        first = first or m
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    model.eval()
+    _, m = compute_losses(model, inp, tg, mode="full", masking=False)
+    assert m["loss"] < 0.05 < first["loss"], (first, m)  # all objectives together, near zero
+    assert m["loss_latent"] < 0.05 < first["loss_latent"], (first, m)
+    assert m["loss_action"] < 0.1 < first["loss_action"], (first, m)
+    assert m["acc_demo_lat"] == 1.0 and m["acc_agent_lat"] == 1.0
+    dec = model.decode(inp)  # block lengths from the START tokens, now learnt
+    assert dec.counts == {"demo_lat": 16, "agent_lat": 4, "act": cfg.chunk_size}
+    assert torch.equal(dec.agent_latents, tg.agent_latents)
+    err = (dec.actions - tg.actions).abs() / model.action_scale  # de-normalised chunk in joint units
+    assert err.mean() < 0.1
+
+
+def test_localization_target_points_at_the_agents_time(data):
+    inp, tg = data
+    info = {"demo_time": torch.tensor([[0.0, 2.0, 5.0, 7.0]] * 4)}
+    tg2 = type(tg)(**vars(tg))
+    tg2.progress = torch.tensor([0.0, 0.3, 0.7, 1.0])
+    idx = localization_target(info, inp, tg2, torch.full((4,), 8.0))
+    assert idx.tolist() == [0, 1, 2, 3]
+
+
+# ------------------------------------------------------------------------------------------------ AR variant
+def test_autoregressive_variant_shapes_and_kv_cache(data):
+    torch.manual_seed(0)
+    cfg = small_cfg(decoding="autoregressive")
+    model = ViVLA(cfg).eval()
+    inp, tg = data
+    out = model.forward_outputs(inp, plan_for(model, "full", tg), "full", targets=tg)
+    assert out["act"].shape == (4, cfg.chunk_size, 8) and out["agent_lat_logits"].shape == (4, 4, 16)
+    counts = {"demo_lat": 16, "agent_lat": 4, "act": cfg.chunk_size}
+    cached = model.decode(inp, counts=counts, use_cache=True)
+    plain = model.decode(inp, counts=counts, use_cache=False)
+    assert torch.equal(cached.demo_latents, plain.demo_latents)
+    assert torch.equal(cached.agent_latents, plain.agent_latents)
+    torch.testing.assert_close(cached.actions, plain.actions, rtol=1e-4, atol=1e-5)
+    par_c = model.decode(inp, "parallel", counts, use_cache=True)
+    par_p = model.decode(inp, "parallel", counts, use_cache=False)
+    torch.testing.assert_close(par_c.actions, par_p.actions, rtol=1e-4, atol=1e-5)
+
+
+def test_teacher_forcing_matches_greedy_decoding(data):
+    """AR training pass fed with its own greedy outputs reproduces the KV-cached decoder's predictions."""
+    torch.manual_seed(0)
+    model = ViVLA(small_cfg(decoding="autoregressive")).eval()
+    inp, tg = data
+    dec = model.decode(inp, counts={"demo_lat": 16, "agent_lat": 4, "act": 8})
+    t = type(tg)(**vars(tg))
+    t.demo_latents = dec.demo_latents.view(4, 4, 4)
+    t.agent_latents = dec.agent_latents
+    t.actions = dec.actions
+    out = model.forward_outputs(inp, plan_for(model, "full", t), "full", targets=t)
+    assert torch.equal(out["demo_lat_logits"].argmax(-1), dec.demo_latents)
+    assert torch.equal(out["agent_lat_logits"].argmax(-1), dec.agent_latents)
+    torch.testing.assert_close(model.denormalize_actions(out["act"]), dec.actions, rtol=1e-4, atol=1e-4)
+
+
+# ------------------------------------------------------------------------------------------------ checkpoints
+def test_save_load_round_trip_gives_identical_outputs(tmp_path, data):
+    torch.manual_seed(0)
+    model = ViVLA(small_cfg())
+    inp, tg = data
+    model.set_normalization(tg.actions.flatten(0, 1) * 3 + 1, inp.proprio)
+    pol = ViVLAPolicy(model)
+    s = SyntheticPairs(SyntheticConfig(num_samples=1, seed=5))[0]
+    obs = {"agentview": s["agent_agentview"], "wrist": s["agent_wrist"], "joint_positions": s["proprio"]}
+    golden = pol.predict_chunk(s["demo_frames"], obs, "push", counts={"demo_lat": 16, "agent_lat": 4, "act": 8})
+    pol.save(tmp_path / "ckpt", meta={"step": 7})
+    assert not list((tmp_path / "ckpt").glob("*.pt")) and (tmp_path / "ckpt" / "model.safetensors").is_file()
+    back = ViVLAPolicy.from_checkpoint(tmp_path / "ckpt")
+    again = back.predict_chunk(s["demo_frames"], obs, "push", counts={"demo_lat": 16, "agent_lat": 4, "act": 8})
+    np.testing.assert_array_equal(golden.chunk, again.chunk)
+    np.testing.assert_array_equal(golden.demo_latents, again.demo_latents)
+    assert golden.progress == again.progress and back.meta["step"] == 7
+    torch.testing.assert_close(back.model.action_scale, model.action_scale, rtol=0, atol=0)
+    assert back.meta["normalization"]["action_loc"] == pytest.approx(model.action_loc.tolist())
+
+
+def test_lora_checkpoint_round_trip(tmp_path, data):
+    torch.manual_seed(0)
+    model = ViVLA(small_cfg(lora_rank=4))
+    assert any(isinstance(m, LoRALinear) for m in model.backbone.modules())
+    with torch.no_grad():
+        for m in model.backbone.modules():
+            if isinstance(m, LoRALinear):
+                m.lora_b.normal_()
+    pol = ViVLAPolicy(model)
+    pol.save(tmp_path / "c")
+    back = ViVLAPolicy.from_checkpoint(tmp_path / "c")
+    inp, _ = data
+    c = {"demo_lat": 16, "agent_lat": 4, "act": 8}
+    assert torch.equal(model.eval().decode(inp, counts=c).actions, back.model.decode(inp, counts=c).actions)
+
+
+# ------------------------------------------------------------------------------------------------ post-training
+def test_post_training_trains_lora_and_decoder_only(data):
+    torch.manual_seed(0)
+    model = ViVLA(small_cfg()).eval()
+    inp, tg = data
+    c = {"demo_lat": 16, "agent_lat": 4, "act": 8}
+    before = model.decode(inp, counts=c).actions
+    names = model.post_training_mode(rank=4)
+    assert names and all("lora_" in n or n.startswith("action_decoder.") for n in names)
+    assert any(n.startswith("action_decoder.") for n in names) and any("lora_" in n for n in names)
+    torch.testing.assert_close(model.decode(inp, counts=c).actions, before, rtol=0, atol=1e-6)  # B = 0 at start
+    frozen = {n: p.detach().clone() for n, p in model.named_parameters() if not p.requires_grad}
+    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-2)
+    model.train()
+    for _ in range(3):
+        loss, _ = compute_losses(model, inp, tg, mode="full", masking=False)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert all(torch.equal(p, frozen[n]) for n, p in model.named_parameters() if n in frozen)
+    assert not torch.equal(model.eval().decode(inp, counts=c).actions, before)
+
+
+# ------------------------------------------------------------------------------------------------ inference API
+def test_predict_chunk_api_and_demo_cache():
+    torch.manual_seed(0)
+    pol = ViVLAPolicy(ViVLA(small_cfg()), device="cpu")
+    s = SyntheticPairs(SyntheticConfig(num_samples=1))[0]
+    q9 = np.r_[s["proprio"], s["proprio"][7]]
+    obs = {"agentview": s["agent_agentview"], "wrist": s["agent_wrist"], "joint_positions": q9}
+    p1 = pol.predict_chunk(s["demo_frames"], obs, "push")
+    p2 = pol.predict_chunk(s["demo_frames"].copy(), dict(obs, joint_positions=s["proprio"]), "push")
+    assert p1.chunk.shape == (8, 8) and p1.chunk.dtype == np.float64 and p1.agent_latents.dtype == np.int64
+    assert not p1.demo_cached and p2.demo_cached  # same bytes -> cached encoding
+    np.testing.assert_array_equal(p1.chunk, p2.chunk)  # 9 joints (2 fingers) == 8 (gripper channel)
+    assert 0.0 <= p1.progress <= 1.0
+    p3 = pol.predict_chunk(None, obs)
+    assert p3.demo_latents is None and p3.chunk.shape == (8, 8)
+    long_demo = np.repeat(s["demo_frames"], 5, axis=0)  # 40 frames > max_demo_frames: subsampled
+    assert pol.predict_chunk(long_demo, obs).chunk.shape == (8, 8)
+    for bad, what in [((s["demo_frames"].astype(np.float32), obs), "demo must be uint8"),
+                      ((None, dict(obs, wrist=s["agent_wrist"][..., :2])), "wrist"),
+                      ((None, dict(obs, joint_positions=[0.0] * 5)), "joint_positions"),
+                      ((None, dict(obs, joint_positions=[float("nan")] * 8)), "finite"),
+                      ((None, {"agentview": s["agent_agentview"]}), "missing")]:
+        with pytest.raises(ValueError, match=what):
+            pol.predict_chunk(*bad)
+
+
+def test_cuda_request_without_cuda_is_a_clear_error():
+    if torch.cuda.is_available():
+        pytest.skip("CUDA present")
+    with pytest.raises(ValueError, match="CUDA is not available"):
+        ViVLAPolicy(ViVLA(small_cfg()), device="cuda")
+
+
+# ------------------------------------------------------------------------------------------------ CLI
+def test_train_cli_checkpoints_metrics_and_resume(tmp_path):
+    from models import train_policy
+
+    p = argparse.ArgumentParser()
+    train_policy.add_arguments(p)
+    cfg = json.dumps({"dim": 64, "depth": 1, "heads": 4, "max_n": 32, "tokens_per_frame": 2})
+    argv = ["--out", str(tmp_path), "--steps", "4", "--batch-size", "2", "--num-samples", "8", "--log-every", "2",
+            "--ckpt-every", "2", "--no-progress", "--config", cfg]
+    assert train_policy.main(p.parse_args(argv)) == 0
+    assert (tmp_path / "step_000002" / "model.safetensors").is_file()
+    meta = json.loads((tmp_path / "last" / "config.json").read_text())["meta"]
+    assert meta["step"] == 4 and meta["seed"] == 0 and "normalization" in meta and meta["git_revision"]
+    argv[argv.index("4")] = "6"
+    assert train_policy.main(p.parse_args(argv + ["--resume"])) == 0
+    rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [2, 4, 6] and all(np.isfinite(r["loss"]) for r in rows)
+    assert json.loads((tmp_path / "last" / "config.json").read_text())["meta"]["step"] == 6
