@@ -89,6 +89,7 @@ class ControllerNode(LifecycleNode):
         p("sim_lead_time", 0.02, _desc("s; with use_sim_time, stream at most this far ahead of /clock (flow control: "
                                        "a lockstep sim advances one step per command)", D, 0.001, 0.5))
         p("status_rate", 10.0, _desc("Hz, status topic rate (diagnostics at 1 Hz)", D, 0.1, 100.0))
+        self._configs()  # fail fast on bad parameters (ValueError with the bad value)
         self._lock = threading.Lock()  # guards the executor (1 kHz thread vs callbacks)
         self._q_meas: np.ndarray | None = None
         self._gripper_meas: float | None = None
@@ -133,18 +134,22 @@ class ControllerNode(LifecycleNode):
 
     # ------------------------------------------------------------ lifecycle
 
+    def _configs(self) -> tuple[ExecutorConfig, SafetyConfig]:
+        """The executor and safety configs from the parameters (ValueError quoting a bad value)."""
+        gp = lambda n: self.get_parameter(n).value  # noqa: E731
+        ex_cfg = ExecutorConfig(safety_factor=float(gp("safety_factor")), estop_factor=float(gp("estop_factor")),
+                                watchdog_timeout_s=float(gp("watchdog_timeout")),
+                                resync_tolerance=float(gp("resync_tolerance")))
+        safety = SafetyConfig(max_points=int(gp("max_points")), out_of_limits=str(gp("out_of_limits")),
+                              check_workspace=bool(gp("check_workspace")),
+                              workspace_min=tuple(float(x) for x in gp("workspace_min")),
+                              workspace_max=tuple(float(x) for x in gp("workspace_max")),
+                              table_height=float(gp("table_height")), table_margin=float(gp("table_margin")))
+        return ex_cfg, safety
+
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
         try:
-            gp = lambda n: self.get_parameter(n).value  # noqa: E731
-            ex_cfg = ExecutorConfig(safety_factor=float(gp("safety_factor")), estop_factor=float(gp("estop_factor")),
-                                    watchdog_timeout_s=float(gp("watchdog_timeout")),
-                                    resync_tolerance=float(gp("resync_tolerance")))
-            self._safety_cfg = SafetyConfig(max_points=int(gp("max_points")), out_of_limits=str(gp("out_of_limits")),
-                                            check_workspace=bool(gp("check_workspace")),
-                                            workspace_min=tuple(float(x) for x in gp("workspace_min")),
-                                            workspace_max=tuple(float(x) for x in gp("workspace_max")),
-                                            table_height=float(gp("table_height")),
-                                            table_margin=float(gp("table_margin")))
+            ex_cfg, self._safety_cfg = self._configs()
             self._kin = PandaKinematics()
             guard_kin = PandaKinematics()  # own Pinocchio data: the 1 kHz thread never shares it with callbacks
             self._validator = ChunkValidator(self._safety_cfg, self._kin)
