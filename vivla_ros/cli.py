@@ -79,11 +79,11 @@ def build_parser(argv: list[str]) -> tuple[argparse.ArgumentParser, list[str]]:
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     # ROS arguments (`--ros-args -p name:=value ...`) pass through untouched to the node: everything from
-    # the first `--ros-args` on is handed over as ``args.ros_args`` (a list, [] when absent)
+    # the first `--ros-args` on is handed over, without that flag, as ``args.ros_args`` (a list, [] when absent)
     ros_args: list[str] = []
     if "--ros-args" in argv:
         i = argv.index("--ros-args")
-        argv, ros_args = argv[:i], argv[i:]
+        argv, ros_args = argv[:i], argv[i + 1:]
     parser, argv = build_parser(argv)
     args = parser.parse_args(argv)
     if not getattr(args, "ros_args", None):

@@ -1,0 +1,289 @@
+"""ViVLA policy node: cameras + joint states + processed demo + instruction -> action chunks.
+
+Asynchronous chunking (``vivla_ros.core.chunking``): the next chunk is computed on the inference
+thread while the controller executes the current one; each chunk is stamped with the time of the
+observation it was computed from, so the controller drops the points that are already past.
+Observations older than ``max_obs_age_s`` are never used; with stale inputs, or without a demo while
+one is required, the node publishes no chunk and says why on its status topic.
+
+Input time stamps are the node clock's time at reception (robust to clock skew between machines and
+to sim time), so an observation's age is measured on one clock.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rcl_interfaces.msg import ParameterDescriptor, ParameterType
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from sensor_msgs.msg import Image, JointState
+from std_msgs.msg import Float32, Int32MultiArray, String, UInt8MultiArray
+from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+from vivla_ros import constants as C
+from vivla_ros.conversions import ImageValidationError, image_msg_to_array, multiarray_to_processed_demo, ns_to_stamp
+from vivla_ros.core.chunking import ChunkingConfig, ChunkScheduler, ObservationCache
+
+LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL,
+                     history=HistoryPolicy.KEEP_LAST)
+STATUS_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[2] / "models" / "checkpoints" / "policy_tiny"
+MAX_INSTRUCTION_CHARS = 1000
+
+
+def _desc(text: str, type_: int) -> ParameterDescriptor:
+    return ParameterDescriptor(description=text, type=type_)
+
+
+class PolicyNode(Node):
+    """Runs ``models.policy.inference.ViVLAPolicy`` on the latest observations on its own thread."""
+
+    READY_TOPICS = (C.TOPIC_POLICY_STATUS,)
+
+    def __init__(self, *, context=None, parameter_overrides=None, node_name: str = C.NODE_POLICY, policy=None, **kwargs):
+        super().__init__(node_name, context=context, parameter_overrides=parameter_overrides or [], **kwargs)
+        P = ParameterType
+        self.declare_parameter("checkpoint", "", _desc("policy checkpoint folder (safetensors + JSON); '' = the shipped tiny one", P.PARAMETER_STRING))
+        self.declare_parameter("device", "cpu", _desc("torch device: cpu or cuda[:i]", P.PARAMETER_STRING))
+        self.declare_parameter("action_rate_hz", 10.0, _desc("rate of the actions inside a chunk (the training data's rate)", P.PARAMETER_DOUBLE))
+        self.declare_parameter("chunk_size", 8, _desc("actions per published chunk (<= the model's chunk)", P.PARAMETER_INTEGER))
+        self.declare_parameter("replan_fraction", 0.5, _desc("start the next inference once this fraction of a chunk has elapsed", P.PARAMETER_DOUBLE))
+        self.declare_parameter("max_obs_age_s", 0.5, _desc("inputs older than this are stale and not used", P.PARAMETER_DOUBLE))
+        self.declare_parameter("require_demo", True, _desc("publish nothing until a processed demo arrived", P.PARAMETER_BOOL))
+        self.declare_parameter("demo_fps", 10.0, _desc("frame rate of the processed demo (the ingest node's fps)", P.PARAMETER_DOUBLE))
+        self.declare_parameter("loop_period_s", 0.01, _desc("how often the inference thread checks whether a chunk is due", P.PARAMETER_DOUBLE))
+        gp = self.get_parameter
+        self.cfg = ChunkingConfig(
+            action_rate_hz=gp("action_rate_hz").value, chunk_size=gp("chunk_size").value,
+            replan_fraction=gp("replan_fraction").value, max_obs_age_s=gp("max_obs_age_s").value,
+            require_demo=gp("require_demo").value)
+        self._demo_fps = float(gp("demo_fps").value)
+        self._period = max(0.001, float(gp("loop_period_s").value))
+
+        self._policy = policy if policy is not None else self._load_policy(gp("checkpoint").value, gp("device").value)
+        self._cache = ObservationCache(C.CAMERAS)
+        self._scheduler = ChunkScheduler(self.cfg)
+        self._lock = threading.Lock()
+        self._demo = None  # ProcessedDemo | None
+        self._instruction: str | None = None
+        self._latencies: list[float] = []
+        self._obs_ages: list[float] = []
+        self._last_reason = ""
+        self._errors = 0
+
+        # inputs: cameras and joints best-effort (matches reliable and best-effort publishers); demo and
+        # instruction latched so a late-joining policy node still gets them
+        self.create_subscription(Image, C.TOPIC_AGENTVIEW_IMAGE, lambda m: self._on_image("agentview", m), qos_profile_sensor_data)
+        self.create_subscription(Image, C.TOPIC_WRIST_IMAGE, lambda m: self._on_image("wrist", m), qos_profile_sensor_data)
+        self.create_subscription(JointState, C.TOPIC_JOINT_STATES, self._on_joints, qos_profile_sensor_data)
+        self.create_subscription(String, C.TOPIC_INSTRUCTION, self._on_instruction, LATCHED)
+        # decoding a demo (a few MB) is not instant: its own callback group keeps images flowing meanwhile
+        self.create_subscription(UInt8MultiArray, C.TOPIC_DEMO_PROCESSED, self._on_demo, LATCHED,
+                                 callback_group=MutuallyExclusiveCallbackGroup())
+        self._pub_chunk = self.create_publisher(JointTrajectory, C.TOPIC_ACTION_CHUNK, 10)
+        self._pub_latents = self.create_publisher(Int32MultiArray, C.TOPIC_LATENT_ACTIONS, 10)
+        self._pub_progress = self.create_publisher(Float32, C.TOPIC_TASK_PROGRESS, 10)
+        self._pub_status = self.create_publisher(String, C.TOPIC_POLICY_STATUS, STATUS_QOS)
+        self._pub_diag = self.create_publisher(DiagnosticArray, C.TOPIC_DIAGNOSTICS, 10)
+        self.create_timer(1.0, self._publish_diagnostics)
+
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._inference_loop, name="vivla_policy_inference", daemon=True)
+        self._thread.start()
+        self._status("ready", "waiting for inputs")
+
+    # ------------------------------------------------------------------ setup
+    def _load_policy(self, checkpoint: str, device: str):
+        from models.policy.inference import ViVLAPolicy
+
+        path = Path(checkpoint).expanduser().resolve() if checkpoint else DEFAULT_CHECKPOINT
+        self.get_logger().info(f"loading policy checkpoint {path} on {device}")
+        return ViVLAPolicy.from_checkpoint(path, device=device)
+
+    def _now(self) -> float:
+        return self.get_clock().now().nanoseconds * 1e-9
+
+    # ------------------------------------------------------------------ callbacks (short: store only)
+    def _on_image(self, camera: str, msg: Image) -> None:
+        try:
+            self._cache.put_image(camera, image_msg_to_array(msg), self._now())
+        except ImageValidationError as exc:
+            self._errors += 1
+            self._reject(f"{camera} image refused: {exc}")
+
+    def _on_joints(self, msg: JointState) -> None:
+        try:
+            index = {n: i for i, n in enumerate(msg.name)}
+            if len(msg.position) != len(msg.name):
+                raise ValueError(f"{len(msg.name)} names but {len(msg.position)} positions")
+            q = np.array([msg.position[index[n]] for n in C.ARM_JOINTS], dtype=np.float64)
+            fingers = [msg.position[index[n]] for n in C.FINGER_JOINTS if n in index]
+            q = np.concatenate([q, np.asarray(fingers[:1] or [0.0])])
+            if not np.all(np.isfinite(q)):
+                raise ValueError("non-finite joint positions")
+        except (KeyError, ValueError) as exc:
+            self._errors += 1
+            self._reject(f"joint state refused: {exc!s}")
+            return
+        self._cache.put_joints(q, self._now())
+
+    def _on_instruction(self, msg: String) -> None:
+        text = msg.data
+        if len(text) > MAX_INSTRUCTION_CHARS:
+            self._reject(f"instruction of {len(text)} characters truncated to {MAX_INSTRUCTION_CHARS}")
+            text = text[:MAX_INSTRUCTION_CHARS]
+        with self._lock:
+            self._instruction = text.strip() or None
+        self._status("instruction", repr(self._instruction))
+
+    def _on_demo(self, msg: UInt8MultiArray) -> None:
+        try:
+            demo = multiarray_to_processed_demo(msg, fps=self._demo_fps)
+        except ValueError as exc:
+            self._errors += 1
+            self._reject(f"processed demo refused: {exc}")
+            return
+        with self._lock:
+            self._demo = demo
+        self._scheduler.reset()
+        if demo is None:
+            self._status("demo", "demo cleared")
+        else:
+            self._status("demo", f"demo {demo.demo_id[:12]} with {demo.frames.shape[0]} frames")
+
+    # ------------------------------------------------------------------ inference thread
+    def _inference_loop(self) -> None:
+        while not self._stop.wait(self._period):
+            if not self.context.ok():
+                return
+            try:
+                self._maybe_infer()
+            except Exception as exc:  # noqa: BLE001 - a bad step must not kill the thread
+                self._errors += 1
+                self._reject(f"inference failed: {type(exc).__name__}: {exc}")
+
+    def _maybe_infer(self) -> None:
+        now = self._now()
+        if not self._scheduler.due(now):
+            return
+        with self._lock:
+            demo, instruction = self._demo, self._instruction
+        if demo is None and self.cfg.require_demo:
+            self._hold("no demo yet (require_demo is true)")
+            return
+        obs, reason = self._cache.snapshot(now, self.cfg.max_obs_age_s)
+        if obs is None:
+            self._hold(reason)
+            return
+        t0 = time.perf_counter()
+        pred = self._policy.predict_chunk(
+            demo.frames if demo is not None else None,
+            {"agentview": obs.images["agentview"], "wrist": obs.images["wrist"], "joint_positions": obs.joint_positions},
+            instruction)
+        latency = time.perf_counter() - t0
+        chunk = np.asarray(pred.chunk, dtype=np.float64)[: self.cfg.chunk_size]
+        if chunk.ndim != 2 or chunk.shape[1] != len(C.CHUNK_JOINTS) or not np.all(np.isfinite(chunk)):
+            self._hold(f"policy output of shape {chunk.shape} is not a finite [n, {len(C.CHUNK_JOINTS)}] chunk")
+            return
+        self._publish_chunk(chunk, obs.stamp)
+        self._scheduler.mark_published(obs.stamp)
+        self._latencies = (self._latencies + [latency])[-200:]
+        self._obs_ages = (self._obs_ages + [self._now() - obs.stamp])[-200:]
+        self._publish_latents(pred)
+        progress = getattr(pred, "progress", None)
+        if progress is not None:
+            self._pub_progress.publish(Float32(data=float(progress)))
+        if self._last_reason:
+            self._status("running", "publishing chunks")
+
+    def _publish_chunk(self, chunk: np.ndarray, stamp_s: float) -> None:
+        msg = JointTrajectory()
+        msg.header.stamp = ns_to_stamp(int(stamp_s * 1e9))
+        msg.header.frame_id = C.BASE_FRAME
+        msg.joint_names = list(C.CHUNK_JOINTS)
+        for t, row in zip(self.cfg.point_times(len(chunk)), chunk):
+            p = JointTrajectoryPoint()
+            p.positions = [float(v) for v in row]
+            p.time_from_start.sec = int(t)
+            p.time_from_start.nanosec = int(round((t - int(t)) * 1e9))
+            msg.points.append(p)
+        self._pub_chunk.publish(msg)
+
+    def _publish_latents(self, pred) -> None:
+        agent = getattr(pred, "agent_latents", None)
+        if agent is None:
+            return
+        arr = np.asarray(agent, dtype=np.int32).reshape(-1)
+        msg = Int32MultiArray()
+        from std_msgs.msg import MultiArrayDimension
+
+        msg.layout.dim = [MultiArrayDimension(label="token", size=int(arr.size), stride=int(arr.size))]
+        msg.data = arr.tolist()
+        self._pub_latents.publish(msg)
+
+    # ------------------------------------------------------------------ status
+    def _hold(self, reason: str) -> None:
+        if reason != self._last_reason:
+            self.get_logger().warn(f"not publishing chunks: {reason}")
+            self._status("holding", reason)
+        self._last_reason = reason
+
+    def _reject(self, reason: str) -> None:
+        self.get_logger().error(reason, throttle_duration_sec=1.0)
+        self._status("rejected", reason)
+
+    def _status(self, state: str, detail: str) -> None:
+        if state != "holding":
+            self._last_reason = "" if state == "running" else self._last_reason
+        self._pub_status.publish(String(data=json.dumps({"state": state, "detail": detail, "chunks": self._scheduler.published})))
+
+    def _publish_diagnostics(self) -> None:
+        lat = np.array(self._latencies) * 1e3 if self._latencies else np.zeros(1)
+        age = np.array(self._obs_ages) * 1e3 if self._obs_ages else np.zeros(1)
+        st = DiagnosticStatus(name=f"{self.get_name()}: inference", hardware_id="vivla_policy")
+        st.level = DiagnosticStatus.OK if not self._last_reason else DiagnosticStatus.WARN
+        st.message = self._last_reason or "publishing chunks"
+        st.values = [KeyValue(key=k, value=f"{v:.3f}") for k, v in (
+            ("inference_ms_p50", float(np.percentile(lat, 50))), ("inference_ms_p95", float(np.percentile(lat, 95))),
+            ("obs_age_ms_p95", float(np.percentile(age, 95))), ("chunk_hz", self._scheduler.chunk_rate_hz()),
+            ("chunks_published", float(self._scheduler.published)), ("input_errors", float(self._errors)))]
+        arr = DiagnosticArray(status=[st])
+        arr.header.stamp = self.get_clock().now().to_msg()
+        self._pub_diag.publish(arr)
+
+    def destroy_node(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive() and threading.current_thread() is not self._thread:
+            self._thread.join(timeout=5.0)
+        super().destroy_node()
+
+
+# ---------------------------------------------------------------------- CLI
+def add_arguments(parser) -> None:
+    parser.epilog = "ROS arguments follow --ros-args, e.g. --ros-args -p checkpoint:=DIR -p device:=cuda"
+
+
+def main(args=None) -> int:
+    """``vivla node policy [--ros-args ...]``; with no ``args`` (``ros2 run vivla policy``) it reads sys.argv."""
+    import sys
+
+    from vivla_ros.bringup import run_node
+
+    if args is None:
+        argv = sys.argv[1:]
+        ros = argv[argv.index("--ros-args") + 1:] if "--ros-args" in argv else []
+    else:
+        ros = list(getattr(args, "ros_args", None) or [])
+    return run_node(PolicyNode, ros)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
