@@ -252,3 +252,56 @@ class ArmIK:
                 dq *= self.max_step / m
             q = np.clip(q + dq, self.q_min, self.q_max)
         return q, False
+
+
+# ------------------------------------------------------------------------------------------ view jitter
+class ViewJitter:
+    """Perturb a sim's camera pose and lighting for rendering a demo video (context manager; restores on exit).
+
+    ``camera`` in [0, 1]: the camera moves by up to 0.15 m x camera and turns by up to 0.15 rad x camera;
+    ``lighting`` in [0, 1]: ambient / diffuse light scales by a factor in [1 - 0.6 l, 1 + 0.6 l] and takes a
+    colour tint of up to 0.25 l. Works on ``sim.model`` (MuJoCo model fields), so one sim's renders only.
+    """
+
+    def __init__(self, sim, camera: float = 0.0, lighting: float = 0.0, seed: int = 0, camera_name: str = "agentview"):
+        if not (0.0 <= camera <= 1.0 and 0.0 <= lighting <= 1.0):
+            raise ValueError(f"camera and lighting jitter must lie in [0, 1], got {camera!r}, {lighting!r}")
+        self.sim, self.camera, self.lighting, self.seed, self.camera_name = sim, camera, lighting, seed, camera_name
+        self._saved = None
+
+    def __enter__(self):
+        import mujoco
+
+        m = self.sim.model
+        cid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, self.camera_name)
+        self._saved = (cid, m.cam_pos[cid].copy(), m.cam_quat[cid].copy(), m.light_diffuse.copy(),
+                       m.light_ambient.copy(), m.vis.headlight.ambient.copy(), m.vis.headlight.diffuse.copy())
+        rng = np.random.default_rng(self.seed)
+        if self.camera > 0 and cid >= 0:
+            d = rng.normal(size=3)
+            m.cam_pos[cid] = m.cam_pos[cid] + 0.15 * self.camera * rng.uniform(0.5, 1.0) * d / np.linalg.norm(d)
+            axis = rng.normal(size=3)
+            axis /= np.linalg.norm(axis)
+            ang = 0.15 * self.camera * rng.uniform(0.5, 1.0)
+            dq = np.array([math.cos(ang / 2), *(math.sin(ang / 2) * axis)])
+            q = np.zeros(4)
+            mujoco.mju_mulQuat(q, m.cam_quat[cid].copy(), dq)
+            m.cam_quat[cid] = q
+        if self.lighting > 0:
+            scale = 1.0 + 0.6 * self.lighting * rng.uniform(-1.0, 1.0)
+            tint = 1.0 + 0.25 * self.lighting * rng.uniform(-1.0, 1.0, size=3)
+            m.light_diffuse[:] = np.clip(m.light_diffuse * scale * tint, 0, 1)
+            m.vis.headlight.ambient[:] = np.clip(m.vis.headlight.ambient * scale * tint, 0, 1)
+            m.vis.headlight.diffuse[:] = np.clip(m.vis.headlight.diffuse * scale * tint, 0, 1)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._saved is None:
+            return
+        m = self.sim.model
+        cid, pos, quat, ldiff, lamb, hamb, hdiff = self._saved
+        if cid >= 0:
+            m.cam_pos[cid], m.cam_quat[cid] = pos, quat
+        m.light_diffuse[:], m.light_ambient[:] = ldiff, lamb
+        m.vis.headlight.ambient[:], m.vis.headlight.diffuse[:] = hamb, hdiff
+        self._saved = None

@@ -1,0 +1,224 @@
+"""Closed-loop policy episodes in sim, in lockstep, without DDS (the core of ``vivla eval`` and ``vivla demo``).
+
+One episode runs the same pieces the node stack runs, in one thread and on sim time:
+
+* the sim: :class:`sim_bridge.sim.FrankaSim` (joint impedance control, libfranka limit checks, cameras);
+* the policy: ``ViVLAPolicy.predict_chunk(demo, observation, instruction)`` (the policy node's call), with the
+  observation the sim node publishes (agentview + wrist images, 9 joint positions);
+* the controller core: the chunk goes through ``safety.ChunkValidator`` (joint limits, workspace) into the
+  Ruckig :class:`~vivla_ros.core.smoothing.ChunkExecutor` with the ``WorkspaceGuard``, which streams one
+  command per 1 ms physics step (``FrankaSim.set_command`` + ``set_gripper``).
+
+Timing follows the policy node's asynchronous chunking (``vivla_ros.core.chunking.ChunkingConfig``): a chunk is
+stamped with its observation's sim time and its points lie at (i + 1) / action_rate_hz; the next inference
+starts after ``replan_fraction`` of the chunk has run. Lockstep: physics waits while the policy thinks, so the
+result does not depend on the host's speed (inference latency is reported separately).
+
+``make_demo(task, seed, embodiment, ...)`` renders an expert demo video with the scripted expert
+(``vivla_ros.core.experts``), optionally with camera / lighting jitter (``sim_bridge.experts.ViewJitter``).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from vivla_ros import constants as C
+from vivla_ros.core.chunking import ChunkingConfig
+from vivla_ros.core.safety import ChunkValidator, SafetyConfig, WorkspaceGuard
+from vivla_ros.core.smoothing import ChunkExecutor, ExecutorConfig
+
+NDOF = len(C.ARM_JOINTS)
+
+
+@dataclass
+class RolloutConfig:
+    """How a closed-loop episode runs."""
+
+    #: square camera image size fed to the policy (the tiny models' 64)
+    image_size: int = 64
+    #: most policy action steps (1 / action_rate_hz each) per episode; None = the task's max_duration_s
+    max_steps: int | None = None
+    #: stop the episode as soon as the task's success predicate holds
+    stop_on_success: bool = True
+    #: keep the agentview frames (at the action rate) for a video
+    record_frames: bool = False
+    #: keep the 1 kHz commanded / measured joint traces
+    record_traces: bool = False
+    #: chunk timing (action rate, chunk size, replan fraction), as the policy node
+    chunking: ChunkingConfig = field(default_factory=ChunkingConfig)
+    #: Ruckig executor settings, as the controller node (watchdog off in lockstep: inference takes no sim time)
+    executor: ExecutorConfig = field(default_factory=lambda: ExecutorConfig(watchdog_timeout_s=0.0))
+    #: chunk validation and workspace box, as the controller node
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
+
+    def __post_init__(self) -> None:
+        if not 16 <= self.image_size <= 640:
+            raise ValueError(f"RolloutConfig.image_size must be in [16, 640], got {self.image_size!r}")
+        if self.max_steps is not None and self.max_steps < 1:
+            raise ValueError(f"RolloutConfig.max_steps must be >= 1 or None, got {self.max_steps!r}")
+
+
+@dataclass
+class EpisodeResult:
+    """What one closed-loop episode did."""
+
+    task: str
+    seed: int
+    success: bool
+    #: policy action steps elapsed (sim time x action rate)
+    steps: int
+    sim_time_s: float
+    #: policy calls
+    chunks: int
+    #: chunks refused by the validator (with the last reason)
+    rejected: int = 0
+    last_rejection: str = ""
+    #: sim limit error that ended the episode, or None
+    sim_error: str | None = None
+    #: mean / max wall time of predict_chunk, ms
+    latency_ms_mean: float = 0.0
+    latency_ms_max: float = 0.0
+    #: progress of the task's success steps at the end (0..1)
+    progress: float = 0.0
+    #: uint8 [n, S, S, 3] agentview frames at the action rate (record_frames)
+    frames: np.ndarray | None = None
+    #: [N, 7] commanded / measured arm joints at 1 kHz (record_traces)
+    q_commanded: np.ndarray | None = None
+    q_measured: np.ndarray | None = None
+    wall_s: float = 0.0
+
+
+def observation(sim, image_size: int) -> dict:
+    """What the sim node publishes and the policy node hands to ``predict_chunk``."""
+    st = sim.state()
+    return {"agentview": sim.render("agentview", image_size, image_size),
+            "wrist": sim.render("wrist", image_size, image_size),
+            "joint_positions": st.q.copy()}  # [9]: 7 arm + 2 fingers
+
+
+def run_episode(policy, task, seed: int, demo_frames: np.ndarray | None, instruction: str | None,
+                sim=None, config: RolloutConfig | None = None, demo_key: str | None = None) -> EpisodeResult:
+    """One episode of ``policy`` on ``task`` (name or TaskSpec) in the layout of ``seed``.
+
+    ``demo_frames``: uint8 [T, H, W, 3] expert video or None (instruction only); ``instruction``: text or None.
+    ``sim``: a FrankaSim to reuse (it is reset), else one is built.
+    """
+    from sim_bridge.sim import FrankaSim
+    from sim_bridge.tasks import get_task
+    from vivla_ros.core.kinematics import PandaKinematics
+
+    cfg = config or RolloutConfig()
+    spec = get_task(task) if isinstance(task, str) else task
+    t_wall = time.perf_counter()
+    if sim is None:
+        sim = FrankaSim(spec, seed)
+    sim.reset(spec, seed)
+    kin, guard_kin = PandaKinematics(), PandaKinematics()
+    validator = ChunkValidator(cfg.safety, kin)
+    ex = ChunkExecutor(cfg.executor, guard=WorkspaceGuard(guard_kin, cfg.safety, cfg.executor.safety_factor))
+    st = sim.state()
+    ex.reset(st.q[:NDOF], sim.time, gripper_width=st.gripper_width)
+    ch = cfg.chunking
+    rate = ch.action_rate_hz
+    step_ticks = int(round(1.0 / (rate * C.CONTROL_PERIOD_S)))
+    replan_ticks = max(1, int(round(ch.replan_fraction * ch.chunk_size * step_ticks)))
+    max_steps = cfg.max_steps or int(math.ceil(spec.max_duration_s * rate))
+    total_ticks = max_steps * step_ticks
+    frames, qc, qm, lat = [], [], [], []
+    n_chunks = rejected = 0
+    last_rej = ""
+    tick = 0
+    success = False
+    while tick < total_ticks:
+        if tick % replan_ticks == 0:
+            obs = observation(sim, cfg.image_size)
+            if cfg.record_frames:
+                frames.append(obs["agentview"])
+            pred = policy.predict_chunk(demo_frames, obs, instruction, demo_key=demo_key)
+            lat.append(pred.latency_ms)
+            n_chunks += 1
+            chunk = np.asarray(pred.chunk, np.float64)[: ch.chunk_size]  # [k, 8]: 7 joints + finger position
+            v = validator.validate(C.CHUNK_JOINTS, ch.point_times(len(chunk)), chunk.tolist(), stamp=sim.time,
+                                   chunk_id=n_chunks, source="policy")
+            if v.ok:
+                ex.set_chunk(v.chunk, sim.time)
+            else:
+                rejected += 1
+                last_rej = v.reason
+                ex.note_rejection(v.reason)
+        elif cfg.record_frames and tick % step_ticks == 0:
+            frames.append(sim.render("agentview", cfg.image_size, cfg.image_size))
+        q, dq = ex.update(sim.time)
+        sim.set_command(q, dq)
+        sim.set_gripper(ex.gripper_width)
+        sim.step(1)
+        tick += 1
+        if cfg.record_traces:
+            qc.append(q)
+            qm.append(sim.data.qpos[:NDOF].copy())
+        if sim.error:
+            break
+        if sim.tracker.success:
+            success = True
+            if cfg.stop_on_success:
+                break
+    success = success or bool(sim.task_success())
+    lat_a = np.asarray(lat) if lat else np.zeros(1)
+    return EpisodeResult(task=spec.name, seed=int(seed), success=success, steps=int(math.ceil(tick / step_ticks)),
+                         sim_time_s=tick * C.CONTROL_PERIOD_S, chunks=n_chunks, rejected=rejected,
+                         last_rejection=last_rej, sim_error=sim.error, latency_ms_mean=float(lat_a.mean()),
+                         latency_ms_max=float(lat_a.max()), progress=float(sim.tracker.progress()),
+                         frames=np.stack(frames) if frames else None,
+                         q_commanded=np.asarray(qc) if qc else None, q_measured=np.asarray(qm) if qm else None,
+                         wall_s=time.perf_counter() - t_wall)
+
+
+# ------------------------------------------------------------------------------------------ demos
+_DEMO_SIMS: dict[str, object] = {}
+
+
+def make_demo(task, seed: int, embodiment: str = "panda", image_size: int = 64, camera_jitter: float = 0.0,
+              lighting_jitter: float = 0.0, sim=None, max_tries: int = 5):
+    """An expert demo video of ``task`` by ``embodiment`` in the layout of ``seed`` (retrying the next seeds if
+    the scripted expert fails) -> (frames uint8 [T, S, S, 3], ExpertEpisode)."""
+    from sim_bridge.experts import ViewJitter
+    from sim_bridge.scene import SceneConfig
+    from sim_bridge.sim import FrankaSim, SimConfig
+    from sim_bridge.tasks import get_task
+    from vivla_ros.core.experts import ExpertFailure, run_expert
+
+    spec = get_task(task) if isinstance(task, str) else task
+    if sim is None:
+        sim = _DEMO_SIMS.get(embodiment)
+        if sim is None:
+            sim = FrankaSim(spec, seed, SimConfig(scene=SceneConfig(embodiment=embodiment)))
+            _DEMO_SIMS[embodiment] = sim
+    last = ""
+    for k in range(max_tries):
+        s = seed + 7919 * k
+        sim.reset(spec, s)
+        try:
+            with ViewJitter(sim, camera_jitter, lighting_jitter, seed=s):
+                ep = run_expert(sim, image_size=image_size, cameras=("agentview",))
+        except ExpertFailure as exc:
+            last = str(exc)
+            continue
+        if ep.success:
+            return ep.images["agentview"], ep
+        last = "expert episode did not solve the task"
+    raise RuntimeError(f"no successful {embodiment} expert demo of {spec.name} near seed {seed}: {last}")
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95% Wilson score interval of a binomial proportion."""
+    if n <= 0:
+        return (0.0, 1.0)
+    p = successes / n
+    den = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / den
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return (max(0.0, centre - half), min(1.0, centre + half))
