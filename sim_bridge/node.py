@@ -38,7 +38,6 @@ import numpy as np
 import rclpy
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
@@ -51,6 +50,7 @@ from sim_bridge.scene import EMBODIMENTS, SceneConfig
 from sim_bridge.sim import FrankaSim, SimConfig
 from sim_bridge.tasks import DEFAULT_TASK, TASKS
 from vivla_ros import constants as C
+from vivla_ros.bringup import run_node
 
 #: QoS of the command subscriptions: reliable, deep enough for bursts of 1 kHz commands
 COMMAND_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
@@ -269,9 +269,11 @@ class SimNode(Node):
         try:
             self._loop_inner()
         except Exception as exc:  # noqa: BLE001 - report, do not die silently
-            if self._running:
+            if self._running and self.context.ok():
                 self.get_logger().fatal(f"sim thread crashed: {exc!r}")
                 raise
+        finally:
+            self.sim.close()  # GL contexts must be released on the thread that made them current
 
     def _loop_inner(self) -> None:
         self._next = {"js": 0.0, "cam": 0.0, "success": 0.0}
@@ -281,7 +283,7 @@ class SimNode(Node):
         wall0, sim0 = time.monotonic(), self.sim.time
         last_idle_pub = 0.0
         dt = C.SIM_TIMESTEP_S
-        while self._running:
+        while self._running and self.context.ok():
             self._handle_request()
             p = self._params
             lockstep = bool(p["lockstep"])
@@ -367,7 +369,6 @@ class SimNode(Node):
         self._command_event.set()
         if self._thread.is_alive() and threading.current_thread() is not self._thread:
             self._thread.join(timeout=5.0)
-        self.sim.close()
         return super().destroy_node()
 
 
@@ -420,30 +421,6 @@ def overrides_from_args(args: argparse.Namespace) -> list[Parameter]:
         if value is not None:
             out.append(Parameter(name, value=value))
     return out
-
-
-def run_node(node_cls, ros_args: list[str], parameter_overrides: list[Parameter] | None = None, **node_kwargs) -> int:
-    """Init rclpy with ``ros_args``, build ``node_cls`` and spin it until Ctrl-C / SIGTERM; return an exit code."""
-    context = rclpy.Context()
-    rclpy.init(args=["vivla", "--ros-args", *ros_args] if ros_args else ["vivla"], context=context)
-    node = None
-    executor = MultiThreadedExecutor(num_threads=4, context=context)
-    try:
-        node = node_cls(context=context, parameter_overrides=parameter_overrides or [], **node_kwargs)
-        executor.add_node(node)
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except ValueError as exc:
-        print(f"vivla node: {exc}", file=sys.stderr)
-        return 2
-    finally:
-        executor.shutdown(timeout_sec=2.0)
-        if node is not None:
-            node.destroy_node()
-        if context.ok():
-            rclpy.shutdown(context=context)
-    return 0
 
 
 def main(args: argparse.Namespace | None = None) -> int:
