@@ -42,6 +42,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--post-train", action="store_true", help="LoRA on the backbone + full action decoder only")
     p.add_argument("--lora-rank", type=int, default=8)
     p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
+    p.add_argument("--eval-samples", type=int, default=64, help="held-out samples evaluated at the end (0 = none)")
 
 
 def git_revision() -> str:
@@ -94,6 +95,42 @@ def load_optimizer(opt, directory: Path) -> None:
         _, pid, k = name.split(".", 2)
         state.setdefault(int(pid), {})[k] = v
     opt.load_state_dict({"state": state, "param_groups": config["param_groups"]})
+
+
+# ------------------------------------------------------------------------------------------------ evaluation
+def evaluate(model, dataset, device, batch_size: int = 16, max_samples: int = 128) -> dict:
+    """Held-out metrics with the model's own decoding (START-predicted block lengths): action error in joint units
+    with the demo and with the demo removed, latent-action accuracy, progress error."""
+    import torch
+
+    from models.policy.data import collate, to_model
+
+    was = model.training
+    model.eval()
+    n = min(len(dataset), max_samples)
+    sums: dict = {}
+    with torch.no_grad():
+        for i in range(0, n, batch_size):
+            inp, tg = to_model(collate([dataset[j] for j in range(i, min(n, i + batch_size))]), device)
+            b = inp.batch
+            full = model.decode(inp)
+            inp.demo = inp.demo_time = inp.demo_len = None
+            nodemo = model.decode(inp)
+            rows = {
+                "eval_action_mae": (full.actions - tg.actions).abs().mean().item(),
+                "eval_action_mae_no_demo": (nodemo.actions - tg.actions).abs().mean().item(),
+                "eval_progress_mae": (full.progress - tg.progress).abs().mean().item(),
+            }
+            if full.agent_latents.shape[1] == tg.agent_latents.shape[1]:
+                rows["eval_agent_latent_acc"] = (full.agent_latents == tg.agent_latents).float().mean().item()
+            if full.demo_latents is not None and full.demo_latents.shape[1] == tg.demo_latents[0].numel():
+                rows["eval_demo_latent_acc"] = (full.demo_latents == tg.demo_latents.flatten(1)).float().mean().item()
+            for k, v in rows.items():
+                sums[k] = sums.get(k, 0.0) + v * b
+            sums["_n"] = sums.get("_n", 0) + b
+    model.train(was)
+    cnt = sums.pop("_n")
+    return {k: v / cnt for k, v in sums.items()}
 
 
 # ------------------------------------------------------------------------------------------------ main
@@ -194,6 +231,15 @@ def main(args) -> int:
                     checkpoint(step)
     if bar is not None:
         bar.close()
+    summary = {"step": step, "loss": m["loss"] if step > start_step else None, "out": str(out)}
+    if args.eval_samples > 0:
+        held_out = open_dataset(args.data, cfg, args.eval_samples, args.seed + 1) if args.data == "synthetic" \
+            else dataset
+        ev = evaluate(model, held_out, args.device, args.batch_size, args.eval_samples)
+        summary.update(ev)
+        meta["eval"] = ev
+        with open(out / "metrics.jsonl", "a") as log:
+            log.write(json.dumps(dict(ev, step=step, kind="eval")) + "\n")
     checkpoint(step)
-    print(json.dumps({"step": step, "loss": m["loss"] if step > start_step else None, "out": str(out)}))
+    print(json.dumps(summary))
     return 0

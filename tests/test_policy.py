@@ -90,6 +90,18 @@ def test_shapes_for_every_input_combination(with_demo, instruction, masking):
     assert ((dec.progress >= 0) & (dec.progress <= 1)).all()
 
 
+def test_future_flow_head():
+    torch.manual_seed(0)
+    model = ViVLA(small_cfg(future_flow=True)).train()
+    inp, tg = batch(2)
+    assert tg.next_agentview is not None
+    loss, m = compute_losses(model, inp, tg, mode="full", masking=False)
+    loss.backward()
+    assert m["loss_flow"] > 0 and model.flow_head.weight.grad.abs().sum() > 0
+    _, m0 = compute_losses(ViVLA(small_cfg()), inp, tg, mode="full", masking=False)
+    assert "loss_flow" not in m0  # off by default
+
+
 def test_masking_keeps_original_time_codes():
     torch.manual_seed(0)
     model = ViVLA(small_cfg())
@@ -334,7 +346,7 @@ def test_train_cli_checkpoints_metrics_and_resume(tmp_path):
     train_policy.add_arguments(p)
     cfg = json.dumps({"dim": 64, "depth": 1, "heads": 4, "max_n": 32, "tokens_per_frame": 2})
     argv = ["--out", str(tmp_path), "--steps", "4", "--batch-size", "2", "--num-samples", "8", "--log-every", "2",
-            "--ckpt-every", "2", "--no-progress", "--config", cfg]
+            "--ckpt-every", "2", "--no-progress", "--config", cfg, "--eval-samples", "4"]
     assert train_policy.main(p.parse_args(argv)) == 0
     assert (tmp_path / "step_000002" / "model.safetensors").is_file()
     meta = json.loads((tmp_path / "last" / "config.json").read_text())["meta"]
@@ -342,5 +354,17 @@ def test_train_cli_checkpoints_metrics_and_resume(tmp_path):
     argv[argv.index("4")] = "6"
     assert train_policy.main(p.parse_args(argv + ["--resume"])) == 0
     rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
-    assert [r["step"] for r in rows] == [2, 4, 6] and all(np.isfinite(r["loss"]) for r in rows)
+    train = [r for r in rows if r.get("kind") != "eval"]
+    evals = [r for r in rows if r.get("kind") == "eval"]
+    assert [r["step"] for r in train] == [2, 4, 6] and all(np.isfinite(r["loss"]) for r in train)
+    assert [r["step"] for r in evals] == [4, 6] and all(np.isfinite(r["eval_action_mae"]) for r in evals)
     assert json.loads((tmp_path / "last" / "config.json").read_text())["meta"]["step"] == 6
+
+
+@pytest.mark.slow
+def test_paper_preset_builds_and_runs():
+    cfg = ViVLAConfig.paper()
+    model = ViVLA(cfg).eval()
+    inp, _ = batch(1, img_size=64)
+    dec = model.decode(inp, counts={"demo_lat": 16, "agent_lat": 4, "act": cfg.chunk_size})
+    assert dec.actions.shape == (1, cfg.chunk_size, 8)

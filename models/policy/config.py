@@ -75,7 +75,8 @@ class ViVLAConfig:
         if self.normalization not in NORMALIZATIONS:
             raise ValueError(f"normalization must be one of {NORMALIZATIONS}, got {self.normalization!r}")
         if self.text_encoder != "bytes":
-            raise ValueError(f"text_encoder must be 'bytes' (others plug in via models.policy.text), got {self.text_encoder!r}")
+            raise ValueError(f"text_encoder must be 'bytes' (others plug in via models.policy.text), "
+                             f"got {self.text_encoder!r}")
         if self.dim % self.heads != 0:
             raise ValueError(f"dim {self.dim} is not a multiple of heads {self.heads}")
         if self.dim % 4 != 0:
@@ -107,7 +108,8 @@ class ViVLAConfig:
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
         if self.backbone == "qwen2_5_vl" and self.qwen_path is None and self.qwen_config is None:
-            raise ValueError("backbone 'qwen2_5_vl' needs qwen_path (local weights) or qwen_config (random init), got neither")
+            raise ValueError("backbone 'qwen2_5_vl' needs qwen_path (local weights) or qwen_config (random init), "
+                             "got neither")
 
     # ---------------------------------------------------------------- derived sizes
     @property

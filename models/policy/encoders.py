@@ -55,7 +55,8 @@ class DemoEncoder(nn.Module):
         self.demo_type = nn.Parameter(torch.randn(cfg.dim) * 0.02)
 
     def forward(self, frames: FrameEncoder, demo: torch.Tensor, time: torch.Tensor, time_ratio: float = 0.0,
-                space_ratio: float = 0.0, generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                space_ratio: float = 0.0, generator: torch.Generator | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor]:
         """demo [B, T, 3, H, W], time [B, T] (original frame index) -> (tokens [B, Tk*P, D], kept time [B, Tk])"""
         B, T = demo.shape[:2]
         if time_ratio > 0:  # temporal masking: drop frames, keep the original time stamps of the kept ones

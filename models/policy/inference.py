@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import threading
 import time
 from collections import OrderedDict
 from dataclasses import dataclass, field
@@ -59,6 +60,7 @@ class ViVLAPolicy:
         self._cache: OrderedDict[str, tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = OrderedDict()
         self.demo_cache_size = demo_cache_size
         self.meta: dict = {}
+        self._lock = threading.Lock()  # one prediction at a time (the node may call from several threads)
 
     # ---------------------------------------------------------------- checkpoints
     @classmethod
@@ -111,7 +113,8 @@ class ViVLAPolicy:
         return (*entry, False)
 
     def clear_cache(self) -> None:
-        self._cache.clear()
+        with self._lock:
+            self._cache.clear()
 
     # ---------------------------------------------------------------- the call
     def predict_chunk(self, demo, observation: dict, instruction: str | None = None, demo_key: str | None = None,
@@ -126,7 +129,7 @@ class ViVLAPolicy:
                 raise ValueError(f"observation is missing {k!r} (has {sorted(observation)})")
         if instruction is not None and not isinstance(instruction, str):
             raise ValueError(f"instruction must be a str or None, got {type(instruction).__name__}")
-        with torch.inference_mode():
+        with self._lock, torch.inference_mode():
             inp = PolicyInputs(agentview=self._image(observation["agentview"], "observation['agentview']"),
                                wrist=self._image(observation["wrist"], "observation['wrist']"),
                                proprio=self._proprio(observation["joint_positions"]),

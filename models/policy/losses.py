@@ -6,8 +6,8 @@ observations and instruction alone), otherwise the full task (demo latents, agen
 training, temporal and spatial masking ratios are drawn from U[0, mask_*_max].
 
 Losses: latent action cross-entropy over all predicted codes (Eq. 9, averaged over tokens), L1 on the normalised
-action chunk, START-token cross-entropy (the block lengths n), progress MSE on the sigmoid output (can reach 0, unlike BCE
-on soft targets), temporal localization cross-entropy
+action chunk, START-token cross-entropy (the block lengths n), progress MSE on the sigmoid output (it can
+reach 0, unlike BCE on soft targets), temporal localization cross-entropy
 (auxiliary pass) and, when enabled, the future-flow MSE.
 """
 

@@ -105,8 +105,11 @@ class SyntheticPairs(torch.utils.data.Dataset):
         prog = float(rng.uniform(0.0, 1.0 - cfg.step * cfg.chunk_size))
         a0 = rng.uniform(0.3 * s, 0.7 * s, size=2) - d * span * 0.3
         pa = a0 + d * span * 0.6 * prog
-        av = _canvas(s, rng)
+        bg_a = _canvas(s, rng)
+        av, nxt = bg_a.copy(), bg_a.copy()
         _disc(av, pa[0], pa[1], max(3, s // 10), (40, 60, 220))
+        pn = a0 + d * span * 0.6 * (prog + cfg.step)  # the next frame (future-flow target)
+        _disc(nxt, pn[0], pn[1], max(3, s // 10), (40, 60, 220))
         wr = _canvas(s, rng)  # wrist view: the disc seen close up, offset by where it is in the scene
         _disc(wr, s / 2 + (pa[0] - s / 2) * 0.3, s / 2 + (pa[1] - s / 2) * 0.3, s / 4, (40, 60, 220))
         D = joint_direction(c)
@@ -118,6 +121,7 @@ class SyntheticPairs(torch.utils.data.Dataset):
             "demo_latents": np.tile(codes[None], (n_lat, 1)).astype(np.int64),
             "agent_agentview": av.astype(np.uint8),
             "agent_wrist": wr.astype(np.uint8),
+            "agent_next_agentview": nxt.astype(np.uint8),
             "proprio": q.astype(np.float32),
             "agent_latents": codes.astype(np.int64),
             "actions": actions.astype(np.float32),

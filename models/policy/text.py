@@ -1,8 +1,9 @@
 """Instruction tokens: a byte-level tokenizer and a pluggable text-encoder interface.
 
-A text encoder is any ``nn.Module`` with ``forward(texts: list[str | None], device) -> (tokens [B, L, D], valid [B, L])``
-(``valid`` False = padding / no instruction). ``ByteTextEncoder`` is the default: UTF-8 bytes (+ BOS), a learned
-embedding and fixed sin-cos positions; the backbone does the contextualisation. A pretrained LM encoder can be
+A text encoder is any ``nn.Module`` with
+``forward(texts: list[str | None], device) -> (tokens [B, L, D], valid [B, L])`` (``valid`` False = padding /
+no instruction). ``ByteTextEncoder`` is the default: UTF-8 bytes (+ BOS), a learned embedding and fixed sin-cos
+positions; the backbone does the contextualisation. A pretrained LM encoder can be
 plugged in by passing another module to ``ViVLA(cfg, text_encoder=...)`` (its output width must be ``cfg.dim``).
 """
 
