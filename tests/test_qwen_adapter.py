@@ -92,6 +92,10 @@ def test_no_leakage_and_cached_decoding(model, data):
     plain = model.decode(inp, "parallel", COUNTS, use_cache=False)
     torch.testing.assert_close(cached.actions, plain.actions, rtol=1e-4, atol=1e-4)
     assert torch.equal(cached.agent_latents, plain.agent_latents)
+    st = model.prefill(inp)
+    fork = st.fork()  # a cloned cache decodes the same block independently
+    torch.testing.assert_close(model.decode_block(st, "act", 8, "parallel"),
+                               model.decode_block(fork, "act", 8, "parallel"), rtol=0, atol=1e-6)
     ar_c = model.decode(inp, "autoregressive", COUNTS, use_cache=True)
     ar_p = model.decode(inp, "autoregressive", COUNTS, use_cache=False)
     assert torch.equal(ar_c.demo_latents, ar_p.demo_latents)

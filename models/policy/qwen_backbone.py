@@ -13,6 +13,8 @@ downloaded); ``cfg.qwen_config`` (a Qwen2_5_VLConfig dict) builds a random-initi
 
 from __future__ import annotations
 
+import copy
+
 import torch
 import torch.nn as nn
 
@@ -28,6 +30,11 @@ class QwenCache:
     @property
     def length(self) -> int:
         return int(self.inner.get_seq_length())
+
+    def clone(self) -> "QwenCache":
+        c = QwenCache.__new__(QwenCache)
+        c.inner = copy.deepcopy(self.inner)
+        return c
 
 
 def tiny_qwen_config(hidden_size: int = 64, layers: int = 2, heads: int = 4, kv_heads: int = 2) -> dict:
