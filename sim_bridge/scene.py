@@ -124,7 +124,7 @@ def _world_bodies_xml(layout: Layout, config: SceneConfig) -> str:
                 f'<body name="{s.name}" pos="{_fmt(o.position)}" quat="{_fmt(quat)}">'
                 f'<freejoint name="{s.name}_joint"/>'
                 f'<geom name="{s.name}_geom" type="{gtype}" size="{_fmt(s.size)}" rgba="{_fmt(o.rgba)}" mass="{s.mass}" '
-                f'friction="1.0 0.02 0.001" condim="4" priority="1" group="{VISUAL_GROUP}"/></body>')
+                f'friction="1.0 0.02 0.001" condim="4" priority="1" conaffinity="3" group="{VISUAL_GROUP}"/></body>')
         else:
             bodies.append(
                 f'<body name="{s.name}" pos="{_fmt(o.position)}">'
@@ -134,7 +134,7 @@ def _world_bodies_xml(layout: Layout, config: SceneConfig) -> str:
     return f"""
     <light name="top" pos="0.45 0 1.6" dir="0 0 -1" directional="true" castshadow="{shadow}" diffuse="0.5 0.5 0.5"/>
     <geom name="table" type="box" pos="0.35 0 {C.TABLE_HEIGHT - 0.02}" size="0.65 0.8 0.02" rgba="0.62 0.52 0.40 1"
-          group="{VISUAL_GROUP}" friction="0.8 0.02 0.001"/>
+          group="{VISUAL_GROUP}" friction="0.8 0.02 0.001" conaffinity="3"/>
     <geom name="floor" type="plane" pos="0 0 -0.75" size="4 4 0.1" rgba="0.25 0.26 0.28 1" group="{VISUAL_GROUP}"/>
     <camera name="agentview" pos="{_fmt(config.agentview_pos)}" xyaxes="{_look_at(config.agentview_pos, config.agentview_target)}"
             fovy="{config.agentview_fovy}"/>
@@ -201,6 +201,13 @@ def build_scene(task: TaskSpec | str | None = None, seed: int = 0, config: Scene
         root.quat = [0.0, 1.0, 0.0, 0.0]
         for b in robot.bodies:
             b.gravcomp = 1.0
+        for j in robot.joints:  # the URDF's damping 3-10 and friction 5-12 freeze these 10-60 g links
+            j.damping = [0.05, 0.0, 0.0]
+            j.frictionloss = 0.0
+            j.armature = 0.001
+        for g in robot.geoms:  # no self-collision between the fingers (contype 2 & conaffinity 1 = 0);
+            if g.contype or g.conaffinity:  # objects and table (conaffinity 3 below) still collide with it
+                g.contype, g.conaffinity = 2, 1
 
     # compose: the robot's MJCF (meshes by absolute path) + the world's bodies, then options by API
     xml = robot.to_xml()
@@ -233,8 +240,10 @@ def build_scene(task: TaskSpec | str | None = None, seed: int = 0, config: Scene
     else:
         for jn in joint_names:
             a = world.add_actuator(name=f"act_{jn}", target=jn, trntype=mujoco.mjtTrn.mjTRN_JOINT)
-            kp = 2000.0 if kind == "arm" else 5.0
-            a.set_to_position(kp=kp, kv=2.0 * np.sqrt(kp * (0.5 if kind == "arm" else 0.001)))
+            if kind == "arm":
+                a.set_to_position(kp=2000.0, kv=2.0 * np.sqrt(2000.0 * 0.5))
+            else:
+                a.set_to_position(kp=10.0, kv=0.0)  # joint damping above damps it
     model = world.compile()
     robot_bodies = _robot_body_ids(model, layout)
     labels = ("background", "table", "robot") + tuple(o.spec.name for o in layout.objects)

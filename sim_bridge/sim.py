@@ -56,10 +56,11 @@ N_ARM = len(C.ARM_JOINTS)
 class SimConfig:
     """Control and checking parameters of the simulated Franka."""
 
-    #: joint stiffness, Nm/rad (libfranka joint impedance example)
-    kp: tuple[float, ...] = (600.0, 600.0, 600.0, 600.0, 250.0, 150.0, 50.0)
-    #: joint damping, Nm s/rad
-    kd: tuple[float, ...] = (50.0, 50.0, 50.0, 50.0, 30.0, 25.0, 15.0)
+    #: joint stiffness, Nm/rad (near libfranka's joint impedance example, stiffer on 5-7 so that the
+    #: slowest error pole is ~15/s on every joint with the model's 0.1 kg m^2 rotor armature)
+    kp: tuple[float, ...] = (800.0, 800.0, 800.0, 800.0, 400.0, 300.0, 150.0)
+    #: joint damping, Nm s/rad (slightly over-damped)
+    kd: tuple[float, ...] = (60.0, 60.0, 60.0, 60.0, 25.0, 20.0, 10.0)
     #: check each command against Franka's limits (libfranka reflexes); off only for debugging
     check_limits: bool = True
     #: relative tolerance on the velocity / acceleration / jerk limits
