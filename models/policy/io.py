@@ -33,6 +33,23 @@ def load_policy(directory: str | os.PathLike, device: str | torch.device = "cpu"
         cfg = ViVLAConfig.from_dict(config)
     except (TypeError, ValueError) as exc:
         raise CheckpointError(f"{directory}: bad policy config: {exc}") from exc
+    # a config that claims far more parameters than the weights hold would allocate (and maybe exhaust) memory
+    # before the shape check: compare a lower bound on its size with the tensors first
+    held, claimed = sum(t.numel() for t in state.values()), _min_params(cfg)
+    if claimed > held:
+        raise CheckpointError(f"{directory}: config claims at least {claimed:,} parameters but the weights hold "
+                              f"{held:,}: config and weights do not belong together")
     model = ViVLA(cfg)
     load_into(model, state, where=str(directory))
     return model.to(device).eval(), meta
+
+
+def _min_params(cfg: ViVLAConfig) -> int:
+    """Lower bound on the parameter count of ``ViVLA(cfg)``: the weight matrices of its transformer blocks."""
+    def blocks(dim: int, depth: int, mlp_ratio: float) -> int:
+        return int(depth) * (4 * int(dim) ** 2 + 2 * int(int(dim) * float(mlp_ratio)) * int(dim))
+
+    n = blocks(cfg.vision.dim, cfg.vision.depth, cfg.vision.mlp_ratio)
+    if cfg.backbone == "inhouse":
+        n += blocks(cfg.dim, cfg.depth, cfg.mlp_ratio)
+    return n
