@@ -54,7 +54,6 @@ import threading
 import time
 from typing import Any
 
-import rclpy
 from rcl_interfaces.msg import ParameterDescriptor, ParameterType, SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
@@ -170,8 +169,15 @@ class _EventQueue:
 class IngestNode(Node):
     """The demo-video ingestion node (see the module docstring)."""
 
-    def __init__(self, context=None, parameter_overrides=None, *, preprocessor: Preprocessor | None = None,
+    READY_TOPICS = (C.TOPIC_DEMO_STATUS,)
+
+    def __init__(self, *, context=None, parameter_overrides=None, preprocessor: Preprocessor | None = None,
                  node_name: str = C.NODE_INGEST, **kw):
+        """The bring-up convention (``vivla_ros.bringup``); ``parameter_overrides`` may also be a dict.
+
+        ``preprocessor``: an already built preprocessing stage to use instead of parameter ``preprocess``.
+        Raises ValueError on bad parameter values.
+        """
         if isinstance(parameter_overrides, dict):
             parameter_overrides = [Parameter(k, value=v) for k, v in parameter_overrides.items()]
         super().__init__(node_name, context=context, parameter_overrides=parameter_overrides, **kw)
@@ -558,6 +564,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="preprocessing stage (default visaflow)")
     parser.add_argument("-p", "--param", action="append", default=[], metavar="NAME=VALUE",
                         help="any node parameter (repeatable), e.g. -p end_gap_s=3.0")
+    parser.add_argument("--ros-args", dest="ros_args", nargs=argparse.REMAINDER, default=[],
+                        help="ROS arguments (remappings, -p name:=value, --log-level), as for ros2 run")
 
 
 def _parse_value(text: str, default: Any) -> Any:
@@ -585,42 +593,18 @@ def overrides_from_args(args) -> dict:
     return out
 
 
-def _spin(node: Node, context) -> None:
-    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
-
-    ex = MultiThreadedExecutor(num_threads=4, context=context)
-    ex.add_node(node)
-    try:
-        ex.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        ex.shutdown(timeout_sec=2.0)
-        node.destroy_node()
-
-
 def main(args=None) -> int:
-    """``vivla node ingest`` (args from argparse) or ``ros2 run`` style (args None: sys.argv)."""
+    """``vivla node ingest`` (``args`` from argparse) or ``ros2 run`` / ``python -m`` (``args`` None: sys.argv)."""
     import sys
 
-    if args is None or isinstance(args, list):
-        rclpy.init(args=sys.argv if args is None else args)
-        overrides: dict = {}
-    else:
-        overrides = overrides_from_args(args)
-        rclpy.init()
-    context = rclpy.get_default_context()
-    try:
-        try:
-            node = IngestNode(context=context, parameter_overrides=overrides)
-        except ValueError as exc:
-            print(f"vivla node ingest: {exc}", file=sys.stderr)
-            return 2
-        _spin(node, context)
-    finally:
-        if context.ok():
-            rclpy.shutdown(context=context)
-    return 0
+    from vivla_ros.bringup import run_node, to_parameters
+
+    if args is None:
+        argv = sys.argv[1:]
+        ros = argv[argv.index("--ros-args") + 1:] if "--ros-args" in argv else []
+        return run_node(IngestNode, ros)
+    return run_node(IngestNode, list(getattr(args, "ros_args", None) or []),
+                    parameter_overrides=to_parameters(overrides_from_args(args)))
 
 
 if __name__ == "__main__":
