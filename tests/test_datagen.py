@@ -1,0 +1,114 @@
+"""Scripted experts, `vivla datagen` and the dataset readers: real MuJoCo, Pinocchio IK, Ruckig streaming."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import h5py
+import numpy as np
+import pytest
+
+from sim_bridge.scene import SceneConfig
+from sim_bridge.sim import FrankaSim, SimConfig
+from sim_bridge.tasks import task_names
+from vivla_ros import datagen_cli
+from vivla_ros.core.experts import run_expert
+
+
+def _args(**kw):
+    p = argparse.ArgumentParser()
+    datagen_cli.add_arguments(p)
+    argv = []
+    for k, v in kw.items():
+        argv += [f"--{k.replace('_', '-')}", str(v)]
+    return p.parse_args(argv + ["--no-progress"])
+
+
+@pytest.mark.parametrize("embodiment,task", [("panda", "touch_red"), ("panda", "push_red_to_green"),
+                                             ("ur5", "touch_blue"), ("allegro_hand", "touch_red")])
+def test_expert_solves_task(embodiment, task):
+    sim = FrankaSim(task, 0, SimConfig(scene=SceneConfig(embodiment=embodiment)))
+    wins = 0
+    for seed in (1, 2):
+        sim.reset(task, seed)
+        ep = run_expert(sim, image_size=32)
+        assert sim.error is None
+        wins += ep.success
+        assert ep.images["agentview"].shape[1:] == (32, 32, 3)
+        assert ep.images["agentview"].shape[0] == ep.length > 10
+        if embodiment == "panda":
+            acts = ep.actions
+            assert acts.shape == (ep.length, 8)
+            # action t = command at t + 0.1 s: the measured joints follow the commands with a small lag
+            err = np.abs(acts[:-1, :7] - ep.joint_pos[1:, :7]).max()
+            assert err < 0.1, err
+            assert np.all((acts[:, 7] >= 0) & (acts[:, 7] <= 0.04))
+    sim.close()
+    assert wins == 2
+
+
+def test_datagen_dataset_and_readers(tmp_path):
+    torch = pytest.importorskip("torch")
+    torch.set_num_threads(1)
+    out = tmp_path / "ds"
+    args = _args(out=out, episodes=1, tasks="touch_red,touch_blue", embodiments="panda,ur5", image_size=32)
+    assert datagen_cli.main(args) == 0
+    files = sorted(p.name for p in (out / "train").glob("*.hdf5"))
+    assert files == ["touch_blue.hdf5", "touch_red.hdf5"]
+    with h5py.File(out / "train" / "touch_red.hdf5", "r") as h:
+        assert h.attrs["format"] == datagen_cli.FORMAT and h.attrs["split"] == "seen"
+        embs = {h["data"][d].attrs["embodiment"] for d in h["data"]}
+        assert embs == {"panda", "ur5"}
+        panda = [d for d in h["data"] if h["data"][d].attrs["embodiment"] == "panda"][0]
+        g = h["data"][panda]
+        T = g.attrs["num_samples"]
+        assert g["obs/agentview"].shape == (T, 32, 32, 3) and g["obs/wrist"].shape == (T, 32, 32, 3)
+        assert g["actions"].shape == (T, 8) and g["obs/joint_pos"].shape == (T, 7)
+        assert [n.decode() for n in h["mask/panda"][()]] == [panda]
+    stats = json.loads((out / "stats.json").read_text())
+    a = stats["actions"]
+    assert len(a["mean"]) == len(a["std"]) == len(a["min"]) == len(a["max"]) == 8
+    assert all(lo <= m <= hi for lo, m, hi in zip(a["min"], a["mean"], a["max"]))
+    assert a["count"] > 20
+
+    # resumable: a second run writes nothing new
+    before = (out / "train" / "touch_red.hdf5").stat().st_size
+    assert datagen_cli.main(args) == 0
+    assert json.loads((out / "manifest.json").read_text())["results"][0]["written"] == 0
+    assert (out / "train" / "touch_red.hdf5").stat().st_size == before
+
+    from models.dataset import LATPairDataset, PolicyDataset
+    from models.lat.config import LATConfig
+    from models.lat.model import LatentActionTokenizer
+    from models.policy.data import collate, to_model
+
+    lat_ds = LATPairDataset(out, gap=4)
+    item = lat_ds[0]
+    assert item["frame_t"].shape == (3, 32, 32) and item["frame_t"].dtype == np.float32
+    assert int(item["embodiment"]) in (0, 1)
+    lat = LatentActionTokenizer(LATConfig.tiny(img_size=32))
+    pol = PolicyDataset(out, chunk_size=8, demo_frames=6, lat=lat)
+    s = pol[0]
+    assert s["demo_frames"].shape == (6, 32, 32, 3) and s["demo_frames"].dtype == np.uint8
+    assert s["demo_latents"].shape == (5, 4) and s["agent_latents"].shape == (4,)
+    assert s["actions"].shape == (8, 8) and s["proprio"].shape == (8,)
+    assert 0.0 <= float(s["progress"]) <= 1.0
+    # the paired expert demo always comes from another layout (seed) of the same task
+    for i in range(0, len(pol), 7):
+        a, _ = pol.index[i]
+        e = pol.pick_expert(a, np.random.default_rng(i))
+        assert pol.demos[e].task == pol.demos[a].task and pol.demos[e].seed != pol.demos[a].seed
+    inp, tg = to_model(collate([pol[i] for i in range(3)]))
+    assert inp.demo.shape == (3, 6, 3, 32, 32) and tg.actions.shape == (3, 8, 8)
+
+
+def test_unseen_tasks_never_in_training_data(tmp_path):
+    unseen = task_names("unseen")
+    assert unseen
+    with pytest.raises(ValueError, match="held out"):
+        datagen_cli.resolve_tasks(unseen[0], "touch,push,lift,pick_place")
+    seen = datagen_cli.resolve_tasks("seen", "touch,push,lift,pick_place")
+    assert not set(seen) & set(unseen)
+    assert datagen_cli.main(_args(out=tmp_path / "x", episodes=1, tasks=unseen[0])) == 2
+    assert not (tmp_path / "x" / "train").exists()

@@ -1,0 +1,85 @@
+"""`vivla eval` / the lockstep rollout core with a tiny random-initialised policy (real sim, controller core)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from vivla_ros import eval_cli  # noqa: E402
+from vivla_ros.core.rollout import RolloutConfig, make_demo, run_episode, wilson_interval  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def tiny_checkpoint(tmp_path_factory):
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    from models.policy.config import ViVLAConfig
+    from models.policy.io import save_policy
+    from models.policy.model import ViVLA
+    from vivla_ros import constants as C
+
+    model = ViVLA(ViVLAConfig.tiny())
+    home = torch.tensor(list(C.Q_HOME) + [0.02])
+    rows = home[None] + 0.05 * torch.randn(64, 8)
+    model.set_normalization(rows, rows.clone())
+    d = tmp_path_factory.mktemp("ckpt") / "policy"
+    save_policy(model, d, {"step": 0})
+    return d
+
+
+def test_wilson_interval():
+    lo, hi = wilson_interval(0, 10)
+    assert lo == 0.0 and 0.25 < hi < 0.35
+    lo, hi = wilson_interval(10, 10)
+    assert hi == 1.0 and 0.65 < lo < 0.75
+    lo, hi = wilson_interval(5, 10)
+    assert lo < 0.5 < hi and abs((0.5 - lo) - (hi - 0.5)) < 1e-9
+
+
+def test_run_episode_streams_through_controller(tiny_checkpoint):
+    from models.policy.inference import ViVLAPolicy
+
+    policy = ViVLAPolicy.from_checkpoint(tiny_checkpoint)
+    frames, ep = make_demo("touch_red", 123, "ur5", image_size=64, camera_jitter=0.5, lighting_jitter=0.5)
+    assert ep.success and frames.dtype == np.uint8 and frames.shape[1:] == (64, 64, 3)
+    res = run_episode(policy, "touch_red", 5, frames, "touch the red cube",
+                      config=RolloutConfig(max_steps=12, record_frames=True, record_traces=True))
+    assert res.sim_error is None  # every command went through Ruckig: no libfranka limit trips
+    assert res.steps == 12 and res.chunks == 3 and res.frames.shape == (12, 64, 64, 3)
+    assert res.q_commanded.shape == res.q_measured.shape == (1200, 7)
+    # the command stream is continuous (1 kHz, within the velocity limit)
+    dq = np.abs(np.diff(res.q_commanded, axis=0)) / 1e-3
+    assert dq.max() < 2.2
+
+
+def test_eval_cli_json_schema(tiny_checkpoint, tmp_path, capsys):
+    p = argparse.ArgumentParser()
+    eval_cli.add_arguments(p)
+    args = p.parse_args(["--checkpoint", str(tiny_checkpoint), "--tasks", "touch_red", "--episodes", "1",
+                         "--max-steps", "6", "--out", str(tmp_path), "--json", "--no-progress"])
+    assert eval_cli.main(args) == 0
+    out = json.loads(capsys.readouterr().out)
+    cells = out["cells"]
+    assert len(cells) == 7  # demo x 3 embodiments, no_instruction x 3, no_demo x 1
+    keys = {"task", "split", "condition", "demo_embodiment", "episodes", "successes", "success_rate", "ci95"}
+    for c in cells:
+        assert keys <= set(c)
+        assert c["task"] == "touch_red" and c["split"] == "seen" and c["episodes"] == 1
+        assert 0.0 <= c["ci95"][0] <= c["success_rate"] <= c["ci95"][1] <= 1.0
+    assert {(c["condition"], c["demo_embodiment"]) for c in cells} == (
+        {(k, e) for k in ("demo", "no_instruction") for e in ("panda", "ur5", "allegro_hand")} | {("no_demo", "none")})
+    assert (tmp_path / "eval.png").stat().st_size > 1000
+    assert json.loads((tmp_path / "eval.json").read_text())["cells"] == cells
+
+
+def test_eval_cli_bad_arguments(tiny_checkpoint, tmp_path):
+    p = argparse.ArgumentParser()
+    eval_cli.add_arguments(p)
+    assert eval_cli.main(p.parse_args(["--checkpoint", str(tiny_checkpoint), "--tasks", "nope"])) == 2
+    assert eval_cli.main(p.parse_args(["--checkpoint", str(tmp_path / "missing")])) == 2
+    assert eval_cli.main(p.parse_args(["--checkpoint", str(tiny_checkpoint), "--camera-jitter", "2"])) == 2
