@@ -137,6 +137,16 @@ def assert_stream_within_limits(P: np.ndarray, scale: float = 1.0) -> None:
         assert ratio <= scale * 1.001, f"{what} of the received command stream reached {ratio:.3f} x the limit"
 
 
+def assert_every_cycle_accounted_for(T: np.ndarray, ctrl) -> None:
+    """Stamps advance in whole milliseconds; every missing millisecond is a cycle the node reports as skipped
+    (after a stall of the machine), so no command was lost in transport."""
+    steps = np.diff(T) / DT
+    gaps = np.round(steps).astype(int)
+    assert np.allclose(steps, gaps, atol=1e-3) and np.all(gaps >= 1), "stamps are not on the 1 ms grid"
+    missing = int(np.sum(gaps - 1))
+    assert missing <= ctrl._loop["skipped"], f"{missing} commands missing, only {ctrl._loop['skipped']} skipped"
+
+
 def make_controller(ros_context, **params):
     from rclpy.parameter import Parameter
 
@@ -168,8 +178,7 @@ def test_activates_on_joint_state_and_streams_every_millisecond(ros_context, spi
     n0 = arm.n()
     wait_until(lambda: arm.n() > n0 + 500, 15.0, what="500 more commands")
     T, P, V = arm.commands()
-    gaps = np.round(np.diff(T) / DT).astype(int)
-    assert np.all(gaps == 1), f"command stamps are not one per millisecond: gaps {sorted(set(gaps.tolist()))}"
+    assert_every_cycle_accounted_for(T, ctrl)
     assert np.allclose(P, C.Q_HOME, atol=1e-12) and np.all(V == 0)
     wait_until(lambda: arm.last_status().get("lifecycle") == "active", 5.0, what="active status")
     assert arm.last_status()["state"] == "holding"
@@ -203,7 +212,7 @@ def test_chunk_executed_bad_chunks_reported_and_node_keeps_serving(ros_context, 
     wait_until(lambda: arm.n() > n0 and np.allclose(arm.commands()[1][-1], target, atol=1e-6), 15.0,
                what="commands reaching the chunk's last point")
     T, P, _ = arm.commands()
-    assert np.all(np.round(np.diff(T) / DT) == 1), "a command was lost"
+    assert_every_cycle_accounted_for(T, ctrl)
     assert_stream_within_limits(P[n0 - 3:], scale=0.5)
     wait_until(lambda: arm.gripper and abs(arm.gripper[-1] - 0.02) < 1e-6, 5.0, what="gripper width 0.02")
 

@@ -248,3 +248,19 @@ def test_targets_near_position_limits_never_cross_them():
     assert ok
     _, Q, _ = run(ex, 0.0, 3.0)
     assert_within(np.vstack([q0, q0, q0, Q]), 1.0, "near limits")
+
+
+def test_restart_from_rest_after_a_broken_stream_keeps_the_chunk():
+    ex = make_executor(safety_factor=0.5, watchdog_timeout_s=0.0)
+    q0 = np.array(C.Q_HOME)
+    target = q0 + 0.4
+    ex.set_chunk(Chunk(0.0, np.array([1.0]), target[None]), 0.0)
+    _, Q1, D1 = run(ex, 0.0, 0.3)
+    assert np.max(np.abs(D1[-1])) > 0.1
+    measured = Q1[-1] - 0.005  # the robot lagged its command a little and is now at rest
+    ex.restart_from_rest("stream stalled", measured)
+    assert ex.stats.stream_restarts == 1 and ex.state == State.TRACKING
+    _, Q2, _ = run(ex, 0.35, 2.0)
+    # a new motion at rest from the measured pose: within the limits from its first command on
+    assert_within(np.vstack([measured, measured, measured, Q2]), 0.5, "restart from rest")
+    assert np.allclose(Q2[-1], target, atol=1e-9)

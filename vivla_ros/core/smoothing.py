@@ -125,6 +125,7 @@ class ExecutorStats:
     resyncs: int = 0
     ruckig_errors: int = 0
     guard_stops: int = 0
+    stream_restarts: int = 0
     cycles: int = 0
 
 
@@ -221,6 +222,25 @@ class ChunkExecutor:
             self.reset(q, now, gripper_width)
             return True
         return False
+
+    def restart_from_rest(self, reason: str, q_measured=None) -> None:
+        """The command stream was interrupted (the robot held its last command and, as libfranka does, starts the
+        next motion at rest from its measured pose): continue from ``q_measured`` (default: the last command) with
+        zero velocity / acceleration, keeping the current chunk, which is re-targeted from there."""
+        if self.state == State.UNINITIALISED:
+            return
+        self.stats.stream_restarts += 1
+        self.last_reason = reason
+        if q_measured is not None:
+            q = np.asarray(q_measured, float).reshape(NDOF)
+            if np.all(np.isfinite(q)) and np.max(np.abs(q - self.q)) <= self.config.resync_tolerance:
+                self.q = q.copy()
+        self.dq, self.ddq = np.zeros(NDOF), np.zeros(NDOF)
+        self._set_current(self.q, self.dq, self.ddq)
+        if self.state == State.TRACKING:
+            self._need_target = True
+        elif self.state == State.STOPPING:
+            self.state = State.HOLDING
 
     def deactivate(self) -> None:
         """Forget the arm state (lifecycle deactivate): no command until the next ``observe``/``reset``."""

@@ -49,8 +49,11 @@ STATUS_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryP
 #: the arm's latched error topic (reliable, transient local, as the sim publishes it)
 LATCHED_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST, depth=1,
                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
-#: most cycles computed back to back to catch up after a stall; beyond, the clock is re-anchored
-MAX_BURST = 200
+#: most cycles computed back to back to catch up after a short stall; beyond, the stream skips ahead (each
+#: command is one Ruckig step from the previous one, so skipping cycles never makes the commanded positions jump;
+#: a long catch-up burst would only overflow the consumer's queue, or be collapsed to its last command by a
+#: robot that samples the latest command)
+MAX_CATCHUP = 10
 
 
 def _desc(description: str, type_: int, lo: float | None = None, hi: float | None = None,
@@ -88,6 +91,8 @@ class ControllerNode(LifecycleNode):
         p("table_margin", 0.01, _desc("m, clearance the end effector keeps above the table", D, 0.0, 0.5))
         p("sim_lead_time", 0.02, _desc("s; with use_sim_time, stream at most this far ahead of /clock (flow control: "
                                        "a lockstep sim advances one step per command)", D, 0.001, 0.5))
+        p("stall_restart_time", 0.045, _desc("s; a gap in the command stream this long (a stalled machine) restarts "
+                                             "the motion from rest, as the robot does after a broken stream", D, 0.005, 1.0))
         p("status_rate", 10.0, _desc("Hz, status topic rate (diagnostics at 1 Hz)", D, 0.1, 100.0))
         self._configs()  # fail fast on bad parameters (ValueError with the bad value)
         self._lock = threading.Lock()  # guards the executor (1 kHz thread vs callbacks)
@@ -104,7 +109,8 @@ class ControllerNode(LifecycleNode):
         self._chunk_seq = 0
         self._last_rejection = ""
         self._arm_error = ""
-        self._loop = {"cycles": 0, "bursts": 0, "reanchors": 0, "rate_hz": 0.0, "max_burst": 0}
+        self._loop = {"cycles": 0, "bursts": 0, "reanchors": 0, "rate_hz": 0.0, "max_burst": 0, "ahead_ms": 0.0,
+                      "skipped": 0, "last_reanchor": ""}
         self._autostarting = False
         self._in_group = ReentrantCallbackGroup()
         self._slow_group = MutuallyExclusiveCallbackGroup()  # IK and validation off the joint-state path
@@ -235,37 +241,57 @@ class ControllerNode(LifecycleNode):
 
         Wall clock: command ``t`` is sent once the clock reaches ``t``. Sim time (``use_sim_time``): up to
         ``sim_lead_time`` ahead of /clock, so a sim that steps per command (lockstep) always has a few queued and
-        a sim that runs on its own never gets more than it consumes.
+        a sim that runs on its own never gets more than it consumes. Up to MAX_CATCHUP late cycles are sent
+        back to back; after a longer stall the stream skips ahead (positions stay continuous).
         """
         dt = C.CONTROL_PERIOD_S
         sim_time = bool(self.get_parameter("use_sim_time").value)
         lead = float(self.get_parameter("sim_lead_time").value) if sim_time else 0.0
+        stall_restart = float(self.get_parameter("stall_restart_time").value)
         msg = JointState()
         msg.name = list(C.ARM_JOINTS)
         grip = Float64()
         last_grip = math.nan
         t_next = self._now()
+        back_since = None
         rate_t0, rate_n = time.monotonic(), 0
         try:
             while not self._stop.is_set():
                 now = self._now()
                 horizon = now + lead
-                if horizon < t_next - lead - 0.5:  # clock jumped back (sim reset): re-anchor
-                    t_next = now
-                    self._loop["reanchors"] += 1
+                if horizon < t_next - lead - 0.5:  # clock jumped back: a sim reset if it stays back
+                    back_since = time.monotonic() if back_since is None else back_since
+                    if time.monotonic() - back_since > 0.2:
+                        self._reanchor(f"clock jumped back from {t_next:.3f} s to {now:.3f} s")
+                        t_next = now
+                    else:  # a one-off glitch of the clock: wait for it
+                        time.sleep(2e-4)
+                        continue
+                back_since = None
                 if horizon < t_next:
                     time.sleep(min(t_next - horizon, dt) if not sim_time else 2e-4)
                     continue
+                if t_next < horizon - dt * MAX_CATCHUP:  # stalled (or the clock leapt): skip ahead
+                    behind = horizon - t_next
+                    skipped = int(behind / dt) - MAX_CATCHUP
+                    self._loop["skipped"] += skipped
+                    t_next += skipped * dt
+                    if behind >= stall_restart:
+                        why = f"command stream stalled for {1e3 * behind:.0f} ms; restarting the motion from rest"
+                        self._reanchor(why)
+                        with self._lock:
+                            if self._executor_core is not None:
+                                self._executor_core.restart_from_rest(why, self._q_meas)
                 n = 0
-                while t_next <= horizon and n < MAX_BURST and not self._stop.is_set():
+                while t_next <= horizon and not self._stop.is_set():
                     with self._lock:
                         core = self._executor_core
                         if core is None or not core.initialised:
                             break
                         q, dq = core.update(t_next)
                         width = core.gripper_width
-                    msg.header.stamp.sec = int(t_next)
-                    msg.header.stamp.nanosec = int(round((t_next - int(t_next)) * 1e9)) % 1_000_000_000
+                    ns = int(round(t_next * 1e9))
+                    msg.header.stamp.sec, msg.header.stamp.nanosec = ns // 1_000_000_000, ns % 1_000_000_000
                     msg.position = q.tolist()
                     msg.velocity = dq.tolist()
                     self._cmd_pub.publish(msg)
@@ -279,10 +305,8 @@ class ControllerNode(LifecycleNode):
                 if n > 1:
                     self._loop["bursts"] += 1
                     self._loop["max_burst"] = max(self._loop["max_burst"], n)
-                if t_next <= horizon - dt * MAX_BURST:
-                    t_next = now  # stalled beyond the burst budget: skip (the robot held the last command)
-                    self._loop["reanchors"] += 1
                 rate_n += n
+                self._loop["ahead_ms"] = 1e3 * (t_next - now)
                 el = time.monotonic() - rate_t0
                 if el >= 1.0:
                     self._loop["rate_hz"] = rate_n / el
@@ -290,6 +314,11 @@ class ControllerNode(LifecycleNode):
         except Exception as exc:  # context shut down under us, or a bug: never leave silently
             if self.context.ok():
                 self.get_logger().error(f"1 kHz loop stopped: {exc!r}")
+
+    def _reanchor(self, why: str) -> None:
+        self._loop["reanchors"] += 1
+        self._loop["last_reanchor"] = why
+        self.get_logger().warn(f"1 kHz stream re-anchored: {why}", throttle_duration_sec=1.0)
 
     # ------------------------------------------------------------ inputs
 
