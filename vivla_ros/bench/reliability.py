@@ -53,7 +53,13 @@ import numpy as np
 from vivla_ros import constants as C
 from vivla_ros.core.limit_monitor import CommandLimitMonitor
 
-SIM_LIMIT_ERRORS = ("limits_violation", "discontinuity", "start_pose_invalid")
+#: sim (libfranka-style) errors that only an out-of-limit command causes, whatever the timing
+SIM_LIMIT_ERRORS = ("position_limits_violation",)
+#: sim errors that a bad command stream causes, but also commands lost or a stream paused > stream_gap_s (50 ms)
+#: on the way to the sim while the arm moves (a paused stream restarts at rest, and its first command must lie
+#: within 0.02 rad of the *measured* arm): reported separately as timing errors; the command stream itself is
+#: refereed by the monitor
+SIM_TIMING_ERRORS = ("velocity_limits_violation", "discontinuity", "start_pose_invalid")
 
 
 # ================================================================================ policy checkpoint
@@ -1052,7 +1058,7 @@ def run(args) -> dict:
                     faults.append(f)
                     h.send_demo_and_instruction()
                 record_peaks(h)
-                violations += h.watch.monitor.n_violations
+                violations += h.limit_violations()
                 sim_errors += [e for _, e in h.watch.arm_errors]
                 notes.append(f"command stream: {json.dumps(h.watch.monitor.summary())}; resyncs seen "
                              f"{h.watch.cmd_resyncs}; sim errors {[e for _, e in h.watch.arm_errors][:5]}")
@@ -1064,7 +1070,7 @@ def run(args) -> dict:
             try:
                 faults.append(fault_clock_stops(h))
                 record_peaks(h)
-                violations += h.watch.monitor.n_violations
+                violations += h.limit_violations()
                 sim_errors += [e for _, e in h.watch.arm_errors]
             except Exception as exc:  # noqa: BLE001
                 faults.append(_fault("clock_stops", False, None, reason=f"bench error: {type(exc).__name__}: {exc}"))
@@ -1081,8 +1087,9 @@ def run(args) -> dict:
         "hostile_messages": hostile,
         "hostile_messages_sent": sum(v["sent"] for v in hostile.values()),
         "limit_violations": int(violations),
-        "arm_errors": {"count": len(sim_errors), "limit_checks": sum(any(k in e for k in SIM_LIMIT_ERRORS)
-                                                                     for e in sim_errors),
+        "arm_errors": {"count": len(sim_errors),
+                       "position_or_start_pose": sum(any(k in e for k in SIM_LIMIT_ERRORS) for e in sim_errors),
+                       "timing": sum(any(k in e for k in SIM_TIMING_ERRORS) for e in sim_errors),
                        "first": sim_errors[:8]},
         "peak_rss_mb": {k: round(v, 1) for k, v in sorted(peak.items())},
         "notes": notes,
