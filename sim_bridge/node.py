@@ -12,7 +12,7 @@ Publishes (names from ``vivla_ros.constants``):
   published on every change and once a second).
 
 Subscribes ``/franka/joint_command`` (sensor_msgs/JointState: position and, optionally, velocity for the 7
-arm joints, matched by name; reliable depth 100: publish with the default reliable QoS) and
+arm joints, matched by name; reliable depth 1000: publish reliably, ``sim_bridge.node.COMMAND_QOS``) and
 ``/franka/gripper_command`` (std_msgs/Float64, width in m). Malformed commands (unknown or missing names,
 wrong lengths, NaN/inf) are logged and ignored: they never reach the arm. Each valid command is one 1 kHz
 control cycle for the sim's libfranka-style limit checks (see ``sim_bridge.sim``).
@@ -52,8 +52,9 @@ from sim_bridge.tasks import DEFAULT_TASK, TASKS
 from vivla_ros import constants as C
 from vivla_ros.bringup import run_node
 
-#: QoS of the command subscriptions: reliable, deep enough for bursts of 1 kHz commands
-COMMAND_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+#: QoS of the command topics: reliable and deep (one second of 1 kHz commands), so that a busy CPU delays
+#: commands instead of dropping them (every dropped command is a jump for the libfranka-style checks)
+COMMAND_QOS = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
 #: QoS of /joint_states
 STATE_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
 #: QoS of latched status topics (task success, arm error)
@@ -109,11 +110,12 @@ class SimNode(Node):
         cfg = SimConfig(check_limits=bool(self._params["check_limits"]), scene=SceneConfig(embodiment=embodiment))
         self.sim = FrankaSim(self._params["task"], int(self._params["seed"]), cfg)
         self._lock = threading.Lock()  # guards the inboxes and the request slots below
-        self._commands: collections.deque = collections.deque(maxlen=1000)
+        self._commands: collections.deque = collections.deque(maxlen=2000)
         self._command_event = threading.Event()
         self._gripper: float | None = None
         self._request: tuple[str, threading.Event, list] | None = None
-        self._rejected = 0
+        self._rejected = 0  # malformed commands ignored
+        self._received = 0  # valid joint commands received
 
         self.pub_joint_states = self.create_publisher(JointState, C.TOPIC_JOINT_STATES, STATE_QOS)
         self.pub_clock = self.create_publisher(Clock, C.TOPIC_CLOCK, CLOCK_QOS)
@@ -191,6 +193,7 @@ class SimNode(Node):
             self._reject(f"non-finite values in position={list(msg.position)} velocity={list(msg.velocity)}")
             return
         self._commands.append((q, dq))
+        self._received += 1
         self._command_event.set()
 
     def _on_gripper_command(self, msg: Float64) -> None:
@@ -275,13 +278,33 @@ class SimNode(Node):
         finally:
             self.sim.close()  # GL contexts must be released on the thread that made them current
 
+    def _publish_status(self, t: float) -> None:
+        """Task success (at success_rate of sim time, or once a second of wall time while idle) and the arm
+        error (on change and once a second)."""
+        now = time.monotonic()
+        if t + 1e-9 >= self._next["success"] or now - self._last_success_pub > 1.0:
+            success = self.sim.task_success()
+            self.pub_success.publish(Bool(data=bool(success)))
+            if success and not self._last_success:
+                self.get_logger().info(f"task {self.sim.task.name} solved at t={t:.3f}s")
+            self._last_success = success
+            self._last_success_pub = now
+            self._next["success"] = t + 1.0 / self._params["success_rate"]
+        err = self.sim.error
+        if err != self._last_error or now - self._last_error_pub > 1.0:
+            if err != self._last_error and err:
+                self.get_logger().error(f"arm error: {err}")
+            self.pub_error.publish(String(data=err or ""))
+            self._last_error, self._last_error_pub = err, now
+
     def _loop_inner(self) -> None:
         self._next = {"js": 0.0, "cam": 0.0, "success": 0.0}
-        last_error: str | None = "<unset>"
-        last_error_pub = -math.inf
-        last_success: bool | None = None
+        self._last_error: str | None = "<unset>"
+        self._last_error_pub = -math.inf
+        self._last_success: bool | None = None
+        self._last_success_pub = -math.inf
         wall0, sim0 = time.monotonic(), self.sim.time
-        last_idle_pub = 0.0
+        last_idle_pub = -math.inf
         dt = C.SIM_TIMESTEP_S
         while self._running and self.context.ok():
             self._handle_request()
@@ -294,12 +317,12 @@ class SimNode(Node):
                     now = time.monotonic()
                     if now - last_idle_pub > 0.1:  # keep late subscribers fed while waiting for commands
                         self._publish_joint_states()
+                        self._publish_status(self.sim.time)
                         last_idle_pub = now
                     if not self._commands:
                         continue
-                self._feed_commands(limit=1)
-            else:
-                self._feed_commands()
+            # the sim consumes one command per step: feed one, keep the rest here (in order, bounded)
+            self._feed_commands(limit=1 if self.sim.queued_commands == 0 else 0)
             self.sim.step(1)
             t = self.sim.time
             steps = int(round(t / dt))
@@ -312,20 +335,7 @@ class SimNode(Node):
             if p["camera_rate"] > 0 and self.pub_images and t + 1e-9 >= self._next["cam"]:
                 self._publish_images(int(p["image_width"]), int(p["image_height"]))
                 self._next["cam"] = t + 1.0 / p["camera_rate"]
-            if t + 1e-9 >= self._next["success"]:
-                success = self.sim.task_success()
-                self.pub_success.publish(Bool(data=bool(success)))
-                if success and not last_success:
-                    self.get_logger().info(f"task {self.sim.task.name} solved at t={t:.3f}s")
-                last_success = success
-                self._next["success"] = t + 1.0 / p["success_rate"]
-            err = self.sim.error
-            now = time.monotonic()
-            if err != last_error or now - last_error_pub > 1.0:
-                if err != last_error and err:
-                    self.get_logger().error(f"arm error: {err}")
-                self.pub_error.publish(String(data=err or ""))
-                last_error, last_error_pub = err, now
+            self._publish_status(t)
             # pacing
             rtf = float(p["real_time_factor"])
             if not lockstep and rtf > 0:
@@ -335,7 +345,7 @@ class SimNode(Node):
                     time.sleep(delay)
                 elif delay < -0.2:  # too far behind (heavy rendering, busy CPU): do not try to catch up
                     wall0, sim0 = time.monotonic(), t
-            elif lockstep or rtf == 0:
+            else:
                 wall0, sim0 = time.monotonic(), t
 
     def _publish_joint_states(self) -> None:

@@ -10,16 +10,17 @@ gripper follows a width command (two finger position actuators, 0..0.04 m each),
 ``GRIPPER_SPEED_MAX``.
 
 Command stream semantics (libfranka): every command is one 1 kHz control cycle. ``set_command`` queues a
-command (bounded FIFO); each ``step`` consumes at most one. When none is queued the last command is held
-(zero-order hold) without an error. Each consumed command is checked against Franka's limits, with the
+command (bounded FIFO); each ``step`` consumes at most one. When none is queued the last position command
+is held (zero-order hold, with zero velocity feedforward so the arm settles at it) without an error; the
+checks compare consecutive *commands*, so a stream fed with gaps or jitter passes when the stream is smooth. Each consumed command is checked against Franka's limits, with the
 velocity / acceleration / jerk *implied by consecutive commands* (finite differences at 1 ms):
 
 * ``joint_motion_generator_position_limits_violation``: q_cmd outside [Q_MIN, Q_MAX]
 * ``joint_motion_generator_velocity_limits_violation``: |dq_cmd| or the implied velocity above DQ_MAX
 * ``joint_motion_generator_velocity_discontinuity``: implied acceleration above DDQ_MAX
 * ``joint_motion_generator_acceleration_discontinuity``: implied jerk above DDDQ_MAX
-* ``joint_motion_generator_start_pose_invalid``: the first command of a stream (after reset, clear_error
-  or a pause longer than ``SimConfig.stream_gap_s``) further than ``start_tolerance`` from the measured q;
+* ``joint_motion_generator_start_pose_invalid``: the first command of a stream (after reset or clear_error,
+  or a pause longer than ``SimConfig.stream_gap_s``, default never) further than ``start_tolerance`` from the measured q;
   that command starts the stream at rest (zero implied velocity/acceleration), as a libfranka motion does.
 
 A violation puts the arm in an error state (``error`` holds the reason); the arm then holds still (PD to
@@ -69,8 +70,10 @@ class SimConfig:
     position_tolerance: float = 1e-4
     #: the first command of a stream must be this close to the measured joint positions, rad
     start_tolerance: float = 0.02
-    #: a pause in the command stream longer than this (sim seconds) starts a new stream
-    stream_gap_s: float = 0.05
+    #: a pause in the command stream longer than this (sim seconds) starts a new stream (checked against
+    #: the measured pose, from rest); inf = never: only reset/clear_error start one, so a controller stalled
+    #: by a busy CPU can resume its stream where it left off
+    stream_gap_s: float = math.inf
     #: most commands queued ahead of the physics (a full queue drops the oldest, which then trips a check)
     max_queued_commands: int = 200
     #: evaluate the task's success predicate every this many physics steps
@@ -340,7 +343,10 @@ class FrankaSim:
 
     # ------------------------------------------------------------------ limit checks
     def _consume_command(self) -> None:
-        if self._error is not None or not self._queue:
+        if self._error is not None:
+            return
+        if not self._queue:  # zero-order hold of the position, no velocity feedforward
+            self._dq_cmd = np.zeros(N_ARM)
             return
         q, dq = self._queue.popleft()
         t = self.data.time
