@@ -148,8 +148,11 @@ def assert_every_cycle_accounted_for(T: np.ndarray, ctrl) -> None:
 
 
 def make_controller(ros_context, **params):
+    """The controller node; the test arm has no stream-gap detection (it takes every command in sequence), so a
+    stall of this busy machine must not restart the motion from rest (stall_restart_time) unless a test says so."""
     from rclpy.parameter import Parameter
 
+    params.setdefault("stall_restart_time", 5.0)
     from vivla_ros.nodes.controller_node import ControllerNode
 
     return ControllerNode(context=ros_context, parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])
@@ -243,6 +246,46 @@ def test_estop_stops_and_holds_until_released(ros_context, spin):
     wait_until(lambda: arm.last_status().get("state") == "holding", 5.0, what="holding after release")
     arm.send_chunk([0.8], [home])
     wait_until(lambda: np.allclose(arm.commands()[1][-1], home, atol=1e-6), 15.0, what="moving again after release")
+
+
+def test_resync_on_a_measured_jump_and_hold_while_the_arm_reports_an_error(ros_context, spin):
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from std_msgs.msg import String
+
+    arm = Arm(ros_context)
+    diags: list = []
+    arm.node.create_subscription(DiagnosticArray, C.TOPIC_DIAGNOSTICS, diags.append, 10)
+    latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    err_pub = arm.node.create_publisher(String, C.TOPIC_ARM_ERROR, latched)
+    ctrl = spin(make_controller(ros_context, watchdog_timeout=10.0))
+    spin(arm.node)
+    wait_active(arm, ctrl)
+    wait_until(lambda: any(st.name.startswith(C.NODE_CONTROLLER) for d in diags for st in d.status), 5.0,
+               what="diagnostics")
+    # the robot restarted elsewhere: the command follows the measured pose, at rest, without a jump in motion
+    arm.loopback = False
+    moved = np.array(C.Q_HOME) + np.array([0.4, 0, 0, 0, 0, 0, 0])
+    arm.q = moved
+    wait_until(lambda: np.allclose(arm.commands()[1][-1], moved, atol=1e-9), 5.0, what="resync to measured")
+    wait_until(lambda: arm.last_status().get("stats", {}).get("resyncs", 0) >= 1, 5.0, what="resync in status")
+    assert np.all(arm.commands()[2][-1] == 0)
+    # the arm reports an error: chunks are refused and the command follows the measured pose
+    err_pub.publish(String(data="joint_motion_generator_velocity_discontinuity: test"))
+    wait_until(lambda: "velocity_discontinuity" in arm.last_status().get("arm_error", ""), 5.0, what="arm error status")
+    arm.send_chunk([0.5], [np.array(C.Q_HOME)])
+    wait_until(lambda: "arm reports an error" in arm.last_status().get("last_rejection", ""), 5.0,
+               what="chunk refused during the arm error")
+    drift = moved + 0.01  # small drift under the error: below the resync tolerance, still followed
+    arm.q = drift
+    wait_until(lambda: np.allclose(arm.commands()[1][-1], drift, atol=1e-9), 5.0, what="following the measured pose")
+    wait_until(lambda: any(st.level == DiagnosticStatus.ERROR for d in diags[-3:] for st in d.status), 5.0,
+               what="an ERROR diagnostic")
+    err_pub.publish(String(data=""))
+    wait_until(lambda: arm.last_status().get("arm_error", "x") == "", 5.0, what="error cleared")
+    arm.loopback = True  # the arm follows its commands again
+    arm.send_chunk([0.5], [np.array(C.Q_HOME)])
+    wait_until(lambda: np.allclose(arm.commands()[1][-1], C.Q_HOME, atol=1e-6), 10.0, what="moving after the error")
 
 
 def test_without_autostart_an_external_lifecycle_manager_activates_it(ros_context, spin):

@@ -92,7 +92,8 @@ class ControllerNode(LifecycleNode):
         p("sim_lead_time", 0.02, _desc("s; with use_sim_time, stream at most this far ahead of /clock (flow control: "
                                        "a lockstep sim advances one step per command)", D, 0.001, 0.5))
         p("stall_restart_time", 0.045, _desc("s; a gap in the command stream this long (a stalled machine) restarts "
-                                             "the motion from rest, as the robot does after a broken stream", D, 0.005, 1.0))
+                                             "the motion from rest at the measured pose, as libfranka / the sim do after a broken stream "
+                                             "(match the robot's gap detection; the sim's is 0.05 s)", D, 0.005, 10.0))
         p("status_rate", 10.0, _desc("Hz, status topic rate (diagnostics at 1 Hz)", D, 0.1, 100.0))
         self._configs()  # fail fast on bad parameters (ValueError with the bad value)
         self._lock = threading.Lock()  # guards the executor (1 kHz thread vs callbacks)
@@ -340,6 +341,10 @@ class ControllerNode(LifecycleNode):
         self._q_meas, self._gripper_meas, self._t_meas = q, width, self._now()
         core = self._executor_core
         if core is not None and self._lifecycle == "active":
+            if self._arm_error:  # the arm ignores commands and holds still: follow it, so it restarts from rest
+                with self._lock:
+                    core.reset(q, self._now(), width)
+                return
             with self._lock:
                 resynced = core.observe(q, self._now(), width)
             if resynced:
@@ -386,6 +391,9 @@ class ControllerNode(LifecycleNode):
             return
         if v.clamped:
             self.get_logger().warn(f"chunk {seq}: positions clamped into the joint limits", throttle_duration_sec=2.0)
+        if self._arm_error:
+            self._reject(f"chunk {seq} ignored: the arm reports an error ({self._arm_error})")
+            return
         with self._lock:
             ok, reason = self._executor_core.set_chunk(v.chunk, self._now())
         if not ok:
@@ -414,6 +422,9 @@ class ControllerNode(LifecycleNode):
         why = workspace_violation(pos, self._safety_cfg) if self._safety_cfg.check_workspace else ""
         if why:
             self._reject(f"target {seq}: {why}")
+            return
+        if self._arm_error:
+            self._reject(f"target {seq} ignored: the arm reports an error ({self._arm_error})")
             return
         with self._lock:
             seed = self._executor_core.q.copy()
@@ -444,8 +455,15 @@ class ControllerNode(LifecycleNode):
     def _on_arm_error(self, msg: String) -> None:
         if msg.data != self._arm_error:
             if msg.data:
-                self.get_logger().error(f"arm reports an error: {msg.data}")
+                self.get_logger().error(f"arm reports an error: {msg.data}; holding at the measured pose until cleared")
+            else:
+                self.get_logger().warn("arm error cleared")
             self._arm_error = msg.data
+            if msg.data and self._q_meas is not None and self._executor_core is not None \
+                    and self._lifecycle == "active":
+                with self._lock:
+                    self._executor_core.reset(self._q_meas, self._now(), self._gripper_meas)
+            self.publish_status()
 
     # ------------------------------------------------------------ status
 
