@@ -121,3 +121,33 @@ def load_into(model: torch.nn.Module, state: dict[str, torch.Tensor], where: str
     """Check ``state`` against ``model`` (see check_state_dict), then load it strictly."""
     check_state_dict(model, state, where)
     model.load_state_dict(state, strict=True)
+
+
+def optimizer_state_to_tensors(opt: torch.optim.Optimizer, prefix: str = "opt.") -> tuple[dict[str, torch.Tensor], dict]:
+    """Optimizer state -> (flat tensors ``{prefix}{param_id}.{key}``, JSON-able dict: param_groups + scalar state)."""
+    sd = opt.state_dict()
+    tensors: dict[str, torch.Tensor] = {}
+    scalars: dict[str, dict] = {}
+    for pid, st in sd["state"].items():
+        for key, val in st.items():
+            if isinstance(val, torch.Tensor):
+                tensors[f"{prefix}{pid}.{key}"] = val
+            else:
+                scalars.setdefault(str(pid), {})[key] = val
+    return tensors, {"param_groups": sd["param_groups"], "scalars": scalars}
+
+
+def optimizer_state_from_tensors(opt: torch.optim.Optimizer, tensors: dict[str, torch.Tensor], meta: dict,
+                                 prefix: str = "opt.") -> None:
+    """Inverse of optimizer_state_to_tensors; raises CheckpointError when the groups do not match ``opt``."""
+    groups = meta["param_groups"]
+    if [len(g["params"]) for g in groups] != [len(g["params"]) for g in opt.param_groups]:
+        raise CheckpointError("optimizer state does not match: parameter groups differ in size")
+    state: dict[int, dict] = {}
+    for name, val in tensors.items():
+        if name.startswith(prefix):
+            pid, key = name[len(prefix):].split(".", 1)
+            state.setdefault(int(pid), {})[key] = val
+    for pid, sc in meta.get("scalars", {}).items():
+        state.setdefault(int(pid), {}).update(sc)
+    opt.load_state_dict({"state": state, "param_groups": groups})

@@ -94,7 +94,11 @@ class LatentActionEncoder(nn.Module):
 
 
 class FrameDecoder(nn.Module):
-    """D: (I_t [B, 3, H, W], z_q [B, l_z, c_z]) -> predicted I_{t+H} [B, 3, img, img] (pixels, see module doc)."""
+    """D: (I_t [B, 3, H, W], z_q [B, l_z, c_z]) -> predicted I_{t+H} [B, 3, img, img] (pixels, see module doc).
+
+    z_q enters twice: as l_z extra tokens of the spatial transformer and added (linear of all l_z tokens) to every
+    patch token; the additive path gives every patch direct access to the action (much faster to learn on CPU).
+    """
 
     def __init__(self, cfg: LATConfig):
         super().__init__()
@@ -102,6 +106,7 @@ class FrameDecoder(nn.Module):
         self.vit = ViT(vit_config(cfg, cfg.decoder_depth))
         self.z_proj = nn.Linear(cfg.code_dim, cfg.dim)
         self.z_pos = nn.Parameter(torch.randn(1, cfg.num_latent_tokens, cfg.dim) * 0.02)
+        self.z_add = nn.Linear(cfg.num_latent_tokens * cfg.code_dim, cfg.dim)  # z_q added to every patch token
         self.head = nn.Linear(cfg.dim, cfg.patch_size ** 2 * cfg.in_chans)
         if cfg.residual_decoder:
             nn.init.zeros_(self.head.weight)
@@ -109,7 +114,7 @@ class FrameDecoder(nn.Module):
 
     def forward(self, frame_t: torch.Tensor, z_q: torch.Tensor) -> torch.Tensor:
         lz = z_q.shape[1]
-        x = self.vit.embed(frame_t)  # [B, N, D]
+        x = self.vit.embed(frame_t) + self.z_add(z_q.flatten(1))[:, None]  # [B, N, D]
         z = self.z_proj(z_q) + self.z_pos  # [B, l_z, D]
         h = self.vit.forward_blocks(torch.cat([z, x], 1))[:, lz:]  # [B, N, D]
         out = self.vit.unpatchify(self.head(h))  # [B, 3, img, img]

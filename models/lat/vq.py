@@ -25,6 +25,7 @@ class VectorQuantizer(nn.Module):
         self.num_codes = num_codes
         self.codebook = nn.Parameter(torch.randn(num_codes, code_dim) * 0.5)
         self.register_buffer("usage", torch.full((num_codes,), 1.0 / num_codes))
+        self.register_buffer("initialised", torch.zeros((), dtype=torch.bool))  # data-dependent init done?
         self.usage_decay = usage_decay
 
     def distances(self, z: torch.Tensor) -> torch.Tensor:
@@ -39,7 +40,18 @@ class VectorQuantizer(nn.Module):
         """z_e [..., C] -> nearest code indices Long [...]"""
         return self.distances(z_e).argmin(-1)
 
+    @torch.no_grad()
+    def init_from_data(self, z_e: torch.Tensor, generator: torch.Generator | None = None) -> None:
+        """First training batch: codebook <- random encoder outputs (so every code starts near the data)."""
+        z = z_e.detach().reshape(-1, self.codebook.shape[1])
+        pick = torch.randint(0, z.shape[0], (self.num_codes,), generator=generator).to(z.device)
+        noise = torch.randn(self.num_codes, z.shape[1], generator=generator).to(z) * 0.05 * z.std().clamp_min(1e-3)
+        self.codebook.data.copy_(z[pick] + noise)
+        self.initialised.fill_(True)
+
     def forward(self, z_e: torch.Tensor, update_usage: bool = False):
+        if update_usage and not bool(self.initialised):
+            self.init_from_data(z_e)
         codes = self.quantize_codes(z_e)  # [B, l]
         e = self.lookup(codes)  # [B, l, C]
         losses = {"codebook": F.mse_loss(e, z_e.detach()), "commitment": F.mse_loss(z_e, e.detach())}
