@@ -148,11 +148,8 @@ def assert_every_cycle_accounted_for(T: np.ndarray, ctrl) -> None:
 
 
 def make_controller(ros_context, **params):
-    """The controller node; the test arm has no stream-gap detection (it takes every command in sequence), so a
-    stall of this busy machine must not restart the motion from rest (stall_restart_time) unless a test says so."""
     from rclpy.parameter import Parameter
 
-    params.setdefault("stall_restart_time", 5.0)
     from vivla_ros.nodes.controller_node import ControllerNode
 
     return ControllerNode(context=ros_context, parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])

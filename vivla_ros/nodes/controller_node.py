@@ -41,7 +41,7 @@ from vivla_ros.core.safety import ChunkValidator, SafetyConfig, WorkspaceGuard, 
 from vivla_ros.core.smoothing import ChunkExecutor, ExecutorConfig, State
 
 #: commands queued for a slow subscriber before the oldest is dropped (a dropped command trips libfranka)
-COMMAND_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST, depth=200,
+COMMAND_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST, depth=1000,
                          durability=DurabilityPolicy.VOLATILE)
 #: chunks / targets / e-stop: reliable, a few queued (the newest chunk preempts anyway)
 INPUT_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST, depth=10)
@@ -91,9 +91,9 @@ class ControllerNode(LifecycleNode):
         p("table_margin", 0.01, _desc("m, clearance the end effector keeps above the table", D, 0.0, 0.5))
         p("sim_lead_time", 0.02, _desc("s; with use_sim_time, stream at most this far ahead of /clock (flow control: "
                                        "a lockstep sim advances one step per command)", D, 0.001, 0.5))
-        p("stall_restart_time", 0.045, _desc("s; a gap in the command stream this long (a stalled machine) restarts "
-                                             "the motion from rest at the measured pose, as libfranka / the sim do after a broken stream "
-                                             "(match the robot's gap detection; the sim's is 0.05 s)", D, 0.005, 10.0))
+        p("stall_restart_time", 0.0, _desc("s; 0 = off: after a stall the stream resumes where it left off (positions "
+                                           "continuous). > 0: a gap this long restarts the motion from rest at the "
+                                           "measured pose, for a robot driver that starts a new motion after a gap", D, 0.0, 10.0))
         p("status_rate", 10.0, _desc("Hz, status topic rate (diagnostics at 1 Hz)", D, 0.1, 100.0))
         self._configs()  # fail fast on bad parameters (ValueError with the bad value)
         self._lock = threading.Lock()  # guards the executor (1 kHz thread vs callbacks)
@@ -277,12 +277,14 @@ class ControllerNode(LifecycleNode):
                     skipped = int(behind / dt) - MAX_CATCHUP
                     self._loop["skipped"] += skipped
                     t_next += skipped * dt
-                    if behind >= stall_restart:
+                    if stall_restart > 0 and behind >= stall_restart:
                         why = f"command stream stalled for {1e3 * behind:.0f} ms; restarting the motion from rest"
                         self._reanchor(why)
                         with self._lock:
                             if self._executor_core is not None:
                                 self._executor_core.restart_from_rest(why, self._q_meas)
+                    elif skipped > 50:
+                        self._reanchor(f"command stream stalled for {1e3 * behind:.0f} ms; resuming where it left off")
                 n = 0
                 while t_next <= horizon and not self._stop.is_set():
                     with self._lock:
