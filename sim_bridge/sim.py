@@ -19,9 +19,11 @@ velocity / acceleration / jerk *implied by consecutive commands* (finite differe
 * ``joint_motion_generator_velocity_limits_violation``: |dq_cmd| or the implied velocity above DQ_MAX
 * ``joint_motion_generator_velocity_discontinuity``: implied acceleration above DDQ_MAX
 * ``joint_motion_generator_acceleration_discontinuity``: implied jerk above DDDQ_MAX
-* ``joint_motion_generator_start_pose_invalid``: the first command of a stream (after reset or clear_error,
-  or a pause longer than ``SimConfig.stream_gap_s``, default never) further than ``start_tolerance`` from the measured q;
-  that command starts the stream at rest (zero implied velocity/acceleration), as a libfranka motion does.
+* ``joint_motion_generator_start_pose_invalid``: the first command after ``reset``/``clear_error`` further
+  than ``start_tolerance`` from the measured q; that command starts the stream at rest (zero implied
+  velocity/acceleration), as a libfranka motion does. After a pause longer than ``stream_gap_s`` (20 ms of
+  sim time without commands, e.g. a stalled controller) a command passes if it either continues the stream
+  smoothly or starts a new motion from rest within ``start_tolerance`` of the measured q.
 
 A violation puts the arm in an error state (``error`` holds the reason); the arm then holds still (PD to
 the measured position at the time of the error, zero velocity) and ignores commands until ``reset()`` or
@@ -70,10 +72,10 @@ class SimConfig:
     position_tolerance: float = 1e-4
     #: the first command of a stream must be this close to the measured joint positions, rad
     start_tolerance: float = 0.02
-    #: a pause in the command stream longer than this (sim seconds) starts a new stream (checked against
-    #: the measured pose, from rest); inf = never: only reset/clear_error start one, so a controller stalled
-    #: by a busy CPU can resume its stream where it left off
-    stream_gap_s: float = math.inf
+    #: after a pause in the command stream longer than this (sim seconds), the next command may either
+    #: continue the stream (checked against the previous command) or start a new motion from rest at the
+    #: measured pose (within start_tolerance); inf = only continuation
+    stream_gap_s: float = 0.02
     #: most commands queued ahead of the physics (a full queue drops the oldest, which then trips a check)
     max_queued_commands: int = 200
     #: evaluate the task's success predicate every this many physics steps
@@ -350,20 +352,18 @@ class FrankaSim:
             return
         q, dq = self._queue.popleft()
         t = self.data.time
-        if t - self._last_cmd_time > self.config.stream_gap_s + 1e-9:
-            self._stream_fresh = True
+        paused = t - self._last_cmd_time > self.config.stream_gap_s + 1e-9
         self._last_cmd_time = t
         if self.config.check_limits:
-            reason = self._check(q, dq)
+            reason = self._check(q, dq, paused)
             if reason is not None:
                 self._enter_error(reason)
                 return
         self._q_cmd, self._dq_cmd = q, dq
 
-    def _check(self, q: np.ndarray, dq: np.ndarray) -> str | None:
+    def _check(self, q: np.ndarray, dq: np.ndarray, paused: bool = False) -> str | None:
         cfg = self.config
         tol = 1.0 + cfg.limit_tolerance
-        dt = C.CONTROL_PERIOD_S
         bad = np.flatnonzero((q < Q_MIN - cfg.position_tolerance) | (q > Q_MAX + cfg.position_tolerance))
         if bad.size:
             j = bad[0]
@@ -373,26 +373,44 @@ class FrankaSim:
         if bad.size:
             j = bad[0]
             return f"joint_motion_generator_velocity_limits_violation: {C.ARM_JOINTS[j]} dq={dq[j]:.4f} > {DQ_MAX[j]}"
-        if self._stream_fresh:
-            q_meas = self.data.qpos[self._arm_qpos]
-            err = np.abs(q - q_meas)
-            if np.any(err > cfg.start_tolerance):
-                j = int(np.argmax(err))
-                return (f"joint_motion_generator_start_pose_invalid: first command of a stream is {err[j]:.4f} rad "
-                        f"from the measured {C.ARM_JOINTS[j]} (tolerance {cfg.start_tolerance})")
-            self._stream_fresh = False
-            self._prev_q, self._prev_v, self._prev_a = q.copy(), np.zeros(N_ARM), np.zeros(N_ARM)
+        if self._stream_fresh:  # first command after reset / clear_error: a motion starts at rest at the arm
+            reason = self._start_pose_reason(q)
+            if reason is None:
+                self._start_stream_at(q)
+            return reason
+        reason = self._continuation_reason(q)
+        if reason is None:
             return None
+        if paused and self._start_pose_reason(q) is None:  # after a pause: a new motion from rest is fine too
+            self._start_stream_at(q)
+            return None
+        return reason
+
+    def _start_pose_reason(self, q: np.ndarray) -> str | None:
+        err = np.abs(q - self.data.qpos[self._arm_qpos])
+        if np.any(err > self.config.start_tolerance):
+            j = int(np.argmax(err))
+            return (f"joint_motion_generator_start_pose_invalid: first command of a stream is {err[j]:.4f} rad "
+                    f"from the measured {C.ARM_JOINTS[j]} (tolerance {self.config.start_tolerance})")
+        return None
+
+    def _start_stream_at(self, q: np.ndarray) -> None:
+        self._stream_fresh = False
+        self._prev_q, self._prev_v, self._prev_a = q.copy(), np.zeros(N_ARM), np.zeros(N_ARM)
+
+    def _continuation_reason(self, q: np.ndarray) -> str | None:
+        """Velocity / acceleration / jerk implied by this command after the previous one (one 1 ms cycle)."""
+        tol = 1.0 + self.config.limit_tolerance
+        dt = C.CONTROL_PERIOD_S
         v = (q - self._prev_q) / dt
         a = (v - self._prev_v) / dt
         jerk = (a - self._prev_a) / dt
-        for values, limit, name in ((v, DQ_MAX, "velocity_limits_violation"), (a, DDQ_MAX, "velocity_discontinuity"),
-                                    (jerk, DDDQ_MAX, "acceleration_discontinuity")):
+        for values, limit, name, what in ((v, DQ_MAX, "velocity_limits_violation", "implied velocity"),
+                                          (a, DDQ_MAX, "velocity_discontinuity", "implied acceleration"),
+                                          (jerk, DDDQ_MAX, "acceleration_discontinuity", "implied jerk")):
             bad = np.flatnonzero(np.abs(values) > limit * tol)
             if bad.size:
                 j = bad[0]
-                what = {"velocity_limits_violation": "implied velocity", "velocity_discontinuity": "implied acceleration",
-                        "acceleration_discontinuity": "implied jerk"}[name]
                 return (f"joint_motion_generator_{name}: {C.ARM_JOINTS[j]} {what} {values[j]:.4g} exceeds {limit[j]:.4g} "
                         f"(consecutive commands at {1 / dt:.0f} Hz)")
         self._prev_q, self._prev_v, self._prev_a = q.copy(), v, a

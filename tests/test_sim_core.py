@@ -310,3 +310,29 @@ def test_core_imports_neither_torch_nor_rclpy():
             "bad = [m for m in ('torch', 'rclpy') if m in sys.modules]; print(bad); sys.exit(1 if bad else 0)")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stdout + r.stderr
+
+
+@pytest.mark.parametrize("resume", ["continue", "restart_from_rest", "jump"])
+def test_after_a_stall_stream_may_continue_or_restart_from_rest(sim, resume):
+    """A controller stalled for 40 ms either resumes its stream or restarts from rest at the measured pose."""
+    sim.reset("touch_red", 0)
+    traj = list(min_jerk(Q_HOME, Q_HOME + 0.3, 800))
+    for q, dq in traj[:400]:  # mid-motion, ~0.56 rad/s
+        sim.set_command(q, dq)
+        sim.step()
+    sim.step(40)  # the stream stalls: zero-order hold
+    assert sim.error is None
+    if resume == "continue":
+        rest = traj[400:]
+    elif resume == "restart_from_rest":
+        q_meas = sim.state().q[:7]
+        rest = list(min_jerk(q_meas, Q_HOME + 0.3, 600))
+    else:
+        rest = [(traj[400][0] + 0.05, traj[400][1])]
+    for q, dq in rest:
+        sim.set_command(q, dq)
+        sim.step()
+    if resume == "jump":
+        assert sim.error is not None and "joint_motion_generator" in sim.error
+    else:
+        assert sim.error is None, sim.error
