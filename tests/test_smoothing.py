@@ -264,3 +264,14 @@ def test_restart_from_rest_after_a_broken_stream_keeps_the_chunk():
     # a new motion at rest from the measured pose: within the limits from its first command on
     assert_within(np.vstack([measured, measured, measured, Q2]), 0.5, "restart from rest")
     assert np.allclose(Q2[-1], target, atol=1e-9)
+
+
+def test_a_robot_lagging_its_command_queue_is_not_resynced_but_a_restarted_one_is():
+    ex = make_executor(safety_factor=0.5, watchdog_timeout_s=0.0, resync_tolerance=0.1)
+    q0 = np.array(C.Q_HOME)
+    ex.set_chunk(Chunk(0.0, np.array([1.0]), (q0 + 0.6)[None]), 0.0)
+    _, Q, _ = run(ex, 0.0, 1.2)
+    lagging = Q[300]  # where the command was 0.9 s ago: far from the current command, but a recent one
+    assert np.max(np.abs(lagging - ex.q)) > 0.3
+    assert not ex.observe(lagging, 1.2) and ex.stats.resyncs == 0
+    assert ex.observe(q0 - 0.3, 1.2) and ex.stats.resyncs == 1  # matches no recent command: a jump

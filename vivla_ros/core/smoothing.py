@@ -54,6 +54,9 @@ class ExecutorConfig:
     position_margin: float = 0.02
     #: rad; a measured joint this far from the last command forces a resync from the measured state
     resync_tolerance: float = 0.25
+    #: s of recent commands a measured state may match before it counts as a jump (a robot lagging behind its
+    #: command queue matches an older command; a restarted robot matches none)
+    resync_history_s: float = 2.0
     #: m/s, rate limit of the gripper width command
     gripper_speed: float = C.GRIPPER_SPEED_MAX
     #: s, control period (Ruckig delta time)
@@ -74,6 +77,8 @@ class ExecutorConfig:
             raise ValueError(f"position_margin must lie in [0, 0.2) rad, got {self.position_margin!r}")
         if not self.resync_tolerance > 0.0:
             raise ValueError(f"resync_tolerance must be > 0 rad, got {self.resync_tolerance!r}")
+        if not 0.0 <= self.resync_history_s <= 60.0:
+            raise ValueError(f"resync_history_s must lie in [0, 60] s, got {self.resync_history_s!r}")
         if not 0.0 < self.gripper_speed <= 10 * C.GRIPPER_SPEED_MAX:
             raise ValueError(f"gripper_speed must lie in (0, {10 * C.GRIPPER_SPEED_MAX}] m/s, got {self.gripper_speed!r}")
         if not 0.0 < self.cycle_s <= 0.1:
@@ -172,6 +177,11 @@ class ChunkExecutor:
         self._k = 0
         self._need_target = False
         self._last_valid = -math.inf
+        # ring buffer of recent commands (one every HIST_EVERY cycles) for the lag-tolerant resync check
+        self._hist_every = 5
+        self._hist = np.zeros((max(1, int(cfg.resync_history_s / (cfg.cycle_s * self._hist_every))), NDOF))
+        self._hist_n = 0
+        self._hist_i = 0
 
     # ------------------------------------------------------------ state in
 
@@ -194,6 +204,7 @@ class ChunkExecutor:
             raise ValueError(f"measured joint positions must be finite, got {q.tolist()!r}")
         self.q, self.dq, self.ddq = q.copy(), np.zeros(NDOF), np.zeros(NDOF)
         self._set_current(self.q, self.dq, self.ddq)
+        self._hist_n = self._hist_i = 0
         self._chunk = None
         self._need_target = False
         self.state = State.ESTOP if self.estop_engaged else State.HOLDING
@@ -215,10 +226,14 @@ class ChunkExecutor:
             self.reset(q, now, gripper_width)
             return False
         dev = float(np.max(np.abs(q - self.q)))
+        if dev > self.config.resync_tolerance and self._hist_n:
+            # a robot that lags its command queue is near an older command: not a jump
+            dev = min(dev, float(np.min(np.max(np.abs(self._hist[:self._hist_n] - q), axis=1))))
         if dev > self.config.resync_tolerance:
             self.stats.resyncs += 1
-            self.last_reason = (f"resync: measured state is {dev:.3f} rad from the last command "
-                                f"(> {self.config.resync_tolerance} rad); holding at the measured position")
+            self.last_reason = (f"resync: measured state is {dev:.3f} rad from every command of the last "
+                                f"{self.config.resync_history_s} s (> {self.config.resync_tolerance} rad); "
+                                f"holding at the measured position")
             self.reset(q, now, gripper_width)
             return True
         return False
@@ -320,6 +335,10 @@ class ChunkExecutor:
         if self.state == State.UNINITIALISED:
             raise RuntimeError("ChunkExecutor.update before the arm state is known (call observe/reset first)")
         self.stats.cycles += 1
+        if self.stats.cycles % self._hist_every == 0:
+            self._hist[self._hist_i] = self.q
+            self._hist_i = (self._hist_i + 1) % len(self._hist)
+            self._hist_n = min(self._hist_n + 1, len(self._hist))
         cfg = self.config
         if self.state == State.TRACKING:
             if cfg.watchdog_timeout_s > 0 and now - self._last_valid > cfg.watchdog_timeout_s:
