@@ -15,11 +15,12 @@ Topics (names from ``vivla_ros.constants``)
 ==========================  =============================  ==========================================
 
 Demo life cycle
-- ``start`` begins a demo (discarding one in progress, except frames received less than
-  ``end_settle_s`` before it: those belong to the new demo); without ``start`` the first frame begins
-  one (unless ``require_start``). ``end`` ends it after ``end_settle_s`` (frames and control travel on
-  different topics and DDS does not order across topics: frames still in flight are included); a gap of
-  ``end_gap_s`` without frames ends it too. The demo is then validated, resampled to ``fps``, resized,
+- ``start`` begins a demo (discarding one in progress); without ``start`` the first frame begins one
+  (unless ``require_start``). ``end`` ends it; a gap of ``end_gap_s`` without frames ends it too.
+  DDS does not order messages across topics, so frames and control are ordered by their publication
+  time (DDS source timestamp): a frame belongs to the demo whose ``start`` was published before it and
+  whose ``end`` after it; frames handled up to ``end_settle_s`` after ``end`` still join their demo.
+  (With frames and control from two hosts, their clocks should agree to better than a frame period.) The demo is then validated, resampled to ``fps``, resized,
   preprocessed (ViSA-Flow) on a worker thread and published on ``/demo/processed``.
 - ``clear`` discards the demo in progress and publishes an empty array (frame size 0) on
   ``/demo/processed``: latched consumers then know there is no demo (see
@@ -200,10 +201,11 @@ class IngestNode(Node):
         # assembler-thread state
         self._assembler: DemoAssembler | None = None
         self._discarding = False
-        self._discard_until = None
-        self._pending_end: float | None = None
-        self._implicit_start_t: float | None = None
-        self._discard_until: float | None = None  # after 'end' of a refused demo: frames until then are its own  # receive time of the first frame of an implicit start
+        self._closing: tuple[DemoAssembler, int, float] | None = None
+        self._start_src = 0
+        self._implicit = False
+        self._floor_src = 0
+        self._late_frames = 0  # frames of earlier demos handled after their end (ignored)
         self._last_frame_t = 0.0
         self._dropped_in_demo = 0
         self._generation = 0  # bumped by 'clear': jobs of older generations are not published
@@ -288,19 +290,27 @@ class IngestNode(Node):
             log.info(f"{event}" + (f": {reason}" if reason else ""))
 
     # ------------------------------------------------------------------ callbacks (short: enqueue only)
-    def _enqueue_frame(self, kind: str, msg) -> None:
+    @staticmethod
+    def _source_ns(info) -> int:
+        """The publisher's send time (DDS source timestamp, system clock, ns); the receive time without one."""
+        try:
+            return int(info.get("source_timestamp") or info.get("received_timestamp") or time.time_ns())
+        except Exception:
+            return time.time_ns()
+
+    def _enqueue_frame(self, kind: str, msg, info) -> None:
         recv_ns = self.get_clock().now().nanoseconds
-        self._last_frame_t = now = time.monotonic()
-        self._queue.put("frame", (kind, msg, recv_ns, now))
+        self._last_frame_t = time.monotonic()
+        self._queue.put("frame", (kind, msg, recv_ns, self._source_ns(info)))
 
-    def _on_image(self, msg: Image) -> None:
-        self._enqueue_frame("raw", msg)
+    def _on_image(self, msg: Image, info) -> None:
+        self._enqueue_frame("raw", msg, info or {})
 
-    def _on_compressed(self, msg: CompressedImage) -> None:
-        self._enqueue_frame("compressed", msg)
+    def _on_compressed(self, msg: CompressedImage, info) -> None:
+        self._enqueue_frame("compressed", msg, info or {})
 
-    def _on_control(self, msg: String) -> None:
-        if not self._queue.put("control", (msg.data, time.monotonic())):
+    def _on_control(self, msg: String, info) -> None:
+        if not self._queue.put("control", (msg.data, self._source_ns(info or {}))):
             self._status("control_refused", "control queue full")
 
     def _on_load(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
@@ -320,6 +330,17 @@ class IngestNode(Node):
         return response
 
     # ------------------------------------------------------------------ assembler thread
+    # DDS does not order messages across topics, and the executor takes one message per subscription
+    # at a time, so 'end' can be handled before the last frames and 'start' after the first ones. Frames
+    # and control are therefore ordered by their *publication* time (the DDS source timestamp, ``src``):
+    # a frame belongs to the demo whose 'start' was published before it and whose 'end' after it.
+    # State (touched by this thread only):
+    #   _assembler   the demo receiving frames (None: no demo in progress); _start_src its 'start'
+    #   _closing     (assembler, end_src, deadline): a demo after its 'end'; frames published before end_src
+    #                still go to it until the deadline (handled time of 'end' + end_settle_s), then it is
+    #                finalised
+    #   _floor_src   frames published before this belong to an earlier (ended or restarted) demo: ignored
+    #   _discarding  the demo in progress was refused: its frames are ignored until end/start/clear/gap
     def _assemble_loop(self) -> None:
         while not self._stop.is_set():
             item = self._queue.get(timeout=0.05)
@@ -330,62 +351,59 @@ class IngestNode(Node):
                         self._handle_frame(*payload)
                     else:
                         self._handle_control(*payload)
-                    continue
                 self._check_end()
             except Exception as exc:  # never let the thread die
                 self.get_logger().error(f"ingest assembler error: {exc!r}")
 
     def _check_end(self) -> None:
         now = time.monotonic()
-        if self._pending_end is not None and now >= self._pending_end:
-            self._pending_end = None
-            self._finalize("end")
-            return
+        if self._closing is not None and now >= self._closing[2] and len(self._queue) == 0:
+            asm = self._closing[0]
+            self._closing = None
+            self._finalize(asm, "end")
         gap = float(self._p("end_gap_s"))
-        if gap > 0 and (self._assembler is not None or self._discarding) and now - self._last_frame_t > gap:
+        if gap > 0 and now - self._last_frame_t > gap and len(self._queue) == 0:
             if self._assembler is not None and not self._assembler.empty:
-                self._finalize(f"no frames for end_gap_s={gap:g} s")
+                asm, self._assembler = self._assembler, None
+                self._finalize(asm, f"no frames for end_gap_s={gap:g} s")
             elif self._discarding:
                 self._discarding = False
-                self._discard_until = None
 
-    def _start_demo(self, explicit: bool, t: float) -> None:
+    def _new_demo(self, src: int, explicit: bool) -> None:
         with self._lock:
             config = self._config
-        asm = self._assembler
-        if explicit and asm is not None and self._implicit_start_t is not None \
-                and t - self._implicit_start_t <= float(self._p("end_settle_s")):
-            # frames and control travel on different topics: frames published just after 'start' may
-            # be handled before it; they belong to this demo
-            self._implicit_start_t = None
-            self._status("started", f"'start' joined {asm.n_input} frame(s) that arrived just before it",
-                         source="topic")
-            return
-        if asm is not None and not asm.empty:
-            self._status("restarted", f"'start' discarded a demo in progress ({asm.n_input} frames)")
-        self._implicit_start_t = None if explicit else t
         self._assembler = DemoAssembler(config, source="topic")
+        self._start_src = src
+        self._implicit = not explicit
         self._discarding = False
-        self._discard_until = None
-        self._pending_end = None
         self._queue.take_dropped()
         self._dropped_in_demo = 0
         self._status("started", "" if explicit else "first frame without 'start'", source="topic")
 
-    def _handle_frame(self, kind: str, msg, recv_ns: int, t: float) -> None:
+    def _refuse_current(self, asm: DemoAssembler, reason: str) -> None:
+        self._status("refused", reason, source="topic", n_input_frames=asm.n_input, n_refused_frames=asm.n_refused)
+        if self._closing is not None and self._closing[0] is asm:
+            self._closing = None  # its 'end' came already: _floor_src drops the rest
+            self._status("ended", "end of a refused demo")
+        else:
+            self._assembler = None
+            self._discarding = True  # the rest of this video is ignored until end/start/clear/gap
+
+    def _handle_frame(self, kind: str, msg, recv_ns: int, src: int) -> None:
         dropped = self._queue.take_dropped()
-        if self._discarding:
-            if self._discard_until is None or t <= self._discard_until:
-                return  # the rest of a refused demo (frames in flight after its 'end' included)
-            self._discarding = False
-            self._discard_until = None
-        if self._assembler is None:
-            if self._p("require_start"):
-                self._status("frame_refused", "frame outside a demo: send 'start' on "
-                             f"{C.TOPIC_DEMO_CONTROL} first (require_start is true)")
-                return
-            self._start_demo(explicit=False, t=t)
-        asm = self._assembler
+        if self._closing is not None and src < self._closing[1]:
+            asm = self._closing[0]
+        elif src < self._floor_src or self._discarding:
+            self._late_frames += 1
+            return  # a frame of an earlier demo (published before its 'end' / the next 'start'), or refused
+        else:
+            if self._assembler is None:
+                if self._p("require_start"):
+                    self._status("frame_refused", "frame outside a demo: send 'start' on "
+                                 f"{C.TOPIC_DEMO_CONTROL} first (require_start is true)")
+                    return
+                self._new_demo(src, explicit=False)
+            asm = self._assembler
         self._dropped_in_demo += dropped
         side = asm.config.max_image_side
         try:
@@ -403,39 +421,43 @@ class IngestNode(Node):
                          else C.TOPIC_DEMO_VIDEO_COMPRESSED, n_input_frames=asm.n_input,
                          n_refused_frames=asm.n_refused)
         except DemoRefused as exc:
-            self._status("refused", exc.reason, source="topic", n_input_frames=asm.n_input,
-                         n_refused_frames=asm.n_refused)
-            self._assembler = None
-            self._discarding = True  # the rest of this video is ignored until end/start/clear/gap
-            if self._pending_end is not None:  # its 'end' came already: frames until the settle time are its own
-                self._discard_until = self._pending_end
-                self._status("ended", "end of a refused demo")
-            self._pending_end = None
+            self._refuse_current(asm, exc.reason)
 
-    def _handle_control(self, data: str, t: float) -> None:
+    def _handle_control(self, data: str, src: int) -> None:
         cmd = str(data).strip().lower()
         if cmd not in CONTROL_COMMANDS:
             shown = repr(data if len(data) <= 64 else data[:64] + "...")
             self._status("control_refused", f"unknown control {shown} (accepted: {', '.join(CONTROL_COMMANDS)})")
             return
         if cmd == "start":
-            if self._pending_end is not None:  # an 'end' still settling: finish that demo first
-                self._pending_end = None
-                self._finalize("end")
-            self._start_demo(explicit=True, t=t)
+            asm = self._assembler
+            if asm is not None and self._implicit and self._start_src >= src:
+                # its frames were published after this 'start' but handled before it: they are this demo's
+                self._implicit = False
+                self._status("started", f"'start' joined {asm.n_input} frame(s) handled before it", source="topic")
+                return
+            if asm is not None and not asm.empty:
+                self._status("restarted", f"'start' discarded a demo in progress ({asm.n_input} frames)")
+            self._floor_src = max(self._floor_src, src)
+            self._new_demo(src, explicit=True)
         elif cmd == "end":
             if self._assembler is not None:
-                self._pending_end = t + float(self._p("end_settle_s"))
+                if self._closing is not None:  # an earlier demo still settling: finish it now
+                    self._finalize(self._closing[0], "end")
+                self._closing = (self._assembler, src, time.monotonic() + float(self._p("end_settle_s")))
+                self._assembler = None
+                self._floor_src = max(self._floor_src, src)
             elif self._discarding:
-                self._discard_until = t + float(self._p("end_settle_s"))
+                self._discarding = False
+                self._floor_src = max(self._floor_src, src)
                 self._status("ended", "end of a refused demo")
             else:
                 self._status("control_refused", "'end' without a demo in progress")
         else:  # clear
             self._assembler = None
+            self._closing = None
             self._discarding = False
-            self._discard_until = None
-            self._pending_end = None
+            self._floor_src = max(self._floor_src, src)
             with self._lock:
                 self._generation += 1
                 config = self._config
@@ -447,11 +469,7 @@ class IngestNode(Node):
                 pass
             self._status("cleared", "demo discarded; empty array published on " + C.TOPIC_DEMO_PROCESSED)
 
-    def _finalize(self, why: str) -> None:
-        asm = self._assembler
-        self._assembler = None
-        if asm is None:
-            return
+    def _finalize(self, asm: DemoAssembler, why: str) -> None:
         dropped = self._dropped_in_demo + self._queue.take_dropped()
         try:
             raw = asm.finish()
