@@ -13,7 +13,14 @@ with ``autostart`` (default) the node configures and activates itself on the fir
 The 1 kHz loop is a dedicated thread paced by the node clock (sim time when ``use_sim_time``): every elapsed
 millisecond yields exactly one command, late cycles are caught up in a burst (the robot consumes one per ms).
 Bad input is logged, reported on the status topic with its reason, and ignored; the arm keeps its last
-safe motion.
+safe motion. While the arm reports an error (``/franka/error`` non-empty) the command follows the measured pose
+at rest and chunks are refused, so the stream restarts cleanly once the error is cleared.
+
+With the MuJoCo sim: run this node with ``use_sim_time:=true``. With the sim in ``lockstep`` the stream is
+flow-controlled by /clock (``sim_lead_time`` ahead) and every command is consumed in order whatever the load;
+with a free-running sim the controller follows the sim's clock but cannot see the sim's inbox, so a sim
+process that receives commands late builds up a backlog (measured here: fine in separate processes, a dropped
+command after a minute with sim + controller on one MultiThreadedExecutor on a loaded 2-core machine).
 """
 
 from __future__ import annotations
