@@ -333,6 +333,10 @@ class ControllerNode(LifecycleNode):
     # ------------------------------------------------------------ inputs
 
     def _on_joint_state(self, msg: JointState) -> None:
+        if len(msg.position) != len(msg.name) or len(set(msg.name)) != len(msg.name):
+            self.get_logger().warn(f"malformed joint state ignored: {len(msg.name)} names ({len(set(msg.name))} "
+                                   f"distinct) for {len(msg.position)} positions", throttle_duration_sec=5.0)
+            return
         try:
             idx = [msg.name.index(j) for j in C.ARM_JOINTS]
             q = np.array([msg.position[i] for i in idx], float)
