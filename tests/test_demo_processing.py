@@ -294,3 +294,33 @@ def test_long_video_file_bounded(tmp_path):
         load_demo_file(path, small(), limits=FileLimits(max_file_frames=50))
     raw = load_demo_file(path, small(max_frames=8))
     assert raw.frames.shape[0] <= 8 and raw.keep_every == 8 and raw.n_input_frames == 60
+
+
+def test_visaflow_stage_amplifies_inside_its_mask():
+    from vivla_ros.core.demo_processing import ViSAFlowStage, make_preprocessor
+
+    yy, xx = np.mgrid[0:64, 0:64]
+    frames = []
+    for i in range(8):  # a bright blob moving over a textured grey background
+        img = np.stack([(xx * 2 + yy) % 40 + 80] * 3, axis=2).astype(np.float32)
+        blob = ((xx - 12 - 5 * i) ** 2 + (yy - 32) ** 2) < 64
+        img[blob] = (230, 60, 40)
+        frames.append(img.astype(np.uint8))
+    frames = np.stack(frames)
+    stage = make_preprocessor("visaflow")
+    assert isinstance(stage, ViSAFlowStage)
+    out, mask = stage(frames)
+    assert out.shape == frames.shape and out.dtype == np.uint8 and mask.shape == frames.shape[:3]
+    assert set(np.unique(mask)) <= {0, 255} and 0 < (mask > 0).mean() < 0.5
+    inside, outside = mask > 0, mask == 0
+    f = frames.astype(float)
+    assert np.abs(out[inside] - f[inside]).mean() < 1.0  # kept at full brightness
+    assert np.abs(out[outside] - f[outside] / 2).mean() < 1.0  # the rest dimmed by 1 / (1 + alpha)
+    out2, mask2 = stage(frames)  # state is reset per video: same result
+    assert np.array_equal(out, out2) and np.array_equal(mask, mask2)
+    cfg = DemoConfig(height=64, width=64)
+    asm = DemoAssembler(cfg)
+    for i, fr in enumerate(frames):
+        asm.add_frame(fr, i * 100 * MS)
+    demo = process_demo(asm.finish(), cfg, stage)
+    assert demo.preprocessor == "visaflow" and np.array_equal(demo.flow_mask, mask)

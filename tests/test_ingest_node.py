@@ -129,7 +129,7 @@ def stack(ros_context, executor):
 
 
 def test_topic_demo_is_processed_and_latched(stack):
-    node, op = stack()
+    node, op = stack(preprocess="visaflow")
     frames = make_frames(24)
     op.publish_demo(frames, "bgr8")
     msg = op.wait_processed(1)
@@ -144,10 +144,15 @@ def test_topic_demo_is_processed_and_latched(stack):
     # (a frame may be handled before 'start': then 'start' joins it and says so in a second 'started')
     events = [e["event"] for e in op.status if e["event"] != "started"]
     assert op.status[0]["event"] == "started" and events[:3] == ["accepted", "processing", "published"]
-    # the frames are the input's (every other frame, resized): not blank, close to a resize of frame 2k
+    assert published["preprocessor"] == "visaflow" and published["has_flow_mask"]
+    # the frames are the input's (every other frame, resized), ViSA-Flow amplified (alpha 1, renormalised):
+    # full brightness inside the flow mask M_t, half outside
     import cv2
-    ref = cv2.resize(frames[4], (128, 128), interpolation=cv2.INTER_LINEAR)
-    assert np.abs(demo.frames[2].astype(int) - ref.astype(int)).mean() < 2.0
+    ref = cv2.resize(frames[4], (128, 128), interpolation=cv2.INTER_LINEAR).astype(float)
+    mask = demo.flow_mask[2] > 0
+    assert 0.0 < mask.mean() < 0.8
+    assert np.abs(demo.frames[2][mask] - ref[mask]).mean() < 2.0
+    assert np.abs(demo.frames[2][~mask] - ref[~mask] / 2).mean() < 2.0
     # latched: a late subscriber gets the demo
     late = []
     sub_node = Node("late_subscriber", context=node.context)

@@ -306,59 +306,35 @@ class IdentityPreprocessor:
         return frames, None
 
 
-class ViSAFlowPreprocessor:
-    """ViSA-Flow preprocessing (``models.visaflow``) with the weight-free saliency mask source.
+class ViSAFlowStage:
+    """ViSA-Flow preprocessing (``models.visaflow``, numpy/OpenCV, no weights) with a mask source.
 
-    Imported lazily (torch) on first use.
+    Per frame (``ViSAFlowPreprocessor.step``): grounding mask (default: the weight-free
+    ``SaliencyMaskSource``, for real videos) -> LK point tracks -> amplification mask M_t (discs around the
+    tracked points, Eq. 1) -> amplified frame o_t (1 + alpha M_t) (Eq. 2, renormalised to [0, 1]).
+    Returns the amplified frames as uint8 RGB and M_t as a uint8 mask (0 / 255). ``kwargs`` go to
+    ``models.visaflow.ViSAFlowPreprocessor`` (radius, alpha, stride, ...). Tracker state is reset per video.
     """
 
     name = "visaflow"
 
-    def __init__(self, **kwargs):
-        self._kwargs = kwargs
-        self._impl = None
-        self._masks = None
+    def __init__(self, mask_source=None, **kwargs):
+        from models.visaflow import SaliencyMaskSource, ViSAFlowPreprocessor
 
-    def _load(self):
-        from models import visaflow
-
-        self._impl = visaflow.ViSAFlowPreprocessor(**self._kwargs)
-        self._masks = visaflow.SaliencyMaskSource()
+        self._impl = ViSAFlowPreprocessor(mask_source if mask_source is not None else SaliencyMaskSource(), **kwargs)
 
     def __call__(self, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-        if self._impl is None:
-            self._load()
-        out = self._impl.process_video(frames, self._masks)
-        return _unpack_visaflow(out, frames)
-
-
-def _unpack_visaflow(out, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-    """Normalise what ``process_video`` returns into (uint8 [T,H,W,3], uint8 [T,H,W] or None)."""
-    amplified = getattr(out, "frames", None)
-    mask = getattr(out, "mask", getattr(out, "masks", None))
-    if amplified is None and isinstance(out, (tuple, list)):
-        amplified = out[0]
-        mask = out[2] if len(out) > 2 else None
-    amplified = _to_uint8_video(amplified, frames.shape)
-    if mask is not None:
-        mask = np.asarray(mask.detach().cpu().numpy() if hasattr(mask, "detach") else mask)
-        if mask.ndim == 4 and mask.shape[-1] == 1:
-            mask = mask[..., 0]
-        if mask.dtype != np.uint8:
-            mask = np.clip(mask.astype(np.float32) * (255.0 if mask.max(initial=0) <= 1.0 else 1.0), 0, 255)
-            mask = mask.astype(np.uint8)
-        if mask.shape != frames.shape[:3]:
-            raise ValueError(f"ViSA-Flow mask shape {mask.shape} != frames {frames.shape[:3]}")
-    return amplified, mask
-
-
-def _to_uint8_video(x, shape) -> np.ndarray:
-    x = np.asarray(x.detach().cpu().numpy() if hasattr(x, "detach") else x)
-    if x.dtype != np.uint8:
-        x = np.clip(x.astype(np.float32) * (255.0 if x.max(initial=0) <= 1.0 else 1.0) + 0.5, 0, 255).astype(np.uint8)
-    if x.shape != tuple(shape):
-        raise ValueError(f"ViSA-Flow frames shape {x.shape} != input {tuple(shape)}")
-    return np.ascontiguousarray(x)
+        frames = np.asarray(frames)
+        if frames.dtype != np.uint8 or frames.ndim != 4 or frames.shape[3] != 3:
+            raise ValueError(f"frames {frames.dtype} {frames.shape} are not uint8 [T, H, W, 3]")
+        self._impl.reset()
+        out = np.empty(frames.shape, np.uint8)  # [T, H, W, 3]
+        mask = np.empty(frames.shape[:3], np.uint8)  # [T, H, W]
+        for t in range(frames.shape[0]):
+            ff = self._impl.step(np.ascontiguousarray(frames[t]))
+            out[t] = np.clip(ff.amplified * 255.0 + 0.5, 0, 255).astype(np.uint8)  # [H, W, 3]
+            mask[t] = np.where(ff.amp_mask > 0.5, 255, 0).astype(np.uint8)  # M_t [H, W]
+        return out, mask
 
 
 def make_preprocessor(name: str) -> Preprocessor:
@@ -366,7 +342,7 @@ def make_preprocessor(name: str) -> Preprocessor:
     if name == "identity":
         return IdentityPreprocessor()
     if name == "visaflow":
-        return ViSAFlowPreprocessor()
+        return ViSAFlowStage()
     raise ValueError(f"preprocess={name!r} must be 'identity' or 'visaflow'")
 
 
