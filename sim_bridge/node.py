@@ -129,8 +129,12 @@ class SimNode(Node):
                                         self.create_publisher(CameraInfo, info_topic, IMAGE_QOS))
 
         group = MutuallyExclusiveCallbackGroup()
-        self.create_subscription(JointState, C.TOPIC_JOINT_COMMAND, self._on_joint_command, COMMAND_QOS,
-                                 callback_group=group)
+        # The 1 kHz command stream bypasses the executor: the sim thread takes the messages itself, every step
+        # (an rclpy executor costs ~0.3-1 ms per callback on a busy CPU, which cannot keep up with 1 kHz).
+        # The subscription is removed from the node's list so no executor waits on it.
+        self._cmd_sub = self.create_subscription(JointState, C.TOPIC_JOINT_COMMAND, self._on_joint_command,
+                                                 COMMAND_QOS, callback_group=group)
+        self._subscriptions.remove(self._cmd_sub)
         self.create_subscription(Float64, C.TOPIC_GRIPPER_COMMAND, self._on_gripper_command, COMMAND_QOS,
                                  callback_group=group)
         services = MutuallyExclusiveCallbackGroup()
@@ -310,10 +314,13 @@ class SimNode(Node):
             self._handle_request()
             p = self._params
             lockstep = bool(p["lockstep"])
+            self._poll_commands()
             if lockstep:
                 if not self._commands:
-                    self._command_event.wait(0.05)
-                    self._command_event.clear()
+                    idle_until = time.monotonic() + 0.05
+                    while not self._commands and time.monotonic() < idle_until and self._request is None:
+                        time.sleep(0.0005)
+                        self._poll_commands()
                     now = time.monotonic()
                     if now - last_idle_pub > 0.1:  # keep late subscribers fed while waiting for commands
                         self._publish_joint_states()
@@ -348,6 +355,22 @@ class SimNode(Node):
             else:
                 wall0, sim0 = time.monotonic(), t
 
+    def _poll_commands(self, limit: int = 5000) -> int:
+        """Take every joint command DDS has delivered (validated by ``_on_joint_command``), in order."""
+        sub = self._cmd_sub
+        n = 0
+        while sub is not None and n < limit:
+            try:
+                with sub.handle:
+                    got = sub.handle.take_message(sub.msg_type, False)
+            except Exception:  # noqa: BLE001 - destroyed at shutdown
+                return n
+            if got is None:
+                return n
+            self._on_joint_command(got[0])
+            n += 1
+        return n
+
     def _publish_joint_states(self) -> None:
         st = self.sim.state()
         msg = JointState()
@@ -379,6 +402,9 @@ class SimNode(Node):
         self._command_event.set()
         if self._thread.is_alive() and threading.current_thread() is not self._thread:
             self._thread.join(timeout=5.0)
+        if self._cmd_sub is not None:
+            self._subscriptions.append(self._cmd_sub)  # so that Node.destroy_node destroys it
+            self._cmd_sub = None
         return super().destroy_node()
 
 

@@ -1,0 +1,308 @@
+"""``vivla demo``: the main job. Stage 1: the sim arm runs a scripted motion in the task scene, on video.
+
+Steps (each a function, so later stages can swap the scripted expert for ingest + policy + controller):
+
+1. :func:`make_run_dir`      ``runs/<UTC timestamp>/``
+2. :func:`bring_up`          the sim node through ``vivla_ros.bringup.Stack`` (thread or process mode)
+3. :class:`Recorder`         agentview frames, joint states, arm error and task success from the topics
+4. :func:`plan_motion`       a scripted touch of the task's first object (``sim_bridge.scripted``)
+5. :func:`stream_motion`     one ``/franka/joint_command`` per 1 ms cycle, paced to wall time (the sim's
+                             libfranka-style checks see a smooth stream), plus gripper commands
+6. :func:`write_outputs`     ``agentview.mp4`` (imageio-ffmpeg) and ``summary.json``
+
+``--json`` prints the summary as JSON (at least task, success, duration_s, run_dir).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import threading
+import time
+from dataclasses import asdict, dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+
+from vivla_ros import constants as C
+
+DEFAULT_TASK = "touch_red"
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    """Options of ``vivla demo``."""
+
+    #: task of the suite (sim_bridge.tasks)
+    task: str = DEFAULT_TASK
+    #: layout seed
+    seed: int = 0
+    #: parent folder of the run folders
+    out: str = "runs"
+    #: most sim seconds to run the motion for (None: the script's own length + 1 s settle)
+    duration: float | None = None
+    #: camera image size (square), px
+    image_size: int = 128
+    #: camera frame rate (and video fps), Hz
+    fps: float = 20.0
+    #: bring-up mode: "thread" (one process) or "process" (the sim as a child process)
+    mode: str = "thread"
+    #: peak joint speed of the scripted motion, rad/s
+    speed: float = 0.8
+    #: bring-up deadline, s
+    startup_timeout_s: float = 60.0
+
+    def __post_init__(self) -> None:
+        from sim_bridge.tasks import TASKS
+
+        if self.task not in TASKS:
+            raise ValueError(f"DemoConfig.task must be one of {sorted(TASKS)}, got {self.task!r}")
+        if self.duration is not None and not 0.5 <= self.duration <= 600:
+            raise ValueError(f"DemoConfig.duration must be in [0.5, 600] s, got {self.duration!r}")
+        if not 16 <= self.image_size <= 640:
+            raise ValueError(f"DemoConfig.image_size must be in [16, 640], got {self.image_size!r}")
+        if not 1 <= self.fps <= 60:
+            raise ValueError(f"DemoConfig.fps must be in [1, 60], got {self.fps!r}")
+        if self.mode not in ("thread", "process"):
+            raise ValueError(f"DemoConfig.mode must be 'thread' or 'process', got {self.mode!r}")
+        if not 0.05 <= self.speed <= 2.0:
+            raise ValueError(f"DemoConfig.speed must be in [0.05, 2.0] rad/s, got {self.speed!r}")
+
+
+def make_run_dir(out: str | Path) -> Path:
+    stamp = datetime.now(timezone.utc).strftime("%Y%m%d-%H%M%S")
+    base = Path(out) / stamp
+    run_dir, i = base, 1
+    while run_dir.exists():
+        run_dir = Path(f"{base}-{i}")
+        i += 1
+    run_dir.mkdir(parents=True)
+    return run_dir
+
+
+def bring_up(cfg: DemoConfig):
+    from vivla_ros.bringup import NodeSpec, Stack
+
+    params = {"task": cfg.task, "seed": int(cfg.seed), "image_width": cfg.image_size, "image_height": cfg.image_size,
+              "camera_rate": float(cfg.fps), "real_time_factor": 1.0}
+    return Stack([NodeSpec("sim", params=params)], mode=cfg.mode, timeout_s=cfg.startup_timeout_s)
+
+
+class Recorder:
+    """Collects what the demo reports, from the sim's topics (callbacks only store)."""
+
+    def __init__(self, node, max_frames: int):
+        from rclpy.qos import qos_profile_sensor_data
+        from sensor_msgs.msg import Image, JointState
+        from std_msgs.msg import Bool, String
+
+        from sim_bridge.node import LATCHED_QOS, STATE_QOS
+
+        self._lock = threading.Lock()
+        self.frames: list[np.ndarray] = []
+        self.max_frames = max_frames
+        self.joint_state = None
+        self.sim_time = 0.0
+        self.success = False
+        self.ever_succeeded = False
+        self.errors: list[str] = []
+        self.recording = True
+        node.create_subscription(Image, C.TOPIC_AGENTVIEW_IMAGE, self._on_image, qos_profile_sensor_data)
+        node.create_subscription(JointState, C.TOPIC_JOINT_STATES, self._on_js, STATE_QOS)
+        node.create_subscription(Bool, C.TOPIC_TASK_SUCCESS, self._on_success, LATCHED_QOS)
+        node.create_subscription(String, C.TOPIC_ARM_ERROR, self._on_error, LATCHED_QOS)
+
+    def _on_image(self, msg) -> None:
+        if msg.encoding != "rgb8":
+            return
+        img = np.frombuffer(bytes(msg.data), dtype=np.uint8).reshape(msg.height, msg.width, 3)
+        with self._lock:
+            if self.recording and len(self.frames) < self.max_frames:
+                self.frames.append(img)
+
+    def _on_js(self, msg) -> None:
+        with self._lock:
+            self.joint_state = msg
+            self.sim_time = msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
+
+    def _on_success(self, msg) -> None:
+        with self._lock:
+            self.success = bool(msg.data)
+            self.ever_succeeded |= self.success
+
+    def _on_error(self, msg) -> None:
+        if msg.data:
+            with self._lock:
+                if not self.errors or self.errors[-1] != msg.data:
+                    self.errors.append(msg.data)
+
+    def q(self) -> np.ndarray | None:
+        with self._lock:
+            js = self.joint_state
+        if js is None:
+            return None
+        pos = dict(zip(js.name, js.position))
+        return np.array([pos[n] for n in C.ARM_JOINTS])
+
+
+def plan_motion(cfg: DemoConfig, q_start: np.ndarray):
+    """The scripted expert: touch the first object the task names (stage 1)."""
+    from sim_bridge.scene import build_scene
+    from sim_bridge.scripted import touch_script
+    from sim_bridge.tasks import get_task, sample_layout
+
+    task = get_task(cfg.task)
+    layout = sample_layout(task, cfg.seed)
+    scene = build_scene(task, cfg.seed, layout=layout)
+    target = next(o for step in task.steps for o in step.objects() if task.object(o).kind == "object")
+    script = touch_script(scene.model, layout, target, q_start, speed=cfg.speed)
+    if cfg.duration is not None and script.duration_s > cfg.duration:
+        scale = cfg.duration / script.duration_s  # faster, still min-jerk: check the peaks stay in limits
+        script.durations = [d * scale for d in script.durations]
+        script.gripper = [(t * scale, w) for t, w in script.gripper]
+        v, a = script.peak_rates()
+        if np.any(v > 0.8 * np.array(C.DQ_MAX)) or np.any(a > 0.8 * np.array(C.DDQ_MAX)):
+            raise ValueError(f"--duration {cfg.duration} s is too short for the scripted motion "
+                             f"(peak speed {v.max():.2f} rad/s); use at least {script.duration_s / scale * 0.5:.1f} s")
+    return script, target
+
+
+def stream_motion(node, script, stop: threading.Event, sim_time=None, lead_s: float = 0.05) -> int:
+    """Publish the script one command per 1 ms cycle; returns the cycles sent.
+
+    Flow control: command ``k`` is sent once the sim's clock (``sim_time()``, from /joint_states) is within
+    ``lead_s`` of its cycle, so a sim slower than real time (busy CPU, rendering) is never flooded; without
+    ``sim_time`` it is paced to wall time."""
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64
+
+    from sim_bridge.node import COMMAND_QOS
+
+    pub = node.create_publisher(JointState, C.TOPIC_JOINT_COMMAND, COMMAND_QOS)
+    grip = node.create_publisher(Float64, C.TOPIC_GRIPPER_COMMAND, COMMAND_QOS)
+    deadline = time.monotonic() + 10.0  # the sim's subscription must be matched before the first command
+    while pub.get_subscription_count() == 0 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    t0 = time.monotonic()
+    sim0 = sim_time() if sim_time is not None else 0.0
+    sent = 0
+    for k in range(1, script.n_cycles + 1):
+        if stop.is_set():
+            break
+        if sim_time is not None:
+            stall_deadline = time.monotonic() + 10.0
+            while sim0 + k * C.CONTROL_PERIOD_S > sim_time() + lead_s and not stop.is_set():
+                if time.monotonic() > stall_deadline:
+                    raise RuntimeError("the sim's clock stopped advancing for 10 s")
+                time.sleep(0.002)
+        q, dq = script.sample(k)
+        pub.publish(JointState(name=list(C.ARM_JOINTS), position=q.tolist(), velocity=dq.tolist()))
+        width = script.gripper_at(k)
+        if width is not None:
+            grip.publish(Float64(data=float(width)))
+        sent += 1
+        if sim_time is None:
+            ahead = t0 + k * C.CONTROL_PERIOD_S - time.monotonic()
+            if ahead > 0.002:  # sleep in ~2 ms slices: the sim queues, each command is one cycle
+                time.sleep(ahead)
+    return sent
+
+
+def write_outputs(run_dir: Path, frames: list[np.ndarray], fps: float, summary: dict) -> None:
+    if frames:
+        import imageio.v2 as imageio
+
+        path = run_dir / "agentview.mp4"
+        with imageio.get_writer(path, fps=fps, codec="libx264", quality=8, macro_block_size=16,
+                                ffmpeg_log_level="error") as writer:
+            for f in frames:
+                writer.append_data(f)
+        summary["video"] = str(path)
+    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+
+
+def run_demo(cfg: DemoConfig, progress=print) -> dict:
+    run_dir = make_run_dir(cfg.out)
+    wall0 = time.monotonic()
+    stop = threading.Event()
+    with bring_up(cfg) as stack:
+        rec = Recorder(stack.node, max_frames=int(600 * cfg.fps))
+        deadline = time.monotonic() + 20.0
+        while rec.q() is None and time.monotonic() < deadline:
+            time.sleep(0.02)
+        q_start = rec.q()
+        if q_start is None:
+            raise RuntimeError("no /joint_states from the sim within 20 s")
+        script, target = plan_motion(cfg, q_start)
+        progress(f"[vivla demo] task {cfg.task!r} seed {cfg.seed}: touching {target} "
+                 f"({script.duration_s:.1f} s scripted motion), recording agentview at {cfg.fps:g} Hz")
+        sim_t0 = rec.sim_time
+        sent = stream_motion(stack.node, script, stop, sim_time=lambda: rec.sim_time)
+        settle_until = sim_t0 + script.duration_s + 1.0
+        if cfg.duration is not None:
+            settle_until = min(settle_until, sim_t0 + cfg.duration)
+        deadline = time.monotonic() + 30.0
+        while rec.sim_time < settle_until and time.monotonic() < deadline:
+            time.sleep(0.02)
+        rec.recording = False
+        q_end = rec.q()
+        summary = {
+            "task": cfg.task,
+            "instruction": _instruction(cfg.task),
+            "seed": cfg.seed,
+            "success": bool(rec.ever_succeeded),
+            "duration_s": round(rec.sim_time - sim_t0, 3),
+            "wall_s": round(time.monotonic() - wall0, 3),
+            "commands_sent": sent,
+            "frames": len(rec.frames),
+            "arm_errors": list(rec.errors),
+            "final_joint_error_rad": None if q_end is None else float(np.abs(q_end - script.waypoints[-1]).max()),
+            "run_dir": str(run_dir),
+            "mode": cfg.mode,
+            "config": asdict(cfg),
+        }
+        frames = list(rec.frames)
+    write_outputs(run_dir, frames, cfg.fps, summary)
+    return summary
+
+
+def _instruction(task: str) -> str:
+    from sim_bridge.tasks import get_task
+
+    return get_task(task).instruction
+
+
+# ---------------------------------------------------------------------------------------------- CLI
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--task", default=DEFAULT_TASK, help=f"task of the suite (default {DEFAULT_TASK})")
+    parser.add_argument("--seed", type=int, default=0, help="layout seed (default 0)")
+    parser.add_argument("--out", default="runs", help="parent folder of the run folder (default runs/)")
+    parser.add_argument("--duration", type=float, default=None,
+                        help="sim seconds for the motion (default: the scripted motion's length + 1 s)")
+    parser.add_argument("--image-size", dest="image_size", type=int, default=128, help="camera size, px (default 128)")
+    parser.add_argument("--fps", type=float, default=20.0, help="camera rate and video fps (default 20)")
+    parser.add_argument("--mode", choices=("thread", "process"), default="thread",
+                        help="run the sim node in this process (default) or as a child process")
+    parser.add_argument("--json", action="store_true", help="print the summary as JSON")
+
+
+def main(args: argparse.Namespace) -> int:
+    try:
+        cfg = DemoConfig(task=args.task, seed=args.seed, out=args.out, duration=args.duration,
+                         image_size=args.image_size, fps=args.fps, mode=args.mode)
+    except ValueError as exc:
+        print(f"vivla demo: {exc}", file=sys.stderr)
+        return 2
+    quiet = getattr(args, "json", False)
+    summary = run_demo(cfg, progress=(lambda *_: None) if quiet else print)
+    if quiet:
+        print(json.dumps(summary))
+    else:
+        print(f"[vivla demo] {summary['task']}: success={summary['success']} "
+              f"sim {summary['duration_s']:.1f} s in {summary['wall_s']:.1f} s wall, {summary['frames']} frames, "
+              f"arm errors: {summary['arm_errors'] or 'none'}")
+        print(f"[vivla demo] video: {summary.get('video', '(no frames)')}")
+        print(f"[vivla demo] run folder: {summary['run_dir']}")
+    return 0 if not summary["arm_errors"] else 1
