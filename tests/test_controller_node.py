@@ -33,7 +33,17 @@ def spin(ros_context):
 
     ex = SingleThreadedExecutor(context=ros_context)
     nodes = []
-    t = threading.Thread(target=ex.spin, daemon=True)
+    stopping = threading.Event()
+    errors: list[BaseException] = []
+
+    def run():
+        try:
+            ex.spin()
+        except BaseException as exc:  # noqa: BLE001 - teardown races of rclpy are fine, anything else is not
+            if not stopping.is_set():
+                errors.append(exc)
+
+    t = threading.Thread(target=run, daemon=True)
     started = []
 
     def add(node):
@@ -45,11 +55,13 @@ def spin(ros_context):
         return node
 
     yield add
+    stopping.set()
     ex.shutdown(timeout_sec=2.0)
-    for n in reversed(nodes):
-        n.destroy_node()
     if started:
         t.join(timeout=5.0)
+    for n in reversed(nodes):
+        n.destroy_node()
+    assert not errors, f"the executor failed while the test ran: {errors!r}"
 
 
 class Arm:
