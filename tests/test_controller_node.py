@@ -297,6 +297,23 @@ def test_resync_on_a_measured_jump_and_hold_while_the_arm_reports_an_error(ros_c
     wait_until(lambda: np.allclose(arm.commands()[1][-1], C.Q_HOME, atol=1e-6), 10.0, what="moving after the error")
 
 
+def test_activation_is_refused_while_the_arm_state_is_unknown(ros_context):
+    from rclpy.lifecycle import TransitionCallbackReturn
+
+    ctrl = make_controller(ros_context, autostart=False)
+    try:
+        assert ctrl.trigger_configure() == TransitionCallbackReturn.SUCCESS
+        assert ctrl.trigger_activate() == TransitionCallbackReturn.FAILURE
+        assert ctrl.lifecycle_state == "inactive" and "no joint state" in ctrl.status_dict()["last_rejection"]
+    finally:
+        ctrl.destroy_node()
+
+
+def test_bad_parameters_fail_at_construction_with_the_value(ros_context):
+    with pytest.raises(ValueError, match="'sometimes'"):
+        make_controller(ros_context, out_of_limits="sometimes")
+
+
 def test_without_autostart_an_external_lifecycle_manager_activates_it(ros_context, spin):
     import time
 
