@@ -12,7 +12,8 @@ Publishes (names from ``vivla_ros.constants``):
   published on every change and once a second).
 
 Subscribes ``/franka/joint_command`` (sensor_msgs/JointState: position and, optionally, velocity for the 7
-arm joints, matched by name; reliable depth 1000: publish reliably, ``sim_bridge.node.COMMAND_QOS``) and
+arm joints, matched by name; reliable depth 1000: publish reliably, ``sim_bridge.node.COMMAND_QOS``; the
+physics thread takes these messages itself every step, in order, instead of an executor callback) and
 ``/franka/gripper_command`` (std_msgs/Float64, width in m). Malformed commands (unknown or missing names,
 wrong lengths, NaN/inf) are logged and ignored: they never reach the arm. Each valid command is one 1 kHz
 control cycle for the sim's libfranka-style limit checks (see ``sim_bridge.sim``).
@@ -111,7 +112,6 @@ class SimNode(Node):
         self.sim = FrankaSim(self._params["task"], int(self._params["seed"]), cfg)
         self._lock = threading.Lock()  # guards the inboxes and the request slots below
         self._commands: collections.deque = collections.deque(maxlen=2000)
-        self._command_event = threading.Event()
         self._gripper: float | None = None
         self._request: tuple[str, threading.Event, list] | None = None
         self._rejected = 0  # malformed commands ignored
@@ -198,7 +198,6 @@ class SimNode(Node):
             return
         self._commands.append((q, dq))
         self._received += 1
-        self._command_event.set()
 
     def _on_gripper_command(self, msg: Float64) -> None:
         width = float(msg.data)
@@ -217,7 +216,6 @@ class SimNode(Node):
             if self._request is not None:
                 return False, "another request is in progress"
             self._request = (what, done, result)
-        self._command_event.set()
         if not done.wait(timeout_s):
             return False, f"{what} timed out after {timeout_s}s"
         return result[0]
@@ -399,7 +397,6 @@ class SimNode(Node):
     # ------------------------------------------------------------------ teardown
     def destroy_node(self):
         self._running = False
-        self._command_event.set()
         if self._thread.is_alive() and threading.current_thread() is not self._thread:
             self._thread.join(timeout=5.0)
         if self._cmd_sub is not None:
