@@ -2,9 +2,10 @@
 
 Expert: a red square moving in one of ``num_classes`` directions over T frames. Agent (another "embodiment"):
 a blue disc at a random start, moved along the same direction by ``progress``; its wrist view is a zoomed crop
-around the disc. Proprio = joint configuration ``q(progress) = q0 + progress * D_c`` (D_c: a fixed joint-space
-direction of class c); the action chunk continues along D_c. The class cannot be read from the agent's single
-frame (random start), so the chunk is only predictable from the demo: a one-shot imitation problem in miniature.
+around the disc. Proprio = joint configuration ``q(progress) = q_start + progress * D_c`` (q_start random per
+sample, D_c a fixed joint-space direction of class c); the action chunk continues along D_c. The class can be
+read neither from the agent's single frame (random start) nor from its proprio (random q_start), so the chunk
+direction is only predictable from the demo: a one-shot imitation problem in miniature.
 Latent codes (demo and agent) are a class-dependent pattern of l_z codes in [0, K).
 """
 
@@ -113,9 +114,10 @@ class SyntheticPairs(torch.utils.data.Dataset):
         wr = _canvas(s, rng)  # wrist view: the disc seen close up, offset by where it is in the scene
         _disc(wr, s / 2 + (pa[0] - s / 2) * 0.3, s / 2 + (pa[1] - s / 2) * 0.3, s / 4, (40, 60, 220))
         D = joint_direction(c)
-        q = _Q0 + prog * D
+        q_start = _Q0 + np.r_[rng.normal(scale=0.3, size=7), 0.0].astype(np.float32)  # hides the class in proprio
+        q = q_start + prog * D
         steps = prog + cfg.step * np.arange(1, cfg.chunk_size + 1, dtype=np.float32)
-        actions = _Q0[None] + steps[:, None] * D[None]
+        actions = q_start[None] + steps[:, None] * D[None]
         return {
             "demo_frames": demo,
             "demo_latents": np.tile(codes[None], (n_lat, 1)).astype(np.int64),
