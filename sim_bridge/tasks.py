@@ -79,6 +79,11 @@ class ObjectSpec:
             raise ValueError(f"ObjectSpec.mass must be > 0, got {self.mass!r}")
 
     @property
+    def rgba(self) -> tuple[float, float, float, float] | None:
+        """The colour's rgba (None for a distractor: the layout picks its colour, see PlacedObject.rgba)."""
+        return COLOURS[self.colour] if self.colour is not None else None
+
+    @property
     def half_height(self) -> float:
         return self.size[2] if self.shape == "box" else self.size[1]
 

@@ -306,7 +306,7 @@ def test_other_embodiments_compile_render_and_move(embodiment):
 
 
 def test_core_imports_neither_torch_nor_rclpy():
-    code = ("import sys, sim_bridge.sim, sim_bridge.scene, sim_bridge.tasks, sim_bridge.robots; "
+    code = ("import sys, sim_bridge.sim, sim_bridge.scene, sim_bridge.tasks, sim_bridge.robots, sim_bridge.scripted; "
             "bad = [m for m in ('torch', 'rclpy') if m in sys.modules]; print(bad); sys.exit(1 if bad else 0)")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stdout + r.stderr
