@@ -309,3 +309,63 @@ def test_clear_and_gap_end(stack):
     cleared = op.wait_processed(2)
     assert cleared.layout.dim[0].size == 0 and multiarray_to_processed_demo(cleared) is None
     op.wait_event("cleared")
+
+
+def test_publish_demo_cli_gives_the_same_demo_as_the_file(stack, tmp_path):
+    """`vivla publish-demo FILE` (another process, over DDS) -> the same processed demo as loading FILE."""
+    import os
+    import subprocess
+    import sys
+
+    from rclpy.parameter import Parameter
+
+    repo = Path(__file__).resolve().parent.parent
+    frames = make_frames(16, seed=5)
+    video = tmp_path / "op.avi"
+    _write_ffv1(video, frames, VIDEO_FPS)
+    node, op = stack()
+    assert node.set_parameters([Parameter("demo_file", value=str(video))])[0].successful
+    file_demo = multiarray_to_processed_demo(op.wait_processed(1))
+    env = dict(os.environ, PYTHONPATH=str(repo))
+    proc = subprocess.run([sys.executable, "-m", "vivla_ros.cli", "publish-demo", str(video), "--speed", "0",
+                           "--json", "--wait-result", "30"],
+                          capture_output=True, text=True, timeout=120, env=env, cwd=str(repo))
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summary = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert summary["frames"] == 16 and summary["result"]["event"] == "published"
+    assert summary["result"]["demo_id"] == file_demo.demo_id
+
+    # in this process (its own rclpy context): compressed png frames, real-time pacing (speed 4x)
+    import argparse
+
+    from vivla_ros import publish_demo
+    parser = argparse.ArgumentParser()
+    publish_demo.add_arguments(parser)
+    args = parser.parse_args([str(video), "--compressed", "png", "--speed", "4", "--json", "--wait-result", "30"])
+    assert publish_demo.main(args) == 0
+    published = op.wait_event("published", 3)
+    assert published["demo_id"] == file_demo.demo_id
+    # a file that is not a video: a clear error, exit code 2
+    bad = tmp_path / "notes.txt"
+    bad.write_text("not a video")
+    n_status = len(op.status)
+    assert publish_demo.main(parser.parse_args([str(bad), "--speed", "0", "--wait-s", "5"])) == 2
+    import time
+    time.sleep(0.5)
+    assert len(op.status) == n_status  # nothing was sent: the latched demo is untouched
+
+
+def test_event_queue_bounds_count_and_bytes_and_keeps_control():
+    from vivla_ros.nodes.ingest_node import _EventQueue
+
+    q = _EventQueue(maxlen=4, max_bytes=100)
+    for i in range(3):
+        assert q.put("frame", i, 40)  # the third pushes the first out (bytes)
+    assert len(q) == 2 and q.bytes == 80 and q.dropped_frames == 1
+    assert q.put("control", "end") and q.put("frame", 9, 40)
+    assert [q.get(0) for _ in range(4)] == [("frame", 2), ("control", "end"), ("frame", 9), None]
+    assert q.bytes == 0 and q.take_dropped() == 2 and q.take_dropped() == 0
+    assert not q.put("frame", "huge", 1000) and q.take_dropped() == 1
+    for i in range(8):  # control is never dropped for a frame; bounded at 2 x maxlen
+        assert q.put("control", i)
+    assert not q.put("control", "one too many") and not q.put("frame", "x", 1)

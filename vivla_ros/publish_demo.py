@@ -13,6 +13,7 @@ rendered expert demonstration).
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import sys
 import threading
@@ -194,6 +195,17 @@ def main(args) -> int:
     if args.speed < 0 or (args.fps is not None and not args.fps > 0):
         print(f"vivla publish-demo: --speed={args.speed} must be >= 0 and --fps={args.fps} > 0", file=sys.stderr)
         return 2
+    # open the file and read its first frame before anything is sent (a bad file sends nothing)
+    frames = iter_file_frames(str(path), args.fps, args.bag_topic)
+    try:
+        first = next(frames)
+    except StopIteration:
+        print(f"vivla publish-demo: {path} has no frames to publish", file=sys.stderr)
+        return 2
+    except DemoRefused as exc:
+        print(f"vivla publish-demo: {exc.reason}", file=sys.stderr)
+        return 2
+    frames = itertools.chain([first], frames)
     context = rclpy.Context()
     rclpy.init(context=context)
     node = Node("vivla_publish_demo", context=context)
@@ -214,11 +226,11 @@ def main(args) -> int:
         except ImportError:  # pragma: no cover
             bar = None
         try:
-            summary = pub.publish_frames(iter_file_frames(str(path), args.fps, args.bag_topic), speed=args.speed,
+            summary = pub.publish_frames(frames, speed=args.speed,
                                          control=not args.no_control,
                                          progress=(lambda n: bar.update(1)) if bar is not None else None)
-        except DemoRefused as exc:
-            print(f"vivla publish-demo: {exc.reason}", file=sys.stderr)
+        except DemoRefused as exc:  # the file failed mid-way: discard the partial demo ('clear')
+            print(f"vivla publish-demo: {exc.reason}; sent 'clear'", file=sys.stderr)
             if not args.no_control:
                 pub.send_control("clear")
             return 2

@@ -39,8 +39,9 @@ history (``video_depth``, keep last). A reliable subscription does not match a b
 (e.g. a camera driver with the sensor-data profile); for those, set ``video_reliability:=best_effort``
 (a best-effort subscription matches both kinds of publisher, but then delivery is best effort).
 
-Threads: subscription callbacks only put messages on a bounded queue (``queue_size``; when full the
-oldest frame is dropped and counted, control messages are kept); an assembler thread converts and
+Threads: subscription callbacks only put messages on a bounded queue (``queue_size`` messages,
+``queue_max_bytes`` bytes; when full the oldest frame is dropped and counted in ``n_dropped_frames``,
+control messages are kept); an assembler thread converts and
 validates frames; a processing thread runs resampling + ViSA-Flow + publishing, so the node keeps
 serving (frames of the next demo, control, service, status) while a demo is processed.
 """
@@ -102,8 +103,9 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "video_reliability": ("reliable", "QoS reliability of the frame subscriptions: reliable or best_effort"),
     "video_depth": (100, "QoS history depth of the frame subscriptions"),
     "queue_size": (256, "bound on messages waiting for the assembler thread (oldest frame dropped)"),
+    "queue_max_bytes": (256 * 1024 * 1024, "bound on bytes of frames waiting for the assembler thread"),
 }
-READ_ONLY = ("video_reliability", "video_depth", "queue_size")
+READ_ONLY = ("video_reliability", "video_depth", "queue_size", "queue_max_bytes")
 CONFIG_FIELDS = ("fps", "height", "width", "resize_mode", "max_frames", "max_bytes", "max_duration_s",
                  "max_output_frames", "min_frames", "overflow", "on_non_monotonic", "max_image_side")
 FILE_FIELDS = ("max_file_bytes", "max_file_frames", "allowed_root")
@@ -128,26 +130,39 @@ _PTYPES = {bool: ParameterType.PARAMETER_BOOL, int: ParameterType.PARAMETER_INTE
 
 
 class _EventQueue:
-    """Bounded FIFO of (kind, payload); when full, the oldest *frame* is dropped (control is kept)."""
+    """Bounded FIFO of (kind, payload) by count and by bytes of frame payloads; when full, the oldest
+    *frame* is dropped (and counted); control messages are kept (a flood of them is bounded at 2x)."""
 
-    def __init__(self, maxlen: int):
+    def __init__(self, maxlen: int, max_bytes: int = 256 * 1024 * 1024):
         self.maxlen = int(maxlen)
-        self._items: collections.deque = collections.deque()
+        self.max_bytes = int(max_bytes)
+        self._items: collections.deque = collections.deque()  # (kind, payload, nbytes)
         self._cond = threading.Condition()
+        self.bytes = 0
         self.dropped_frames = 0
 
-    def put(self, kind: str, payload: Any) -> bool:
+    def _drop_oldest_frame(self) -> bool:
+        for i, (k, _, nb) in enumerate(self._items):
+            if k == "frame":
+                del self._items[i]
+                self.bytes -= nb
+                self.dropped_frames += 1
+                return True
+        return False
+
+    def put(self, kind: str, payload: Any, nbytes: int = 0) -> bool:
         with self._cond:
-            if len(self._items) >= self.maxlen:
-                for i, (k, _) in enumerate(self._items):
-                    if k == "frame":
-                        del self._items[i]
-                        self.dropped_frames += 1
-                        break
-                else:
-                    if kind == "frame" or len(self._items) >= 2 * self.maxlen:
-                        return False  # full of control messages: refuse the new one
-            self._items.append((kind, payload))
+            if nbytes > self.max_bytes:
+                self.dropped_frames += 1
+                return False
+            while self._items and (self.bytes + nbytes > self.max_bytes):
+                if not self._drop_oldest_frame():
+                    break
+            if len(self._items) >= self.maxlen and not self._drop_oldest_frame():
+                if kind == "frame" or len(self._items) >= 2 * self.maxlen:
+                    return False  # full of control messages: refuse the new one
+            self._items.append((kind, payload, nbytes))
+            self.bytes += nbytes
             self._cond.notify()
             return True
 
@@ -155,7 +170,11 @@ class _EventQueue:
         with self._cond:
             if not self._items:
                 self._cond.wait(timeout)
-            return self._items.popleft() if self._items else None
+            if not self._items:
+                return None
+            kind, payload, nb = self._items.popleft()
+            self.bytes -= nb
+            return kind, payload
 
     def take_dropped(self) -> int:
         with self._cond:
@@ -194,7 +213,7 @@ class IngestNode(Node):
         self._pub_status = self.create_publisher(String, C.TOPIC_DEMO_STATUS, STATUS_QOS)
         self._pub_processed = self.create_publisher(UInt8MultiArray, C.TOPIC_DEMO_PROCESSED, PROCESSED_QOS)
 
-        self._queue = _EventQueue(self._p("queue_size"))
+        self._queue = _EventQueue(self._p("queue_size"), self._p("queue_max_bytes"))
         self._jobs: collections.deque = collections.deque()
         self._jobs_cond = threading.Condition()
         self._stop = threading.Event()
@@ -301,7 +320,7 @@ class IngestNode(Node):
     def _enqueue_frame(self, kind: str, msg, info) -> None:
         recv_ns = self.get_clock().now().nanoseconds
         self._last_frame_t = time.monotonic()
-        self._queue.put("frame", (kind, msg, recv_ns, self._source_ns(info)))
+        self._queue.put("frame", (kind, msg, recv_ns, self._source_ns(info)), len(msg.data))
 
     def _on_image(self, msg: Image, info) -> None:
         self._enqueue_frame("raw", msg, info or {})
