@@ -408,8 +408,8 @@ class SimNode(Node):
 def _stamp(t: float):
     from builtin_interfaces.msg import Time
 
-    sec = int(math.floor(t))
-    return Time(sec=sec, nanosec=int(round((t - sec) * 1e9)) % 1_000_000_000)
+    ns = int(round(t * 1e9))  # round once, then split: never 1 s early just below a whole second
+    return Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
 
 
 def camera_info(header, width: int, height: int, fovy_deg: float) -> CameraInfo:
