@@ -73,6 +73,7 @@ def main(argv=None) -> int:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--log-every", type=int, default=10)
     p.add_argument("--ckpt-every", type=int, default=250)
+    p.add_argument("--config", default="", help="JSON of LATConfig.tiny overrides, e.g. '{\"img_size\": 32}'")
     p.add_argument("--max-minutes", type=float, default=0.0, help="stop (and save) after this wall time (0 = off)")
     args = p.parse_args(argv)
 
@@ -85,7 +86,7 @@ def main(argv=None) -> int:
 
     torch.set_num_threads(max(1, args.threads))
     torch.manual_seed(args.seed)
-    cfg = LATConfig.tiny()
+    cfg = LATConfig.tiny(**(json.loads(args.config) if args.config else {}))
     ds = open_lat_dataset(args.data, cfg.frame_gap)
     model = LatentActionTokenizer(cfg)
     trainer = LATTrainer(model, seed=args.seed)
@@ -93,7 +94,7 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     meta = {"command": " ".join([Path(sys.argv[0]).name] + sys.argv[1:]), "data": str(args.data),
             "data_seed": data_seed(args.data), "seed": args.seed, "git_revision": git_revision(),
-            "pairs": len(ds), "preset": "tiny"}
+            "pairs": len(ds), "preset": "tiny", "overrides": json.loads(args.config) if args.config else {}}
     from tqdm import tqdm
 
     rng = np.random.default_rng(args.seed)

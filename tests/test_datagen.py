@@ -73,10 +73,14 @@ def test_datagen_dataset_and_readers(tmp_path):
     assert a["count"] > 20
 
     # resumable: a second run writes nothing new
-    before = (out / "train" / "touch_red.hdf5").stat().st_size
+    def demos():
+        with h5py.File(out / "train" / "touch_red.hdf5", "r") as h:
+            return sorted((d, int(h["data"][d].attrs["seed"])) for d in h["data"])
+
+    before = demos()
     assert datagen_cli.main(args) == 0
     assert json.loads((out / "manifest.json").read_text())["results"][0]["written"] == 0
-    assert (out / "train" / "touch_red.hdf5").stat().st_size == before
+    assert demos() == before
 
     from models.dataset import LATPairDataset, PolicyDataset
     from models.lat.config import LATConfig
