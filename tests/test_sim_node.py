@@ -215,3 +215,27 @@ def test_lockstep_advances_one_step_per_command(sim_and_probe):
     wait_until(lambda: abs(node.sim.time - t0 - n * C.SIM_TIMESTEP_S) < 1e-9, 10.0, what=f"{n} lockstep steps")
     time.sleep(0.2)
     assert abs(node.sim.time - t0 - n * C.SIM_TIMESTEP_S) < 1e-9 and node.sim.error is None
+
+
+def test_lockstep_runs_are_deterministic_for_a_seed(ros_context, executor):
+    """Same seed, same command stream over DDS in lockstep: bit-identical physics."""
+    probe = Probe(ros_context, executor)
+    finals = []
+    try:
+        for _ in range(2):
+            node = make_sim(ros_context, executor, lockstep=True, camera_rate=0.0, task="push_red_to_green", seed=4)
+            wait_until(lambda: probe.cmd.get_subscription_count() > 0, 10.0, what="command subscription matched")
+            n0 = node._received
+            traj = list(min_jerk(Q_HOME, Q_HOME + np.array([0.3, 0.3, 0.0, -0.3, 0.0, 0.3, 0.0]), 300))
+            for q, dq in traj:
+                probe.send(q, dq)
+            wait_until(lambda: node._received - n0 == len(traj) and abs(node.sim.time - len(traj) * 1e-3) < 1e-9,
+                       20.0, what="all lockstep commands consumed")
+            time.sleep(0.1)
+            finals.append(node.sim.data.qpos.copy())
+            executor.remove_node(node)
+            node.destroy_node()
+            wait_until(lambda: probe.cmd.get_subscription_count() == 0, 10.0, what="old subscription gone")
+    finally:
+        executor.remove_node(probe.node)
+    assert np.array_equal(finals[0], finals[1])
