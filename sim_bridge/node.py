@@ -151,6 +151,16 @@ class SimNode(Node):
             f"rtf={self._params['real_time_factor']} lockstep={self._params['lockstep']} "
             f"image={self._params['image_width']}x{self._params['image_height']}@{self._params['camera_rate']}Hz")
 
+    @property
+    def commands_received(self) -> int:
+        """Valid joint commands received so far."""
+        return self._received
+
+    @property
+    def commands_rejected(self) -> int:
+        """Malformed commands ignored so far."""
+        return self._rejected
+
     # ------------------------------------------------------------------ parameters
     @staticmethod
     def _validate(p: dict) -> None:
@@ -196,6 +206,10 @@ class SimNode(Node):
         if not (np.all(np.isfinite(q)) and np.all(np.isfinite(dq))):
             self._reject(f"non-finite values in position={list(msg.position)} velocity={list(msg.velocity)}")
             return
+        if len(self._commands) == self._commands.maxlen:
+            self.get_logger().error(f"sim is {len(self._commands)} commands behind its command stream: dropping the "
+                                    "oldest (the arm will see a jump); stream no faster than the sim's /clock",
+                                    throttle_duration_sec=1.0)
         self._commands.append((q, dq))
         self._received += 1
 

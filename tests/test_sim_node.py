@@ -154,7 +154,7 @@ def test_jump_command_triggers_error_state_and_clear_and_reset(sim_and_probe):
     held = probe.q()[:7].copy()
     for q, dq in traj[101:]:  # ignored while in error
         probe.send(q, dq)
-    wait_until(lambda: node._received >= len(traj), 20.0, what="all commands delivered")
+    wait_until(lambda: node.commands_received >= len(traj), 20.0, what="all commands delivered")
     time.sleep(0.3)
     assert np.abs(probe.q()[:7] - held).max() < 0.02 and node.sim.error
     r = probe.call(SERVICE_SIM_CLEAR_ERROR)
@@ -192,7 +192,7 @@ def test_malformed_commands_are_ignored_and_node_keeps_running(sim_and_probe):
     msg = JointState(name=list(C.ARM_JOINTS), position=list(Q_HOME), velocity=[0.0] * 3)  # wrong velocity length
     probe.cmd.publish(msg)
     probe.grip.publish(Float64(data=float("inf")))
-    wait_until(lambda: node._rejected >= 5, 10.0, what="5 rejected commands")
+    wait_until(lambda: node.commands_rejected >= 5, 10.0, what="5 rejected commands")
     n = probe.counts["js"]
     wait_until(lambda: probe.counts["js"] > n + 10, 10.0, what="joint states still flowing")
     assert node.sim.error is None and probe.latest["error"] == ""
@@ -225,11 +225,11 @@ def test_lockstep_runs_are_deterministic_for_a_seed(ros_context, executor):
         for _ in range(2):
             node = make_sim(ros_context, executor, lockstep=True, camera_rate=0.0, task="push_red_to_green", seed=4)
             wait_until(lambda: probe.cmd.get_subscription_count() > 0, 10.0, what="command subscription matched")
-            n0 = node._received
+            n0 = node.commands_received
             traj = list(min_jerk(Q_HOME, Q_HOME + np.array([0.3, 0.3, 0.0, -0.3, 0.0, 0.3, 0.0]), 300))
             for q, dq in traj:
                 probe.send(q, dq)
-            wait_until(lambda: node._received - n0 == len(traj) and abs(node.sim.time - len(traj) * 1e-3) < 1e-9,
+            wait_until(lambda: node.commands_received - n0 == len(traj) and abs(node.sim.time - len(traj) * 1e-3) < 1e-9,
                        20.0, what="all lockstep commands consumed")
             time.sleep(0.1)
             finals.append(node.sim.data.qpos.copy())
