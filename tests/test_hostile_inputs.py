@@ -459,3 +459,66 @@ def test_demo_assembler_bounded_under_hostile_frames(frames):
         assert exc.reason
     else:
         assert raw.frames.shape[1:] == (16, 16, 3) and np.all(np.diff(raw.stamps_ns) > 0)
+
+
+# ================================================================================ running nodes over DDS
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory):
+    """sim + controller + ingest + policy (the real tiny ViVLA policy) as child processes, in a private domain."""
+    import os
+
+    import torch
+
+    from vivla_ros.bench.reliability import Harness, make_tiny_policy_checkpoint
+
+    torch.set_num_threads(1)
+    work = tmp_path_factory.mktemp("hostile_stack")
+    ckpt = make_tiny_policy_checkpoint(work / "policy_tiny")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("ROS_DOMAIN_ID", str(150 + (os.getpid() + 40) % 80))
+        mp.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+        h = Harness(checkpoint=str(ckpt), log_dir=str(work / "logs"))
+        try:
+            assert h.controller_serving(timeout_s=30.0), "controller not serving at start"
+            h.clear_sim_error()
+            yield h
+        finally:
+            h.close()
+
+
+def _check_stack_after(h, results, rss_before, max_growth_mb):
+    for topic, r in results.items():
+        assert r["sent"] > 0, (topic, r)
+        assert r["all_batches_ok"], (topic, r)  # every node alive and answering a good input after each batch
+        assert sorted(r["nodes_alive_after"]) == sorted(h.kinds), (topic, r)
+    assert h.watch.monitor.n_violations == 0, h.watch.monitor.summary()
+    assert not h.watch.limit_errors(), h.watch.limit_errors()
+    rss_after = h.rss.sample()
+    for node, mb in rss_before.items():
+        assert rss_after.get(node, 0.0) - mb < max_growth_mb, (node, mb, rss_after)
+    for node in h.kinds:
+        assert h.alive(node), h.stack.log_tail(node)
+
+
+def test_hostile_messages_on_every_subscribed_topic(stack):
+    """One batch of malformed messages on each topic the stack subscribes to; after each batch every node is
+    alive and serving, the command stream stays within the limits, memory stays bounded."""
+    from vivla_ros.bench.hostile import HOSTILE_TOPICS
+    from vivla_ros.bench.reliability import hostile_batches
+
+    h = stack
+    rss_before = h.rss.sample()
+    res = hostile_batches(h, list(HOSTILE_TOPICS), batches=1, per_batch=12, seed=1, time_budget_s=75.0)
+    assert set(res) == set(HOSTILE_TOPICS), f"time budget ran out after {list(res)}"
+    _check_stack_after(h, res, rss_before, max_growth_mb=300.0)
+
+
+@pytest.mark.slow
+def test_hostile_messages_long(stack):
+    from vivla_ros.bench.hostile import HOSTILE_TOPICS
+    from vivla_ros.bench.reliability import hostile_batches
+
+    h = stack
+    rss_before = h.rss.sample()
+    res = hostile_batches(h, list(HOSTILE_TOPICS), batches=5, per_batch=40, seed=2, time_budget_s=400.0)
+    _check_stack_after(h, res, rss_before, max_growth_mb=300.0)

@@ -130,7 +130,9 @@ def hostile_joint_state(rng, ctx=None):
 
     m = JointState()
     names = list(C.ALL_JOINTS)
-    q = list(np.asarray(C.Q_HOME, float)) + [0.04, 0.04]
+    # positions are the true measured ones (ctx["q"]) where a message stays readable: malformed, never a spoof
+    q_true = ctx.get("q") if ctx else None
+    q = list(np.asarray(C.Q_HOME if q_true is None else q_true, float)[:7]) + [0.04, 0.04]
     kind = _pick(rng, ["nan", "inf", "short_pos", "long_names", "unknown", "empty", "dup", "absurd", "vel_nan",
                        "huge"])
     if kind in ("nan", "inf"):
@@ -158,7 +160,8 @@ def hostile_joint_state(rng, ctx=None):
 
 
 def hostile_joint_command(rng, ctx=None):
-    """Malformed commands straight to the robot (sim): wrong names/lengths, NaN/inf."""
+    """Malformed commands straight to the robot (sim): wrong names/lengths, NaN/inf. Stamp 0 (the controller
+    stamps every command; the watch tells them apart by that)."""
     from sensor_msgs.msg import JointState
 
     m = hostile_joint_state(rng, ctx)
@@ -371,7 +374,6 @@ HOSTILE_TOPICS: dict[str, tuple[str, str, object, tuple[str, ...]]] = {
     C.TOPIC_JOINT_STATES: ("JointState", "reliable", hostile_joint_state, ("controller", "policy")),
     C.TOPIC_ACTION_CHUNK: ("JointTrajectory", "reliable", hostile_trajectory, ("controller",)),
     C.TOPIC_TARGET_POSE: ("PoseStamped", "reliable", hostile_pose, ("controller",)),
-    C.TOPIC_ARM_ERROR: ("String", "latched", hostile_error_string, ("controller",)),
     C.TOPIC_JOINT_COMMAND: ("JointState", "reliable", hostile_joint_command, ("sim",)),
     C.TOPIC_GRIPPER_COMMAND: ("Float64", "reliable", hostile_gripper, ("sim",)),
     C.TOPIC_AGENTVIEW_IMAGE: ("Image", "best_effort", hostile_image, ("policy",)),
@@ -384,11 +386,18 @@ HOSTILE_TOPICS: dict[str, tuple[str, str, object, tuple[str, ...]]] = {
 }
 
 
+#: well-formed messages from an unauthorised publisher (spoofing): every String on /franka/error is a valid arm
+#: error report; measured separately (``vivla bench reliability``: ``spoofing``), the cure is DDS security
+SPOOF_TOPICS: dict[str, tuple[str, str, object, tuple[str, ...]]] = {
+    C.TOPIC_ARM_ERROR: ("String", "latched", hostile_error_string, ("controller",)),
+}
+
+
 def make_publisher(node, topic: str):
     """A publisher on ``topic`` with the type and a QoS that matches the stack's subscription."""
-    type_name, qos_kind, _, _ = HOSTILE_TOPICS[topic]
+    type_name, qos_kind, _, _ = HOSTILE_TOPICS.get(topic) or SPOOF_TOPICS[topic]
     return node.create_publisher(_types()[type_name], topic, _qos(qos_kind))
 
 
 def generate(topic: str, rng, ctx=None):
-    return HOSTILE_TOPICS[topic][2](rng, ctx)
+    return (HOSTILE_TOPICS.get(topic) or SPOOF_TOPICS[topic])[2](rng, ctx)

@@ -55,6 +55,8 @@ from vivla_ros.core.limit_monitor import CommandLimitMonitor
 
 #: sim (libfranka-style) errors that only an out-of-limit command causes, whatever the timing
 SIM_LIMIT_ERRORS = ("position_limits_violation",)
+#: s after an arm error is cleared during which the command stream is not refereed yet (see Watch._on_cmd)
+ARM_ERROR_GRACE_S = 0.3
 #: sim errors that a bad command stream causes, but also commands lost or a stream paused > stream_gap_s (50 ms)
 #: on the way to the sim while the arm moves (a paused stream restarts at rest, and its first command must lie
 #: within 0.02 rad of the *measured* arm): reported separately as timing errors; the command stream itself is
@@ -122,10 +124,14 @@ class Watch:
         self.cmd_last_dq: np.ndarray | None = None
         self.cmd_last_moving_wall = 0.0
         self.cmd_resyncs = 0
+        self.foreign_cmds = 0
+        self.cmds_during_arm_error = 0
+        self.arm_error_wall = -1e9
         self.cmd_log: deque = deque(maxlen=60000)  # (wall, stamp, max|dq|)
         self.js_n = 0
         self.js_last_wall = 0.0
         self.js_q: np.ndarray | None = None
+        self.js_recent: deque = deque(maxlen=50)  # the last measured arm positions
         self.js_stamp = 0.0
         self.js_stamp_gaps = 0
         self.ctrl: dict = {}
@@ -166,6 +172,9 @@ class Watch:
     # ------------------------------------------------------------------ callbacks
     def _on_cmd(self, msg) -> None:
         wall = time.monotonic()
+        if msg.header.stamp.sec == 0 and msg.header.stamp.nanosec == 0:
+            self.foreign_cmds += 1  # not the controller's (it stamps every command): the suite's own hostile ones
+            return
         try:
             idx = [list(msg.name).index(j) for j in C.ARM_JOINTS]
             q = np.array([msg.position[i] for i in idx], float)
@@ -176,12 +185,24 @@ class Watch:
             return
         stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
         with self.lock:
-            if self.cmd_last_q is not None and self.js_q is not None:
-                jump = float(np.max(np.abs(q - self.cmd_last_q)))
-                # a resync: the command moves onto the measured position (the robot is there): not a jump
-                if jump > 0.02 and float(np.max(np.abs(q - self.js_q))) < 0.02:
-                    self.cmd_resyncs += 1
+            if self.arm_error or wall - self.arm_error_wall < ARM_ERROR_GRACE_S:
+                # the arm ignores commands in an error state and the controller follows its measured pose (so the
+                # stream restarts from rest once cleared): not refereed; positions must still be within limits
+                self.cmds_during_arm_error += 1
+                self.monitor.reset_chain()
+                if np.any(q < np.asarray(C.Q_MIN) - 1e-4) or np.any(q > np.asarray(C.Q_MAX) + 1e-4):
+                    self.monitor.add(stamp, q)
                     self.monitor.reset_chain()
+                self.cmd_n += 1
+                self.cmd_last_wall = wall
+                self.cmd_last_q, self.cmd_last_dq = q, dq
+                return
+            if not np.any(dq) and self.cmd_last_q is not None and np.any(q != self.cmd_last_q) and any(
+                    float(np.max(np.abs(q - m))) < 1e-9 for m in self.js_recent):
+                # a resync / restart at rest: the command *is* a measured arm position (exactly: the controller
+                # reset onto the joint state it received), at zero velocity: the robot is there, not a jump
+                self.cmd_resyncs += 1
+                self.monitor.reset_chain()
             self.monitor.add(stamp, q)
             self.cmd_n += 1
             self.cmd_last_wall = wall
@@ -204,6 +225,7 @@ class Watch:
             if self.js_n and 0 < stamp - self.js_stamp > 3 * 1 / 250:
                 self.js_stamp_gaps += 1
             self.js_n += 1
+            self.js_recent.append(q)
             self.js_last_wall = time.monotonic()
             self.js_q, self.js_stamp = q, stamp
 
@@ -237,6 +259,8 @@ class Watch:
 
     def _on_err(self, msg) -> None:
         with self.lock:
+            if msg.data != self.arm_error:
+                self.arm_error_wall = time.monotonic()
             self.arm_error = msg.data
             if msg.data and (not self.arm_errors or self.arm_errors[-1][1] != msg.data):
                 self.arm_errors.append((time.monotonic(), msg.data))
@@ -361,15 +385,15 @@ def stack_specs(kinds: tuple[str, ...], checkpoint: str | None, *, sim_time: boo
     if "controller" in kinds:
         specs.append(NodeSpec("controller", params={"watchdog_timeout": 0.5, "use_sim_time": sim_time,
                                                     **(controller_params or {})},
-                              ros_args=("--log-level", "fatal")))
+                              ros_args=("--log-level", "error")))
     if "ingest" in kinds:
         specs.append(NodeSpec("ingest", params={"preprocess": "identity", "height": 64, "width": 64,
-                                                "end_gap_s": 0.0}, ros_args=("--log-level", "fatal")))
+                                                "end_gap_s": 0.0}, ros_args=("--log-level", "error")))
     if "policy" in kinds:
         specs.append(NodeSpec("policy", params={"checkpoint": str(checkpoint), "max_obs_age_s": 1.5,
                                                 "replan_fraction": 0.5, "use_sim_time": sim_time,
                                                 **(policy_params or {})},
-                              ros_args=("--log-level", "fatal")))
+                              ros_args=("--log-level", "error")))
     return specs
 
 
@@ -394,6 +418,8 @@ class Harness:
             raise
         self.rss = RssSampler(self.stack)
         self.ctx = {"q": None, "now": 0.0}
+        #: arm errors recovered with /sim/clear_error (see clear_sim_error)
+        self.recovered_errors: list[str] = []
 
     # ------------------------------------------------------------------ control of nodes
     def kill(self, label: str) -> None:
@@ -413,6 +439,7 @@ class Harness:
         err = self.watch.arm_error
         if not err or "sim" not in self.kinds or not self.alive("sim"):
             return ""
+        self.recovered_errors.append(err)
         try:
             self.stack.call(Trigger, "/sim/clear_error", timeout_s=timeout_s)
         except Exception:  # noqa: BLE001 - reported by the caller through the error string
@@ -464,7 +491,7 @@ class Harness:
         n0 = self.watch.js_n
         return wait_for(lambda: self.watch.js_n >= n0 + 5, timeout_s)
 
-    def controller_serving(self, timeout_s: float = 5.0) -> bool:
+    def controller_serving(self, timeout_s: float = 8.0) -> bool:
         """Alive, active, streaming, and a good chunk gets accepted."""
         if "controller" not in self.kinds or not self.alive("controller"):
             return False
@@ -475,13 +502,18 @@ class Harness:
         from vivla_ros.bench.hostile import good_trajectory
 
         acc0 = w.ctrl_stats().get("chunks_accepted", 0)
-        ctx = self.refresh_ctx()
-        if ctx["q"] is None:
-            return False
-        w.publisher(C.TOPIC_ACTION_CHUNK).publish(good_trajectory(ctx["q"], ctx["now"], amplitude=0.02))
-        return wait_for(lambda: w.ctrl_stats().get("chunks_accepted", 0) > acc0, timeout_s)
+        t_end = time.monotonic() + timeout_s
+        while time.monotonic() < t_end:
+            self.clear_sim_error()  # a timing error of the arm meanwhile (recorded): the controller refuses chunks
+            ctx = self.refresh_ctx()
+            if ctx["q"] is not None:
+                # stamp 0: "now" on arrival, so a loaded machine's latency cannot make the good chunk stale
+                w.publisher(C.TOPIC_ACTION_CHUNK).publish(good_trajectory(ctx["q"], 0.0, amplitude=0.02))
+            if wait_for(lambda: w.ctrl_stats().get("chunks_accepted", 0) > acc0, min(1.5, timeout_s)):
+                return True
+        return False
 
-    def ingest_serving(self, timeout_s: float = 5.0) -> bool:
+    def ingest_serving(self, timeout_s: float = 8.0) -> bool:
         from std_msgs.msg import String
 
         if "ingest" not in self.kinds or not self.alive("ingest"):
@@ -490,7 +522,7 @@ class Harness:
         self.watch.publisher(C.TOPIC_DEMO_CONTROL).publish(String(data="clear"))
         return wait_for(lambda: any(d.get("event") == "cleared" for d in self.watch.demo_since(t0)), timeout_s)
 
-    def policy_serving(self, timeout_s: float = 8.0, need_chunks: bool = True) -> bool:
+    def policy_serving(self, timeout_s: float = 10.0, need_chunks: bool = True) -> bool:
         """Alive, answers a good instruction, and (with demo + fresh inputs) publishes chunks again."""
         if "policy" not in self.kinds or not self.alive("policy"):
             return False
@@ -531,7 +563,7 @@ def hostile_batches(h: Harness, topics: list[str], batches: int, per_batch: int,
     """
     from std_msgs.msg import String
 
-    from vivla_ros.bench.hostile import HOSTILE_TOPICS, generate
+    from vivla_ros.bench.hostile import HOSTILE_TOPICS, SPOOF_TOPICS, generate
 
     rng = np.random.default_rng(seed)
     out: dict = {}
@@ -539,7 +571,7 @@ def hostile_batches(h: Harness, topics: list[str], batches: int, per_batch: int,
     nodes = check_nodes or h.kinds
     for topic in topics:
         pub = h.watch.publisher(topic)
-        sent, ok_all, alive = 0, True, []
+        sent, ok_all, alive, arm_errors = 0, True, [], []
         for b in range(batches):
             if time.monotonic() > t_end:
                 break
@@ -552,10 +584,15 @@ def hostile_batches(h: Harness, topics: list[str], batches: int, per_batch: int,
             time.sleep(0.3)
             if topic == C.TOPIC_ARM_ERROR:  # the latched error topic: give the sim's own value back
                 pub.publish(String(data=""))
+                time.sleep(0.2)
+            n_err = len(h.recovered_errors)
+            h.clear_sim_error()  # a timing error of the arm (see SIM_TIMING_ERRORS): recover, record
             alive = [n for n in nodes if h.serving(n)]
+            arm_errors += h.recovered_errors[n_err:]
             ok_all = ok_all and len(alive) == len(nodes)
-        out[topic] = {"sent": sent, "nodes_alive_after": alive, "subscribers": list(HOSTILE_TOPICS[topic][3]),
-                      "all_batches_ok": ok_all}
+        subs = (HOSTILE_TOPICS.get(topic) or SPOOF_TOPICS[topic])[3]
+        out[topic] = {"sent": sent, "nodes_alive_after": alive, "subscribers": list(subs),
+                      "all_batches_ok": ok_all, "arm_errors_recovered": arm_errors}
     return out
 
 
@@ -819,6 +856,39 @@ def fault_dds_load(h: Harness, duration_s: float = 4.0, msg_bytes: int = 2_000_0
                   nodes_serving_after=alive, limit_violations=viol)
 
 
+def spoofed_arm_error(h: Harness, n: int = 12, seed: int = 0) -> dict:
+    """Well-formed arm-error reports from an unauthorised publisher on /franka/error (not malformed input: a
+    spoof). Measures the command-stream violations it causes; the cure is DDS access control (SROS2)."""
+    from std_msgs.msg import String
+
+    from vivla_ros.bench.hostile import generate
+
+    w = h.watch
+    with w.lock:
+        v0, d0 = w.monitor.n_violations, w.cmds_during_arm_error
+    e0 = len(h.recovered_errors)
+    rng = np.random.default_rng(seed)
+    pub = w.publisher(C.TOPIC_ARM_ERROR)
+    h.send_demo_and_instruction()
+    wait_tracking(h, 15.0)
+    for _ in range(n):
+        pub.publish(generate(C.TOPIC_ARM_ERROR, rng))
+        time.sleep(0.05)
+    pub.publish(String(data=""))
+    time.sleep(1.0)
+    h.clear_sim_error()
+    serving = h.controller_serving()
+    with w.lock:
+        viol = w.monitor.n_violations - v0
+        skipped = w.cmds_during_arm_error - d0
+    return {"topic": C.TOPIC_ARM_ERROR, "sent": n + 1, "controller_serving_after": serving,
+            "command_limit_violations": viol, "commands_not_refereed": skipped,
+            "arm_errors_caused": h.recovered_errors[e0:],
+            "note": "a spoofed arm error makes the controller follow the measured pose (a command discontinuity for "
+                    "an arm that is not in error); mitigation: SROS2 permissions (only the robot driver may publish "
+                    f"{C.TOPIC_ARM_ERROR})"}
+
+
 # ------------------------------------------------------------------------------------------ checkpoints
 def corrupt_checkpoints(good: Path, out_dir: Path) -> dict[str, Path]:
     """Variants of a good policy checkpoint: truncated, bit-flipped, wrong shapes, pickle, huge config, ..."""
@@ -1001,6 +1071,8 @@ def run(args) -> dict:
     sim_errors: list[str] = []
     notes: list[str] = []
     arm_errors: list[dict] = []
+    spoof: dict = {}
+    spoof_violations = 0
     work = Path(tempfile.mkdtemp(prefix="vivla_reliability_"))
     try:
         ckpt = make_tiny_policy_checkpoint(work / "policy_tiny")
@@ -1029,6 +1101,13 @@ def run(args) -> dict:
                     rss_after = dict(h.rss.sample())
                     notes.append("rss growth over the hostile batches (MB): " + json.dumps(
                         {k: round(rss_after.get(k, 0) - v, 1) for k, v in rss_before.items()}))
+                if want("spoofing"):
+                    with h.watch.lock:
+                        v_before = h.watch.monitor.n_violations
+                    spoof = spoofed_arm_error(h)
+                    spoof_violations = spoof["command_limit_violations"]
+                    with h.watch.lock:  # kept out of limit_violations, reported under "spoofing"
+                        h.watch.monitor.n_violations = v_before
                 cases = [("policy_killed_mid_chunk", lambda: fault_policy_killed(h)),
                          ("camera_stall", lambda: fault_camera_stall(h)),
                          ("chunks_late", lambda: fault_chunk_timing(h, "late")),
@@ -1086,6 +1165,7 @@ def run(args) -> dict:
         "faults_survived": sum(f["survived"] for f in faults),
         "hostile_messages": hostile,
         "hostile_messages_sent": sum(v["sent"] for v in hostile.values()),
+        "spoofing": spoof,
         "limit_violations": int(violations),
         "arm_errors": {"count": len(sim_errors),
                        "position_or_start_pose": sum(any(k in e for k in SIM_LIMIT_ERRORS) for e in sim_errors),
