@@ -131,9 +131,17 @@ def test_record_cli_duration(tmp_path):
     out = tmp_path / "cli_bag"
     env = dict(os.environ, PYTHONPATH=str(REPO))
     proc = subprocess.run([sys.executable, "-m", "vivla_ros.cli", "record", "--out", str(out), "--duration", "1.5",
-                           "--json"], capture_output=True, text=True, timeout=90, env=env, cwd=str(REPO))
+                           "--json", "--root", str(tmp_path)], capture_output=True, text=True, timeout=90, env=env,
+                          cwd=str(REPO))
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert (out / "metadata.yaml").is_file()
-    proc = subprocess.run([sys.executable, "-m", "vivla_ros.cli", "record", "--out", str(out), "--duration", "1"],
-                          capture_output=True, text=True, timeout=90, env=env, cwd=str(REPO))
+    proc = subprocess.run([sys.executable, "-m", "vivla_ros.cli", "record", "--out", str(out), "--duration", "1",
+                           "--root", str(tmp_path)], capture_output=True, text=True, timeout=90, env=env, cwd=str(REPO))
     assert proc.returncode == 2 and "already exists" in proc.stderr
+    # --out must resolve inside the run folder (--root, default the current folder): no writing elsewhere
+    for bad in (str(tmp_path / ".." / "escaped_bag"), "/etc/vivla_bag"):
+        proc = subprocess.run([sys.executable, "-m", "vivla_ros.cli", "record", "--out", bad, "--duration", "1",
+                               "--root", str(tmp_path)], capture_output=True, text=True, timeout=90, env=env,
+                              cwd=str(REPO))
+        assert proc.returncode == 2 and "outside the run folder" in proc.stderr, proc.stderr[-500:]
+    assert not (tmp_path.parent / "escaped_bag").exists()

@@ -281,6 +281,8 @@ class TopicRecorder:
 # ---------------------------------------------------------------------- CLI
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default=None, help="bag folder to create (default bags/vivla_<date>_<time>)")
+    parser.add_argument("--root", default=".", help="run folder: --out must resolve inside it (default: the current "
+                                                    "folder; symlinks and .. are resolved first)")
     parser.add_argument("--topics", nargs="+", default=None, metavar="TOPIC",
                         help="topics to record (default: the stack's topics, see STACK_TOPICS)")
     parser.add_argument("--all", action="store_true", help="record every topic seen")
@@ -299,6 +301,13 @@ def main(args) -> int:
         print(f"vivla record: --duration={args.duration} and --max-mb={args.max_mb} must be >= 0", file=sys.stderr)
         return 2
     out = args.out or f"bags/vivla_{time.strftime('%Y%m%d_%H%M%S')}"
+    from vivla_ros.core.paths import PathRefused, resolve_inside
+
+    try:
+        out = resolve_inside(out, getattr(args, "root", None) or ".", what="--out")
+    except PathRefused as exc:
+        print(f"vivla record: {exc}", file=sys.stderr)
+        return 2
     try:
         recorder = BagRecorder(out, storage=args.storage,
                                max_bytes=int(args.max_mb * 1e6) if args.max_mb > 0 else None)

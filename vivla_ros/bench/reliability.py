@@ -1023,8 +1023,8 @@ def fault_disk_full(h: Harness | None, record_s: float = 6.0) -> dict:
         v0 = h.limit_violations() if h else 0
         t0 = time.monotonic()
         env = dict(os.environ)
-        proc = subprocess.Popen([sys.executable, "-m", "vivla_ros.cli", "record", "--out", str(out),
-                                 "--duration", str(record_s)], env=env, stdout=subprocess.PIPE,
+        proc = subprocess.Popen([sys.executable, "-m", "vivla_ros.cli", "record", "--out", str(out), "--root",
+                                 str(root), "--duration", str(record_s)], env=env, stdout=subprocess.PIPE,
                                 stderr=subprocess.STDOUT, cwd=str(Path(__file__).resolve().parents[2]))
         try:
             text, _ = proc.communicate(timeout=record_s + 60)
