@@ -369,3 +369,40 @@ def test_event_queue_bounds_count_and_bytes_and_keeps_control():
     for i in range(8):  # control is never dropped for a frame; bounded at 2 x maxlen
         assert q.put("control", i)
     assert not q.put("control", "one too many") and not q.put("frame", "x", 1)
+
+
+def test_hostile_batch_then_good_demo(stack):
+    """A seeded batch of random messages on every input topic; the node keeps serving."""
+    from sensor_msgs.msg import CompressedImage, Image
+
+    node, op = stack(max_frames=64)
+    rng = np.random.default_rng(123)
+    encodings = ["rgb8", "bgr8", "mono8", "rgba8", "16UC1", "", "x" * 300, "RGB8"]
+    controls = ["start", "end", "clear", "START ", "stop", "", "\x00\x01", "é" * 500, "end" * 1000, "{json}"]
+    for i in range(60):
+        kind = i % 3
+        if kind == 0:
+            w, h = int(rng.integers(0, 70)), int(rng.integers(0, 70))
+            lie = rng.integers(0, 3)
+            msg = Image(encoding=str(rng.choice(encodings)), width=w if lie else 10 ** 6, height=h,
+                        step=int(rng.integers(0, 250)), data=rng.integers(0, 256, int(rng.integers(0, 5000)),
+                                                                       dtype=np.uint8).tobytes())
+            msg.header.stamp.sec = int(rng.integers(0, 3))
+            op.video.publish(msg)
+        elif kind == 1:
+            head = [b"", b"\xff\xd8\xff", b"\x89PNG\r\n\x1a\n"][int(rng.integers(0, 3))]
+            op.compressed.publish(CompressedImage(format=str(rng.choice(["jpeg", "png", "tiff", ""])),
+                                                  data=head + rng.integers(0, 256, int(rng.integers(0, 800)),
+                                                                           dtype=np.uint8).tobytes()))
+        else:
+            op.send_control(str(rng.choice(controls)))
+    wait_until(lambda: len(op.events("control_refused")) >= 5 and len(op.events("frame_refused")) >= 10, 15.0,
+               what="control and frame refusals")
+    # 'clear' (ordered by publication time) drops whatever of the batch is still queued
+    op.send_control("clear")
+    wait_until(lambda: op.events("cleared"), 10.0, what="cleared")
+    n_pub = len(op.events("published"))
+    frames = make_frames(10, seed=9)
+    op.publish_demo(frames)
+    published = op.wait_event("published", n_pub + 1, timeout=20.0)
+    assert published["n_frames"] == 5 and published["n_refused_frames"] == 0

@@ -342,7 +342,10 @@ def make_preprocessor(name: str) -> Preprocessor:
     if name == "identity":
         return IdentityPreprocessor()
     if name == "visaflow":
-        return ViSAFlowStage()
+        try:
+            return ViSAFlowStage()
+        except ImportError as exc:
+            raise ValueError(f"preprocess='visaflow' needs models.visaflow, which cannot be imported: {exc}") from None
     raise ValueError(f"preprocess={name!r} must be 'identity' or 'visaflow'")
 
 

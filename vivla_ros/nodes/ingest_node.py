@@ -10,7 +10,7 @@ Topics (names from ``vivla_ros.constants``)
                                                              the ViSA-Flow amplified frame + flow mask;
                                                              reliable, transient local, depth 1 (latched)
 ``/demo/status``            out std_msgs/String (JSON)       what was accepted/refused and why;
-                                                             reliable, transient local, depth 10
+                                                             reliable, transient local, depth 50
 ``/demo/load``              srv std_srvs/Trigger             load the file named by parameter demo_file
 ==========================  =============================  ==========================================
 
@@ -28,7 +28,9 @@ Demo life cycle
 - A file (video, or rosbag2 folder / .db3 / .mcap) is loaded when parameter ``demo_file`` is set (at
   start or at run time) or when ``/demo/load`` is called; it goes through the same assembler.
 
-Status JSON (``/demo/status``): ``{"event": ..., "reason": ..., "source": ..., ...}`` with event one of
+Status JSON (``/demo/status``, reliable, transient local, depth 50; per-message refusals are limited to about
+20/s, the number left out since the previous one is in ``suppressed_before``; every demo-level event
+carries the counts): ``{"event": ..., "reason": ..., "source": ..., ...}`` with event one of
 ``started``, ``restarted``, ``frame_refused``, ``control_refused``, ``accepted``, ``refused``,
 ``processing``, ``published``, ``cleared``, ``ended``; ``published`` adds ``demo_id``, ``n_frames``,
 ``fps``, ``height``, ``width``, ``n_input_frames``, ``n_refused_frames``, ``n_dropped_frames``,
@@ -110,7 +112,8 @@ CONFIG_FIELDS = ("fps", "height", "width", "resize_mode", "max_frames", "max_byt
                  "max_output_frames", "min_frames", "overflow", "on_non_monotonic", "max_image_side")
 FILE_FIELDS = ("max_file_bytes", "max_file_frames", "allowed_root")
 
-STATUS_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
+#: /demo/status: reliable + transient local; a late subscriber gets the last 50 events
+STATUS_QOS = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE,
                         durability=DurabilityPolicy.TRANSIENT_LOCAL, history=HistoryPolicy.KEEP_LAST)
 PROCESSED_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                            durability=DurabilityPolicy.TRANSIENT_LOCAL, history=HistoryPolicy.KEEP_LAST)
@@ -206,6 +209,7 @@ class IngestNode(Node):
                 description=description, type=_PTYPES[type(default)], read_only=name in READ_ONLY))
         self._lock = threading.RLock()
         self._status_lock = threading.Lock()
+        self._limits_state = {e: [20.0, time.monotonic(), 0] for e in ("frame_refused", "control_refused")}
         self._config = self._build_config({})  # raises ValueError on bad overrides: refuse to start
         self._limits = self._build_limits({})
         self._preprocessor = preprocessor if preprocessor is not None else make_preprocessor(self._p("preprocess"))
@@ -292,6 +296,19 @@ class IngestNode(Node):
 
     # ------------------------------------------------------------------ status
     def _status(self, event: str, reason: str = "", **fields) -> None:
+        if event in self._limits_state:  # per-message events: at most ~20/s each (token bucket)
+            now = time.monotonic()
+            with self._status_lock:
+                st = self._limits_state[event]  # [tokens, last time, suppressed]
+                st[0] = min(20.0, st[0] + (now - st[1]) * 20.0)
+                st[1] = now
+                if st[0] < 1.0:
+                    st[2] += 1
+                    return
+                st[0] -= 1.0
+                if st[2]:
+                    fields["suppressed_before"] = st[2]
+                    st[2] = 0
         payload = {"event": event, "reason": reason, **fields,
                    "stamp": round(self.get_clock().now().nanoseconds * 1e-9, 6)}
         msg = String(data=json.dumps(payload, default=str))
@@ -301,7 +318,9 @@ class IngestNode(Node):
             except Exception:  # context shutting down
                 pass
         log = self.get_logger()
-        if event in ("frame_refused", "control_refused"):
+        if event == "frame_refused":
+            log.warning(f"{event}: {reason}", throttle_duration_sec=1.0)
+        elif event == "control_refused":
             log.warning(f"{event}: {reason}", throttle_duration_sec=1.0)
         elif event == "refused":
             log.error(f"demo refused: {reason}")
