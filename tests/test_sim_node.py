@@ -31,6 +31,7 @@ class Probe:
         self.latest: dict[str, object] = {}
         self.counts: dict[str, int] = {}
         self.errors: list[str] = []
+        self._clients: dict = {}
         self._lock = threading.Lock()
         self._sub(JointState, C.TOPIC_JOINT_STATES, 10, "js")
         self._sub(Image, C.TOPIC_AGENTVIEW_IMAGE, qos_profile_sensor_data, "agentview")
@@ -65,13 +66,13 @@ class Probe:
         self.cmd.publish(msg)
 
     def call(self, name, timeout_s=10.0):
-        client = self.node.create_client(Trigger, name)
+        # clients are kept (destroying one while the executor spins on another thread races in rclpy)
+        client = self._clients.get(name) or self._clients.setdefault(name, self.node.create_client(Trigger, name))
         assert client.wait_for_service(timeout_sec=timeout_s), name
         done = threading.Event()
         fut = client.call_async(Trigger.Request())
         fut.add_done_callback(lambda _f: done.set())
         assert done.wait(timeout_s), f"{name} did not answer"
-        self.node.destroy_client(client)
         return fut.result()
 
 

@@ -187,6 +187,7 @@ class Stack:
         self._spin_thread: threading.Thread | None = None
         self._tmp: tempfile.TemporaryDirectory | None = None
         self._started = False
+        self._stopping = False
 
     # ------------------------------------------------------------------ lifecycle
     def __enter__(self) -> "Stack":
@@ -240,12 +241,26 @@ class Stack:
         return self
 
     def _spin(self) -> None:
+        """Spin until stopped. An entity destroyed while the executor builds its wait set raises InvalidHandle
+        (an rclpy race, e.g. a helper subscription removed from another thread): skip that round, keep going."""
         from rclpy.executors import ExternalShutdownException
 
         try:
-            self.executor.spin()
-        except ExternalShutdownException:
-            pass
+            from rclpy._rclpy_pybind11 import InvalidHandle
+        except ImportError:  # pragma: no cover - other rclpy builds
+            InvalidHandle = RuntimeError  # noqa: N806
+        executor = self.executor
+        while self.context.ok() and not self._stopping:
+            try:
+                executor.spin_once(timeout_sec=0.1)
+            except ExternalShutdownException:
+                return
+            except InvalidHandle:
+                continue
+            except Exception:  # noqa: BLE001 - the executor was shut down under us
+                if self._stopping or not self.context.ok():
+                    return
+                raise
 
     def _spawn(self, spec: NodeSpec) -> None:
         if self.log_dir is None:
@@ -297,6 +312,7 @@ class Stack:
         """Shut everything down (idempotent): children get SIGINT, then SIGKILL after ``stop_timeout_s``."""
         import rclpy
 
+        self._stopping = True
         for label, proc in list(self.processes.items()):
             if proc.poll() is None:
                 proc.send_signal(signal.SIGINT)
