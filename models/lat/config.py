@@ -25,6 +25,7 @@ class LATConfig:
     st_depth: int = 3  # L: spatial-temporal blocks of the encoder (each = spatial + temporal attention)
     decoder_depth: int = 2  # spatial blocks of the decoder
     disc_depth: int = 2  # spatial blocks of the discriminator
+    maxpool_readout: bool = False  # add a per-token projection of max-pooled last-frame patch tokens to the latent tokens
     # ---- latent actions and vector quantisation
     num_latent_tokens: int = 4  # l_z: tokens per latent action
     codebook_size: int = 16  # K: codebook entries
@@ -89,9 +90,15 @@ class LATConfig:
     # ------------------------------------------------------------ presets
     @classmethod
     def tiny(cls, **overrides) -> "LATConfig":
-        """CPU preset: 64x64 frames, patch 8, width 96, 3 ST blocks, l_z=4, K=16; trains in minutes."""
+        """CPU preset: 64x64 frames, patch 8, width 96, 3 ST blocks, l_z=4, K=16; trains in minutes.
+
+        Uses ``maxpool_readout``: at this scale attention pooling into the latent tokens learns too slowly to find the
+        small moving part within a few hundred steps (measured: chance-level motion accuracy after 200 supervised
+        steps without it, 100% with it).
+        """
         base = dict(img_size=64, patch_size=8, dim=96, heads=4, feature_depth=1, st_depth=3, decoder_depth=2,
-                    disc_depth=2, num_latent_tokens=4, codebook_size=16, code_dim=32, lr=1e-3, frame_gap=4)
+                    disc_depth=2, num_latent_tokens=4, codebook_size=16, code_dim=32, lr=1e-3, frame_gap=4,
+                    maxpool_readout=True)
         return cls(**{**base, **overrides})
 
     @classmethod

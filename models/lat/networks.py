@@ -66,7 +66,8 @@ class LatentActionEncoder(nn.Module):
     """E: (I_t, I_{t+H}) [B, 3, H, W] each -> continuous latent actions z_e [B, l_z, c_z].
 
     Stages: patch features f_t, f_{t+H} -> prepend l_z learnable latent tokens to each frame -> L ST blocks ->
-    take the latent tokens of the last frame (causal temporal attention: they alone see both frames) -> linear to c_z.
+    take the latent tokens of the last frame (causal temporal attention: they alone see both frames), optionally plus
+    a max-pool readout of the last frame's patch tokens (``maxpool_readout``) -> linear to c_z.
     """
 
     def __init__(self, cfg: LATConfig):
@@ -78,6 +79,7 @@ class LatentActionEncoder(nn.Module):
         self.blocks = nn.ModuleList(STBlock(cfg.dim, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.st_depth))
         self.norm = nn.LayerNorm(cfg.dim)
         self.to_code = nn.Linear(cfg.dim, cfg.code_dim)
+        self.pool_proj = nn.Linear(cfg.dim, cfg.num_latent_tokens * cfg.dim) if cfg.maxpool_readout else None
 
     def stage_features(self, frame_t: torch.Tensor, frame_th: torch.Tensor) -> torch.Tensor:
         B = frame_t.shape[0]
@@ -90,7 +92,10 @@ class LatentActionEncoder(nn.Module):
         x = torch.cat([self.latent_tokens.expand(B, T, -1, -1), f], dim=2) + self.time_embed  # [B, 2, l_z+N, D]
         for blk in self.blocks:
             x = blk(x)
-        return self.to_code(self.norm(x[:, -1, : self.lz]))  # [B, l_z, c_z]
+        lat = x[:, -1, : self.lz]  # [B, l_z, D]
+        if self.pool_proj is not None:  # max-pooled patch tokens of the last frame, one projection per latent token
+            lat = lat + self.pool_proj(x[:, -1, self.lz:].max(1).values).view(B, self.lz, D)
+        return self.to_code(self.norm(lat))  # [B, l_z, c_z]
 
 
 class FrameDecoder(nn.Module):
