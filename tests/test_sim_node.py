@@ -240,3 +240,15 @@ def test_lockstep_runs_are_deterministic_for_a_seed(ros_context, executor):
     finally:
         executor.remove_node(probe.node)
     assert np.array_equal(finals[0], finals[1])
+
+
+def test_reset_to_another_task_rebuilds_the_scene_and_cameras_keep_flowing(sim_and_probe):
+    node, probe = sim_and_probe(task="touch_red", camera_rate=20.0)
+    wait_until(lambda: "agentview" in probe.latest, 20.0, what="first image")
+    assert node.set_parameters([Parameter("task", value="pick_red_place_on_blue")])[0].successful
+    r = probe.call(C.SERVICE_SIM_RESET)
+    assert r.success and "pick_red_place_on_blue" in r.message
+    assert node.sim.task.name == "pick_red_place_on_blue"
+    n = probe.counts["agentview"]
+    wait_until(lambda: probe.counts["agentview"] > n + 3, 20.0, what="images after the scene rebuild")
+    assert probe.latest["error"] == ""
