@@ -661,12 +661,15 @@ def _move_away(h: Harness, offset: float = 0.4, joint: int = 0, timeout_s: float
     msg.joint_names = list(C.ARM_JOINTS)
     p = JointTrajectoryPoint(positions=[float(x) for x in goal])
     p.time_from_start.sec = 2
-    msg.points = [p]
-    t = ctx["now"]
-    msg.header.stamp.sec, msg.header.stamp.nanosec = int(t), int((t - int(t)) * 1e9)
-    w.publisher(C.TOPIC_ACTION_CHUNK).publish(msg)
-    return wait_for(lambda: w.js_q is not None and abs(w.js_q[joint] - goal[joint]) < 0.02 and
-                    w.ctrl_state() == "holding", timeout_s)
+    msg.points = [p]  # stamp 0: "now" on arrival
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        h.clear_sim_error()
+        w.publisher(C.TOPIC_ACTION_CHUNK).publish(msg)
+        if wait_for(lambda: w.js_q is not None and abs(w.js_q[joint] - goal[joint]) < 0.03 and
+                    w.ctrl_state() == "holding" and not w.arm_error, 4.0):
+            return True
+    return False
 
 
 def fault_sim_restart(h: Harness, timeout_s: float = 60.0) -> dict:
@@ -1033,7 +1036,7 @@ def fault_disk_full(h: Harness | None, record_s: float = 6.0) -> dict:
             text, _ = proc.communicate()
         text = text.decode(errors="replace")
         el = time.monotonic() - t0
-        said = any(k in text.lower() for k in ("no space", "enospc", "disk full", "errno 28"))
+        said = any(k in text.lower() for k in ("no space", "enospc", "disk full", "disk is full", "errno 28"))
         arm_ok = h.controller_serving(timeout_s=10.0) and h.sim_serving() if h else True
         viol = (h.limit_violations() - v0) if h else 0
         return _fault("disk_full_recording", proc.returncode not in (0, None) and said and arm_ok and viol == 0,

@@ -101,7 +101,10 @@ class ControllerNode(LifecycleNode):
         p("stall_restart_time", 0.0, _desc("s; 0 = off: after a stall the stream resumes where it left off (positions "
                                            "continuous). > 0: a gap this long restarts the motion from rest at the "
                                            "measured pose, for a robot driver that starts a new motion after a gap", D, 0.0, 10.0))
+        p("state_timeout", 0.25, _desc("s without a joint state: the robot is gone (driver/sim down), the stream pauses "
+                                       "and restarts at rest from the next measured pose (0 = off)", D, 0.0, 10.0))
         p("status_rate", 10.0, _desc("Hz, status topic rate (diagnostics at 1 Hz)", D, 0.1, 100.0))
+        self._state_lost = False
         self._configs()  # fail fast on bad parameters (ValueError with the bad value)
         self._lock = threading.Lock()  # guards the executor (1 kHz thread vs callbacks)
         self._q_meas: np.ndarray | None = None
@@ -256,6 +259,7 @@ class ControllerNode(LifecycleNode):
         sim_time = bool(self.get_parameter("use_sim_time").value)
         lead = float(self.get_parameter("sim_lead_time").value) if sim_time else 0.0
         stall_restart = float(self.get_parameter("stall_restart_time").value)
+        state_timeout = float(self.get_parameter("state_timeout").value)
         msg = JointState()
         msg.name = list(C.ARM_JOINTS)
         grip = Float64()
@@ -292,6 +296,16 @@ class ControllerNode(LifecycleNode):
                                 self._executor_core.restart_from_rest(why, self._q_meas)
                     elif skipped > 50:
                         self._reanchor(f"command stream stalled for {1e3 * behind:.0f} ms; resuming where it left off")
+                if state_timeout > 0 and (self._state_lost or now - self._t_meas > state_timeout):
+                    # no measured state: never stream to a robot that may have restarted elsewhere (it would take
+                    # the stale command as a jump); the next joint state restarts the stream at rest from there
+                    if not self._state_lost:
+                        self._state_lost = True
+                        self.get_logger().error(f"no joint state for {now - self._t_meas:.2f} s: command stream "
+                                                "paused until the arm state is back")
+                    t_next = horizon
+                    time.sleep(dt)
+                    continue
                 n = 0
                 while t_next <= horizon and not self._stop.is_set():
                     with self._lock:
@@ -353,6 +367,14 @@ class ControllerNode(LifecycleNode):
                 width = None
         self._q_meas, self._gripper_meas, self._t_meas = q, width, self._now()
         core = self._executor_core
+        if core is not None and self._lifecycle == "active" and self._state_lost:
+            with self._lock:
+                core.reset(q, self._now(), width)
+                core.stats.resyncs += 1
+                core.last_reason = "arm state back after a gap: stream restarted at rest from the measured pose"
+            self._state_lost = False
+            self.get_logger().warn(core.last_reason)
+            return
         if core is not None and self._lifecycle == "active":
             if self._arm_error:  # the arm ignores commands and holds still: follow it, so it restarts from rest
                 with self._lock:
