@@ -165,7 +165,8 @@ def plan_motion(cfg: DemoConfig, q_start: np.ndarray):
         v, a = script.peak_rates()
         if np.any(v > 0.8 * np.array(C.DQ_MAX)) or np.any(a > 0.8 * np.array(C.DDQ_MAX)):
             raise ValueError(f"--duration {cfg.duration} s is too short for the scripted motion "
-                             f"(peak speed {v.max():.2f} rad/s); use at least {script.duration_s / scale * 0.5:.1f} s")
+                             f"(peak speed {v.max():.2f} rad/s, acceleration {a.max():.2f} rad/s^2 would exceed 80% "
+                             f"of Franka's limits)")
     return script, target
 
 
@@ -224,7 +225,6 @@ def write_outputs(run_dir: Path, frames: list[np.ndarray], fps: float, summary: 
 
 
 def run_demo(cfg: DemoConfig, progress=print) -> dict:
-    run_dir = make_run_dir(cfg.out)
     wall0 = time.monotonic()
     stop = threading.Event()
     with bring_up(cfg) as stack:
@@ -259,11 +259,13 @@ def run_demo(cfg: DemoConfig, progress=print) -> dict:
             "frames": len(rec.frames),
             "arm_errors": list(rec.errors),
             "final_joint_error_rad": None if q_end is None else float(np.abs(q_end - script.waypoints[-1]).max()),
-            "run_dir": str(run_dir),
+            "run_dir": None,  # set below, once there is something to write
             "mode": cfg.mode,
             "config": asdict(cfg),
         }
         frames = list(rec.frames)
+    run_dir = make_run_dir(cfg.out)
+    summary["run_dir"] = str(run_dir)
     write_outputs(run_dir, frames, cfg.fps, summary)
     return summary
 
@@ -296,7 +298,11 @@ def main(args: argparse.Namespace) -> int:
         print(f"vivla demo: {exc}", file=sys.stderr)
         return 2
     quiet = getattr(args, "json", False)
-    summary = run_demo(cfg, progress=(lambda *_: None) if quiet else print)
+    try:
+        summary = run_demo(cfg, progress=(lambda *_: None) if quiet else print)
+    except ValueError as exc:  # e.g. a --duration too short for the scripted motion
+        print(f"vivla demo: {exc}", file=sys.stderr)
+        return 2
     if quiet:
         print(json.dumps(summary))
     else:
