@@ -82,7 +82,7 @@ class LATTrainer:
         if out.cycle_z_e is not None:
             lc, acc = cycle_loss(out.cycle_z_e, cyc_codes, self.model.vq.codebook, cfg.cycle_tau)
             loss = loss + cfg.cycle_weight * lc
-            m.update(cycle_ce=float(lc), cycle_acc=float(acc))
+            m.update(cycle_ce=float(lc.detach()), cycle_acc=float(acc))
         adv = self.disc is not None and self.step >= cfg.disc_start_step
         fakes = None
         if adv:
@@ -91,7 +91,7 @@ class LATTrainer:
             g_adv = generator_adversarial_loss(self.disc, fakes)  # plain module: no DDP sync for this pass
             self.disc.requires_grad_(True)
             loss = loss + cfg.gan_weight * g_adv
-            m["g_adv"] = float(g_adv)
+            m["g_adv"] = float(g_adv.detach())
         self.opt_g.zero_grad(set_to_none=True)
         loss.backward()
         if cfg.grad_clip > 0:
@@ -104,14 +104,14 @@ class LATTrainer:
             self.opt_d.zero_grad(set_to_none=True)
             d_loss.backward()
             self.opt_d.step()
-            m["d_loss"] = float(d_loss)
+            m["d_loss"] = float(d_loss.detach())
 
         self.buffer.push(out.codes, emb)
         m["dead_restarts"] = float(self.stage_restart(out.z_e))
         self.step += 1
         usage = self.model.vq.usage
-        m.update(step=self.step, loss=float(loss), recon=float(recon), codebook=float(out.vq_losses["codebook"]),
-                 commitment=float(out.vq_losses["commitment"]),
+        m.update(step=self.step, loss=float(loss.detach()), recon=float(recon.detach()),
+                 codebook=float(out.vq_losses["codebook"].detach()), commitment=float(out.vq_losses["commitment"].detach()),
                  perplexity=perplexity(out.codes, cfg.codebook_size),
                  codes_used=float(torch.unique(out.codes).numel()),
                  usage_active=float((usage > cfg.dead_code_threshold / cfg.codebook_size).sum()))
