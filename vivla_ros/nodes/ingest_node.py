@@ -224,7 +224,7 @@ class IngestNode(Node):
         # assembler-thread state
         self._assembler: DemoAssembler | None = None
         self._discarding = False
-        self._closing: tuple[DemoAssembler, int, float] | None = None
+        self._closing: tuple[DemoAssembler, int, float, int] | None = None
         self._start_src = 0
         self._implicit = False
         self._floor_src = 0
@@ -374,9 +374,9 @@ class IngestNode(Node):
     # a frame belongs to the demo whose 'start' was published before it and whose 'end' after it.
     # State (touched by this thread only):
     #   _assembler   the demo receiving frames (None: no demo in progress); _start_src its 'start'
-    #   _closing     (assembler, end_src, deadline): a demo after its 'end'; frames published before end_src
-    #                still go to it until the deadline (handled time of 'end' + end_settle_s), then it is
-    #                finalised
+    #   _closing     (assembler, end_src, deadline, start_src): a demo after its 'end'; frames published
+    #                between its start and end_src still go to it until the deadline (handled time of 'end' +
+    #                end_settle_s), then it is finalised
     #   _floor_src   frames published before this belong to an earlier (ended or restarted) demo: ignored
     #   _discarding  the demo in progress was refused: its frames are ignored until end/start/clear/gap
     def _assemble_loop(self) -> None:
@@ -429,7 +429,7 @@ class IngestNode(Node):
 
     def _handle_frame(self, kind: str, msg, recv_ns: int, src: int) -> None:
         dropped = self._queue.take_dropped()
-        if self._closing is not None and src < self._closing[1]:
+        if self._closing is not None and self._closing[3] <= src < self._closing[1]:
             asm = self._closing[0]
         elif src < self._floor_src or self._discarding:
             self._late_frames += 1
@@ -472,6 +472,7 @@ class IngestNode(Node):
             if asm is not None and self._implicit and self._start_src >= src:
                 # its frames were published after this 'start' but handled before it: they are this demo's
                 self._implicit = False
+                self._start_src = src
                 self._status("started", f"'start' joined {asm.n_input} frame(s) handled before it", source="topic")
                 return
             if asm is not None and not asm.empty:
@@ -482,7 +483,8 @@ class IngestNode(Node):
             if self._assembler is not None:
                 if self._closing is not None:  # an earlier demo still settling: finish it now
                     self._finalize(self._closing[0], "end")
-                self._closing = (self._assembler, src, time.monotonic() + float(self._p("end_settle_s")))
+                self._closing = (self._assembler, src, time.monotonic() + float(self._p("end_settle_s")),
+                                 self._start_src)
                 self._assembler = None
                 self._floor_src = max(self._floor_src, src)
             elif self._discarding:
