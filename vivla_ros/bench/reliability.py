@@ -647,27 +647,39 @@ def fault_policy_killed(h: Harness, timeout_s: float = 60.0) -> dict:
                   controller_kept_streaming=streaming, resumed_with_new_policy=ok_resume, limit_violations=viol)
 
 
-def _move_away(h: Harness, offset: float = 0.4, joint: int = 0, timeout_s: float = 15.0) -> bool:
-    """Send one chunk moving ``joint`` by ``offset`` rad and wait until the arm holds there."""
+def _move_away(h: Harness, offset: float = 0.4, joint: int = 0, timeout_s: float = 20.0) -> bool:
+    """Move ``joint`` by ``offset`` rad over 2 s and wait until the arm holds there. The chunk (20 points on an
+    absolute schedule) is re-sent every 0.3 s, as a policy would, so the controller's watchdog never fires."""
     from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
     w = h.watch
-    ctx = h.refresh_ctx()
-    if ctx["q"] is None:
-        return False
-    goal = np.array(ctx["q"], float)
-    goal[joint] += offset
-    msg = JointTrajectory()
-    msg.joint_names = list(C.ARM_JOINTS)
-    p = JointTrajectoryPoint(positions=[float(x) for x in goal])
-    p.time_from_start.sec = 2
-    msg.points = [p]  # stamp 0: "now" on arrival
     t_end = time.monotonic() + timeout_s
     while time.monotonic() < t_end:
         h.clear_sim_error()
-        w.publisher(C.TOPIC_ACTION_CHUNK).publish(msg)
+        ctx = h.refresh_ctx()
+        if ctx["q"] is None:
+            time.sleep(0.2)
+            continue
+        start = np.array(ctx["q"], float)
+        goal = start.copy()
+        goal[joint] += offset
+        msg = JointTrajectory()
+        msg.joint_names = list(C.ARM_JOINTS)
+        t0 = ctx["now"]
+        msg.header.stamp.sec, msg.header.stamp.nanosec = int(t0), int((t0 - int(t0)) * 1e9)
+        for i in range(20):
+            s_ = 0.5 - 0.5 * math.cos(math.pi * (i + 1) / 20)
+            p = JointTrajectoryPoint(positions=[float(x) for x in start + s_ * (goal - start)])
+            t = 0.1 * (i + 1)
+            p.time_from_start.sec, p.time_from_start.nanosec = int(t), int(round((t - int(t)) * 1e9))
+            msg.points.append(p)
+        pub = w.publisher(C.TOPIC_ACTION_CHUNK)
+        t_send = time.monotonic()
+        while time.monotonic() - t_send < 2.3 and not w.arm_error:
+            pub.publish(msg)
+            time.sleep(0.3)
         if wait_for(lambda: w.js_q is not None and abs(w.js_q[joint] - goal[joint]) < 0.03 and
-                    w.ctrl_state() == "holding" and not w.arm_error, 4.0):
+                    w.ctrl_state() == "holding" and not w.arm_error, 3.0):
             return True
     return False
 

@@ -101,8 +101,10 @@ class ControllerNode(LifecycleNode):
         p("stall_restart_time", 0.0, _desc("s; 0 = off: after a stall the stream resumes where it left off (positions "
                                            "continuous). > 0: a gap this long restarts the motion from rest at the "
                                            "measured pose, for a robot driver that starts a new motion after a gap", D, 0.0, 10.0))
-        p("state_timeout", 0.25, _desc("s without a joint state: the robot is gone (driver/sim down), the stream pauses "
-                                       "and restarts at rest from the next measured pose (0 = off)", D, 0.0, 10.0))
+        p("state_timeout", 1.0, _desc("s without a joint state: the robot is gone (driver/sim down), the stream pauses; "
+                                      "the next joint state restarts it at rest (from the measured pose when that is "
+                                      "more than 0.02 rad from the last command: a restarted robot) (0 = off)",
+                                      D, 0.0, 10.0))
         p("status_rate", 10.0, _desc("Hz, status topic rate (diagnostics at 1 Hz)", D, 0.1, 100.0))
         self._state_lost = False
         self._configs()  # fail fast on bad parameters (ValueError with the bad value)
@@ -369,9 +371,12 @@ class ControllerNode(LifecycleNode):
         core = self._executor_core
         if core is not None and self._lifecycle == "active" and self._state_lost:
             with self._lock:
-                core.reset(q, self._now(), width)
-                core.stats.resyncs += 1
-                core.last_reason = "arm state back after a gap: stream restarted at rest from the measured pose"
+                if float(np.max(np.abs(q - core.q))) > 0.02:  # the robot restarted / was moved: start where it is
+                    core.reset(q, self._now(), width)
+                    core.stats.resyncs += 1
+                    core.last_reason = "arm state back after a gap: stream restarted at rest from the measured pose"
+                else:  # the same robot, held at the last command: no position jump, restart at rest from there
+                    core.restart_from_rest("arm state back after a gap: stream restarted at rest")
             self._state_lost = False
             self.get_logger().warn(core.last_reason)
             return
