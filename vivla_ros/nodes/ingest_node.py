@@ -36,6 +36,16 @@ carries the counts): ``{"event": ..., "reason": ..., "source": ..., ...}`` with 
 ``fps``, ``height``, ``width``, ``n_input_frames``, ``n_refused_frames``, ``n_dropped_frames``,
 ``preprocessor``.
 
+Consuming ``/demo/processed`` (e.g. the policy node)::
+
+    from vivla_ros.conversions import multiarray_to_processed_demo
+    from vivla_ros.nodes.ingest_node import PROCESSED_QOS      # reliable, transient local, depth 1
+    node.create_subscription(UInt8MultiArray, C.TOPIC_DEMO_PROCESSED, on_demo, PROCESSED_QOS)
+    def on_demo(msg):
+        demo = multiarray_to_processed_demo(msg)   # None after 'clear'; raises MultiArrayValidationError
+        demo.frames     # uint8 [T, H, W, 3] ViSA-Flow amplified RGB at 10 Hz (``fps`` of the status JSON)
+        demo.flow_mask  # uint8 [T, H, W] M_t (0 / 255); demo.demo_id equals the status's demo_id
+
 QoS of the frame topics: demo frames must not be lost, so the subscriptions are reliable with a deep
 history (``video_depth``, keep last). A reliable subscription does not match a best-effort publisher
 (e.g. a camera driver with the sensor-data profile); for those, set ``video_reliability:=best_effort``
@@ -233,6 +243,7 @@ class IngestNode(Node):
         self._dropped_in_demo = 0
         self._generation = 0  # bumped by 'clear': jobs of older generations are not published
         self.processed_count = 0  # demos published (for tests/bench)
+        self.last_demo = None  # the last ProcessedDemo published
 
         self._cb_in = MutuallyExclusiveCallbackGroup()
         self._cb_srv = MutuallyExclusiveCallbackGroup()
