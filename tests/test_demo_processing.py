@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -276,8 +277,14 @@ def test_file_paths_checked(tmp_path):
     inside.mkdir()
     link = inside / "link.mp4"
     link.symlink_to(big)  # a link out of the allowed folder is resolved first
-    with pytest.raises(DemoRefused, match="outside allowed_root"):
+    with pytest.raises(DemoRefused, match="outside the run folder"):
         check_demo_path(link, FileLimits(allowed_root=str(inside)))
+    (inside / "ok.mp4").write_bytes(b"x" * 10)
+    assert check_demo_path("ok.mp4", FileLimits(allowed_root=str(inside))) == (inside / "ok.mp4").resolve()
+    fifo = tmp_path / "fifo.mp4"
+    os.mkfifo(fifo)
+    with pytest.raises(DemoRefused, match="not a regular file"):
+        check_demo_path(fifo)
     with pytest.raises(DemoRefused, match="cannot open video file|no readable frames"):
         load_demo_file(big, small())  # not a video
     garbage_bag = tmp_path / "bad.db3"

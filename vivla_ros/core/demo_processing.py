@@ -468,31 +468,35 @@ def is_bag_path(path: Path) -> bool:
 
 
 def check_demo_path(path: str | os.PathLike, limits: FileLimits | None = None) -> Path:
-    """Resolve and check a demo file path; raises DemoRefused with the reason.
+    """Resolve and check a demo file path (``vivla_ros.core.paths``); raises DemoRefused with the reason.
 
-    Accepted: a regular video file, a .db3/.mcap file, or a rosbag2 folder; within ``max_file_bytes``;
-    inside ``allowed_root`` when that is set (symlinks resolved first).
+    Accepted: a readable regular video file, a .db3/.mcap file, or a rosbag2 folder (with metadata.yaml);
+    not empty, within ``max_file_bytes`` (a folder: the sum of its files); inside ``allowed_root`` when that
+    is set (``~``, ``..`` and symlinks resolved first). FIFOs, sockets and devices are refused.
     """
+    from vivla_ros.core.paths import PathRefused, check_readable_dir, check_readable_file, resolve_inside
+
     lim = limits or FileLimits()
-    text = os.fspath(path)
-    if not text or "\x00" in text:
-        raise DemoRefused(f"demo file path {text!r} is empty or invalid")
     try:
-        p = Path(text).expanduser().resolve(strict=True)
-    except (OSError, RuntimeError) as exc:
-        raise DemoRefused(f"demo file {text!r} does not exist or cannot be resolved ({exc.__class__.__name__})")
-    if lim.allowed_root:
-        root = Path(lim.allowed_root).expanduser().resolve()
-        if p != root and root not in p.parents:
-            raise DemoRefused(f"demo file {str(p)!r} is outside allowed_root {str(root)!r}")
-    if p.is_dir():
-        if not (p / "metadata.yaml").is_file():
-            raise DemoRefused(f"demo path {str(p)!r} is a folder but not a rosbag2 (no metadata.yaml)")
-        size = sum(f.stat().st_size for f in p.iterdir() if f.is_file())
-    elif p.is_file():
-        size = p.stat().st_size
-    else:
-        raise DemoRefused(f"demo path {str(p)!r} is not a regular file")
+        if lim.allowed_root:
+            p = resolve_inside(path, lim.allowed_root, what="demo file", must_exist=True)
+        else:
+            text = os.fspath(path) if isinstance(path, (str, os.PathLike)) else path
+            if not isinstance(text, str) or not text.strip():
+                raise PathRefused(f"demo file path {text!r} is empty or invalid")
+            p = Path(text).expanduser()
+        if p.is_dir():
+            p = check_readable_dir(p, what="demo folder")
+            if not (p / "metadata.yaml").is_file():
+                raise PathRefused(f"demo path {str(p)!r} is a folder but not a rosbag2 (no metadata.yaml)")
+            size = sum(f.stat().st_size for f in p.iterdir() if f.is_file())
+        else:
+            p = check_readable_file(p, 1 << 62, what="demo file")
+            size = p.stat().st_size
+    except PathRefused as exc:
+        raise DemoRefused(exc.reason) from None
+    except OSError as exc:
+        raise DemoRefused(f"demo file {os.fspath(path)!r} cannot be read: {exc}") from None
     if size == 0:
         raise DemoRefused(f"demo file {str(p)!r} is empty")
     if size > lim.max_file_bytes:
