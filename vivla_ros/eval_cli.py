@@ -52,6 +52,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="runs/eval", help="directory for eval.json and eval.png")
     p.add_argument("--plot", default=None, help="PNG path of the table plot (default <out>/eval.png; 'none' = off)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.add_argument("--merge", nargs="+", default=None, metavar="EVAL_JSON",
+                   help="combine eval.json files of shards (e.g. seen / unseen tasks run in parallel) instead of running")
     p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
 
 
@@ -114,6 +116,13 @@ def evaluate(policy, tasks: list[str], episodes: int, seed: int, demo_embodiment
                       "successes": succ, "success_rate": succ / episodes, "ci95": [round(lo, 4), round(hi, 4)]})
     if bar is not None:
         bar.close()
+    return {"cells": cells, "summary": summarize(cells, conditions, demo_embodiments), "episodes": records}
+
+
+def summarize(cells: list[dict], conditions, demo_embodiments) -> list[dict]:
+    """Cells pooled over the tasks of each split (Wilson interval of the pooled episodes)."""
+    from vivla_ros.core.rollout import wilson_interval
+
     summary = []
     for split in ("seen", "unseen"):
         for cond in conditions:
@@ -125,7 +134,17 @@ def evaluate(policy, tasks: list[str], episodes: int, seed: int, demo_embodiment
                 lo, hi = wilson_interval(s, n)
                 summary.append({"split": split, "condition": cond, "demo_embodiment": emb, "tasks": len(sel),
                                 "episodes": n, "successes": s, "success_rate": s / n, "ci95": [round(lo, 4), round(hi, 4)]})
-    return {"cells": cells, "summary": summary, "episodes": records}
+    return summary
+
+
+def merge(paths: list[str]) -> dict:
+    parts = [json.loads(Path(p).read_text()) for p in paths]
+    cells = [c for r in parts for c in r["cells"]]
+    conds = list(dict.fromkeys(c["condition"] for c in cells))
+    embs = list(dict.fromkeys(c["demo_embodiment"] for c in cells if c["demo_embodiment"] != "none"))
+    return {"cells": cells, "summary": summarize(cells, conds, embs),
+            "episodes": [e for r in parts for e in r.get("episodes", [])],
+            "config": {"merged": list(paths), "shards": [r.get("config") for r in parts]}}
 
 
 def format_table(result: dict) -> str:
@@ -191,6 +210,20 @@ def plot(result: dict, path: Path, title: str = "") -> None:
 def main(args) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")
     from sim_bridge.tasks import get_task
+
+    if args.merge:
+        try:
+            res = merge(args.merge)
+        except (OSError, ValueError, KeyError) as exc:
+            print(f"vivla eval --merge: {exc}", file=sys.stderr)
+            return 2
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "eval.json").write_text(json.dumps(res, indent=1))
+        if (args.plot or "").lower() != "none":
+            plot(res, Path(args.plot) if args.plot else out / "eval.png", title="vivla eval (merged shards)")
+        print(json.dumps({k: res[k] for k in ("cells", "summary", "config")}, indent=1) if args.json else format_table(res))
+        return 0
 
     tasks = [t.strip() for t in args.tasks.split(",") if t.strip()] or default_tasks()
     embs = [e.strip() for e in args.demo_embodiment.split(",") if e.strip()]
