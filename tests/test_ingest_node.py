@@ -23,6 +23,16 @@ from vivla_ros.nodes.ingest_node import (CONTROL_QOS, PROCESSED_QOS, STATUS_QOS,
 from vivla_ros.testing import wait_until  # noqa: E402
 
 VIDEO_FPS = 20.0
+
+
+@pytest.fixture(autouse=True)
+def _own_ros_domain(monkeypatch):
+    """A ROS domain of this test process (set before the ros_context fixture), so that test runs of other
+    people on this machine (default domain 0, the same topic names) cannot cross-talk; subprocesses inherit it."""
+    import os
+    import random
+
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(random.Random(os.getpid()).randint(1, 100)))
 FAST = {"preprocess": "identity", "end_settle_s": 0.3, "end_gap_s": 0.0}
 
 

@@ -24,6 +24,16 @@ from vivla_ros.testing import wait_until  # noqa: E402
 REPO = Path(__file__).resolve().parent.parent
 
 
+@pytest.fixture(autouse=True)
+def _own_ros_domain(monkeypatch):
+    """A ROS domain of this test process (set before the ros_context fixture), so that test runs of other
+    people on this machine (default domain 0, the same topic names) cannot cross-talk; subprocesses inherit it."""
+    import os
+    import random
+
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(random.Random(os.getpid()).randint(1, 100)))
+
+
 def read_bag(path: Path) -> dict[str, list[tuple[int, bytes, str]]]:
     from rosbags.rosbag2 import Reader
 
