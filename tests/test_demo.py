@@ -13,7 +13,7 @@ from vivla_ros import demo
 def test_demo_touches_the_cube_without_arm_errors_and_writes_a_video(tmp_path, capsys):
     parser = argparse.ArgumentParser()
     demo.add_arguments(parser)
-    args = parser.parse_args(["--task", "touch_red", "--seed", "1", "--out", str(tmp_path), "--fps", "5",
+    args = parser.parse_args(["--scripted", "--task", "touch_red", "--seed", "1", "--out", str(tmp_path), "--fps", "5",
                               "--image-size", "48", "--json"])
     assert demo.main(args) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])

@@ -1,4 +1,4 @@
-"""``vivla demo``: the main job. Stage 1: the sim arm runs a scripted motion in the task scene, on video.
+"""``vivla demo``: the main job (see ``vivla_ros.oneshot``); ``--scripted``: the sim arm runs a scripted motion in the task scene, on video (a smoke run without a policy).
 
 Steps (each a function, so later stages can swap the scripted expert for ingest + policy + controller):
 
@@ -278,22 +278,34 @@ def _instruction(task: str) -> str:
 
 # ---------------------------------------------------------------------------------------------- CLI
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--task", default=DEFAULT_TASK, help=f"task of the suite (default {DEFAULT_TASK})")
-    parser.add_argument("--seed", type=int, default=0, help="layout seed (default 0)")
+    parser.add_argument("--task", default=None,
+                        help="task of the suite (default: the first unseen task; with --scripted: touch_red)")
+    parser.add_argument("--seed", type=int, default=0, help="layout seed of the robot's scene (default 0)")
+    parser.add_argument("--embodiment", default="ur5",
+                        help="embodiment of the rendered expert demo: panda, ur5, allegro_hand (default ur5)")
+    parser.add_argument("--video", default=None, help="use the operator's own demo video (or rosbag2) instead")
+    parser.add_argument("--checkpoint", default="", help="policy checkpoint folder (default: the shipped tiny one)")
+    parser.add_argument("--no-instruction", dest="no_instruction", action="store_true",
+                        help="publish no instruction: the policy learns the task from the video alone")
+    parser.add_argument("--timeout", type=float, default=40.0, help="sim seconds the policy may drive (default 40)")
     parser.add_argument("--out", default="runs", help="parent folder of the run folder (default runs/)")
-    parser.add_argument("--duration", type=float, default=None,
-                        help="sim seconds for the motion (default: the scripted motion's length + 1 s)")
     parser.add_argument("--image-size", dest="image_size", type=int, default=128, help="camera size, px (default 128)")
-    parser.add_argument("--fps", type=float, default=20.0, help="camera rate and video fps (default 20)")
-    parser.add_argument("--mode", choices=("thread", "process"), default="thread",
-                        help="run the sim node in this process (default) or as a child process")
+    parser.add_argument("--fps", type=float, default=None, help="camera rate and video fps (default 10; scripted 20)")
+    parser.add_argument("--mode", choices=("thread", "process"), default=None,
+                        help="nodes as child processes (default) or all in this process (default with --scripted)")
+    parser.add_argument("--no-bag", dest="no_bag", action="store_true", help="do not record a rosbag2")
+    parser.add_argument("--device", default="cpu", help="policy device: cpu or cuda (default cpu)")
+    parser.add_argument("--scripted", action="store_true",
+                        help="stage-1 smoke run: the sim arm runs a scripted touch, no policy")
+    parser.add_argument("--duration", type=float, default=None,
+                        help="--scripted only: sim seconds for the motion (default: its length + 1 s)")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
 
 
-def main(args: argparse.Namespace) -> int:
+def _main_scripted(args: argparse.Namespace) -> int:
     try:
-        cfg = DemoConfig(task=args.task, seed=args.seed, out=args.out, duration=args.duration,
-                         image_size=args.image_size, fps=args.fps, mode=args.mode)
+        cfg = DemoConfig(task=args.task or DEFAULT_TASK, seed=args.seed, out=args.out, duration=args.duration,
+                         image_size=args.image_size, fps=args.fps or 20.0, mode=args.mode or "thread")
     except ValueError as exc:
         print(f"vivla demo: {exc}", file=sys.stderr)
         return 2
@@ -312,3 +324,36 @@ def main(args: argparse.Namespace) -> int:
         print(f"[vivla demo] video: {summary.get('video', '(no frames)')}")
         print(f"[vivla demo] run folder: {summary['run_dir']}")
     return 0 if not summary["arm_errors"] else 1
+
+
+def main(args: argparse.Namespace) -> int:
+    if args.scripted:
+        return _main_scripted(args)
+    from vivla_ros.oneshot import OneShotConfig, run_oneshot
+
+    try:
+        cfg = OneShotConfig(task=args.task, seed=args.seed, demo_embodiment=args.embodiment, video=args.video,
+                            checkpoint=args.checkpoint, instruction=not args.no_instruction, out=args.out,
+                            timeout_s=args.timeout, mode=args.mode or "process", image_size=args.image_size,
+                            camera_rate=args.fps or 10.0, record_bag=not args.no_bag, device=args.device)
+    except ValueError as exc:
+        print(f"vivla demo: {exc}", file=sys.stderr)
+        return 2
+    quiet = getattr(args, "json", False)
+    summary = run_oneshot(cfg, progress=(lambda *_: None) if quiet else print)
+    if quiet:
+        print(json.dumps(summary))
+    else:
+        print(f"[vivla demo] {summary['task']} ({summary['split']}): success={summary['success']} after "
+              f"{summary['duration_s']:.1f} sim s ({summary['wall_s']:.0f} s wall), {summary['chunks']} chunks, "
+              f"arm errors: {summary['arm_errors'] or 'none'}")
+        print(f"[vivla demo] side by side: {summary.get('video', '(no frames)')}")
+        print(f"[vivla demo] joints plot: {summary.get('plot')}")
+        print(f"[vivla demo] run folder: {summary['run_dir']}")
+    return 0 if not summary["arm_errors"] else 1
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(prog="vivla demo")
+    add_arguments(parser)
+    sys.exit(main(parser.parse_args()))

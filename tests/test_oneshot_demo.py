@@ -1,0 +1,80 @@
+"""The main job end to end: launch-free bring-up of the whole stack (sim, controller, ingest, policy as child
+processes), a demo video published frame by frame on /demo/video, chunks on /vivla/action_chunk, the arm
+moving in sim without tripping its libfranka-style limit checks, and the run folder."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from vivla_ros import constants as C  # noqa: E402
+from vivla_ros.oneshot import OneShotConfig, run_oneshot, side_by_side  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def safe_policy(tmp_path_factory):
+    """A tiny random-init policy whose de-normalised outputs stay near the home pose (within joint limits)."""
+    from models.policy.config import ViVLAConfig
+    from models.policy.inference import ViVLAPolicy
+    from models.policy.model import ViVLA
+
+    torch.manual_seed(0)
+    model = ViVLA(ViVLAConfig.tiny())
+    rng = np.random.default_rng(0)
+    home = np.array(list(C.Q_HOME) + [0.02])
+    actions = torch.tensor(home + rng.normal(0, 0.05, (64, 8)) * np.r_[np.ones(7), 0.1], dtype=torch.float32)
+    model.set_normalization(actions, actions.clone())
+    d = tmp_path_factory.mktemp("policy") / "ckpt"
+    ViVLAPolicy(model).save(d)
+    return d
+
+
+def test_whole_stack_demo_to_motion(safe_policy, tmp_path):
+    cfg = OneShotConfig(checkpoint=str(safe_policy), out=str(tmp_path), timeout_s=3.0, mode="process",
+                        image_size=64, camera_rate=10.0, publish_speed=4.0, demo_embodiment="ur5")
+    summary = run_oneshot(cfg, progress=lambda *_: None)
+    assert summary["arm_errors"] == [], f"the sim's limit check tripped: {summary['arm_errors']}"
+    assert summary["chunks"] >= 3, summary
+    assert summary["demo_frames_sent"] >= 10
+    run = tmp_path / summary["run_dir"]
+    saved = json.loads((run / "summary.json").read_text())
+    assert {"task", "success", "duration_s", "run_dir"} <= set(saved)
+    assert (run / "joints.png").stat().st_size > 1000
+    assert (run / "side_by_side.mp4").stat().st_size > 1000
+    assert (run / "bag" / "metadata.yaml").is_file()
+    counts = summary["bag"]["messages"]
+    for topic in (C.TOPIC_ACTION_CHUNK, C.TOPIC_JOINT_COMMAND, C.TOPIC_JOINT_STATES, C.TOPIC_DEMO_VIDEO):
+        assert counts.get(topic, 0) > 0, f"{topic} missing from the bag: {counts}"
+    # the arm moved: commanded joint positions left the start pose (the controller accepted chunks)
+    from rosbags.highlevel import AnyReader
+
+    q = []
+    with AnyReader([run / "bag"]) as reader:
+        conns = [c for c in reader.connections if c.topic == C.TOPIC_JOINT_STATES]
+        for conn, _t, raw in reader.messages(connections=conns):
+            msg = reader.deserialize(raw, conn.msgtype)
+            q.append(np.asarray(msg.position[:7]))
+    q = np.array(q)
+    assert np.abs(q - q[0]).max() > 0.005, "the arm never moved"
+
+
+def test_side_by_side_composes_demo_and_robot_frames():
+    demo = [np.full((32, 32, 3), i, np.uint8) for i in range(3)]
+    robot = [np.full((64, 64, 3), 200, np.uint8) for _ in range(10)]
+    out = side_by_side(demo, robot, fps=10.0, demo_fps=5.0)
+    assert len(out) == 10 and out[0].shape == (64, 128, 3)
+    assert out[0][0, 0, 0] == 0 and out[2][0, 0, 0] == 1 and out[9][0, 0, 0] == 2  # demo at its own rate, then held
+    assert (out[0][:, 64:] == 200).all()
+
+
+def test_config_rejects_bad_values():
+    with pytest.raises(ValueError, match="task"):
+        OneShotConfig(task="nope")
+    with pytest.raises(ValueError, match="demo_embodiment"):
+        OneShotConfig(demo_embodiment="octopus")
+    with pytest.raises(ValueError, match="video"):
+        OneShotConfig(video="/nonexistent.mp4")

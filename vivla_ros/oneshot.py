@@ -1,0 +1,366 @@
+"""The main job (``vivla demo``): learn an unseen task from one video of another embodiment, in sim.
+
+1. :func:`expert_video`   render the task's expert demonstration by another embodiment (``ur5`` by default)
+                          in another layout, or read the operator's own ``--video FILE``
+2. :func:`bring_up`       sim (lockstep) + controller + ingest + policy through ``vivla_ros.bringup.Stack``;
+                          controller and policy run on the sim's clock, so a busy CPU slows the world down
+                          instead of making commands late
+3. :class:`RunMonitor`    what the run folder needs, from the topics (callbacks only store), and a rosbag2
+                          of every topic (``vivla_ros.record.TopicRecorder``)
+4. publish the demo frame by frame on ``/demo/video`` with ``start``/``end`` exactly as an operator would
+   (``vivla_ros.publish_demo.DemoPublisher``), the instruction on ``/instruction`` (latched)
+5. the policy drives the Franka until ``/sim/task_success`` or the timeout (sim seconds)
+6. :func:`write_run_folder`  ``side_by_side.mp4`` (demo | robot), ``joints.png`` (commanded vs measured, chunk
+                          boundaries marked), ``bag/`` (rosbag2), ``summary.json``
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from vivla_ros import constants as C
+
+DEFAULT_CHECKPOINT = Path(__file__).resolve().parent.parent / "models" / "checkpoints" / "policy_tiny"
+
+
+def default_task() -> str:
+    from sim_bridge.tasks import task_names
+
+    unseen = task_names("unseen")
+    return unseen[0] if unseen else task_names()[0]
+
+
+@dataclass(frozen=True)
+class OneShotConfig:
+    """Options of the one-shot ``vivla demo``."""
+
+    #: task of the suite; None = the first unseen task
+    task: str | None = None
+    #: layout seed of the robot's scene
+    seed: int = 0
+    #: embodiment that performs the expert demonstration (panda, ur5, allegro_hand)
+    demo_embodiment: str = "ur5"
+    #: the demo is rendered in the layout of seed + this offset (another layout than the robot's)
+    demo_seed_offset: int = 1000
+    #: the operator's own demo video (or rosbag2) instead of a rendered one
+    video: str | None = None
+    #: policy checkpoint folder ("" = the shipped tiny one)
+    checkpoint: str = ""
+    #: publish the task's instruction on /instruction
+    instruction: bool = True
+    #: parent folder of the run folders
+    out: str = "runs"
+    #: most sim seconds the policy may drive before the run counts as failed
+    timeout_s: float = 40.0
+    #: bring-up: "process" (a child process per node: real parallelism) or "thread" (one process)
+    mode: str = "process"
+    #: camera image size (square, px) of the sim
+    image_size: int = 128
+    #: camera frame rate (sim Hz) and output video fps
+    camera_rate: float = 10.0
+    #: speed of publishing the demo relative to its own frame rate (1 = as recorded)
+    publish_speed: float = 1.0
+    #: write a rosbag2 of every topic into the run folder
+    record_bag: bool = True
+    #: torch device of the policy
+    device: str = "cpu"
+    #: bring-up deadline, wall seconds
+    startup_timeout_s: float = 180.0
+
+    def __post_init__(self) -> None:
+        from sim_bridge.robots import ROBOTS
+        from sim_bridge.tasks import TASKS
+
+        if self.task is not None and self.task not in TASKS:
+            raise ValueError(f"task must be one of {sorted(TASKS)}, got {self.task!r}")
+        if self.demo_embodiment not in ROBOTS:
+            raise ValueError(f"demo_embodiment must be one of {sorted(ROBOTS)}, got {self.demo_embodiment!r}")
+        if self.video is not None and not Path(self.video).exists():
+            raise ValueError(f"--video {self.video!r} does not exist")
+        if not 1.0 <= self.timeout_s <= 3600.0:
+            raise ValueError(f"timeout_s must be in [1, 3600], got {self.timeout_s!r}")
+        if self.mode not in ("thread", "process"):
+            raise ValueError(f"mode must be 'thread' or 'process', got {self.mode!r}")
+        if not 16 <= self.image_size <= 640:
+            raise ValueError(f"image_size must be in [16, 640], got {self.image_size!r}")
+        if not 1.0 <= self.camera_rate <= 60.0:
+            raise ValueError(f"camera_rate must be in [1, 60], got {self.camera_rate!r}")
+        if not 0.0 <= self.publish_speed <= 100.0:
+            raise ValueError(f"publish_speed must be in [0, 100] (0 = as fast as possible), got {self.publish_speed!r}")
+        if self.checkpoint and not Path(self.checkpoint).is_dir():
+            raise ValueError(f"checkpoint {self.checkpoint!r} is not a folder")
+
+    @property
+    def task_name(self) -> str:
+        return self.task or default_task()
+
+    @property
+    def checkpoint_dir(self) -> Path:
+        return Path(self.checkpoint).resolve() if self.checkpoint else DEFAULT_CHECKPOINT
+
+
+def policy_demo_settings(checkpoint: Path) -> dict:
+    """What the checkpoint says about the demos it was trained on: image size and preprocessing."""
+    cfg = json.loads((checkpoint / "config.json").read_text())
+    meta = cfg.get("meta", {}) if isinstance(cfg, dict) else {}
+    model = cfg.get("config", cfg) if isinstance(cfg, dict) else {}
+    size = int(model.get("vision", {}).get("img_size", 64)) if isinstance(model.get("vision"), dict) else 64
+    return {"image_size": size, "preprocess": str(meta.get("demo_preprocess", "identity")),
+            "fps": float(meta.get("action_rate_hz", 10.0))}
+
+
+# ------------------------------------------------------------------------------------------ 1. the demo video
+def expert_video(cfg: OneShotConfig, image_size: int) -> tuple[list[tuple[np.ndarray, int]], str]:
+    """(frames with video time in ns, a description); rendered by the expert or read from --video."""
+    if cfg.video:
+        from vivla_ros.publish_demo import iter_file_frames
+
+        frames = list(iter_file_frames(cfg.video))
+        if not frames:
+            raise ValueError(f"--video {cfg.video!r} holds no readable frames")
+        return frames, f"operator video {cfg.video}"
+    from vivla_ros.core.rollout import make_demo
+
+    video, _ep = make_demo(cfg.task_name, cfg.seed + cfg.demo_seed_offset, embodiment=cfg.demo_embodiment,
+                           image_size=image_size)
+    period_ns = int(1e9 / 10.0)  # experts record at the policy's 10 Hz
+    return [(f, i * period_ns) for i, f in enumerate(video)], \
+        f"{cfg.demo_embodiment} expert, layout seed {cfg.seed + cfg.demo_seed_offset}"
+
+
+# ------------------------------------------------------------------------------------------ 2. bring-up
+def bring_up(cfg: OneShotConfig, demo: dict, log_dir: Path):
+    from vivla_ros.bringup import NodeSpec, Stack
+
+    sim = {"task": cfg.task_name, "seed": int(cfg.seed), "lockstep": True, "image_width": cfg.image_size,
+           "image_height": cfg.image_size, "camera_rate": float(cfg.camera_rate)}
+    controller = {"use_sim_time": True}
+    ingest = {"fps": float(demo["fps"]), "height": int(demo["image_size"]), "width": int(demo["image_size"]),
+              "preprocess": demo["preprocess"]}
+    policy = {"use_sim_time": True, "checkpoint": str(cfg.checkpoint_dir), "device": cfg.device,
+              "require_demo": True, "demo_fps": float(demo["fps"]), "action_rate_hz": float(demo["fps"])}
+    specs = [NodeSpec("sim", params=sim), NodeSpec("controller", params=controller),
+             NodeSpec("ingest", params=ingest), NodeSpec("policy", params=policy)]
+    return Stack(specs, mode=cfg.mode, timeout_s=cfg.startup_timeout_s, log_dir=log_dir)
+
+
+# ------------------------------------------------------------------------------------------ 3. monitoring
+class RunMonitor:
+    """Everything the run folder shows, collected from the topics (callbacks only append under a lock)."""
+
+    def __init__(self, node, max_frames: int = 20000):
+        from rclpy.qos import qos_profile_sensor_data
+        from sensor_msgs.msg import Image, JointState
+        from std_msgs.msg import Bool, String
+        from trajectory_msgs.msg import JointTrajectory
+
+        from sim_bridge.node import LATCHED_QOS
+
+        self._lock = threading.Lock()
+        self.max_frames = max_frames
+        self.frames: list[np.ndarray] = []
+        self.measured: list[tuple[float, np.ndarray]] = []  # (sim t, q[7]) at the joint-state rate
+        self.commanded: list[tuple[float, np.ndarray]] = []  # (arrival sim t, q[7]), every 10th command
+        self.chunks: list[float] = []  # arrival sim time of each chunk
+        self.sim_time = 0.0
+        self.success = False
+        self.success_time: float | None = None
+        self.errors: list[str] = []
+        self.policy_status: list[dict] = []
+        self._n_cmd = 0
+        node.create_subscription(Image, C.TOPIC_AGENTVIEW_IMAGE, self._on_image, qos_profile_sensor_data)
+        node.create_subscription(JointState, C.TOPIC_JOINT_STATES, self._on_js, qos_profile_sensor_data)
+        node.create_subscription(JointState, C.TOPIC_JOINT_COMMAND, self._on_cmd, 1000)
+        node.create_subscription(JointTrajectory, C.TOPIC_ACTION_CHUNK, self._on_chunk, 10)
+        node.create_subscription(Bool, C.TOPIC_TASK_SUCCESS, self._on_success, LATCHED_QOS)
+        node.create_subscription(String, C.TOPIC_ARM_ERROR, self._on_error, LATCHED_QOS)
+        from vivla_ros.nodes.policy_node import STATUS_QOS
+
+        node.create_subscription(String, C.TOPIC_POLICY_STATUS, self._on_policy_status, STATUS_QOS)
+
+    def _on_image(self, msg) -> None:
+        from vivla_ros.conversions import image_msg_to_array
+
+        try:
+            img = image_msg_to_array(msg)
+        except ValueError:
+            return
+        with self._lock:
+            if len(self.frames) < self.max_frames:
+                self.frames.append(img)
+
+    def _on_js(self, msg) -> None:
+        pos = dict(zip(msg.name, msg.position))
+        try:
+            q = np.array([pos[n] for n in C.ARM_JOINTS])
+        except KeyError:
+            return
+        t = msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
+        with self._lock:
+            self.sim_time = t
+            self.measured.append((t, q))
+
+    def _on_cmd(self, msg) -> None:
+        self._n_cmd += 1
+        if self._n_cmd % 10 or len(msg.position) != 7:
+            return
+        with self._lock:
+            self.commanded.append((self.sim_time, np.asarray(msg.position, dtype=float)))
+
+    def _on_chunk(self, msg) -> None:
+        with self._lock:
+            self.chunks.append(self.sim_time)
+
+    def _on_success(self, msg) -> None:
+        with self._lock:
+            if msg.data and not self.success:
+                self.success, self.success_time = True, self.sim_time
+
+    def _on_error(self, msg) -> None:
+        if msg.data:
+            with self._lock:
+                if not self.errors or self.errors[-1] != msg.data:
+                    self.errors.append(msg.data)
+
+    def _on_policy_status(self, msg) -> None:
+        try:
+            event = json.loads(msg.data)
+        except ValueError:
+            return
+        with self._lock:
+            self.policy_status = (self.policy_status + [event])[-50:]
+
+    def snapshot(self) -> dict:
+        with self._lock:
+            return {"frames": list(self.frames), "measured": list(self.measured), "commanded": list(self.commanded),
+                    "chunks": list(self.chunks), "errors": list(self.errors)}
+
+
+# ------------------------------------------------------------------------------------------ 6. outputs
+def side_by_side(demo: list[np.ndarray], robot: list[np.ndarray], fps: float, demo_fps: float) -> list[np.ndarray]:
+    """Frames [H, 2W, 3]: the demo (played at its own rate, then held on its last frame) | the robot."""
+    import cv2
+
+    if not robot:
+        return []
+    h, w = robot[0].shape[:2]
+    out = []
+    for i, frame in enumerate(robot):
+        k = min(int(i * demo_fps / fps), len(demo) - 1) if demo else -1
+        left = cv2.resize(demo[k], (w, h), interpolation=cv2.INTER_NEAREST) if k >= 0 else np.zeros_like(frame)
+        out.append(np.concatenate([left, frame], axis=1))
+    return out
+
+
+def plot_joints(path: Path, measured, commanded, chunks, t0: float, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(7, 1, figsize=(10, 12), sharex=True)
+    tm = np.array([t for t, _ in measured]) - t0 if measured else np.zeros(0)
+    qm = np.array([q for _, q in measured]) if measured else np.zeros((0, 7))
+    tc = np.array([t for t, _ in commanded]) - t0 if commanded else np.zeros(0)
+    qc = np.array([q for _, q in commanded]) if commanded else np.zeros((0, 7))
+    for j, ax in enumerate(axes):
+        if len(tc):
+            ax.plot(tc, qc[:, j], lw=1.2, label="commanded")
+        if len(tm):
+            ax.plot(tm, qm[:, j], lw=0.8, ls="--", label="measured")
+        for t in chunks:
+            ax.axvline(t - t0, color="0.8", lw=0.5, zorder=0)
+        ax.set_ylabel(f"j{j + 1} [rad]")
+    axes[0].legend(loc="upper right", fontsize=8)
+    axes[0].set_title(title + " (grey lines: chunk arrivals)")
+    axes[-1].set_xlabel("sim time since the demo was processed [s]")
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
+def write_run_folder(run_dir: Path, demo_frames: list[np.ndarray], snap: dict, summary: dict, fps: float,
+                     demo_fps: float, t0: float) -> None:
+    frames = side_by_side(demo_frames, snap["frames"], fps, demo_fps)
+    if frames:
+        import imageio.v2 as imageio
+
+        with imageio.get_writer(run_dir / "side_by_side.mp4", fps=fps, codec="libx264", macro_block_size=1,
+                                ffmpeg_log_level="error") as writer:
+            for f in frames:
+                writer.append_data(f)
+        summary["video"] = str(run_dir / "side_by_side.mp4")
+    plot_joints(run_dir / "joints.png", snap["measured"], snap["commanded"], snap["chunks"], t0,
+                f"{summary['task']}: success={summary['success']}")
+    summary["plot"] = str(run_dir / "joints.png")
+    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+
+
+# ------------------------------------------------------------------------------------------ the run
+def run_oneshot(cfg: OneShotConfig, progress=print) -> dict:
+    from sim_bridge.tasks import get_task
+    from vivla_ros.demo import make_run_dir
+    from vivla_ros.publish_demo import DemoPublisher
+
+    wall0 = time.monotonic()
+    task = get_task(cfg.task_name)
+    demo_settings = policy_demo_settings(cfg.checkpoint_dir)
+    run_dir = make_run_dir(cfg.out)
+    progress(f"[vivla demo] task {task.name!r} ({task.split}): {task.instruction!r}; run folder {run_dir}")
+    frames, what = expert_video(cfg, cfg.image_size)
+    progress(f"[vivla demo] demo video: {what}, {len(frames)} frames")
+    recorder = None
+    with bring_up(cfg, demo_settings, run_dir / "logs") as stack:
+        node = stack.node
+        mon = RunMonitor(node)
+        if cfg.record_bag:
+            from vivla_ros.record import BagRecorder, TopicRecorder
+
+            recorder = TopicRecorder(node, BagRecorder(run_dir / "bag"))
+        if cfg.instruction:
+            from std_msgs.msg import String
+
+            from vivla_ros.nodes.policy_node import LATCHED
+
+            node.create_publisher(String, C.TOPIC_INSTRUCTION, LATCHED).publish(String(data=task.instruction))
+        pub = DemoPublisher(node)
+        if not pub.wait_for_subscribers(30.0):
+            raise RuntimeError("the ingest node's /demo/video subscription did not appear within 30 s")
+        progress(f"[vivla demo] publishing the demo on {C.TOPIC_DEMO_VIDEO} ({len(frames)} frames)")
+        sent = pub.publish_frames(frames, speed=cfg.publish_speed)
+        result = pub.wait_result(120.0)
+        if result is None or result.get("event") != "published":
+            raise RuntimeError(f"the ingest node did not publish the demo: {result}")
+        t0 = mon.sim_time
+        progress(f"[vivla demo] demo accepted ({result.get('n_output_frames', '?')} frames); the policy drives "
+                 f"for at most {cfg.timeout_s:g} sim s")
+        wall_deadline = time.monotonic() + 20.0 * cfg.timeout_s + 60.0
+        last_print = t0
+        while time.monotonic() < wall_deadline:
+            if mon.success or mon.sim_time - t0 >= cfg.timeout_s or mon.errors:
+                break
+            if mon.sim_time - last_print >= 5.0:
+                last_print = mon.sim_time
+                progress(f"[vivla demo]   sim t={mon.sim_time - t0:5.1f} s, {len(mon.chunks)} chunks")
+            time.sleep(0.05)
+        snap = mon.snapshot()
+        bag = recorder.stop() if recorder is not None else None
+        sim_s = mon.sim_time - t0
+        summary = {
+            "task": task.name, "split": task.split, "instruction": task.instruction if cfg.instruction else None,
+            "seed": cfg.seed, "demo": what, "demo_frames_sent": sent["frames"],
+            "success": bool(mon.success),
+            "duration_s": round((mon.success_time if mon.success else mon.sim_time) - t0, 3),
+            "sim_s": round(sim_s, 3), "wall_s": round(time.monotonic() - wall0, 3),
+            "chunks": len(snap["chunks"]), "arm_errors": snap["errors"], "run_dir": str(run_dir),
+            "checkpoint": str(cfg.checkpoint_dir), "bag": bag, "config": asdict(cfg),
+            "policy_status_tail": mon.policy_status[-3:],
+        }
+    write_run_folder(run_dir, [f for f, _ in frames], snap, summary, cfg.camera_rate, demo_settings["fps"], t0)
+    return summary
