@@ -123,6 +123,8 @@ def test_chunk_timing_faults(clean, kind):
     assert d["sent"] > 0, f
     if kind == "late":
         assert d["points_dropped_late"] > 0 and d["rejected"] > 0, f  # past points dropped, all-past refused
+    if kind == "out_of_order":
+        assert d["out_of_order_rejected"] > 0, f  # the older chunk arriving second is not executed
     if kind == "10x_rate":
         assert d["accepted"] >= 0.5 * d["sent"], f
     assert f["recovery_s"] is not None, f  # the controller accepts a good chunk afterwards

@@ -768,6 +768,7 @@ def fault_chunk_timing(h: Harness, kind: str, duration_s: float = 3.0) -> dict:
                   accepted=st1.get("chunks_accepted", 0) - st0.get("chunks_accepted", 0),
                   rejected=st1.get("chunks_rejected", 0) - st0.get("chunks_rejected", 0),
                   points_dropped_late=st1.get("points_dropped_late", 0) - st0.get("points_dropped_late", 0),
+                  out_of_order_rejected=st1.get("out_of_order", 0) - st0.get("out_of_order", 0),
                   sim_errors=w.limit_errors())
 
 

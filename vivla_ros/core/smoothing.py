@@ -131,6 +131,7 @@ class ExecutorStats:
     ruckig_errors: int = 0
     guard_stops: int = 0
     stream_restarts: int = 0
+    out_of_order: int = 0
     cycles: int = 0
 
 
@@ -277,6 +278,12 @@ class ChunkExecutor:
             self.stats.points_dropped_late += n_drop
             return self._reject(f"stale chunk: all {len(t_abs)} points lie in the past "
                                 f"(latest {1e3 * (now - t_abs[-1]):.1f} ms ago)")
+        active = self._chunk if self.state == State.TRACKING else None
+        if active is not None and chunk.stamp < active.stamp:
+            # out of order: computed from an older observation than the chunk being executed
+            self.stats.out_of_order += 1
+            return self._reject(f"out-of-order chunk: stamped {1e3 * (active.stamp - chunk.stamp):.1f} ms before "
+                                f"the active chunk {active.chunk_id}; ignored")
         self.stats.points_dropped_late += n_drop
         pos = np.clip(np.asarray(chunk.positions, float)[keep], self.q_lo, self.q_hi)  # [m, 7]
         vel = None if chunk.velocities is None else np.asarray(chunk.velocities, float)[keep]
