@@ -416,3 +416,14 @@ def test_hostile_batch_then_good_demo(stack):
     op.publish_demo(frames)
     published = op.wait_event("published", n_pub + 1, timeout=20.0)
     assert published["n_frames"] == 5 and published["n_refused_frames"] == 0
+
+
+@pytest.mark.parametrize("params, needle", [
+    ({"fps": -1.0}, "fps=-1.0"), ({"video_reliability": "sometimes"}, "video_reliability='sometimes'"),
+    ({"preprocess": "magic"}, "preprocess='magic'"), ({"queue_size": 0}, "queue_size=0"),
+    ({"overflow": "explode"}, "overflow='explode'"),
+])
+def test_bad_parameters_refuse_to_start(ros_context, params, needle):
+    with pytest.raises(ValueError) as err:
+        IngestNode(context=ros_context, parameter_overrides=params)
+    assert needle in str(err.value)

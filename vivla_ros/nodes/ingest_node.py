@@ -220,6 +220,11 @@ class IngestNode(Node):
         self._lock = threading.RLock()
         self._status_lock = threading.Lock()
         self._limits_state = {e: [20.0, time.monotonic(), 0] for e in ("frame_refused", "control_refused")}
+        if self._p("video_reliability") not in ("reliable", "best_effort"):
+            raise ValueError(f"video_reliability={self._p('video_reliability')!r} must be 'reliable' or 'best_effort'")
+        for name in ("video_depth", "queue_size", "queue_max_bytes", "max_compressed_bytes"):
+            if self._p(name) <= 0:
+                raise ValueError(f"{name}={self._p(name)!r} must be > 0")
         self._config = self._build_config({})  # raises ValueError on bad overrides: refuse to start
         self._limits = self._build_limits({})
         self._preprocessor = preprocessor if preprocessor is not None else make_preprocessor(self._p("preprocess"))
