@@ -1,7 +1,7 @@
 """Synthetic videos with known motion, for tests and ``--data synthetic`` until the real dataset format lands.
 
-A "manipulator" shape moves over a noisy tinted background next to a static "task object". Two embodiments are drawn
-differently: 0 = red square, 1 = blue circle. Motion classes (MOTIONS): 0 right, 1 left, 2 down, 3 up. Everything is
+A "manipulator" shape moves over a noisy dark tinted background next to a static "task object". Two embodiments are
+drawn differently: 0 = light red square, 1 = light blue circle (both brighter than the background). Motion classes (MOTIONS): 0 right, 1 left, 2 down, 3 up. Everything is
 deterministic in the seed. Segmentation ids: 0 background, SEG_MANIPULATOR, SEG_OBJECT.
 """
 
@@ -14,7 +14,9 @@ MOTION_NAMES = ("right", "left", "down", "up")
 NUM_EMBODIMENTS = 2
 SEG_MANIPULATOR = 1
 SEG_OBJECT = 2
-_COLOURS = np.array([[220, 50, 50], [50, 90, 230]], dtype=np.float64)
+# both manipulators are brighter than the (dark) background in every channel, as an arm usually contrasts with its
+# table; they differ in shape and hue (embodiment 0 light red square, 1 light blue circle)
+_COLOURS = np.array([[250, 110, 110], [110, 140, 250]], dtype=np.float64)
 _OBJECT_COLOUR = np.array([40, 190, 70], dtype=np.float64)
 
 
@@ -33,16 +35,16 @@ class Scene:
     def __init__(self, size: int, embodiment: int, rng: np.random.Generator, textured: bool = True,
                  noise: float = 4.0):
         self.size, self.embodiment, self.noise, self.rng = size, embodiment, noise, rng
-        tint = rng.uniform(90, 160, size=3)
+        tint = rng.uniform(30, 85, size=3)
         yy, xx = np.mgrid[0:size, 0:size] / size
-        grad = (np.sin(2 * np.pi * (xx * rng.uniform(0.3, 1.0) + rng.uniform())) * 12)[..., None]
+        grad = (np.sin(2 * np.pi * (xx * rng.uniform(0.3, 1.0) + rng.uniform())) * 8)[..., None]
         self.background = np.clip(tint + grad, 0, 255)  # [H, W, 3]
         self.half = size * 0.1
         self.obj_half = size * 0.07
         self.obj_pos = rng.uniform(self.obj_half + 1, size - self.obj_half - 1, size=2)
         # fixed texture of the manipulator, in the shape's own frame (moves with it)
         k = max(2, int(round(self.half)))
-        self.texture = rng.uniform(-45, 45, size=(2 * k + 2, 2 * k + 2, 1)) if textured else None
+        self.texture = rng.uniform(-40, 5, size=(2 * k + 2, 2 * k + 2, 1)) if textured else None
         self.k = k
 
     def render(self, pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -235,3 +235,24 @@ def test_dinov2_patch_features_from_local_directory(tmp_path):
     m = LatentActionTokenizer(cfg)
     assert m.encode(torch.rand(2, 3, 32, 32), torch.rand(2, 3, 32, 32)).shape == (2, 4)
     assert not any(p.requires_grad for p in m.encoder.features.dino.parameters())  # frozen
+
+
+def test_train_lat_cli_checkpoints_metrics_and_resume(tmp_path):
+    import json
+
+    from vivla_ros.cli import main as cli
+
+    common = ["train", "lat", "--data", "synthetic", "--out", str(tmp_path), "--batch-size", "4", "--no-progress",
+              "--log-every", "1", "--ckpt-every", "2", "--set"] + [f"{k}={v}" for k, v in SMALL.items()]
+    assert cli(common[:2] + ["--steps", "3"] + common[2:]) == 0
+    assert (tmp_path / "lat" / "model.safetensors").is_file() and (tmp_path / "last" / "config.json").is_file()
+    assert cli(common[:2] + ["--steps", "5", "--resume"] + common[2:]) == 0
+    recs = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    steps = [r["step"] for r in recs if "recon" in r]
+    assert steps == [1, 2, 3, 4, 5]  # resumed at 3, no step repeated
+    for key in ("recon", "commitment", "codebook", "perplexity", "cycle_acc", "d_loss"):
+        assert key in recs[-2], key  # step 5 (step 4 refills the A3C buffer after resume)
+    assert any(r.get("event") == "final_eval" for r in recs)
+    m = LatentActionTokenizer.load(tmp_path / "lat")
+    assert m.cfg.img_size == 32
+    assert cli(["train", "lat", "--data", str(tmp_path / "missing"), "--out", str(tmp_path / "x"), "--steps", "1"]) == 2
