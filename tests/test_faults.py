@@ -143,7 +143,6 @@ def test_policy_process_on_corrupt_checkpoint_exits_clearly(clean, work, checkpo
     _no_unsafe_commands(h, f)
 
 
-@pytest.mark.slow
 def test_dds_load_stack_keeps_running(clean):
     from vivla_ros.bench.reliability import fault_dds_load
 
@@ -153,7 +152,6 @@ def test_dds_load_stack_keeps_running(clean):
     _no_unsafe_commands(h, f)
 
 
-@pytest.mark.slow
 def test_sim_restart_controller_resyncs_without_a_jump(clean):
     from vivla_ros.bench.reliability import fault_sim_restart
 
@@ -165,7 +163,6 @@ def test_sim_restart_controller_resyncs_without_a_jump(clean):
     _no_unsafe_commands(h, f)
 
 
-@pytest.mark.slow
 def test_disk_full_while_recording(clean):
     from vivla_ros.bench.reliability import fault_disk_full
 
