@@ -6,6 +6,10 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+# a private DDS domain per pytest process (unless the caller chose one, as `./run tests` does), so concurrent
+# test runs on one host never see each other's topics; discovery stays on this host
+os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
+os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
 import pytest
 
