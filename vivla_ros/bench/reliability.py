@@ -126,6 +126,8 @@ class Watch:
         self.cmd_resyncs = 0
         self.foreign_cmds = 0
         self.cmds_during_arm_error = 0
+        #: False while the suite itself spoofs /franka/error: then every command is refereed
+        self.trust_arm_error = True
         self.arm_error_wall = -1e9
         self.cmd_log: deque = deque(maxlen=60000)  # (wall, stamp, max|dq|)
         self.js_n = 0
@@ -185,7 +187,7 @@ class Watch:
             return
         stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
         with self.lock:
-            if self.arm_error or wall - self.arm_error_wall < ARM_ERROR_GRACE_S:
+            if self.trust_arm_error and (self.arm_error or wall - self.arm_error_wall < ARM_ERROR_GRACE_S):
                 # the arm ignores commands in an error state and the controller follows its measured pose (so the
                 # stream restarts from rest once cleared): not refereed; positions must still be within limits
                 self.cmds_during_arm_error += 1
@@ -621,7 +623,9 @@ def fault_policy_killed(h: Harness, timeout_s: float = 60.0) -> dict:
         return _fault("policy_killed_mid_chunk", False, None, reason="policy chunks never tracked",
                       ctrl_state=w.ctrl_state(), policy=list(w.policy_since(0))[-3:])
     v0 = h.limit_violations()
-    moving_at_kill = bool(w.cmd_last_dq is not None and np.max(np.abs(w.cmd_last_dq)) > 1e-4)
+    wait_for(lambda: w.cmd_last_dq is not None and float(np.max(np.abs(w.cmd_last_dq))) > 0.01, 5.0)
+    speed_at_kill = float(np.max(np.abs(w.cmd_last_dq))) if w.cmd_last_dq is not None else 0.0
+    moving_at_kill = speed_at_kill > 1e-4
     t_kill = time.monotonic()
     h.kill("policy")
     stopped = wait_for(lambda: w.ctrl_state() == "holding" and time.monotonic() - w.cmd_last_moving_wall > 0.2,
@@ -643,7 +647,8 @@ def fault_policy_killed(h: Harness, timeout_s: float = 60.0) -> dict:
     recovery = time.monotonic() - t_restart if ok_resume else None
     viol = h.limit_violations() - v0
     return _fault("policy_killed_mid_chunk", stopped and streaming and ok_resume and viol == 0, recovery,
-                  moving_at_kill=moving_at_kill, stop_after_kill_s=round(t_stop, 3), arm_stopped=stopped,
+                  moving_at_kill=moving_at_kill, speed_at_kill_rad_s=round(speed_at_kill, 4),
+                  stop_after_kill_s=round(t_stop, 3), arm_stopped=stopped,
                   controller_kept_streaming=streaming, resumed_with_new_policy=ok_resume, limit_violations=viol)
 
 
@@ -687,6 +692,11 @@ def _move_away(h: Harness, offset: float = 0.4, joint: int = 0, timeout_s: float
 def fault_sim_restart(h: Harness, timeout_s: float = 60.0) -> dict:
     """Kill the sim with the arm 0.4 rad from the sim's start pose and start a new one."""
     w = h.watch
+    if "policy" in h.kinds:  # the policy would keep commanding its own chunks: take its demo away
+        from vivla_ros.conversions import empty_processed_multiarray
+
+        w.publisher(C.TOPIC_DEMO_PROCESSED).publish(empty_processed_multiarray(64, 64))
+        wait_for(lambda: w.ctrl_state() == "holding", 5.0)
     moved = _move_away(h)
     v0 = h.limit_violations()
     r0 = w.ctrl_stats().get("resyncs", 0)
@@ -880,26 +890,35 @@ def spoofed_arm_error(h: Harness, n: int = 12, seed: int = 0) -> dict:
     from vivla_ros.bench.hostile import generate
 
     w = h.watch
+    h.send_demo_and_instruction()
+    wait_tracking(h, 15.0)
     with w.lock:
-        v0, d0 = w.monitor.n_violations, w.cmds_during_arm_error
+        v0, d0, a0 = w.monitor.n_violations, w.cmds_during_arm_error, len(w.arm_errors)
+        w.trust_arm_error = False  # the referee must not be fooled by the spoof itself
+        w.monitor.reset_chain()
     e0 = len(h.recovered_errors)
     rng = np.random.default_rng(seed)
     pub = w.publisher(C.TOPIC_ARM_ERROR)
-    h.send_demo_and_instruction()
-    wait_tracking(h, 15.0)
+    sent = []
     for _ in range(n):
-        pub.publish(generate(C.TOPIC_ARM_ERROR, rng))
+        m = generate(C.TOPIC_ARM_ERROR, rng)
+        sent.append(m.data)
+        pub.publish(m)
         time.sleep(0.05)
     pub.publish(String(data=""))
     time.sleep(1.0)
-    h.clear_sim_error()
-    serving = h.controller_serving()
     with w.lock:
         viol = w.monitor.n_violations - v0
         skipped = w.cmds_during_arm_error - d0
+        # the spoofed strings are not arm errors: keep only what the sim reported
+        w.arm_errors[a0:] = [(t, e) for t, e in w.arm_errors[a0:] if e not in sent]
+        w.trust_arm_error = True
+    caused = [e for _, e in w.arm_errors[a0:]]
+    h.clear_sim_error()
+    serving = h.controller_serving()
     return {"topic": C.TOPIC_ARM_ERROR, "sent": n + 1, "controller_serving_after": serving,
             "command_limit_violations": viol, "commands_not_refereed": skipped,
-            "arm_errors_caused": h.recovered_errors[e0:],
+            "arm_errors_caused": caused + [e for e in h.recovered_errors[e0:] if e not in caused],
             "note": "a spoofed arm error makes the controller follow the measured pose (a command discontinuity for "
                     "an arm that is not in error); mitigation: SROS2 permissions (only the robot driver may publish "
                     f"{C.TOPIC_ARM_ERROR})"}
@@ -1156,7 +1175,8 @@ def run(args) -> dict:
                 violations += h.limit_violations()
                 sim_errors += [e for _, e in h.watch.arm_errors]
                 notes.append(f"command stream: {json.dumps(h.watch.monitor.summary())}; resyncs seen "
-                             f"{h.watch.cmd_resyncs}; sim errors {[e for _, e in h.watch.arm_errors][:5]}")
+                             f"{h.watch.cmd_resyncs}; commands not refereed while the arm was in error "
+                             f"{h.watch.cmds_during_arm_error}")
             finally:
                 h.close()
         # ---- sim time: /clock stops
@@ -1186,7 +1206,7 @@ def run(args) -> dict:
         "arm_errors": {"count": len(sim_errors),
                        "position_or_start_pose": sum(any(k in e for k in SIM_LIMIT_ERRORS) for e in sim_errors),
                        "timing": sum(any(k in e for k in SIM_TIMING_ERRORS) for e in sim_errors),
-                       "first": sim_errors[:8]},
+                       "first": [e[:200] for e in sim_errors[:8]]},
         "peak_rss_mb": {k: round(v, 1) for k, v in sorted(peak.items())},
         "notes": notes,
         "wall_s": round(time.monotonic() - t_start, 1),
