@@ -182,3 +182,29 @@ def test_resolve_inside_property(tmp_path, parts, absolute):
     r = root.resolve()
     assert p == r or r in p.parents
     assert p.is_absolute() and ".." not in p.parts
+
+
+# ------------------------------------------------------------------------------------------ paths in nodes
+def test_ingest_demo_file_parameter_is_confined(ros_context, tmp_path, monkeypatch):
+    """demo_file set at run time (a parameter anyone on the domain may set): traversal, symlinks out of the
+    allowed root, devices, FIFOs and missing files are refused with a reason; the node keeps its old value."""
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(150 + (os.getpid() + 7) % 80))
+    from rclpy.parameter import Parameter
+
+    from vivla_ros.nodes.ingest_node import IngestNode
+
+    root = tmp_path / "run"
+    root.mkdir()
+    outside = tmp_path / "secret.mp4"
+    outside.write_bytes(b"\x00" * 100)
+    (root / "link.mp4").symlink_to(outside)
+    os.mkfifo(root / "fifo.mp4")
+    node = IngestNode(context=ros_context, parameter_overrides={"allowed_root": str(root), "preprocess": "identity"})
+    try:
+        for bad in ("../secret.mp4", str(outside), str(root / "link.mp4"), "/dev/zero", str(root / "fifo.mp4"),
+                    str(root / "missing.mp4"), "x" * 5000, "a\x01b"):
+            res = node.set_parameters([Parameter("demo_file", value=bad)])[0]
+            assert not res.successful and res.reason, bad
+        assert node.get_parameter("demo_file").value == ""
+    finally:
+        node.destroy_node()
