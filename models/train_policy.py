@@ -121,8 +121,9 @@ def evaluate(model, dataset, device, batch_size: int = 16, max_samples: int = 12
                 "eval_action_mae_no_demo": (nodemo.actions - tg.actions).abs().mean().item(),
                 "eval_progress_mae": (full.progress - tg.progress).abs().mean().item(),
             }
-            if full.agent_latents.shape[1] == tg.agent_latents.shape[1]:
-                rows["eval_agent_latent_acc"] = (full.agent_latents == tg.agent_latents).float().mean().item()
+            for name, dec in (("eval_agent_latent_acc", full), ("eval_agent_latent_acc_no_demo", nodemo)):
+                if dec.agent_latents.shape[1] == tg.agent_latents.shape[1]:
+                    rows[name] = (dec.agent_latents == tg.agent_latents).float().mean().item()
             if full.demo_latents is not None and full.demo_latents.shape[1] == tg.demo_latents[0].numel():
                 rows["eval_demo_latent_acc"] = (full.demo_latents == tg.demo_latents.flatten(1)).float().mean().item()
             for k, v in rows.items():
