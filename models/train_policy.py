@@ -39,6 +39,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ckpt-every", type=int, default=250)
     p.add_argument("--resume", action="store_true", help="continue from <out>/last")
     p.add_argument("--init", default=None, help="start from this policy checkpoint")
+    p.add_argument("--vision-init", default=None,
+                   help="ViSA-Flow encoder / MAE checkpoint whose ViT (phi) initialises the policy's vision encoder")
     p.add_argument("--post-train", action="store_true", help="LoRA on the backbone + full action decoder only")
     p.add_argument("--lora-rank", type=int, default=8)
     p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
@@ -173,6 +175,8 @@ def main(args) -> int:
     else:
         model = ViVLA(build_config(args)).to(args.device)
     cfg = model.cfg
+    if args.vision_init:
+        model.load_vision_encoder(args.vision_init)
     if args.decoding and cfg.decoding != args.decoding:
         cfg.decoding = args.decoding
     dataset = open_dataset(args.data, cfg, args.num_samples, args.seed)

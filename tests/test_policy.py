@@ -282,6 +282,21 @@ def test_lora_checkpoint_round_trip(tmp_path, data):
     assert torch.equal(model.eval().decode(inp, counts=c).actions, back.model.decode(inp, counts=c).actions)
 
 
+def test_vision_encoder_loads_visaflow_phi_weights(tmp_path, data):
+    from models.checkpoint import CheckpointError, save_checkpoint
+    from models.vit import ViT, ViTConfig
+
+    torch.manual_seed(0)
+    model = ViVLA(small_cfg()).eval()
+    phi = ViT(model.cfg.vision)
+    save_checkpoint(tmp_path / "visaflow", {f"phi.{k}": v for k, v in phi.state_dict().items()}, {}, {})
+    model.load_vision_encoder(tmp_path / "visaflow")
+    x = data[0].agentview
+    torch.testing.assert_close(model.frames.vision(x), phi(x), rtol=0, atol=0)
+    with pytest.raises(CheckpointError, match="wrong shape"):
+        model.load_vision_encoder(ViT(ViTConfig(img_size=64, patch_size=16, dim=32, depth=2, heads=4)))
+
+
 # ------------------------------------------------------------------------------------------------ post-training
 def test_post_training_trains_lora_and_decoder_only(data):
     torch.manual_seed(0)

@@ -388,6 +388,27 @@ class ViVLA(nn.Module):
         return Decoded(res.get("demo_lat"), res["agent_lat"], self.denormalize_actions(act),
                        torch.sigmoid(self.progress_head(st.h_eop)[:, 0]), dict(st.counts))
 
+    # ================================================================ vision weights
+    def load_vision_encoder(self, source) -> None:
+        """Load the ViSA-Flow phi (a models.vit.ViT) into the shared frame encoder. ``source``: a ViT module, a
+        state dict, or a checkpoint directory (ViSA-Flow encoder "phi.*", MAE "encoder.*" or a bare ViT).
+        Raises CheckpointError naming missing / wrongly shaped tensors when the ViT configs differ."""
+        from models.checkpoint import load_checkpoint, load_into
+
+        if isinstance(source, nn.Module):
+            state = source.state_dict()
+        elif isinstance(source, dict):
+            state = source
+        else:
+            state, _, _ = load_checkpoint(source)
+        own = set(self.frames.vision.state_dict())
+        for prefix in ("", "phi.", "encoder.", "vision.", "frames.vision."):
+            sub = {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}
+            if own <= set(sub):
+                state = {k: sub[k] for k in own}
+                break
+        load_into(self.frames.vision, state, where="vision encoder weights")
+
     # ================================================================ post-training
     def post_training_mode(self, rank: int | None = None, alpha: float | None = None) -> list[str]:
         """LoRA on the backbone (added if absent), full fine-tuning of the action decoder, everything else frozen.
