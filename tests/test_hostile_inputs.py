@@ -286,7 +286,43 @@ def test_hostile_trajectory_never_breaks_limits(traj, check_workspace):
 
 
 _arrivals = st.lists(st.tuples(st.floats(0.0, 1.5), trajectories(),
-                               st.sampled_from([0.0, 0.0, -0.05, -0.3, -2.0, 0.2, 5.0])), min_size=2, max_size=6)
+                               st.sampled_from([0.0, 0.0, -0.05, -0.3, -2.0, 0.2, 5.0, 3600.0])), min_size=2,
+                     max_size=6)
+
+
+def test_far_future_chunk_does_not_kill_the_stream():
+    """Regression (found over DDS): a chunk stamped an hour ahead made Ruckig raise RuckigError (minimum_duration
+    3600 s from a state with tiny velocities) and the controller's 1 kHz loop died. Now: braking, no exception."""
+    from vivla_ros.core.limit_monitor import CommandLimitMonitor
+    from vivla_ros.core.smoothing import Chunk, ChunkExecutor
+
+    q = np.array([-0.002848237911416726, -0.7768209233558852, 0.03259229571205809, -2.367463116479417,
+                  0.01232632209930252, 1.571142307123732, 0.8146512211190686])
+    goal = np.array([-0.04220392648677107, -0.823229098792999, 0.05246114933575094, -2.303757108079593,
+                     0.04663103072732437, 1.556162603107078, 0.7973673973254044])
+    v = np.array([-1.266152631345524e-05, 1.655502021416164e-05, -1.329036776202743e-05, 5.810924183469526e-06,
+                  5.521307929289357e-06, -1.3406025636006e-05, -5.705744341711477e-06])
+    ex = ChunkExecutor()
+    ex.observe(q, 0.0)
+    ex.dq = v.copy()
+    ex._set_current(q, v, np.zeros(7))  # the arm state of the failure: at rest but for tiny velocities
+    mon = CommandLimitMonitor()
+    t = 0.0
+    ok, _ = ex.set_chunk(Chunk(t + 3599.87, np.array([0.1]), goal[None]), t)  # minimum_duration 3599.97 s
+    assert ok
+    ex.update(t)
+    # the exact Ruckig input of the failure (a numerically hard case: Ruckig raises instead of returning)
+    inp = ex._inp
+    inp.current_position, inp.current_velocity, inp.current_acceleration = list(q), list(v), [0.0] * 7
+    inp.target_position, inp.target_velocity = list(goal), [0.0] * 7
+    inp.minimum_duration = 3599.965997
+    ex.q, ex.dq = q.copy(), v.copy()
+    for i in range(500):
+        qc, dq = ex.update(t)  # must not raise
+        mon.add(t, qc)
+        t = round(t + 1e-3, 9)
+    assert mon.n_violations == 0, mon.summary()
+    assert np.all(np.isfinite(qc))
 
 
 @SHORT

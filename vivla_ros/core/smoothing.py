@@ -28,7 +28,8 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
-from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig, Synchronization, Trajectory
+from ruckig import (ControlInterface, InputParameter, OutputParameter, Result, Ruckig, RuckigError, Synchronization,
+                    Trajectory)
 
 from vivla_ros import constants as C
 
@@ -363,13 +364,13 @@ class ChunkExecutor:
             return self.q.copy(), self.dq.copy()
         if self.state in (State.STOPPING, State.ESTOP):
             self._brake_target(estop=self.state == State.ESTOP)
-        res = self._otg.update(self._inp, self._out)
+        res = self._otg_update()
         if res not in (Result.Working, Result.Finished):
             self.stats.ruckig_errors += 1
             self.last_reason = f"ruckig error {res!r} in state {self.state}; braking"
             self.state = State.ESTOP if self.estop_engaged else State.STOPPING
             self._brake_target(estop=True)
-            res = self._otg.update(self._inp, self._out)
+            res = self._otg_update()
             if res not in (Result.Working, Result.Finished):  # cannot happen for a state within limits
                 self.last_reason = f"ruckig error {res!r} while braking; holding"
                 self.state = State.HOLDING
@@ -406,6 +407,14 @@ class ChunkExecutor:
         return self.q.copy(), self.dq.copy()
 
     # ------------------------------------------------------------ internals
+
+    def _otg_update(self):
+        """Ruckig's update; its exceptions (RuckigError on numerically hard inputs, e.g. a minimum duration of an
+        hour) become an error result, so the caller brakes instead of the 1 kHz loop dying."""
+        try:
+            return self._otg.update(self._inp, self._out)
+        except RuckigError:
+            return Result.Error
 
     def _reject(self, reason: str) -> tuple[bool, str]:
         self.stats.chunks_rejected += 1
@@ -493,7 +502,10 @@ class ChunkExecutor:
 
     def _within_limits_after_calc(self) -> bool:
         """Compute the trajectory for the current input and check its position extrema against the limits."""
-        traj_ok = self._otg.calculate(self._inp, self._check_traj)
+        try:
+            traj_ok = self._otg.calculate(self._inp, self._check_traj)
+        except RuckigError:  # e.g. a huge minimum_duration: no trajectory, treat as infeasible
+            return False
         if traj_ok not in (Result.Working, Result.Finished):
             return False
         ext = self._check_traj.position_extrema

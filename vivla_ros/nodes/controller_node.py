@@ -423,6 +423,10 @@ class ControllerNode(LifecycleNode):
         now = self._now()
         if stamp == 0.0:
             stamp = now
+        if stamp > now + self._safety_cfg.max_horizon_s:
+            self._reject(f"chunk {seq}: stamped {stamp - now:.1f} s in the future (clock skew or a bad stamp; "
+                         f"> max_horizon_s={self._safety_cfg.max_horizon_s})")
+            return
         times = [p.time_from_start.sec + p.time_from_start.nanosec * 1e-9 for p in msg.points]
         v = self._validator.validate(list(msg.joint_names), times, [list(p.positions) for p in msg.points],
                                      [list(p.velocities) for p in msg.points], stamp=stamp, chunk_id=seq)
