@@ -167,6 +167,8 @@ class PolicyNode(Node):
             try:
                 self._maybe_infer()
             except Exception as exc:  # noqa: BLE001 - a bad step must not kill the thread
+                if not self.context.ok():  # shutting down (SIGINT): publishers are gone, nothing to report
+                    return
                 self._errors += 1
                 self._reject(f"inference failed: {type(exc).__name__}: {exc}")
 
