@@ -637,6 +637,7 @@ def fault_policy_killed(h: Harness, timeout_s: float = 60.0) -> dict:
     acc0 = w.ctrl_stats().get("chunks_accepted", 0)
 
     def resumed():
+        h.clear_sim_error()  # a timing error meanwhile would make the controller refuse the new chunks
         if w.chunks_since(t_restart) == 0:
             h.send_demo_and_instruction()  # latched, but the new process may have missed an old one
             time.sleep(0.5)
@@ -890,8 +891,11 @@ def spoofed_arm_error(h: Harness, n: int = 12, seed: int = 0) -> dict:
     from vivla_ros.bench.hostile import generate
 
     w = h.watch
+    h.clear_sim_error()
     h.send_demo_and_instruction()
     wait_tracking(h, 15.0)
+    h.clear_sim_error()
+    arm_in_error_at_start = bool(w.arm_error)
     with w.lock:
         v0, d0, a0 = w.monitor.n_violations, w.cmds_during_arm_error, len(w.arm_errors)
         w.trust_arm_error = False  # the referee must not be fooled by the spoof itself
@@ -917,6 +921,7 @@ def spoofed_arm_error(h: Harness, n: int = 12, seed: int = 0) -> dict:
     h.clear_sim_error()
     serving = h.controller_serving()
     return {"topic": C.TOPIC_ARM_ERROR, "sent": n + 1, "controller_serving_after": serving,
+            "arm_in_error_at_start": arm_in_error_at_start,
             "command_limit_violations": viol, "commands_not_refereed": skipped,
             "arm_errors_caused": caused + [e for e in h.recovered_errors[e0:] if e not in caused],
             "note": "a spoofed arm error makes the controller follow the measured pose (a command discontinuity for "
@@ -1137,6 +1142,7 @@ def run(args) -> dict:
                     notes.append("rss growth over the hostile batches (MB): " + json.dumps(
                         {k: round(rss_after.get(k, 0) - v, 1) for k, v in rss_before.items()}))
                 if want("spoofing"):
+                    notes.append("command stream before the spoofing case: " + json.dumps(h.watch.monitor.summary()))
                     with h.watch.lock:
                         v_before = h.watch.monitor.n_violations
                     spoof = spoofed_arm_error(h)
@@ -1173,8 +1179,9 @@ def run(args) -> dict:
                     h.send_demo_and_instruction()
                 record_peaks(h)
                 violations += h.limit_violations()
-                sim_errors += [e for _, e in h.watch.arm_errors]
-                notes.append(f"command stream: {json.dumps(h.watch.monitor.summary())}; resyncs seen "
+                sim_errors += h.recovered_errors
+                notes.append(f"command stream at the end (the spoofing case's violations included in these "
+                             f"counters, not in limit_violations): {json.dumps(h.watch.monitor.summary())}; resyncs seen "
                              f"{h.watch.cmd_resyncs}; commands not refereed while the arm was in error "
                              f"{h.watch.cmds_during_arm_error}")
             finally:
@@ -1186,7 +1193,7 @@ def run(args) -> dict:
                 faults.append(fault_clock_stops(h))
                 record_peaks(h)
                 violations += h.limit_violations()
-                sim_errors += [e for _, e in h.watch.arm_errors]
+                sim_errors += h.recovered_errors
             except Exception as exc:  # noqa: BLE001
                 faults.append(_fault("clock_stops", False, None, reason=f"bench error: {type(exc).__name__}: {exc}"))
             finally:
