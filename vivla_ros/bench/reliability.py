@@ -126,7 +126,8 @@ class Watch:
         self.cmd_resyncs = 0
         self.foreign_cmds = 0
         self.cmds_during_arm_error = 0
-        #: False while the suite itself spoofs /franka/error: then every command is refereed
+        #: False while the suite itself spoofs /franka/error: then every command is refereed, and a command that
+        #: lands on a measured pose counts as a jump too (for an arm that is not in error it is one)
         self.trust_arm_error = True
         self.arm_error_wall = -1e9
         self.cmd_log: deque = deque(maxlen=60000)  # (wall, stamp, max|dq|)
@@ -199,7 +200,8 @@ class Watch:
                 self.cmd_last_wall = wall
                 self.cmd_last_q, self.cmd_last_dq = q, dq
                 return
-            if not np.any(dq) and self.cmd_last_q is not None and np.any(q != self.cmd_last_q) and any(
+            if self.trust_arm_error and not np.any(dq) and self.cmd_last_q is not None and np.any(
+                    q != self.cmd_last_q) and any(
                     float(np.max(np.abs(q - m))) < 1e-9 for m in self.js_recent):
                 # a resync / restart at rest: the command *is* a measured arm position (exactly: the controller
                 # reset onto the joint state it received), at zero velocity: the robot is there, not a jump
