@@ -256,3 +256,48 @@ def test_train_lat_cli_checkpoints_metrics_and_resume(tmp_path):
     m = LatentActionTokenizer.load(tmp_path / "lat")
     assert m.cfg.img_size == 32
     assert cli(["train", "lat", "--data", str(tmp_path / "missing"), "--out", str(tmp_path / "x"), "--steps", "1"]) == 2
+
+
+# ------------------------------------------------------------------ learning on synthetic two-embodiment videos
+# 32 px variant of the tiny preset (same schedules: reconstruction + VQ first, discriminator from step 300, A3C from
+# step 600); chance level of the motion metrics is 1/4.
+TRAINED = dict(img_size=32, dim=64, st_depth=2, decoder_depth=1, disc_depth=1)
+
+
+def _train_and_eval(steps: int, seed: int = 0, **over) -> dict:
+    from models.lat.metrics import encode_pairs, transfer_accuracy
+    from models.synthetic import MOTIONS, SyntheticPairDataset, make_pairs
+
+    torch.manual_seed(seed)
+    cfg = LATConfig.tiny(**{**TRAINED, **over})
+    tr = LATTrainer(LatentActionTokenizer(cfg), seed=seed)
+    loader = torch.utils.data.DataLoader(SyntheticPairDataset(length=100_000, size=cfg.img_size, seed=seed),
+                                         batch_size=32, shuffle=True, generator=torch.Generator().manual_seed(seed))
+    it = iter(loader)
+    for _ in range(steps):
+        last = tr.train_step(next(it))
+    ev = make_pairs(600, size=cfg.img_size, seed=4242)
+    codes = encode_pairs(tr.model, ev)
+    res = transfer_accuracy(codes, ev["motion"], ev["embodiment"], cfg.codebook_size, len(MOTIONS))
+    res["eval_perplexity"] = perplexity(torch.from_numpy(codes), cfg.codebook_size)
+    res["train_perplexity"] = last["perplexity"]
+    return res
+
+
+def test_tiny_lat_maps_same_motion_across_embodiments_to_same_code():
+    """300 steps (reconstruction + VQ phase of the tiny schedule): codes fitted on one embodiment predict the motion
+    of the other well above chance (0.25), and the codebook has not collapsed."""
+    res = _train_and_eval(300)
+    print(res)
+    assert res["cross_embodiment_acc"] > 0.40, res
+    assert res["eval_perplexity"] > 4.0 and res["train_perplexity"] > 4.0, res
+
+
+@pytest.mark.slow
+def test_cycle_consistency_beats_genie_style_lam():
+    """ViVLA Table V(a) on synthetic data: the full schedule with A3C vs the same run without (1500 steps each)."""
+    with_cycle = _train_and_eval(1500)
+    without = _train_and_eval(1500, use_cycle=False)
+    print({"with_cycle": with_cycle, "without_cycle": without})
+    assert with_cycle["eval_perplexity"] > 4.0
+    assert with_cycle["cross_embodiment_acc"] >= without["cross_embodiment_acc"], (with_cycle, without)

@@ -42,6 +42,7 @@ class LATConfig:
     cycle_weight: float = 1.0  # weight of the cycle cross-entropy L_C
     cycle_tau: float = 1.0  # temperature tau of Eq. 4
     cycle_start_step: int = 0  # training step from which L_C is applied
+    cycle_detach_generated: bool = False  # stop L_C's gradient at I_g (the decoder cannot learn to leak z_s into I_g)
     use_buffer: bool = True  # sample z_s from the previous B batches; False = from the current batch
     buffer_batches: int = 4  # B: batches kept in the latent action buffer
     cross_embodiment: bool = True  # prefer z_s from a different embodiment than I_c when the buffer has several
@@ -94,11 +95,15 @@ class LATConfig:
 
         Uses ``maxpool_readout``: at this scale attention pooling into the latent tokens learns too slowly to find the
         small moving part within a few hundred steps (measured: chance-level motion accuracy after 200 supervised
-        steps without it, 100% with it).
+        steps without it, 100% with it). Schedules: reconstruction + VQ alone first; the discriminator from step
+        300 and A3C from step 600 (weight 0.1). Started at step 0-150, A3C collapsed the codebook within ~150 steps
+        (perplexity 4 = one code per token, cycle accuracy 1.0) because the young decoder writes code-specific
+        artefacts into I_g that the encoder learns to read instead of the motion.
         """
         base = dict(img_size=64, patch_size=8, dim=96, heads=4, feature_depth=1, st_depth=3, decoder_depth=2,
                     disc_depth=2, num_latent_tokens=4, codebook_size=16, code_dim=32, lr=1e-3, frame_gap=4,
-                    maxpool_readout=True)
+                    maxpool_readout=True, recon_weight=20.0, cycle_weight=0.1, cycle_start_step=600,
+                    gan_weight=0.1, disc_start_step=300)
         return cls(**{**base, **overrides})
 
     @classmethod

@@ -108,7 +108,8 @@ class LatentActionTokenizer(nn.Module):
             x_c = self.prepare(cycle_frames)
             z_s = self.vq.lookup(cycle_codes.to(x_c.device)).detach()  # [n, l_z, C] sampled latent actions
             out.generated = self.decoder(x_c, z_s)  # I_g [n, 3, img, img]
-            out.cycle_z_e = self.encoder(x_c, out.generated)  # \hat z_s^e [n, l_z, C]
+            gen = out.generated.detach() if self.cfg.cycle_detach_generated else out.generated
+            out.cycle_z_e = self.encoder(x_c, gen)  # \hat z_s^e [n, l_z, C]
         return out
 
     # ------------------------------------------------------------ checkpoints
