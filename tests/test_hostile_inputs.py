@@ -558,3 +558,34 @@ def test_hostile_messages_long(stack):
     rss_before = h.rss.sample()
     res = hostile_batches(h, list(HOSTILE_TOPICS), batches=5, per_batch=40, seed=2, time_budget_s=400.0)
     _check_stack_after(h, res, rss_before, max_growth_mb=300.0)
+
+
+def test_limit_monitor_referee_catches_what_it_must():
+    """The referee itself: a jump, an acceleration step, an out-of-limit or NaN command are violations; a smooth
+    ramp near the limits and a gap in the stream (lost messages) are not."""
+    from vivla_ros.core.limit_monitor import CommandLimitMonitor
+
+    dt = C.CONTROL_PERIOD_S
+    home = np.array(C.Q_HOME)
+    # smooth: a 1 Hz sine of 0.05 rad (v 0.31 rad/s, a 2.0 rad/s^2, j 12 rad/s^3: well inside every limit)
+    mon = CommandLimitMonitor(rel_tol=0.0)
+    w = 2 * math.pi
+    for k in range(2000):
+        q = home + 0.05 * math.sin(w * k * dt)
+        mon.add(k * dt, q)
+    assert mon.n_violations == 0, mon.summary()
+    v = 0.05 * w * math.cos(w * 1999 * dt) * np.ones(7)
+    # a gap of 50 ms (lost messages), then the stream continues: no false spike
+    mon.add(2049 * dt, q + 50 * v * dt)
+    assert mon.n_violations == 0 and mon.gaps == 1
+    # a position jump of 10 mrad in one cycle: 10 rad/s
+    m2 = CommandLimitMonitor()
+    m2.add_stream([0.0, dt, 2 * dt], [home, home, home + 0.01])
+    assert m2.n_violations > 0 and {x.kind for x in m2.violations} >= {"velocity"}
+    # out of the joint limits, and NaN
+    m3 = CommandLimitMonitor()
+    bad = home.copy()
+    bad[3] = C.Q_MAX[3] + 0.01
+    m3.add(0.0, bad)
+    m3.add(dt, [math.nan] * 7)
+    assert {x.kind for x in m3.violations} == {"position", "non_finite"}
