@@ -17,7 +17,8 @@ TRAINER_KIND = "lat_trainer"
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", choices=("tiny", "paper"), default="tiny", help="LATConfig preset")
-    p.add_argument("--data", default="synthetic", help="'synthetic' (generated two-embodiment videos) or a dataset path")
+    p.add_argument("--data", default="synthetic",
+                   help="'synthetic' (generated two-embodiment videos) or a `vivla datagen` dataset directory")
     p.add_argument("--out", default="runs/lat", help="output directory")
     p.add_argument("--steps", type=int, default=2000, help="total optimisation steps")
     p.add_argument("--batch-size", type=int, default=32, help="batch size per process")
@@ -61,12 +62,9 @@ def build_dataset(data: str, cfg, seed: int):
     path = Path(data)
     if not path.exists():
         raise FileNotFoundError(f"--data {data}: no such file or directory")
-    try:
-        from models.data import open_pair_dataset  # lands with the dataset issue
-    except ImportError as exc:
-        raise RuntimeError(f"--data {data}: dataset files are not readable yet (models.data missing); "
-                           "use --data synthetic") from exc
-    return open_pair_dataset(path, frame_gap=cfg.frame_gap, img_size=cfg.img_size)
+    from models.dataset import LATPairDataset  # the `vivla datagen` HDF5 dataset (agentview pairs, embodiment ids)
+
+    return LATPairDataset(path, gap=cfg.frame_gap)
 
 
 def save_all(trainer, out: Path) -> None:

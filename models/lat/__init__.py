@@ -1,7 +1,8 @@
 """Latent action tokenizer (ViVLA III-A): ST-transformer encoder + VQ, pixel decoder, A3C, local-global discriminator.
 
 Public API: ``LATConfig`` (``.tiny()`` / ``.paper()``), ``LatentActionTokenizer`` (``encode``, ``encode_video``,
-``decode``, ``save``, ``load``), ``LatentActionBuffer``, ``LATTrainer`` (one optimisation step of all losses).
+``decode``, ``save``, ``load``), ``LatentActionBuffer``; ``models.lat.trainer.LATTrainer`` runs one optimisation
+step of all losses (batch format documented there).
 """
 
 from models.lat.buffer import LatentActionBuffer

@@ -11,7 +11,6 @@ and the relative contrast of Eq. 2 is kept exactly; the encoder sees a [0, 1] im
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
 
 
@@ -51,11 +50,3 @@ def amplify(frame: np.ndarray, mask: np.ndarray, alpha: float, renormalise: bool
         return out / (1.0 + alpha)
     return np.clip(out, 0.0, 1.0)
 
-
-def fast_amplification_mask(points: np.ndarray, shape: tuple[int, int], radius: float) -> np.ndarray:
-    """Same as amplification_mask with integer-rounded centres (cv2.circle; ~10x faster, <= 0.5 px centre error)."""
-    H, W = shape
-    m = np.zeros((H, W), np.uint8)
-    for x, y in np.asarray(points, np.float64).reshape(-1, 2):
-        cv2.circle(m, (int(round(x)), int(round(y))), int(round(radius)), 1, thickness=-1)
-    return m.astype(np.float32)
