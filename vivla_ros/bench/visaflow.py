@@ -6,7 +6,8 @@ mask source, as in sim):
 * ``visaflow_fps``: the live-observation path, frame by frame: ``ViSAFlowPreprocessor.step`` (grounding, LK tracking
   with forward-backward check, Eq. 1-2 amplification) + ``ViSAFlowEncoder.encode`` of that frame (batch 1) + pool;
 * baseline ``vit_only_fps``: the same encoder on the plain frames (no flow preprocessing), batch 1;
-  ``flow_overhead_ratio`` = vit_only_fps / visaflow_fps (cost factor of ViSA-Flow over a plain ViT);
+  ``flow_overhead_ratio`` = vit_only_fps / visaflow_fps (cost factor of ViSA-Flow over a plain ViT); the
+  ``*_fps_from_p50`` variants use per-frame medians (robust when the machine is shared and a few frames stall);
 * ``preprocess_ms_p50``, ``encode_ms_p50``: the two stages of the ViSA-Flow path;
 * ``lat_encode_ms_p50`` / ``_p90``: ``LatentActionTokenizer.encode`` of one frame pair (batch 1), ``--lat-config``
   preset (default tiny); ``lat_video_ms_per_pair``: ``encode_video`` amortised over a whole video (batched).
@@ -100,6 +101,7 @@ def run_bench(frames: int = 48, videos: int = 2, size: int = 128, lat_config: st
     return {
         "device": "cpu", "threads": threads, "img_size": size, "frames_timed": n,
         "visaflow_fps": visaflow_fps, "vit_only_fps": vit_fps, "flow_overhead_ratio": vit_fps / visaflow_fps,
+        "visaflow_fps_from_p50": 1e3 / (_pct(pre_s, 50) + _pct(encd_s, 50)), "vit_only_fps_from_p50": 1e3 / _pct(base_s, 50),
         "preprocess_ms_p50": _pct(pre_s, 50), "preprocess_ms_p90": _pct(pre_s, 90),
         "encode_ms_p50": _pct(encd_s, 50), "vit_only_ms_p50": _pct(base_s, 50),
         "tracked_points_mean": float(np.mean(n_pts)),
