@@ -348,6 +348,7 @@ def hostile_multiarray(rng, ctx=None):
 
 
 def hostile_bool(rng, ctx=None):
+    """An e-stop storm: engage / release toggles (every engage must brake within the limits)."""
     from std_msgs.msg import Bool
 
     return Bool(data=bool(rng.random() < 0.5))
@@ -361,10 +362,10 @@ def hostile_error_string(rng, ctx=None):
 def _types():
     from geometry_msgs.msg import PoseStamped
     from sensor_msgs.msg import CompressedImage, Image, JointState
-    from std_msgs.msg import Float64, String, UInt8MultiArray
+    from std_msgs.msg import Bool, Float64, String, UInt8MultiArray
     from trajectory_msgs.msg import JointTrajectory
 
-    return {"Image": Image, "CompressedImage": CompressedImage, "JointState": JointState, "Float64": Float64,
+    return {"Image": Image, "CompressedImage": CompressedImage, "JointState": JointState, "Float64": Float64, "Bool": Bool,
             "String": String, "UInt8MultiArray": UInt8MultiArray, "JointTrajectory": JointTrajectory,
             "PoseStamped": PoseStamped}
 
@@ -374,6 +375,7 @@ HOSTILE_TOPICS: dict[str, tuple[str, str, object, tuple[str, ...]]] = {
     C.TOPIC_JOINT_STATES: ("JointState", "reliable", hostile_joint_state, ("controller", "policy")),
     C.TOPIC_ACTION_CHUNK: ("JointTrajectory", "reliable", hostile_trajectory, ("controller",)),
     C.TOPIC_TARGET_POSE: ("PoseStamped", "reliable", hostile_pose, ("controller",)),
+    C.TOPIC_ESTOP: ("Bool", "reliable", hostile_bool, ("controller",)),
     C.TOPIC_JOINT_COMMAND: ("JointState", "reliable", hostile_joint_command, ("sim",)),
     C.TOPIC_GRIPPER_COMMAND: ("Float64", "reliable", hostile_gripper, ("sim",)),
     C.TOPIC_AGENTVIEW_IMAGE: ("Image", "best_effort", hostile_image, ("policy",)),

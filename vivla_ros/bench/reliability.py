@@ -583,8 +583,12 @@ def hostile_batches(h: Harness, topics: list[str], batches: int, per_batch: int,
             for _ in range(per_batch):
                 pub.publish(generate(topic, rng, ctx))
                 sent += 1
-                if topic in (C.TOPIC_TARGET_POSE,):
+                if topic in (C.TOPIC_TARGET_POSE, C.TOPIC_ESTOP):
                     time.sleep(0.01)
+            if topic == C.TOPIC_ESTOP:  # end the storm released
+                from std_msgs.msg import Bool
+
+                pub.publish(Bool(data=False))
             time.sleep(0.3)
             if topic == C.TOPIC_ARM_ERROR:  # the latched error topic: give the sim's own value back
                 pub.publish(String(data=""))
