@@ -289,7 +289,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="publish no instruction: the policy learns the task from the video alone")
     parser.add_argument("--timeout", type=float, default=40.0, help="sim seconds the policy may drive (default 40)")
     parser.add_argument("--out", default="runs", help="parent folder of the run folder (default runs/)")
-    parser.add_argument("--image-size", dest="image_size", type=int, default=128, help="camera size, px (default 128)")
+    parser.add_argument("--image-size", dest="image_size", type=int, default=None,
+                        help="camera size, px (default: the policy's training size; scripted 128)")
     parser.add_argument("--fps", type=float, default=None, help="camera rate and video fps (default 10; scripted 20)")
     parser.add_argument("--mode", choices=("thread", "process"), default=None,
                         help="nodes as child processes (default) or all in this process (default with --scripted)")
@@ -305,7 +306,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def _main_scripted(args: argparse.Namespace) -> int:
     try:
         cfg = DemoConfig(task=args.task or DEFAULT_TASK, seed=args.seed, out=args.out, duration=args.duration,
-                         image_size=args.image_size, fps=args.fps or 20.0, mode=args.mode or "thread")
+                         image_size=args.image_size or 128, fps=args.fps or 20.0, mode=args.mode or "thread")
     except ValueError as exc:
         print(f"vivla demo: {exc}", file=sys.stderr)
         return 2

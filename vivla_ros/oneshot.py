@@ -19,7 +19,7 @@ from __future__ import annotations
 import json
 import threading
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -60,8 +60,8 @@ class OneShotConfig:
     timeout_s: float = 40.0
     #: bring-up: "process" (a child process per node: real parallelism) or "thread" (one process)
     mode: str = "process"
-    #: camera image size (square, px) of the sim
-    image_size: int = 128
+    #: camera image size (square, px) of the sim; None = the policy's training image size (from the checkpoint)
+    image_size: int | None = None
     #: camera frame rate (sim Hz) and output video fps
     camera_rate: float = 10.0
     #: speed of publishing the demo relative to its own frame rate (1 = as recorded)
@@ -87,7 +87,7 @@ class OneShotConfig:
             raise ValueError(f"timeout_s must be in [1, 3600], got {self.timeout_s!r}")
         if self.mode not in ("thread", "process"):
             raise ValueError(f"mode must be 'thread' or 'process', got {self.mode!r}")
-        if not 16 <= self.image_size <= 640:
+        if self.image_size is not None and not 16 <= self.image_size <= 640:
             raise ValueError(f"image_size must be in [16, 640], got {self.image_size!r}")
         if not 1.0 <= self.camera_rate <= 60.0:
             raise ValueError(f"camera_rate must be in [1, 60], got {self.camera_rate!r}")
@@ -166,7 +166,7 @@ class RunMonitor:
         self.max_frames = max_frames
         self.frames: list[np.ndarray] = []
         self.measured: list[tuple[float, np.ndarray]] = []  # (sim t, q[7]) at the joint-state rate
-        self.commanded: list[tuple[float, np.ndarray]] = []  # (arrival sim t, q[7]), every 10th command
+        self.commanded: list[tuple[float, np.ndarray]] = []  # (cycle time stamped by the controller, q[7]), every 10th
         self.chunks: list[float] = []  # arrival sim time of each chunk
         self.sim_time = 0.0
         self.success = False
@@ -210,8 +210,9 @@ class RunMonitor:
         self._n_cmd += 1
         if self._n_cmd % 10 or len(msg.position) != 7:
             return
+        t = msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec  # the 1 kHz cycle the command is for
         with self._lock:
-            self.commanded.append((self.sim_time, np.asarray(msg.position, dtype=float)))
+            self.commanded.append((t if t > 0 else self.sim_time, np.asarray(msg.position, dtype=float)))
 
     def _on_chunk(self, msg) -> None:
         with self._lock:
@@ -311,6 +312,8 @@ def run_oneshot(cfg: OneShotConfig, progress=print) -> dict:
     wall0 = time.monotonic()
     task = get_task(cfg.task_name)
     demo_settings = policy_demo_settings(cfg.checkpoint_dir)
+    if cfg.image_size is None:
+        cfg = replace(cfg, image_size=demo_settings["image_size"])
     run_dir = make_run_dir(cfg.out)
     progress(f"[vivla demo] task {task.name!r} ({task.split}): {task.instruction!r}; run folder {run_dir}")
     frames, what = expert_video(cfg, cfg.image_size)
