@@ -13,7 +13,8 @@ from models.lat.trainer import LATTrainer
 from models.lat.vq import VectorQuantizer, perplexity
 
 # a small, fast variant of the tiny preset for unit tests (the trained tests use their own settings below)
-SMALL = dict(img_size=32, patch_size=8, dim=32, heads=2, st_depth=1, decoder_depth=1, disc_depth=1, code_dim=16)
+SMALL = dict(img_size=32, patch_size=8, dim=32, heads=2, st_depth=1, decoder_depth=1, disc_depth=1, code_dim=16,
+             cycle_start_step=0, disc_start_step=0)  # all losses from step 0
 
 
 @pytest.fixture(autouse=True)
