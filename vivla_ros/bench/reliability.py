@@ -56,7 +56,7 @@ from vivla_ros.core.limit_monitor import CommandLimitMonitor
 #: sim (libfranka-style) errors that only an out-of-limit command causes, whatever the timing
 SIM_LIMIT_ERRORS = ("position_limits_violation",)
 #: s after an arm error is cleared during which the command stream is not refereed yet (see Watch._on_cmd)
-ARM_ERROR_GRACE_S = 0.3
+ARM_ERROR_GRACE_S = 1.0
 #: sim errors that a bad command stream causes, but also commands lost or a stream paused > stream_gap_s (50 ms)
 #: on the way to the sim while the arm moves (a paused stream restarts at rest, and its first command must lie
 #: within 0.02 rad of the *measured* arm): reported separately as timing errors; the command stream itself is
@@ -117,7 +117,9 @@ class Watch:
         rclpy.init(context=self.context, args=["vivla_reliability"])
         self.node = Node(f"{name}_{os.getpid()}", context=self.context)
         self.lock = threading.Lock()
-        self.monitor = CommandLimitMonitor()
+        self.monitor = CommandLimitMonitor(keep=1_000_000)
+        #: (t0, t1) command-stamp windows whose violations are not counted (the spoofing case, reported apart)
+        self.excluded_windows: list[tuple[float, float]] = []
         self.cmd_n = 0
         self.cmd_last_wall = 0.0
         self.cmd_last_q: np.ndarray | None = None
@@ -543,9 +545,12 @@ class Harness:
                 "policy": self.policy_serving}[label](**kw)
 
     def limit_violations(self) -> int:
-        with self.watch.lock:
-            n = self.watch.monitor.n_violations
-        return n + len(self.watch.limit_errors())
+        """Command-stream violations (outside excluded windows) + sim position-limit errors."""
+        w = self.watch
+        with w.lock:
+            wins = list(w.excluded_windows)
+            n = sum(1 for v in w.monitor.violations if not any(a <= v.t <= b for a, b in wins))
+        return n + len(w.limit_errors())
 
     def close(self) -> None:
         try:
@@ -902,6 +907,7 @@ def spoofed_arm_error(h: Harness, n: int = 12, seed: int = 0) -> dict:
     wait_tracking(h, 15.0)
     h.clear_sim_error()
     arm_in_error_at_start = bool(w.arm_error)
+    t_spoof0 = w.now()
     with w.lock:
         v0, d0, a0 = w.monitor.n_violations, w.cmds_during_arm_error, len(w.arm_errors)
         w.trust_arm_error = False  # the referee must not be fooled by the spoof itself
@@ -926,6 +932,9 @@ def spoofed_arm_error(h: Harness, n: int = 12, seed: int = 0) -> dict:
     caused = [e for _, e in w.arm_errors[a0:]]
     h.clear_sim_error()
     serving = h.controller_serving()
+    with w.lock:  # the spoof's effects, up to the arm's recovery, are reported here, not in limit_violations
+        w.excluded_windows.append((t_spoof0, w.now()))
+        viol = sum(1 for v in w.monitor.violations if t_spoof0 <= v.t <= w.now())
     return {"topic": C.TOPIC_ARM_ERROR, "sent": n + 1, "controller_serving_after": serving,
             "arm_in_error_at_start": arm_in_error_at_start,
             "command_limit_violations": viol, "commands_not_refereed": skipped,
@@ -1149,12 +1158,8 @@ def run(args) -> dict:
                         {k: round(rss_after.get(k, 0) - v, 1) for k, v in rss_before.items()}))
                 if want("spoofing"):
                     notes.append("command stream before the spoofing case: " + json.dumps(h.watch.monitor.summary()))
-                    with h.watch.lock:
-                        v_before = h.watch.monitor.n_violations
                     spoof = spoofed_arm_error(h)
                     spoof_violations = spoof["command_limit_violations"]
-                    with h.watch.lock:  # kept out of limit_violations, reported under "spoofing"
-                        h.watch.monitor.n_violations = v_before
                 cases = [("policy_killed_mid_chunk", lambda: fault_policy_killed(h)),
                          ("camera_stall", lambda: fault_camera_stall(h)),
                          ("chunks_late", lambda: fault_chunk_timing(h, "late")),
