@@ -95,15 +95,16 @@ class LATConfig:
 
         Uses ``maxpool_readout``: at this scale attention pooling into the latent tokens learns too slowly to find the
         small moving part within a few hundred steps (measured: chance-level motion accuracy after 200 supervised
-        steps without it, 100% with it). Schedules: reconstruction + VQ alone first; the discriminator from step
-        300 and A3C from step 600 (weight 0.1). Started at step 0-150, A3C collapsed the codebook within ~150 steps
-        (perplexity 4 = one code per token, cycle accuracy 1.0) because the young decoder writes code-specific
-        artefacts into I_g that the encoder learns to read instead of the motion.
+        steps without it, 100% with it). Schedules (measured on the 32 px synthetic task, see the report of issue 4):
+        reconstruction + VQ alone first, the discriminator from step 300 (weight 0.02), A3C from step 600 (weight
+        0.02, gradient stopped at I_g). Started at step 0-150, A3C collapsed the codebook within ~150 steps
+        (perplexity 4 = one code per token, cycle accuracy 1.0); with a discriminator weight of 0.1 the
+        reconstruction degraded and the codes collapsed after ~1000 steps, with or without A3C.
         """
         base = dict(img_size=64, patch_size=8, dim=96, heads=4, feature_depth=1, st_depth=3, decoder_depth=2,
                     disc_depth=2, num_latent_tokens=4, codebook_size=16, code_dim=32, lr=1e-3, frame_gap=4,
-                    maxpool_readout=True, recon_weight=20.0, cycle_weight=0.1, cycle_start_step=600,
-                    gan_weight=0.1, disc_start_step=300)
+                    maxpool_readout=True, recon_weight=20.0, cycle_weight=0.02, cycle_start_step=600,
+                    cycle_detach_generated=True, gan_weight=0.02, disc_start_step=300)
         return cls(**{**base, **overrides})
 
     @classmethod
