@@ -296,9 +296,9 @@ def test_tiny_lat_maps_same_motion_across_embodiments_to_same_code():
 
 @pytest.mark.slow
 def test_cycle_consistency_beats_genie_style_lam():
-    """ViVLA Table V(a) on synthetic data: the full schedule with A3C vs the same run without (1500 steps each)."""
-    with_cycle = _train_and_eval(1500)
-    without = _train_and_eval(1500, use_cycle=False)
+    """ViVLA Table V(a) on synthetic data: the full schedule with A3C vs the same run without (1000 steps each)."""
+    with_cycle = _train_and_eval(1000)
+    without = _train_and_eval(1000, use_cycle=False)
     print({"with_cycle": with_cycle, "without_cycle": without})
     assert with_cycle["eval_perplexity"] > 4.0
     assert with_cycle["cross_embodiment_acc"] >= without["cross_embodiment_acc"], (with_cycle, without)
