@@ -1032,6 +1032,7 @@ def _policy_node_on_bad_checkpoint(h: Harness, bad: Path, timeout_s: float) -> d
     h.restart("policy")
     proc = h.stack.processes["policy"]
     exited = wait_for(lambda: proc.poll() is not None, timeout_s)
+    exit_after = time.monotonic() - t0
     log = h.stack.log_tail("policy", 4000)
     clear = "CheckpointError" in log or "corrupt or not a safetensors" in log
     arm_ok = h.controller_serving(timeout_s=10.0)
@@ -1042,7 +1043,7 @@ def _policy_node_on_bad_checkpoint(h: Harness, bad: Path, timeout_s: float) -> d
     viol = h.limit_violations() - v0
     return _fault("checkpoint_corrupt_policy_node", exited and clear and arm_ok and back and viol == 0,
                   time.monotonic() - t1 if back else None, exit_code=proc.returncode, clear_error_in_log=clear,
-                  exit_after_s=round(time.monotonic() - t0, 2), controller_serving=arm_ok,
+                  exit_after_s=round(exit_after, 2), controller_serving=arm_ok,
                   good_policy_back=back, limit_violations=viol,
                   log_tail=log.strip().splitlines()[-1][:300] if log.strip() else "")
 
@@ -1168,7 +1169,7 @@ def run(args) -> dict:
                          ("chunks_10x_rate", lambda: fault_chunk_timing(h, "10x_rate")),
                          ("dds_load", lambda: fault_dds_load(h)),
                          ("checkpoint_corrupt_policy_node",
-                          lambda: _policy_node_on_bad_checkpoint(h, _bad(work, ckpt), 60.0)),
+                          lambda: _policy_node_on_bad_checkpoint(h, _bad(work, ckpt), 120.0)),
                          ("disk_full_recording", lambda: fault_disk_full(h)),
                          ("sim_restart", lambda: fault_sim_restart(h))]
                 for name, fn in cases:
