@@ -91,15 +91,26 @@ def evaluate(policy, tasks: list[str], episodes: int, seed: int, demo_embodiment
         spec = get_task(t)
         if sim is None:
             sim = FrankaSim(spec, base)
-        succ = 0
+        succ = ran = skipped = 0
         for e in range(episodes):
             agent_seed = base + e
             demo = None
             if cond != "no_demo":
                 key = (t, emb, e)
                 if key not in demos:
-                    demos[key] = make_demo(spec, agent_seed + 500, emb, image_size, camera_jitter, lighting_jitter)[0]
+                    try:
+                        demos[key] = make_demo(spec, agent_seed + 500, emb, image_size, camera_jitter,
+                                               lighting_jitter, max_tries=10)[0]
+                    except RuntimeError as exc:  # the scripted expert found no demo: the episode is not run
+                        demos[key] = None
+                        print(f"vivla eval: {exc}; episode skipped", file=sys.stderr)
                 demo = demos[key]
+                if demo is None:
+                    skipped += 1
+                    if bar is not None:
+                        bar.update(1)
+                    continue
+            ran += 1
             instruction = None if cond == "no_instruction" else spec.instruction
             res = run_episode(policy, spec, agent_seed, demo, instruction, sim=sim, config=cfg,
                               demo_key=None if demo is None else f"{t}/{emb}/{e}/{camera_jitter}/{lighting_jitter}")
@@ -111,9 +122,10 @@ def evaluate(policy, tasks: list[str], episodes: int, seed: int, demo_embodiment
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix_str(f"{t[:18]} {cond} {emb}: {succ}/{e + 1}")
-        lo, hi = wilson_interval(succ, episodes)
-        cells.append({"task": t, "split": spec.split, "condition": cond, "demo_embodiment": emb, "episodes": episodes,
-                      "successes": succ, "success_rate": succ / episodes, "ci95": [round(lo, 4), round(hi, 4)]})
+        lo, hi = wilson_interval(succ, ran)
+        cells.append({"task": t, "split": spec.split, "condition": cond, "demo_embodiment": emb, "episodes": ran,
+                      "successes": succ, "success_rate": succ / ran if ran else 0.0, "ci95": [round(lo, 4), round(hi, 4)],
+                      "skipped_no_demo": skipped})
     if bar is not None:
         bar.close()
     return {"cells": cells, "summary": summarize(cells, conditions, demo_embodiments), "episodes": records}
@@ -133,7 +145,8 @@ def summarize(cells: list[dict], conditions, demo_embodiments) -> list[dict]:
                 n, s = sum(c["episodes"] for c in sel), sum(c["successes"] for c in sel)
                 lo, hi = wilson_interval(s, n)
                 summary.append({"split": split, "condition": cond, "demo_embodiment": emb, "tasks": len(sel),
-                                "episodes": n, "successes": s, "success_rate": s / n, "ci95": [round(lo, 4), round(hi, 4)]})
+                                "episodes": n, "successes": s, "success_rate": s / n if n else 0.0,
+                                "ci95": [round(lo, 4), round(hi, 4)]})
     return summary
 
 
