@@ -62,9 +62,9 @@ def build_dataset(data: str, cfg, seed: int):
     path = Path(data)
     if not path.exists():
         raise FileNotFoundError(f"--data {data}: no such file or directory")
-    from models.dataset import LATPairDataset  # the `vivla datagen` HDF5 dataset (agentview pairs, embodiment ids)
+    from models.data import open_pair_dataset  # the `vivla datagen` HDF5 dataset (agentview pairs, embodiment ids)
 
-    return LATPairDataset(path, gap=cfg.frame_gap)
+    return open_pair_dataset(path, frame_gap=cfg.frame_gap, img_size=cfg.img_size)
 
 
 def save_all(trainer, out: Path) -> None:
