@@ -135,7 +135,10 @@ class ControllerNode(LifecycleNode):
                                  callback_group=self._slow_group)
         self.create_subscription(PoseStamped, C.TOPIC_TARGET_POSE, self._on_target_pose, INPUT_QOS,
                                  callback_group=self._slow_group)
-        self.create_subscription(Bool, C.TOPIC_ESTOP, self._on_estop, INPUT_QOS, callback_group=self._in_group)
+        # e-stop messages must be applied in arrival order (a reentrant group could finish an older "engage" after a
+        # newer "release", or the reverse): their own mutually exclusive group
+        self.create_subscription(Bool, C.TOPIC_ESTOP, self._on_estop, INPUT_QOS,
+                                 callback_group=MutuallyExclusiveCallbackGroup())
         self._estop_requested = False
         # the arm's own error state (sim / robot driver: std_msgs/String, "" = fine), reported in status/diagnostics
         self.create_subscription(String, C.TOPIC_ARM_ERROR, self._on_arm_error, LATCHED_QOS,
