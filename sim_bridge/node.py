@@ -100,6 +100,11 @@ class SimNode(Node):
 
     def __init__(self, *, node_name: str = C.NODE_SIM, context=None, parameter_overrides=None, **kwargs):
         super().__init__(node_name, context=context, parameter_overrides=parameter_overrides, **kwargs)
+        # the physics thread gives up the GIL several times per 1 ms step (DDS take/publish, MuJoCo, sleep); with
+        # executor threads busy in the same process, CPython's default 5 ms switch interval lets it get the GIL
+        # back only every few ms and the sim crawls (measured: 0.07x real time with one /joint_states subscriber
+        # in-process; 1.0x with 0.2 ms)
+        sys.setswitchinterval(min(sys.getswitchinterval(), 2e-4))
         for name, (default, description, extra) in PARAMETERS.items():
             self.declare_parameter(name, default, ParameterDescriptor(description=description, **extra))
         self._params = {name: self.get_parameter(name).value for name in PARAMETERS}

@@ -222,7 +222,8 @@ def test_file_and_bag_demos_match_topic_demo(stack, tmp_path):
     file_demo = multiarray_to_processed_demo(op.wait_processed(2))
     # FFV1 is lossless: the same frames -> the same processed demo
     assert file_demo.demo_id == topic_demo.demo_id
-    assert op.events("published")[1]["source"].startswith("file:")
+    # the status message travels on its own topic: it may arrive after the processed demo
+    assert op.wait_event("published", 2)["source"].startswith("file:")
 
     # the bag: through the /demo/load service
     node.set_parameters([Parameter("demo_file", value=str(bag))])
@@ -234,7 +235,7 @@ def test_file_and_bag_demos_match_topic_demo(stack, tmp_path):
     assert future.result().success, future.result().message
     bag_demo = multiarray_to_processed_demo(op.wait_processed(4))
     assert bag_demo.demo_id == topic_demo.demo_id
-    assert op.events("published")[-1]["source"].startswith("bag:")
+    assert op.wait_event("published", 4)["source"].startswith("bag:")
 
     # a missing file is refused by the parameter callback, with a reason
     bad = node.set_parameters([Parameter("demo_file", value=str(tmp_path / "nope.mp4"))])[0]

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 import threading
 import time
 
@@ -81,6 +82,9 @@ class ControllerNode(LifecycleNode):
 
     def __init__(self, *, context=None, parameter_overrides=None, node_name: str = C.NODE_CONTROLLER, **kwargs) -> None:
         super().__init__(node_name, context=context, parameter_overrides=parameter_overrides or [], **kwargs)
+        # the 1 kHz thread must get the GIL back within a cycle when executor threads share the process
+        # (CPython's default switch interval is 5 ms): see sim_bridge.node
+        sys.setswitchinterval(min(sys.getswitchinterval(), 2e-4))
         D, B, I, S, DA = (ParameterType.PARAMETER_DOUBLE, ParameterType.PARAMETER_BOOL, ParameterType.PARAMETER_INTEGER,
                           ParameterType.PARAMETER_STRING, ParameterType.PARAMETER_DOUBLE_ARRAY)
         p = self.declare_parameter
