@@ -5,7 +5,7 @@ the wall clock (the sim at real time, not lockstep), with a demo published on ``
 would. A probe node measures, per chunk on ``/vivla/action_chunk``:
 
 * ``e2e_ms``: from the chunk's ``header.stamp`` (the policy node's reception time of the oldest camera frame /
-  joint state it used) to the first ``/franka/joint_command`` the probe receives after the chunk;
+  joint state it used) to the first ``/franka/joint_command`` cycle (its stamp) after the chunk reached the probe;
 * ``chunk_hz``: chunks per second; ``obs_age_ms_p95`` from the policy node's ``/diagnostics`` (observation age
   when its chunk was published).
 
@@ -49,7 +49,7 @@ class _Probe:
 
         self.node = node
         self._lock = threading.Lock()
-        self.pending: list[float] = []  # chunk stamps (s) waiting for their first command
+        self.pending: list[tuple[float, float]] = []  # (chunk stamp, arrival at the probe) awaiting a command
         self.e2e_ms: list[float] = []
         self.chunk_times: list[float] = []
         self.obs_age_p95: list[float] = []
@@ -63,16 +63,18 @@ class _Probe:
 
     def _on_chunk(self, msg) -> None:
         with self._lock:
-            self.pending.append(msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec)
+            self.pending.append((msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec, self._now()))
             self.chunk_times.append(self._now())
 
     def _on_cmd(self, msg) -> None:
-        now = self._now()
+        # the controller stamps each command with its 1 kHz cycle time: the first cycle after the chunk reached
+        # the probe closes the measurement (a backlog in the probe's own command queue does not count)
+        t_cmd = msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
         with self._lock:
             self.commands += 1
-            if self.pending:
-                self.e2e_ms += [(now - s) * 1e3 for s in self.pending]
-                self.pending.clear()
+            while self.pending and t_cmd >= self.pending[0][1]:
+                stamp, _arrival = self.pending.pop(0)
+                self.e2e_ms.append((t_cmd - stamp) * 1e3)
 
     def _on_diag(self, msg) -> None:
         for st in msg.status:

@@ -13,6 +13,7 @@ to sim time), so an observation's age is measured on one clock.
 from __future__ import annotations
 
 import json
+import sys
 import threading
 import time
 from pathlib import Path
@@ -50,6 +51,8 @@ class PolicyNode(Node):
 
     def __init__(self, *, context=None, parameter_overrides=None, node_name: str = C.NODE_POLICY, policy=None, **kwargs):
         super().__init__(node_name, context=context, parameter_overrides=parameter_overrides or [], **kwargs)
+        # input callbacks must not wait for the inference thread's GIL slices (CPython's default is 5 ms)
+        sys.setswitchinterval(min(sys.getswitchinterval(), 2e-4))
         P = ParameterType
         self.declare_parameter("checkpoint", "", _desc("policy checkpoint folder (safetensors + JSON); '' = the shipped tiny one", P.PARAMETER_STRING))
         self.declare_parameter("device", "cpu", _desc("torch device: cpu or cuda[:i]", P.PARAMETER_STRING))
@@ -59,6 +62,7 @@ class PolicyNode(Node):
         self.declare_parameter("max_obs_age_s", 0.5, _desc("inputs older than this are stale and not used", P.PARAMETER_DOUBLE))
         self.declare_parameter("require_demo", True, _desc("publish nothing until a processed demo arrived", P.PARAMETER_BOOL))
         self.declare_parameter("demo_fps", 10.0, _desc("frame rate of the processed demo (the ingest node's fps)", P.PARAMETER_DOUBLE))
+        self.declare_parameter("threads", 1, _desc("torch CPU threads for inference (0 = torch's default)", P.PARAMETER_INTEGER))
         self.declare_parameter("loop_period_s", 0.01, _desc("how often the inference thread checks whether a chunk is due", P.PARAMETER_DOUBLE))
         gp = self.get_parameter
         self.cfg = ChunkingConfig(
@@ -68,6 +72,10 @@ class PolicyNode(Node):
         self._demo_fps = float(gp("demo_fps").value)
         self._period = max(0.001, float(gp("loop_period_s").value))
 
+        if int(gp("threads").value) > 0:
+            import torch
+
+            torch.set_num_threads(int(gp("threads").value))
         self._policy = policy if policy is not None else self._load_policy(gp("checkpoint").value, gp("device").value)
         self._cache = ObservationCache(C.CAMERAS)
         self._scheduler = ChunkScheduler(self.cfg)
