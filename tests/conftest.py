@@ -35,11 +35,28 @@ def executor(ros_context):
 
     from rclpy.executors import MultiThreadedExecutor
 
+    from rclpy.executors import ExternalShutdownException
+
     ex = MultiThreadedExecutor(num_threads=4, context=ros_context)
-    t = threading.Thread(target=ex.spin, daemon=True)
+    stopping = threading.Event()
+
+    def spin():
+        # rclpy 7.1.6 races when entities are added or destroyed while its executor builds a wait set (e.g.
+        # "'NoneType' object has no attribute 'handle'"): skip that round instead of losing the spin thread
+        while not stopping.is_set() and ros_context.ok():
+            try:
+                ex.spin_once(timeout_sec=0.05)
+            except ExternalShutdownException:
+                return
+            except (AttributeError, RuntimeError):
+                if stopping.is_set():
+                    return
+
+    t = threading.Thread(target=spin, daemon=True)
     t.start()
     try:
         yield ex
     finally:
-        ex.shutdown(timeout_sec=2.0)
+        stopping.set()
         t.join(timeout=5.0)
+        ex.shutdown(timeout_sec=2.0)

@@ -212,10 +212,12 @@ def main(args) -> int:
     executor = SingleThreadedExecutor(context=context)
     executor.add_node(node)
     spin = threading.Thread(target=lambda: _spin_quietly(executor), daemon=True)
-    spin.start()
     code = 0
     try:
+        # entities first, then spin: creating subscriptions while rclpy 7.1.6's executor waits can kill its spin
+        # thread ('NoneType' object has no attribute 'handle'), and then no status verdict ever arrives
         pub = DemoPublisher(node, compressed=args.compressed, topic=args.topic, encoding=args.encoding)
+        spin.start()
         if not pub.wait_for_subscribers(args.wait_s):
             print(f"vivla publish-demo: no subscriber on {pub.topic} and {C.TOPIC_DEMO_CONTROL} after "
                   f"{args.wait_s:g} s (is `vivla node ingest` running, with the same ROS_DOMAIN_ID?)", file=sys.stderr)
@@ -264,7 +266,8 @@ def main(args) -> int:
         node.destroy_node()
         if context.ok():
             rclpy.shutdown(context=context)
-        spin.join(timeout=3.0)
+        if spin.is_alive():
+            spin.join(timeout=3.0)
 
 
 def _spin_quietly(executor) -> None:
