@@ -122,6 +122,15 @@ def resample_indices(T: int, n: int) -> np.ndarray:
     return np.round(np.linspace(0, T - 1, n)).astype(int)
 
 
+def is_validation(demo: Demo, val_fraction: float) -> bool:
+    """Whether an agent episode is held out for validation: a stable hash of (task, layout seed), so the split
+    does not change when episodes are added and never depends on the order of files."""
+    if val_fraction <= 0.0:
+        return False
+    h = hashlib.blake2b(f"{demo.task}/{demo.seed}".encode(), digest_size=8).digest()
+    return int.from_bytes(h, "little") / 2.0 ** 64 < val_fraction
+
+
 # ------------------------------------------------------------------------------------------ LAT
 class LATPairDataset(torch.utils.data.Dataset):
     """(I_t, I_{t+H}) agentview pairs of every embodiment.
@@ -172,7 +181,7 @@ class PolicyDataset(torch.utils.data.Dataset):
     def __init__(self, root: str | os.PathLike, chunk_size: int = 8, demo_frames: int = 16, lat=None,
                  latent_gap: int | None = None, num_latent_tokens: int = 4, expert_embodiments: tuple[str, ...] | None = None,
                  p_drop_instruction: float = 0.15, seed: int = 0, cache_latents: bool = True,
-                 demos: list[Demo] | None = None):
+                 demos: list[Demo] | None = None, split: str = "all", val_fraction: float = 0.0):
         if chunk_size < 1 or demo_frames < 2:
             raise ValueError(f"need chunk_size >= 1 and demo_frames >= 2, got {chunk_size!r}, {demo_frames!r}")
         if not 0.0 <= p_drop_instruction <= 1.0:
@@ -182,7 +191,13 @@ class PolicyDataset(torch.utils.data.Dataset):
         self.p_drop_instruction = float(p_drop_instruction)
         self.demos = demos if demos is not None else load_demos(root)
         self.epoch = 0
-        self.agents = [i for i, d in enumerate(self.demos) if d.embodiment == "panda" and d.actions is not None]
+        if split not in ("all", "train", "val"):
+            raise ValueError(f"split must be 'all', 'train' or 'val', got {split!r}")
+        if not 0.0 <= val_fraction < 1.0:
+            raise ValueError(f"val_fraction must lie in [0, 1), got {val_fraction!r}")
+        self.split, self.val_fraction = split, float(val_fraction)
+        self.agents = [i for i, d in enumerate(self.demos) if d.embodiment == "panda" and d.actions is not None
+                       and (split == "all" or is_validation(d, val_fraction) == (split == "val"))]
         if not self.agents:
             raise ValueError(f"{root}: no successful Franka demos to serve as agent trajectories")
         self.experts: dict[str, dict[str, list[int]]] = {}
@@ -214,7 +229,9 @@ class PolicyDataset(torch.utils.data.Dataset):
         lat.eval()
         self.num_latent_tokens = lat.cfg.num_latent_tokens
         self.latent_gap = int(latent_gap or lat.cfg.frame_gap)
-        cache_path = self.root / f"latents_{fp}_g{self.latent_gap}_f{self.demo_frames}.npz" if (cache and fp) else None
+        names = hashlib.blake2b("\n".join(d.name for d in self.demos).encode(), digest_size=6).hexdigest()
+        cache_path = (self.root / f"latents_{fp}_{names}_g{self.latent_gap}_f{self.demo_frames}.npz"
+                      if (cache and fp) else None)
         if cache_path is not None and cache_path.is_file():
             z = np.load(cache_path)
             if all(f"demo{i}" in z for i in range(len(self.demos))):
@@ -297,7 +314,9 @@ class PolicyDataset(torch.utils.data.Dataset):
         }
 
 
-def open_policy_dataset(path: str | os.PathLike, cfg, lat=None, seed: int = 0) -> PolicyDataset:
+def open_policy_dataset(path: str | os.PathLike, cfg, lat=None, seed: int = 0, split: str = "all",
+                        val_fraction: float = 0.0, p_drop_instruction: float = 0.15,
+                        demos: list[Demo] | None = None) -> PolicyDataset:
     """The policy trainer's entry point: a :class:`PolicyDataset` sized for a ``ViVLAConfig``.
 
     The LAT comes from ``lat``, else from ``$VIVLA_LAT_CHECKPOINT``, else from ``<path>/lat`` if it exists,
@@ -311,11 +330,12 @@ def open_policy_dataset(path: str | os.PathLike, cfg, lat=None, seed: int = 0) -
                 lat = Path(cand)
                 break
     ds = PolicyDataset(path, chunk_size=cfg.chunk_size, demo_frames=cfg.max_demo_frames, lat=lat,
-                       num_latent_tokens=cfg.num_latent_tokens, seed=seed)
+                       num_latent_tokens=cfg.num_latent_tokens, seed=seed, split=split, val_fraction=val_fraction,
+                       p_drop_instruction=p_drop_instruction, demos=demos)
     if ds.has_latents and ds.demo_codes and ds.demo_codes[0] is not None:
         if int(max(c.max() for c in ds.demo_codes if c is not None and c.size)) >= cfg.codebook_size:
             raise ValueError(f"LAT codes exceed the policy's codebook_size {cfg.codebook_size}")
-    print(f"policy dataset {path}: {len(ds.agents)} agent demos, {len(ds)} samples, "
+    print(f"policy dataset {path} ({split}): {len(ds.agents)} agent demos, {len(ds)} samples, "
           f"experts by task {{{', '.join(f'{t}: {sorted(v)}' for t, v in sorted(ds.experts.items()))}}}, "
           f"latents {'from LAT' if ds.has_latents else 'ZERO (no LAT checkpoint)'}")
     return ds

@@ -109,3 +109,40 @@ def progress(total: int, initial: int, enabled: bool, desc: str):
     from tqdm import tqdm
 
     return tqdm(total=total, initial=initial, disable=not enabled, desc=desc, dynamic_ncols=True)
+
+
+def plot_curves(metrics_path: "Path | str", png: "Path | str", keys: tuple[str, ...], title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    metrics_path, png = Path(metrics_path), Path(png)
+    rows = [json.loads(line) for line in metrics_path.read_text().splitlines() if line.strip()]
+    if not rows:
+        return
+    keys = [k for k in keys if any(k in r for r in rows)]
+    fig, axes = plt.subplots(1, len(keys), figsize=(3.2 * len(keys), 2.8), squeeze=False)
+    for ax, k in zip(axes[0], keys):
+        xs = [r["step"] for r in rows if k in r]
+        ys = [r[k] for r in rows if k in r]
+        ax.plot(xs, ys, lw=1)
+        ax.set_title(k, fontsize=9)
+        ax.set_xlabel("step", fontsize=8)
+        if k in ("loss", "recon", "action_l1", "latent_ce") and min(ys) > 0:
+            ax.set_yscale("log")
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(png, dpi=100)
+    plt.close(fig)
+
+
+def data_provenance(path) -> dict:
+    """What a checkpoint records of the ``vivla datagen`` dataset it was trained on (its manifest.json)."""
+    p = Path(path) / "manifest.json"
+    if not p.is_file():
+        return {"data": str(path)}
+    man = json.loads(p.read_text())
+    return {"data": str(path), "data_seed": man.get("seed"), "data_command": man.get("command"),
+            "data_git_revision": man.get("git_revision"), "data_tasks": man.get("tasks"),
+            "data_runs": [r.get("command") for r in man.get("runs", [])] or None}

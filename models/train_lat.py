@@ -1,7 +1,11 @@
 """`vivla train lat`: train the latent action tokenizer (reconstruction + VQ, A3C, local-global discriminator).
 
-Outputs under --out: ``lat/`` (the tokenizer: model.safetensors + config.json, what the policy loads),
-``last/`` (full training state for --resume: model, discriminator, optimisers, step), ``metrics.jsonl``.
+    vivla train lat --data synthetic --steps 2000 --out runs/lat
+    vivla train lat --data data/sim --steps 1500 --out runs/lat_sim --max-minutes 20    # a `vivla datagen` dataset
+
+Outputs under --out: ``lat/`` (the tokenizer: model.safetensors + config.json, what the policy loads; its meta
+holds the command, seed, git revision, step and the dataset's seed / command), ``last/`` (full training state
+for --resume: model, discriminator, optimisers, step), ``metrics.jsonl`` and ``curves.png``.
 DDP: ``torchrun --nproc_per_node N -m vivla_ros.cli train lat ...`` (env vars WORLD_SIZE/RANK/LOCAL_RANK).
 The A3C buffer is not checkpointed: after --resume it refills within B steps.
 """
@@ -13,6 +17,8 @@ import sys
 from pathlib import Path
 
 TRAINER_KIND = "lat_trainer"
+#: metrics plotted into <out>/curves.png
+CURVES = ("loss", "recon", "perplexity", "codes_used", "cycle_acc")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -31,11 +37,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = torch default)")
     p.add_argument("--num-workers", type=int, default=0, help="DataLoader workers")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--max-minutes", type=float, default=0.0, help="stop (and save) after this wall time (0 = off)")
     p.add_argument("--no-cycle", action="store_true", help="ablation: no A3C (Genie-style LAM)")
     p.add_argument("--no-discriminator", action="store_true", help="ablation: no adversarial loss")
     p.add_argument("--discriminator-mode", choices=("local_global", "local"), default=None)
     p.add_argument("--no-buffer", action="store_true", help="ablation: z_s from the current batch, not the buffer")
     p.add_argument("--set", nargs="*", metavar="KEY=VALUE", help="override LATConfig fields, e.g. --set img_size=32")
+
+
+def build_config_overrides(args) -> dict:
+    from models.train_common import parse_overrides
+
+    return parse_overrides(args.set)
 
 
 def build_config(args):
@@ -67,10 +80,13 @@ def build_dataset(data: str, cfg, seed: int):
     return open_pair_dataset(path, frame_gap=cfg.frame_gap, img_size=cfg.img_size)
 
 
-def save_all(trainer, out: Path) -> None:
+def save_all(trainer, out: Path, meta: dict | None = None) -> None:
     from models.checkpoint import save_checkpoint
+    from models.train_common import plot_curves
 
-    trainer.model.save(out / "lat", {"step": trainer.step})
+    trainer.model.save(out / "lat", {**(meta or {}), "step": trainer.step})
+    if (out / "metrics.jsonl").is_file():
+        plot_curves(out / "metrics.jsonl", out / "curves.png", CURVES, "latent action tokenizer")
     tensors, meta = trainer.state_tensors()
     save_checkpoint(out / "last", tensors, trainer.cfg.to_dict(), {"kind": TRAINER_KIND, **meta})
 
@@ -117,6 +133,15 @@ def main(args) -> int:
     if info.is_main:
         log.write({"event": "start", "config": cfg.to_dict(), "world_size": info.world_size, "step": trainer.step,
                    "resumed": bool(args.resume), "data": args.data})
+    import time
+
+    from models.train_common import data_provenance, git_revision
+
+    meta = {"kind": "latent_action_tokenizer", "command": "vivla " + " ".join(sys.argv[1:]), "seed": args.seed,
+            "git_revision": git_revision(), "pairs": len(dataset), "preset": args.config,
+            "overrides": build_config_overrides(args),
+            **(data_provenance(args.data) if args.data != "synthetic" else {"data": "synthetic"})}
+    t0 = time.time()
     batches = infinite_batches(dataset, args.batch_size, info, args.seed + trainer.step, args.num_workers)
     bar = progress(args.steps, trainer.step, info.is_main and not args.no_progress, "lat")
     try:
@@ -128,8 +153,11 @@ def main(args) -> int:
                 log.write(m)
             if args.eval_every and args.data == "synthetic" and trainer.step % args.eval_every == 0 and info.is_main:
                 log.write({"step": trainer.step, "event": "eval", **evaluate(trainer.model, cfg)})
-            if info.is_main and (trainer.step % args.ckpt_every == 0 or trainer.step == args.steps):
-                save_all(trainer, out)
+            over = args.max_minutes > 0 and time.time() - t0 > 60 * args.max_minutes
+            if info.is_main and (trainer.step % args.ckpt_every == 0 or trainer.step == args.steps or over):
+                save_all(trainer, out, meta)
+            if over:
+                break
     finally:
         bar.close()
         cleanup_distributed()

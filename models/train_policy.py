@@ -46,10 +46,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lora-rank", type=int, default=8)
     p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
     p.add_argument("--eval-samples", type=int, default=64, help="held-out samples evaluated at the end (0 = none)")
+    p.add_argument("--val-fraction", type=float, default=0.1,
+                   help="dataset path: fraction of the Franka agent layouts held out for the final evaluation")
+    p.add_argument("--p-drop-instruction", type=float, default=0.15,
+                   help="dataset path: probability that a sample's instruction is empty (the demo alone must tell)")
 
 
 
-def open_dataset(spec: str, cfg, num_samples: int, seed: int):
+def open_dataset(spec: str, cfg, num_samples: int, seed: int, split: str = "all", val_fraction: float = 0.0,
+                 p_drop_instruction: float = 0.15, demos=None):
     if spec == "synthetic":
         from models.policy.synthetic import SyntheticConfig, SyntheticPairs
 
@@ -65,7 +70,8 @@ def open_dataset(spec: str, cfg, num_samples: int, seed: int):
         from models.policy_dataset import open_policy_dataset  # provided by the data pipeline
     except ImportError as exc:
         raise RuntimeError(f"no dataset reader for {spec!r}: models.policy_dataset is not available ({exc})") from exc
-    return open_policy_dataset(path, cfg)
+    return open_policy_dataset(path, cfg, seed=seed, split=split, val_fraction=val_fraction,
+                               p_drop_instruction=p_drop_instruction, demos=demos)
 
 
 # ------------------------------------------------------------------------------------------------ optimizer state
@@ -173,7 +179,9 @@ def main(args) -> int:
         model.load_vision_encoder(args.vision_init)
     if args.decoding and cfg.decoding != args.decoding:
         cfg.decoding = args.decoding
-    dataset = open_dataset(args.data, cfg, args.num_samples, args.seed)
+    split = "train" if args.data != "synthetic" and args.val_fraction > 0 else "all"
+    dataset = open_dataset(args.data, cfg, args.num_samples, args.seed, split, args.val_fraction,
+                           args.p_drop_instruction)
     if not args.resume and not args.init:
         acts, props = dataset_statistics(dataset)
         model.set_normalization(acts, props)
@@ -188,7 +196,8 @@ def main(args) -> int:
     loader = DataLoader(dataset, batch_size=args.batch_size, shuffle=True, collate_fn=collate, drop_last=True,
                         generator=torch.Generator().manual_seed(args.seed + start_step), num_workers=0)
     meta = {"command": " ".join(sys.argv), "seed": args.seed, "git_revision": git_revision(), "data": args.data,
-            "post_train": bool(args.post_train)}
+            "post_train": bool(args.post_train), "val_fraction": args.val_fraction if split == "train" else 0.0,
+            "p_drop_instruction": args.p_drop_instruction}
 
     def checkpoint(step: int) -> None:
         m = dict(meta, step=step)
@@ -232,8 +241,13 @@ def main(args) -> int:
         bar.close()
     summary = {"step": step, "loss": m["loss"] if step > start_step else None, "out": str(out)}
     if args.eval_samples > 0:
-        held_out = open_dataset(args.data, cfg, args.eval_samples, args.seed + 1) if args.data == "synthetic" \
-            else dataset
+        if args.data == "synthetic":
+            held_out = open_dataset(args.data, cfg, args.eval_samples, args.seed + 1)
+        elif split == "train":  # the held-out agent layouts (same demos in memory, same latent cache)
+            held_out = open_dataset(args.data, cfg, args.eval_samples, args.seed, "val", args.val_fraction, 0.0,
+                                    demos=dataset.demos)
+        else:
+            held_out = dataset
         ev = evaluate(model, held_out, args.device, args.batch_size, args.eval_samples)
         summary.update(ev)
         meta["eval"] = ev

@@ -20,7 +20,7 @@ sys.path.insert(0, str(ROOT))
 
 
 def ship(src: Path, dst: Path, extra: dict, curve_keys: tuple[str, ...], title: str) -> None:
-    from models.train_lat_data import plot_curves
+    from models.train_common import plot_curves
 
     dst.mkdir(parents=True, exist_ok=True)
     shutil.copy2(src / "model.safetensors", dst / "model.safetensors")

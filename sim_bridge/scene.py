@@ -42,11 +42,11 @@ class SceneConfig:
     #: which robot stands at the table: one of EMBODIMENTS
     embodiment: str = "panda"
     #: agentview camera position (world frame, m)
-    agentview_pos: tuple[float, float, float] = (1.10, 0.0, 0.85)
+    agentview_pos: tuple[float, float, float] = (0.92, 0.0, 0.72)
     #: point the agentview camera looks at
-    agentview_target: tuple[float, float, float] = (0.38, 0.0, 0.22)
+    agentview_target: tuple[float, float, float] = (0.46, 0.0, 0.0)
     #: agentview vertical field of view, degrees
-    agentview_fovy: float = 55.0
+    agentview_fovy: float = 42.0
     #: wrist camera vertical field of view, degrees
     wrist_fovy: float = 75.0
     #: shadow map size; 0 disables shadows (cheap headless rendering)

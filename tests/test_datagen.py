@@ -79,7 +79,9 @@ def test_datagen_dataset_and_readers(tmp_path):
 
     before = demos()
     assert datagen_cli.main(args) == 0
-    assert json.loads((out / "manifest.json").read_text())["results"][0]["written"] == 0
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["results"][0]["written"] == 0
+    assert len(manifest["runs"]) == 2 and manifest["embodiments"] == ["panda", "ur5"]  # both runs kept
     assert demos() == before
 
     from models.dataset import LATPairDataset, PolicyDataset
@@ -105,6 +107,22 @@ def test_datagen_dataset_and_readers(tmp_path):
         assert pol.demos[e].task == pol.demos[a].task and pol.demos[e].seed != pol.demos[a].seed
     inp, tg = to_model(collate([pol[i] for i in range(3)]))
     assert inp.demo.shape == (3, 6, 3, 32, 32) and tg.actions.shape == (3, 8, 8)
+    # held-out agent layouts: train and val partition the Franka episodes, by (task, seed), stably
+    from models.dataset import is_validation
+
+    panda = [d for d in pol.demos if d.embodiment == "panda"]
+    frac = 0.5
+    val_names = {d.name for d in panda if is_validation(d, frac)}
+    assert {d.name for d in panda if is_validation(d, frac)} == val_names  # deterministic
+    assert not any(is_validation(d, 0.0) for d in panda)
+    if 0 < len(val_names) < len(panda):
+        tr = PolicyDataset(out, chunk_size=8, demo_frames=6, demos=pol.demos, split="train", val_fraction=frac)
+        va = PolicyDataset(out, chunk_size=8, demo_frames=6, demos=pol.demos, split="val", val_fraction=frac)
+        tr_names = {tr.demos[a].name for a in tr.agents}
+        va_names = {va.demos[a].name for a in va.agents}
+        assert va_names == val_names and not tr_names & va_names and tr_names | va_names == {d.name for d in panda}
+    with pytest.raises(ValueError, match="split"):
+        PolicyDataset(out, chunk_size=8, demo_frames=6, demos=pol.demos, split="test")
 
 
 def test_unseen_tasks_never_in_training_data(tmp_path):
@@ -116,3 +134,18 @@ def test_unseen_tasks_never_in_training_data(tmp_path):
     assert not set(seen) & set(unseen)
     assert datagen_cli.main(_args(out=tmp_path / "x", episodes=1, tasks=unseen[0])) == 2
     assert not (tmp_path / "x" / "train").exists()
+
+
+def test_validation_split_is_stable_and_sized():
+    from models.dataset import Demo, is_validation
+
+    z = np.zeros((1, 4, 4, 3), np.uint8)
+    demos = [Demo(f"t{k % 3}/demo_{k}", f"t{k % 3}", "", "panda", k, z, None, np.zeros((1, 7), np.float32),
+                  np.zeros(1, np.float32), None) for k in range(3000)]
+    val = [d for d in demos if is_validation(d, 0.1)]
+    assert 0.08 < len(val) / len(demos) < 0.12
+    assert {d.name for d in val} <= {d.name for d in demos if is_validation(d, 0.2)}  # nested fractions
+    # the split depends on (task, seed) only, not on the episode's position in the file
+    moved = Demo("t0/demo_99999", demos[0].task, "", "panda", demos[0].seed, z, None, demos[0].joint_pos,
+                 demos[0].gripper, None)
+    assert is_validation(moved, 0.1) == is_validation(demos[0], 0.1)

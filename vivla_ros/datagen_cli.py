@@ -63,6 +63,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
 
 
+#: what ``manifest.json`` keeps of every run that filled the dataset
+RUN_KEYS = ("command", "git_revision", "seed", "episodes_per_task_embodiment", "tasks", "embodiments", "wall_s")
+
+
 def git_revision() -> str:
     try:
         return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5,
@@ -334,6 +338,17 @@ def main(args) -> int:
                 "git_revision": git_revision(), "seed": args.seed, "episodes_per_task_embodiment": args.episodes,
                 "tasks": tasks, "embodiments": embs, "image_size": args.image_size, "rate_hz": args.rate,
                 "results": results, "errors": errors, "wall_s": round(time.time() - t0, 1)}
+    # a dataset filled by several runs (e.g. more Franka agent episodes than expert episodes of the other
+    # embodiments) keeps every run's command in ``runs``, oldest first
+    previous = []
+    if (out / "manifest.json").is_file():
+        try:
+            old = json.loads((out / "manifest.json").read_text())
+            previous = old.get("runs") or [{k: old.get(k) for k in RUN_KEYS}]
+        except (OSError, ValueError):
+            previous = []
+    manifest["runs"] = previous + [{k: manifest[k] for k in RUN_KEYS}]
+    manifest["embodiments"] = list(dict.fromkeys([e for r in manifest["runs"] for e in (r.get("embodiments") or [])]))
     (out / "manifest.json").write_text(json.dumps(manifest, indent=1))
     print(json.dumps({"out": str(out), "tasks": len(tasks), "written": sum(r["written"] for r in results),
                       "failed": sum(r["failed"] for r in results), "errors": errors,
