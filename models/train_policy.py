@@ -46,6 +46,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lora-rank", type=int, default=8)
     p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
     p.add_argument("--eval-samples", type=int, default=64, help="held-out samples evaluated at the end (0 = none)")
+    p.add_argument("--max-minutes", type=float, default=0.0,
+                   help="stop after this wall time, checkpoint and evaluate as at the last step (0 = off)")
     p.add_argument("--val-fraction", type=float, default=0.1,
                    help="dataset path: fraction of the Franka agent layouts held out for the final evaluation")
     p.add_argument("--p-drop-instruction", type=float, default=0.15,
@@ -237,6 +239,10 @@ def main(args) -> int:
                     bar.set_postfix(loss=f"{m['loss']:.3f}")
                 if step % args.ckpt_every == 0:
                     checkpoint(step)
+                if args.max_minutes > 0 and time.time() - t0 > 60 * args.max_minutes:
+                    print(f"vivla train policy: --max-minutes {args.max_minutes} reached at step {step}", file=sys.stderr)
+                    args.steps = step  # ends both loops; the final checkpoint + evaluation follow
+                    break
     if bar is not None:
         bar.close()
     summary = {"step": step, "loss": m["loss"] if step > start_step else None, "out": str(out)}

@@ -177,6 +177,23 @@ def test_trainer_steps_and_ablation_switches(over):
     assert len(tr.buffer) == 2 and tr.step == 2
 
 
+def test_motion_weighted_reconstruction_loss():
+    """With motion_weight, an error on the pixels that moved costs more than the same error on static pixels."""
+    tr = LATTrainer(LatentActionTokenizer(LATConfig.tiny(**SMALL, motion_weight=20.0)), seed=0)
+    plain = LATTrainer(LatentActionTokenizer(LATConfig.tiny(**SMALL)), seed=0)
+    ft = torch.zeros(1, 3, 32, 32)
+    target = ft.clone()
+    target[..., :4, :4] = 1.0  # a small part moved
+    err_moving, err_static = target.clone(), target.clone()
+    err_moving[..., :4, :4] -= 0.5  # the same squared error mass, on the moved pixels ...
+    err_static[..., 20:24, 20:24] += 0.5  # ... or on static ones
+    assert tr.recon_loss(ft, err_moving, target) > 5 * tr.recon_loss(ft, err_static, target)
+    assert torch.isclose(plain.recon_loss(ft, err_moving, target), plain.recon_loss(ft, err_static, target))
+    assert torch.isclose(tr.recon_loss(ft, target, target), torch.tensor(0.0))
+    with pytest.raises(ValueError, match="motion_weight"):
+        LATConfig.tiny(motion_weight=-1.0)
+
+
 def test_cycle_loss_is_cross_entropy_over_negative_distances():
     from models.lat.trainer import cycle_loss
 

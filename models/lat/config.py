@@ -32,6 +32,7 @@ class LATConfig:
     code_dim: int = 32  # c_z: width of a latent action token / codebook vector
     beta: float = 0.25  # commitment loss weight (VQ-VAE)
     recon_weight: float = 1.0  # weight of the pixel MSE of I_{t+H} (small moving parts give small MSE: raise it)
+    motion_weight: float = 0.0  # extra MSE weight on pixels that change between I_t and I_{t+H} (0 = plain MSE)
     usage_decay: float = 0.95  # EMA decay of per-code usage statistics
     dead_code_threshold: float = 0.1  # a code is dead when its EMA usage < threshold / K
     restart_every: int = 20  # training steps between dead-code restarts (0 = never)
@@ -82,7 +83,7 @@ class LATConfig:
             bad("usage_decay", "must be in [0, 1)")
         if self.cycle_tau <= 0:
             bad("cycle_tau", "must be > 0")
-        for name in ("beta", "recon_weight", "cycle_weight", "gan_weight", "lr", "weight_decay", "grad_clip", "dead_code_threshold"):
+        for name in ("beta", "recon_weight", "motion_weight", "cycle_weight", "gan_weight", "lr", "weight_decay", "grad_clip", "dead_code_threshold"):
             if getattr(self, name) < 0:
                 bad(name, "must be >= 0")
         if self.restart_every < 0:

@@ -17,6 +17,9 @@ from models.lat.model import LatentActionTokenizer
 from models.lat.networks import LocalGlobalDiscriminator, discriminator_loss, generator_adversarial_loss
 from models.lat.vq import perplexity, sq_distances
 
+#: |I_{t+H} - I_t| (any channel, [0, 1] pixels) above which a pixel counts as moved (motion_weight)
+MOTION_THRESHOLD = 0.03
+
 
 def cycle_loss(cycle_z_e: torch.Tensor, target_codes: torch.Tensor, codebook: torch.Tensor, tau: float):
     """Eq. 4: CE over -d(\\hat z_s^e, e_k)/tau. cycle_z_e [n, l_z, C], target_codes [n, l_z] -> (loss, accuracy)."""
@@ -66,6 +69,16 @@ class LATTrainer:
             codes, _ = sample_codes(codes_now, emb.cpu(), emb.cpu(), cfg.cross_embodiment, self.rng)
         return ft, codes.to(self.device)
 
+    def recon_loss(self, frame_t: torch.Tensor, recon: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """Pixel MSE of I_{t+H}; with ``motion_weight`` > 0 the pixels that moved weigh 1 + motion_weight (a robot
+        arm is a few % of a tabletop frame: plain MSE is then won by copying I_t and the codes carry nothing)."""
+        if self.cfg.motion_weight <= 0:
+            return F.mse_loss(recon, target)
+        x_t = self.model.prepare(frame_t)  # [B, 3, img, img] as the decoder saw it
+        moved = ((target - x_t).abs().amax(1, keepdim=True) > MOTION_THRESHOLD).float()  # [B, 1, img, img]
+        w = 1.0 + self.cfg.motion_weight * moved
+        return ((recon - target) ** 2 * w).mean() / w.mean()
+
     def train_step(self, batch: dict) -> dict:
         cfg = self.cfg
         self.model.train()
@@ -77,7 +90,7 @@ class LATTrainer:
         out = self.gen_fwd(ft, fth, cyc_frames, cyc_codes)
 
         m: dict[str, float] = {}
-        recon = F.mse_loss(out.recon, out.target)
+        recon = self.recon_loss(ft, out.recon, out.target)
         loss = cfg.recon_weight * recon + out.vq_losses["codebook"] + cfg.beta * out.vq_losses["commitment"]
         if out.cycle_z_e is not None:
             lc, acc = cycle_loss(out.cycle_z_e, cyc_codes, self.model.vq.codebook, cfg.cycle_tau)
