@@ -90,6 +90,25 @@ def test_shapes_for_every_input_combination(with_demo, instruction, masking):
     assert ((dec.progress >= 0) & (dec.progress <= 1)).all()
 
 
+def test_observation_patch_tokens_reach_the_backbone(tmp_path, data):
+    """obs_patch_tokens: the agentview's patch tokens follow the pooled camera tokens, get gradients, and the option
+    survives a checkpoint."""
+    torch.manual_seed(0)
+    cfg = small_cfg(obs_patch_tokens=True)
+    model = ViVLA(cfg).eval()
+    inp, tg = data
+    obs = model.encode_observation(inp)
+    P, Np = cfg.tokens_per_frame, cfg.vision.num_patches
+    assert obs.shape == (inp.batch, 2 * P + 1 + Np, cfg.dim)
+    assert ViVLA(small_cfg()).encode_observation(inp).shape == (inp.batch, 2 * P + 1, cfg.dim)
+    loss, _ = compute_losses(model.train(), inp, tg, mode="full", masking=False)
+    loss.backward()
+    assert model.obs_encoder.patch_proj.weight.grad.abs().sum() > 0
+    pol = ViVLAPolicy(model.eval())
+    pol.save(tmp_path / "p")
+    assert ViVLAPolicy.from_checkpoint(tmp_path / "p").model.cfg.obs_patch_tokens is True
+
+
 def test_future_flow_head():
     torch.manual_seed(0)
     model = ViVLA(small_cfg(future_flow=True)).train()

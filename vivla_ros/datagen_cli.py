@@ -29,7 +29,13 @@ Beside it: ``<out>/stats.json`` (per-dimension mean/std/min/max of the panda act
 stores its own normalisation from these samples in its checkpoint) and ``<out>/manifest.json``.
 Episodes are recorded at 10 Hz (the policy's action rate); chunks of k future actions are cut at training time
 (``models.dataset.PolicyDataset``). Resumable: a demo is written (with ``complete=True``) only after it ran, and
-a rerun skips every (embodiment, episode) already present.
+a rerun skips every (embodiment, episode) already present. Runs may fill one dataset in steps (e.g. many Franka
+agent episodes, fewer expert episodes of the other embodiments)::
+
+    vivla datagen --out data/sim --episodes 150 --families touch,push --embodiments panda --workers 2
+    vivla datagen --out data/sim --episodes 40 --families touch,push --embodiments ur5,allegro_hand --workers 2
+
+``manifest.json`` then lists every run (command, git revision, seed, counts) under ``runs``, oldest first.
 """
 
 from __future__ import annotations

@@ -26,6 +26,7 @@ class ViVLAConfig:
     vision: ViTConfig = field(default_factory=_tiny_vision)  # the ViSA-Flow phi encoder (a models.vit.ViT)
     tokens_per_frame: int = 4  # learned queries of the attention pooling: patch tokens of one frame -> this many tokens
     max_demo_frames: int = 16  # demo frames fed to the model; longer demos are subsampled uniformly in time
+    obs_patch_tokens: bool = False  # also feed the agentview's ViT patch tokens (unpooled) to the backbone
     # ---------------------------------------------------------------- backbone (the "LM")
     backbone: str = "inhouse"  # "inhouse" (models.vit.Block stack) or "qwen2_5_vl" (transformers adapter)
     dim: int = 128  # backbone token width (the in-house transformer's width; Qwen is projected to/from it)

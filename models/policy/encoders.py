@@ -34,13 +34,16 @@ class FrameEncoder(nn.Module):
     def patch_tokens(self, frames: torch.Tensor) -> torch.Tensor:
         return self.vision.forward_features(frames)  # [B, Np, Dv]
 
+    def pool_tokens(self, tok: torch.Tensor) -> torch.Tensor:
+        return self.pool(tok) + self.slot  # [B, Np, Dv] -> [B, P, D]
+
     def forward(self, frames: torch.Tensor, space_ratio: float = 0.0, generator: torch.Generator | None = None
                 ) -> torch.Tensor:
         tok = self.patch_tokens(frames)  # [B, Np, Dv]
         if space_ratio > 0:  # spatial masking on the encoder's output tokens (paper: after the vision encoder)
             idx = keep_indices(tok.shape[0], tok.shape[1], space_ratio, tok.device, generator)  # [B, Ns]
             tok = torch.gather(tok, 1, idx[..., None].expand(-1, -1, tok.shape[-1]))  # [B, Ns, Dv]
-        return self.pool(tok) + self.slot  # [B, P, D]
+        return self.pool_tokens(tok)  # [B, P, D]
 
 
 class DemoEncoder(nn.Module):
@@ -71,16 +74,26 @@ class DemoEncoder(nn.Module):
 
 
 class ObservationEncoder(nn.Module):
-    """agentview + wrist frames (shared FrameEncoder) and normalised proprioception -> [B, 2P+1, D]."""
+    """agentview + wrist frames (shared FrameEncoder) and normalised proprioception -> [B, 2P+1 (+Np), D].
+
+    With ``obs_patch_tokens`` the agentview's Np ViT patch tokens (they carry the ViT's position embedding) follow,
+    projected to the backbone width: where things are in the scene reaches the backbone unpooled, as a VLA feeds
+    all visual tokens of the current image to its LM.
+    """
 
     def __init__(self, cfg: ViVLAConfig):
         super().__init__()
         self.camera = nn.Parameter(torch.randn(2, cfg.dim) * 0.02)  # agentview, wrist
         self.proprio = nn.Sequential(nn.Linear(cfg.proprio_dim, cfg.dim), nn.GELU(), nn.Linear(cfg.dim, cfg.dim))
+        self.patch_proj = nn.Linear(cfg.vision.dim, cfg.dim) if cfg.obs_patch_tokens else None
 
     def forward(self, frames: FrameEncoder, agentview: torch.Tensor, wrist: torch.Tensor, proprio_n: torch.Tensor
                 ) -> torch.Tensor:
         B = agentview.shape[0]
-        cams = frames(torch.cat([agentview, wrist], 0)).view(2, B, -1, self.camera.shape[1])  # [2, B, P, D]
+        tok = frames.patch_tokens(torch.cat([agentview, wrist], 0))  # [2B, Np, Dv]
+        cams = frames.pool_tokens(tok).view(2, B, -1, self.camera.shape[1])  # [2, B, P, D]
         cams = cams + self.camera[:, None, None]
-        return torch.cat([cams[0], cams[1], self.proprio(proprio_n)[:, None]], dim=1)  # [B, 2P+1, D]
+        parts = [cams[0], cams[1], self.proprio(proprio_n)[:, None]]  # [B, P, D], [B, P, D], [B, 1, D]
+        if self.patch_proj is not None:
+            parts.append(self.patch_proj(tok[:B]) + self.camera[0])  # [B, Np, D] agentview patches
+        return torch.cat(parts, dim=1)  # [B, 2P+1 (+Np), D]
