@@ -75,6 +75,25 @@ def test_eval_cli_json_schema(tiny_checkpoint, tmp_path, capsys):
         {(k, e) for k in ("demo", "no_instruction") for e in ("panda", "ur5", "allegro_hand")} | {("no_demo", "none")})
     assert (tmp_path / "eval.png").stat().st_size > 1000
     assert json.loads((tmp_path / "eval.json").read_text())["cells"] == cells
+    t = out["targets"]
+    assert t["seen_demo"]["value"] == cells[0]["success_rate"] and t["seen_demo"]["min"] == 0.7
+    assert t["unseen_demo"]["met"] is None  # no unseen task was run
+
+
+def test_targets_from_pooled_rows():
+    def row(split, cond, emb, rate):
+        return {"split": split, "condition": cond, "demo_embodiment": emb, "episodes": 10, "success_rate": rate}
+
+    summary = [row("seen", "demo", "panda", 0.8), row("seen", "demo", "ur5", 0.75), row("seen", "demo", "allegro_hand", 0.5),
+               row("unseen", "demo", "panda", 0.5), row("unseen", "no_demo", "none", 0.3),
+               row("unseen", "demo", "ur5", 0.45), row("unseen", "demo", "allegro_hand", 0.5)]
+    t = eval_cli.check_targets(summary)
+    assert t["seen_demo"]["met"] and t["unseen_demo"]["met"]
+    assert t["unseen_gain_over_no_demo"]["value"] == pytest.approx(0.2) and t["unseen_gain_over_no_demo"]["met"] is False
+    assert t["cross_embodiment_ur5"]["value"] == pytest.approx(0.05) and t["cross_embodiment_ur5"]["met"]
+    assert t["cross_embodiment_allegro_hand"]["value"] == pytest.approx(0.3) and not t["cross_embodiment_allegro_hand"]["met"]
+    assert "target unseen_gain_over_no_demo: 0.20 (want >= 0.25) not met" in eval_cli.format_table(
+        {"cells": [], "summary": [], "targets": t})
 
 
 def test_eval_cli_bad_arguments(tiny_checkpoint, tmp_path):

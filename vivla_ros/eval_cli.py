@@ -1,6 +1,6 @@
 """``vivla eval``: the one-shot benchmark in sim, in lockstep (no DDS), as ViVLA section V-B on our task suite.
 
-    vivla eval --json                                   # shipped tiny checkpoint, default tasks, 5 episodes per cell
+    vivla eval --json                                   # shipped tiny checkpoint, default tasks, 10 episodes per cell
     vivla eval --tasks touch_red,touch_green_then_red --episodes 10 --demo-embodiment panda,ur5,allegro_hand
 
 Cells: every task (seen and unseen) x condition x demo embodiment, ``--episodes`` closed-loop episodes each
@@ -38,7 +38,7 @@ DEFAULT_FAMILIES = ("touch", "push")
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT), help="policy checkpoint directory")
     p.add_argument("--tasks", default="", help="comma-separated tasks (default: touch + push tasks of both splits)")
-    p.add_argument("--episodes", type=int, default=5, help="episodes per cell")
+    p.add_argument("--episodes", type=int, default=10, help="episodes per cell")
     p.add_argument("--seed", type=int, default=0, help="base seed of the evaluation layouts")
     p.add_argument("--demo-embodiment", default="panda,ur5,allegro_hand", help="comma-separated demo embodiments")
     p.add_argument("--conditions", default=",".join(CONDITIONS), help="comma-separated subset of " + ",".join(CONDITIONS))
@@ -128,7 +128,8 @@ def evaluate(policy, tasks: list[str], episodes: int, seed: int, demo_embodiment
                       "skipped_no_demo": skipped})
     if bar is not None:
         bar.close()
-    return {"cells": cells, "summary": summarize(cells, conditions, demo_embodiments), "episodes": records}
+    summary = summarize(cells, conditions, demo_embodiments)
+    return {"cells": cells, "summary": summary, "targets": check_targets(summary), "episodes": records}
 
 
 def summarize(cells: list[dict], conditions, demo_embodiments) -> list[dict]:
@@ -150,12 +151,43 @@ def summarize(cells: list[dict], conditions, demo_embodiments) -> list[dict]:
     return summary
 
 
+#: the benchmark's targets (issue 6; ViVLA Table II: 0.65 unseen with demo vs 0.13 for the best non-video baseline)
+TARGETS = {"seen_demo_min": 0.7, "unseen_demo_min": 0.4, "unseen_gain_over_no_demo_min": 0.25,
+           "cross_embodiment_max_gap": 0.1}
+
+
+def check_targets(summary: list[dict]) -> dict:
+    """The targets measured on the pooled rows: each with its value, threshold and whether it is met (None when the
+    cells it needs were not run)."""
+    def rate(split, cond, emb):
+        row = next((s for s in summary if (s["split"], s["condition"], s["demo_embodiment"]) == (split, cond, emb)), None)
+        return None if row is None or not row["episodes"] else row["success_rate"]
+
+    out = {}
+    seen, unseen, base = rate("seen", "demo", "panda"), rate("unseen", "demo", "panda"), rate("unseen", "no_demo", "none")
+    out["seen_demo"] = {"value": seen, "min": TARGETS["seen_demo_min"],
+                        "met": None if seen is None else seen >= TARGETS["seen_demo_min"]}
+    out["unseen_demo"] = {"value": unseen, "min": TARGETS["unseen_demo_min"],
+                          "met": None if unseen is None else unseen >= TARGETS["unseen_demo_min"]}
+    gain = None if unseen is None or base is None else unseen - base
+    out["unseen_gain_over_no_demo"] = {"value": gain, "min": TARGETS["unseen_gain_over_no_demo_min"],
+                                       "met": None if gain is None else gain >= TARGETS["unseen_gain_over_no_demo_min"]}
+    for emb in ("ur5", "allegro_hand"):
+        gaps = [abs(rate(sp, "demo", emb) - rate(sp, "demo", "panda")) for sp in ("seen", "unseen")
+                if rate(sp, "demo", emb) is not None and rate(sp, "demo", "panda") is not None]
+        g = max(gaps) if gaps else None
+        out[f"cross_embodiment_{emb}"] = {"value": g, "max": TARGETS["cross_embodiment_max_gap"],
+                                          "met": None if g is None else g <= TARGETS["cross_embodiment_max_gap"]}
+    return out
+
+
 def merge(paths: list[str]) -> dict:
     parts = [json.loads(Path(p).read_text()) for p in paths]
     cells = [c for r in parts for c in r["cells"]]
     conds = list(dict.fromkeys(c["condition"] for c in cells))
     embs = list(dict.fromkeys(c["demo_embodiment"] for c in cells if c["demo_embodiment"] != "none"))
-    return {"cells": cells, "summary": summarize(cells, conds, embs),
+    summary = summarize(cells, conds, embs)
+    return {"cells": cells, "summary": summary, "targets": check_targets(summary),
             "episodes": [e for r in parts for e in r.get("episodes", [])],
             "config": {"merged": list(paths), "shards": [r.get("config") for r in parts]}}
 
@@ -168,6 +200,10 @@ def format_table(result: dict) -> str:
     w = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     lines = ["  ".join(v.ljust(w[i]) for i, v in enumerate(r)) for r in rows]
     lines.insert(1, "  ".join("-" * x for x in w))
+    for name, t in (result.get("targets") or {}).items():
+        bound = f">= {t['min']}" if "min" in t else f"<= {t['max']}"
+        val = "n/a" if t["value"] is None else f"{t['value']:.2f}"
+        lines.append(f"target {name}: {val} (want {bound}) {'-' if t['met'] is None else 'MET' if t['met'] else 'not met'}")
     return "\n".join(lines)
 
 
@@ -235,7 +271,8 @@ def main(args) -> int:
         (out / "eval.json").write_text(json.dumps(res, indent=1))
         if (args.plot or "").lower() != "none":
             plot(res, Path(args.plot) if args.plot else out / "eval.png", title="vivla eval (merged shards)")
-        print(json.dumps({k: res[k] for k in ("cells", "summary", "config")}, indent=1) if args.json else format_table(res))
+        print(json.dumps({k: res[k] for k in ("cells", "summary", "targets", "config")}, indent=1) if args.json
+              else format_table(res))
         return 0
 
     tasks = [t.strip() for t in args.tasks.split(",") if t.strip()] or default_tasks()
@@ -281,7 +318,7 @@ def main(args) -> int:
         plot(res, Path(args.plot) if args.plot else out / "eval.png",
              title=f"vivla eval ({args.episodes} ep/cell, cam {args.camera_jitter}, light {args.lighting_jitter})")
     if args.json:
-        print(json.dumps({k: res[k] for k in ("cells", "summary", "config")}, indent=1))
+        print(json.dumps({k: res[k] for k in ("cells", "summary", "targets", "config")}, indent=1))
     else:
         print(format_table(res))
     return 0
