@@ -39,7 +39,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--log-every", type=int, default=10)
     p.add_argument("--ckpt-every", type=int, default=250)
     p.add_argument("--resume", action="store_true", help="continue from <out>/last")
-    p.add_argument("--init", default=None, help="start from this policy checkpoint")
+    p.add_argument("--init", default=None,
+                   help="start from this policy checkpoint (with --config: a new architecture, every tensor whose name "
+                        "and shape match is copied)")
     p.add_argument("--vision-init", default=None,
                    help="ViSA-Flow encoder / MAE checkpoint whose ViT (phi) initialises the policy's vision encoder")
     p.add_argument("--post-train", action="store_true", help="LoRA on the backbone + full action decoder only")
@@ -172,6 +174,16 @@ def main(args) -> int:
             return 2
         model, meta = load_policy(last, args.device)
         start_step = int(meta.get("step", 0))
+    elif args.init and args.config:  # warm start into a new architecture: copy every tensor that fits
+        from models.checkpoint import load_checkpoint
+
+        model = ViVLA(build_config(args)).to(args.device)
+        state, _, _ = load_checkpoint(args.init)
+        own = model.state_dict()
+        fit = {k: v for k, v in state.items() if k in own and own[k].shape == v.shape}
+        model.load_state_dict(fit, strict=False)
+        print(f"warm start from {args.init}: {len(fit)} of {len(own)} tensors copied, "
+              f"{len(own) - len(fit)} new (e.g. {sorted(set(own) - set(fit))[:3]})")
     elif args.init:
         model, _ = load_policy(args.init, args.device)
     else:

@@ -1,6 +1,6 @@
 """Copy trained checkpoints into the package (``models/checkpoints/{lat_tiny,policy_tiny}``) with provenance.
 
-    .venv/bin/python scripts/ship_checkpoints.py --lat runs/lat/last --policy runs/policy/last --data data/sim
+    .venv/bin/python scripts/ship_checkpoints.py --lat runs/lat/lat --policy runs/policy/last --data data/sim
 
 Copies ``model.safetensors`` + ``config.json`` (not the optimizer state), adds to the JSON meta what the trainer
 could not know (``data_seed`` and the dataset manifest's command / git revision, the LAT that made the policy's
@@ -35,14 +35,18 @@ def ship(src: Path, dst: Path, extra: dict, curve_keys: tuple[str, ...], title: 
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--lat", default="runs/lat/last")
+    p.add_argument("--lat", default="runs/lat/lat", help="the LAT checkpoint (vivla train lat writes <out>/lat)")
     p.add_argument("--policy", default="runs/policy/last")
     p.add_argument("--data", default="data/sim", help="the datagen dataset (its manifest.json)")
     p.add_argument("--subset", default="", help="what part of --data the runs saw (for the meta)")
     args = p.parse_args()
-    man = json.loads((Path(args.data) / "manifest.json").read_text())
-    data = {"data_seed": man.get("seed"), "data_command": man.get("command"), "data_git_revision": man.get("git_revision"),
-            "data_tasks": man.get("tasks"), "data_subset": args.subset or None}
+    from models.train_common import data_provenance
+
+    if not (Path(args.data) / "manifest.json").is_file():
+        print(f"ship_checkpoints: {args.data}/manifest.json missing", file=sys.stderr)
+        return 2
+    data = {k: v for k, v in data_provenance(args.data).items() if k != "data"}
+    data["data_subset"] = args.subset or None
     out = ROOT / "models" / "checkpoints"
     ship(Path(args.lat), out / "lat_tiny", data, ("loss", "recon", "perplexity", "codes_used", "cycle_acc"),
          "LAT (tiny, CPU) on vivla datagen data")

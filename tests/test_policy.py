@@ -8,6 +8,7 @@ import json
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 from models.policy.config import ViVLAConfig
 from models.policy.data import collate, to_model
@@ -107,6 +108,43 @@ def test_observation_patch_tokens_reach_the_backbone(tmp_path, data):
     pol = ViVLAPolicy(model.eval())
     pol.save(tmp_path / "p")
     assert ViVLAPolicy.from_checkpoint(tmp_path / "p").model.cfg.obs_patch_tokens is True
+
+
+def test_spatial_keypoints_find_a_coloured_blob():
+    """A red detector (hand-set weights) -> its keypoint sits on the red blob, in [-1, 1] image coordinates."""
+    from models.policy.encoders import SpatialKeypoints
+
+    kp = SpatialKeypoints(2, 8, hidden=4)
+    with torch.no_grad():
+        for m in kp.net:
+            if isinstance(m, torch.nn.Conv2d):
+                m.weight.zero_()
+                m.bias.zero_()
+        kp.net[0].weight[0, :, 1, 1] = torch.tensor([10.0, -10.0, -10.0])  # red minus green and blue
+        kp.net[2].weight[0, 0] = 1.0
+        kp.net[4].weight[0, 0] = 20.0
+        kp.log_temperature.fill_(-1.0)
+    img = torch.zeros(2, 3, 64, 64)
+    img[0, 0, 8:12, 40:44] = 1.0  # red blob at x ~ 42/63, y ~ 10/63
+    img[1, 0, 50:54, 4:8] = 1.0
+    f = kp.net(F.adaptive_avg_pool2d(img, 32) * 2 - 1)
+    assert f.shape == (2, 2, 32, 32)
+    xy = []
+    for b in range(2):  # the soft-argmax as the module computes it
+        prob = (f[b, 0].flatten() / kp.log_temperature.exp()).softmax(0).view(32, 32)
+        g = torch.linspace(-1, 1, 32)
+        xy.append(((prob.sum(0) * g).sum().item(), (prob.sum(1) * g).sum().item()))
+    assert xy[0][0] == pytest.approx(2 * 41.5 / 63 - 1, abs=0.08) and xy[0][1] == pytest.approx(2 * 9.5 / 63 - 1, abs=0.08)
+    assert xy[1][0] == pytest.approx(2 * 5.5 / 63 - 1, abs=0.08) and xy[1][1] == pytest.approx(2 * 51.5 / 63 - 1, abs=0.08)
+    out = kp(img)
+    assert out.shape == (2, 2, 8) and torch.isfinite(out).all()
+    # the token moves with the blob: the two images give different keypoint tokens for the red detector
+    assert not torch.allclose(out[0, 0], out[1, 0])
+    cfg = small_cfg(obs_keypoints=3)
+    inp, _ = batch(2)
+    assert ViVLA(cfg).encode_observation(inp).shape == (2, 2 * cfg.tokens_per_frame + 1 + 2 * 3, cfg.dim)
+    with pytest.raises(ValueError, match="obs_keypoints"):
+        small_cfg(obs_keypoints=-1)
 
 
 def test_future_flow_head():

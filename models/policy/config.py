@@ -27,6 +27,7 @@ class ViVLAConfig:
     tokens_per_frame: int = 4  # learned queries of the attention pooling: patch tokens of one frame -> this many tokens
     max_demo_frames: int = 16  # demo frames fed to the model; longer demos are subsampled uniformly in time
     obs_patch_tokens: bool = False  # also feed the agentview's ViT patch tokens (unpooled) to the backbone
+    obs_keypoints: int = 0  # >0: this many spatial-softmax keypoint tokens per camera (conv readout; 0 = off)
     # ---------------------------------------------------------------- backbone (the "LM")
     backbone: str = "inhouse"  # "inhouse" (models.vit.Block stack) or "qwen2_5_vl" (transformers adapter)
     dim: int = 128  # backbone token width (the in-house transformer's width; Qwen is projected to/from it)
@@ -87,6 +88,8 @@ class ViVLAConfig:
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name} must be an int >= 1, got {v!r}")
+        if not isinstance(self.obs_keypoints, int) or not 0 <= self.obs_keypoints <= 256:
+            raise ValueError(f"obs_keypoints must be an int in [0, 256], got {self.obs_keypoints!r}")
         if self.chunk_size > self.max_n:
             raise ValueError(f"chunk_size {self.chunk_size} exceeds max_n {self.max_n}")
         if self.num_latent_tokens > self.max_n:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 
 from models.vit import ViT, sincos_1d
 
@@ -73,12 +74,45 @@ class DemoEncoder(nn.Module):
         return tok.flatten(1, 2), time  # [B, Tk*P, D], [B, Tk]
 
 
+class SpatialKeypoints(nn.Module):
+    """A small conv net + spatial softmax (Levine et al. 2016; robomimic's visuomotor readout): [B, 3, H, W] ->
+    K keypoint tokens [B, K, D], each from its feature map's expected (x, y) and its peak activation.
+
+    A colour or shape detector is a few conv weights and its keypoint is where that thing is, so the position of an
+    object reaches the backbone without a ViT first having to learn to localise it (what a small ViT trained from
+    scratch on a CPU does slowly); pixel resolution (at most 32 px), not the patch grid.
+    """
+
+    def __init__(self, n_keypoints: int, dim: int, hidden: int = 16):
+        super().__init__()
+        self.net = nn.Sequential(nn.Conv2d(3, hidden, 3, padding=1), nn.ReLU(),  # local colour / edge features
+                                 nn.Conv2d(hidden, hidden, 1), nn.ReLU(),
+                                 nn.Conv2d(hidden, n_keypoints, 1))  # one detector map per keypoint
+        self.log_temperature = nn.Parameter(torch.zeros(()))
+        self.embed = nn.Linear(3, dim)  # (x, y, peak) -> token
+        self.kp_type = nn.Parameter(torch.randn(n_keypoints, dim) * 0.02)  # which keypoint
+
+    def forward(self, img: torch.Tensor) -> torch.Tensor:
+        if img.shape[-1] > 32:  # detectors at <= 32 px (the soft-argmax is sub-pixel; 4x less conv work at 64 px)
+            img = F.adaptive_avg_pool2d(img, 32)
+        f = self.net(img * 2.0 - 1.0)  # [B, K, h, w]
+        B, K, H, W = f.shape
+        logits = f.flatten(2) / self.log_temperature.exp()  # [B, K, HW]
+        prob = logits.softmax(-1)
+        ys = torch.linspace(-1.0, 1.0, H, device=img.device).repeat_interleave(W)  # [HW]
+        xs = torch.linspace(-1.0, 1.0, W, device=img.device).repeat(H)
+        xy = torch.stack([(prob * xs).sum(-1), (prob * ys).sum(-1)], -1)  # [B, K, 2]
+        peak = torch.tanh(f.flatten(2).amax(-1, keepdim=True))  # [B, K, 1] is the feature present at all
+        return self.embed(torch.cat([xy, peak], -1)) + self.kp_type  # [B, K, D]
+
+
 class ObservationEncoder(nn.Module):
-    """agentview + wrist frames (shared FrameEncoder) and normalised proprioception -> [B, 2P+1 (+Np), D].
+    """agentview + wrist frames (shared FrameEncoder) and normalised proprioception -> [B, 2P+1 (+Np) (+2K), D].
 
     With ``obs_patch_tokens`` the agentview's Np ViT patch tokens (they carry the ViT's position embedding) follow,
     projected to the backbone width: where things are in the scene reaches the backbone unpooled, as a VLA feeds
-    all visual tokens of the current image to its LM.
+    all visual tokens of the current image to its LM. With ``obs_keypoints`` = K, K spatial-softmax keypoint tokens
+    per camera follow (:class:`SpatialKeypoints`).
     """
 
     def __init__(self, cfg: ViVLAConfig):
@@ -86,6 +120,7 @@ class ObservationEncoder(nn.Module):
         self.camera = nn.Parameter(torch.randn(2, cfg.dim) * 0.02)  # agentview, wrist
         self.proprio = nn.Sequential(nn.Linear(cfg.proprio_dim, cfg.dim), nn.GELU(), nn.Linear(cfg.dim, cfg.dim))
         self.patch_proj = nn.Linear(cfg.vision.dim, cfg.dim) if cfg.obs_patch_tokens else None
+        self.keypoints = SpatialKeypoints(cfg.obs_keypoints, cfg.dim) if cfg.obs_keypoints else None
 
     def forward(self, frames: FrameEncoder, agentview: torch.Tensor, wrist: torch.Tensor, proprio_n: torch.Tensor
                 ) -> torch.Tensor:
@@ -96,4 +131,7 @@ class ObservationEncoder(nn.Module):
         parts = [cams[0], cams[1], self.proprio(proprio_n)[:, None]]  # [B, P, D], [B, P, D], [B, 1, D]
         if self.patch_proj is not None:
             parts.append(self.patch_proj(tok[:B]) + self.camera[0])  # [B, Np, D] agentview patches
-        return torch.cat(parts, dim=1)  # [B, 2P+1 (+Np), D]
+        if self.keypoints is not None:  # the same detectors on both cameras: [B, 2K, D]
+            kp = self.keypoints(torch.cat([agentview, wrist], 0)).view(2, B, -1, self.camera.shape[1])  # [2, B, K, D]
+            parts += [kp[0] + self.camera[0], kp[1] + self.camera[1]]
+        return torch.cat(parts, dim=1)  # [B, 2P+1 (+Np) (+2K), D]
