@@ -196,8 +196,8 @@ def main(args) -> int:
     split = "train" if args.data != "synthetic" and args.val_fraction > 0 else "all"
     dataset = open_dataset(args.data, cfg, args.num_samples, args.seed, split, args.val_fraction,
                            args.p_drop_instruction)
-    if not args.resume and not args.init:
-        acts, props = dataset_statistics(dataset)
+    if not args.resume and not (args.init and not args.config):  # new model or new architecture: own statistics
+        acts, props = dataset_statistics(dataset, delta=cfg.action_mode == "delta")
         model.set_normalization(acts, props)
     if args.post_train:
         trainable = model.post_training_mode(args.lora_rank)

@@ -147,6 +147,26 @@ def test_spatial_keypoints_find_a_coloured_blob():
         small_cfg(obs_keypoints=-1)
 
 
+def test_delta_action_mode_is_relative_to_the_current_joints(data):
+    torch.manual_seed(0)
+    inp, tg = data
+    model = ViVLA(small_cfg(action_mode="delta")).eval()
+    d = tg.actions - inp.proprio[:, None, :8]
+    model.set_normalization(d.flatten(0, 1), inp.proprio)
+    z = model.normalize_actions(tg.actions, inp.proprio)
+    torch.testing.assert_close(model.denormalize_actions(z, inp.proprio), tg.actions)
+    assert z.abs().mean() < 5  # deltas normalised by delta statistics
+    # the same network output means "the same motion" from wherever the arm is
+    dec = model.decode(inp, counts={"demo_lat": 16, "agent_lat": 4, "act": 8})
+    inp2 = type(inp)(**{**inp.__dict__, "proprio": inp.proprio + 0.1})
+    dec2 = model.decode(inp2, counts={"demo_lat": 16, "agent_lat": 4, "act": 8})
+    assert not torch.allclose(dec.actions, dec2.actions)
+    with pytest.raises(ValueError, match="delta"):
+        model.normalize_actions(tg.actions)
+    with pytest.raises(ValueError, match="action_mode"):
+        small_cfg(action_mode="velocity")
+
+
 def test_future_flow_head():
     torch.manual_seed(0)
     model = ViVLA(small_cfg(future_flow=True)).train()

@@ -45,6 +45,7 @@ class ViVLAConfig:
     action_dim: int = 8  # 7 Franka joint positions + gripper (finger position, half the width)
     proprio_dim: int = 8  # proprioception fed to the model: 7 joint positions + gripper
     normalization: str = "meanstd"  # how joint targets / proprio are normalised with the dataset statistics
+    action_mode: str = "absolute"  # "absolute" joint targets, or "delta": targets minus the current joints (predicted)
     # ---------------------------------------------------------------- language
     text_encoder: str = "bytes"  # "bytes": byte-level tokenizer + embedding (pluggable, see models.policy.text)
     max_text_len: int = 32  # instruction tokens kept (bytes after BOS), longer text is cut
@@ -88,6 +89,11 @@ class ViVLAConfig:
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name} must be an int >= 1, got {v!r}")
+        if self.action_mode not in ("absolute", "delta"):
+            raise ValueError(f"action_mode must be 'absolute' or 'delta', got {self.action_mode!r}")
+        if self.action_mode == "delta" and self.proprio_dim < self.action_dim:
+            raise ValueError(f"action_mode 'delta' needs proprio_dim >= action_dim, got {self.proprio_dim} < "
+                             f"{self.action_dim}")
         if not isinstance(self.obs_keypoints, int) or not 0 <= self.obs_keypoints <= 256:
             raise ValueError(f"obs_keypoints must be an int in [0, 256], got {self.obs_keypoints!r}")
         if self.chunk_size > self.max_n:

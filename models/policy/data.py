@@ -68,12 +68,16 @@ def to_model(batch: dict, device: torch.device | str = "cpu") -> tuple[PolicyInp
     return inp, tg
 
 
-def dataset_statistics(dataset, max_samples: int = 2048) -> tuple[torch.Tensor, torch.Tensor]:
-    """Rows of actions [M, A] and proprio [M, P] from (up to) max_samples samples, for set_normalization."""
+def dataset_statistics(dataset, max_samples: int = 2048, delta: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rows of actions [M, A] and proprio [M, P] from (up to) max_samples samples, for set_normalization.
+    ``delta``: action rows relative to the sample's proprioception (the chunk's starting joints)."""
     n = min(len(dataset), max_samples)
     acts, props = [], []
     for i in range(n):
         s = dataset[i]
-        acts.append(torch.as_tensor(np.asarray(s["actions"]), dtype=torch.float32))
+        a = torch.as_tensor(np.asarray(s["actions"]), dtype=torch.float32)  # [k, A]
+        if delta:
+            a = a - torch.as_tensor(np.asarray(s["proprio"]), dtype=torch.float32)[None, : a.shape[1]]
+        acts.append(a)
         props.append(torch.as_tensor(np.asarray(s["proprio"]), dtype=torch.float32)[None])
     return torch.cat(acts, 0), torch.cat(props, 0)

@@ -97,7 +97,7 @@ def compute_losses(model: ViVLA, inp: PolicyInputs, targets: PolicyTargets, mode
             m[f"acc_{kind}"] = (out[f"{kind}_logits"].argmax(-1) == t).float().mean().item()
     # ---- L1 on the normalised action chunk
     if "act" in out:
-        l_act = (out["act"] - model.normalize_actions(targets.actions)).abs().mean()
+        l_act = (out["act"] - model.normalize_actions(targets.actions, inp.proprio)).abs().mean()
         terms.append(cfg.w_action * l_act)
         m["loss_action"] = l_act.item()
     # ---- START tokens (block kind and length n)

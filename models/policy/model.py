@@ -147,7 +147,8 @@ class ViVLA(nn.Module):
 
     # ================================================================ normalisation
     def set_normalization(self, actions: torch.Tensor, proprio: torch.Tensor) -> None:
-        """Dataset statistics from samples: actions [M, A] (rows of all chunks), proprio [M, P]."""
+        """Dataset statistics from samples: actions [M, A] (rows of all chunks; in delta mode relative to the
+        chunk's starting joints, see ``models.policy.data.dataset_statistics``), proprio [M, P]."""
         for (loc, scale), x in (((self.action_loc, self.action_scale), actions),
                                 ((self.proprio_loc, self.proprio_scale), proprio)):
             x = x.to(loc.device, torch.float32)
@@ -162,11 +163,20 @@ class ViVLA(nn.Module):
     def normalization_stats(self) -> dict:
         return {k: getattr(self, k).tolist() for k in ("action_loc", "action_scale", "proprio_loc", "proprio_scale")}
 
-    def normalize_actions(self, a: torch.Tensor) -> torch.Tensor:
-        return (a - self.action_loc) / self.action_scale
+    def action_base(self, a: torch.Tensor, proprio: torch.Tensor | None) -> torch.Tensor | float:
+        """What actions are relative to: 0 ("absolute") or the current joints ("delta"): [B, 1, A]."""
+        if self.cfg.action_mode == "absolute":
+            return 0.0
+        if proprio is None:
+            raise ValueError("action_mode 'delta' needs the proprioception the chunk starts from")
+        return proprio[:, None, : self.cfg.action_dim].to(a.dtype)
 
-    def denormalize_actions(self, a: torch.Tensor) -> torch.Tensor:
-        return a * self.action_scale + self.action_loc
+    def normalize_actions(self, a: torch.Tensor, proprio: torch.Tensor | None = None) -> torch.Tensor:
+        """a [B, k, A] joint units (+ proprio [B, P] in delta mode) -> normalised model targets."""
+        return (a - self.action_base(a, proprio) - self.action_loc) / self.action_scale
+
+    def denormalize_actions(self, a: torch.Tensor, proprio: torch.Tensor | None = None) -> torch.Tensor:
+        return a * self.action_scale + self.action_loc + self.action_base(a, proprio)
 
     def normalize_proprio(self, p: torch.Tensor) -> torch.Tensor:
         return (p - self.proprio_loc) / self.proprio_scale
@@ -277,7 +287,7 @@ class ViVLA(nn.Module):
         for g, (kind, n) in enumerate(plan, start=1):
             teacher = None
             if ar:
-                teacher = self._teacher(kind, targets)
+                teacher = self._teacher(kind, targets, inp.proprio)
             s = seq.add(f"block:{kind}", self.block_embeddings(kind, n, demo_len, teacher), g)
             spans.append((kind, n, s))
         x, valid, seg = seq.tensors()
@@ -385,7 +395,7 @@ class ViVLA(nn.Module):
         if act.shape[1] != self.cfg.chunk_size:  # AR with another n: pad / cut to the chunk size
             act = F.pad(act, (0, 0, 0, max(0, self.cfg.chunk_size - act.shape[1])), mode="replicate")
             act = act[:, : self.cfg.chunk_size]
-        return Decoded(res.get("demo_lat"), res["agent_lat"], self.denormalize_actions(act),
+        return Decoded(res.get("demo_lat"), res["agent_lat"], self.denormalize_actions(act, inp.proprio),
                        torch.sigmoid(self.progress_head(st.h_eop)[:, 0]), dict(st.counts))
 
     # ================================================================ vision weights
@@ -434,11 +444,11 @@ class ViVLA(nn.Module):
             return t.max(1).values.float() + 1
         return torch.ones(inp.batch, device=inp.agentview.device)
 
-    def _teacher(self, kind: str, targets: PolicyTargets | None) -> torch.Tensor:
+    def _teacher(self, kind: str, targets: PolicyTargets | None, proprio: torch.Tensor | None = None) -> torch.Tensor:
         if targets is None:
             raise ValueError("the autoregressive variant needs targets (teacher forcing)")
         if kind == "demo_lat":
             return targets.demo_latents.flatten(1)
         if kind == "agent_lat":
             return targets.agent_latents
-        return self.normalize_actions(targets.actions)
+        return self.normalize_actions(targets.actions, proprio)
