@@ -165,6 +165,12 @@ def test_delta_action_mode_is_relative_to_the_current_joints(data):
         model.normalize_actions(tg.actions)
     with pytest.raises(ValueError, match="action_mode"):
         small_cfg(action_mode="velocity")
+    # without proprio as an input, the network's output does not depend on the joints (only the delta base does)
+    blind = ViVLA(small_cfg(action_mode="delta", use_proprio=False)).eval()
+    blind.set_normalization(d.flatten(0, 1), inp.proprio)
+    a1 = blind.decode(inp, counts={"demo_lat": 16, "agent_lat": 4, "act": 8}).actions
+    a2 = blind.decode(inp2, counts={"demo_lat": 16, "agent_lat": 4, "act": 8}).actions
+    torch.testing.assert_close(a2 - a1, torch.full_like(a1, 0.1), rtol=0, atol=1e-5)
 
 
 def test_future_flow_head():

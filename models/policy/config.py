@@ -45,6 +45,7 @@ class ViVLAConfig:
     action_dim: int = 8  # 7 Franka joint positions + gripper (finger position, half the width)
     proprio_dim: int = 8  # proprioception fed to the model: 7 joint positions + gripper
     normalization: str = "meanstd"  # how joint targets / proprio are normalised with the dataset statistics
+    use_proprio: bool = True  # feed the joint positions to the model (False: images only; BC's "copycat" cure)
     action_mode: str = "absolute"  # "absolute" joint targets, or "delta": targets minus the current joints (predicted)
     # ---------------------------------------------------------------- language
     text_encoder: str = "bytes"  # "bytes": byte-level tokenizer + embedding (pluggable, see models.policy.text)

@@ -119,6 +119,7 @@ class ObservationEncoder(nn.Module):
         super().__init__()
         self.camera = nn.Parameter(torch.randn(2, cfg.dim) * 0.02)  # agentview, wrist
         self.proprio = nn.Sequential(nn.Linear(cfg.proprio_dim, cfg.dim), nn.GELU(), nn.Linear(cfg.dim, cfg.dim))
+        self.use_proprio = cfg.use_proprio
         self.patch_proj = nn.Linear(cfg.vision.dim, cfg.dim) if cfg.obs_patch_tokens else None
         self.keypoints = SpatialKeypoints(cfg.obs_keypoints, cfg.dim) if cfg.obs_keypoints else None
 
@@ -128,6 +129,8 @@ class ObservationEncoder(nn.Module):
         tok = frames.patch_tokens(torch.cat([agentview, wrist], 0))  # [2B, Np, Dv]
         cams = frames.pool_tokens(tok).view(2, B, -1, self.camera.shape[1])  # [2, B, P, D]
         cams = cams + self.camera[:, None, None]
+        if not self.use_proprio:  # a constant token: the joints are not an input (delta actions still use them)
+            proprio_n = torch.zeros_like(proprio_n)
         parts = [cams[0], cams[1], self.proprio(proprio_n)[:, None]]  # [B, P, D], [B, P, D], [B, 1, D]
         if self.patch_proj is not None:
             parts.append(self.patch_proj(tok[:B]) + self.camera[0])  # [B, Np, D] agentview patches
