@@ -92,6 +92,8 @@ def test_targets_from_pooled_rows():
     assert t["unseen_gain_over_no_demo"]["value"] == pytest.approx(0.2) and t["unseen_gain_over_no_demo"]["met"] is False
     assert t["cross_embodiment_ur5"]["value"] == pytest.approx(0.05) and t["cross_embodiment_ur5"]["met"]
     assert t["cross_embodiment_allegro_hand"]["value"] == pytest.approx(0.3) and not t["cross_embodiment_allegro_hand"]["met"]
+    zero = [dict(r, success_rate=0.0) for r in summary]
+    assert eval_cli.check_targets(zero)["cross_embodiment_ur5"]["met"] is None  # 0 vs 0 is no evidence
     assert "target unseen_gain_over_no_demo: 0.20 (want >= 0.25) not met" in eval_cli.format_table(
         {"cells": [], "summary": [], "targets": t})
 

@@ -173,11 +173,14 @@ def check_targets(summary: list[dict]) -> dict:
     out["unseen_gain_over_no_demo"] = {"value": gain, "min": TARGETS["unseen_gain_over_no_demo_min"],
                                        "met": None if gain is None else gain >= TARGETS["unseen_gain_over_no_demo_min"]}
     for emb in ("ur5", "allegro_hand"):
-        gaps = [abs(rate(sp, "demo", emb) - rate(sp, "demo", "panda")) for sp in ("seen", "unseen")
-                if rate(sp, "demo", emb) is not None and rate(sp, "demo", "panda") is not None]
-        g = max(gaps) if gaps else None
-        out[f"cross_embodiment_{emb}"] = {"value": g, "max": TARGETS["cross_embodiment_max_gap"],
-                                          "met": None if g is None else g <= TARGETS["cross_embodiment_max_gap"]}
+        pairs = [(rate(sp, "demo", emb), rate(sp, "demo", "panda")) for sp in ("seen", "unseen")]
+        pairs = [(a, b) for a, b in pairs if a is not None and b is not None]
+        g = max(abs(a - b) for a, b in pairs) if pairs else None
+        row = {"value": g, "max": TARGETS["cross_embodiment_max_gap"],
+               "met": None if g is None else g <= TARGETS["cross_embodiment_max_gap"]}
+        if pairs and all(a == 0 and b == 0 for a, b in pairs):  # 0 vs 0 says nothing about transfer
+            row.update(met=None, note="vacuous: no success with either demo")
+        out[f"cross_embodiment_{emb}"] = row
     return out
 
 
@@ -203,7 +206,8 @@ def format_table(result: dict) -> str:
     for name, t in (result.get("targets") or {}).items():
         bound = f">= {t['min']}" if "min" in t else f"<= {t['max']}"
         val = "n/a" if t["value"] is None else f"{t['value']:.2f}"
-        lines.append(f"target {name}: {val} (want {bound}) {'-' if t['met'] is None else 'MET' if t['met'] else 'not met'}")
+        verdict = t.get("note") or ("-" if t["met"] is None else "MET" if t["met"] else "not met")
+        lines.append(f"target {name}: {val} (want {bound}) {verdict}")
     return "\n".join(lines)
 
 
