@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 from pathlib import Path
 
 TRAINER_KIND = "lat_trainer"
@@ -43,12 +44,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--discriminator-mode", choices=("local_global", "local"), default=None)
     p.add_argument("--no-buffer", action="store_true", help="ablation: z_s from the current batch, not the buffer")
     p.add_argument("--set", nargs="*", metavar="KEY=VALUE", help="override LATConfig fields, e.g. --set img_size=32")
-
-
-def build_config_overrides(args) -> dict:
-    from models.train_common import parse_overrides
-
-    return parse_overrides(args.set)
 
 
 def build_config(args):
@@ -87,8 +82,8 @@ def save_all(trainer, out: Path, meta: dict | None = None) -> None:
     trainer.model.save(out / "lat", {**(meta or {}), "step": trainer.step})
     if (out / "metrics.jsonl").is_file():
         plot_curves(out / "metrics.jsonl", out / "curves.png", CURVES, "latent action tokenizer")
-    tensors, meta = trainer.state_tensors()
-    save_checkpoint(out / "last", tensors, trainer.cfg.to_dict(), {"kind": TRAINER_KIND, **meta})
+    tensors, state_meta = trainer.state_tensors()
+    save_checkpoint(out / "last", tensors, trainer.cfg.to_dict(), {"kind": TRAINER_KIND, **state_meta})
 
 
 def evaluate(model, cfg, n: int = 400) -> dict:
@@ -133,13 +128,11 @@ def main(args) -> int:
     if info.is_main:
         log.write({"event": "start", "config": cfg.to_dict(), "world_size": info.world_size, "step": trainer.step,
                    "resumed": bool(args.resume), "data": args.data})
-    import time
-
-    from models.train_common import data_provenance, git_revision
+    from models.train_common import data_provenance, git_revision, parse_overrides
 
     meta = {"kind": "latent_action_tokenizer", "command": "vivla " + " ".join(sys.argv[1:]), "seed": args.seed,
             "git_revision": git_revision(), "pairs": len(dataset), "preset": args.config,
-            "overrides": build_config_overrides(args),
+            "overrides": parse_overrides(args.set),
             **(data_provenance(args.data) if args.data != "synthetic" else {"data": "synthetic"})}
     t0 = time.time()
     batches = infinite_batches(dataset, args.batch_size, info, args.seed + trainer.step, args.num_workers)

@@ -273,6 +273,10 @@ def test_train_lat_cli_checkpoints_metrics_and_resume(tmp_path):
     assert any(r.get("event") == "final_eval" for r in recs)
     m = LatentActionTokenizer.load(tmp_path / "lat")
     assert m.cfg.img_size == 32
+    meta = json.loads((tmp_path / "lat" / "config.json").read_text())["meta"]
+    assert meta["step"] == 5 and meta["data"] == "synthetic" and meta["command"].startswith("vivla ")
+    assert "git_revision" in meta and meta["overrides"]["img_size"] == 32
+    assert (tmp_path / "curves.png").stat().st_size > 1000
     assert cli(["train", "lat", "--data", str(tmp_path / "missing"), "--out", str(tmp_path / "x"), "--steps", "1"]) == 2
 
 
