@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -12,14 +11,7 @@ from pathlib import Path
 import torch
 import torch.distributed as dist
 
-
-def git_revision() -> str:
-    """The repository's HEAD commit, or "unknown" outside a git checkout (recorded in checkpoint meta)."""
-    try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5,
-                              cwd=Path(__file__).resolve().parent).stdout.strip() or "unknown"
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
+from models.provenance import data_provenance, git_revision  # noqa: F401  (re-exported for the trainers)
 
 
 @dataclass
@@ -135,14 +127,3 @@ def plot_curves(metrics_path: "Path | str", png: "Path | str", keys: tuple[str, 
     fig.tight_layout()
     fig.savefig(png, dpi=100)
     plt.close(fig)
-
-
-def data_provenance(path) -> dict:
-    """What a checkpoint records of the ``vivla datagen`` dataset it was trained on (its manifest.json)."""
-    p = Path(path) / "manifest.json"
-    if not p.is_file():
-        return {"data": str(path)}
-    man = json.loads(p.read_text())
-    return {"data": str(path), "data_seed": man.get("seed"), "data_command": man.get("command"),
-            "data_git_revision": man.get("git_revision"), "data_tasks": man.get("tasks"),
-            "data_runs": [r.get("command") for r in man.get("runs", [])] or None}

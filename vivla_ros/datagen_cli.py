@@ -43,12 +43,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
+
+from models.provenance import git_revision
 
 FORMAT = "vivla-robomimic-hdf5"
 EMBODIMENTS = ("panda", "ur5", "allegro_hand")
@@ -71,14 +72,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 #: what ``manifest.json`` keeps of every run that filled the dataset
 RUN_KEYS = ("command", "git_revision", "seed", "episodes_per_task_embodiment", "tasks", "embodiments", "wall_s")
-
-
-def git_revision() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5,
-                              cwd=Path(__file__).resolve().parent).stdout.strip() or "unknown"
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
 
 
 def episode_seed(base: int, embodiment: str, attempt: int) -> int:
