@@ -54,6 +54,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="dataset path: fraction of the Franka agent layouts held out for the final evaluation")
     p.add_argument("--p-drop-instruction", type=float, default=0.15,
                    help="dataset path: probability that a sample's instruction is empty (the demo alone must tell)")
+    p.add_argument("--aug-shift", type=int, default=0,
+                   help="random-shift augmentation: translate every training image by up to this many pixels (0 = off)")
 
 
 
@@ -157,6 +159,7 @@ def main(args) -> int:
     import torch
     from torch.utils.data import DataLoader
 
+    from models.policy.augment import augment_inputs
     from models.policy.data import collate, dataset_statistics, to_model
     from models.policy.io import load_policy, save_policy
     from models.policy.losses import compute_losses
@@ -211,7 +214,7 @@ def main(args) -> int:
                         generator=torch.Generator().manual_seed(args.seed + start_step), num_workers=0)
     meta = {"command": " ".join(sys.argv), "seed": args.seed, "git_revision": git_revision(), "data": args.data,
             "post_train": bool(args.post_train), "val_fraction": args.val_fraction if split == "train" else 0.0,
-            "p_drop_instruction": args.p_drop_instruction}
+            "p_drop_instruction": args.p_drop_instruction, "aug_shift": args.aug_shift}
 
     def checkpoint(step: int) -> None:
         m = dict(meta, step=step)
@@ -236,6 +239,7 @@ def main(args) -> int:
                 for g in opt.param_groups:
                     g["lr"] = lr
                 inp, tg = to_model(batch, args.device)
+                augment_inputs(inp, args.aug_shift, gen)
                 loss, m = compute_losses(model, inp, tg, generator=gen)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()

@@ -444,7 +444,7 @@ def test_train_cli_checkpoints_metrics_and_resume(tmp_path):
     train_policy.add_arguments(p)
     cfg = json.dumps({"dim": 64, "depth": 1, "heads": 4, "max_n": 32, "tokens_per_frame": 2})
     argv = ["--out", str(tmp_path), "--steps", "4", "--batch-size", "2", "--num-samples", "8", "--log-every", "2",
-            "--ckpt-every", "2", "--no-progress", "--config", cfg, "--eval-samples", "4"]
+            "--ckpt-every", "2", "--no-progress", "--config", cfg, "--eval-samples", "4", "--aug-shift", "2"]
     assert train_policy.main(p.parse_args(argv)) == 0
     assert (tmp_path / "step_000002" / "model.safetensors").is_file()
     meta = json.loads((tmp_path / "last" / "config.json").read_text())["meta"]
@@ -457,6 +457,33 @@ def test_train_cli_checkpoints_metrics_and_resume(tmp_path):
     assert [r["step"] for r in train] == [2, 4, 6] and all(np.isfinite(r["loss"]) for r in train)
     assert [r["step"] for r in evals] == [4, 6] and all(np.isfinite(r["eval_action_mae"]) for r in evals)
     assert json.loads((tmp_path / "last" / "config.json").read_text())["meta"]["step"] == 6
+
+
+def test_random_shift_translates_each_sample_and_keeps_a_video_rigid():
+    import itertools
+
+    import torch.nn.functional as F
+
+    from models.policy.augment import augment_inputs, random_shift
+
+    x = torch.rand(4, 3, 3, 10, 10)  # [B, T, C, H, W]
+    y = random_shift(x, 2, torch.Generator().manual_seed(1))
+    assert y.shape == x.shape
+    padded = F.pad(x.reshape(12, 3, 10, 10), (2, 2, 2, 2), mode="replicate").reshape(4, 3, 3, 14, 14)
+    offsets = []
+    for b in range(4):  # every video is one crop of its padded frames: the same offset for all T frames
+        hits = [(dy, dx) for dy, dx in itertools.product(range(5), repeat=2)
+                if torch.equal(padded[b, :, :, dy:dy + 10, dx:dx + 10], y[b])]
+        assert hits, f"sample {b} is not a rigid shift of its input"
+        offsets.append(hits[0])
+    assert len(set(offsets)) > 1  # offsets differ between samples
+    assert torch.equal(random_shift(x[:, 0], 0), x[:, 0])
+    with pytest.raises(ValueError, match="shape"):
+        random_shift(torch.rand(3, 10, 10), 2)
+    inp, _ = batch(2, img_size=32)
+    before = inp.agentview.clone()
+    augment_inputs(inp, 3, torch.Generator().manual_seed(0))
+    assert inp.agentview.shape == before.shape and not torch.equal(inp.agentview, before)
 
 
 @pytest.mark.slow
