@@ -19,22 +19,13 @@ def random_shift(x: torch.Tensor, pad: int, generator: torch.Generator | None = 
     """x: [B, C, H, W] or [B, T, C, H, W] float -> same shape, each sample translated by up to +-pad px."""
     if pad <= 0:
         return x
-    video = x.ndim == 5
     if x.ndim not in (4, 5):
         raise ValueError(f"random_shift wants [B, C, H, W] or [B, T, C, H, W], got shape {tuple(x.shape)}")
-    B = x.shape[0]
-    T = x.shape[1] if video else 1
-    C, H, W = x.shape[-3:]
-    flat = x.reshape(B * T, C, H, W)
-    padded = F.pad(flat, (pad, pad, pad, pad), mode="replicate")  # [B*T, C, H+2p, W+2p]
-    off = torch.randint(0, 2 * pad + 1, (B, 2), generator=generator)  # [B, (dy, dx)]
-    off = off.repeat_interleave(T, 0)  # [B*T, 2]: one offset per video
-    rows = off[:, 0:1] + torch.arange(H)[None]  # [B*T, H]
-    cols = off[:, 1:2] + torch.arange(W)[None]  # [B*T, W]
-    rows, cols = rows.to(x.device), cols.to(x.device)
-    n = torch.arange(B * T, device=x.device)[:, None, None]
-    out = padded.permute(0, 2, 3, 1)[n, rows[:, :, None], cols[:, None, :]]  # [B*T, H, W, C]
-    return out.permute(0, 3, 1, 2).reshape(x.shape).contiguous()
+    B, C, H, W = x.shape[0], *x.shape[-3:]
+    padded = F.pad(x.reshape(-1, C, H, W), (pad, pad, pad, pad), mode="replicate")  # [B*T, C, H+2p, W+2p]
+    padded = padded.reshape(*x.shape[:-2], H + 2 * pad, W + 2 * pad)
+    off = torch.randint(0, 2 * pad + 1, (B, 2), generator=generator).tolist()  # [B, (dy, dx)]: one per video
+    return torch.stack([padded[b, ..., dy:dy + H, dx:dx + W] for b, (dy, dx) in enumerate(off)])
 
 
 def augment_inputs(inp, pad: int, generator: torch.Generator | None = None):
