@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -28,7 +29,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch-size", type=int, default=16)
     p.add_argument("--lr", type=float, default=3e-4, help="AdamW learning rate (paper: 2e-5 constant, 7B model)")
     p.add_argument("--weight-decay", type=float, default=0.01)
-    p.add_argument("--warmup", type=int, default=20, help="linear warm-up steps, then constant")
+    p.add_argument("--warmup", type=int, default=20, help="linear warm-up steps, then the --lr-schedule")
+    p.add_argument("--lr-schedule", choices=("constant", "cosine"), default="constant",
+                   help="after warm-up: constant, or cosine decay to --min-lr-ratio x lr at --steps")
+    p.add_argument("--min-lr-ratio", type=float, default=0.1, help="cosine schedule: final lr / lr")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
@@ -143,6 +147,15 @@ def evaluate(model, dataset, device, batch_size: int = 16, max_samples: int = 12
 
 
 # ------------------------------------------------------------------------------------------------ main
+def learning_rate(args, step: int) -> float:
+    """Linear warm-up over ``--warmup`` steps, then constant or cosine-decayed to ``min_lr_ratio * lr``."""
+    warm = min(1.0, (step + 1) / max(1, args.warmup))
+    if args.lr_schedule == "constant" or step < args.warmup:
+        return args.lr * warm
+    frac = min(1.0, (step - args.warmup) / max(1, args.steps - args.warmup))
+    return args.lr * (args.min_lr_ratio + (1.0 - args.min_lr_ratio) * 0.5 * (1.0 + math.cos(math.pi * frac)))
+
+
 def build_config(args):
     from models.policy.config import ViVLAConfig
 
@@ -235,7 +248,7 @@ def main(args) -> int:
             for batch in loader:
                 if step >= args.steps:
                     break
-                lr = args.lr * min(1.0, (step + 1) / max(1, args.warmup))
+                lr = learning_rate(args, step)
                 for g in opt.param_groups:
                     g["lr"] = lr
                 inp, tg = to_model(batch, args.device)

@@ -459,6 +459,22 @@ def test_train_cli_checkpoints_metrics_and_resume(tmp_path):
     assert json.loads((tmp_path / "last" / "config.json").read_text())["meta"]["step"] == 6
 
 
+def test_learning_rate_warmup_then_constant_or_cosine():
+    from models import train_policy
+
+    p = argparse.ArgumentParser()
+    train_policy.add_arguments(p)
+    const = p.parse_args(["--lr", "1e-3", "--warmup", "10", "--steps", "110"])
+    cos = p.parse_args(["--lr", "1e-3", "--warmup", "10", "--steps", "110", "--lr-schedule", "cosine",
+                        "--min-lr-ratio", "0.1"])
+    for a in (const, cos):
+        assert train_policy.learning_rate(a, 0) == pytest.approx(1e-4) and train_policy.learning_rate(a, 9) == 1e-3
+    assert train_policy.learning_rate(const, 109) == 1e-3
+    lrs = [train_policy.learning_rate(cos, s) for s in range(10, 111)]
+    assert all(b <= a for a, b in zip(lrs, lrs[1:]))  # monotone decay
+    assert lrs[50] == pytest.approx(0.55e-3) and lrs[-1] == pytest.approx(1e-4)
+
+
 def test_random_shift_translates_each_sample_and_keeps_a_video_rigid():
     import itertools
 
