@@ -78,9 +78,29 @@ def test_clamp_mode_clamps_out_of_limit_positions(kin):
     assert v.ok and v.clamped and v.chunk.positions[0, 0] == pytest.approx(C.Q_MAX[0])
 
 
+def test_truncate_mode_keeps_the_waypoints_before_the_first_one_below_the_table(kin):
+    below = [0.0, 1.7, 0.0, -0.2, 0.0, 1.0, 0.0, 0.03]
+    ok1 = [q + 0.02 for q in C.Q_HOME] + [0.04]
+    pts, times = [HOME, ok1, below, HOME], [0.1, 0.2, 0.3, 0.4]
+    val = ChunkValidator(SafetyConfig(outside_workspace="truncate"), kin)
+    v = val.validate(NAMES, times, pts)
+    assert v.ok and v.truncated == 2 and "truncated to 2 of 4 points" in v.reason and "below the table" in v.reason
+    assert v.chunk.positions.shape == (2, 7) and np.allclose(v.chunk.times, [0.1, 0.2])
+    assert np.allclose(v.chunk.positions[1], ok1[:7]) and np.allclose(v.chunk.gripper, [0.04, 0.08])
+    for q in v.chunk.positions:  # nothing kept is outside
+        assert workspace_violation(kin.position(q), val.config) == ""
+    v = val.validate(NAMES, [0.1, 0.2], [below, HOME])  # nothing safe before the first bad waypoint
+    assert not v.ok and "point 0" in v.reason and "below the table" in v.reason
+    reject = ChunkValidator(SafetyConfig(), kin).validate(NAMES, times, pts)  # the default refuses the chunk
+    assert not reject.ok and reject.reason.startswith("point 2:")
+    assert ChunkValidator(SafetyConfig(outside_workspace="truncate"), kin).validate(NAMES, [0.1], [HOME]).truncated == 0
+
+
 def test_config_validation_quotes_value():
     with pytest.raises(ValueError, match="'sometimes'"):
         SafetyConfig(out_of_limits="sometimes")
+    with pytest.raises(ValueError, match="'maybe'"):
+        SafetyConfig(outside_workspace="maybe")
     with pytest.raises(ValueError, match="0"):
         SafetyConfig(max_points=0)
 

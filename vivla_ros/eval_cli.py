@@ -46,6 +46,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lighting-jitter", type=float, default=0.0, help="0..1: demo lighting differs from the agent's")
     p.add_argument("--max-steps", type=int, default=None,
                    help="policy action steps (0.1 s) per episode (default: the task's max_duration_s)")
+    p.add_argument("--outside-workspace", choices=("reject", "truncate"), default="reject",
+                   help="the controller's handling of a chunk waypoint below the table / outside the box "
+                        "(the controller node's outside_workspace parameter)")
     p.add_argument("--image-size", type=int, default=64, help="camera image size for the policy")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     p.add_argument("--device", default="cpu")
@@ -65,13 +68,15 @@ def default_tasks() -> list[str]:
 
 def evaluate(policy, tasks: list[str], episodes: int, seed: int, demo_embodiments: list[str], conditions: list[str],
              camera_jitter: float = 0.0, lighting_jitter: float = 0.0, max_steps: int | None = None,
-             image_size: int = 64, progress: bool = True) -> dict:
+             image_size: int = 64, progress: bool = True, outside_workspace: str = "reject") -> dict:
     """Run every cell; returns {"cells": [...], "summary": [...], "episodes": [...]}."""
     from sim_bridge.sim import FrankaSim
     from sim_bridge.tasks import get_task
     from vivla_ros.core.rollout import RolloutConfig, make_demo, run_episode, wilson_interval
+    from vivla_ros.core.safety import SafetyConfig
 
-    cfg = RolloutConfig(image_size=image_size, max_steps=max_steps)
+    cfg = RolloutConfig(image_size=image_size, max_steps=max_steps,
+                        safety=SafetyConfig(outside_workspace=outside_workspace))
     plan = []
     for t in tasks:
         for cond in conditions:
@@ -117,7 +122,7 @@ def evaluate(policy, tasks: list[str], episodes: int, seed: int, demo_embodiment
             succ += int(res.success)
             records.append({"task": t, "condition": cond, "demo_embodiment": emb, "seed": agent_seed,
                             "success": res.success, "steps": res.steps, "progress": res.progress,
-                            "rejected": res.rejected, "sim_error": res.sim_error,
+                            "rejected": res.rejected, "truncated": res.truncated, "sim_error": res.sim_error,
                             "latency_ms_mean": round(res.latency_ms_mean, 2)})
             if bar is not None:
                 bar.update(1)
@@ -309,10 +314,11 @@ def main(args) -> int:
     policy = ViVLAPolicy.from_checkpoint(args.checkpoint, device=args.device)
     t0 = time.time()
     res = evaluate(policy, tasks, args.episodes, args.seed, embs, conds, args.camera_jitter, args.lighting_jitter,
-                   args.max_steps, args.image_size, progress=not args.no_progress)
+                   args.max_steps, args.image_size, progress=not args.no_progress,
+                   outside_workspace=args.outside_workspace)
     res["config"] = {"checkpoint": str(args.checkpoint), "tasks": tasks, "episodes": args.episodes, "seed": args.seed,
                      "demo_embodiments": embs, "conditions": conds, "camera_jitter": args.camera_jitter,
-                     "lighting_jitter": args.lighting_jitter, "max_steps": args.max_steps,
+                     "lighting_jitter": args.lighting_jitter, "max_steps": args.max_steps, "outside_workspace": args.outside_workspace,
                      "command": "vivla " + " ".join(sys.argv[1:]), "wall_s": round(time.time() - t0, 1),
                      "checkpoint_meta": {k: policy.meta.get(k) for k in ("step", "git_revision", "command", "data")}}
     out = Path(args.out)

@@ -76,6 +76,8 @@ class EpisodeResult:
     chunks: int
     #: chunks refused by the validator (with the last reason)
     rejected: int = 0
+    #: chunks the validator shortened (SafetyConfig.outside_workspace="truncate")
+    truncated: int = 0
     last_rejection: str = ""
     #: sim limit error that ended the episode, or None
     sim_error: str | None = None
@@ -129,7 +131,7 @@ def run_episode(policy, task, seed: int, demo_frames: np.ndarray | None, instruc
     max_steps = cfg.max_steps or int(math.ceil(spec.max_duration_s * rate))
     total_ticks = max_steps * step_ticks
     frames, qc, qm, lat = [], [], [], []
-    n_chunks = rejected = 0
+    n_chunks = rejected = truncated = 0
     last_rej = ""
     tick = 0
     success = False
@@ -145,6 +147,7 @@ def run_episode(policy, task, seed: int, demo_frames: np.ndarray | None, instruc
             v = validator.validate(C.CHUNK_JOINTS, ch.point_times(len(chunk)), chunk.tolist(), stamp=sim.time,
                                    chunk_id=n_chunks, source="policy")
             if v.ok:
+                truncated += v.truncated > 0
                 ex.set_chunk(v.chunk, sim.time)
             else:
                 rejected += 1
@@ -169,7 +172,7 @@ def run_episode(policy, task, seed: int, demo_frames: np.ndarray | None, instruc
     success = success or bool(sim.task_success())
     lat_a = np.asarray(lat) if lat else np.zeros(1)
     return EpisodeResult(task=spec.name, seed=int(seed), success=success, steps=int(math.ceil(tick / step_ticks)),
-                         sim_time_s=tick * C.CONTROL_PERIOD_S, chunks=n_chunks, rejected=rejected,
+                         sim_time_s=tick * C.CONTROL_PERIOD_S, chunks=n_chunks, rejected=rejected, truncated=truncated,
                          last_rejection=last_rej, sim_error=sim.error, latency_ms_mean=float(lat_a.mean()),
                          latency_ms_max=float(lat_a.max()), progress=float(sim.tracker.progress()),
                          frames=np.stack(frames) if frames else None,

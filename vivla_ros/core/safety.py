@@ -4,7 +4,8 @@
 per-point positions / velocities / times) into a ``smoothing.Chunk`` or a rejection with a reason:
 NaN/inf, unknown / duplicate / missing joint names, wrong lengths, non-increasing or negative times, too many
 points, positions outside the joint limits (clamped or rejected, by ``out_of_limits``), and waypoints whose
-end effector (Pinocchio FK) lies below the table or outside the workspace box.
+end effector (Pinocchio FK) lies below the table or outside the workspace box (the chunk rejected, or truncated
+before the first such waypoint, by ``outside_workspace``).
 
 ``WorkspaceGuard`` is the per-cycle check of the streamed command: it looks ahead by the braking distance
 of each joint and reports a reason once the end effector would leave the box (the executor then stops).
@@ -38,6 +39,9 @@ class SafetyConfig:
     limit_tolerance: float = 1e-3
     #: check the end effector of every waypoint against the workspace box and the table
     check_workspace: bool = True
+    #: a waypoint whose end effector leaves the box / goes below the table: "reject" the chunk, or "truncate" it
+    #: to the waypoints before the first such one (a chunk whose first waypoint is outside is still rejected)
+    outside_workspace: str = "reject"
     #: m, table top height in panda_link0
     table_height: float = C.TABLE_HEIGHT
     #: m, clearance kept above the table by the end effector
@@ -54,6 +58,8 @@ class SafetyConfig:
             raise ValueError(f"max_horizon_s must be finite and > 0, got {self.max_horizon_s!r}")
         if self.out_of_limits not in ("clamp", "reject"):
             raise ValueError(f"out_of_limits must be 'clamp' or 'reject', got {self.out_of_limits!r}")
+        if self.outside_workspace not in ("reject", "truncate"):
+            raise ValueError(f"outside_workspace must be 'reject' or 'truncate', got {self.outside_workspace!r}")
         if not 0.0 <= self.limit_tolerance < 0.1:
             raise ValueError(f"limit_tolerance must lie in [0, 0.1) rad, got {self.limit_tolerance!r}")
         if len(self.workspace_min) != 3 or len(self.workspace_max) != 3 or any(
@@ -74,6 +80,8 @@ class Validation:
     chunk: Chunk | None = None
     #: True when positions were clamped into the joint limits
     clamped: bool = False
+    #: waypoints dropped from the end of the chunk (outside_workspace="truncate")
+    truncated: int = 0
 
 
 def workspace_violation(p: np.ndarray, cfg: SafetyConfig) -> str:
@@ -157,14 +165,24 @@ class ChunkValidator:
         if C.GRIPPER_CHANNEL in names:
             finger = P[:, names.index(C.GRIPPER_CHANNEL)]
             grip = np.clip(2.0 * finger, 0.0, C.GRIPPER_WIDTH_MAX)  # width = 2 x finger position
+        notes = ["clamped into the joint limits"] if clamped else []
+        keep = n
         if cfg.check_workspace and self.kin is not None:
             for i in range(n):
                 why = workspace_violation(self.kin.position(q[i]), cfg)
                 if why:
-                    return Validation(False, f"point {i}: {why}")
+                    if cfg.outside_workspace == "reject" or i == 0:
+                        return Validation(False, f"point {i}: {why}")
+                    keep = i
+                    notes.append(f"truncated to {i} of {n} points: point {i}: {why}")
+                    break
+        if keep < n:
+            t, q = t[:keep], q[:keep]
+            dq = None if dq is None else dq[:keep]
+            grip = None if grip is None else grip[:keep]
         chunk = Chunk(stamp=float(stamp), times=t, positions=q, velocities=dq, gripper=grip, source=source,
                       chunk_id=chunk_id)
-        return Validation(True, "clamped into the joint limits" if clamped else "", chunk, clamped)
+        return Validation(True, "; ".join(notes), chunk, clamped, n - keep)
 
 
 class WorkspaceGuard:

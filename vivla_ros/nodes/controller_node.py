@@ -95,6 +95,8 @@ class ControllerNode(LifecycleNode):
         p("resync_tolerance", 0.25, _desc("rad between measured and commanded joints that forces a resync", D, 0.01, 3.0))
         p("max_points", 256, _desc("most points a chunk may hold", I, 1, 100000))
         p("out_of_limits", "reject", _desc("positions outside the joint limits: 'clamp' them or 'reject' the chunk", S))
+        p("outside_workspace", "reject", _desc("a chunk waypoint outside the box / below the table: 'reject' the chunk "
+                                               "or 'truncate' it before that waypoint", S))
         p("check_workspace", True, _desc("check end-effector waypoints and the streamed command against the box", B))
         p("workspace_min", list(C.WORKSPACE_MIN), _desc("m, workspace box lower corner (x, y, z) in panda_link0", DA))
         p("workspace_max", list(C.WORKSPACE_MAX), _desc("m, workspace box upper corner (x, y, z) in panda_link0", DA))
@@ -168,6 +170,7 @@ class ControllerNode(LifecycleNode):
                                 resync_tolerance=float(gp("resync_tolerance")))
         safety = SafetyConfig(max_points=int(gp("max_points")), out_of_limits=str(gp("out_of_limits")),
                               check_workspace=bool(gp("check_workspace")),
+                              outside_workspace=str(gp("outside_workspace")),
                               workspace_min=tuple(float(x) for x in gp("workspace_min")),
                               workspace_max=tuple(float(x) for x in gp("workspace_max")),
                               table_height=float(gp("table_height")), table_margin=float(gp("table_margin")))
@@ -440,8 +443,8 @@ class ControllerNode(LifecycleNode):
         if not v.ok:
             self._reject(f"chunk {seq}: {v.reason}")
             return
-        if v.clamped:
-            self.get_logger().warn(f"chunk {seq}: positions clamped into the joint limits", throttle_duration_sec=2.0)
+        if v.clamped or v.truncated:
+            self.get_logger().warn(f"chunk {seq}: {v.reason}", throttle_duration_sec=2.0)
         if self._arm_error:
             self._reject(f"chunk {seq} ignored: the arm reports an error ({self._arm_error})")
             return
