@@ -312,6 +312,21 @@ def test_activation_is_refused_while_the_arm_state_is_unknown(ros_context):
 def test_bad_parameters_fail_at_construction_with_the_value(ros_context):
     with pytest.raises(ValueError, match="'sometimes'"):
         make_controller(ros_context, out_of_limits="sometimes")
+    with pytest.raises(ValueError, match="'maybe'"):
+        make_controller(ros_context, outside_workspace="maybe")
+
+
+def test_outside_workspace_parameter_reaches_the_validator(ros_context):
+    from rclpy.lifecycle import TransitionCallbackReturn
+
+    ctrl = make_controller(ros_context, autostart=False, outside_workspace="truncate")
+    try:
+        assert ctrl.trigger_configure() == TransitionCallbackReturn.SUCCESS
+        below = [0.0, 1.7, 0.0, -0.2, 0.0, 1.0, 0.0, 0.03]
+        v = ctrl._validator.validate(list(C.CHUNK_JOINTS), [0.1, 0.2], [list(C.Q_HOME) + [0.02], below])
+        assert v.ok and v.truncated == 1 and "below the table" in v.reason
+    finally:
+        ctrl.destroy_node()
 
 
 def test_without_autostart_an_external_lifecycle_manager_activates_it(ros_context, spin):
