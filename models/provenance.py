@@ -28,3 +28,14 @@ def data_provenance(path) -> dict:
     return {"data": str(path), "data_seed": man.get("seed"), "data_command": man.get("command"),
             "data_git_revision": man.get("git_revision"), "data_tasks": man.get("tasks"),
             "data_runs": [r.get("command") for r in man.get("runs", [])] or None}
+
+
+def init_provenance(path) -> dict | None:
+    """What a warm-started checkpoint records of the checkpoint it started from: path, step, command, git revision,
+    its own ``init`` (so the chain of stages stays readable after the starting checkpoint is overwritten)."""
+    p = Path(path) / "config.json"
+    if not p.is_file():
+        return None
+    meta = json.loads(p.read_text()).get("meta", {})
+    return {"path": str(path), "step": meta.get("step"), "command": meta.get("command"),
+            "git_revision": meta.get("git_revision"), "init": meta.get("init")}

@@ -11,7 +11,7 @@ from pathlib import Path
 import torch
 import torch.distributed as dist
 
-from models.provenance import data_provenance, git_revision  # noqa: F401  (re-exported for the trainers)
+from models.provenance import data_provenance, git_revision, init_provenance  # noqa: F401  (re-exported for the trainers)
 
 
 @dataclass

@@ -19,7 +19,7 @@ import sys
 import time
 from pathlib import Path
 
-from models.train_common import git_revision
+from models.train_common import git_revision, init_provenance
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -184,12 +184,13 @@ def main(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     last = out / "last"
     start_step = 0
+    meta_before: dict = {}
     if args.resume:
         if not (last / "config.json").is_file():
             print(f"vivla train policy: --resume but {last} has no checkpoint", file=sys.stderr)
             return 2
-        model, meta = load_policy(last, args.device)
-        start_step = int(meta.get("step", 0))
+        model, meta_before = load_policy(last, args.device)
+        start_step = int(meta_before.get("step", 0))
     elif args.init and args.config:  # warm start into a new architecture: copy every tensor that fits
         from models.checkpoint import load_checkpoint
 
@@ -227,7 +228,8 @@ def main(args) -> int:
                         generator=torch.Generator().manual_seed(args.seed + start_step), num_workers=0)
     meta = {"command": " ".join(sys.argv), "seed": args.seed, "git_revision": git_revision(), "data": args.data,
             "post_train": bool(args.post_train), "val_fraction": args.val_fraction if split == "train" else 0.0,
-            "p_drop_instruction": args.p_drop_instruction, "aug_shift": args.aug_shift}
+            "p_drop_instruction": args.p_drop_instruction, "aug_shift": args.aug_shift,
+            "init": meta_before.get("init") if args.resume else (init_provenance(args.init) if args.init else None)}
 
     def checkpoint(step: int) -> None:
         m = dict(meta, step=step)

@@ -40,7 +40,7 @@ def main() -> int:
     p.add_argument("--data", default="data/sim", help="the datagen dataset (its manifest.json)")
     p.add_argument("--subset", default="", help="what part of --data the runs saw (for the meta)")
     args = p.parse_args()
-    from models.train_common import data_provenance
+    from models.train_common import data_provenance, init_provenance
 
     if not (Path(args.data) / "manifest.json").is_file():
         print(f"ship_checkpoints: {args.data}/manifest.json missing", file=sys.stderr)
@@ -51,8 +51,15 @@ def main() -> int:
     ship(Path(args.lat), out / "lat_tiny", data, ("loss", "recon", "perplexity", "codes_used", "cycle_acc"),
          "LAT (tiny, CPU) on vivla datagen data")
     lat_meta = json.loads((Path(args.lat) / "config.json").read_text()).get("meta", {})
-    ship(Path(args.policy), out / "policy_tiny", dict(data, lat_checkpoint="models/checkpoints/lat_tiny",
-                                                        lat_step=lat_meta.get("step")),
+    extra = dict(data, lat_checkpoint="models/checkpoints/lat_tiny", lat_step=lat_meta.get("step"))
+    pol_meta = json.loads((Path(args.policy) / "config.json").read_text()).get("meta", {})
+    argv = str(pol_meta.get("command", "")).split()
+    if not pol_meta.get("init") and "--init" in argv:  # a run from before the trainer recorded its init:
+        start = argv[argv.index("--init") + 1]  # read it now, before shipping may overwrite that checkpoint
+        extra["init"] = init_provenance(start if Path(start).is_absolute() else ROOT / start)
+        if extra["init"]:
+            extra["init"]["path"] = start
+    ship(Path(args.policy), out / "policy_tiny", extra,
          ("loss", "loss_action", "loss_latent", "loss_progress", "grad_norm"), "ViVLA policy (tiny, CPU) on vivla datagen data")
     return 0
 

@@ -457,6 +457,17 @@ def test_train_cli_checkpoints_metrics_and_resume(tmp_path):
     assert [r["step"] for r in train] == [2, 4, 6] and all(np.isfinite(r["loss"]) for r in train)
     assert [r["step"] for r in evals] == [4, 6] and all(np.isfinite(r["eval_action_mae"]) for r in evals)
     assert json.loads((tmp_path / "last" / "config.json").read_text())["meta"]["step"] == 6
+    # a warm start records where it started (and a resume of it keeps that record)
+    warm = tmp_path / "warm"
+    argv2 = ["--out", str(warm), "--steps", "2", "--batch-size", "2", "--num-samples", "8", "--no-progress",
+             "--eval-samples", "0", "--ckpt-every", "2", "--init", str(tmp_path / "last")]
+    assert train_policy.main(p.parse_args(argv2)) == 0
+    init = json.loads((warm / "last" / "config.json").read_text())["meta"]["init"]
+    assert init["step"] == 6 and init["path"] == str(tmp_path / "last") and init["git_revision"] and init["init"] is None
+    argv2[argv2.index("2")] = "4"
+    assert train_policy.main(p.parse_args(argv2[:-2] + ["--resume"])) == 0
+    meta = json.loads((warm / "last" / "config.json").read_text())["meta"]
+    assert meta["step"] == 4 and meta["init"] == init
 
 
 def test_learning_rate_warmup_then_constant_or_cosine():
