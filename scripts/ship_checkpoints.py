@@ -23,7 +23,10 @@ def ship(src: Path, dst: Path, extra: dict, curve_keys: tuple[str, ...], title: 
     from models.train_common import plot_curves
 
     dst.mkdir(parents=True, exist_ok=True)
-    shutil.copy2(src / "model.safetensors", dst / "model.safetensors")
+    if src.resolve() == dst.resolve():  # re-shipping an already shipped checkpoint (e.g. the LAT): meta only
+        print(f"{src} is already shipped at {dst}: weights kept, meta updated")
+    else:
+        shutil.copy2(src / "model.safetensors", dst / "model.safetensors")
     cfg = json.loads((src / "config.json").read_text())
     cfg.setdefault("meta", {}).update(extra)
     (dst / "config.json").write_text(json.dumps(cfg, indent=1))
