@@ -300,11 +300,15 @@ def test_resync_on_a_measured_jump_and_hold_while_the_arm_reports_an_error(ros_c
 def test_activation_is_refused_while_the_arm_state_is_unknown(ros_context):
     from rclpy.lifecycle import TransitionCallbackReturn
 
-    ctrl = make_controller(ros_context, autostart=False)
+    ctrl = make_controller(ros_context, autostart=False, outside_workspace="truncate")
     try:
         assert ctrl.trigger_configure() == TransitionCallbackReturn.SUCCESS
         assert ctrl.trigger_activate() == TransitionCallbackReturn.FAILURE
         assert ctrl.lifecycle_state == "inactive" and "no joint state" in ctrl.status_dict()["last_rejection"]
+        # the outside_workspace parameter reached the configured validator
+        below = [0.0, 1.7, 0.0, -0.2, 0.0, 1.0, 0.0, 0.03]
+        v = ctrl._validator.validate(list(C.CHUNK_JOINTS), [0.1, 0.2], [list(C.Q_HOME) + [0.02], below])
+        assert v.ok and v.truncated == 1 and "below the table" in v.reason
     finally:
         ctrl.destroy_node()
 
@@ -314,19 +318,6 @@ def test_bad_parameters_fail_at_construction_with_the_value(ros_context):
         make_controller(ros_context, out_of_limits="sometimes")
     with pytest.raises(ValueError, match="'maybe'"):
         make_controller(ros_context, outside_workspace="maybe")
-
-
-def test_outside_workspace_parameter_reaches_the_validator(ros_context):
-    from rclpy.lifecycle import TransitionCallbackReturn
-
-    ctrl = make_controller(ros_context, autostart=False, outside_workspace="truncate")
-    try:
-        assert ctrl.trigger_configure() == TransitionCallbackReturn.SUCCESS
-        below = [0.0, 1.7, 0.0, -0.2, 0.0, 1.0, 0.0, 0.03]
-        v = ctrl._validator.validate(list(C.CHUNK_JOINTS), [0.1, 0.2], [list(C.Q_HOME) + [0.02], below])
-        assert v.ok and v.truncated == 1 and "below the table" in v.reason
-    finally:
-        ctrl.destroy_node()
 
 
 def test_without_autostart_an_external_lifecycle_manager_activates_it(ros_context, spin):
@@ -343,7 +334,7 @@ def test_without_autostart_an_external_lifecycle_manager_activates_it(ros_contex
     assert arm.n() == 0 and ctrl.lifecycle_state == "unconfigured"
     change = arm.node.create_client(ChangeState, f"/{C.NODE_CONTROLLER}/change_state")
     get = arm.node.create_client(GetState, f"/{C.NODE_CONTROLLER}/get_state")
-    assert change.wait_for_service(timeout_sec=10.0)
+    assert change.wait_for_service(timeout_sec=30.0)
     for tid in (Transition.TRANSITION_CONFIGURE, Transition.TRANSITION_ACTIVATE):
         fut = change.call_async(ChangeState.Request(transition=Transition(id=tid)))
         wait_until(fut.done, 10.0, what=f"transition {tid}")

@@ -1066,8 +1066,10 @@ def tiny_filesystem(size_kb: int = 512):
         shutil.rmtree(d, ignore_errors=True)
 
 
-def fault_disk_full(h: Harness | None, record_s: float = 6.0) -> dict:
-    """Record the stack into a 512 kB tmpfs with ``vivla record``; it must stop with an error, arm unaffected."""
+def fault_disk_full(h: Harness | None, record_s: float = 30.0) -> dict:
+    """Record the stack into a 512 kB tmpfs with ``vivla record``; it must stop with an error, arm unaffected.
+    ``record_s`` only caps the recording: the disk fills (and the recorder stops) within seconds on a live stack,
+    but a slow machine may need longer for discovery and the first images."""
     try:
         import vivla_ros.record  # noqa: F401
     except ImportError as exc:
