@@ -318,7 +318,8 @@ def main(args) -> int:
                    outside_workspace=args.outside_workspace)
     res["config"] = {"checkpoint": str(args.checkpoint), "tasks": tasks, "episodes": args.episodes, "seed": args.seed,
                      "demo_embodiments": embs, "conditions": conds, "camera_jitter": args.camera_jitter,
-                     "lighting_jitter": args.lighting_jitter, "max_steps": args.max_steps, "outside_workspace": args.outside_workspace,
+                     "lighting_jitter": args.lighting_jitter, "max_steps": args.max_steps,
+                     "outside_workspace": args.outside_workspace,
                      "command": "vivla " + " ".join(sys.argv[1:]), "wall_s": round(time.time() - t0, 1),
                      "checkpoint_meta": {k: policy.meta.get(k) for k in ("step", "git_revision", "command", "data")}}
     out = Path(args.out)
