@@ -48,8 +48,8 @@ class PlanConfig:
     speed: float = 0.25
     #: s, shortest segment
     min_duration: float = 0.5
-    #: m, tool-point height above the table while pushing
-    push_height: float = 0.018
+    #: m, tool-point height above the table while pushing (>= 1.5 cm over the controller's 1 cm floor)
+    push_height: float = 0.028
     #: m, clearance between the tool point and the object's face at the start of a push
     push_clearance: float = 0.03
     #: m, the push stops once the object's centre is this close (xy) to the goal
@@ -185,6 +185,42 @@ def plan_task(task: TaskSpec, layout: Layout, start: np.ndarray, embodiment: str
 def replannable(task: TaskSpec, from_step: int) -> bool:
     """Whether the remaining steps can simply be planned again from the live state (touch / push only)."""
     return all(isinstance(s, (Touch, PushedTo)) for s in task.steps[from_step:])
+
+
+def start_offset(seed: int, n: int, max_offset: float = 0.15) -> np.ndarray:
+    """A seeded start-pose offset: ``n`` values uniform in [-max_offset, max_offset] (rad per joint for the arms,
+    scaled to metres for the floating hand). Deterministic in ``seed``; every embodiment draws it the same way."""
+    if not max_offset >= 0:
+        raise ValueError(f"max_offset must be >= 0, got {max_offset!r}")
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed) & 0xFFFFFFFF, 0x57A27]))
+    return rng.uniform(-max_offset, max_offset, size=int(n))
+
+
+class DartNoise:
+    """DART-style command noise (Laskey et al. 2017): a smooth per-channel offset added to the command the
+    expert *executes*, while the recorded label stays the expert's own command.
+
+    Each channel is the sum of two sinusoids (0.2-0.6 Hz, random phase) of total amplitude ``amplitude``, faded
+    in over ``ramp_s`` with a minimum-jerk law, so the perturbed stream keeps well inside Franka's velocity,
+    acceleration and jerk limits (at 0.02 rad: under 0.08 rad/s, 0.3 rad/s^2).
+    """
+
+    def __init__(self, n: int, amplitude: float, seed: int, ramp_s: float = 1.0):
+        if not amplitude >= 0:
+            raise ValueError(f"DART amplitude must be >= 0, got {amplitude!r}")
+        rng = np.random.default_rng(np.random.SeedSequence([int(seed) & 0xFFFFFFFF, 0xDA27]))
+        self.amplitude, self.ramp_s = float(amplitude), float(ramp_s)
+        self.freq = rng.uniform(0.2, 0.6, size=(2, n))
+        self.phase = rng.uniform(0.0, 2 * np.pi, size=(2, n))
+        self.t0: float | None = None
+
+    def __call__(self, t: float) -> np.ndarray:
+        """The offset at sim time ``t`` (the first call sets the start)."""
+        if self.t0 is None:
+            self.t0 = t
+        tau = t - self.t0
+        env = float(min_jerk(np.array(tau / self.ramp_s))) if self.ramp_s > 0 else 1.0
+        return 0.5 * self.amplitude * env * np.sin(2 * np.pi * self.freq * tau + self.phase).sum(0)
 
 
 def min_jerk(s: np.ndarray) -> np.ndarray:

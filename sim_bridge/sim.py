@@ -191,16 +191,26 @@ class FrankaSim:
         return tuple(self.model.camera(i).name for i in range(self.model.ncam))
 
     # ------------------------------------------------------------------ reset
-    def reset(self, task: TaskSpec | str | None = None, seed: int | None = None) -> None:
-        """Restore the scene for ``task`` and ``seed`` (defaults: the current ones); clears any error."""
+    def reset(self, task: TaskSpec | str | None = None, seed: int | None = None, layout: Layout | None = None,
+              start_q=None) -> None:
+        """Restore the scene for ``task`` and ``seed`` (defaults: the current ones); clears any error.
+
+        ``layout``: place this layout instead of the seed's (e.g. another task's, to run a task in the same scene);
+        it must hold the task's objects. ``start_q``: the panda's 7 arm joints at the start (default: home).
+        """
         task_spec = get_task(task) if isinstance(task, str) else (task or (self.scene.task if self.scene else get_task(DEFAULT_TASK)))
-        self.seed = int(seed if seed is not None else getattr(self, "seed", 0))
-        layout = sample_layout(task_spec, self.seed)
-        if self.scene is None or self.scene.task.name != task_spec.name:
+        self.seed = int(seed if seed is not None else (layout.seed if layout is not None else getattr(self, "seed", 0)))
+        if layout is None:
+            layout = sample_layout(task_spec, self.seed)
+        missing = [o.name for o in task_spec.objects if not layout.has(o.name)]
+        if missing:
+            raise ValueError(f"layout (seed {layout.seed}) lacks {missing} that task {task_spec.name!r} needs")
+        if self.scene is None or self.scene.layout.signature != layout.signature:
             self._close_renderers()
             self.scene = build_scene(task_spec, self.seed, self.config.scene, layout=layout)
             self._index_model()
         else:
+            self.scene.task = task_spec
             self.scene.layout = layout
             self._apply_layout_to_model(layout)
         m = self.model
@@ -211,8 +221,11 @@ class FrankaSim:
                 adr = self._obj_qpos[o.spec.name]
                 self.data.qpos[adr:adr + 3] = o.position
                 self.data.qpos[adr + 3:adr + 7] = (math.cos(o.yaw / 2), 0.0, 0.0, math.sin(o.yaw / 2))
+        q_start = np.array(self.config.q_home if start_q is None else start_q, dtype=float)
         if self.is_panda:
-            self.data.qpos[self._arm_qpos] = self.config.q_home
+            if q_start.shape != (N_ARM,) or not np.all(np.isfinite(q_start)):
+                raise ValueError(f"start_q must be {N_ARM} finite joint positions, got {start_q!r}")
+            self.data.qpos[self._arm_qpos] = q_start
             w = self.config.gripper_home / 2
             self.data.qpos[self._finger_qpos] = w
             self.data.ctrl[self._finger_act] = w
@@ -223,8 +236,7 @@ class FrankaSim:
         mujoco.mj_forward(m, self.data)
         self._error: str | None = None
         self._queue.clear()
-        q = np.array(self.config.q_home, dtype=float)
-        self._q_cmd = q.copy()
+        self._q_cmd = q_start.copy() if self.is_panda else np.array(self.config.q_home, dtype=float)
         self._dq_cmd = np.zeros(N_ARM)
         self._effort = np.zeros(len(self.joint_names))
         self._restart_stream()
@@ -459,7 +471,7 @@ class FrankaSim:
         return self.data.xpos[self._obj_body[name]].copy()
 
     def object_spec(self, name: str) -> ObjectSpec:
-        return self.task.object(name)
+        return self.layout.get(name).spec
 
     def tcp_position(self) -> np.ndarray:
         if self.is_panda:

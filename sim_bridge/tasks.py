@@ -21,6 +21,7 @@ or any unique name, conditions referring to object names). Pure Python + numpy.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Protocol, Sequence
 
@@ -93,21 +94,34 @@ class ObjectSpec:
         return float(np.hypot(self.size[0], self.size[1])) if self.shape == "box" else self.size[0]
 
 
-def cube(colour: str, half: float = 0.02, name: str | None = None) -> ObjectSpec:
+#: half size of every cube, m (4 cm cubes)
+CUBE_HALF = 0.02
+#: radius and half height of every cylinder, m
+CYLINDER_SIZE = (0.02, 0.025)
+#: radius of every flat target, m
+TARGET_RADIUS = 0.045
+#: the word an instruction / task name uses for each shape
+SHAPE_WORD = {"box": "cube", "cylinder": "cylinder"}
+
+
+def cube(colour: str, half: float = CUBE_HALF, name: str | None = None) -> ObjectSpec:
     return ObjectSpec(name or f"{colour}_cube", "box", (half, half, half), colour)
 
 
-def cylinder(colour: str, radius: float = 0.02, half_height: float = 0.03, name: str | None = None) -> ObjectSpec:
+def cylinder(colour: str, radius: float = CYLINDER_SIZE[0], half_height: float = CYLINDER_SIZE[1],
+             name: str | None = None) -> ObjectSpec:
     return ObjectSpec(name or f"{colour}_cylinder", "cylinder", (radius, half_height), colour)
 
 
-def target(colour: str, radius: float = 0.05, name: str | None = None) -> ObjectSpec:
+def target(colour: str, radius: float = TARGET_RADIUS, name: str | None = None) -> ObjectSpec:
     return ObjectSpec(name or f"{colour}_target", "cylinder", (radius, 0.001), colour, kind="target")
 
 
-def distractor(i: int, shape: str = "box") -> ObjectSpec:
-    size = (0.018, 0.018, 0.018) if shape == "box" else (0.018, 0.025)
-    return ObjectSpec(f"distractor{i}", shape, size, None)
+def solid(colour: str, shape: str) -> ObjectSpec:
+    """The suite's solid object of ``colour`` and ``shape`` ("box" or "cylinder"), named ``<colour>_<cube|cylinder>``."""
+    if shape not in SHAPES:
+        raise ValueError(f"shape must be one of {SHAPES}, got {shape!r}")
+    return cube(colour) if shape == "box" else cylinder(colour)
 
 
 # ------------------------------------------------------------------------------------------ world view
@@ -213,26 +227,32 @@ class PlacedOn(Condition):
 # ------------------------------------------------------------------------------------------ tasks
 @dataclass(frozen=True)
 class TaskSpec:
-    """One task of the suite."""
+    """One task instance of the suite."""
 
     #: unique task name (the ``task`` parameter of the sim node)
     name: str
     #: the language instruction given to the policy
     instruction: str
-    #: objects and targets in the scene (the ones the steps name, plus distractors)
+    #: the objects and targets the steps name (a layout adds the rest of its scene around them)
     objects: tuple[ObjectSpec, ...]
     #: success = these conditions become true in this order (a stateful tracker follows them)
     steps: tuple[Condition, ...]
     #: "seen" (training) or "unseen" (held out for one-shot evaluation)
     split: str = "seen"
-    #: the primitive family: "touch", "push", "pick_place", "lift"
+    #: the primitive family: "touch", "push", "pick_place"
     family: str = "touch"
+    #: the template that made it: "touch1", "touch2", "touch3", "push", "pick_place"
+    template: str = "touch1"
     #: episode length budget in seconds (evaluation stops after it)
     max_duration_s: float = 20.0
 
     def __post_init__(self) -> None:
         if self.split not in ("seen", "unseen"):
             raise ValueError(f"TaskSpec.split must be 'seen' or 'unseen', got {self.split!r}")
+        if self.family not in FAMILIES:
+            raise ValueError(f"TaskSpec.family must be one of {FAMILIES}, got {self.family!r}")
+        if self.template not in TEMPLATES:
+            raise ValueError(f"TaskSpec.template must be one of {tuple(TEMPLATES)}, got {self.template!r}")
         names = [o.name for o in self.objects]
         if len(set(names)) != len(names):
             raise ValueError(f"TaskSpec {self.name!r}: duplicate object names in {names!r}")
@@ -251,62 +271,142 @@ class TaskSpec:
                 return o
         raise KeyError(f"task {self.name!r} has no object {name!r}")
 
+    @property
+    def solids(self) -> tuple[ObjectSpec, ...]:
+        return tuple(o for o in self.objects if o.kind == "object")
 
-_TASKS: tuple[TaskSpec, ...] = (
-    TaskSpec("touch_red", "touch the red cube", (cube("red"), cube("blue"), distractor(0)),
-             (Touch("red_cube"),), family="touch"),
-    TaskSpec("touch_blue", "touch the blue cube", (cube("blue"), cube("green"), distractor(0)),
-             (Touch("blue_cube"),), family="touch"),
-    TaskSpec("touch_red_then_blue", "touch the red cube, then the blue cube", (cube("red"), cube("blue"), distractor(0)),
-             (Touch("red_cube"), Touch("blue_cube")), family="touch"),
-    TaskSpec("touch_green", "touch the green cube", (cube("green"), cube("yellow"), distractor(0)),
-             (Touch("green_cube"),), family="touch"),
-    TaskSpec("touch_blue_then_red", "touch the blue cube, then the red cube", (cube("blue"), cube("red"), distractor(0)),
-             (Touch("blue_cube"), Touch("red_cube")), family="touch"),
-    TaskSpec("touch_green_then_blue", "touch the green cube, then the blue cube",
-             (cube("green"), cube("blue"), distractor(0)), (Touch("green_cube"), Touch("blue_cube")), family="touch"),
-    TaskSpec("touch_yellow_cylinder", "touch the yellow cylinder", (cylinder("yellow"), cube("red"), distractor(0)),
-             (Touch("yellow_cylinder"),), family="touch"),
-    TaskSpec("push_red_to_green", "push the red cube to the green target", (cube("red"), target("green"), distractor(0)),
-             (PushedTo("red_cube", "green_target"),), family="push"),
-    TaskSpec("push_blue_to_yellow", "push the blue cube to the yellow target", (cube("blue"), target("yellow"), distractor(0)),
-             (PushedTo("blue_cube", "yellow_target"),), family="push"),
-    TaskSpec("lift_red", "pick up the red cube", (cube("red"), cube("green"), distractor(0)),
-             (Lifted("red_cube"),), family="lift"),
-    TaskSpec("pick_red_place_on_blue", "pick up the red cube and place it on the blue cube",
-             (cube("red"), cube("blue", half=0.025), distractor(0)),
-             (Lifted("red_cube", 0.02), PlacedOn("red_cube", "blue_cube")), family="pick_place", max_duration_s=30.0),
-    TaskSpec("pick_green_place_on_target", "put the green cube on the orange target",
-             (cube("green"), target("orange"), distractor(0)),
-             (Lifted("green_cube", 0.02), PlacedOn("green_cube", "orange_target")), family="pick_place", max_duration_s=30.0),
-    # ------------------------------------------------------------------ held out (one-shot evaluation)
-    TaskSpec("touch_green_then_red", "touch the green cube, then the red cube", (cube("green"), cube("red"), distractor(0)),
-             (Touch("green_cube"), Touch("red_cube")), split="unseen", family="touch"),
-    TaskSpec("push_purple_cylinder_to_blue", "push the purple cylinder to the blue target",
-             (cylinder("purple", half_height=0.025), target("blue"), distractor(0)),
-             (PushedTo("purple_cylinder", "blue_target"),), split="unseen", family="push"),
-    TaskSpec("pick_yellow_place_on_green", "pick up the yellow cube and place it on the green cube",
-             (cube("yellow"), cube("green", half=0.025), distractor(0)),
-             (Lifted("yellow_cube", 0.02), PlacedOn("yellow_cube", "green_cube")), split="unseen",
-             family="pick_place", max_duration_s=30.0),
-)
+    @property
+    def targets(self) -> tuple[ObjectSpec, ...]:
+        return tuple(o for o in self.objects if o.kind == "target")
 
+    @property
+    def roles(self) -> dict[str, tuple[str, str]]:
+        """role -> (colour, shape) of the part that fills it, e.g. {"first": ("red", "box"), "second": ...}."""
+        return dict(_ROLES.get(self.name, {}))
+
+
+# ------------------------------------------------------------------------------------------ the suite
+#: families and, per family, the templates that build its instances
+FAMILIES = ("touch", "push", "pick_place")
+TEMPLATES = {"touch1": "touch", "touch2": "touch", "touch3": "touch", "push": "push", "pick_place": "pick_place"}
+#: held out: these ordered colour pairs in "touch A then B" (a cycle: every colour is first once and second once),
+#: and every "touch A then B then C" that contains one of them as consecutive steps
+HELD_OUT_PAIRS = (("green", "red"), ("red", "blue"), ("blue", "yellow"), ("yellow", "purple"),
+                  ("purple", "orange"), ("orange", "green"))
+#: held out: "push A to T" where T is the colour this many palette places after A's (per A's shape)
+HELD_OUT_PUSH_SHIFT = {"box": 1, "cylinder": 4}
+#: held out: "pick A, place on B" where B's colour is this many palette places after A's (per A's shape)
+HELD_OUT_PLACE_SHIFT = {"box": 4, "cylinder": 2}
+_ROLES: dict[str, dict[str, tuple[str, str]]] = {}
+
+
+def _word(colour: str, shape: str) -> str:
+    """Task-name token of a part: the colour for a cube, ``<colour>_cylinder`` for a cylinder."""
+    return colour if shape == "box" else f"{colour}_cylinder"
+
+
+def _phrase(colour: str, shape: str) -> str:
+    return f"the {colour} {SHAPE_WORD[shape]}"
+
+
+def _build_suite() -> tuple[TaskSpec, ...]:
+    palette = list(COLOURS)
+    parts = [(c, s) for c in palette for s in SHAPES]
+    out: list[TaskSpec] = []
+
+    def add(spec: TaskSpec, roles: dict[str, tuple[str, str]]) -> None:
+        _ROLES[spec.name] = roles
+        out.append(spec)
+
+    for c, s in parts:  # touch A: every part, all seen
+        o = solid(c, s)
+        add(TaskSpec(f"touch_{_word(c, s)}", f"touch {_phrase(c, s)}", (o,), (Touch(o.name),), family="touch",
+                     template="touch1", max_duration_s=15.0), {"touch": (c, s)})
+    for (ca, sa), (cb, sb) in ((a, b) for a in parts for b in parts if a[0] != b[0]):  # touch A then B
+        oa, ob = solid(ca, sa), solid(cb, sb)
+        split = "unseen" if (ca, cb) in HELD_OUT_PAIRS else "seen"
+        add(TaskSpec(f"touch_{_word(ca, sa)}_then_{_word(cb, sb)}",
+                     f"touch {_phrase(ca, sa)}, then {_phrase(cb, sb)}", (oa, ob), (Touch(oa.name), Touch(ob.name)),
+                     split=split, family="touch", template="touch2", max_duration_s=25.0),
+            {"first": (ca, sa), "second": (cb, sb)})
+    for ca in palette:  # touch A then B then C: ordered colour triples, shapes alternate with the position
+        for cb in palette:
+            for cc in palette:
+                if len({ca, cb, cc}) < 3:
+                    continue
+                trip = [(c, SHAPES[(palette.index(c) + r) % 2]) for r, c in enumerate((ca, cb, cc))]
+                objs = tuple(solid(c, s) for c, s in trip)
+                split = "unseen" if (ca, cb) in HELD_OUT_PAIRS or (cb, cc) in HELD_OUT_PAIRS else "seen"
+                add(TaskSpec("touch_" + "_then_".join(_word(c, s) for c, s in trip),
+                             "touch " + ", then ".join(_phrase(c, s) for c, s in trip), objs,
+                             tuple(Touch(o.name) for o in objs), split=split, family="touch", template="touch3",
+                             max_duration_s=35.0), dict(zip(("first", "second", "third"), trip)))
+    for c, s in parts:  # push A to target T
+        for t in palette:
+            if t == c:
+                continue
+            o, g = solid(c, s), target(t)
+            held = palette[(palette.index(c) + HELD_OUT_PUSH_SHIFT[s]) % len(palette)] == t
+            add(TaskSpec(f"push_{_word(c, s)}_to_{t}", f"push {_phrase(c, s)} to the {t} target", (o, g),
+                         (PushedTo(o.name, g.name),), split="unseen" if held else "seen", family="push",
+                         template="push", max_duration_s=30.0), {"pushed": (c, s), "goal": (t, "target")})
+    for c, s in parts:  # pick A and place it on the cube B
+        for b in palette:
+            if b == c:
+                continue
+            o, sup = solid(c, s), cube(b)
+            held = palette[(palette.index(c) + HELD_OUT_PLACE_SHIFT[s]) % len(palette)] == b
+            add(TaskSpec(f"pick_{_word(c, s)}_place_on_{b}", f"pick up {_phrase(c, s)} and place it on the {b} cube",
+                         (o, sup), (Lifted(o.name, 0.02), PlacedOn(o.name, sup.name)),
+                         split="unseen" if held else "seen", family="pick_place", template="pick_place",
+                         max_duration_s=30.0), {"picked": (c, s), "support": (b, "box")})
+    return tuple(out)
+
+
+_TASKS: tuple[TaskSpec, ...] = _build_suite()
 TASKS: dict[str, TaskSpec] = {t.name: t for t in _TASKS}
-if len(TASKS) != len(_TASKS):  # pragma: no cover - guards edits of the table above
+if len(TASKS) != len(_TASKS):  # pragma: no cover - guards edits of the templates above
     raise RuntimeError("duplicate task names in sim_bridge.tasks._TASKS")
 DEFAULT_TASK = "touch_red"
+#: the three named held-out tasks (each a new combination of parts seen in other roles)
+NAMED_UNSEEN = ("touch_green_then_red", "push_purple_cylinder_to_blue", "pick_yellow_place_on_green")
 
 
 def get_task(name: str) -> TaskSpec:
     try:
         return TASKS[name]
     except KeyError:
-        raise ValueError(f"unknown task {name!r}; known: {sorted(TASKS)}") from None
+        close = [n for n in TASKS if n.startswith(str(name).split("_then_")[0])][:8]
+        raise ValueError(f"unknown task {name!r} ({len(TASKS)} tasks; e.g. {close or list(TASKS)[:8]}; "
+                         f"`vivla tasks` lists them)") from None
 
 
-def task_names(split: str | None = None) -> list[str]:
-    """Task names, optionally only one split ("seen"/"unseen")."""
-    return [t.name for t in _TASKS if split is None or t.split == split]
+def task_names(split: str | None = None, family: str | None = None, template: str | None = None) -> list[str]:
+    """Task names, optionally only one split ("seen"/"unseen"), family or template."""
+    return [t.name for t in _TASKS if (split is None or t.split == split) and (family is None or t.family == family)
+            and (template is None or t.template == template)]
+
+
+# ------------------------------------------------------------------------------------------ seeds
+#: layout seeds below this are training seeds (``vivla datagen``); evaluation seeds are at or above it
+EVAL_SEED_MIN = 1_000_000_000
+
+
+def check_seeds(seeds, split: str) -> None:
+    """Raise ValueError if a seed lies outside its range: ``split="train"`` -> [0, EVAL_SEED_MIN),
+    ``"eval"`` -> [EVAL_SEED_MIN, 2**31). The rule keeps evaluation layouts disjoint from training ones."""
+    seeds = [int(s) for s in seeds]
+    if split == "train":
+        bad = [s for s in seeds if not 0 <= s < EVAL_SEED_MIN]
+        where = f"[0, {EVAL_SEED_MIN})"
+    elif split == "eval":
+        bad = [s for s in seeds if not EVAL_SEED_MIN <= s < 2 ** 31]
+        where = f"[{EVAL_SEED_MIN}, {2 ** 31})"
+    else:
+        raise ValueError(f"split must be 'train' or 'eval', got {split!r}")
+    if bad:
+        raise ValueError(f"{split} seeds must lie in {where} (training and evaluation layouts never overlap); "
+                         f"got {bad[:5]}{' ...' if len(bad) > 5 else ''}")
 
 
 # ------------------------------------------------------------------------------------------ layouts
@@ -329,7 +429,7 @@ class PlacedObject:
 
 @dataclass(frozen=True)
 class Layout:
-    """A task's objects placed for one seed."""
+    """A scene placed for one seed: 4-5 solid objects of distinct colours and 1-2 flat targets."""
 
     task: str
     seed: int
@@ -339,36 +439,153 @@ class Layout:
         for o in self.objects:
             if o.spec.name == name:
                 return o
-        raise KeyError(f"layout of {self.task!r} has no object {name!r}")
+        raise KeyError(f"layout of {self.task!r} (seed {self.seed}) has no object {name!r}")
+
+    def has(self, name: str) -> bool:
+        return any(o.spec.name == name for o in self.objects)
+
+    @property
+    def signature(self) -> tuple:
+        """What the compiled MuJoCo model depends on (names, shapes, sizes, kinds; not poses or colours)."""
+        return tuple((o.spec.name, o.spec.shape, o.spec.size, o.spec.kind) for o in self.objects)
 
 
-def sample_layout(task: TaskSpec | str, seed: int, max_tries: int = 2000) -> Layout:
-    """Place the task's objects on the table for ``seed`` (deterministic: same seed, same layout)."""
-    spec = get_task(task) if isinstance(task, str) else task
-    rng = np.random.default_rng(np.random.SeedSequence([int(seed) & 0xFFFFFFFF, _stable_hash(spec.name)]))
-    used = {o.colour for o in spec.objects if o.colour is not None}
-    free_colours = [c for c in COLOURS if c not in used]
-    rng.shuffle(free_colours)
-    placed: list[PlacedObject] = []
-    centres: list[tuple[np.ndarray, float]] = []
-    for obj in spec.objects:
-        colour = obj.colour
-        if colour is None:
-            if not free_colours:
-                raise ValueError(f"task {spec.name!r}: not enough colours for its distractors")
-            colour = free_colours.pop()
-        r = obj.footprint_radius
+@dataclass(frozen=True)
+class SceneSampling:
+    """How a seed becomes a scene (the table region and the number of objects)."""
+
+    #: x range (panda_link0, m) of object centres: in the Panda's reach and the agentview camera's view
+    place_x: tuple[float, float] = (0.36, 0.64)
+    #: y range of object centres, m
+    place_y: tuple[float, float] = (-0.26, 0.26)
+    #: fewest / most solid objects (distinct colours)
+    n_objects: tuple[int, int] = (4, 5)
+    #: fewest / most flat targets (distinct colours)
+    n_targets: tuple[int, int] = (1, 2)
+    #: m, free gap kept between the footprints of two placed things
+    gap: float = 0.035
+    #: m, clearance a pushed object keeps from every other solid object along its path
+    push_clearance: float = 0.02
+
+    def __post_init__(self) -> None:
+        for f in ("place_x", "place_y", "n_objects", "n_targets"):
+            lo, hi = getattr(self, f)
+            if not lo <= hi:
+                raise ValueError(f"SceneSampling.{f} must be an increasing pair, got {getattr(self, f)!r}")
+        if not (1 <= self.n_objects[0] and self.n_objects[1] <= len(COLOURS)):
+            raise ValueError(f"SceneSampling.n_objects must lie in [1, {len(COLOURS)}], got {self.n_objects!r}")
+        if not (0 <= self.n_targets[0] and self.n_targets[1] <= len(COLOURS)):
+            raise ValueError(f"SceneSampling.n_targets must lie in [0, {len(COLOURS)}], got {self.n_targets!r}")
+        if self.gap < 0 or self.push_clearance < 0:
+            raise ValueError(f"SceneSampling gaps must be >= 0, got {self.gap!r}, {self.push_clearance!r}")
+
+
+SCENE = SceneSampling()
+PLACE_X, PLACE_Y = SCENE.place_x, SCENE.place_y
+#: minimal centre distance between two placed solid objects (two cube footprints plus the gap)
+MIN_SEPARATION = 2 * CUBE_HALF * math.sqrt(2) + SCENE.gap
+
+
+def _composition(seed: int, task: TaskSpec | None, cfg: SceneSampling) -> tuple[list[ObjectSpec], list[ObjectSpec]]:
+    """The scene's objects and targets for ``seed``; the task's parts are forced in (a scene that already holds
+    them is left exactly as it is, so every task valid in it gets the same scene)."""
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed) & 0xFFFFFFFF, 0x5CE7E]))
+    palette = list(COLOURS)
+    perm = [palette[i] for i in rng.permutation(len(palette))]
+    n_obj = int(rng.integers(cfg.n_objects[0], cfg.n_objects[1] + 1))
+    shape_of = {c: SHAPES[int(b)] for c, b in zip(palette, rng.integers(0, 2, size=len(palette)))}
+    tperm = [palette[i] for i in rng.permutation(len(palette))]
+    n_tgt = int(rng.integers(cfg.n_targets[0], cfg.n_targets[1] + 1))
+    need_obj = {o.colour: o.shape for o in (task.solids if task else ())}
+    need_tgt = [o.colour for o in (task.targets if task else ())]
+    shape_of.update(need_obj)
+    colours = list(need_obj) + [c for c in perm if c not in need_obj]
+    colours = sorted(colours[:max(n_obj, len(need_obj))], key=perm.index)
+    tcols = list(need_tgt) + [c for c in tperm if c not in need_tgt]
+    tcols = sorted(tcols[:max(n_tgt, len(need_tgt))], key=tperm.index)
+    return [solid(c, shape_of[c]) for c in colours], [target(c) for c in tcols]
+
+
+def _place(specs: list[ObjectSpec], seed: int, k: int, cfg: SceneSampling, max_tries: int = 400):
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed) & 0xFFFFFFFF, 0x9A7E, int(k)]))
+    placed: list[tuple[np.ndarray, float]] = []
+    out = []
+    order = sorted(range(len(specs)), key=lambda i: -specs[i].footprint_radius)  # big targets first
+    poses: dict[int, tuple[np.ndarray, float]] = {}
+    for i in order:
+        r = specs[i].footprint_radius
         for _ in range(max_tries):
-            xy = np.array([rng.uniform(*PLACE_X), rng.uniform(*PLACE_Y)])
-            if all(np.linalg.norm(xy - c) >= max(MIN_SEPARATION, r + rc + 0.03) for c, rc in centres):
+            xy = np.array([rng.uniform(*cfg.place_x), rng.uniform(*cfg.place_y)])
+            if all(np.linalg.norm(xy - c) >= r + rc + cfg.gap for c, rc in placed):
                 break
         else:
-            raise RuntimeError(f"task {spec.name!r} seed {seed}: could not place {obj.name!r} after {max_tries} tries")
-        centres.append((xy, r))
-        z = obj.half_height if obj.kind == "object" else obj.half_height + 0.0005
-        yaw = float(rng.uniform(-np.pi, np.pi)) if obj.kind == "object" else 0.0
-        placed.append(PlacedObject(obj, colour, (float(xy[0]), float(xy[1]), float(z)), yaw))
-    return Layout(spec.name, int(seed), tuple(placed))
+            return None
+        placed.append((xy, r))
+        poses[i] = (xy, float(rng.uniform(-np.pi, np.pi)) if specs[i].kind == "object" else 0.0)
+    for i, s in enumerate(specs):
+        xy, yaw = poses[i]
+        z = s.half_height if s.kind == "object" else s.half_height + 0.0005
+        out.append(PlacedObject(s, s.colour, (float(xy[0]), float(xy[1]), float(z)), yaw))
+    return tuple(out)
+
+
+def feasible(task: TaskSpec, objects, cfg: SceneSampling = SCENE) -> bool:
+    """Whether ``task`` can be done in a placement: its parts are there, and a pushed object's straight path to its
+    goal (from behind it) keeps ``cfg.push_clearance`` from every other solid object."""
+    by_name = {o.spec.name: o for o in objects}
+    for o in task.objects:
+        p = by_name.get(o.name)
+        if p is None or p.spec != o:
+            return False
+    for step in task.steps:
+        if isinstance(step, PushedTo):
+            p, g = (np.array(by_name[n].position[:2]) for n in (step.obj, step.goal))
+            d = g - p
+            n = float(np.linalg.norm(d))
+            if n < 1e-6:
+                return False
+            d /= n
+            r = by_name[step.obj].spec.footprint_radius
+            a, b = p - d * (r + 0.05), g
+            for o in objects:
+                if o.spec.kind != "object" or o.spec.name == step.obj:
+                    continue
+                c = np.array(o.position[:2])
+                t = float(np.clip(np.dot(c - a, b - a) / max(1e-9, np.dot(b - a, b - a)), 0.0, 1.0))
+                if np.linalg.norm(c - (a + t * (b - a))) < r + o.spec.footprint_radius + cfg.push_clearance:
+                    return False
+    return True
+
+
+def sample_scene(seed: int, cfg: SceneSampling = SCENE, max_k: int = 50) -> Layout:
+    """The seed's scene with no task forced in (``Layout.task`` is ""): what datagen enumerates tasks in."""
+    objs, tgts = _composition(seed, None, cfg)
+    for k in range(max_k):
+        placed = _place(objs + tgts, seed, k, cfg)
+        if placed is not None:
+            return Layout("", int(seed), placed)
+    raise RuntimeError(f"seed {seed}: could not place the scene after {max_k} tries")
+
+
+def sample_layout(task: TaskSpec | str, seed: int, cfg: SceneSampling = SCENE, max_k: int = 200) -> Layout:
+    """The scene of ``seed`` with the task's parts in it, placed so the task is feasible (deterministic).
+
+    Two tasks whose parts the seed's scene already holds, and which are both feasible in its first placement,
+    get the same layout: the same scene then admits several tasks, and only the demo (or the instruction) tells
+    which one is asked for.
+    """
+    spec = get_task(task) if isinstance(task, str) else task
+    objs, tgts = _composition(seed, spec, cfg)
+    for k in range(max_k):
+        placed = _place(objs + tgts, seed, k, cfg)
+        if placed is not None and feasible(spec, placed, cfg):
+            return Layout(spec.name, int(seed), placed)
+    raise RuntimeError(f"task {spec.name!r} seed {seed}: no feasible placement after {max_k} tries")
+
+
+def tasks_in(layout: Layout, split: str | None = None, cfg: SceneSampling = SCENE) -> list[str]:
+    """Every task (optionally of one split) that is valid and feasible in ``layout`` as it is placed."""
+    return [t.name for t in _TASKS if (split is None or t.split == split) and feasible(t, layout.objects, cfg)]
 
 
 def _stable_hash(text: str) -> int:
@@ -408,4 +625,17 @@ class SuccessTracker:
 def describe(tasks: Sequence[TaskSpec] | None = None) -> list[dict]:
     """A JSON-friendly table of the suite (for ``--help`` texts, docs and data-generation manifests)."""
     return [{"name": t.name, "instruction": t.instruction, "split": t.split, "family": t.family,
-             "objects": [o.name for o in t.objects]} for t in (tasks or _TASKS)]
+             "template": t.template, "objects": [o.name for o in t.objects]} for t in (tasks or _TASKS)]
+
+
+def suite_summary(tasks: Sequence[TaskSpec] | None = None) -> list[dict]:
+    """Per template: how many instances are seen / unseen, with an example of each (the README's table)."""
+    rows = []
+    for tpl, fam in TEMPLATES.items():
+        sel = [t for t in (tasks or _TASKS) if t.template == tpl]
+        seen = [t for t in sel if t.split == "seen"]
+        unseen = [t for t in sel if t.split == "unseen"]
+        rows.append({"template": tpl, "family": fam, "seen": len(seen), "unseen": len(unseen),
+                     "seen_example": seen[0].instruction if seen else "",
+                     "unseen_example": unseen[0].instruction if unseen else ""})
+    return rows

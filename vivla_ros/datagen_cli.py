@@ -65,18 +65,55 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=int, default=1, help="parallel processes (one task file each)")
     p.add_argument("--image-size", type=int, default=64, help="square image size (the tiny models' 64)")
     p.add_argument("--rate", type=float, default=10.0, help="recording / action rate, Hz")
-    p.add_argument("--max-attempts", type=float, default=2.0,
-                   help="give up on a (task, embodiment) after episodes * this many attempts")
+    p.add_argument("--tasks-per-scene", type=int, default=3,
+                   help="tasks recorded in each scene (the same layout with several tasks: only the demo tells which)")
+    p.add_argument("--start-noise", type=float, default=0.15,
+                   help="rad: start pose = home + a seeded offset of up to this per joint (every embodiment)")
+    p.add_argument("--dart-noise", type=float, default=0.02,
+                   help="rad: DART-style smooth noise on the executed command (labels stay the expert's)")
+    p.add_argument("--dart-fraction", type=float, default=0.5, help="fraction of the episodes recorded with DART noise")
+    p.add_argument("--max-scenes", type=int, default=20_000, help="most scene seeds scanned per embodiment")
     p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
 
 
 #: what ``manifest.json`` keeps of every run that filled the dataset
-RUN_KEYS = ("command", "git_revision", "seed", "episodes_per_task_embodiment", "tasks", "embodiments", "wall_s")
+RUN_KEYS = ("command", "git_revision", "seed", "episodes_per_task_embodiment", "tasks", "embodiments", "wall_s",
+            "tasks_per_scene", "start_noise", "dart_noise", "dart_fraction")
 
 
-def episode_seed(base: int, embodiment: str, attempt: int) -> int:
-    """Layout seed of an attempt: disjoint ranges per embodiment, so one task's demos never share a layout."""
-    return int(base) * 100_000 + EMBODIMENTS.index(embodiment) * 10_000 + int(attempt)
+def episode_seed(base: int, embodiment: str, k: int) -> int:
+    """Scene seed k of an embodiment: disjoint ranges per embodiment (an expert video of a task never shares the
+    agent's layout), all below ``sim_bridge.tasks.EVAL_SEED_MIN`` (training seeds; ``check_seeds``)."""
+    return int(base) * 100_000 + EMBODIMENTS.index(embodiment) * 30_000 + int(k)
+
+
+def plan_scenes(tasks: list[str], embodiment: str, episodes: int, base: int, per_scene: int,
+                max_scenes: int = 20_000) -> dict[str, list[int]]:
+    """Scene-major assignment: scan the embodiment's scene seeds; in each scene, record up to ``per_scene`` of the
+    wanted tasks that are valid in it as placed (the ones with the fewest episodes so far), until every task has
+    ``episodes``. Tasks sharing a scene share the exact layout (``sample_layout`` leaves a scene that already
+    holds a task's parts as it is). -> task -> scene seeds."""
+    from sim_bridge.experts import supported
+    from sim_bridge.tasks import check_seeds, get_task, sample_scene, tasks_in
+
+    want = [t for t in tasks if supported(get_task(t), embodiment)]
+    count = {t: 0 for t in want}
+    out: dict[str, list[int]] = {t: [] for t in want}
+    rng = np.random.default_rng(np.random.SeedSequence([int(base), EMBODIMENTS.index(embodiment), 0xDA7A]))
+    wanted = set(want)
+    for k in range(max_scenes):
+        if all(c >= episodes for c in count.values()):
+            break
+        seed = episode_seed(base, embodiment, k)
+        valid = [t for t in tasks_in(sample_scene(seed), "seen") if t in wanted and count[t] < episodes]
+        if not valid:
+            continue
+        order = sorted(valid, key=lambda t: (count[t], rng.random()))
+        for t in order[:per_scene]:
+            out[t].append(seed)
+            count[t] += 1
+    check_seeds([s for v in out.values() for s in v], "train")
+    return out
 
 
 def resolve_tasks(spec: str, families: str) -> list[str]:
@@ -129,7 +166,7 @@ def _count_success(path: Path) -> dict[str, int]:
     return out
 
 
-def write_demo(h, ep, attempt: int, instruction: str) -> str:
+def write_demo(h, ep, attempt: int, instruction: str, layout_attrs: dict | None = None) -> str:
     data = h.require_group("data")
     idx = int(h.attrs.get("next_demo", 0))
     name = f"demo_{idx}"
@@ -148,6 +185,12 @@ def write_demo(h, ep, attempt: int, instruction: str) -> str:
     g.attrs.update({"embodiment": ep.embodiment, "seed": ep.seed, "attempt": attempt, "success": bool(ep.success),
                     "num_samples": ep.length, "task": ep.task, "instruction": instruction, "dt": ep.dt})
     g.attrs["complete"] = True  # last: a demo without it is ignored and rewritten
+    extra = getattr(ep, "object_poses", None)
+    if extra is not None:
+        obs.create_dataset("object_poses", data=ep.object_poses, **kw)
+        obs.create_dataset("tcp_pose", data=ep.tcp_pose.astype(np.float32))
+        obs.create_dataset("stage", data=ep.stage.astype(np.int8))
+    g.attrs.update(layout_attrs or {})
     h.attrs["next_demo"] = idx + 1
     mask = h.require_group("mask")
     key = ep.embodiment
@@ -157,6 +200,25 @@ def write_demo(h, ep, attempt: int, instruction: str) -> str:
     mask.create_dataset(key, data=np.array(names + [name], dtype="S"))
     h.flush()
     return name
+
+
+def _hash_unit(seed: int, name: str) -> float:
+    """A stable number in [0, 1) for (seed, task): which episodes get DART noise."""
+    import hashlib
+
+    return int(hashlib.sha1(f"{seed}/{name}".encode()).hexdigest()[:8], 16) / 2 ** 32
+
+
+def _layout_attrs(sim, ep) -> dict:
+    """Per-demo attributes of the scene: its objects (for analysis and wrong-demo pairing; never policy inputs)."""
+    from sim_bridge.tasks import tasks_in
+
+    objs = [{"name": o.spec.name, "colour": o.colour, "shape": o.spec.shape, "kind": o.spec.kind,
+             "size": list(o.spec.size), "position": list(o.position), "yaw": o.yaw} for o in sim.layout.objects]
+    return {"layout": json.dumps(objs), "object_names": json.dumps(list(ep.object_names)),
+            "scene_tasks": json.dumps(tasks_in(sim.layout, "seen")), "template": sim.task.template,
+            "family": sim.task.family, "start_noise": float(ep.info.get("start_noise", 0.0)),
+            "dart_noise": float(ep.info.get("dart_noise", 0.0))}
 
 
 def generate_task(job: dict, progress=None) -> dict:
@@ -188,26 +250,25 @@ def generate_task(job: dict, progress=None) -> dict:
                 if progress is not None:
                     progress(job["episodes"])
                 continue
-            sim = FrankaSim(task, episode_seed(job["seed"], emb, 0), SimConfig(scene=SceneConfig(embodiment=emb)))
+            seeds = job["seeds"].get(emb, [])
+            sim = FrankaSim(task, seeds[0] if seeds else 0, SimConfig(scene=SceneConfig(embodiment=emb)))
             n_ok = have.get(emb, 0)
             if progress is not None and n_ok:
                 progress(min(n_ok, job["episodes"]))
-            attempt = 0
-            max_attempts = int(job["episodes"] * job["max_attempts"]) + 2
-            while n_ok < job["episodes"] and attempt < max_attempts:
+            for attempt, seed in enumerate(seeds):
                 if attempt in done.get(emb, set()):
-                    attempt += 1
                     continue
-                seed = episode_seed(job["seed"], emb, attempt)
                 sim.reset(task, seed)
+                dart = job["dart_noise"] if _hash_unit(seed, task.name) < job["dart_fraction"] else 0.0
                 try:
-                    ep = run_expert(sim, record_hz=job["rate"], image_size=job["image_size"])
+                    ep = run_expert(sim, record_hz=job["rate"], image_size=job["image_size"],
+                                    start_noise=job["start_noise"], dart_noise=dart)
                     ok = ep.success
                 except ExpertFailure as exc:
                     ok, ep = False, None
                     stats.setdefault("errors", []).append(f"{emb} seed {seed}: {exc}")
                 if ok:
-                    write_demo(h, ep, attempt, task.instruction)
+                    write_demo(h, ep, attempt, task.instruction, _layout_attrs(sim, ep))
                     n_ok += 1
                     stats["written"] += 1
                     if progress is not None:
@@ -216,7 +277,6 @@ def generate_task(job: dict, progress=None) -> dict:
                     failed.setdefault(emb, []).append(attempt)
                     h.attrs["failed_attempts"] = json.dumps(failed)
                     stats["failed"] += 1
-                attempt += 1
             if n_ok < job["episodes"] and progress is not None:
                 progress(job["episodes"] - n_ok)
             sim.close()
@@ -284,9 +344,22 @@ def main(args) -> int:
         print(f"vivla datagen: bad arguments (embodiments {bad} unknown; need episodes >= 1, image-size >= 16, "
               f"workers >= 1)", file=sys.stderr)
         return 2
+    for name, v, lo, hi in (("start-noise", args.start_noise, 0.0, 0.5), ("dart-noise", args.dart_noise, 0.0, 0.1),
+                            ("dart-fraction", args.dart_fraction, 0.0, 1.0)):
+        if not lo <= v <= hi:
+            print(f"vivla datagen: --{name} must lie in [{lo}, {hi}], got {v}", file=sys.stderr)
+            return 2
+    if args.tasks_per_scene < 1 or not 0 <= args.seed < 9_000:
+        print(f"vivla datagen: need --tasks-per-scene >= 1 (got {args.tasks_per_scene}) and --seed in [0, 9000) "
+              f"(got {args.seed}: training seeds stay below the evaluation range)", file=sys.stderr)
+        return 2
     out.mkdir(parents=True, exist_ok=True)
+    assigned = {e: plan_scenes(tasks, e, args.episodes, args.seed, args.tasks_per_scene, args.max_scenes)
+                for e in embs}
     jobs = [{"task": t, "out": str(out), "episodes": args.episodes, "seed": args.seed, "embodiments": embs,
-             "image_size": args.image_size, "rate": args.rate, "max_attempts": args.max_attempts} for t in tasks]
+             "seeds": {e: assigned[e].get(t, []) for e in embs}, "image_size": args.image_size, "rate": args.rate,
+             "start_noise": args.start_noise, "dart_noise": args.dart_noise, "dart_fraction": args.dart_fraction}
+            for t in tasks]
     total = len(jobs) * len(embs) * args.episodes
     try:
         from tqdm import tqdm
@@ -336,6 +409,8 @@ def main(args) -> int:
     manifest = {"format": FORMAT, "command": "vivla " + " ".join(sys.argv[1:]) if sys.argv else "vivla datagen",
                 "git_revision": git_revision(), "seed": args.seed, "episodes_per_task_embodiment": args.episodes,
                 "tasks": tasks, "embodiments": embs, "image_size": args.image_size, "rate_hz": args.rate,
+                "tasks_per_scene": args.tasks_per_scene, "start_noise": args.start_noise,
+                "dart_noise": args.dart_noise, "dart_fraction": args.dart_fraction,
                 "results": results, "errors": errors, "wall_s": round(time.time() - t0, 1)}
     # a dataset filled by several runs (e.g. more Franka agent episodes than expert episodes of the other
     # embodiments) keeps every run's command in ``runs``, oldest first

@@ -1,23 +1,33 @@
 """``vivla eval``: the one-shot benchmark in sim, in lockstep (no DDS), as ViVLA section V-B on our task suite.
 
-    vivla eval --json                                   # shipped tiny checkpoint, default tasks, 10 episodes per cell
-    vivla eval --tasks touch_red,touch_green_then_red --episodes 10 --demo-embodiment panda,ur5,allegro_hand
+    vivla eval --json                                   # shipped checkpoint, default tasks, 10 episodes per cell
+    vivla eval --tasks touch_green_then_red,push_purple_cylinder_to_blue --episodes 10 --policy checkpoint,expert,hold
 
-Cells: every task (seen and unseen) x condition x demo embodiment, ``--episodes`` closed-loop episodes each
+Cells: policy x task x condition x demo embodiment, ``--episodes`` closed-loop episodes each
 (``vivla_ros.core.rollout.run_episode``: the policy's ``predict_chunk``, the controller's validator + Ruckig
-executor at 1 kHz, ``FrankaSim``):
+executor + workspace guard at 1 kHz, ``FrankaSim``). Conditions (every one with a demo runs per demo embodiment):
 
-* ``demo``: an expert video of the task by the demo embodiment in ANOTHER layout + the instruction;
-* ``no_instruction``: the same video, no instruction;
-* ``no_demo``: the instruction only (no video; its ``demo_embodiment`` is ``"none"``).
+* ``no_instruction`` (the primary one-shot cell): an expert video of the task in ANOTHER layout, no instruction;
+* ``demo``: the same video + the instruction;
+* ``no_demo``: the instruction only (its ``demo_embodiment`` is ``"none"``);
+* ``wrong_demo``: the video of ANOTHER task of the same template that is valid in the same agent layout, no
+  instruction. ``success`` is still measured against the layout's task; ``followed_demo`` against the demo's:
+  a policy that reads the video follows it, one that ignores it cannot tell the two apart.
 
-Episode e of a task uses the agent layout seed ``base + e`` and the demo layout ``base + e + 500`` for every
-demo embodiment (paired comparison); these seeds lie far from the training seeds of ``vivla datagen``.
-The demo video is rendered by the scripted expert (``make_demo``) with ``--camera-jitter`` /
-``--lighting-jitter`` (0..1: how different the demo's camera and light are from the agent's).
-Success rates carry a 95% Wilson interval. Prints a table; ``--json`` prints JSON (``cells``: task, split,
-condition, demo_embodiment, episodes, successes, success_rate, ci95; ``summary``: the same pooled over the
-tasks of a split); ``--plot`` writes a PNG of the table (default ``<out>/eval.png``).
+Every cell reports ``success_rate`` and ``followed_demo`` (the rate of the demo's task being done; equal to the
+success rate where the demo shows the layout's task), each with a 95% Wilson interval.
+
+Policies (``--policy``, comma-separated): ``checkpoint`` (the ``--checkpoint`` directory), ``expert`` (the scripted
+expert through the same loop and safety checks, told the task the demo shows: the upper bound, privileged) and
+``hold`` (the arm holds still: the floor). ``targets`` are checked on the checkpoint's rows; ``bounds`` checks
+that the expert reaches ``EXPERT_MIN`` on every family and demo embodiment.
+
+Seeds: training layouts (``vivla datagen``) use seeds below ``sim_bridge.tasks.EVAL_SEED_MIN`` (1e9); evaluation
+layouts lie at or above it: episode e of ``--seed s`` uses the agent layout ``EVAL_SEED_MIN + 10000 s + e`` and
+the demo layout ``... + 5000 + e`` (paired across conditions, embodiments and policies). ``vivla eval`` refuses a
+seed range outside [1e9, 2^31), so it can never overlap training.
+Prints a table; ``--json`` prints JSON (``cells``, ``summary`` pooled per policy, split, family, condition and demo
+embodiment, ``targets``, ``bounds``); a PNG of the table is written (default ``<out>/eval.png``).
 """
 
 from __future__ import annotations
@@ -29,17 +39,25 @@ import sys
 import time
 from pathlib import Path
 
-CONDITIONS = ("demo", "no_instruction", "no_demo")
+CONDITIONS = ("no_instruction", "demo", "no_demo", "wrong_demo")
+POLICIES = ("checkpoint", "expert", "hold")
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent.parent / "models" / "checkpoints" / "policy_tiny"
-#: default tasks: the touch and push families of both splits (what the tiny model is trained for first)
-DEFAULT_FAMILIES = ("touch", "push")
+#: the expert (upper bound) must reach this on every family and demo embodiment, else the harness is broken
+EXPERT_MIN = 0.95
+#: seeds per --seed step (agent layouts base + e, demo layouts base + DEMO_SEED_OFFSET + e)
+SEED_STRIDE, DEMO_SEED_OFFSET = 10_000, 5_000
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT), help="policy checkpoint directory")
-    p.add_argument("--tasks", default="", help="comma-separated tasks (default: touch + push tasks of both splits)")
+    p.add_argument("--policy", default="checkpoint",
+                   help="comma-separated: checkpoint (the --checkpoint), expert (upper bound), hold (floor)")
+    p.add_argument("--tasks", default="",
+                   help="comma-separated tasks (default: the named unseen tasks + --tasks-per-template of each "
+                        "template and split, drawn by --seed)")
+    p.add_argument("--tasks-per-template", type=int, default=2, help="default task sample: tasks per template/split")
     p.add_argument("--episodes", type=int, default=10, help="episodes per cell")
-    p.add_argument("--seed", type=int, default=0, help="base seed of the evaluation layouts")
+    p.add_argument("--seed", type=int, default=0, help="evaluation seed block (layouts 1e9 + 10000 seed + e)")
     p.add_argument("--demo-embodiment", default="panda,ur5,allegro_hand", help="comma-separated demo embodiments")
     p.add_argument("--conditions", default=",".join(CONDITIONS), help="comma-separated subset of " + ",".join(CONDITIONS))
     p.add_argument("--camera-jitter", type=float, default=0.0, help="0..1: demo camera pose differs from the agent's")
@@ -60,209 +78,302 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
 
 
-def default_tasks() -> list[str]:
-    from sim_bridge.tasks import _TASKS
+def default_tasks(seed: int = 0, per_template: int = 2) -> list[str]:
+    """The named held-out tasks + ``per_template`` tasks of every template and split (seeded draw)."""
+    import numpy as np
 
-    return [t.name for t in _TASKS if t.family in DEFAULT_FAMILIES]
+    from sim_bridge.tasks import NAMED_UNSEEN, TEMPLATES, task_names
+
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0xE7A1]))
+    out = list(NAMED_UNSEEN)
+    for tpl in TEMPLATES:
+        for split in ("seen", "unseen"):
+            pool = [t for t in task_names(split, template=tpl) if t not in out]
+            out += [pool[i] for i in sorted(rng.choice(len(pool), size=min(per_template, len(pool)), replace=False))]
+    return out
 
 
-def evaluate(policy, tasks: list[str], episodes: int, seed: int, demo_embodiments: list[str], conditions: list[str],
-             camera_jitter: float = 0.0, lighting_jitter: float = 0.0, max_steps: int | None = None,
-             image_size: int = 64, progress: bool = True, outside_workspace: str = "reject") -> dict:
-    """Run every cell; returns {"cells": [...], "summary": [...], "episodes": [...]}."""
+def eval_seeds(seed: int, episodes: int) -> tuple[list[int], list[int]]:
+    """(agent layout seeds, demo layout seeds) of ``--seed``; refused unless inside the evaluation range."""
+    from sim_bridge.tasks import EVAL_SEED_MIN, check_seeds
+
+    if episodes > DEMO_SEED_OFFSET:
+        raise ValueError(f"--episodes must be <= {DEMO_SEED_OFFSET}, got {episodes}")
+    base = EVAL_SEED_MIN + SEED_STRIDE * int(seed)
+    agent = [base + e for e in range(episodes)]
+    demo = [base + DEMO_SEED_OFFSET + e for e in range(episodes)]
+    check_seeds(agent + demo, "eval")
+    return agent, demo
+
+
+def wrong_demo_task(task, layout, embodiment: str, seed: int) -> str | None:
+    """Another task of the same template, valid in ``layout`` and demonstrable by ``embodiment`` (same split
+    preferred), drawn by ``seed``; None if there is none."""
+    import numpy as np
+
+    from sim_bridge.experts import supported
+    from sim_bridge.tasks import get_task, tasks_in
+
+    cands = [n for n in tasks_in(layout) if n != task.name and get_task(n).template == task.template
+             and supported(get_task(n), embodiment)]
+    same = [n for n in cands if get_task(n).split == task.split]
+    pool = same or cands
+    if not pool:
+        return None
+    return pool[int(np.random.default_rng(np.random.SeedSequence([int(seed), 0x3D0])).integers(len(pool)))]
+
+
+def evaluate(policies: dict, tasks: list[str], episodes: int, seed: int, demo_embodiments: list[str],
+             conditions: list[str], camera_jitter: float = 0.0, lighting_jitter: float = 0.0,
+             max_steps: int | None = None, image_size: int = 64, progress: bool = True,
+             outside_workspace: str = "reject") -> dict:
+    """Run every cell for every policy (name -> policy); returns {"cells", "summary", "targets", "bounds",
+    "episodes"}."""
+    from sim_bridge.experts import supported
     from sim_bridge.sim import FrankaSim
-    from sim_bridge.tasks import get_task
+    from sim_bridge.tasks import get_task, sample_layout
     from vivla_ros.core.rollout import RolloutConfig, make_demo, run_episode, wilson_interval
     from vivla_ros.core.safety import SafetyConfig
 
     cfg = RolloutConfig(image_size=image_size, max_steps=max_steps,
                         safety=SafetyConfig(outside_workspace=outside_workspace))
+    agent_seeds, demo_seeds = eval_seeds(seed, episodes)
     plan = []
     for t in tasks:
+        spec = get_task(t)
         for cond in conditions:
-            for emb in (["none"] if cond == "no_demo" else demo_embodiments):
+            for emb in (["none"] if cond == "no_demo" else [e for e in demo_embodiments if supported(spec, e)]):
                 plan.append((t, cond, emb))
     try:
         from tqdm import tqdm
     except ImportError:  # pragma: no cover
         tqdm = None
-    bar = tqdm(total=len(plan) * episodes, desc="eval", unit="ep", disable=not progress or tqdm is None,
-               dynamic_ncols=True, file=sys.stderr) if tqdm else None
-    base = 900_000 + 1000 * int(seed)
+    bar = tqdm(total=len(plan) * episodes * len(policies), desc="eval", unit="ep", dynamic_ncols=True,
+               disable=not progress or tqdm is None, file=sys.stderr) if tqdm else None
     demos: dict[tuple[str, str, int], object] = {}
+
+    def demo_of(name: str, emb: str, e: int):
+        key = (name, emb, e)
+        if key not in demos:
+            try:
+                demos[key] = make_demo(get_task(name), demo_seeds[e], emb, image_size, camera_jitter,
+                                       lighting_jitter, max_tries=10)[0]
+            except RuntimeError as exc:  # the scripted expert found no demo: the episode is not run
+                demos[key] = None
+                print(f"vivla eval: {exc}; episode skipped", file=sys.stderr)
+        return demos[key]
+
     sim = None
     cells, records = [], []
-    for t, cond, emb in plan:
-        spec = get_task(t)
-        if sim is None:
-            sim = FrankaSim(spec, base)
-        succ = ran = skipped = 0
-        for e in range(episodes):
-            agent_seed = base + e
-            demo = None
-            if cond != "no_demo":
-                key = (t, emb, e)
-                if key not in demos:
-                    try:
-                        demos[key] = make_demo(spec, agent_seed + 500, emb, image_size, camera_jitter,
-                                               lighting_jitter, max_tries=10)[0]
-                    except RuntimeError as exc:  # the scripted expert found no demo: the episode is not run
-                        demos[key] = None
-                        print(f"vivla eval: {exc}; episode skipped", file=sys.stderr)
-                demo = demos[key]
-                if demo is None:
+    for pname, policy in policies.items():
+        for t, cond, emb in plan:
+            spec = get_task(t)
+            if sim is None:
+                sim = FrankaSim(spec, agent_seeds[0])
+            succ = fol = ran = skipped = 0
+            for e in range(episodes):
+                agent_seed = agent_seeds[e]
+                demo, shown = None, None
+                if cond == "wrong_demo":
+                    shown = wrong_demo_task(spec, sample_layout(spec, agent_seed), emb, agent_seed)
+                if cond != "no_demo" and (cond != "wrong_demo" or shown is not None):
+                    demo = demo_of(shown or t, emb, e)
+                if (cond != "no_demo" and demo is None) or (cond == "wrong_demo" and shown is None):
                     skipped += 1
                     if bar is not None:
                         bar.update(1)
                     continue
-            ran += 1
-            instruction = None if cond == "no_instruction" else spec.instruction
-            res = run_episode(policy, spec, agent_seed, demo, instruction, sim=sim, config=cfg,
-                              demo_key=None if demo is None else f"{t}/{emb}/{e}/{camera_jitter}/{lighting_jitter}")
-            succ += int(res.success)
-            records.append({"task": t, "condition": cond, "demo_embodiment": emb, "seed": agent_seed,
-                            "success": res.success, "steps": res.steps, "progress": res.progress,
-                            "rejected": res.rejected, "truncated": res.truncated, "sim_error": res.sim_error,
-                            "latency_ms_mean": round(res.latency_ms_mean, 2)})
-            if bar is not None:
-                bar.update(1)
-                bar.set_postfix_str(f"{t[:18]} {cond} {emb}: {succ}/{e + 1}")
-        lo, hi = wilson_interval(succ, ran)
-        cells.append({"task": t, "split": spec.split, "condition": cond, "demo_embodiment": emb, "episodes": ran,
-                      "successes": succ, "success_rate": succ / ran if ran else 0.0, "ci95": [round(lo, 4), round(hi, 4)],
-                      "skipped_no_demo": skipped})
+                ran += 1
+                instruction = spec.instruction if cond in ("demo", "no_demo") else None
+                res = run_episode(policy, spec, agent_seed, demo, instruction, sim=sim, config=cfg, demo_task=shown,
+                                  demo_key=None if demo is None else
+                                  f"{shown or t}/{emb}/{e}/{camera_jitter}/{lighting_jitter}")
+                succ += int(res.success)
+                fol += int(res.followed_demo)
+                records.append({"policy": pname, "task": t, "condition": cond, "demo_embodiment": emb,
+                                "demo_task": shown or (t if demo is not None else None), "seed": agent_seed,
+                                "success": res.success, "followed_demo": res.followed_demo, "steps": res.steps,
+                                "progress": res.progress, "rejected": res.rejected, "truncated": res.truncated,
+                                "sim_error": res.sim_error, "latency_ms_mean": round(res.latency_ms_mean, 2)})
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix_str(f"{pname} {t[:18]} {cond} {emb}: {succ}/{e + 1}")
+            lo, hi = wilson_interval(succ, ran)
+            flo, fhi = wilson_interval(fol, ran)
+            cells.append({"policy": pname, "task": t, "split": spec.split, "family": spec.family,
+                          "template": spec.template, "condition": cond, "demo_embodiment": emb, "episodes": ran,
+                          "successes": succ, "success_rate": succ / ran if ran else 0.0,
+                          "ci95": [round(lo, 4), round(hi, 4)], "followed": fol,
+                          "followed_demo": fol / ran if ran else 0.0, "followed_ci95": [round(flo, 4), round(fhi, 4)],
+                          "skipped_no_demo": skipped})
     if bar is not None:
         bar.close()
-    summary = summarize(cells, conditions, demo_embodiments)
-    return {"cells": cells, "summary": summary, "targets": check_targets(summary), "episodes": records}
+    summary = summarize(cells)
+    return {"cells": cells, "summary": summary, "targets": check_targets(summary), "bounds": check_bounds(summary),
+            "episodes": records}
 
 
-def summarize(cells: list[dict], conditions, demo_embodiments) -> list[dict]:
-    """Cells pooled over the tasks of each split (Wilson interval of the pooled episodes)."""
+def summarize(cells: list[dict]) -> list[dict]:
+    """Cells pooled per policy, split, family ("all" = every family), condition and demo embodiment
+    (Wilson intervals of the pooled episodes)."""
     from vivla_ros.core.rollout import wilson_interval
 
+    groups: dict[tuple, list[dict]] = {}
+    for c in cells:
+        pol = c.get("policy", "checkpoint")
+        for fam in ("all", c.get("family", "all")):
+            groups.setdefault((pol, c["split"], fam, c["condition"], c["demo_embodiment"]), []).append(c)
     summary = []
-    for split in ("seen", "unseen"):
-        for cond in conditions:
-            for emb in (["none"] if cond == "no_demo" else demo_embodiments):
-                sel = [c for c in cells if c["split"] == split and c["condition"] == cond and c["demo_embodiment"] == emb]
-                if not sel:
-                    continue
-                n, s = sum(c["episodes"] for c in sel), sum(c["successes"] for c in sel)
-                lo, hi = wilson_interval(s, n)
-                summary.append({"split": split, "condition": cond, "demo_embodiment": emb, "tasks": len(sel),
-                                "episodes": n, "successes": s, "success_rate": s / n if n else 0.0,
-                                "ci95": [round(lo, 4), round(hi, 4)]})
+    for (pol, split, fam, cond, emb), sel in groups.items():
+        n, s = sum(c["episodes"] for c in sel), sum(c["successes"] for c in sel)
+        f = sum(c.get("followed", c["successes"]) for c in sel)
+        lo, hi = wilson_interval(s, n)
+        flo, fhi = wilson_interval(f, n)
+        summary.append({"policy": pol, "split": split, "family": fam, "condition": cond, "demo_embodiment": emb,
+                        "tasks": len(sel), "episodes": n, "successes": s, "success_rate": s / n if n else 0.0,
+                        "ci95": [round(lo, 4), round(hi, 4)], "followed": f, "followed_demo": f / n if n else 0.0,
+                        "followed_ci95": [round(flo, 4), round(fhi, 4)]})
+    order = {k: i for i, k in enumerate(POLICIES)}
+    summary.sort(key=lambda r: (order.get(r["policy"], 9), r["split"] != "seen", r["family"] != "all", r["family"],
+                                CONDITIONS.index(r["condition"]) if r["condition"] in CONDITIONS else 9,
+                                r["demo_embodiment"]))
     return summary
 
 
-#: the benchmark's targets (issue 6; ViVLA Table II: 0.65 unseen with demo vs 0.13 for the best non-video baseline)
-TARGETS = {"seen_demo_min": 0.7, "unseen_demo_min": 0.4, "unseen_gain_over_no_demo_min": 0.25,
-           "cross_embodiment_max_gap": 0.1}
+#: the benchmark's targets (ViVLA Table II: 0.65 unseen with a demo vs 0.13 for the best non-video baseline),
+#: on the primary one-shot cell (demo, no instruction) with a Franka demo, pooled over families
+TARGETS = {"seen_one_shot_min": 0.7, "unseen_one_shot_min": 0.4, "unseen_gain_over_no_demo_min": 0.25,
+           "unseen_wrong_demo_followed_min": 0.4, "cross_embodiment_max_gap": 0.1}
 
 
-def check_targets(summary: list[dict]) -> dict:
-    """The targets measured on the pooled rows: each with its value, threshold and whether it is met (None when the
-    cells it needs were not run)."""
-    def rate(split, cond, emb):
-        row = next((s for s in summary if (s["split"], s["condition"], s["demo_embodiment"]) == (split, cond, emb)), None)
-        return None if row is None or not row["episodes"] else row["success_rate"]
+def _rate(summary, policy, split, cond, emb, family="all", key="success_rate"):
+    row = next((s for s in summary if (s.get("policy", "checkpoint"), s["split"], s.get("family", "all"),
+                                       s["condition"], s["demo_embodiment"]) == (policy, split, family, cond, emb)), None)
+    return None if row is None or not row["episodes"] else row[key]
 
-    out = {}
-    seen, unseen, base = rate("seen", "demo", "panda"), rate("unseen", "demo", "panda"), rate("unseen", "no_demo", "none")
-    out["seen_demo"] = {"value": seen, "min": TARGETS["seen_demo_min"],
-                        "met": None if seen is None else seen >= TARGETS["seen_demo_min"]}
-    out["unseen_demo"] = {"value": unseen, "min": TARGETS["unseen_demo_min"],
-                          "met": None if unseen is None else unseen >= TARGETS["unseen_demo_min"]}
-    gain = None if unseen is None or base is None else unseen - base
-    out["unseen_gain_over_no_demo"] = {"value": gain, "min": TARGETS["unseen_gain_over_no_demo_min"],
-                                       "met": None if gain is None else gain >= TARGETS["unseen_gain_over_no_demo_min"]}
+
+def check_targets(summary: list[dict], policy: str = "checkpoint") -> dict:
+    """The targets measured on ``policy``'s pooled rows: each with its value, threshold and whether it is met
+    (None when the cells it needs were not run)."""
+    def row(value, bound, kind="min"):
+        met = None if value is None else (value >= bound if kind == "min" else value <= bound)
+        return {"value": value, kind: bound, "met": met}
+
+    r = lambda *a, **k: _rate(summary, policy, *a, **k)  # noqa: E731
+    seen, unseen = r("seen", "no_instruction", "panda"), r("unseen", "no_instruction", "panda")
+    base = r("unseen", "no_demo", "none")
+    out = {"seen_one_shot": row(seen, TARGETS["seen_one_shot_min"]),
+           "unseen_one_shot": row(unseen, TARGETS["unseen_one_shot_min"]),
+           "unseen_gain_over_no_demo": row(None if unseen is None or base is None else unseen - base,
+                                           TARGETS["unseen_gain_over_no_demo_min"]),
+           "unseen_wrong_demo_followed": row(r("unseen", "wrong_demo", "panda", key="followed_demo"),
+                                             TARGETS["unseen_wrong_demo_followed_min"])}
     for emb in ("ur5", "allegro_hand"):
-        pairs = [(rate(sp, "demo", emb), rate(sp, "demo", "panda")) for sp in ("seen", "unseen")]
+        pairs = [(r(sp, "no_instruction", emb), r(sp, "no_instruction", "panda")) for sp in ("seen", "unseen")]
         pairs = [(a, b) for a, b in pairs if a is not None and b is not None]
         g = max(abs(a - b) for a, b in pairs) if pairs else None
-        row = {"value": g, "max": TARGETS["cross_embodiment_max_gap"],
-               "met": None if g is None else g <= TARGETS["cross_embodiment_max_gap"]}
+        out[f"cross_embodiment_{emb}"] = row(g, TARGETS["cross_embodiment_max_gap"], "max")
         if pairs and all(a == 0 and b == 0 for a, b in pairs):  # 0 vs 0 says nothing about transfer
-            row.update(met=None, note="vacuous: no success with either demo")
-        out[f"cross_embodiment_{emb}"] = row
+            out[f"cross_embodiment_{emb}"].update(met=None, note="vacuous: no success with either demo")
+    return out
+
+
+def check_bounds(summary: list[dict]) -> dict:
+    """The harness checks: the expert's rate (``followed_demo``: the task it was told) per family and demo
+    embodiment, pooled over splits and conditions, must reach EXPERT_MIN; the hold policy's rate is the floor."""
+    out = {}
+    for pol in ("expert", "hold"):
+        rows = [s for s in summary if s.get("policy") == pol and s.get("family", "all") != "all"]
+        keys = sorted({(s["family"], s["demo_embodiment"]) for s in rows})
+        for fam, emb in keys:
+            sel = [s for s in rows if (s["family"], s["demo_embodiment"]) == (fam, emb)]
+            n = sum(s["episodes"] for s in sel)
+            f = sum(s["followed"] for s in sel)
+            v = f / n if n else None
+            entry = {"value": v, "episodes": n}
+            if pol == "expert":
+                entry.update(min=EXPERT_MIN, met=None if v is None else v >= EXPERT_MIN)
+            out[f"{pol}_{fam}_{emb}"] = entry
     return out
 
 
 def merge(paths: list[str]) -> dict:
     parts = [json.loads(Path(p).read_text()) for p in paths]
     cells = [c for r in parts for c in r["cells"]]
-    conds = list(dict.fromkeys(c["condition"] for c in cells))
-    embs = list(dict.fromkeys(c["demo_embodiment"] for c in cells if c["demo_embodiment"] != "none"))
-    summary = summarize(cells, conds, embs)
-    return {"cells": cells, "summary": summary, "targets": check_targets(summary),
+    summary = summarize(cells)
+    return {"cells": cells, "summary": summary, "targets": check_targets(summary), "bounds": check_bounds(summary),
             "episodes": [e for r in parts for e in r.get("episodes", [])],
             "config": {"merged": list(paths), "shards": [r.get("config") for r in parts]}}
 
 
 def format_table(result: dict) -> str:
-    rows = [("task", "split", "condition", "demo", "succ", "rate", "95% CI")]
-    for c in result["cells"] + [dict(s, task=f"ALL ({s['tasks']} tasks)") for s in result["summary"]]:
-        rows.append((c["task"], c["split"], c["condition"], c["demo_embodiment"], f"{c['successes']}/{c['episodes']}",
-                     f"{c['success_rate']:.2f}", f"[{c['ci95'][0]:.2f}, {c['ci95'][1]:.2f}]"))
+    rows = [("policy", "task", "split", "condition", "demo", "succ", "rate", "95% CI", "followed demo")]
+    pooled = [dict(s, task=f"ALL {s['family']} ({s['tasks']} cells)") for s in result["summary"]]
+    for c in result["cells"] + pooled:
+        rows.append((c.get("policy", "checkpoint"), c["task"], c["split"], c["condition"], c["demo_embodiment"],
+                     f"{c['successes']}/{c['episodes']}", f"{c['success_rate']:.2f}",
+                     f"[{c['ci95'][0]:.2f}, {c['ci95'][1]:.2f}]", f"{c.get('followed_demo', c['success_rate']):.2f}"))
     w = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     lines = ["  ".join(v.ljust(w[i]) for i, v in enumerate(r)) for r in rows]
     lines.insert(1, "  ".join("-" * x for x in w))
-    for name, t in (result.get("targets") or {}).items():
-        bound = f">= {t['min']}" if "min" in t else f"<= {t['max']}"
-        val = "n/a" if t["value"] is None else f"{t['value']:.2f}"
-        verdict = t.get("note") or ("-" if t["met"] is None else "MET" if t["met"] else "not met")
-        lines.append(f"target {name}: {val} (want {bound}) {verdict}")
+    for title, block in (("target", result.get("targets") or {}), ("bound", result.get("bounds") or {})):
+        for name, t in block.items():
+            bound = f" (want >= {t['min']})" if "min" in t else f" (want <= {t['max']})" if "max" in t else ""
+            val = "n/a" if t["value"] is None else f"{t['value']:.2f}"
+            verdict = t.get("note") or ("" if "met" not in t else "-" if t["met"] is None else
+                                        "MET" if t["met"] else "not met")
+            lines.append(f"{title} {name}: {val}{bound} {verdict}".rstrip())
     return "\n".join(lines)
 
 
 def plot(result: dict, path: Path, title: str = "") -> None:
+    """Two panels: pooled success (and, for wrong_demo, followed_demo) per split / condition / demo embodiment,
+    one bar per policy (so the expert bound and the hold floor stand beside the checkpoint); and the primary
+    one-shot cell per family."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import numpy as np
 
-    groups = [(s["split"], s["condition"], s["demo_embodiment"]) for s in result["summary"]]
-    tasks = list(dict.fromkeys(c["task"] for c in result["cells"]))
-    keys = list(dict.fromkeys((c["condition"], c["demo_embodiment"]) for c in result["cells"]))
-    fig, axes = plt.subplots(1, 2, figsize=(max(8, 1.3 * len(tasks) + 4), 4.2), gridspec_kw={"width_ratios": [3, 1.3]})
-    ax = axes[0]
-    width = 0.8 / max(1, len(keys))
+    rows = [s for s in result["summary"] if s.get("family", "all") == "all"]
+    pols = list(dict.fromkeys(s.get("policy", "checkpoint") for s in rows))
+    groups = list(dict.fromkeys((s["split"], s["condition"], s["demo_embodiment"]) for s in rows))
+    fams = [s for s in result["summary"] if s.get("family", "all") != "all" and s["condition"] == "no_instruction"
+            and s["demo_embodiment"] == "panda"]
+    fgroups = list(dict.fromkeys((s["split"], s["family"]) for s in fams))
+    fig, axes = plt.subplots(1, 2, figsize=(max(9, 0.55 * len(groups) * max(1, len(pols)) + 5), 4.6),
+                             gridspec_kw={"width_ratios": [3, 1.4]})
     cmap = plt.get_cmap("tab10")
-    for j, key in enumerate(keys):
-        xs, ys, err = [], [], [[], []]
-        for i, t in enumerate(tasks):
-            c = next((c for c in result["cells"] if c["task"] == t and (c["condition"], c["demo_embodiment"]) == key), None)
-            if c is None:
-                continue
-            xs.append(i + (j - (len(keys) - 1) / 2) * width)
-            ys.append(c["success_rate"])
-            err[0].append(c["success_rate"] - c["ci95"][0])
-            err[1].append(c["ci95"][1] - c["success_rate"])
-        ax.bar(xs, ys, width, yerr=err, capsize=2, color=cmap(j % 10), label=f"{key[0]} / {key[1]}")
-    split_of = {c["task"]: c["split"] for c in result["cells"]}
-    ax.set_xticks(range(len(tasks)))
-    ax.set_xticklabels([f"{t}\n({split_of[t]})" for t in tasks], rotation=30, ha="right", fontsize=7)
-    ax.set_ylim(0, 1.05)
-    ax.set_ylabel("success rate (95% Wilson CI)")
-    ax.legend(fontsize=7, ncol=2)
-    ax.set_title(title or "vivla eval: per task")
+    width = 0.8 / max(1, len(pols))
+
+    def bars(ax, keyrows, keys, keyf):
+        for j, pol in enumerate(pols):
+            for i, k in enumerate(keys):
+                r = next((x for x in keyrows if x.get("policy", "checkpoint") == pol and keyf(x) == k), None)
+                if r is None:
+                    continue
+                wrong = r["condition"] == "wrong_demo"
+                v, ci = (r["followed_demo"], r["followed_ci95"]) if wrong else (r["success_rate"], r["ci95"])
+                x = i + (j - (len(pols) - 1) / 2) * width
+                ax.bar(x, v, width, yerr=[[v - ci[0]], [ci[1] - v]], capsize=2, color=cmap(j % 10),
+                       hatch="//" if wrong else None, label=pol if i == 0 else None)
+        ax.set_xticks(range(len(keys)))
+        ax.set_ylim(0, 1.05)
+
+    ax = axes[0]
+    bars(ax, rows, groups, lambda x: (x["split"], x["condition"], x["demo_embodiment"]))
+    ax.set_xticklabels([f"{g[0]}\n{g[1]}\n{g[2]}" for g in groups], fontsize=6)
+    ax.set_ylabel("success rate (hatched: followed_demo), 95% CI")
+    ax.legend(fontsize=7)
+    ax.set_title(title or "vivla eval: pooled over tasks")
     ax = axes[1]
-    for i, s in enumerate(result["summary"]):
-        ax.barh(i, s["success_rate"], xerr=[[s["success_rate"] - s["ci95"][0]], [s["ci95"][1] - s["success_rate"]]],
-                color=cmap(keys.index((s["condition"], s["demo_embodiment"])) % 10) if (s["condition"], s["demo_embodiment"]) in keys else "grey",
-                capsize=2)
-    ax.set_yticks(range(len(groups)))
-    ax.set_yticklabels([f"{g[0]} {g[1]} {g[2]}" for g in groups], fontsize=7)
-    ax.set_xlim(0, 1.05)
-    ax.invert_yaxis()
-    ax.set_title("pooled by split")
+    bars(ax, fams, fgroups, lambda x: (x["split"], x["family"]))
+    ax.set_xticklabels([f"{g[0]}\n{g[1]}" for g in fgroups], fontsize=6)
+    ax.set_title("no_instruction, Franka demo, per family", fontsize=9)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
     plt.close(fig)
-    _ = np
 
 
 def main(args) -> int:
@@ -280,13 +391,14 @@ def main(args) -> int:
         (out / "eval.json").write_text(json.dumps(res, indent=1))
         if (args.plot or "").lower() != "none":
             plot(res, Path(args.plot) if args.plot else out / "eval.png", title="vivla eval (merged shards)")
-        print(json.dumps({k: res[k] for k in ("cells", "summary", "targets", "config")}, indent=1) if args.json
+        print(json.dumps({k: res[k] for k in ("cells", "summary", "targets", "bounds", "config")}, indent=1) if args.json
               else format_table(res))
         return 0
 
-    tasks = [t.strip() for t in args.tasks.split(",") if t.strip()] or default_tasks()
+    tasks = [t.strip() for t in args.tasks.split(",") if t.strip()] or default_tasks(args.seed, args.tasks_per_template)
     embs = [e.strip() for e in args.demo_embodiment.split(",") if e.strip()]
     conds = [c.strip() for c in args.conditions.split(",") if c.strip()]
+    pols = [c.strip() for c in args.policy.split(",") if c.strip()]
     try:
         for t in tasks:
             get_task(t)
@@ -296,32 +408,45 @@ def main(args) -> int:
         badc = [c for c in conds if c not in CONDITIONS]
         if badc:
             raise ValueError(f"unknown condition(s) {badc}; use {', '.join(CONDITIONS)}")
+        badp = [p for p in pols if p not in POLICIES]
+        if badp or not pols:
+            raise ValueError(f"unknown policy {badp or pols}; use a comma-separated subset of {', '.join(POLICIES)}")
         if args.episodes < 1:
             raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
+        eval_seeds(args.seed, args.episodes)  # refuses a range outside the evaluation seeds
         for name in ("camera_jitter", "lighting_jitter"):
             if not 0.0 <= getattr(args, name) <= 1.0:
                 raise ValueError(f"--{name.replace('_', '-')} must lie in [0, 1], got {getattr(args, name)}")
-        if not (Path(args.checkpoint) / "config.json").is_file():
+        if "checkpoint" in pols and not (Path(args.checkpoint) / "config.json").is_file():
             raise ValueError(f"no policy checkpoint at {args.checkpoint} (config.json missing)")
     except ValueError as exc:
         print(f"vivla eval: {exc}", file=sys.stderr)
         return 2
-    import torch
+    from vivla_ros.core.bounds import ExpertPolicy, HoldPolicy
 
-    from models.policy.inference import ViVLAPolicy
+    policies, meta = {}, {}
+    for name in pols:
+        if name == "checkpoint":
+            import torch
 
-    torch.set_num_threads(max(1, args.threads))
-    policy = ViVLAPolicy.from_checkpoint(args.checkpoint, device=args.device)
+            from models.policy.inference import ViVLAPolicy
+
+            torch.set_num_threads(max(1, args.threads))
+            policies[name] = ViVLAPolicy.from_checkpoint(args.checkpoint, device=args.device)
+            meta = {k: policies[name].meta.get(k) for k in ("step", "git_revision", "command", "data")}
+        else:
+            policies[name] = ExpertPolicy() if name == "expert" else HoldPolicy()
     t0 = time.time()
-    res = evaluate(policy, tasks, args.episodes, args.seed, embs, conds, args.camera_jitter, args.lighting_jitter,
+    res = evaluate(policies, tasks, args.episodes, args.seed, embs, conds, args.camera_jitter, args.lighting_jitter,
                    args.max_steps, args.image_size, progress=not args.no_progress,
                    outside_workspace=args.outside_workspace)
-    res["config"] = {"checkpoint": str(args.checkpoint), "tasks": tasks, "episodes": args.episodes, "seed": args.seed,
+    res["config"] = {"checkpoint": str(args.checkpoint), "policies": pols, "tasks": tasks, "episodes": args.episodes,
+                     "seed": args.seed, "seeds": {k: [v[0], v[-1]] for k, v in zip(("agent", "demo"), eval_seeds(args.seed, args.episodes))},
                      "demo_embodiments": embs, "conditions": conds, "camera_jitter": args.camera_jitter,
                      "lighting_jitter": args.lighting_jitter, "max_steps": args.max_steps,
                      "outside_workspace": args.outside_workspace,
                      "command": "vivla " + " ".join(sys.argv[1:]), "wall_s": round(time.time() - t0, 1),
-                     "checkpoint_meta": {k: policy.meta.get(k) for k in ("step", "git_revision", "command", "data")}}
+                     "checkpoint_meta": meta}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "eval.json").write_text(json.dumps(res, indent=1))
@@ -329,7 +454,7 @@ def main(args) -> int:
         plot(res, Path(args.plot) if args.plot else out / "eval.png",
              title=f"vivla eval ({args.episodes} ep/cell, cam {args.camera_jitter}, light {args.lighting_jitter})")
     if args.json:
-        print(json.dumps({k: res[k] for k in ("cells", "summary", "targets", "config")}, indent=1))
+        print(json.dumps({k: res[k] for k in ("cells", "summary", "targets", "bounds", "config")}, indent=1))
     else:
         print(format_table(res))
     return 0

@@ -14,6 +14,7 @@ from models.vit import ViTConfig
 BACKBONES = ("inhouse", "qwen2_5_vl")
 DECODINGS = ("parallel", "autoregressive")
 NORMALIZATIONS = ("meanstd", "minmax")
+TEXT_ENCODERS = ("bytes", "words")
 
 
 def _tiny_vision() -> ViTConfig:
@@ -48,8 +49,8 @@ class ViVLAConfig:
     use_proprio: bool = True  # feed the joint positions to the model (False: images only; BC's "copycat" cure)
     action_mode: str = "absolute"  # "absolute" joint targets, or "delta": targets minus the current joints (predicted)
     # ---------------------------------------------------------------- language
-    text_encoder: str = "bytes"  # "bytes": byte-level tokenizer + embedding (pluggable, see models.policy.text)
-    max_text_len: int = 32  # instruction tokens kept (bytes after BOS), longer text is cut
+    text_encoder: str = "words"  # "words": word-level tokens, never merges two suite instructions; "bytes": old ckpts
+    max_text_len: int = 32  # tokens kept incl. BOS ("words": word tokens, "bytes": bytes); longer text is cut
     # ---------------------------------------------------------------- training objectives
     decoding: str = "parallel"  # "parallel" (Eq. 7, no leakage) or "autoregressive" (Table V(d) baseline)
     mask_time_max: float = 0.5  # temporal masking ratio drawn from U[0, this] per batch in training
@@ -78,8 +79,8 @@ class ViVLAConfig:
             raise ValueError(f"decoding must be one of {DECODINGS}, got {self.decoding!r}")
         if self.normalization not in NORMALIZATIONS:
             raise ValueError(f"normalization must be one of {NORMALIZATIONS}, got {self.normalization!r}")
-        if self.text_encoder != "bytes":
-            raise ValueError(f"text_encoder must be 'bytes' (others plug in via models.policy.text), "
+        if self.text_encoder not in TEXT_ENCODERS:
+            raise ValueError(f"text_encoder must be one of {TEXT_ENCODERS} (others plug in via models.policy.text), "
                              f"got {self.text_encoder!r}")
         if self.dim % self.heads != 0:
             raise ValueError(f"dim {self.dim} is not a multiple of heads {self.heads}")

@@ -34,7 +34,7 @@ from .encoders import DemoEncoder, FrameEncoder, ObservationEncoder
 from .heads import ActionDecoder, mlp
 from .lora import apply_lora, lora_parameters
 from .sequence import Sequence, attention_mask
-from .text import ByteTextEncoder
+from .text import make_text_encoder
 from .vocab import Vocab
 
 KINDS = ("demo_lat", "agent_lat", "act")
@@ -118,7 +118,8 @@ class ViVLA(nn.Module):
         self.frames = FrameEncoder(cfg)  # shared by demo frames and both cameras
         self.demo_encoder = DemoEncoder(cfg)
         self.obs_encoder = ObservationEncoder(cfg)
-        self.text = text_encoder if text_encoder is not None else ByteTextEncoder(D, cfg.max_text_len)
+        self.text = (text_encoder if text_encoder is not None
+                     else make_text_encoder(cfg.text_encoder, D, cfg.max_text_len))
         self.text_type = nn.Parameter(torch.randn(D) * 0.02)
         self.special = nn.Embedding(self.vocab.size, D)  # extended vocabulary (see vocab.py)
         self.block_type = nn.Embedding(len(KINDS), D)  # which block a START / query token belongs to

@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from sim_bridge.experts import ArmIK, PlanConfig, Waypoint, densify, plan_task, replannable
+from sim_bridge.experts import ArmIK, DartNoise, PlanConfig, Waypoint, densify, plan_task, replannable, start_offset
 from sim_bridge.robots import urdf_path
 from vivla_ros import constants as C
 from vivla_ros.core.smoothing import Chunk, ChunkExecutor, ExecutorConfig, State
@@ -62,6 +62,14 @@ class ExpertEpisode:
     dt: float
     #: sim step at which the task was first solved (None if never)
     success_step: int | None = None
+    #: names of the scene's objects and targets (the order of ``object_poses``)
+    object_names: tuple[str, ...] = ()
+    #: [T, N, 7] object poses (position m + quaternion wxyz, table frame): supervision / analysis only
+    object_poses: np.ndarray | None = None
+    #: [T, 7] tool-point pose (position m + quaternion wxyz)
+    tcp_pose: np.ndarray | None = None
+    #: [T] the success tracker's stage (task steps done) at each recorded step
+    stage: np.ndarray | None = None
     info: dict = field(default_factory=dict)
 
     @property
@@ -93,6 +101,9 @@ class _Driver:
     def tool_point(self) -> np.ndarray:  # (3,) measured tool point
         raise NotImplementedError
 
+    def tool_quat(self) -> np.ndarray:  # (4,) measured tool orientation, wxyz
+        raise NotImplementedError
+
     def segment_chunk(self, wp: Waypoint, now: float, chunk_id: int) -> Chunk:
         raise NotImplementedError
 
@@ -112,12 +123,16 @@ class _Driver:
 class PandaDriver(_Driver):
     embodiment = "panda"
 
-    def __init__(self, sim, ik_dt: float, kinematics=None, executor_config: ExecutorConfig | None = None):
+    def __init__(self, sim, ik_dt: float, kinematics=None, executor_config: ExecutorConfig | None = None,
+                 start: np.ndarray | None = None):
         super().__init__(sim, ik_dt)
         from vivla_ros.core.kinematics import PandaKinematics
 
         self.kin = kinematics or PandaKinematics()
         self.rot = self.kin.fk(C.Q_HOME).rotation.copy()  # fingers down, as at home
+        if start is not None:  # a randomised start pose: the sim is reset there (same scene)
+            q0 = np.clip(np.asarray(C.Q_HOME) + start, np.asarray(C.Q_MIN) + 0.05, np.asarray(C.Q_MAX) - 0.05)
+            sim.reset(sim.task, sim.seed, layout=sim.layout, start_q=q0)
         st = sim.state()
         self.executor = ChunkExecutor(executor_config or ExecutorConfig(watchdog_timeout_s=0.0))
         self.executor.reset(st.q[:NDOF], sim.time, gripper_width=st.gripper_width)
@@ -127,6 +142,9 @@ class PandaDriver(_Driver):
 
     def tool_point(self) -> np.ndarray:
         return self.sim.tcp_position()
+
+    def tool_quat(self) -> np.ndarray:
+        return _mat_quat(self.sim.data.site_xmat[self.sim._tcp_site])
 
     def segment_chunk(self, wp: Waypoint, now: float, chunk_id: int) -> Chunk:
         import pinocchio as pin
@@ -160,14 +178,14 @@ class PandaDriver(_Driver):
 class UR5Driver(_Driver):
     embodiment = "ur5"
 
-    def __init__(self, sim, ik_dt: float):
+    def __init__(self, sim, ik_dt: float, start: np.ndarray | None = None):
         super().__init__(sim, ik_dt)
         self.ik = ArmIK(str(urdf_path("ur5")), "tool0")
         if tuple(self.ik.joint_names) != tuple(sim.joint_names):
             raise ExpertFailure(f"UR5 joint order differs: URDF {self.ik.joint_names} vs sim {sim.joint_names}")
         self.n = self.ik.nq
-        home = np.array(UR5_HOME)
-        self.rot = self.ik.fk(home)[1]
+        self.rot = self.ik.fk(np.array(UR5_HOME))[1]  # tool orientation of home, kept along the plan
+        home = np.array(UR5_HOME) + (0.0 if start is None else np.asarray(start)[:self.n])
         sim.set_joint_positions(home)
         pad = NDOF - self.n
         cfg = ExecutorConfig(watchdog_timeout_s=0.0, q_min=tuple(self.ik.q_min) + (-1.0,) * pad,
@@ -180,6 +198,9 @@ class UR5Driver(_Driver):
 
     def tool_point(self) -> np.ndarray:
         return self.ik.fk(self.sim.state().q)[0]
+
+    def tool_quat(self) -> np.ndarray:
+        return _mat_quat(self.ik.fk(self.sim.state().q)[1])
 
     def segment_chunk(self, wp: Waypoint, now: float, chunk_id: int) -> Chunk:
         times, pts = densify(self.tool_point_cmd(), wp.pos, wp.duration, self.ik_dt)
@@ -199,12 +220,15 @@ class UR5Driver(_Driver):
 class HandDriver(_Driver):
     embodiment = "allegro_hand"
 
-    def __init__(self, sim, ik_dt: float):
+    def __init__(self, sim, ik_dt: float, start: np.ndarray | None = None):
         super().__init__(sim, ik_dt)
         import mujoco
 
         self._mj = mujoco
         m, d = sim.model, sim.data
+        if start is not None:  # offsets of the arms' joints (rad) become up to 0.4 x as many metres of hand position
+            sim.set_mocap_pose(d.mocap_pos[0] + 0.4 * np.asarray(start)[:3])
+            mujoco.mj_forward(m, d)
         self.tip = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, HAND_TIP_BODY)
         if self.tip < 0:
             raise ExpertFailure(f"allegro scene has no body {HAND_TIP_BODY!r}")
@@ -218,6 +242,9 @@ class HandDriver(_Driver):
 
     def tool_point(self) -> np.ndarray:
         return self.sim.data.xpos[self.tip].copy()
+
+    def tool_quat(self) -> np.ndarray:
+        return self.sim.data.xquat[self.tip].copy()
 
     def segment_chunk(self, wp: Waypoint, now: float, chunk_id: int) -> Chunk:
         times, pts = densify(self.tool_point_cmd(), wp.pos, wp.duration, self.ik_dt)
@@ -242,21 +269,42 @@ class HandDriver(_Driver):
         self.sim.set_mocap_pose(q[:3] - self.offset)
 
 
-def make_driver(sim, ik_dt: float = 0.05) -> _Driver:
-    return {"panda": PandaDriver, "ur5": UR5Driver, "allegro_hand": HandDriver}[sim.embodiment](sim, ik_dt)
+def _mat_quat(mat) -> np.ndarray:
+    import mujoco
+
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, np.asarray(mat, float).reshape(-1))
+    return q
+
+
+def make_driver(sim, ik_dt: float = 0.05, start: np.ndarray | None = None) -> _Driver:
+    """The embodiment's driver; ``start``: a start-pose offset (``sim_bridge.experts.start_offset``, 7 values)."""
+    return {"panda": PandaDriver, "ur5": UR5Driver, "allegro_hand": HandDriver}[sim.embodiment](sim, ik_dt,
+                                                                                              start=start)
 
 
 # ------------------------------------------------------------------------------------------ runner
 def run_expert(sim, record_hz: float = 10.0, image_size: int = 64, cameras: tuple[str, ...] | None = None,
                plan_config: PlanConfig | None = None, tail_s: float = 0.4, ik_dt: float = 0.05,
-               record: bool = True, driver: _Driver | None = None, retries: int = 2) -> ExpertEpisode:
+               record: bool = True, driver: _Driver | None = None, retries: int = 2, start_noise: float = 0.0,
+               dart_noise: float = 0.0, noise_seed: int | None = None) -> ExpertEpisode:
     """Run the scripted expert on ``sim`` (already ``reset`` to the task and seed) and record it.
 
     Raises :class:`ExpertFailure` when planning/IK fails or the sim reports a limit error; an episode that runs
     but does not solve the task comes back with ``success=False``. Touch/push steps that did not succeed are
     planned again from the live object positions up to ``retries`` times (a closed-loop expert).
+
+    Recovery data: ``start_noise`` (rad) starts the embodiment at home + a seeded offset of up to that much per
+    joint (``sim_bridge.experts.start_offset``); ``dart_noise`` (rad; x 0.4 m for the hand) adds a smooth
+    :class:`~sim_bridge.experts.DartNoise` to every executed command while the recorded label stays the expert's
+    own command, so the data holds states off the expert's path with the command that leads back to it.
+    ``noise_seed`` (default: the sim's seed) seeds both.
     """
-    driver = driver or make_driver(sim, ik_dt)
+    nseed = int(sim.seed if noise_seed is None else noise_seed)
+    if driver is None:
+        driver = make_driver(sim, ik_dt, start=start_offset(nseed, NDOF, start_noise) if start_noise > 0 else None)
+    dart = DartNoise(NDOF, dart_noise * (0.4 if isinstance(driver, HandDriver) else 1.0), nseed) \
+        if dart_noise > 0 else None
     ex = driver.executor
     if cameras is None:
         cameras = ("agentview", "wrist") if sim.embodiment == "panda" else ("agentview",)
@@ -273,6 +321,8 @@ def run_expert(sim, record_hz: float = 10.0, image_size: int = 64, cameras: tupl
             plan = plan_task(sim.task, sim.layout, driver.tool_point_cmd(), sim.embodiment, plan_config)
     frames: dict[str, list] = {c: [] for c in cameras}
     qs, fingers, tcps, cmds = [], [], [], []
+    names = tuple(o.spec.name for o in sim.layout.objects)
+    obj_poses, tcp_poses, stages = [], [], []
     tick = 0
     success_step = None
 
@@ -285,11 +335,17 @@ def run_expert(sim, record_hz: float = 10.0, image_size: int = 64, cameras: tupl
             qs.append(driver.joint_pos())
             fingers.append(driver.finger())
             tcps.append(driver.tool_point())
+            tcp_poses.append(np.concatenate([tcps[-1], driver.tool_quat()]))
+            st = sim.state().objects
+            obj_poses.append([np.concatenate(st[n]) for n in names])
+            stages.append(sim.tracker.stage)
         q, dq = ex.update(now)
         if tick % period == 0 and record:
             c = driver.command()
             if c is not None:
                 cmds.append(c)
+        if dart is not None:  # executed = expert command + noise; the recorded label stays the expert's
+            q = q + dart(now)
         driver.apply(q, dq)
         sim.step(1)
         tick += 1
@@ -337,5 +393,9 @@ def run_expert(sim, record_hz: float = 10.0, image_size: int = 64, cameras: tupl
     return ExpertEpisode(task=sim.task.name, seed=int(sim.seed), embodiment=sim.embodiment, success=success,
                          images=images, joint_pos=np.asarray(qs, np.float32), gripper=np.asarray(fingers, np.float32),
                          tcp=np.asarray(tcps, np.float32), commands=np.asarray(cmds, np.float32) if cmds else None,
-                         dt=period * C.CONTROL_PERIOD_S, success_step=success_step,
-                         info={"plan": labels, "ticks": tick})
+                         dt=period * C.CONTROL_PERIOD_S, success_step=success_step, object_names=names,
+                         object_poses=np.asarray(obj_poses, np.float32).reshape(len(obj_poses), len(names), 7),
+                         tcp_pose=np.asarray(tcp_poses, np.float32).reshape(-1, 7),
+                         stage=np.asarray(stages, np.int8),
+                         info={"plan": labels, "ticks": tick, "start_noise": start_noise, "dart_noise": dart_noise,
+                               "noise_seed": nseed})

@@ -69,11 +69,13 @@ class EpisodeResult:
     task: str
     seed: int
     success: bool
+    #: the task the demo shows was done (== success unless the demo shows another task: ``wrong_demo``)
+    followed_demo: bool = False
     #: policy action steps elapsed (sim time x action rate)
-    steps: int
-    sim_time_s: float
+    steps: int = 0
+    sim_time_s: float = 0.0
     #: policy calls
-    chunks: int
+    chunks: int = 0
     #: chunks refused by the validator (with the last reason)
     rejected: int = 0
     #: chunks the validator shortened (SafetyConfig.outside_workspace="truncate")
@@ -103,22 +105,37 @@ def observation(sim, image_size: int) -> dict:
 
 
 def run_episode(policy, task, seed: int, demo_frames: np.ndarray | None, instruction: str | None,
-                sim=None, config: RolloutConfig | None = None, demo_key: str | None = None) -> EpisodeResult:
+                sim=None, config: RolloutConfig | None = None, demo_key: str | None = None,
+                demo_task=None, start_q=None) -> EpisodeResult:
     """One episode of ``policy`` on ``task`` (name or TaskSpec) in the layout of ``seed``.
 
     ``demo_frames``: uint8 [T, H, W, 3] expert video or None (instruction only); ``instruction``: text or None.
     ``sim``: a FrankaSim to reuse (it is reset), else one is built.
+    ``demo_task``: the task the demo shows when it is not ``task`` (the ``wrong_demo`` condition; it must be valid
+    in the same layout): a second tracker follows it (``EpisodeResult.followed_demo``) and the episode also ends
+    once it is done. ``start_q``: the arm's 7 start joints (default home).
+    A policy with a ``begin_episode(sim, task)`` method (the privileged ``bounds.ExpertPolicy``) is told the
+    task the demo shows (else ``task``) after the reset.
     """
     from sim_bridge.sim import FrankaSim
-    from sim_bridge.tasks import get_task
+    from sim_bridge.tasks import SuccessTracker, get_task
     from vivla_ros.core.kinematics import PandaKinematics
 
     cfg = config or RolloutConfig()
     spec = get_task(task) if isinstance(task, str) else task
+    shown = spec if demo_task is None else (get_task(demo_task) if isinstance(demo_task, str) else demo_task)
     t_wall = time.perf_counter()
     if sim is None:
         sim = FrankaSim(spec, seed)
-    sim.reset(spec, seed)
+    sim.reset(spec, seed, start_q=start_q)
+    follow = SuccessTracker(shown) if shown is not spec else None
+    if follow is not None:
+        missing = [o.name for o in shown.objects if not sim.layout.has(o.name)]
+        if missing:
+            raise ValueError(f"demo task {shown.name!r} is not valid in the layout of {spec.name!r} seed {seed}: "
+                             f"no {missing}")
+    if hasattr(policy, "begin_episode"):
+        policy.begin_episode(sim, shown)
     kin, guard_kin = PandaKinematics(), PandaKinematics()
     validator = ChunkValidator(cfg.safety, kin)
     ex = ChunkExecutor(cfg.executor, guard=WorkspaceGuard(guard_kin, cfg.safety, cfg.executor.safety_factor))
@@ -165,13 +182,16 @@ def run_episode(policy, task, seed: int, demo_frames: np.ndarray | None, instruc
             qm.append(sim.data.qpos[:NDOF].copy())
         if sim.error:
             break
-        if sim.tracker.success:
-            success = True
+        if follow is not None and tick % sim.config.success_period_steps == 0:
+            follow.update(sim)
+        if sim.tracker.success or (follow is not None and follow.success):
+            success = success or sim.tracker.success
             if cfg.stop_on_success:
                 break
     success = success or bool(sim.task_success())
+    followed = bool(follow.update(sim)) if follow is not None else success
     lat_a = np.asarray(lat) if lat else np.zeros(1)
-    return EpisodeResult(task=spec.name, seed=int(seed), success=success, steps=int(math.ceil(tick / step_ticks)),
+    return EpisodeResult(task=spec.name, seed=int(seed), success=success, followed_demo=followed, steps=int(math.ceil(tick / step_ticks)),
                          sim_time_s=tick * C.CONTROL_PERIOD_S, chunks=n_chunks, rejected=rejected, truncated=truncated,
                          last_rejection=last_rej, sim_error=sim.error, latency_ms_mean=float(lat_a.mean()),
                          latency_ms_max=float(lat_a.max()), progress=float(sim.tracker.progress()),
