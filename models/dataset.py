@@ -55,6 +55,8 @@ class Demo:
     joint_pos: np.ndarray  # float32 [T, n]
     gripper: np.ndarray  # float32 [T]
     actions: np.ndarray | None  # float32 [T, 8] (panda)
+    #: seen tasks valid in this demo's layout (datagen's ``scene_tasks``; () for older data)
+    scene_tasks: tuple[str, ...] = ()
 
     @property
     def length(self) -> int:
@@ -100,7 +102,8 @@ def load_demos(root: str | os.PathLike, embodiments: tuple[str, ...] | None = No
                                 wrist=obs["wrist"][()] if "wrist" in obs else None,
                                 joint_pos=obs["joint_pos"][()].astype(np.float32),
                                 gripper=obs["gripper"][()].astype(np.float32),
-                                actions=g["actions"][()].astype(np.float32) if "actions" in g else None))
+                                actions=g["actions"][()].astype(np.float32) if "actions" in g else None,
+                                scene_tasks=tuple(json.loads(a["scene_tasks"])) if "scene_tasks" in a else ()))
     return out
 
 
@@ -205,6 +208,15 @@ class PolicyDataset(torch.utils.data.Dataset):
             if expert_embodiments and d.embodiment not in expert_embodiments:
                 continue
             self.experts.setdefault(d.task, {}).setdefault(d.embodiment, []).append(i)
+        alone = [a for a in self.agents if not any(self.demos[j].seed != self.demos[a].seed
+                                                  for lst in self.experts.get(self.demos[a].task, {}).values()
+                                                  for j in lst)]
+        if alone:  # a task recorded once has no expert video from another layout: its agent steps cannot pair
+            print(f"PolicyDataset: {len(alone)} of {len(self.agents)} agent demos have no expert demo of their task "
+                  f"in another layout and are left out (record more episodes per task)")
+            self.agents = [a for a in self.agents if a not in set(alone)]
+            if not self.agents:
+                raise ValueError(f"{root}: no agent demo has an expert demo of its task in another layout")
         index = [(a, t) for a in self.agents for t in range(self.demos[a].length)]
         perm = np.random.default_rng(self.seed).permutation(len(index))
         self.index = [index[j] for j in perm]
@@ -279,11 +291,33 @@ class PolicyDataset(torch.utils.data.Dataset):
         cands = [j for j in by_emb[emb] if self.demos[j].seed != a.seed]
         return cands[int(rng.integers(len(cands)))]
 
+    def swap_expert(self, agent: int, rng: np.random.Generator) -> int | None:
+        """An expert demo of ANOTHER task that is valid in the agent's layout (its ``scene_tasks``), preferably
+        from another layout; None if the dataset has none (the ``demo_swap_sensitivity`` gate)."""
+        a = self.demos[agent]
+        others = [t for t in a.scene_tasks if t != a.task and t in self.experts]
+        if not others:
+            return None
+        task = others[int(rng.integers(len(others)))]
+        cands = [j for lst in self.experts[task].values() for j in lst]
+        away = [j for j in cands if self.demos[j].seed != a.seed]
+        pool = away or cands
+        return pool[int(rng.integers(len(pool)))]
+
+    def episode_starts(self) -> list[int]:
+        """Sample indices of the first step (t = 0) of every agent episode, in index order."""
+        return [i for i, (_, t) in enumerate(self.index) if t == 0]
+
     def __getitem__(self, i: int) -> dict:
+        return self.sample(i)
+
+    def sample(self, i: int, expert: int | None = None, instruction: bool | None = None) -> dict:
+        """Sample ``i``; ``expert`` overrides the paired demo (a demo index), ``instruction`` forces the instruction
+        on (True) or off (False) instead of the ``p_drop_instruction`` draw."""
         a, t = self.index[i]
         rng = np.random.default_rng([self.seed, i, self.epoch])
         ag = self.demos[a]
-        e = self.pick_expert(a, rng)
+        e = self.pick_expert(a, rng) if expert is None else int(expert)
         ex = self.demos[e]
         idx = resample_indices(ex.length, self.demo_frames)
         if len(idx) < self.demo_frames:  # short demo: repeat the last frame (fixed T in a batch)
@@ -298,7 +332,7 @@ class PolicyDataset(torch.utils.data.Dataset):
         else:
             dl = np.zeros((self.demo_frames - 1, lz), np.int64)
             al = np.zeros(lz, np.int64)
-        drop = rng.random() < self.p_drop_instruction
+        drop = rng.random() < self.p_drop_instruction if instruction is None else not instruction
         return {
             "demo_frames": ex.agentview[idx],  # uint8 [n, H, W, 3]
             "demo_latents": dl.astype(np.int64),  # [n-1, l_z]

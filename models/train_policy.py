@@ -52,6 +52,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lora-rank", type=int, default=8)
     p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
     p.add_argument("--eval-samples", type=int, default=64, help="held-out samples evaluated at the end (0 = none)")
+    p.add_argument("--gate-samples", type=int, default=32,
+                   help="held-out samples for the demo-use gates logged at every --ckpt-every (0 = only at the end)")
     p.add_argument("--max-minutes", type=float, default=0.0,
                    help="stop after this wall time, checkpoint and evaluate as at the last step (0 = off)")
     p.add_argument("--val-fraction", type=float, default=0.1,
@@ -110,9 +112,18 @@ def load_optimizer(opt, directory: Path) -> None:
 
 
 # ------------------------------------------------------------------------------------------------ evaluation
+#: below this demo_swap_sensitivity (rad, mean over the chunk's joints) a policy is taken as not reading the video
+SWAP_SENSITIVITY_MIN = 1e-3
+
+
 def evaluate(model, dataset, device, batch_size: int = 16, max_samples: int = 128) -> dict:
-    """Held-out metrics with the model's own decoding (START-predicted block lengths): action error in joint units
-    with the demo and with the demo removed, latent-action accuracy, progress error."""
+    """Held-out metrics with the model's own decoding (START-predicted block lengths).
+
+    Action error (joint units) with the demo and the instruction (``eval_action_mae``), with the demo only
+    (``_no_instruction``: the primary one-shot input), the instruction only (``_no_demo``) and neither
+    (``_no_demo_no_instruction``); latent-action accuracy; progress error. On a ``PolicyDataset`` also the gates
+    that show demo use (``demo_gates``).
+    """
     import torch
 
     from models.policy.data import collate, to_model
@@ -121,16 +132,26 @@ def evaluate(model, dataset, device, batch_size: int = 16, max_samples: int = 12
     model.eval()
     n = min(len(dataset), max_samples)
     sums: dict = {}
+    sample = getattr(dataset, "sample", None)
     with torch.no_grad():
         for i in range(0, n, batch_size):
-            inp, tg = to_model(collate([dataset[j] for j in range(i, min(n, i + batch_size))]), device)
+            ids = range(i, min(n, i + batch_size))
+            batch = [sample(j, instruction=True) if sample else dataset[j] for j in ids]
+            inp, tg = to_model(collate(batch), device)
             b = inp.batch
             full = model.decode(inp)
+            saved = inp.instruction
+            inp.instruction = [None] * b
+            no_instr = model.decode(inp)
             inp.demo = inp.demo_time = inp.demo_len = None
+            neither = model.decode(inp)
+            inp.instruction = saved
             nodemo = model.decode(inp)
             rows = {
                 "eval_action_mae": (full.actions - tg.actions).abs().mean().item(),
+                "eval_action_mae_no_instruction": (no_instr.actions - tg.actions).abs().mean().item(),
                 "eval_action_mae_no_demo": (nodemo.actions - tg.actions).abs().mean().item(),
+                "eval_action_mae_no_demo_no_instruction": (neither.actions - tg.actions).abs().mean().item(),
                 "eval_progress_mae": (full.progress - tg.progress).abs().mean().item(),
             }
             for name, dec in (("eval_agent_latent_acc", full), ("eval_agent_latent_acc_no_demo", nodemo)):
@@ -141,9 +162,68 @@ def evaluate(model, dataset, device, batch_size: int = 16, max_samples: int = 12
             for k, v in rows.items():
                 sums[k] = sums.get(k, 0.0) + v * b
             sums["_n"] = sums.get("_n", 0) + b
-    model.train(was)
     cnt = sums.pop("_n")
-    return {k: v / cnt for k, v in sums.items()}
+    out = {k: v / cnt for k, v in sums.items()}
+    if sample is not None and hasattr(dataset, "swap_expert"):
+        out.update(demo_gates(model, dataset, device, batch_size, max_samples))
+    model.train(was)
+    return out
+
+
+def demo_gates(model, dataset, device, batch_size: int = 16, max_samples: int = 128) -> dict:
+    """Offline gates that tell whether the policy reads the demo (held-out layouts, no instruction):
+
+    * ``demo_swap_sensitivity``: mean |change| of the predicted chunk (rad, 7 joints) when the demo is swapped for
+      the demo of another task valid in the same agent layout; ``demo_swap_pairs`` samples had such a demo.
+      Near zero (< SWAP_SENSITIVITY_MIN) -> ``reads_demo`` False: the policy ignores the video.
+    * ``first_chunk_direction_error_deg``: at t = 0 of each held-out episode, the angle between the predicted and
+      the expert chunk's joint-space heading (last target - current joints), with the demo and no instruction.
+    """
+    import numpy as np
+    import torch
+
+    from models.policy.data import collate, to_model
+
+    rng = np.random.default_rng(12345)
+    pairs = []
+    for j in range(min(len(dataset), max_samples)):
+        e = dataset.swap_expert(dataset.index[j][0], rng)
+        if e is not None:
+            pairs.append((j, e))
+    out: dict = {"demo_swap_pairs": len(pairs)}
+    with torch.no_grad():
+        diffs = []
+        for i in range(0, len(pairs), batch_size):
+            chunk = pairs[i:i + batch_size]
+            a, _ = to_model(collate([dataset.sample(j, instruction=False) for j, _ in chunk]), device)
+            b, _ = to_model(collate([dataset.sample(j, expert=e, instruction=False) for j, e in chunk]), device)
+            diffs.append((model.decode(a).actions - model.decode(b).actions)[..., :7].abs().mean((1, 2)))
+        if diffs:
+            out["demo_swap_sensitivity"] = float(torch.cat(diffs).mean())
+            out["reads_demo"] = bool(out["demo_swap_sensitivity"] >= SWAP_SENSITIVITY_MIN)
+        starts = dataset.episode_starts()[:max_samples]
+        angles = []
+        for i in range(0, len(starts), batch_size):
+            inp, tg = to_model(collate([dataset.sample(j, instruction=False) for j in starts[i:i + batch_size]]),
+                               device)
+            pred = model.decode(inp).actions
+            q0 = inp.proprio[:, :7]
+            u, v = pred[:, -1, :7] - q0, tg.actions[:, -1, :7] - q0
+            cos = (u * v).sum(-1) / (u.norm(dim=-1) * v.norm(dim=-1)).clamp_min(1e-9)
+            angles.append(torch.rad2deg(torch.arccos(cos.clamp(-1, 1))))
+        if angles:
+            out["first_chunk_direction_error_deg"] = float(torch.cat(angles).mean())
+            out["first_chunk_episodes"] = len(starts)
+    if out.get("reads_demo") is False:
+        print(f"vivla train policy: WARNING demo_swap_sensitivity {out['demo_swap_sensitivity']:.2e} rad < "
+              f"{SWAP_SENSITIVITY_MIN}: swapping the demo for another task's barely changes the chunk; "
+              f"the policy is not reading the video", file=sys.stderr)
+    return out
+
+
+#: metrics plotted into <out>/curves.png (training loss and the held-out gates)
+CURVES = ("loss", "loss_action", "eval_action_mae", "eval_action_mae_no_instruction",
+          "eval_action_mae_no_demo_no_instruction", "demo_swap_sensitivity", "first_chunk_direction_error_deg")
 
 
 # ------------------------------------------------------------------------------------------------ main
@@ -231,11 +311,28 @@ def main(args) -> int:
             "p_drop_instruction": args.p_drop_instruction, "aug_shift": args.aug_shift,
             "init": meta_before.get("init") if args.resume else (init_provenance(args.init) if args.init else None)}
 
+    held_out = None
+    if args.eval_samples > 0 or args.gate_samples > 0:
+        if args.data == "synthetic":
+            held_out = open_dataset(args.data, cfg, max(args.eval_samples, args.gate_samples), args.seed + 1)
+        elif split == "train":  # the held-out agent layouts (same demos in memory, same latent cache)
+            held_out = open_dataset(args.data, cfg, args.eval_samples, args.seed, "val", args.val_fraction, 0.0,
+                                    demos=dataset.demos)
+        else:
+            held_out = dataset
+
     def checkpoint(step: int) -> None:
         m = dict(meta, step=step)
         for d in (out / f"step_{step:06d}", last) if step % args.ckpt_every == 0 else (last,):
             save_policy(model, d, m)
             save_optimizer(opt, d / "optimizer", step)
+
+    def gates(step: int, log) -> None:
+        if held_out is None or args.gate_samples <= 0:
+            return
+        ev = evaluate(model, held_out, args.device, args.batch_size, args.gate_samples)
+        log.write(json.dumps(dict(ev, step=step, kind="gate")) + "\n")
+        log.flush()
 
     try:
         from tqdm import tqdm
@@ -270,6 +367,7 @@ def main(args) -> int:
                     bar.set_postfix(loss=f"{m['loss']:.3f}")
                 if step % args.ckpt_every == 0:
                     checkpoint(step)
+                    gates(step, log)
                 if args.max_minutes > 0 and time.time() - t0 > 60 * args.max_minutes:
                     print(f"vivla train policy: --max-minutes {args.max_minutes} reached at step {step}", file=sys.stderr)
                     args.steps = step  # ends both loops; the final checkpoint + evaluation follow
@@ -278,18 +376,17 @@ def main(args) -> int:
         bar.close()
     summary = {"step": step, "loss": m["loss"] if step > start_step else None, "out": str(out)}
     if args.eval_samples > 0:
-        if args.data == "synthetic":
-            held_out = open_dataset(args.data, cfg, args.eval_samples, args.seed + 1)
-        elif split == "train":  # the held-out agent layouts (same demos in memory, same latent cache)
-            held_out = open_dataset(args.data, cfg, args.eval_samples, args.seed, "val", args.val_fraction, 0.0,
-                                    demos=dataset.demos)
-        else:
-            held_out = dataset
         ev = evaluate(model, held_out, args.device, args.batch_size, args.eval_samples)
         summary.update(ev)
         meta["eval"] = ev
         with open(out / "metrics.jsonl", "a") as log:
             log.write(json.dumps(dict(ev, step=step, kind="eval")) + "\n")
     checkpoint(step)
+    try:
+        from models.train_common import plot_curves
+
+        plot_curves(out / "metrics.jsonl", out / "curves.png", CURVES, "policy: training loss and held-out gates")
+    except Exception as exc:  # noqa: BLE001 - a plot never fails a training run
+        print(f"vivla train policy: curves.png not written: {exc}", file=sys.stderr)
     print(json.dumps(summary))
     return 0

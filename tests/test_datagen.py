@@ -66,6 +66,10 @@ def test_datagen_dataset_and_readers(tmp_path):
         assert g["obs/agentview"].shape == (T, 32, 32, 3) and g["obs/wrist"].shape == (T, 32, 32, 3)
         assert g["actions"].shape == (T, 8) and g["obs/joint_pos"].shape == (T, 7)
         assert [n.decode() for n in h["mask/panda"][()]] == [panda]
+        names = json.loads(g.attrs["object_names"])
+        assert g["obs/object_poses"].shape == (T, len(names), 7) and g["obs/tcp_pose"].shape == (T, 7)
+        assert g["obs/stage"][-1] == 1 and "touch_red" in json.loads(g.attrs["scene_tasks"])
+        assert {o["name"] for o in json.loads(g.attrs["layout"])} == set(names)
     stats = json.loads((out / "stats.json").read_text())
     a = stats["actions"]
     assert len(a["mean"]) == len(a["std"]) == len(a["min"]) == len(a["max"]) == 8
@@ -149,3 +153,28 @@ def test_validation_split_is_stable_and_sized():
     moved = Demo("t0/demo_99999", demos[0].task, "", "panda", demos[0].seed, z, None, demos[0].joint_pos,
                  demos[0].gripper, None)
     assert is_validation(moved, 0.1) == is_validation(demos[0], 0.1)
+
+
+def test_recovery_data_start_pose_dart_and_per_step_labels():
+    """Start offsets move the start pose off home; DART noise moves the executed command while the recorded label
+    stays the expert's; per step the object poses, TCP pose and the tracker's stage are recorded."""
+    from vivla_ros import constants as C
+
+    sim = FrankaSim("touch_blue", 11)
+    clean = run_expert(sim, image_size=32)
+    sim.reset("touch_blue", 11)
+    noisy = run_expert(sim, image_size=32, start_noise=0.15, dart_noise=0.02)
+    assert clean.success and noisy.success and sim.error is None
+    assert np.abs(clean.joint_pos[0] - np.asarray(C.Q_HOME)).max() < 1e-3
+    off = np.abs(noisy.joint_pos[0] - np.asarray(C.Q_HOME))
+    assert 0.01 < off.max() <= 0.15 + 1e-3
+    # DART: measured joints depart from the labelled commands by more than tracking lag alone
+    lag_clean = np.abs(clean.actions[:-1, :7] - clean.joint_pos[1:]).mean()
+    lag_noisy = np.abs(noisy.actions[:-1, :7] - noisy.joint_pos[1:]).mean()
+    assert lag_noisy > 1.5 * lag_clean
+    T = noisy.length
+    names = noisy.object_names
+    assert "blue_cube" in names and noisy.object_poses.shape == (T, len(names), 7)
+    assert noisy.tcp_pose.shape == (T, 7) and np.allclose(np.linalg.norm(noisy.tcp_pose[:, 3:], axis=1), 1, atol=1e-4)
+    assert noisy.stage[0] == 0 and noisy.stage[-1] == 1 and np.all(np.diff(noisy.stage) >= 0)
+    sim.close()

@@ -65,30 +65,59 @@ def test_eval_cli_json_schema(tiny_checkpoint, tmp_path, capsys):
     assert eval_cli.main(args) == 0
     out = json.loads(capsys.readouterr().out)
     cells = out["cells"]
-    assert len(cells) == 7  # demo x 3 embodiments, no_instruction x 3, no_demo x 1
-    keys = {"task", "split", "condition", "demo_embodiment", "episodes", "successes", "success_rate", "ci95"}
+    assert len(cells) == 10  # (no_instruction, demo, wrong_demo) x 3 embodiments + no_demo x 1
+    keys = {"policy", "task", "split", "family", "condition", "demo_embodiment", "episodes", "successes",
+            "success_rate", "ci95", "followed_demo", "followed_ci95"}
     for c in cells:
         assert keys <= set(c)
         assert c["task"] == "touch_red" and c["split"] == "seen" and c["episodes"] == 1
         assert 0.0 <= c["ci95"][0] <= c["success_rate"] <= c["ci95"][1] <= 1.0
+        assert 0.0 <= c["followed_ci95"][0] <= c["followed_demo"] <= c["followed_ci95"][1] <= 1.0
     assert {(c["condition"], c["demo_embodiment"]) for c in cells} == (
-        {(k, e) for k in ("demo", "no_instruction") for e in ("panda", "ur5", "allegro_hand")} | {("no_demo", "none")})
+        {(k, e) for k in ("demo", "no_instruction", "wrong_demo") for e in ("panda", "ur5", "allegro_hand")}
+        | {("no_demo", "none")})
     assert (tmp_path / "eval.png").stat().st_size > 1000
-    assert json.loads((tmp_path / "eval.json").read_text())["cells"] == cells
+    saved = json.loads((tmp_path / "eval.json").read_text())
+    assert saved["cells"] == cells
+    wrong = [e for e in saved["episodes"] if e["condition"] == "wrong_demo"]
+    assert wrong and all(e["demo_task"] not in (None, "touch_red") for e in wrong)  # another task, same layout
     t = out["targets"]
-    assert t["seen_demo"]["value"] == cells[0]["success_rate"] and t["seen_demo"]["min"] == 0.7
-    assert t["unseen_demo"]["met"] is None  # no unseen task was run
+    primary = next(c for c in cells if (c["condition"], c["demo_embodiment"]) == ("no_instruction", "panda"))
+    assert t["seen_one_shot"]["value"] == primary["success_rate"] and t["seen_one_shot"]["min"] == 0.7
+    assert t["unseen_one_shot"]["met"] is None  # no unseen task was run
+
+
+def test_expert_and_hold_bounds_through_the_rollout_loop(tmp_path, capsys):
+    """The scripted expert, as a policy through the validator + Ruckig + sim, does the task the demo shows (in
+    wrong_demo: the other one); holding still does nothing."""
+    p = argparse.ArgumentParser()
+    eval_cli.add_arguments(p)
+    args = p.parse_args(["--policy", "expert,hold", "--tasks", "touch_blue", "--episodes", "1",
+                         "--demo-embodiment", "panda", "--conditions", "no_instruction,wrong_demo",
+                         "--out", str(tmp_path), "--json", "--no-progress", "--plot", "none"])
+    assert eval_cli.main(args) == 0
+    out = json.loads(capsys.readouterr().out)
+    cell = {(c["policy"], c["condition"]): c for c in out["cells"]}
+    assert cell[("expert", "no_instruction")]["successes"] == 1
+    assert cell[("expert", "wrong_demo")]["followed"] == 1 and cell[("expert", "wrong_demo")]["successes"] == 0
+    assert cell[("hold", "no_instruction")]["successes"] == 0 and cell[("hold", "wrong_demo")]["followed"] == 0
+    b = out["bounds"]
+    assert b["expert_touch_panda"]["value"] == 1.0 and b["expert_touch_panda"]["met"]
+    assert b["hold_touch_panda"]["value"] == 0.0
 
 
 def test_targets_from_pooled_rows():
     def row(split, cond, emb, rate):
-        return {"split": split, "condition": cond, "demo_embodiment": emb, "episodes": 10, "success_rate": rate}
+        return {"policy": "checkpoint", "split": split, "family": "all", "condition": cond, "demo_embodiment": emb,
+                "episodes": 10, "success_rate": rate, "followed_demo": rate}
 
-    summary = [row("seen", "demo", "panda", 0.8), row("seen", "demo", "ur5", 0.75), row("seen", "demo", "allegro_hand", 0.5),
-               row("unseen", "demo", "panda", 0.5), row("unseen", "no_demo", "none", 0.3),
-               row("unseen", "demo", "ur5", 0.45), row("unseen", "demo", "allegro_hand", 0.5)]
+    c = "no_instruction"
+    summary = [row("seen", c, "panda", 0.8), row("seen", c, "ur5", 0.75), row("seen", c, "allegro_hand", 0.5),
+               row("unseen", c, "panda", 0.5), row("unseen", "no_demo", "none", 0.3),
+               row("unseen", c, "ur5", 0.45), row("unseen", c, "allegro_hand", 0.5),
+               row("unseen", "wrong_demo", "panda", 0.45)]
     t = eval_cli.check_targets(summary)
-    assert t["seen_demo"]["met"] and t["unseen_demo"]["met"]
+    assert t["seen_one_shot"]["met"] and t["unseen_one_shot"]["met"] and t["unseen_wrong_demo_followed"]["met"]
     assert t["unseen_gain_over_no_demo"]["value"] == pytest.approx(0.2) and t["unseen_gain_over_no_demo"]["met"] is False
     assert t["cross_embodiment_ur5"]["value"] == pytest.approx(0.05) and t["cross_embodiment_ur5"]["met"]
     assert t["cross_embodiment_allegro_hand"]["value"] == pytest.approx(0.3) and not t["cross_embodiment_allegro_hand"]["met"]
@@ -98,9 +127,25 @@ def test_targets_from_pooled_rows():
         {"cells": [], "summary": [], "targets": t})
 
 
+def test_eval_seeds_never_overlap_training():
+    from sim_bridge.tasks import EVAL_SEED_MIN, check_seeds
+
+    agent, demo = eval_cli.eval_seeds(0, 10)
+    assert min(agent + demo) >= EVAL_SEED_MIN and not set(agent) & set(demo)
+    with pytest.raises(ValueError, match="eval seeds"):
+        eval_cli.eval_seeds(-1, 10)
+    with pytest.raises(ValueError, match="train seeds"):
+        check_seeds([EVAL_SEED_MIN], "train")
+    from vivla_ros.datagen_cli import episode_seed
+
+    assert episode_seed(8_999, "allegro_hand", 29_999) < EVAL_SEED_MIN  # the largest datagen seed
+
+
 def test_eval_cli_bad_arguments(tiny_checkpoint, tmp_path):
     p = argparse.ArgumentParser()
     eval_cli.add_arguments(p)
     assert eval_cli.main(p.parse_args(["--checkpoint", str(tiny_checkpoint), "--tasks", "nope"])) == 2
     assert eval_cli.main(p.parse_args(["--checkpoint", str(tmp_path / "missing")])) == 2
     assert eval_cli.main(p.parse_args(["--checkpoint", str(tiny_checkpoint), "--camera-jitter", "2"])) == 2
+    assert eval_cli.main(p.parse_args(["--checkpoint", str(tiny_checkpoint), "--seed", "-5"])) == 2
+    assert eval_cli.main(p.parse_args(["--policy", "oracle"])) == 2

@@ -452,10 +452,14 @@ def test_train_cli_checkpoints_metrics_and_resume(tmp_path):
     argv[argv.index("4")] = "6"
     assert train_policy.main(p.parse_args(argv + ["--resume"])) == 0
     rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
-    train = [r for r in rows if r.get("kind") != "eval"]
+    train = [r for r in rows if "kind" not in r]
     evals = [r for r in rows if r.get("kind") == "eval"]
+    gates = [r for r in rows if r.get("kind") == "gate"]
     assert [r["step"] for r in train] == [2, 4, 6] and all(np.isfinite(r["loss"]) for r in train)
     assert [r["step"] for r in evals] == [4, 6] and all(np.isfinite(r["eval_action_mae"]) for r in evals)
+    assert [r["step"] for r in gates] == [2, 4, 6]  # held-out gates at every checkpoint, for the curves
+    assert all(np.isfinite(r["eval_action_mae_no_demo_no_instruction"]) for r in gates + evals)
+    assert (tmp_path / "curves.png").stat().st_size > 1000
     assert json.loads((tmp_path / "last" / "config.json").read_text())["meta"]["step"] == 6
     # a warm start records where it started (and a resume of it keeps that record)
     warm = tmp_path / "warm"
@@ -520,3 +524,39 @@ def test_paper_preset_builds_and_runs():
     inp, _ = batch(1, img_size=64)
     dec = model.decode(inp, counts={"demo_lat": 16, "agent_lat": 4, "act": cfg.chunk_size})
     assert dec.actions.shape == (1, cfg.chunk_size, 8)
+
+
+def test_demo_gates_on_a_multi_task_layout(tmp_path):
+    """The held-out gates: demo swapped for another task's demo valid in the same layout, first-chunk heading."""
+    from models import train_policy
+    from models.dataset import Demo, PolicyDataset
+    from vivla_ros import constants as C
+
+    rng = np.random.default_rng(0)
+    S = small_cfg().vision.img_size
+
+    def demo(task, emb, seed, scene, T=12):
+        img = rng.integers(0, 255, (T, S, S, 3), dtype=np.uint8)
+        q = (np.asarray(C.Q_HOME) + np.cumsum(rng.normal(0, 0.01, (T, 7)), 0)).astype(np.float32)
+        acts = np.concatenate([q, np.full((T, 1), 0.02, np.float32)], 1) if emb == "panda" else None
+        return Demo(f"{task}/demo_{seed}", task, f"touch the {task} cube", emb, seed, img,
+                    img if emb == "panda" else None, q, np.full(T, 0.02, np.float32), acts, scene_tasks=scene)
+
+    scene = ("a", "b")
+    demos = [demo("a", "panda", 1, scene), demo("b", "panda", 1, scene), demo("a", "ur5", 2, scene),
+             demo("b", "ur5", 3, scene)]
+    ds = PolicyDataset(tmp_path, chunk_size=small_cfg().chunk_size, demo_frames=4, demos=demos, p_drop_instruction=0.0)
+    model = ViVLA(small_cfg())
+    model.set_normalization(torch.randn(32, 8) * 0.1 + torch.tensor(list(C.Q_HOME) + [0.02]),
+                            torch.randn(32, 8) * 0.1 + torch.tensor(list(C.Q_HOME) + [0.02]))
+    ev = train_policy.evaluate(model, ds, "cpu", batch_size=4, max_samples=8)
+    for k in ("eval_action_mae", "eval_action_mae_no_instruction", "eval_action_mae_no_demo",
+              "eval_action_mae_no_demo_no_instruction", "demo_swap_sensitivity", "first_chunk_direction_error_deg"):
+        assert np.isfinite(ev[k]), k
+    assert ev["demo_swap_pairs"] == 8 and ev["first_chunk_episodes"] == 2
+    assert ev["demo_swap_sensitivity"] > 0 and ev["reads_demo"] == (ev["demo_swap_sensitivity"] >= 1e-3)
+    assert 0.0 <= ev["first_chunk_direction_error_deg"] <= 180.0
+    # the swapped demo is the other task's, never the agent's own
+    a, _ = ds.index[0]
+    e = ds.swap_expert(a, np.random.default_rng(1))
+    assert ds.demos[e].task != ds.demos[a].task

@@ -11,7 +11,7 @@ import pytest
 from sim_bridge.robots import package_dirs, urdf_path
 from sim_bridge.scene import SceneConfig, build_scene
 from sim_bridge.sim import FrankaSim, SimConfig
-from sim_bridge.tasks import (MIN_SEPARATION, PLACE_X, PLACE_Y, TASKS, Touch, get_task, sample_layout, task_names)
+from sim_bridge.tasks import (PLACE_X, PLACE_Y, SCENE, TASKS, Touch, feasible, get_task, sample_layout, task_names)
 from vivla_ros import constants as C
 
 Q_HOME = np.array(C.Q_HOME)
@@ -201,14 +201,18 @@ def test_layouts_seeded_in_reach_and_separated(name):
     xy = np.array([o.position[:2] for o in a.objects])
     assert np.all((xy[:, 0] >= PLACE_X[0]) & (xy[:, 0] <= PLACE_X[1]))
     assert np.all((xy[:, 1] >= PLACE_Y[0]) & (xy[:, 1] <= PLACE_Y[1]))
-    d = np.linalg.norm(xy[:, None] - xy[None], axis=-1) + np.eye(len(xy))
-    assert d.min() >= MIN_SEPARATION - 1e-9
+    d = np.linalg.norm(xy[:, None] - xy[None], axis=-1)
+    r = np.array([o.spec.footprint_radius for o in a.objects])
+    off = ~np.eye(len(xy), dtype=bool)
+    assert np.all(d[off] >= (r[:, None] + r[None] + SCENE.gap)[off] - 1e-9)
     task = get_task(name)
-    for o in a.objects:  # named colours are kept, distractors get a free one
-        if o.spec.colour is not None:
-            assert o.colour == o.spec.colour
-        else:
-            assert o.colour not in {s.colour for s in task.objects if s.colour}
+    for o in task.objects:  # the task's parts are in the scene, as specified
+        assert a.get(o.name).spec == o and a.get(o.name).colour == o.colour
+    solids = [o.colour for o in a.objects if o.spec.kind == "object"]
+    targets = [o.colour for o in a.objects if o.spec.kind == "target"]
+    assert 4 <= len(solids) <= 5 and len(set(solids)) == len(solids)
+    assert 1 <= len(targets) <= 2 and len(set(targets)) == len(targets)
+    assert feasible(task, a.objects)
 
 
 def test_reset_restores_layout_for_a_seed(sim):

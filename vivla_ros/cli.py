@@ -28,6 +28,7 @@ COMMANDS: dict[tuple[str, str | None], tuple[str, str]] = {
     ("train", "mae"): ("models.train_mae", "MAE pre-training of the ViSA-Flow vision encoder"),
     ("train", "policy"): ("models.train_policy", "train the ViVLA policy"),
     ("eval", None): ("vivla_ros.eval_cli", "one-shot evaluation in sim (lockstep)"),
+    ("tasks", None): ("vivla_ros.tasks_cli", "list the task suite / write the README's task table"),
     ("publish-demo", None): ("vivla_ros.publish_demo", "publish a video file or bag on /demo/video"),
     ("record", None): ("vivla_ros.record", "record the stack's topics to a rosbag2"),
 }

@@ -84,7 +84,7 @@ def default_tasks(seed: int = 0, per_template: int = 2) -> list[str]:
 
     from sim_bridge.tasks import NAMED_UNSEEN, TEMPLATES, task_names
 
-    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0xE7A1]))
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed) & 0xFFFFFFFF, 0xE7A1]))
     out = list(NAMED_UNSEEN)
     for tpl in TEMPLATES:
         for split in ("seen", "unseen"):
