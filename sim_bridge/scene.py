@@ -31,6 +31,10 @@ from sim_bridge.tasks import Layout, TaskSpec, get_task, sample_layout
 from vivla_ros import constants as C
 
 EMBODIMENTS = ("panda", "ur5", "allegro_hand")
+#: sliding / torsional / rolling friction of every task object (it has contact priority, so it holds against the
+#: table and the fingers alike). Sliding 0.6: a push at the expert's 2.8 cm height stays below the tipping height
+#: r / mu of a 2 cm radius cylinder (3.3 cm), where mu = 1 tipped cylinders over and rolled them away.
+OBJECT_FRICTION = "0.6 0.02 0.001"
 VISUAL_GROUP = 1
 COLLISION_GROUP = 3
 
@@ -124,7 +128,7 @@ def _world_bodies_xml(layout: Layout, config: SceneConfig) -> str:
                 f'<body name="{s.name}" pos="{_fmt(o.position)}" quat="{_fmt(quat)}">'
                 f'<freejoint name="{s.name}_joint"/>'
                 f'<geom name="{s.name}_geom" type="{gtype}" size="{_fmt(s.size)}" rgba="{_fmt(o.rgba)}" mass="{s.mass}" '
-                f'friction="1.0 0.02 0.001" condim="4" priority="1" conaffinity="3" group="{VISUAL_GROUP}"/></body>')
+                f'friction="{OBJECT_FRICTION}" condim="4" priority="1" conaffinity="3" group="{VISUAL_GROUP}"/></body>')
         else:
             bodies.append(
                 f'<body name="{s.name}" pos="{_fmt(o.position)}">'

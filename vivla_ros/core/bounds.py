@@ -77,6 +77,7 @@ class ExpertPolicy:
         """Called after the sim is reset: the task to do (ground truth) and the sim to read it from."""
         self.sim, self.task = sim, task
         self.retries_left = self.retries
+        self._push = None
         q = sim.state().q[:NDOF].copy()
         self._times = np.zeros(0)
         self._plan(q, self.kin.position(q), from_step=0, t0=sim.time)
@@ -126,17 +127,20 @@ class ExpertPolicy:
         sim, now = self.sim, self.sim.time
         i = int(np.searchsorted(self._times, now, side="right"))
         stop = self._stops[i] if i < len(self._stops) else None
-        if stop is not None:  # inside a push: end it once the object is at the goal
-            obj, goal, tol = stop
-            a, b = sim.object_position(obj), sim.object_position(goal)
-            if math.hypot(*(a[:2] - b[:2])) < tol:
-                self._replan(observation, now)
-                i = 0
+        if stop is not None and self._push is None:  # the plan reached its push segment: steer it live
+            self._push = stop
+        if self._push is not None:
+            rows = self._push_chunk(observation, now)
+            if rows is not None:
+                return BoundPrediction(rows, (time.perf_counter() - t0) * 1e3)
+            self._push = None  # the object is at the goal (or was lost): retreat and plan what is left
+            if not sim.tracker.success:
+                self.retries_left -= 1
+            self._replan(observation, now)
         elif i >= len(self._times) and not sim.tracker.success and self.retries_left > 0 \
                 and replannable(self.task, sim.tracker.stage):
             self.retries_left -= 1
             self._replan(observation, now)
-            i = 0
         k = self.chunking.chunk_size
         ts = now + np.arange(1, k + 1) / self.chunking.action_rate_hz
         if len(self._times) == 0:
@@ -146,6 +150,37 @@ class ExpertPolicy:
             idx = np.clip(np.searchsorted(self._times, ts - 1e-9, side="left"), 0, len(self._times) - 1)
             rows = np.concatenate([self._q[idx], 0.5 * self._g[idx, None]], axis=1)
         return BoundPrediction(rows, (time.perf_counter() - t0) * 1e3)
+
+    def _push_chunk(self, observation: dict, now: float) -> np.ndarray | None:
+        """A receding-horizon push: the chunk keeps the tool on the goal-object line, just behind the object, and
+        advances at the push speed; re-aimed from the live object position at every call. None once the object is
+        within tolerance of the goal, or when it slid off the tool (then the caller re-approaches)."""
+        import pinocchio as pin
+
+        obj, goal, tol = self._push
+        o, g = self.sim.object_position(obj)[:2], self.sim.object_position(goal)[:2]
+        dist = float(np.linalg.norm(g - o))
+        q = np.asarray(observation["joint_positions"], float)[:NDOF]
+        p = self.kin.position(q)
+        if dist < tol:
+            return None
+        d = (g - o) / max(dist, 1e-9)
+        r = self.sim.layout.get(obj).spec.footprint_radius
+        contact = o - d * (r + 0.006)
+        rel = p[:2] - contact
+        lateral = abs(float(rel @ np.array([-d[1], d[0]])))
+        if lateral > r + 0.01 or float(rel @ d) > 0.02:  # lost the object: go round again
+            return None
+        cfg, dt = self.plan_config, 1.0 / self.chunking.action_rate_hz
+        k = self.chunking.chunk_size
+        rows = np.zeros((k, NDOF + 1))
+        reach = min(cfg.push_speed * dt * k, dist + 0.01)
+        for j in range(k):
+            xy = contact + d * reach * (j + 1) / k
+            res = self.kin.ik(pin.SE3(self.rot, np.array([xy[0], xy[1], cfg.push_height])), q_seed=q)
+            q = res.q
+            rows[j, :NDOF] = q
+        return rows
 
     def _replan(self, observation: dict, now: float) -> None:
         """Plan the steps not yet done from the arm's current state, starting with a retreat upward."""
