@@ -70,7 +70,7 @@ SERVICE_SIM_CLEAR_ERROR = getattr(C, "SERVICE_SIM_CLEAR_ERROR", "/sim/clear_erro
 
 # name -> (default, description, extra descriptor fields)
 PARAMETERS: dict[str, tuple[object, str, dict]] = {
-    "task": (DEFAULT_TASK, f"task of the suite (sim_bridge.tasks): one of {sorted(TASKS)}; applied by /sim/reset", {}),
+    "task": (DEFAULT_TASK, f"task of the suite (sim_bridge.tasks, {len(TASKS)} tasks; `vivla tasks` lists them); applied by /sim/reset", {}),
     "seed": (0, "layout seed; applied by /sim/reset", {}),
     "embodiment": ("panda", f"robot at the table: one of {EMBODIMENTS} (read at start only)", {"read_only": True}),
     "joint_state_rate": (250.0, "Hz of sim time for /joint_states (>= 100 for the controller)",
@@ -169,7 +169,8 @@ class SimNode(Node):
     @staticmethod
     def _validate(p: dict) -> None:
         if p["task"] not in TASKS:
-            raise ValueError(f"parameter task={p['task']!r} is not a task; known: {sorted(TASKS)}")
+            raise ValueError(f"parameter task={p['task']!r} is not a task of the suite ({len(TASKS)} tasks, e.g. "
+                             f"{list(TASKS)[:4]}; `vivla tasks` lists them)")
         if p["embodiment"] not in EMBODIMENTS:
             raise ValueError(f"parameter embodiment={p['embodiment']!r} not one of {EMBODIMENTS}")
 
@@ -451,7 +452,7 @@ _CLI_PARAMS = ("task", "seed", "embodiment", "joint_state_rate", "camera_rate", 
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--task", help=f"task (default {DEFAULT_TASK}): {', '.join(sorted(TASKS))}")
+    parser.add_argument("--task", help=f"task (default {DEFAULT_TASK}; {len(TASKS)} tasks, `vivla tasks` lists them)")
     parser.add_argument("--seed", type=int, help="layout seed (default 0)")
     parser.add_argument("--embodiment", choices=EMBODIMENTS, help="robot at the table (default panda)")
     parser.add_argument("--joint-state-rate", dest="joint_state_rate", type=float, help="Hz (default 250)")

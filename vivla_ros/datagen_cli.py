@@ -2,11 +2,15 @@
 
     vivla datagen --out data/sim --episodes 40 --seed 0 --embodiments panda,ur5,allegro_hand --workers 2
 
-For every SEEN task (``sim_bridge.tasks``, ``split == "seen"``) and embodiment, ``--episodes`` successful
-scripted-expert episodes (``vivla_ros.core.experts``: Cartesian plan from the layout, Pinocchio IK, the
-controller's Ruckig ChunkExecutor at 1 kHz into ``FrankaSim`` with its libfranka limit checks), each in its own
-layout (seed). Failed episodes are dropped (and counted). Unseen tasks are refused: they never enter training
-data; ``vivla eval`` renders their expert demos on the fly.
+For every SEEN task (``sim_bridge.tasks``, ``split == "seen"``) and embodiment, ``--episodes`` scripted-expert
+episodes (``vivla_ros.core.experts``: Cartesian plan from the layout, Pinocchio IK, the controller's Ruckig
+ChunkExecutor at 1 kHz into ``FrankaSim`` with its libfranka limit checks). Scene-major (``plan_scenes``): the
+embodiment's scene seeds are scanned and each scene records up to ``--tasks-per-scene`` of the wanted tasks valid
+in it, so several tasks share one agent layout (only the demo tells which one is asked for). Recovery data: the
+start pose is home + a seeded offset (``--start-noise``), and ``--dart-fraction`` of the episodes execute the
+expert's commands with smooth DART noise (``--dart-noise``) while the labels stay the expert's. Failed episodes are
+dropped (and counted). Unseen tasks are refused: they never enter training data; ``vivla eval`` renders their
+expert demos on the fly. Layout seeds stay below ``sim_bridge.tasks.EVAL_SEED_MIN`` (evaluation seeds lie above).
 
 Format: robomimic-style HDF5, one file per task (``<out>/train/<task>.hdf5``). Why: it is the format of
 robomimic / LIBERO, the benchmark the ViVLA paper evaluates on (section V-A), so robot-learning users know the
@@ -19,9 +23,15 @@ matter of which files exist. Per demo::
     data/demo_<i>/obs/joint_pos  float32 [T, n]       measured joints (panda: 7 arm joints; ur5: 6; hand: 16)
     data/demo_<i>/obs/gripper    float32 [T]          finger position = half the gripper width, m (0 without)
     data/demo_<i>/obs/tcp        float32 [T, 3]       tool point, m
+    data/demo_<i>/obs/tcp_pose   float32 [T, 7]       tool pose: position m + quaternion wxyz
+    data/demo_<i>/obs/object_poses float32 [T, N, 7]  every scene object's pose (order: attrs object_names)
+    data/demo_<i>/obs/stage      int8 [T]             the success tracker's stage (task steps done)
     data/demo_<i>/actions        float32 [T, 8]       (panda) the command at t + 1/rate: 7 joint targets (rad)
                                                       + finger position (m), the /vivla/action_chunk convention
-    attrs: embodiment, seed, success, complete, num_samples, task, instruction, dt
+    attrs: embodiment, seed, success, complete, num_samples, task, instruction, dt, template, family,
+           layout (JSON: the scene's objects), object_names, scene_tasks (seen tasks valid in the layout),
+           start_noise, dart_noise
+    (tcp_pose, object_poses, stage and the layout are supervision / analysis data, never policy inputs)
     mask/<embodiment>            names of that embodiment's demos (robomimic filter keys)
     file attrs: format, task, instruction, split, family, image_size, control_hz, env_args (JSON)
 

@@ -55,10 +55,10 @@ class DemoConfig:
     startup_timeout_s: float = 60.0
 
     def __post_init__(self) -> None:
-        from sim_bridge.tasks import TASKS
+        from sim_bridge.tasks import TASKS, get_task
 
         if self.task not in TASKS:
-            raise ValueError(f"DemoConfig.task must be one of {sorted(TASKS)}, got {self.task!r}")
+            get_task(self.task)  # ValueError quoting the unknown name (the suite has hundreds of tasks)
         if self.duration is not None and not 0.5 <= self.duration <= 600:
             raise ValueError(f"DemoConfig.duration must be in [0.5, 600] s, got {self.duration!r}")
         if not 16 <= self.image_size <= 640:

@@ -30,10 +30,9 @@ DEFAULT_CHECKPOINT = Path(__file__).resolve().parent.parent / "models" / "checkp
 
 
 def default_task() -> str:
-    from sim_bridge.tasks import task_names
+    from sim_bridge.tasks import NAMED_UNSEEN
 
-    unseen = task_names("unseen")
-    return unseen[0] if unseen else task_names()[0]
+    return NAMED_UNSEEN[0]
 
 
 @dataclass(frozen=True)
@@ -75,10 +74,10 @@ class OneShotConfig:
 
     def __post_init__(self) -> None:
         from sim_bridge.robots import ROBOTS
-        from sim_bridge.tasks import TASKS
+        from sim_bridge.tasks import get_task
 
-        if self.task is not None and self.task not in TASKS:
-            raise ValueError(f"task must be one of {sorted(TASKS)}, got {self.task!r}")
+        if self.task is not None:
+            get_task(self.task)  # ValueError quoting the unknown name
         if self.demo_embodiment not in ROBOTS:
             raise ValueError(f"demo_embodiment must be one of {sorted(ROBOTS)}, got {self.demo_embodiment!r}")
         if self.video is not None and not Path(self.video).exists():

@@ -94,9 +94,8 @@ class ExpertPolicy:
                             sim.gripper_width(), label="retreat")]
         wps = pre + plan_task(self.task, sim.layout, start, "panda", cfg, positions=live, from_step=from_step)
         dt = 1.0 / self.chunking.action_rate_hz
-        times, qs, grips, seg_end, stops = [], [], [], [], []
+        times, qs, grips, stops = [], [], [], []
         t, cur = t0, np.asarray(p, float)
-        gprev = sim.gripper_width() if not wps else wps[0].gripper
         for wp in wps:
             n = max(1, int(math.ceil(wp.duration / dt - 1e-9)))
             s = np.arange(1, n + 1) / n
@@ -110,14 +109,10 @@ class ExpertPolicy:
                 stops.append(wp.stop_when)
             t += wp.duration
             cur = np.asarray(wp.pos, float)
-            seg_end.append(t)
-            gprev = wp.gripper
         self._times = np.asarray(times)
         self._q = np.asarray(qs).reshape(-1, NDOF)
         self._g = np.asarray(grips)
         self._stops = stops
-        self._last = (q.copy(), cur.copy(), gprev)
-        self._from_step = from_step
 
     # ------------------------------------------------------------------ chunks
     def predict_chunk(self, demo, observation: dict, instruction: str | None = None, demo_key: str | None = None):
@@ -130,12 +125,11 @@ class ExpertPolicy:
         if stop is not None and self._push is None:  # the plan reached its push segment: steer it live
             self._push = stop
         if self._push is not None:
-            rows = self._push_chunk(observation, now)
+            rows, outcome = self._push_chunk(observation)
             if rows is not None:
                 return BoundPrediction(rows, (time.perf_counter() - t0) * 1e3)
             self._push = None  # the object is at the goal (or was lost): retreat and plan what is left
-            if not sim.tracker.success:
-                self.retries_left -= 1
+            self.retries_left -= outcome == "lost"
             self._replan(observation, now)
         elif i >= len(self._times) and not sim.tracker.success and self.retries_left > 0 \
                 and replannable(self.task, sim.tracker.stage):
@@ -151,10 +145,11 @@ class ExpertPolicy:
             rows = np.concatenate([self._q[idx], 0.5 * self._g[idx, None]], axis=1)
         return BoundPrediction(rows, (time.perf_counter() - t0) * 1e3)
 
-    def _push_chunk(self, observation: dict, now: float) -> np.ndarray | None:
+    def _push_chunk(self, observation: dict) -> tuple[np.ndarray | None, str]:
         """A receding-horizon push: the chunk keeps the tool on the goal-object line, just behind the object, and
-        advances at the push speed; re-aimed from the live object position at every call. None once the object is
-        within tolerance of the goal, or when it slid off the tool (then the caller re-approaches)."""
+        advances at the push speed; re-aimed from the live object position at every call. -> (rows, "pushing"),
+        or (None, "done") once the object is within tolerance of the goal, (None, "lost") when it slid off the
+        tool (the caller then re-approaches)."""
         import pinocchio as pin
 
         obj, goal, tol = self._push
@@ -163,14 +158,14 @@ class ExpertPolicy:
         q = np.asarray(observation["joint_positions"], float)[:NDOF]
         p = self.kin.position(q)
         if dist < tol:
-            return None
+            return None, "done"
         d = (g - o) / max(dist, 1e-9)
         r = self.sim.layout.get(obj).spec.footprint_radius
         contact = o - d * (r + 0.006)
         rel = p[:2] - contact
         lateral = abs(float(rel @ np.array([-d[1], d[0]])))
         if lateral > r + 0.01 or float(rel @ d) > 0.02:  # lost the object: go round again
-            return None
+            return None, "lost"
         cfg, dt = self.plan_config, 1.0 / self.chunking.action_rate_hz
         k = self.chunking.chunk_size
         rows = np.zeros((k, NDOF + 1))
@@ -180,7 +175,7 @@ class ExpertPolicy:
             res = self.kin.ik(pin.SE3(self.rot, np.array([xy[0], xy[1], cfg.push_height])), q_seed=q)
             q = res.q
             rows[j, :NDOF] = q
-        return rows
+        return rows, "pushing"
 
     def _replan(self, observation: dict, now: float) -> None:
         """Plan the steps not yet done from the arm's current state, starting with a retreat upward."""
