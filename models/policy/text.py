@@ -26,7 +26,23 @@ PAD, BOS, BYTE_OFFSET = 0, 1, 2
 BYTE_VOCAB = 256 + BYTE_OFFSET
 
 
-class ByteTokenizer:
+class _Tokenizer:
+    """Shared batching: subclasses give ``encode(text) -> list[int]`` (ids > PAD)."""
+
+    def encode(self, text: str | None) -> list[int]:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def batch(self, texts: list[str | None]) -> tuple[torch.Tensor, torch.Tensor]:
+        """-> (ids [B, L] long, valid [B, L] bool), L = longest in the batch (0 when nobody has an instruction)."""
+        enc = [self.encode(t) for t in texts]
+        L = max((len(e) for e in enc), default=0)
+        ids = torch.full((len(texts), L), PAD, dtype=torch.long)
+        for i, e in enumerate(enc):
+            ids[i, : len(e)] = torch.tensor(e, dtype=torch.long)
+        return ids, ids != PAD
+
+
+class ByteTokenizer(_Tokenizer):
     """str -> byte ids (+2 offset) after a BOS; ``None`` or "" -> no tokens."""
 
     def __init__(self, max_len: int):
@@ -39,14 +55,6 @@ class ByteTokenizer:
         ids = [BOS] + [b + BYTE_OFFSET for b in text[: self.max_len].encode("utf-8", errors="replace")]
         return ids[: self.max_len]
 
-    def batch(self, texts: list[str | None]) -> tuple[torch.Tensor, torch.Tensor]:
-        """-> (ids [B, L] long, valid [B, L] bool), L = longest in the batch (0 when nobody has an instruction)."""
-        enc = [self.encode(t) for t in texts]
-        L = max((len(e) for e in enc), default=0)
-        ids = torch.full((len(texts), L), PAD, dtype=torch.long)
-        for i, e in enumerate(enc):
-            ids[i, : len(e)] = torch.tensor(e, dtype=torch.long)
-        return ids, ids != PAD
 
 
 class ByteTextEncoder(nn.Module):
@@ -92,7 +100,7 @@ assert len(WORD_IDS) == len(WORDS), "duplicate entry in WORDS"
 WORD_PATTERN = re.compile(r"\w+|[^\w\s]")  # a word (letters, digits, _) or one punctuation character
 
 
-class WordTokenizer:
+class WordTokenizer(_Tokenizer):
     """str -> lowercased words / punctuation -> ids from ``WORDS`` (unknown -> UNK) after a BOS, at most
     ``max_len`` ids (BOS included); ``None`` or "" -> no tokens."""
 
@@ -121,14 +129,6 @@ class WordTokenizer:
         """Every word of ``text`` (all of it, not cut at max_len) that maps to UNK, in order."""
         return [w for w in self.words(text) if w not in WORD_IDS]
 
-    def batch(self, texts: list[str | None]) -> tuple[torch.Tensor, torch.Tensor]:
-        """-> (ids [B, L] long, valid [B, L] bool), L = longest in the batch (0 when nobody has an instruction)."""
-        enc = [self.encode(t) for t in texts]
-        L = max((len(e) for e in enc), default=0)
-        ids = torch.full((len(texts), L), PAD, dtype=torch.long)
-        for i, e in enumerate(enc):
-            ids[i, : len(e)] = torch.tensor(e, dtype=torch.long)
-        return ids, ids != PAD
 
 
 class WordTextEncoder(nn.Module):
