@@ -104,6 +104,8 @@ def test_expert_and_hold_bounds_through_the_rollout_loop(tmp_path, capsys):
     b = out["bounds"]
     assert b["expert_touch_panda"]["value"] == 1.0 and b["expert_touch_panda"]["met"]
     assert b["hold_touch_panda"]["value"] == 0.0
+    md = eval_cli.format_markdown(out)
+    assert "| expert | seen | no_instruction | 1/1 = 1.00" in md and "followed 1/1 = 1.00" in md
 
 
 def test_targets_from_pooled_rows():

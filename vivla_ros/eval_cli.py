@@ -73,6 +73,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="runs/eval", help="directory for eval.json and eval.png")
     p.add_argument("--plot", default=None, help="PNG path of the table plot (default <out>/eval.png; 'none' = off)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.add_argument("--markdown", action="store_true",
+                   help="print the pooled rows as a Markdown table (policy x split x condition x demo embodiment)")
     p.add_argument("--merge", nargs="+", default=None, metavar="EVAL_JSON",
                    help="combine eval.json files of shards (e.g. seen / unseen tasks run in parallel) instead of running")
     p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
@@ -326,6 +328,30 @@ def format_table(result: dict) -> str:
     return "\n".join(lines)
 
 
+def format_markdown(result: dict) -> str:
+    """The pooled rows (every family) as a Markdown table: success and followed_demo with 95% Wilson intervals."""
+    embs = [e for e in ("panda", "ur5", "allegro_hand", "none")
+            if any(s["demo_embodiment"] == e for s in result["summary"])]
+    lines = ["| policy | split | condition | " + " | ".join("no demo" if e == "none" else f"{e} demo" for e in embs)
+             + " |", "|---" * (3 + len(embs)) + "|"]
+    rows = [s for s in result["summary"] if s.get("family", "all") == "all"]
+    keys = list(dict.fromkeys((s.get("policy", "checkpoint"), s["split"], s["condition"]) for s in rows))
+    for pol, split, cond in keys:
+        cells = []
+        for e in embs:
+            r = next((s for s in rows if (s.get("policy", "checkpoint"), s["split"], s["condition"],
+                                          s["demo_embodiment"]) == (pol, split, cond, e)), None)
+            if r is None:
+                cells.append("")
+                continue
+            txt = f"{r['successes']}/{r['episodes']} = {r['success_rate']:.2f} [{r['ci95'][0]:.2f}, {r['ci95'][1]:.2f}]"
+            if cond == "wrong_demo":
+                txt += f"; followed {r['followed']}/{r['episodes']} = {r['followed_demo']:.2f}"
+            cells.append(txt)
+        lines.append(f"| {pol} | {split} | {cond} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def plot(result: dict, path: Path, title: str = "") -> None:
     """Two panels: pooled success (and, for wrong_demo, followed_demo) per split / condition / demo embodiment,
     one bar per policy (so the expert bound and the hold floor stand beside the checkpoint); and the primary
@@ -392,7 +418,7 @@ def main(args) -> int:
         if (args.plot or "").lower() != "none":
             plot(res, Path(args.plot) if args.plot else out / "eval.png", title="vivla eval (merged shards)")
         print(json.dumps({k: res[k] for k in ("cells", "summary", "targets", "bounds", "config")}, indent=1) if args.json
-              else format_table(res))
+              else format_markdown(res) if args.markdown else format_table(res))
         return 0
 
     tasks = [t.strip() for t in args.tasks.split(",") if t.strip()] or default_tasks(args.seed, args.tasks_per_template)
@@ -456,5 +482,5 @@ def main(args) -> int:
     if args.json:
         print(json.dumps({k: res[k] for k in ("cells", "summary", "targets", "bounds", "config")}, indent=1))
     else:
-        print(format_table(res))
+        print(format_markdown(res) if args.markdown else format_table(res))
     return 0
