@@ -10,13 +10,19 @@ Data-driven on purpose so that data generation and evaluation can extend it with
   (touch, push-to, place-on) plus ``Lifted``; each evaluates against a :class:`WorldView`, a read-only
   protocol that :class:`sim_bridge.sim.FrankaSim` implements (object positions, TCP position, gripper width,
   contacts), so this module imports no MuJoCo.
-* :func:`sample_layout` draws object positions on the table, in the Panda's reach, from a seed; colours of
-  the *distractors* are drawn from the remaining palette by the same seed (the objects a task names keep
-  their colour, so the instruction stays true).
-* ``TaskSpec.split`` is ``"seen"`` (train) or ``"unseen"`` (held out for one-shot evaluation).
+* The suite is procedural (``_build_suite``): templates ``touch1`` (touch A), ``touch2`` / ``touch3`` (touch A then
+  B [then C]), ``push`` (push A to the flat target T) and ``pick_place`` (pick A, place it on the cube B) over the
+  palette (6 colours, cubes and cylinders). Held out (``split="unseen"``) by combination: ordered colour pairs
+  ``HELD_OUT_PAIRS`` (and every triple holding one as consecutive steps), and one (object, goal) pair per object in
+  push and pick-place (``HELD_OUT_PUSH_SHIFT``, ``HELD_OUT_PLACE_SHIFT``); every colour and shape fills every role
+  in the seen set.
+* Scenes are task-independent: :func:`sample_scene` draws 4-5 solid objects of distinct colours and 1-2 flat targets
+  from a seed; :func:`sample_layout` forces a task's parts into the seed's scene (leaving a scene that holds them as
+  it is) and re-places until the task is :func:`feasible`. So one layout admits many tasks (:func:`tasks_in`).
+* Seeds: training layouts below ``EVAL_SEED_MIN``, evaluation layouts at or above it (:func:`check_seeds`).
 
-Add a task: append a :class:`TaskSpec` to ``_TASKS`` below (name unique, objects named ``<colour>_<shape>``
-or any unique name, conditions referring to object names). Pure Python + numpy.
+Add a template: extend ``_build_suite`` (names unique, parts from :func:`solid` / :func:`target`, conditions naming
+them, ``roles`` for the split tests). Pure Python + numpy.
 """
 
 from __future__ import annotations
@@ -586,13 +592,6 @@ def sample_layout(task: TaskSpec | str, seed: int, cfg: SceneSampling = SCENE, m
 def tasks_in(layout: Layout, split: str | None = None, cfg: SceneSampling = SCENE) -> list[str]:
     """Every task (optionally of one split) that is valid and feasible in ``layout`` as it is placed."""
     return [t.name for t in _TASKS if (split is None or t.split == split) and feasible(t, layout.objects, cfg)]
-
-
-def _stable_hash(text: str) -> int:
-    h = 2166136261
-    for ch in text.encode():
-        h = ((h ^ ch) * 16777619) & 0xFFFFFFFF
-    return h
 
 
 # ------------------------------------------------------------------------------------------ tracker

@@ -69,13 +69,13 @@ class EpisodeResult:
     task: str
     seed: int
     success: bool
+    #: policy action steps elapsed (sim time x action rate)
+    steps: int
+    sim_time_s: float
+    #: policy calls
+    chunks: int
     #: the task the demo shows was done (== success unless the demo shows another task: ``wrong_demo``)
     followed_demo: bool = False
-    #: policy action steps elapsed (sim time x action rate)
-    steps: int = 0
-    sim_time_s: float = 0.0
-    #: policy calls
-    chunks: int = 0
     #: chunks refused by the validator (with the last reason)
     rejected: int = 0
     #: chunks the validator shortened (SafetyConfig.outside_workspace="truncate")
@@ -191,7 +191,8 @@ def run_episode(policy, task, seed: int, demo_frames: np.ndarray | None, instruc
     success = success or bool(sim.task_success())
     followed = bool(follow.update(sim)) if follow is not None else success
     lat_a = np.asarray(lat) if lat else np.zeros(1)
-    return EpisodeResult(task=spec.name, seed=int(seed), success=success, followed_demo=followed, steps=int(math.ceil(tick / step_ticks)),
+    return EpisodeResult(task=spec.name, seed=int(seed), success=success, followed_demo=followed,
+                         steps=int(math.ceil(tick / step_ticks)),
                          sim_time_s=tick * C.CONTROL_PERIOD_S, chunks=n_chunks, rejected=rejected, truncated=truncated,
                          last_rejection=last_rej, sim_error=sim.error, latency_ms_mean=float(lat_a.mean()),
                          latency_ms_max=float(lat_a.max()), progress=float(sim.tracker.progress()),
