@@ -367,13 +367,14 @@ def plot(result: dict, path: Path, title: str = "") -> None:
     fams = [s for s in result["summary"] if s.get("family", "all") != "all" and s["condition"] == "no_instruction"
             and s["demo_embodiment"] == "panda"]
     fgroups = list(dict.fromkeys((s["split"], s["family"]) for s in fams))
-    fig, axes = plt.subplots(1, 2, figsize=(max(9, 0.55 * len(groups) * max(1, len(pols)) + 5), 4.6),
+    fig, axes = plt.subplots(1, 2, figsize=(min(24, max(9, 0.45 * len(groups) * max(1, len(pols)) + 5)), 4.6),
                              gridspec_kw={"width_ratios": [3, 1.4]})
     cmap = plt.get_cmap("tab10")
     width = 0.8 / max(1, len(pols))
 
     def bars(ax, keyrows, keys, keyf):
         for j, pol in enumerate(pols):
+            labelled = False
             for i, k in enumerate(keys):
                 r = next((x for x in keyrows if x.get("policy", "checkpoint") == pol and keyf(x) == k), None)
                 if r is None:
@@ -382,7 +383,8 @@ def plot(result: dict, path: Path, title: str = "") -> None:
                 v, ci = (r["followed_demo"], r["followed_ci95"]) if wrong else (r["success_rate"], r["ci95"])
                 x = i + (j - (len(pols) - 1) / 2) * width
                 ax.bar(x, v, width, yerr=[[v - ci[0]], [ci[1] - v]], capsize=2, color=cmap(j % 10),
-                       hatch="//" if wrong else None, label=pol if i == 0 else None)
+                       hatch="//" if wrong else None, label=None if labelled else pol)
+                labelled = True
         ax.set_xticks(range(len(keys)))
         ax.set_ylim(0, 1.05)
 
