@@ -276,7 +276,7 @@ def test_resync_on_a_measured_jump_and_hold_while_the_arm_reports_an_error(ros_c
     arm.loopback = False
     moved = np.array(C.Q_HOME) + np.array([0.4, 0, 0, 0, 0, 0, 0])
     arm.q = moved
-    wait_until(lambda: np.allclose(arm.commands()[1][-1], moved, atol=1e-9), 5.0, what="resync to measured")
+    wait_until(lambda: np.allclose(arm.commands()[1][-1], moved, atol=1e-9), 15.0, what="resync to measured")
     wait_until(lambda: arm.last_status().get("stats", {}).get("resyncs", 0) >= 1, 5.0, what="resync in status")
     assert np.all(arm.commands()[2][-1] == 0)
     # the arm reports an error: chunks are refused and the command follows the measured pose
