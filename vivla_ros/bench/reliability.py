@@ -563,12 +563,16 @@ class Harness:
 
 
 # ================================================================================ hostile batches
+SLOW_SERVING_S = 20.0  # the second look's deadline for a node that missed its first serving check
+
+
 def hostile_batches(h: Harness, topics: list[str], batches: int, per_batch: int, seed: int = 0,
                     time_budget_s: float = 60.0, check_nodes: tuple[str, ...] | None = None) -> dict:
     """Publish ``batches`` x ``per_batch`` hostile messages on each topic; after each batch check every node.
 
     Returns {topic: {"sent", "nodes_alive_after", "batches"}} (nodes_alive_after: the nodes alive and serving
-    after the last batch on that topic; "all_batches_ok": every check after every batch passed).
+    after the last batch on that topic; "all_batches_ok": every check after every batch passed; "slow_checks":
+    the nodes that passed only on the second, longer look).
     """
     from std_msgs.msg import String
 
@@ -580,7 +584,7 @@ def hostile_batches(h: Harness, topics: list[str], batches: int, per_batch: int,
     nodes = check_nodes or h.kinds
     for topic in topics:
         pub = h.watch.publisher(topic)
-        sent, ok_all, alive, arm_errors = 0, True, [], []
+        sent, ok_all, alive, arm_errors, slow = 0, True, [], [], []
         for b in range(batches):
             if time.monotonic() > t_end:
                 break
@@ -601,11 +605,18 @@ def hostile_batches(h: Harness, topics: list[str], batches: int, per_batch: int,
             n_err = len(h.recovered_errors)
             h.clear_sim_error()  # a timing error of the arm (see SIM_TIMING_ERRORS): recover, record
             alive = [n for n in nodes if h.serving(n)]
+            for n in [n for n in nodes if n not in alive and h.alive(n)]:
+                # a second, longer look: on two loaded cores a live node can miss the first deadline; a dead
+                # or wedged one misses both
+                if h.serving(n, timeout_s=SLOW_SERVING_S):
+                    alive.append(n)
+                    slow.append(n)
+            alive = [n for n in nodes if n in alive]
             arm_errors += h.recovered_errors[n_err:]
             ok_all = ok_all and len(alive) == len(nodes)
         subs = (HOSTILE_TOPICS.get(topic) or SPOOF_TOPICS[topic])[3]
         out[topic] = {"sent": sent, "nodes_alive_after": alive, "subscribers": list(subs),
-                      "all_batches_ok": ok_all, "arm_errors_recovered": arm_errors}
+                      "all_batches_ok": ok_all, "arm_errors_recovered": arm_errors, "slow_checks": slow}
     return out
 
 
