@@ -6,6 +6,10 @@ Publishes (names from ``vivla_ros.constants``):
   of sim time (default 250), reliable depth 10.
 * ``/camera/{agentview,wrist}/image_raw`` sensor_msgs/Image rgb8 and ``.../camera_info``, ``camera_rate`` Hz
   (default 30), sensor-data QoS (best effort).
+* ``/camera/agentview/depth/image_raw`` sensor_msgs/Image 32FC1 (metres along the optical axis) and
+  ``.../depth/camera_info``, with the RGB (parameter ``depth``, default on), sensor-data QoS.
+* ``/camera/agentview/pose`` geometry_msgs/PoseStamped: the agentview optical frame (x right, y down, z forward)
+  in ``panda_link0``, latched (reliable, transient local; again after each reset). There is no tf2 in our wheels.
 * ``/clock`` rosgraph_msgs/Clock, sim time, every ``clock_period_steps`` physics steps (best effort).
 * ``/sim/task_success`` std_msgs/Bool (reliable, transient local: late joiners get the latest), 10 Hz.
 * ``/franka/error`` std_msgs/String: the arm's error reason, "" when it is fine (reliable, transient local;
@@ -42,6 +46,7 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from rosgraph_msgs.msg import Clock
+from geometry_msgs.msg import PoseStamped
 from sensor_msgs.msg import CameraInfo, Image, JointState
 from std_msgs.msg import Bool, Float64, String
 from std_srvs.srv import Trigger
@@ -79,6 +84,8 @@ PARAMETERS: dict[str, tuple[object, str, dict]] = {
                     {"floating_point_range": [FloatingPointRange(from_value=0.0, to_value=200.0)]}),
     "image_width": (128, "camera image width, px", {"integer_range": [IntegerRange(from_value=16, to_value=640)]}),
     "image_height": (128, "camera image height, px", {"integer_range": [IntegerRange(from_value=16, to_value=640)]}),
+    "depth": (True, "publish the agentview depth image (32FC1, m) and its camera_info with the RGB (read at start)",
+              {"read_only": True}),
     "real_time_factor": (1.0, "sim speed vs wall clock: 1 real time, >1 faster, 0 as fast as possible",
                          {"floating_point_range": [FloatingPointRange(from_value=0.0, to_value=1000.0)]}),
     "lockstep": (False, "advance one 1 ms step per received joint command (ignores real_time_factor)",
@@ -131,6 +138,14 @@ class SimNode(Node):
                 img_topic, info_topic = CAMERA_TOPICS[cam]
                 self.pub_images[cam] = (self.create_publisher(Image, img_topic, IMAGE_QOS),
                                         self.create_publisher(CameraInfo, info_topic, IMAGE_QOS))
+        self.pub_depth = None
+        self.pub_camera_pose = None
+        if "agentview" in self.sim.cameras:
+            if self._params["depth"]:
+                self.pub_depth = (self.create_publisher(Image, C.TOPIC_AGENTVIEW_DEPTH, IMAGE_QOS),
+                                  self.create_publisher(CameraInfo, C.TOPIC_AGENTVIEW_DEPTH_INFO, IMAGE_QOS))
+            self.pub_camera_pose = self.create_publisher(PoseStamped, C.TOPIC_AGENTVIEW_POSE, LATCHED_QOS)
+            self._publish_camera_pose()
 
         group = MutuallyExclusiveCallbackGroup()
         # The 1 kHz command stream bypasses the executor: the sim thread takes the messages itself, every step
@@ -261,6 +276,7 @@ class SimNode(Node):
                 self._commands.clear()
                 self._gripper = None
                 self._next = {k: self.sim.time for k in self._next}
+                self._publish_camera_pose()
                 msg = f"reset to task={task} seed={seed}"
             else:
                 was = self.sim.error
@@ -411,7 +427,32 @@ class SimNode(Node):
             img.step = rgb.shape[1] * 3
             img.data = rgb.tobytes()
             pub_img.publish(img)
-            pub_info.publish(camera_info(img.header, width, height, self.sim.camera_fovy(cam)))
+            info = camera_info(img.header, width, height, self.sim.camera_fovy(cam))
+            pub_info.publish(info)
+            if cam == "agentview" and self.pub_depth is not None:
+                depth = self.sim.render_depth(cam, width, height)
+                d = Image()
+                d.header = img.header
+                d.height, d.width = depth.shape
+                d.encoding = "32FC1"
+                d.is_bigendian = 0
+                d.step = depth.shape[1] * 4
+                d.data = depth.astype("<f4").tobytes()
+                self.pub_depth[0].publish(d)
+                self.pub_depth[1].publish(info)
+
+    def _publish_camera_pose(self) -> None:
+        """The agentview optical frame in panda_link0, latched (what a hand-eye calibration gives)."""
+        if self.pub_camera_pose is None:
+            return
+        T = self.sim.camera_pose("agentview")
+        msg = PoseStamped()
+        msg.header.stamp = _stamp(self.sim.time)
+        msg.header.frame_id = C.BASE_FRAME
+        msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = (float(v) for v in T[:3, 3])
+        w, x, y, z = _quat_wxyz(T[:3, :3])
+        msg.pose.orientation.w, msg.pose.orientation.x, msg.pose.orientation.y, msg.pose.orientation.z = w, x, y, z
+        self.pub_camera_pose.publish(msg)
 
     # ------------------------------------------------------------------ teardown
     def destroy_node(self):
@@ -429,6 +470,14 @@ def _stamp(t: float):
 
     ns = int(round(t * 1e9))  # round once, then split: never 1 s early just below a whole second
     return Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+
+
+def _quat_wxyz(R) -> tuple[float, float, float, float]:
+    import mujoco
+
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, np.asarray(R, float).reshape(-1))
+    return tuple(float(v) for v in q)
 
 
 def camera_info(header, width: int, height: int, fovy_deg: float) -> CameraInfo:

@@ -355,6 +355,24 @@ class FrankaSim:
             self.data.ctrl[:] = q
         mujoco.mj_forward(self.model, self.data)
 
+    def place_object(self, name: str, position, quat=None) -> None:
+        """Teleport a free object (kinematic rendering, e.g. an object held in the hand), then mj_forward."""
+        if name not in self._obj_qpos:
+            raise ValueError(f"{name!r} is not a free object of this scene ({sorted(self._obj_qpos)})")
+        adr = self._obj_qpos[name]
+        self.data.qpos[adr:adr + 3] = np.asarray(position, dtype=float)
+        if quat is not None:
+            q = np.asarray(quat, dtype=float)
+            self.data.qpos[adr + 3:adr + 7] = q / np.linalg.norm(q)
+        mujoco.mj_forward(self.model, self.data)
+
+    def set_object_rgba(self, name: str, rgba) -> None:
+        """Recolour an object's geom (rendering only; the next ``reset`` restores the layout's colour)."""
+        b = self._obj_body.get(name)
+        if b is None:
+            raise ValueError(f"{name!r} is not an object of this scene ({sorted(self._obj_body)})")
+        self.model.geom_rgba[self.model.body_geomadr[b]] = np.asarray(rgba, dtype=float)
+
     # ------------------------------------------------------------------ limit checks
     def _consume_command(self) -> None:
         if self._error is not None:
@@ -558,6 +576,27 @@ class FrankaSim:
         is_geom = (objtype == int(mujoco.mjtObj.mjOBJ_GEOM)) & (objid >= 0)
         labels[is_geom] = self._seg_map[objid[is_geom]]
         return labels, self.scene.labels
+
+    def render_depth(self, camera: str = "agentview", width: int = 128, height: int = 128) -> np.ndarray:
+        """Depth along the camera's optical axis, metres, float32 [height, width] (what a depth camera gives)."""
+        cid = self._camera(camera)
+        r = self._renderer(width, height)
+        r.enable_depth_rendering()
+        try:
+            r.update_scene(self.data, camera=cid)
+            depth = r.render().astype(np.float32, copy=True)
+        finally:
+            r.disable_depth_rendering()
+        return depth
+
+    def camera_pose(self, camera: str = "agentview") -> np.ndarray:
+        """4x4 pose in panda_link0 (the world frame here) of the camera's optical frame: x right, y down,
+        z forward (MuJoCo's camera frame looks along -z with y up)."""
+        cid = self._camera(camera)
+        T = np.eye(4)
+        T[:3, :3] = self.data.cam_xmat[cid].reshape(3, 3) @ np.diag([1.0, -1.0, -1.0])
+        T[:3, 3] = self.data.cam_xpos[cid]
+        return T
 
     def camera_fovy(self, camera: str) -> float:
         return float(self.model.cam_fovy[self._camera(camera)])

@@ -199,7 +199,8 @@ def test_ingest_demo_file_parameter_is_confined(ros_context, tmp_path, monkeypat
     outside.write_bytes(b"\x00" * 100)
     (root / "link.mp4").symlink_to(outside)
     os.mkfifo(root / "fifo.mp4")
-    node = IngestNode(context=ros_context, parameter_overrides={"allowed_root": str(root), "preprocess": "identity"})
+    node = IngestNode(context=ros_context, parameter_overrides={"allowed_root": str(root), "preprocess": "identity",
+                                                           "encoder": "image"})
     try:
         for bad in ("../secret.mp4", str(outside), str(root / "link.mp4"), "/dev/zero", str(root / "fifo.mp4"),
                     str(root / "missing.mp4"), "x" * 5000, "a\x01b"):

@@ -365,3 +365,30 @@ def multiarray_to_processed_demo(msg: Any, fps: float = 10.0, *, max_bytes: int 
     if arr.shape[0] == 0:
         return None
     return ProcessedDemo.from_array4(arr, fps=fps, source="msg")
+
+
+def markers_to_msg(specs: list[dict], stamp=None, frame_id: str = "panda_link0"):
+    """``vivla_ros.core.scene_perception.marker_specs`` -> visualization_msgs/MarkerArray (a DELETEALL first, so
+    objects that left the view disappear in RViz)."""
+    from visualization_msgs.msg import Marker, MarkerArray
+
+    types = {"cube": Marker.CUBE, "cylinder": Marker.CYLINDER, "sphere": Marker.SPHERE,
+             "text": Marker.TEXT_VIEW_FACING}
+    arr = MarkerArray()
+    clear = Marker()
+    clear.action = Marker.DELETEALL
+    clear.header.frame_id = frame_id
+    arr.markers.append(clear)
+    for sp in specs:
+        m = Marker()
+        m.header.frame_id = frame_id
+        if stamp is not None:
+            m.header.stamp = stamp
+        m.ns, m.id, m.type, m.action = sp["ns"], int(sp["id"]), types[sp["type"]], Marker.ADD
+        m.pose.position.x, m.pose.position.y, m.pose.position.z = (float(v) for v in sp["position"])
+        m.pose.orientation.w = 1.0
+        m.scale.x, m.scale.y, m.scale.z = (float(v) for v in sp["scale"])
+        m.color.r, m.color.g, m.color.b, m.color.a = (float(v) for v in sp["rgba"])
+        m.text = sp.get("text", "")
+        arr.markers.append(m)
+    return arr

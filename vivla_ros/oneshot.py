@@ -104,6 +104,10 @@ class OneShotConfig:
         return Path(self.checkpoint).resolve() if self.checkpoint else DEFAULT_CHECKPOINT
 
 
+#: smallest side of a rendered demo video (the learned perception reads 128 px frames)
+DEMO_VIDEO_MIN_PX = 128
+
+
 def policy_demo_settings(checkpoint: Path) -> dict:
     """What the checkpoint says about the demos it was trained on: image size and preprocessing."""
     cfg = json.loads((checkpoint / "config.json").read_text())
@@ -315,7 +319,8 @@ def run_oneshot(cfg: OneShotConfig, progress=print) -> dict:
         cfg = replace(cfg, image_size=demo_settings["image_size"])
     run_dir = make_run_dir(cfg.out)
     progress(f"[vivla demo] task {task.name!r} ({task.split}): {task.instruction!r}; run folder {run_dir}")
-    frames, what = expert_video(cfg, cfg.image_size)
+    # the demo video is rendered at the perception's 128 px at least (the ingest resizes it for the image path)
+    frames, what = expert_video(cfg, max(cfg.image_size, DEMO_VIDEO_MIN_PX))
     progress(f"[vivla demo] demo video: {what}, {len(frames)} frames")
     recorder = None
     with bring_up(cfg, demo_settings, run_dir / "logs") as stack:

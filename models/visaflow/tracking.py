@@ -23,6 +23,7 @@ class Tracks:
     points: np.ndarray  # float32 [N, 2] (x, y) pixel coordinates
     valid: np.ndarray  # bool [N]: tracked successfully up to this frame
     reseeded: bool  # the set was (re)seeded from the mask at this frame
+    motion: float = float("nan")  # median displacement (px) of the points tracked into this frame; nan if none
 
     @property
     def valid_points(self) -> np.ndarray:
@@ -92,8 +93,13 @@ class PointTracker:
         if self._prev is not None and self._prev.shape != gray.shape:
             self.reset()
         reseeded = False
+        motion = float("nan")
         if self._prev is not None:
+            before, was = self._points.copy(), self._valid.copy()
             self.stage_track(gray)
+            moved = was & self._valid
+            if moved.any():
+                motion = float(np.median(np.linalg.norm(self._points[moved] - before[moved], axis=1)))
         need = self._prev is None or self._seeded == 0 or self._valid.sum() < self.reseed_fraction * self._seeded
         if need and mask is not None:
             m = mask() if callable(mask) else mask
@@ -103,4 +109,4 @@ class PointTracker:
                 self.stage_seed(m)
                 reseeded = True
         self._prev = gray
-        return Tracks(self._points.copy(), self._valid.copy(), reseeded)
+        return Tracks(self._points.copy(), self._valid.copy(), reseeded, motion)

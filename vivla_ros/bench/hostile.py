@@ -302,6 +302,59 @@ def hostile_pose(rng, ctx=None):
     return m
 
 
+def hostile_depth(rng, ctx=None):
+    """Depth images: lying sizes, wrong encodings, NaN / inf / negative depths."""
+    from sensor_msgs.msg import Image
+
+    m = Image()
+    w, h = int(rng.integers(1, 64)), int(rng.integers(1, 64))
+    m.width, m.height, m.encoding, m.step = w, h, "32FC1", 4 * w
+    d = rng.uniform(0.3, 2.0, size=(h, w)).astype("<f4")
+    kind = _pick(rng, ["nan", "inf", "negative", "lie_w", "short", "encoding", "huge", "zero"])
+    if kind == "nan":
+        d[rng.random(d.shape) < 0.5] = np.nan
+    elif kind == "inf":
+        d[:] = np.inf
+    elif kind == "negative":
+        d = -d
+    elif kind == "lie_w":
+        m.width = int(_pick(rng, [w + 1, 2 ** 32 - 1, 0]))
+    elif kind == "encoding":
+        m.encoding = _pick(rng, ["16UC1", "rgb8", "", "32FC3"])
+    elif kind == "huge":
+        m.width, m.height, m.step = 8192, 8192, 8192 * 4
+    elif kind == "zero":
+        m.width = m.height = m.step = 0
+        d = d[:0]
+    data = d.tobytes()
+    if kind == "short":
+        data = data[:max(0, len(data) - 7)]
+    m.data = data
+    return m
+
+
+def hostile_camera_info(rng, ctx=None):
+    """CameraInfo with NaN / zero / negative focal lengths, a short K, absurd sizes."""
+    from sensor_msgs.msg import CameraInfo
+
+    m = CameraInfo()
+    m.width, m.height = 128, 128
+    k = [150.0, 0.0, 63.5, 0.0, 150.0, 63.5, 0.0, 0.0, 1.0]
+    kind = _pick(rng, ["nan", "zero_f", "negative_f", "size", "inf"])
+    if kind == "nan":
+        k[0] = math.nan
+    elif kind == "zero_f":
+        k[0] = k[4] = 0.0
+    elif kind == "negative_f":
+        k[4] = -150.0
+    elif kind == "size":
+        m.width, m.height = 0, int(_pick(rng, [0, 2 ** 31 - 1]))
+    else:
+        k[2] = math.inf
+    m.k = k
+    return m
+
+
 # ------------------------------------------------------------------------------------------ strings / arrays
 def hostile_text(rng, ctx=None):
     from std_msgs.msg import String
@@ -361,13 +414,13 @@ def hostile_error_string(rng, ctx=None):
 # ------------------------------------------------------------------------------------------ registry
 def _types():
     from geometry_msgs.msg import PoseStamped
-    from sensor_msgs.msg import CompressedImage, Image, JointState
+    from sensor_msgs.msg import CameraInfo, CompressedImage, Image, JointState
     from std_msgs.msg import Bool, Float64, String, UInt8MultiArray
     from trajectory_msgs.msg import JointTrajectory
 
     return {"Image": Image, "CompressedImage": CompressedImage, "JointState": JointState, "Float64": Float64, "Bool": Bool,
             "String": String, "UInt8MultiArray": UInt8MultiArray, "JointTrajectory": JointTrajectory,
-            "PoseStamped": PoseStamped}
+            "PoseStamped": PoseStamped, "CameraInfo": CameraInfo}
 
 
 #: topic -> (type name, QoS kind, generator, nodes subscribed)
@@ -380,6 +433,9 @@ HOSTILE_TOPICS: dict[str, tuple[str, str, object, tuple[str, ...]]] = {
     C.TOPIC_GRIPPER_COMMAND: ("Float64", "reliable", hostile_gripper, ("sim",)),
     C.TOPIC_AGENTVIEW_IMAGE: ("Image", "best_effort", hostile_image, ("policy",)),
     C.TOPIC_WRIST_IMAGE: ("Image", "best_effort", hostile_image, ("policy",)),
+    C.TOPIC_AGENTVIEW_DEPTH: ("Image", "best_effort", hostile_depth, ("policy",)),
+    C.TOPIC_AGENTVIEW_INFO: ("CameraInfo", "best_effort", hostile_camera_info, ("policy",)),
+    C.TOPIC_AGENTVIEW_POSE: ("PoseStamped", "latched", hostile_pose, ("policy",)),
     C.TOPIC_INSTRUCTION: ("String", "latched", hostile_text, ("policy",)),
     C.TOPIC_DEMO_PROCESSED: ("UInt8MultiArray", "latched", hostile_multiarray, ("policy",)),
     C.TOPIC_DEMO_VIDEO: ("Image", "reliable", hostile_image, ("ingest",)),

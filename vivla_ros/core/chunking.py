@@ -75,6 +75,12 @@ class ObservationCache:
         with self._lock:
             self._images[camera] = _Stamped(image, stamp)
 
+    def latest(self, camera: str) -> tuple[np.ndarray, float] | None:
+        """(image, stamp) of the newest frame of ``camera``, or None."""
+        with self._lock:
+            st = self._images.get(camera)
+        return None if st is None else (st.value, st.stamp)
+
     def put_joints(self, positions: np.ndarray, stamp: float) -> None:
         with self._lock:
             self._joints = _Stamped(np.asarray(positions, dtype=np.float64), stamp)

@@ -414,11 +414,10 @@ def resample_indices(stamps_ns: np.ndarray, fps: float) -> np.ndarray:
     return np.where(pick_left, left, right).astype(np.int64)
 
 
-def process_demo(raw: RawDemo, config: DemoConfig | None = None,
-                 preprocessor: Preprocessor | None = None) -> ProcessedDemo:
-    """Resample to ``config.fps``, bound to ``max_output_frames``, preprocess, hash. Raises DemoRefused."""
+def resample_demo(raw: RawDemo, config: DemoConfig | None = None) -> tuple[np.ndarray, float]:
+    """Resample to ``config.fps``, bounded to ``max_output_frames`` -> (frames uint8 [T, H, W, 3], fps).
+    Raises DemoRefused (too many frames with overflow='refuse', too few frames)."""
     cfg = config or DemoConfig()
-    pre = preprocessor or IdentityPreprocessor()
     idx = resample_indices(raw.stamps_ns, cfg.fps)
     fps = float(cfg.fps)
     if len(idx) > cfg.max_output_frames:
@@ -433,7 +432,14 @@ def process_demo(raw: RawDemo, config: DemoConfig | None = None,
         raise DemoRefused(f"too few frames after resampling to {cfg.fps:g} fps: {len(idx)} < "
                           f"min_frames={cfg.min_frames} (the demo spans "
                           f"{(raw.stamps_ns[-1] - raw.stamps_ns[0]) * 1e-9:.3f} s)")
-    frames = np.ascontiguousarray(raw.frames[idx])  # [T, H, W, 3]
+    return np.ascontiguousarray(raw.frames[idx]), fps  # [T, H, W, 3]
+
+
+def process_demo(raw: RawDemo, config: DemoConfig | None = None,
+                 preprocessor: Preprocessor | None = None) -> ProcessedDemo:
+    """Resample to ``config.fps``, bound to ``max_output_frames``, preprocess, hash. Raises DemoRefused."""
+    pre = preprocessor or IdentityPreprocessor()
+    frames, fps = resample_demo(raw, config)
     out_frames, mask = pre(frames)
     demo = ProcessedDemo(frames=out_frames, flow_mask=mask, fps=fps, source=raw.source,
                          n_input_frames=raw.n_input_frames, demo_id="", n_refused_frames=raw.n_refused_frames,

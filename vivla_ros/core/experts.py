@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any, Callable
 
 import numpy as np
 
@@ -287,7 +288,8 @@ def make_driver(sim, ik_dt: float = 0.05, start: np.ndarray | None = None) -> _D
 def run_expert(sim, record_hz: float = 10.0, image_size: int = 64, cameras: tuple[str, ...] | None = None,
                plan_config: PlanConfig | None = None, tail_s: float = 0.4, ik_dt: float = 0.05,
                record: bool = True, driver: _Driver | None = None, retries: int = 2, start_noise: float = 0.0,
-               dart_noise: float = 0.0, noise_seed: int | None = None) -> ExpertEpisode:
+               dart_noise: float = 0.0, noise_seed: int | None = None,
+               on_record: Callable[[Any, "_Driver"], None] | None = None) -> ExpertEpisode:
     """Run the scripted expert on ``sim`` (already ``reset`` to the task and seed) and record it.
 
     Raises :class:`ExpertFailure` when planning/IK fails or the sim reports a limit error; an episode that runs
@@ -298,7 +300,8 @@ def run_expert(sim, record_hz: float = 10.0, image_size: int = 64, cameras: tupl
     joint (``sim_bridge.experts.start_offset``); ``dart_noise`` (rad; x 0.4 m for the hand) adds a smooth
     :class:`~sim_bridge.experts.DartNoise` to every executed command while the recorded label stays the expert's
     own command, so the data holds states off the expert's path with the command that leads back to it.
-    ``noise_seed`` (default: the sim's seed) seeds both.
+    ``noise_seed`` (default: the sim's seed) seeds both. ``on_record(sim, driver)`` runs at every recorded step
+    (after the frame is rendered), e.g. to render depth and segmentation or read contacts for a bench.
     """
     nseed = int(sim.seed if noise_seed is None else noise_seed)
     if driver is None:
@@ -339,6 +342,8 @@ def run_expert(sim, record_hz: float = 10.0, image_size: int = 64, cameras: tupl
             st = sim.state().objects
             obj_poses.append([np.concatenate(st[n]) for n in names])
             stages.append(sim.tracker.stage)
+            if on_record is not None:
+                on_record(sim, driver)
         q, dq = ex.update(now)
         if tick % period == 0 and record:
             c = driver.command()

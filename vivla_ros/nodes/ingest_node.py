@@ -9,6 +9,11 @@ Topics (names from ``vivla_ros.constants``)
 ``/demo/processed``         out std_msgs/UInt8MultiArray     [frame, height, width, channel=4]: RGB of
                                                              the ViSA-Flow amplified frame + flow mask;
                                                              reliable, transient local, depth 1 (latched)
+``/demo/semantic_flow``     out std_msgs/String (JSON)       the demo's SemanticFlow (token encoder):
+                                                             keyframes of effector + object tokens,
+                                                             contacts, displacements; latched
+``/demo/flow_image``        out sensor_msgs/Image rgb8       keyframes with masks, effector track,
+                                                             contacts (for RViz / Foxglove); latched
 ``/demo/status``            out std_msgs/String (JSON)       what was accepted/refused and why;
                                                              reliable, transient local, depth 50
 ``/demo/load``              srv std_srvs/Trigger             load the file named by parameter demo_file
@@ -20,6 +25,9 @@ Demo life cycle
   DDS does not order messages across topics, so frames and control are ordered by their publication
   time (DDS source timestamp): a frame belongs to the demo whose ``start`` was published before it and
   whose ``end`` after it; frames handled up to ``end_settle_s`` after ``end`` still join their demo.
+  With ``encoder`` = ``tokens`` (the default) the resampled frames also go through the learned perception
+  (``vivla_ros.core.flow_stage``): a video in which no effector or no object is found is refused with the
+  reason; otherwise its SemanticFlow and an overlay image are published (latched) with the processed demo.
   (With frames and control from two hosts, their clocks should agree to better than a frame period.) The demo is then validated, resampled to ``fps``, resized,
   preprocessed (ViSA-Flow) on a worker thread and published on ``/demo/processed``.
 - ``clear`` discards the demo in progress and publishes an empty array (frame size 0) on
@@ -34,7 +42,8 @@ carries the counts): ``{"event": ..., "reason": ..., "source": ..., ...}`` with 
 ``started``, ``restarted``, ``frame_refused``, ``control_refused``, ``accepted``, ``refused``,
 ``processing``, ``published``, ``cleared``, ``ended``; ``published`` adds ``demo_id``, ``n_frames``,
 ``fps``, ``height``, ``width``, ``n_input_frames``, ``n_refused_frames``, ``n_dropped_frames``,
-``preprocessor``.
+``preprocessor``; with the token encoder also ``encoder``, ``n_objects``, ``n_keyframes``, ``n_contacts``,
+``contact_order`` (track ids, in the order their first contact began) and ``flow`` (a one-line summary).
 
 Consuming ``/demo/processed`` (e.g. the policy node)::
 
@@ -62,12 +71,14 @@ from __future__ import annotations
 
 import argparse
 import collections
+import dataclasses
 import json
 import os
 import threading
 import time
 from typing import Any
 
+import numpy as np
 from rcl_interfaces.msg import ParameterDescriptor, ParameterType, SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
@@ -79,10 +90,12 @@ from std_srvs.srv import Trigger
 
 from vivla_ros import constants as C
 from vivla_ros.conversions import (ImageValidationError, compressed_msg_to_array, empty_processed_multiarray,
-                                   image_msg_to_array, processed_demo_to_multiarray, stamp_to_ns)
+                                   array_to_image_msg, image_msg_to_array, processed_demo_to_multiarray,
+                                   stamp_to_ns)
 from vivla_ros.core.demo_processing import (DemoAssembler, DemoConfig, DemoRefused, FileLimits, FrameRefused,
                                             Preprocessor, RawDemo, check_demo_path, load_demo_file,
-                                            make_preprocessor, process_demo)
+                                            make_preprocessor, process_demo, resample_demo, resize_frame)
+from vivla_ros.core.flow_stage import flow_overlay
 
 CONTROL_COMMANDS = ("start", "end", "clear")
 
@@ -105,6 +118,9 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "end_settle_s": (0.2, "after 'end', frames arriving within this time still belong to the demo (s)"),
     "require_start": (False, "frames outside a demo are refused instead of starting one"),
     "preprocess": ("visaflow", "preprocessing stage: visaflow or identity"),
+    "encoder": ("tokens", "demo encoding: tokens (SemanticFlow from the learned segmenter, plus the image path) or "
+                          "image (the /demo/processed frames only)"),
+    "segmenter": ("", "segmenter checkpoint folder of the token encoder (empty: models/checkpoints/segmenter)"),
     "demo_file": ("", "video file or rosbag2 to load as the demo (set at run time to load)"),
     "bag_topic": (C.TOPIC_DEMO_VIDEO, "image topic read from a rosbag2 demo file"),
     "file_fps": (0.0, "frame rate for a video file's stamps (0: the container's rate)"),
@@ -117,7 +133,7 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "queue_size": (256, "bound on messages waiting for the assembler thread (oldest frame dropped)"),
     "queue_max_bytes": (256 * 1024 * 1024, "bound on bytes of frames waiting for the assembler thread"),
 }
-READ_ONLY = ("video_reliability", "video_depth", "queue_size", "queue_max_bytes")
+READ_ONLY = ("video_reliability", "video_depth", "queue_size", "queue_max_bytes", "encoder", "segmenter")
 CONFIG_FIELDS = ("fps", "height", "width", "resize_mode", "max_frames", "max_bytes", "max_duration_s",
                  "max_output_frames", "min_frames", "overflow", "on_non_monotonic", "max_image_side")
 FILE_FIELDS = ("max_file_bytes", "max_file_frames", "allowed_root")
@@ -228,9 +244,19 @@ class IngestNode(Node):
         self._config = self._build_config({})  # raises ValueError on bad overrides: refuse to start
         self._limits = self._build_limits({})
         self._preprocessor = preprocessor if preprocessor is not None else make_preprocessor(self._p("preprocess"))
+        if self._p("encoder") not in ("tokens", "image"):
+            raise ValueError(f"encoder={self._p('encoder')!r} must be 'tokens' or 'image'")
+        self._flow_stage = None
+        if self._p("encoder") == "tokens":
+            from vivla_ros.core.flow_stage import SemanticFlowStage
+
+            self._flow_stage = SemanticFlowStage(self._p("segmenter") or None)  # raises on a bad checkpoint
 
         self._pub_status = self.create_publisher(String, C.TOPIC_DEMO_STATUS, STATUS_QOS)
         self._pub_processed = self.create_publisher(UInt8MultiArray, C.TOPIC_DEMO_PROCESSED, PROCESSED_QOS)
+        self._pub_flow = self.create_publisher(String, C.TOPIC_DEMO_FLOW, PROCESSED_QOS)
+        self._pub_flow_image = self.create_publisher(Image, C.TOPIC_DEMO_FLOW_IMAGE, PROCESSED_QOS)
+        self.last_flow = None  # the last SemanticFlow published
 
         self._queue = _EventQueue(self._p("queue_size"), self._p("queue_max_bytes"))
         self._jobs: collections.deque = collections.deque()
@@ -423,10 +449,20 @@ class IngestNode(Node):
             elif self._discarding:
                 self._discarding = False
 
+    def _assembly_config(self, config: DemoConfig) -> DemoConfig:
+        """Frames are held at the policy size, or at the perception's size when the token encoder needs more
+        (the image path's frames are resized down after the flow is built)."""
+        if self._flow_stage is None:
+            return config
+        S = self._flow_stage.perception.size
+        if config.height >= S and config.width >= S:
+            return config
+        return dataclasses.replace(config, height=max(config.height, S), width=max(config.width, S))
+
     def _new_demo(self, src: int, explicit: bool) -> None:
         with self._lock:
             config = self._config
-        self._assembler = DemoAssembler(config, source="topic")
+        self._assembler = DemoAssembler(self._assembly_config(config), source="topic")
         self._start_src = src
         self._implicit = not explicit
         self._discarding = False
@@ -521,6 +557,8 @@ class IngestNode(Node):
                 self._jobs.clear()
             try:
                 self._pub_processed.publish(empty_processed_multiarray(config.height, config.width))
+                if self._flow_stage is not None:
+                    self._pub_flow.publish(String(data=""))  # latched consumers: no demo
             except Exception:
                 pass
             self._status("cleared", "demo discarded; empty array published on " + C.TOPIC_DEMO_PROCESSED)
@@ -535,7 +573,11 @@ class IngestNode(Node):
         self._status("accepted", f"ended by {why}", source="topic", n_input_frames=raw.n_input_frames,
                      n_held_frames=int(raw.frames.shape[0]), n_refused_frames=raw.n_refused_frames,
                      n_dropped_frames=dropped, keep_every=raw.keep_every)
-        self._submit({"kind": "raw", "raw": raw, "config": asm.config, "dropped": dropped})
+        config = asm.config
+        if self._flow_stage is not None:  # held at the perception's size: process at the policy's
+            with self._lock:
+                config = self._config
+        self._submit({"kind": "raw", "raw": raw, "config": config, "dropped": dropped})
 
     # ------------------------------------------------------------------ processing thread
     def _submit(self, job: dict) -> None:
@@ -591,8 +633,8 @@ class IngestNode(Node):
             self._status("processing", f"loading {source}", source=f"file:{source}")
             fps = float(self._p("file_fps")) or None
             try:
-                raw: RawDemo = load_demo_file(source, config, limits=job["limits"], topic=self._p("bag_topic"),
-                                              fps=fps)
+                raw: RawDemo = load_demo_file(source, self._assembly_config(config), limits=job["limits"],
+                                              topic=self._p("bag_topic"), fps=fps)
             except DemoRefused as exc:
                 self._status("refused", exc.reason, source=f"file:{source}")
                 self._finish_job(job, False, exc.reason)
@@ -602,7 +644,14 @@ class IngestNode(Node):
             self._status("processing", "", source=raw.source, n_frames_in=int(raw.frames.shape[0]))
         with self._lock:
             pre = self._preprocessor
+        flow = None
         try:
+            if self._flow_stage is not None:
+                frames, fps = resample_demo(raw, config)
+                flow, class_maps = self._flow_stage(frames, fps)
+                if raw.frames.shape[1:3] != (config.height, config.width):  # the image path at the policy size
+                    raw = dataclasses.replace(raw, frames=np.stack(
+                        [resize_frame(f, config.height, config.width) for f in raw.frames]))
             demo = process_demo(raw, config, pre)
         except DemoRefused as exc:
             self._status("refused", exc.reason, source=raw.source)
@@ -614,10 +663,22 @@ class IngestNode(Node):
             self._status("refused", "cleared while processing", source=raw.source, demo_id=demo.demo_id)
             self._finish_job(job, False, "cleared while processing")
             return
+        extra = {}
+        if flow is not None:
+            doc = flow.to_dict()
+            doc["demo_id"] = demo.demo_id
+            self._pub_flow.publish(String(data=json.dumps(doc, separators=(",", ":"))))
+            self._pub_flow_image.publish(array_to_image_msg(flow_overlay(frames, flow, class_maps), "rgb8",
+                                                            frame_id="demo"))
+            self.last_flow = flow
+            kinds = [k for kf in flow.keyframes for k in kf.kinds]
+            extra = {"encoder": "tokens", "n_objects": flow.n_objects, "n_keyframes": len(flow.keyframes),
+                     "n_contacts": kinds.count("contact"), "contact_order": flow.contact_order(),
+                     "flow": flow.describe()}
         self._pub_processed.publish(processed_demo_to_multiarray(demo))
         self.processed_count += 1
         self.last_demo = demo
-        self._status("published", "", n_dropped_frames=int(job.get("dropped", 0)), **demo.summary())
+        self._status("published", "", n_dropped_frames=int(job.get("dropped", 0)), **demo.summary(), **extra)
         self._finish_job(job, True, f"published demo {demo.demo_id}: {demo.n_frames} frames at {demo.fps:g} fps")
 
     # ------------------------------------------------------------------ teardown

@@ -6,6 +6,11 @@ observation it was computed from, so the controller drops the points that are al
 Observations older than ``max_obs_age_s`` are never used; with stale inputs, or without a demo while
 one is required, the node publishes no chunk and says why on its status topic.
 
+With ``perception_rate_hz`` > 0 the learned perception (``vivla_ros.core.scene_perception``) also runs on the
+agentview camera (RGB + ``/camera/agentview/depth/image_raw`` + ``camera_info`` + the latched camera pose) on its
+own thread and publishes the objects it sees on ``/vivla/objects`` (visualization_msgs/MarkerArray, frame
+``panda_link0``).
+
 Input time stamps are the node clock's time at reception (robust to clock skew between machines and
 to sim time), so an observation's age is measured on one clock.
 """
@@ -25,13 +30,17 @@ from rcl_interfaces.msg import ParameterDescriptor, ParameterType
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
-from sensor_msgs.msg import Image, JointState
+from geometry_msgs.msg import PoseStamped
+from sensor_msgs.msg import CameraInfo, Image, JointState
 from std_msgs.msg import Float32, Int32MultiArray, String, UInt8MultiArray
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+from visualization_msgs.msg import MarkerArray
 
 from vivla_ros import constants as C
-from vivla_ros.conversions import ImageValidationError, image_msg_to_array, multiarray_to_processed_demo, ns_to_stamp
+from vivla_ros.conversions import (ImageValidationError, image_msg_to_array, markers_to_msg,
+                                   multiarray_to_processed_demo, ns_to_stamp)
 from vivla_ros.core.chunking import ChunkingConfig, ChunkScheduler, ObservationCache
+from vivla_ros.core.scene_perception import marker_specs
 
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL,
                      history=HistoryPolicy.KEEP_LAST)
@@ -64,6 +73,8 @@ class PolicyNode(Node):
         self.declare_parameter("demo_fps", 10.0, _desc("frame rate of the processed demo (the ingest node's fps)", P.PARAMETER_DOUBLE))
         self.declare_parameter("threads", 1, _desc("torch CPU threads for inference (0 = torch's default)", P.PARAMETER_INTEGER))
         self.declare_parameter("loop_period_s", 0.01, _desc("how often the inference thread checks whether a chunk is due", P.PARAMETER_DOUBLE))
+        self.declare_parameter("perception_rate_hz", 5.0, _desc("rate of the learned perception on the agentview camera (objects on /vivla/objects); 0 = off", P.PARAMETER_DOUBLE))
+        self.declare_parameter("segmenter", "", _desc("segmenter checkpoint folder; '' = models/checkpoints/segmenter", P.PARAMETER_STRING))
         gp = self.get_parameter
         self.cfg = ChunkingConfig(
             action_rate_hz=gp("action_rate_hz").value, chunk_size=gp("chunk_size").value,
@@ -103,9 +114,27 @@ class PolicyNode(Node):
         self._pub_diag = self.create_publisher(DiagnosticArray, C.TOPIC_DIAGNOSTICS, 10)
         self.create_timer(1.0, self._publish_diagnostics)
 
+        # perception of the robot's own scene (RGB + depth + calibration), on its own thread
+        self._perceiver = None
+        self._depth = None  # (depth float32 [H, W], receive time)
+        rate = float(gp("perception_rate_hz").value)
+        if rate > 0:
+            from vivla_ros.core.scene_perception import ScenePerceiver
+
+            self._perceiver = ScenePerceiver(gp("segmenter").value or None)
+            self._perception_period = 1.0 / rate
+            self.create_subscription(Image, C.TOPIC_AGENTVIEW_DEPTH, self._on_depth, qos_profile_sensor_data)
+            self.create_subscription(CameraInfo, C.TOPIC_AGENTVIEW_INFO, self._on_camera_info, qos_profile_sensor_data)
+            self.create_subscription(PoseStamped, C.TOPIC_AGENTVIEW_POSE, self._on_camera_pose, LATCHED)
+            self._pub_objects = self.create_publisher(MarkerArray, C.TOPIC_OBJECTS, 10)
+            self._perception_thread = threading.Thread(target=self._perception_loop, name="vivla_policy_perception",
+                                                       daemon=True)
+
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._inference_loop, name="vivla_policy_inference", daemon=True)
         self._thread.start()
+        if self._perceiver is not None:
+            self._perception_thread.start()
         self._status("ready", "waiting for inputs")
 
     # ------------------------------------------------------------------ setup
@@ -126,6 +155,57 @@ class PolicyNode(Node):
         except ImageValidationError as exc:
             self._errors += 1
             self._reject(f"{camera} image refused: {exc}")
+
+    def _on_depth(self, msg: Image) -> None:
+        if msg.encoding != "32FC1" or msg.width * msg.height * 4 != len(msg.data) or msg.step != msg.width * 4 \
+                or not 0 < msg.width <= 4096 or not 0 < msg.height <= 4096:
+            self._errors += 1
+            self._reject(f"depth image refused: need 32FC1 with width*height*4 bytes, got {msg.encoding!r} "
+                         f"{msg.width}x{msg.height} step {msg.step} ({len(msg.data)} bytes)")
+            return
+        d = np.frombuffer(bytes(msg.data), dtype="<f4").reshape(msg.height, msg.width)
+        self._depth = (d, self._now())
+
+    def _on_camera_info(self, msg: CameraInfo) -> None:
+        try:
+            self._perceiver.set_intrinsics(list(msg.k), int(msg.width), int(msg.height))
+        except ValueError as exc:
+            self._errors += 1
+            self._reject(f"camera_info refused: {exc}")
+
+    def _on_camera_pose(self, msg: PoseStamped) -> None:
+        from models.perception.camera import pose_to_matrix
+
+        try:
+            if msg.header.frame_id not in ("", C.BASE_FRAME):
+                raise ValueError(f"frame {msg.header.frame_id!r} is not {C.BASE_FRAME!r} (no tf2 here)")
+            p, q = msg.pose.position, msg.pose.orientation
+            self._perceiver.set_pose(pose_to_matrix((p.x, p.y, p.z), (q.w, q.x, q.y, q.z)))
+        except ValueError as exc:
+            self._errors += 1
+            self._reject(f"camera pose refused: {exc}")
+
+    def _perception_loop(self) -> None:
+        """Perceive the newest agentview frame (+ depth) at perception_rate_hz; publish the objects."""
+        import time as _time
+
+        last_stamp = None
+        while not self._stop.wait(self._perception_period):
+            try:
+                img = self._cache.latest("agentview")
+                if img is None or img[1] == last_stamp:
+                    continue
+                rgb, stamp = img
+                last_stamp = stamp
+                depth = self._depth
+                d = depth[0] if depth is not None and abs(depth[1] - stamp) < 0.5 else None
+                t0 = _time.perf_counter()
+                tokens = self._perceiver.update(rgb, d, stamp)
+                self._perception_ms = (_time.perf_counter() - t0) * 1e3
+                self._pub_objects.publish(markers_to_msg(marker_specs(tokens), self.get_clock().now().to_msg()))
+            except Exception as exc:  # noqa: BLE001 - perception must not take the policy down
+                self._errors += 1
+                self._reject(f"perception failed: {exc!r}")
 
     def _on_joints(self, msg: JointState) -> None:
         try:
@@ -264,7 +344,9 @@ class PolicyNode(Node):
         st.values = [KeyValue(key=k, value=f"{v:.3f}") for k, v in (
             ("inference_ms_p50", float(np.percentile(lat, 50))), ("inference_ms_p95", float(np.percentile(lat, 95))),
             ("obs_age_ms_p95", float(np.percentile(age, 95))), ("chunk_hz", self._scheduler.chunk_rate_hz()),
-            ("chunks_published", float(self._scheduler.published)), ("input_errors", float(self._errors)))]
+            ("chunks_published", float(self._scheduler.published)), ("input_errors", float(self._errors)),
+            ("perception_ms", float(getattr(self, "_perception_ms", 0.0))),
+            ("perceived_frames", float(self._perceiver.n_frames if self._perceiver is not None else 0)))]
         arr = DiagnosticArray(status=[st])
         arr.header.stamp = self.get_clock().now().to_msg()
         self._pub_diag.publish(arr)
@@ -273,6 +355,9 @@ class PolicyNode(Node):
         self._stop.set()
         if self._thread.is_alive() and threading.current_thread() is not self._thread:
             self._thread.join(timeout=5.0)
+        pt = getattr(self, "_perception_thread", None)
+        if pt is not None and pt.is_alive() and threading.current_thread() is not pt:
+            pt.join(timeout=5.0)
         super().destroy_node()
 
 

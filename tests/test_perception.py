@@ -1,0 +1,306 @@
+"""Learned perception (models.perception): geometry, the segmenter's training and checkpoint round trip, tokens in
+the right frame on a scene of known geometry, the flow's structure from a video and from an mp4 re-encoded by
+ffmpeg, and the ingest stage's refusal of a video without an effector."""
+
+from __future__ import annotations
+
+import itertools
+import subprocess
+
+import numpy as np
+import pytest
+
+SHIPPED = "models/checkpoints/segmenter"
+
+
+# ------------------------------------------------------------------------------------------ geometry
+def test_camera_project_backproject_round_trip():
+    from models.perception.camera import PinholeCamera, matrix_to_quat, mujoco_camera_pose, pose_to_matrix
+
+    rng = np.random.default_rng(0)
+    R = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    R *= np.sign(np.linalg.det(R))
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, [0.9, 0.1, 0.7]
+    cam = PinholeCamera.from_fovy(42.0, 128, 96, T)
+    uv = rng.uniform([0, 0], [127, 95], size=(50, 2))
+    depth = rng.uniform(0.3, 2.0, size=50)
+    p = cam.backproject_depth(uv, depth)
+    np.testing.assert_allclose(cam.project(p), uv, atol=1e-9)
+    hit = cam.intersect_plane_z(uv, 0.0)
+    ok = np.isfinite(hit[:, 0])
+    np.testing.assert_allclose(hit[ok, 2], 0.0, atol=1e-9)
+    np.testing.assert_allclose(cam.project(hit[ok]), uv[ok], atol=1e-6)
+    # resizing keeps the rays: a pixel's ray at 128 px is the ray of the same image point at 256 px
+    big = cam.resized(256, 192)
+    np.testing.assert_allclose(big.ray((uv + 0.5) * 2 - 0.5), cam.ray(uv), atol=1e-9)
+    np.testing.assert_allclose(pose_to_matrix(T[:3, 3], matrix_to_quat(R)), T, atol=1e-9)
+    # MuJoCo's camera frame (-z forward, y up) -> the optical frame (z forward, y down)
+    Tm = mujoco_camera_pose([0, 0, 1], np.eye(3))
+    np.testing.assert_allclose(Tm[:3, 2], [0, 0, -1])
+    np.testing.assert_allclose(Tm[:3, 1], [0, -1, 0])
+
+
+_SPHERE_MJCF = """
+<mujoco>
+  <visual><global offwidth="256" offheight="256"/></visual>
+  <worldbody>
+    <light pos="0 0 3" dir="0 0 -1" directional="true"/>
+    <camera name="cam" pos="0.9 0.2 0.7" xyaxes="-0.2 0.98 0 -0.6 -0.12 0.79"/>
+    <geom name="ball" type="sphere" size="0.03" pos="0.42 -0.08 0.03" rgba="1 0 0 1"/>
+    <geom name="floor" type="plane" size="2 2 0.1" rgba="0.3 0.3 0.3 1"/>
+  </worldbody>
+</mujoco>
+"""
+
+
+def test_mujoco_camera_model_matches_the_render():
+    """A tiny inline MJCF: the projected centre of a sphere is the centroid of its silhouette, and the depth
+    image back-projected at the sphere's front point lands on its surface."""
+    import mujoco
+
+    from models.perception.camera import PinholeCamera, mujoco_camera_pose
+
+    m = mujoco.MjModel.from_xml_string(_SPHERE_MJCF)
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    S = 128
+    r = mujoco.Renderer(m, S, S)
+    try:
+        r.update_scene(d, camera="cam")
+        r.enable_segmentation_rendering()
+        r.update_scene(d, camera="cam")
+        seg = r.render().copy()
+        r.disable_segmentation_rendering()
+        r.enable_depth_rendering()
+        r.update_scene(d, camera="cam")
+        depth = r.render().copy()
+    finally:
+        r.close()
+    cam = PinholeCamera.from_fovy(float(m.cam_fovy[0]), S, S, mujoco_camera_pose(d.cam_xpos[0], d.cam_xmat[0]))
+    centre = np.array([0.42, -0.08, 0.03])
+    ball = (seg[..., 0] == mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "ball")) & (seg[..., 1] == mujoco.mjtObj.mjOBJ_GEOM)
+    ys, xs = np.nonzero(ball)
+    uv = cam.project(centre)
+    assert np.hypot(xs.mean() - uv[0], ys.mean() - uv[1]) < 0.6, (xs.mean(), ys.mean(), uv)
+    u, v = int(round(uv[0])), int(round(uv[1]))
+    p = cam.backproject_depth(np.array([u, v], float), depth[v, u])
+    assert abs(np.linalg.norm(p - centre) - 0.03) < 0.004
+
+
+def test_hungarian_matches_brute_force():
+    from models.perception.hungarian import linear_sum_assignment
+
+    rng = np.random.default_rng(1)
+    for _ in range(200):
+        n, m = (int(x) for x in rng.integers(1, 6, 2))
+        c = rng.normal(size=(n, m))
+        if rng.uniform() < 0.3:
+            c[rng.uniform(size=c.shape) < 0.3] = np.inf
+        r, cc = linear_sum_assignment(c)
+        k = min(n, m)
+        assert len(r) == k and len(set(r)) == k and len(set(cc)) == k
+        best = min(sum(c[i, j] for i, j in (zip(range(k), perm) if n <= m else zip(perm, range(k))))
+                   for perm in itertools.permutations(range(max(n, m)), k))
+        got = c[r, cc].sum()
+        assert (np.isinf(best) and np.isinf(got)) or abs(got - best) < 1e-9
+
+
+# ------------------------------------------------------------------------------------------ training
+def test_segmenter_trains_a_few_steps_and_round_trips(tmp_path):
+    """Render tiny labelled data in sim (all three embodiments), train a few steps: the loss falls; the
+    checkpoint (safetensors + JSON) loads back to identical outputs."""
+    import torch
+
+    from models.checkpoint import save_checkpoint
+    from models.perception.config import SegmenterConfig, SegmenterTrainConfig
+    from models.perception.tokens import Perception
+    from models.perception.train import make_batch, train_segmenter
+    from vivla_ros.perception_data import EMBODIMENTS, Stills, render_stills
+
+    st = Stills.concat([render_stills(e, [11], per_scene=3, size=64) for e in EMBODIMENTS])
+    assert len(st) >= 6 and set(np.unique(st.labels)) == {0, 1, 2, 3}
+    assert np.isfinite(st.points[:, 1, :, 0]).any() and np.isfinite(st.points[:, 0, 0, 0]).any()
+    path = tmp_path / "stills.npz"
+    st.save(path)
+    back = Stills.load(path)
+    assert np.array_equal(back.rgb, st.rgb) and np.array_equal(back.points, st.points, equal_nan=True)
+    cfg = SegmenterConfig(image_size=64, base_channels=8)
+    tcfg = SegmenterTrainConfig(steps=30, batch_size=6, warmup_steps=2, lr=5e-3, p_hue=0.0, p_flip=0.0)
+    model, hist = train_segmenter(st, st, cfg, tcfg, eval_every=1000)
+    assert hist["steps_done"] == 30
+    assert np.mean(hist["loss"][-5:]) < 0.7 * np.mean(hist["loss"][:5]), hist["loss"]
+    save_checkpoint(tmp_path / "seg", model.state_dict(), cfg.to_dict(), {"kind": "segmenter"})
+    p = Perception.load(tmp_path / "seg")
+    x = st.rgb[:3]
+    a, b = model.predict(x), p.model.predict(x)
+    assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])
+    xb, lab, hm = make_batch(st, np.arange(2), cfg, tcfg, np.random.default_rng(0), augment=False)
+    assert xb.shape == (2, 3, 64, 64) and lab.shape == (2, 64, 64) and hm.shape == (2, 4, 32, 32)
+    assert float(hm.max()) == 1.0
+
+
+def test_segmenter_config_refuses_bad_values():
+    from models.perception.config import FlowConfig, SegmenterConfig, SegmenterTrainConfig, TokenConfig
+
+    with pytest.raises(ValueError, match="image_size"):
+        SegmenterConfig(image_size=100)
+    with pytest.raises(ValueError, match="class_weights"):
+        SegmenterTrainConfig(class_weights=(1.0, 1.0))
+    with pytest.raises(ValueError, match="touch_threshold"):
+        TokenConfig(touch_threshold=1.5)
+    with pytest.raises(ValueError, match="contact_hold"):
+        FlowConfig(contact_hold=0)
+
+
+# ------------------------------------------------------------------------------------------ tokens and flow
+@pytest.fixture(scope="module")
+def perception():
+    from models.perception.tokens import Perception
+
+    return Perception.load(SHIPPED)
+
+
+def _sim_frame(task: str, seed: int, embodiment: str = "panda"):
+    from sim_bridge.scene import SceneConfig
+    from sim_bridge.sim import FrankaSim, SimConfig
+    from models.perception.camera import PinholeCamera
+
+    sim = FrankaSim(task, seed, SimConfig(scene=SceneConfig(embodiment=embodiment)))
+    try:
+        rgb, depth = sim.render("agentview", 128, 128), sim.render_depth("agentview", 128, 128)
+        cam = PinholeCamera.from_fovy(sim.camera_fovy("agentview"), 128, 128, sim.camera_pose("agentview"))
+        truth = {o.spec.name: (np.asarray(sim.object_position(o.spec.name)), o.spec.kind) for o in sim.layout.objects}
+    finally:
+        sim.close()
+    return rgb, depth, cam, truth
+
+
+def test_tokens_come_out_in_the_base_frame(perception):
+    """Every object of a sim scene (known geometry) gets one token whose 3D position lies within 2 cm of the
+    object's true centre in panda_link0, from depth and from RGB alone (the table plane); solid vs flat is right."""
+    rgb, depth, cam, truth = _sim_frame("touch_red", 1_000_000_007)
+    for d in (depth, None):
+        ft = perception.tokens(rgb, d, cam)
+        assert len(ft.objects) == len(truth), ([o.uv for o in ft.objects], list(truth))
+        for name, (p, kind) in truth.items():
+            dist = [np.linalg.norm(o.p - p) for o in ft.objects]
+            o = ft.objects[int(np.argmin(dist))]
+            assert min(dist) < 0.02, (name, min(dist), "depth" if d is not None else "rgb")
+            assert o.solid == (kind == "object"), name
+    assert ft.effector is not None and ft.effector.area > 0
+    # without calibration: 2D tokens only
+    ft2 = perception.tokens(rgb)
+    assert all(o.p is None for o in ft2.objects) and len(ft2.objects) == len(truth)
+    v = ft2.object_array()
+    assert v.shape[1] == 14 and np.all((v[:, :2] >= 0) & (v[:, :2] <= 1))
+
+
+@pytest.fixture(scope="module")
+def touch2_video():
+    from vivla_ros.bench.perception import record_video
+
+    v = record_video("panda", "touch_red_then_blue", 1_000_000_011, camera_jitter=0.0, lighting_jitter=0.0)
+    assert v["success"]
+    return v
+
+
+def _contact_colours(flow) -> list[np.ndarray]:
+    return [flow.tracks[t].lab for t in flow.contact_order()]
+
+
+def test_flow_finds_the_demo_structure(perception, touch2_video):
+    """touch red, then blue: two contact keyframes, on the red object first, then the blue one; the JSON form
+    round-trips."""
+    import cv2
+
+    from models.perception.flow import SemanticFlow, build_flow
+
+    frames = np.stack([f["rgb"] for f in touch2_video["frames"]])
+    flow = build_flow(perception, frames, 10.0)
+    order = _contact_colours(flow)
+    assert len(order) == 2, flow.describe()
+    red = cv2.cvtColor(np.array([[[1.0, 0.1, 0.1]]], np.float32), cv2.COLOR_RGB2LAB).reshape(3)
+    hue = [np.degrees(np.arctan2(lab[2], lab[1])) % 360 for lab in order]
+    assert hue[0] < 60 or hue[0] > 330, hue  # red first
+    assert 200 < hue[1] < 330, hue  # then blue
+    back = SemanticFlow.from_json(flow.to_json())
+    assert back.contact_order() == flow.contact_order() and len(back.keyframes) == len(flow.keyframes)
+    np.testing.assert_allclose(back.keyframes[1].objects, flow.keyframes[1].objects, atol=1e-4)
+    arr = flow.arrays()
+    assert arr["objects"].shape == (16, 8, 14) and arr["keyframe_mask"].sum() == min(16, len(flow.keyframes))
+
+
+def test_reencoded_mp4_gives_the_same_task_structure(perception, touch2_video, tmp_path):
+    """Frames -> mp4 (10 fps) -> re-encoded by the ffmpeg binary at 200x200 and 15 fps -> loaded like an
+    operator's file: the same objects touched, in the same order."""
+    import imageio.v2 as imageio
+    import imageio_ffmpeg
+
+    from vivla_ros.core.demo_processing import DemoConfig, load_video_file
+    from vivla_ros.core.flow_stage import SemanticFlowStage
+    from vivla_ros.core.demo_processing import resample_demo
+
+    frames = np.stack([f["rgb"] for f in touch2_video["frames"]])
+    src, dst = tmp_path / "demo.mp4", tmp_path / "reencoded.mp4"
+    imageio.mimwrite(src, list(frames), fps=10, macro_block_size=1)
+    subprocess.run([imageio_ffmpeg.get_ffmpeg_exe(), "-y", "-loglevel", "error", "-i", str(src), "-vf",
+                    "scale=200:200", "-r", "15", "-c:v", "libx264", "-pix_fmt", "yuv420p", str(dst)], check=True)
+    stage = SemanticFlowStage(SHIPPED)
+    cfg = DemoConfig()
+    flows = []
+    for path in (src, dst):
+        raw = load_video_file(path, cfg)
+        fr, fps = resample_demo(raw, cfg)
+        flows.append(stage(fr, fps)[0])
+    a, b = (_contact_colours(f) for f in flows)
+    assert len(a) == len(b) == 2, (flows[0].describe(), flows[1].describe())
+    for x, y in zip(a, b):
+        assert np.linalg.norm(x - y) < 12.0, (x, y)
+
+
+def test_flow_stage_refuses_a_video_without_an_effector(perception):
+    """The table and its objects, no robot in view: refused, and the reason says so."""
+    import mujoco
+
+    from sim_bridge.sim import FrankaSim
+    from vivla_ros.core.demo_processing import DemoRefused
+    from vivla_ros.core.flow_stage import SemanticFlowStage
+
+    sim = FrankaSim("touch_red", 1_000_000_013)
+    try:
+        m = sim.model
+        for b in range(m.nbody):  # hide the robot: every robot geom transparent
+            if b in sim.scene.robot_body_ids:
+                for g in range(m.body_geomadr[b], m.body_geomadr[b] + m.body_geomnum[b]):
+                    m.geom_rgba[g, 3] = 0.0
+        mujoco.mj_forward(m, sim.data)
+        frames = np.stack([sim.render("agentview", 128, 128)] * 12)
+    finally:
+        sim.close()
+    stage = SemanticFlowStage(SHIPPED)
+    with pytest.raises(DemoRefused, match="no effector"):
+        stage(frames, 10.0)
+    with pytest.raises(DemoRefused, match="no object"):
+        stage(_robot_without_objects(), 10.0)
+
+
+def _robot_without_objects() -> np.ndarray:
+    """A robot moving over a table with every object hidden: the effector is there, no object is."""
+    from sim_bridge.sim import FrankaSim
+
+    sim = FrankaSim("touch_red", 1_000_000_017)
+    try:
+        m = sim.model
+        for o in sim.layout.objects:
+            b = sim._obj_body[o.spec.name]
+            m.geom_rgba[m.body_geomadr[b], 3] = 0.0
+        frames = []
+        for k in range(12):
+            q = np.array(sim.state().q)
+            q[0] += 0.02 * k
+            sim.set_joint_positions(q)
+            frames.append(sim.render("agentview", 128, 128))
+    finally:
+        sim.close()
+    return np.stack(frames)

@@ -1,0 +1,225 @@
+"""Perception over DDS: the sim's depth image and camera pose, the ingest node's SemanticFlow (and its refusal of a
+video without an effector), the policy node's objects on /vivla/objects. Real rclpy nodes, real MuJoCo."""
+
+from __future__ import annotations
+
+import json
+import threading
+
+import numpy as np
+import pytest
+from rclpy.parameter import Parameter
+
+from vivla_ros import constants as C
+from vivla_ros.testing import wait_until
+
+
+class _Inbox:
+    def __init__(self):
+        self.lock = threading.Lock()
+        self.msgs: dict[str, list] = {}
+
+    def cb(self, topic):
+        def f(msg):
+            with self.lock:
+                self.msgs.setdefault(topic, []).append(msg)
+        return f
+
+    def get(self, topic):
+        with self.lock:
+            return list(self.msgs.get(topic, []))
+
+
+def _sub(node, inbox, msg_type, topic, qos):
+    node.create_subscription(msg_type, topic, inbox.cb(topic), qos)
+
+
+def test_sim_publishes_depth_and_a_latched_camera_pose(ros_context, executor):
+    """32FC1 depth with the RGB, its camera_info, and the agentview pose in panda_link0: the centre pixel
+    back-projected with its depth lands on the table (z ~ 0) in front of the robot."""
+    from geometry_msgs.msg import PoseStamped
+    from rclpy.qos import qos_profile_sensor_data
+    from sensor_msgs.msg import CameraInfo, Image
+
+    from models.perception.camera import PinholeCamera, pose_to_matrix
+    from sim_bridge.node import LATCHED_QOS, SimNode
+
+    sim = SimNode(context=ros_context, parameter_overrides=[Parameter("camera_rate", value=10.0),
+                                                            Parameter("real_time_factor", value=1.0)])
+    executor.add_node(sim)
+    probe = __import__("rclpy").create_node("probe", context=ros_context)
+    inbox = _Inbox()
+    _sub(probe, inbox, Image, C.TOPIC_AGENTVIEW_DEPTH, qos_profile_sensor_data)
+    _sub(probe, inbox, CameraInfo, C.TOPIC_AGENTVIEW_DEPTH_INFO, qos_profile_sensor_data)
+    _sub(probe, inbox, PoseStamped, C.TOPIC_AGENTVIEW_POSE, LATCHED_QOS)
+    executor.add_node(probe)
+    try:
+        wait_until(lambda: inbox.get(C.TOPIC_AGENTVIEW_DEPTH) and inbox.get(C.TOPIC_AGENTVIEW_POSE)
+                   and inbox.get(C.TOPIC_AGENTVIEW_DEPTH_INFO), 30.0, what="depth, camera_info and pose")
+        d = inbox.get(C.TOPIC_AGENTVIEW_DEPTH)[-1]
+        info = inbox.get(C.TOPIC_AGENTVIEW_DEPTH_INFO)[-1]
+        pose = inbox.get(C.TOPIC_AGENTVIEW_POSE)[-1]
+        assert d.encoding == "32FC1" and d.step == d.width * 4
+        depth = np.frombuffer(bytes(d.data), "<f4").reshape(d.height, d.width)
+        assert np.all(np.isfinite(depth)) and 0.3 < float(np.median(depth)) < 2.0
+        assert pose.header.frame_id == C.BASE_FRAME
+        p, q = pose.pose.position, pose.pose.orientation
+        cam = PinholeCamera.from_k(info.k, info.width, info.height,
+                                   pose_to_matrix((p.x, p.y, p.z), (q.w, q.x, q.y, q.z)))
+        v, u = d.height - 8, d.width // 2  # near the bottom edge: the table in front of the robot
+        pt = cam.backproject_depth(np.array([u, v], float), depth[v, u])
+        assert abs(pt[2] - C.TABLE_HEIGHT) < 0.01 and 0.2 < pt[0] < 1.0, pt
+    finally:
+        for n in (probe, sim):
+            executor.remove_node(n)
+            n.destroy_node()
+
+
+def _ingest(ros_context, executor, **params):
+    from vivla_ros.nodes.ingest_node import IngestNode
+
+    node = IngestNode(context=ros_context, parameter_overrides={"end_settle_s": 0.3, "end_gap_s": 0.0,
+                                                                "preprocess": "identity", **params})
+    executor.add_node(node)
+    return node
+
+
+def _send(probe, frames):
+    from rclpy.duration import Duration
+    from std_msgs.msg import String
+
+    from vivla_ros.conversions import array_to_image_msg
+    from vivla_ros.nodes.ingest_node import CONTROL_QOS, video_qos
+
+    video = probe.create_publisher(type(array_to_image_msg(frames[0])), C.TOPIC_DEMO_VIDEO, video_qos())
+    control = probe.create_publisher(String, C.TOPIC_DEMO_CONTROL, CONTROL_QOS)
+    wait_until(lambda: video.get_subscription_count() > 0 and control.get_subscription_count() > 0, 15.0,
+               what="ingest subscriptions")
+    control.publish(String(data="start"))
+    assert control.wait_for_all_acked(Duration(seconds=5.0))
+    for i, f in enumerate(frames):
+        video.publish(array_to_image_msg(f, "rgb8", stamp=1_000_000_000 + i * 100_000_000))
+    assert video.wait_for_all_acked(Duration(seconds=10.0))
+    control.publish(String(data="end"))
+
+
+def _status_events(inbox):
+    return [json.loads(m.data) for m in inbox.get(C.TOPIC_DEMO_STATUS)]
+
+
+def test_ingest_publishes_the_semantic_flow_of_a_robot_video(ros_context, executor):
+    import rclpy
+    from sensor_msgs.msg import Image
+    from std_msgs.msg import String
+
+    from models.perception.flow import SemanticFlow
+    from vivla_ros.bench.perception import record_video
+    from vivla_ros.nodes.ingest_node import PROCESSED_QOS, STATUS_QOS
+
+    v = record_video("ur5", "touch_green_then_red", 1_000_000_019, camera_jitter=0.0, lighting_jitter=0.0)
+    frames = np.stack([f["rgb"] for f in v["frames"]])
+    node = _ingest(ros_context, executor, height=64, width=64)
+    probe = rclpy.create_node("probe", context=ros_context)
+    inbox = _Inbox()
+    _sub(probe, inbox, String, C.TOPIC_DEMO_STATUS, STATUS_QOS)
+    _sub(probe, inbox, String, C.TOPIC_DEMO_FLOW, PROCESSED_QOS)
+    _sub(probe, inbox, Image, C.TOPIC_DEMO_FLOW_IMAGE, PROCESSED_QOS)
+    executor.add_node(probe)
+    try:
+        _send(probe, frames)
+        wait_until(lambda: any(e["event"] in ("published", "refused") for e in _status_events(inbox)), 60.0,
+                   what="the demo's outcome")
+        ev = [e for e in _status_events(inbox) if e["event"] in ("published", "refused")][-1]
+        assert ev["event"] == "published", ev
+        assert ev["encoder"] == "tokens" and ev["n_objects"] >= 4 and len(ev["contact_order"]) == 2, ev
+        assert ev["height"] == 64  # the image path stays at the policy's size
+        wait_until(lambda: inbox.get(C.TOPIC_DEMO_FLOW) and inbox.get(C.TOPIC_DEMO_FLOW_IMAGE), 10.0,
+                   what="flow and overlay")
+        doc = json.loads(inbox.get(C.TOPIC_DEMO_FLOW)[-1].data)
+        flow = SemanticFlow.from_dict(doc)
+        assert doc["demo_id"] == ev["demo_id"] and flow.contact_order() == ev["contact_order"]
+        img = inbox.get(C.TOPIC_DEMO_FLOW_IMAGE)[-1]
+        assert img.encoding == "rgb8" and img.width == img.height * min(8, len(flow.keyframes))
+    finally:
+        for n in (probe, node):
+            executor.remove_node(n)
+            n.destroy_node()
+
+
+def test_ingest_refuses_a_video_with_no_effector(ros_context, executor):
+    """Frames of the table and objects with no robot in view: refused with the reason, the node keeps serving
+    (a following 'clear' is answered), nothing is published on the flow topic."""
+    import mujoco
+    import rclpy
+    from std_msgs.msg import String
+
+    from sim_bridge.sim import FrankaSim
+    from vivla_ros.nodes.ingest_node import CONTROL_QOS, PROCESSED_QOS, STATUS_QOS
+
+    sim = FrankaSim("touch_red", 1_000_000_023)
+    try:
+        m = sim.model
+        for b in sim.scene.robot_body_ids:
+            m.geom_rgba[m.body_geomadr[b]:m.body_geomadr[b] + m.body_geomnum[b], 3] = 0.0
+        mujoco.mj_forward(m, sim.data)
+        frames = np.stack([sim.render("agentview", 128, 128)] * 10)
+    finally:
+        sim.close()
+    node = _ingest(ros_context, executor)
+    probe = rclpy.create_node("probe", context=ros_context)
+    inbox = _Inbox()
+    _sub(probe, inbox, String, C.TOPIC_DEMO_STATUS, STATUS_QOS)
+    _sub(probe, inbox, String, C.TOPIC_DEMO_FLOW, PROCESSED_QOS)
+    executor.add_node(probe)
+    try:
+        _send(probe, frames)
+        wait_until(lambda: any(e["event"] == "refused" for e in _status_events(inbox)), 60.0, what="refusal")
+        ev = [e for e in _status_events(inbox) if e["event"] == "refused"][-1]
+        assert "no effector" in ev["reason"], ev
+        assert not any(e["event"] == "published" for e in _status_events(inbox))
+        assert not inbox.get(C.TOPIC_DEMO_FLOW)
+        control = probe.create_publisher(String, C.TOPIC_DEMO_CONTROL, CONTROL_QOS)
+        wait_until(lambda: control.get_subscription_count() > 0, 10.0, what="control subscription")
+        control.publish(String(data="clear"))
+        wait_until(lambda: any(e["event"] == "cleared" for e in _status_events(inbox)), 15.0, what="cleared")
+    finally:
+        for n in (probe, node):
+            executor.remove_node(n)
+            n.destroy_node()
+
+
+def test_policy_node_publishes_the_objects_it_sees(ros_context, executor):
+    """sim + policy in one process: /vivla/objects holds one marker per object within 2 cm of its true position
+    (the policy's perception reads RGB + depth + calibration only)."""
+    import rclpy
+    from visualization_msgs.msg import Marker, MarkerArray
+
+    from sim_bridge.node import SimNode
+    from vivla_ros.nodes.policy_node import PolicyNode
+
+    sim = SimNode(context=ros_context, parameter_overrides=[Parameter("camera_rate", value=10.0),
+                                                            Parameter("seed", value=1_000_000_029)])
+    pol = PolicyNode(context=ros_context, parameter_overrides=[Parameter("perception_rate_hz", value=5.0)])
+    probe = rclpy.create_node("probe", context=ros_context)
+    inbox = _Inbox()
+    _sub(probe, inbox, MarkerArray, C.TOPIC_OBJECTS, 10)
+    for n in (sim, pol, probe):
+        executor.add_node(n)
+    try:
+        wait_until(lambda: any(len(m.markers) > 2 for m in inbox.get(C.TOPIC_OBJECTS)), 60.0, what="markers")
+        arr = [m for m in inbox.get(C.TOPIC_OBJECTS) if len(m.markers) > 2][-1]
+        assert arr.markers[0].action == Marker.DELETEALL
+        placed = {m.ns: [] for m in arr.markers}
+        for m in arr.markers[1:]:
+            placed[m.ns].append(np.array([m.pose.position.x, m.pose.position.y, m.pose.position.z]))
+            assert m.header.frame_id == C.BASE_FRAME
+        truth = {o.spec.name: (np.asarray(sim.sim.object_position(o.spec.name)), o.spec.kind)
+                 for o in sim.sim.layout.objects}
+        solids = placed.get("objects", []) + placed.get("targets", [])
+        assert len(solids) == len(truth), (len(solids), list(truth))
+        for name, (p, _kind) in truth.items():
+            assert min(np.linalg.norm(q - p) for q in solids) < 0.02, name
+    finally:
+        for n in (probe, pol, sim):
+            executor.remove_node(n)
+            n.destroy_node()

@@ -1,0 +1,296 @@
+"""``vivla bench perception --json``: the learned perception against sim ground truth, with an HSV baseline.
+
+Videos: the scripted expert of each embodiment (panda, ur5, allegro_hand) runs tasks of the suite (each template
+the expert supports in turn: touch1, touch2, touch3, push, and pick-and-place for the Franka, seen and unseen) on held-out
+scene seeds (>= ``sim_bridge.tasks.EVAL_SEED_MIN``), recorded at 10 Hz from the agentview camera at 128 px, with
+camera and lighting jitter (``sim_bridge.experts.ViewJitter``). Per frame the sim gives the truth: object
+centres, the tool point, and which objects the robot touches. Perception sees the RGB (+ depth and calibration
+for the position metrics, as the robot's own camera gives them).
+
+Keys:
+- ``fps_per_camera``: tokens per second on one thread (segmenter + tokens, RGB + depth + calibration, 128 px);
+- ``object_position_err_cm_p50`` / ``_p95``: detected object centres (depth path) vs the true centres, objects
+  with at least 20 visible pixels, matched by Hungarian; ``..._rgb_only_...``: the table-plane path;
+- ``detection_recall``: the share of those objects that got a token within 1.5 cm;
+- ``association_accuracy``: over each video, a track's identity = its majority true object; the share of
+  matched detections whose track is that object;
+- ``effector_tip_err_px_p50`` per embodiment (frames where the true tip is visible);
+- ``keyframe_recall`` per embodiment: true contact onsets (robot starts touching an object; contacts less than
+  ``GT_GAP_FRAMES`` apart are one event) that have a
+  predicted contact keyframe with the same object within +-``--tolerance`` frames; ``keyframe_recall_any``:
+  any predicted contact keyframe that close (object not checked);
+- ``keyframe_precision`` per embodiment: predicted touch / motion onsets that match a true contact onset of the
+  same object within the tolerance (the rest are spurious events);
+- ``hsv_baseline``: the same keys for ``models.perception.baseline.HSVPerception``;
+- ``goals`` / ``goals_met``: fps >= 30, position p50 <= 1.5 cm, association >= 0.98, keyframe recall >= 0.9 for
+  every embodiment.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+
+import numpy as np
+
+GOALS = {"fps_per_camera": 30.0, "object_position_err_cm_p50": 1.5, "association_accuracy": 0.98,
+         "keyframe_recall": 0.9}
+#: templates the bench's videos cover (every embodiment's expert supports touch and push)
+TEMPLATES = ("touch1", "touch2", "touch3", "push", "pick_place")
+MIN_VISIBLE_PX = 20
+#: true contacts separated by at most this many frames are one contact event (a push chatters)
+GT_GAP_FRAMES = 5
+
+
+def _debounce(on: np.ndarray, gap: int) -> np.ndarray:
+    """bool [F, N]: fill off-runs of at most ``gap`` frames between two on-frames."""
+    out = on.copy()
+    for n in range(on.shape[1]):
+        idx = np.nonzero(on[:, n])[0]
+        for a, b in zip(idx[:-1], idx[1:]):
+            if 1 < b - a <= gap + 1:
+                out[a:b, n] = True
+    return out
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    parser.add_argument("--checkpoint", default=None, help="segmenter checkpoint (default: the shipped one)")
+    parser.add_argument("--overlay", default=None, help="write the first video's flow overlay PNG here")
+    parser.add_argument("--episodes", type=int, default=6, help="videos per embodiment")
+    parser.add_argument("--camera-jitter", type=float, default=0.5, help="ViewJitter camera level in [0, 1]")
+    parser.add_argument("--lighting-jitter", type=float, default=0.5, help="ViewJitter lighting level in [0, 1]")
+    parser.add_argument("--tolerance", type=int, default=3, help="keyframe match tolerance, frames")
+    parser.add_argument("--fps-frames", type=int, default=100, help="frames timed for fps_per_camera")
+    parser.add_argument("--seed", type=int, default=0, help="offset of the held-out scene seeds")
+    parser.add_argument("--no-baseline", action="store_true", help="skip the HSV baseline")
+
+
+# ------------------------------------------------------------------------------------------ videos with truth
+def record_video(embodiment: str, task_name: str, seed: int, size: int = 128, camera_jitter: float = 0.5,
+                 lighting_jitter: float = 0.5) -> dict:
+    """One expert episode with per-frame truth (see the module doc)."""
+    import mujoco
+
+    from sim_bridge.experts import ViewJitter
+    from sim_bridge.scene import SceneConfig
+    from sim_bridge.sim import FrankaSim, SimConfig
+    from vivla_ros.core.experts import run_expert
+    from vivla_ros.perception_data import frame_truth
+
+    sim = FrankaSim(task_name, seed, SimConfig(scene=SceneConfig(embodiment=embodiment)))
+    frames = []
+
+    def on_record(s, driver):
+        fr = frame_truth(s, driver, size, depth=True)
+        fr["touch"] = {o.spec.name: s.robot_touches(o.spec.name) for o in s.layout.objects}
+        fr.pop("seg", None)
+        fr.pop("labels", None)
+        frames.append(fr)
+
+    try:
+        with ViewJitter(sim, camera=camera_jitter, lighting=lighting_jitter, seed=seed):
+            mujoco.mj_forward(sim.model, sim.data)
+            ep = run_expert(sim, record_hz=10.0, image_size=16, cameras=("agentview",), on_record=on_record)
+    finally:
+        sim.close()
+    return {"embodiment": embodiment, "task": task_name, "seed": seed, "success": ep.success, "frames": frames}
+
+
+def bench_videos(episodes: int, seed: int, camera_jitter: float, lighting_jitter: float) -> list[dict]:
+    from sim_bridge.experts import supported
+    from sim_bridge.tasks import EVAL_SEED_MIN, TASKS
+    from vivla_ros.core.experts import ExpertFailure
+    from vivla_ros.perception_data import EMBODIMENTS
+
+    vids = []
+    for e, emb in enumerate(EMBODIMENTS):
+        by_template: dict[str, list[str]] = {}
+        for t in TASKS.values():
+            if t.template in TEMPLATES and supported(t, emb):
+                by_template.setdefault(t.template, []).append(t.name)
+        templates = sorted(by_template)
+        rng = np.random.default_rng([seed, e, 5])
+        k = 0
+        while sum(v["embodiment"] == emb for v in vids) < episodes and k < 4 * episodes:
+            names = by_template[templates[k % len(templates)]]  # the templates in turn, a task of each at random
+            name = names[int(rng.integers(len(names)))]
+            s = int(EVAL_SEED_MIN + 7_000_000 + 100_000 * seed + 1000 * e + k)
+            k += 1
+            try:
+                vids.append(record_video(emb, name, s, camera_jitter=camera_jitter, lighting_jitter=lighting_jitter))
+            except ExpertFailure:
+                continue
+    return vids
+
+
+# ------------------------------------------------------------------------------------------ scoring
+def _match(pred: np.ndarray, true: np.ndarray, gate: float) -> list[tuple[int, int, float]]:
+    from models.perception.hungarian import linear_sum_assignment
+
+    if not len(pred) or not len(true):
+        return []
+    d = np.linalg.norm(pred[:, None] - true[None], axis=-1)
+    r, c = linear_sum_assignment(d)
+    return [(int(i), int(j), float(d[i, j])) for i, j in zip(r, c) if d[i, j] <= gate]
+
+
+def score(perception, vids: list[dict], tolerance: int = 3) -> dict:
+    from models.perception.camera import PinholeCamera
+    from models.perception.config import FlowConfig
+    from models.perception.flow import build_flow
+    from models.perception.tokens import frame_tokens
+
+    cfg = FlowConfig()
+    pos_err, pos_err_rgb, tip_err = [], [], {}
+    det_hit = det_n = 0
+    assoc_ok = assoc_n = 0
+    recall, recall_any, precision = {}, {}, {}
+    for v in vids:
+        emb = v["embodiment"]
+        frames = v["frames"]
+        rgb = np.stack([f["rgb"] for f in frames])
+        depth = np.stack([f["depth"] for f in frames])
+        cam: PinholeCamera = frames[0]["camera"]
+        flow = build_flow(perception, rgb, 10.0, cfg, depth=depth, camera=cam)
+        names = [o["name"] for o in frames[0]["objects"]]
+        # per-frame positions (depth and rgb-only paths), tips
+        x, probs, heat = perception.infer(rgb)
+        track_votes: dict[int, dict[int, int]] = {}
+        frame_match: list[dict[int, int]] = []
+        for f, fr in enumerate(frames):
+            true3 = np.array([o["p"] for o in fr["objects"]])
+            vis = np.array([o["visible_px"] >= MIN_VISIBLE_PX for o in fr["objects"]])
+            ft = frame_tokens(x[f], probs[f], heat[f], perception.config.output_stride, cfg.tokens, depth[f], cam)
+            ft_rgb = frame_tokens(x[f], probs[f], heat[f], perception.config.output_stride, cfg.tokens, None, cam,
+                                  keep_masks=False)
+            idx = np.nonzero(vis)[0]
+            for toks, sink in ((ft, pos_err), (ft_rgb, pos_err_rgb)):
+                pred = np.array([o.p for o in toks.objects]) if toks.objects else np.zeros((0, 3))
+                m = _match(pred, true3[idx], 0.05)
+                sink += [d * 100 for _, _, d in m]
+                if toks is ft:
+                    det_n += len(idx)
+                    det_hit += sum(d <= 0.015 for _, _, d in m)
+            # association truth: tracks' image positions this frame vs the true projected centres
+            tuv = flow.object_tracks[f] * (cam.width - 1)  # [n_tracks, 2] px (nan unseen)
+            seen = np.nonzero(np.isfinite(tuv[:, 0]))[0]
+            true_uv = np.array([o["uv"] for o in fr["objects"]])
+            mm = {}
+            if len(seen) and len(idx):
+                for i, j, _ in _match(tuv[seen], true_uv[idx], 4.0):
+                    mm[int(seen[i])] = int(idx[j])
+            frame_match.append(mm)
+            for t, g in mm.items():
+                track_votes.setdefault(t, {}).setdefault(g, 0)
+                track_votes[t][g] += 1
+            if fr["tip_visible"] and ft.effector is not None:
+                tip_err.setdefault(emb, []).append(float(np.linalg.norm(ft.effector.uv * (cam.width - 1) - fr["tip_uv"])))
+            elif fr["tip_visible"]:
+                tip_err.setdefault(emb, []).append(float("inf"))
+        identity = {t: max(votes, key=votes.get) for t, votes in track_votes.items()}
+        for mm in frame_match:
+            for t, g in mm.items():
+                assoc_n += 1
+                assoc_ok += identity[t] == g
+        # contact onsets: truth vs predicted
+        touch = _debounce(np.array([[fr["touch"][n] for n in names] for fr in frames]), GT_GAP_FRAMES)  # [F, n]
+        pred_events = flow.contact_events()
+        true_events = [(int(f0), j) for j in range(touch.shape[1])
+                       for f0 in np.nonzero(touch[:, j] & ~np.r_[False, touch[:-1, j]])[0]]
+        for f0, j in true_events:
+            near = [(f, t) for f, t in pred_events if abs(f - f0) <= tolerance]
+            recall_any.setdefault(emb, []).append(bool(near))
+            recall.setdefault(emb, []).append(any(identity.get(t) == j for _, t in near))
+        for f, t in pred_events:
+            precision.setdefault(emb, []).append(any(abs(f - f0) <= tolerance and identity.get(t) == j
+                                                     for f0, j in true_events))
+    pct = lambda xs, q: float(np.percentile(xs, q)) if len(xs) else float("nan")  # noqa: E731
+    return {"object_position_err_cm_p50": round(pct(pos_err, 50), 3),
+            "object_position_err_cm_p95": round(pct(pos_err, 95), 3),
+            "object_position_rgb_only_err_cm_p50": round(pct(pos_err_rgb, 50), 3),
+            "object_position_rgb_only_err_cm_p95": round(pct(pos_err_rgb, 95), 3),
+            "detection_recall": round(det_hit / max(1, det_n), 4),
+            "association_accuracy": round(assoc_ok / max(1, assoc_n), 4),
+            "effector_tip_err_px_p50": {e: round(pct(v, 50), 2) for e, v in tip_err.items()},
+            "keyframe_recall": {e: round(float(np.mean(v)), 3) for e, v in recall.items()},
+            "keyframe_recall_any": {e: round(float(np.mean(v)), 3) for e, v in recall_any.items()},
+            "keyframe_precision": {e: round(float(np.mean(v)), 3) for e, v in precision.items()},
+            "contact_events": {e: len(v) for e, v in recall.items()}}
+
+
+def fps(perception, frames: list[dict], n: int) -> float:
+    import torch
+
+    torch.set_num_threads(1)
+    cam = frames[0]["camera"]
+    for fr in frames[:3]:
+        perception.tokens(fr["rgb"], fr["depth"], cam)
+    t0 = time.perf_counter()
+    for k in range(n):
+        fr = frames[k % len(frames)]
+        perception.tokens(fr["rgb"], fr["depth"], cam)
+    return n / (time.perf_counter() - t0)
+
+
+def run_bench(checkpoint: str | None = None, episodes: int = 6, camera_jitter: float = 0.5, lighting_jitter: float = 0.5,
+              tolerance: int = 3, fps_frames: int = 100, seed: int = 0, baseline: bool = True,
+              overlay: str | None = None) -> dict:
+    import torch
+
+    from models.perception.baseline import HSVPerception
+    from models.perception.tokens import Perception
+
+    from vivla_ros.core.flow_stage import DEFAULT_SEGMENTER
+
+    torch.set_num_threads(1)
+    t0 = time.monotonic()
+    checkpoint = str(checkpoint or DEFAULT_SEGMENTER)
+    perc = Perception.load(checkpoint)
+    vids = bench_videos(episodes, seed, camera_jitter, lighting_jitter)
+    record_s = time.monotonic() - t0
+    all_frames = [f for v in vids for f in v["frames"]]
+    res = {"checkpoint": checkpoint, "videos": len(vids), "frames": len(all_frames),
+           "embodiments": sorted({v["embodiment"] for v in vids}), "camera_jitter": camera_jitter,
+           "lighting_jitter": lighting_jitter, "tolerance_frames": tolerance, "threads": 1,
+           "fps_per_camera": round(fps(perc, all_frames, fps_frames), 1), **score(perc, vids, tolerance)}
+    if baseline:
+        hsv = HSVPerception(perc.size)
+        res["hsv_baseline"] = {"fps_per_camera": round(fps(hsv, all_frames, fps_frames), 1), **score(hsv, vids, tolerance)}
+    res["goals"] = GOALS
+    kr = res["keyframe_recall"]
+    res["goals_met"] = {"fps_per_camera": res["fps_per_camera"] >= GOALS["fps_per_camera"],
+                        "object_position_err_cm_p50": res["object_position_err_cm_p50"] <= GOALS["object_position_err_cm_p50"],
+                        "association_accuracy": res["association_accuracy"] >= GOALS["association_accuracy"],
+                        "keyframe_recall": bool(kr) and all(v >= GOALS["keyframe_recall"] for v in kr.values())}
+    res["wall_s"] = {"record": round(record_s, 1), "total": round(time.monotonic() - t0, 1)}
+    if overlay and vids:
+        write_overlay(perc, vids[0], overlay)
+        res["overlay"] = overlay
+    return res
+
+
+def write_overlay(perception, video: dict, path: str) -> None:
+    """The flow overlay of one bench video as a PNG (what ``/demo/flow_image`` shows)."""
+    import imageio.v2 as imageio
+
+    from models.perception.flow import build_flow
+    from vivla_ros.core.flow_stage import flow_overlay
+
+    frames = np.stack([f["rgb"] for f in video["frames"]])
+    flow = build_flow(perception, frames, 10.0)
+    _, probs, _ = perception.infer(frames[[k.index for k in flow.keyframes]])
+    imageio.imwrite(path, flow_overlay(frames, flow, probs.argmax(1).astype(np.uint8)))
+
+
+def main(args) -> int:
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    res = run_bench(args.checkpoint, args.episodes, args.camera_jitter, args.lighting_jitter, args.tolerance,
+                    args.fps_frames, args.seed, not args.no_baseline, overlay=args.overlay)
+    if args.json:
+        print(json.dumps(res, indent=2))
+    else:
+        for k, v in res.items():
+            print(f"{k}: {v}")
+    return 0
