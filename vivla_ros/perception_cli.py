@@ -28,7 +28,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--images", type=int, default=2400, help="posed training renders, split over the embodiments")
     p.add_argument("--val-images", type=int, default=120, help="validation renders (other scene seeds)")
     p.add_argument("--per-scene", type=int, default=8, help="renders per sampled scene")
-    p.add_argument("--episodes", type=int, default=20, help="expert episodes per embodiment (frames with real contacts)")
+    p.add_argument("--episodes", type=int, default=30, help="expert episodes per embodiment (frames with real contacts)")
     p.add_argument("--cache", default=None, help="npz cache of the renders (default: <out>/../segmenter_stills_<n>.npz"
                                                  " under data/perception)")
     p.add_argument("--workers", type=int, default=2, help="rendering processes")
