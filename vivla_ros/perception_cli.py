@@ -17,6 +17,8 @@ import sys
 import time
 from pathlib import Path
 
+#: bump when what the renders hold changes (a cache of another version is rendered again)
+DATA_VERSION = 2
 #: scene seeds of the segmenter's training / validation renders (the train range, far from datagen's scenes)
 TRAIN_SEED_BASE = 2_000_000
 VAL_SEED_BASE = 3_000_000
@@ -89,10 +91,10 @@ def load_or_render(path: Path | None, n: int, seed_base: int, per_scene: int, si
 
     if path is not None and path.is_file():
         st = Stills.load(path)
-        if st.rgb.shape[1] == size and st.meta.get("request") == [n, episodes, per_scene, seed_base]:
+        if st.rgb.shape[1] == size and st.meta.get("request") == [n, episodes, per_scene, seed_base, DATA_VERSION]:
             return st, True
     st = render_dataset(n, seed_base, per_scene, size, workers, progress, episodes)
-    st.meta["request"] = [n, episodes, per_scene, seed_base]
+    st.meta["request"] = [n, episodes, per_scene, seed_base, DATA_VERSION]
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
         st.save(path)
