@@ -71,10 +71,6 @@ def class_map(seg: np.ndarray, names: tuple[str, ...], kinds: dict[str, str]) ->
     return lut[seg]
 
 
-def tool_point(sim, driver) -> np.ndarray:
-    return np.asarray(driver.tool_point(), float)
-
-
 class _Poser:
     """Puts one embodiment's tool point at a requested position (kinematically, no physics)."""
 
@@ -156,7 +152,7 @@ def frame_truth(sim, driver, size: int, camera: str = "agentview", depth: bool =
             if on and vis >= MIN_VISIBLE_PX and n_pts[ch] < MAX_POINTS:
                 pts[ch, n_pts[ch]] = uv
                 n_pts[ch] += 1
-    tip3 = tool_point(sim, driver)
+    tip3 = np.asarray(driver.tool_point(), float)
     tip_uv = cam.project(tip3)
     tip_vis = _tip_visible(tip_uv, labels == 1)
     if tip_vis:
@@ -223,7 +219,7 @@ def render_stills(embodiment: str, seeds: list[int], per_scene: int = 8, size: i
                     continue
                 if solids and rng.uniform() < p_held:
                     o = solids[int(rng.integers(len(solids)))]
-                    sim.place_object(o.spec.name, tool_point(sim, poser.driver) - np.array([0.0, 0.0, 0.005]))
+                    sim.place_object(o.spec.name, poser.driver.tool_point() - np.array([0.0, 0.0, 0.005]))
                 with ViewJitter(sim, camera=camera_jitter * float(rng.uniform()),
                                 lighting=lighting_jitter * float(rng.uniform()), seed=int(rng.integers(1 << 30))):
                     mujoco.mj_forward(m, sim.data)

@@ -80,13 +80,4 @@ def focal_heatmap_loss(logits: torch.Tensor, target: torch.Tensor, alpha: float 
     return (pos_loss + neg_loss) / pos.sum().clamp(min=1.0)
 
 
-def segmenter_loss(logits: torch.Tensor, labels: torch.Tensor, heatmaps: torch.Tensor,
-                   class_weights: torch.Tensor, heatmap_weight: float = 1.0) -> tuple[torch.Tensor, dict]:
-    """logits [B, 8, h, w]; labels long [B, h, w] class ids; heatmaps float [B, 3, h, w] Gaussian targets."""
-    n = len(CLASSES)
-    ce = F.cross_entropy(logits[:, :n], labels, weight=class_weights)
-    hm = focal_heatmap_loss(logits[:, n:], heatmaps)
-    return ce + heatmap_weight * hm, {"ce": float(ce), "heatmap": float(hm)}
-
-
-__all__ = ["TinyUNet", "segmenter_loss", "focal_heatmap_loss", "CLASSES", "HEATMAPS"]
+__all__ = ["TinyUNet", "focal_heatmap_loss", "CLASSES", "HEATMAPS"]

@@ -27,6 +27,8 @@ from models.perception.camera import PinholeCamera
 from models.perception.config import CLASSES, SegmenterConfig, TokenConfig
 
 SOLID, FLAT, EFFECTOR = CLASSES.index("solid"), CLASSES.index("flat"), CLASSES.index("effector")
+#: the shipped segmenter checkpoint
+DEFAULT_SEGMENTER = Path(__file__).resolve().parents[1] / "checkpoints" / "segmenter"
 #: layout of ObjectToken.vector()
 OBJECT_FEATURES: tuple[str, ...] = ("u", "v", "area", "extent_w", "extent_h", "L", "a", "b", "solid", "x", "y", "z",
                                     "has_3d", "touch")
@@ -96,6 +98,12 @@ def heatmap_peaks(hm: np.ndarray, threshold: float, stride: int) -> list[tuple[f
         out.append((cx * stride + (stride - 1) / 2, cy * stride + (stride - 1) / 2, float(hm[y, x])))
     out.sort(key=lambda t: -t[2])
     return out
+
+
+def lab_to_rgb(lab) -> np.ndarray:
+    """(3,) CIE L*a*b* (L 0..100) -> (3,) RGB in [0, 1]: the inverse of the token colour, for drawing."""
+    rgb = cv2.cvtColor(np.asarray(lab, np.float32).reshape(1, 1, 3), cv2.COLOR_LAB2RGB).reshape(3)
+    return np.clip(rgb, 0.0, 1.0)
 
 
 def _lab(rgb: np.ndarray, mask: np.ndarray) -> np.ndarray:

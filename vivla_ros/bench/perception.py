@@ -139,7 +139,7 @@ def _match(pred: np.ndarray, true: np.ndarray, gate: float) -> list[tuple[int, i
 def score(perception, vids: list[dict], tolerance: int = 3) -> dict:
     from models.perception.camera import PinholeCamera
     from models.perception.config import FlowConfig
-    from models.perception.flow import build_flow
+    from models.perception.flow import FlowBuilder
     from models.perception.tokens import frame_tokens
 
     cfg = FlowConfig()
@@ -153,18 +153,22 @@ def score(perception, vids: list[dict], tolerance: int = 3) -> dict:
         rgb = np.stack([f["rgb"] for f in frames])
         depth = np.stack([f["depth"] for f in frames])
         cam: PinholeCamera = frames[0]["camera"]
-        flow = build_flow(perception, rgb, 10.0, cfg, depth=depth, camera=cam)
         names = [o["name"] for o in frames[0]["objects"]]
-        # per-frame positions (depth and rgb-only paths), tips
+        # one inference per frame: its tokens (depth path) feed the flow and the per-frame scores below
         x, probs, heat = perception.infer(rgb)
+        stride = perception.config.output_stride
+        fts = [frame_tokens(x[f], probs[f], heat[f], stride, cfg.tokens, depth[f], cam) for f in range(len(frames))]
+        builder = FlowBuilder(10.0, cfg)
+        for f, ft in enumerate(fts):
+            builder.add(ft, x[f])
+        flow = builder.finish()
         track_votes: dict[int, dict[int, int]] = {}
         frame_match: list[dict[int, int]] = []
         for f, fr in enumerate(frames):
             true3 = np.array([o["p"] for o in fr["objects"]])
             vis = np.array([o["visible_px"] >= MIN_VISIBLE_PX for o in fr["objects"]])
-            ft = frame_tokens(x[f], probs[f], heat[f], perception.config.output_stride, cfg.tokens, depth[f], cam)
-            ft_rgb = frame_tokens(x[f], probs[f], heat[f], perception.config.output_stride, cfg.tokens, None, cam,
-                                  keep_masks=False)
+            ft = fts[f]
+            ft_rgb = frame_tokens(x[f], probs[f], heat[f], stride, cfg.tokens, None, cam, keep_masks=False)
             idx = np.nonzero(vis)[0]
             for toks, sink in ((ft, pos_err), (ft_rgb, pos_err_rgb)):
                 pred = np.array([o.p for o in toks.objects]) if toks.objects else np.zeros((0, 3))
@@ -242,7 +246,7 @@ def run_bench(checkpoint: str | None = None, episodes: int = 6, camera_jitter: f
     from models.perception.baseline import HSVPerception
     from models.perception.tokens import Perception
 
-    from vivla_ros.core.flow_stage import DEFAULT_SEGMENTER
+    from models.perception.tokens import DEFAULT_SEGMENTER
 
     torch.set_num_threads(1)
     t0 = time.monotonic()

@@ -17,9 +17,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from models.perception.tokens import DEFAULT_SEGMENTER, lab_to_rgb
 from vivla_ros.core.demo_processing import DemoRefused
 
-DEFAULT_SEGMENTER = Path(__file__).resolve().parents[2] / "models" / "checkpoints" / "segmenter"
 #: an effector must be found in at least this share of the frames (and in 2 frames at least)
 MIN_EFFECTOR_SHARE = 0.2
 #: overlay: at most this many keyframe tiles, each this many px wide
@@ -59,11 +59,6 @@ class SemanticFlowStage:
         return flow, probs.argmax(1).astype(np.uint8)
 
 
-def _lab_to_rgb(lab) -> tuple[int, int, int]:
-    rgb = cv2.cvtColor(np.asarray(lab, np.float32).reshape(1, 1, 3), cv2.COLOR_LAB2RGB).reshape(3)
-    return tuple(int(v) for v in np.clip(rgb * 255, 0, 255))
-
-
 def flow_overlay(frames: np.ndarray, flow, class_maps: np.ndarray | None = None) -> np.ndarray:
     """-> uint8 RGB [tile, tile * n_tiles, 3] (see the module doc)."""
     kfs = flow.keyframes
@@ -94,7 +89,7 @@ def flow_overlay(frames: np.ndarray, flow, class_maps: np.ndarray | None = None)
             if not kf.objects[t].any():
                 continue
             c = (int(u * (T - 1)), int(v * (T - 1)))
-            cv2.circle(img, c, 9, _lab_to_rgb(trk.lab), 1, cv2.LINE_AA)
+            cv2.circle(img, c, 9, tuple(int(v) for v in lab_to_rgb(trk.lab) * 255), 1, cv2.LINE_AA)
             if kf.contact[t]:
                 cv2.circle(img, c, 13, (255, 30, 30), 2, cv2.LINE_AA)
             cv2.putText(img, str(t), (c[0] + 8, c[1] - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (255, 255, 255), 1,

@@ -17,7 +17,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-DEFAULT_SEGMENTER = Path(__file__).resolve().parents[2] / "models" / "checkpoints" / "segmenter"
+from models.perception.tokens import DEFAULT_SEGMENTER, lab_to_rgb
+
 
 
 class ScenePerceiver:
@@ -77,11 +78,6 @@ class ScenePerceiver:
         return tokens
 
 
-def _lab_rgb(lab) -> tuple[float, float, float]:
-    rgb = cv2.cvtColor(np.asarray(lab, np.float32).reshape(1, 1, 3), cv2.COLOR_LAB2RGB).reshape(3)
-    return tuple(float(v) for v in np.clip(rgb, 0, 1))
-
-
 def marker_specs(tokens) -> list[dict]:
     """FrameTokens -> [{"ns", "id", "type" (cube|cylinder|sphere|text), "position", "scale", "rgba", "text"}];
     objects without a 3D position are left out (no calibration yet)."""
@@ -91,7 +87,7 @@ def marker_specs(tokens) -> list[dict]:
     for i, o in enumerate(tokens.objects):
         if o.p is None or not np.all(np.isfinite(o.p)):
             continue
-        r, g, b = _lab_rgb(o.lab)
+        r, g, b = (float(v) for v in lab_to_rgb(o.lab))
         if o.solid:
             out.append({"ns": "objects", "id": i, "type": "cube", "position": o.p.tolist(),
                         "scale": [0.04, 0.04, 0.04], "rgba": [r, g, b, 0.9]})

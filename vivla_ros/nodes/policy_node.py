@@ -187,8 +187,6 @@ class PolicyNode(Node):
 
     def _perception_loop(self) -> None:
         """Perceive the newest agentview frame (+ depth) at perception_rate_hz; publish the objects."""
-        import time as _time
-
         last_stamp = None
         while not self._stop.wait(self._perception_period):
             try:
@@ -199,9 +197,9 @@ class PolicyNode(Node):
                 last_stamp = stamp
                 depth = self._depth
                 d = depth[0] if depth is not None and abs(depth[1] - stamp) < 0.5 else None
-                t0 = _time.perf_counter()
+                t0 = time.perf_counter()
                 tokens = self._perceiver.update(rgb, d, stamp)
-                self._perception_ms = (_time.perf_counter() - t0) * 1e3
+                self._perception_ms = (time.perf_counter() - t0) * 1e3
                 self._pub_objects.publish(markers_to_msg(marker_specs(tokens), self.get_clock().now().to_msg()))
             except Exception as exc:  # noqa: BLE001 - perception must not take the policy down
                 self._errors += 1
