@@ -109,23 +109,26 @@ def test_expert_and_hold_bounds_through_the_rollout_loop(tmp_path, capsys):
 
 
 def test_targets_from_pooled_rows():
-    def row(split, cond, emb, rate):
+    def row(split, cond, emb, rate, plan=None):
         return {"policy": "checkpoint", "split": split, "family": "all", "condition": cond, "demo_embodiment": emb,
-                "episodes": 10, "success_rate": rate, "followed_demo": rate}
+                "episodes": 10, "success_rate": rate, "followed_demo": rate, "plan_accuracy": plan,
+                "plan_decoded": 10 if plan is not None else 0}
 
     c = "no_instruction"
     summary = [row("seen", c, "panda", 0.8), row("seen", c, "ur5", 0.75), row("seen", c, "allegro_hand", 0.5),
-               row("unseen", c, "panda", 0.5), row("unseen", "no_demo", "none", 0.3),
-               row("unseen", c, "ur5", 0.45), row("unseen", c, "allegro_hand", 0.5),
-               row("unseen", "wrong_demo", "panda", 0.45)]
+               row("unseen", c, "panda", 0.7, 0.9), row("unseen", "no_demo", "none", 0.5),
+               row("unseen", c, "ur5", 0.65, 0.7), row("unseen", c, "allegro_hand", 0.5, 0.8),
+               row("unseen", "wrong_demo", "panda", 0.65)]
     t = eval_cli.check_targets(summary)
-    assert t["seen_one_shot"]["met"] and t["unseen_one_shot"]["met"] and t["unseen_wrong_demo_followed"]["met"]
+    assert t["seen_one_shot"]["met"] and t["unseen_one_shot_panda"]["met"] and t["unseen_wrong_demo_followed"]["met"]
+    assert t["unseen_one_shot_ur5"]["met"] and t["unseen_one_shot_allegro_hand"]["met"] is False
     assert t["unseen_gain_over_no_demo"]["value"] == pytest.approx(0.2) and t["unseen_gain_over_no_demo"]["met"] is False
     assert t["cross_embodiment_ur5"]["value"] == pytest.approx(0.05) and t["cross_embodiment_ur5"]["met"]
     assert t["cross_embodiment_allegro_hand"]["value"] == pytest.approx(0.3) and not t["cross_embodiment_allegro_hand"]["met"]
+    assert t["unseen_plan_accuracy"]["value"] == pytest.approx(0.8) and t["unseen_plan_accuracy"]["met"]
     zero = [dict(r, success_rate=0.0) for r in summary]
     assert eval_cli.check_targets(zero)["cross_embodiment_ur5"]["met"] is None  # 0 vs 0 is no evidence
-    assert "target unseen_gain_over_no_demo: 0.20 (want >= 0.25) not met" in eval_cli.format_table(
+    assert "target unseen_gain_over_no_demo: 0.20 (want >= 0.3) not met" in eval_cli.format_table(
         {"cells": [], "summary": [], "targets": t})
 
 

@@ -223,3 +223,69 @@ def test_policy_node_publishes_the_objects_it_sees(ros_context, executor):
         for n in (probe, pol, sim):
             executor.remove_node(n)
             n.destroy_node()
+
+
+def test_token_policy_node_plans_waits_for_go_and_publishes_both_chunks(ros_context, executor, tmp_path):
+    """sim + token policy (policy v2) in one process, require_confirm on: with a SemanticFlow demo it publishes the
+    decoded plan on /vivla/plan (latched) and holds; after 'go' on /demo/control it publishes joint chunks and the
+    end-effector chunk (nav_msgs/Path, same stamp and length, inside the workspace above the table floor)."""
+    import rclpy
+    import torch
+    from nav_msgs.msg import Path as PathMsg
+    from std_msgs.msg import String
+    from trajectory_msgs.msg import JointTrajectory
+
+    from models.checkpoint import save_checkpoint
+    from models.perception.flow import build_flow
+    from models.perception.tokens import DEFAULT_SEGMENTER, Perception
+    from models.tokenpolicy.config import TokenPolicyConfig
+    from models.tokenpolicy.io import KIND
+    from models.tokenpolicy.model import TokenViVLA
+    from sim_bridge.node import SimNode
+    from vivla_ros.core.rollout import make_demo
+    from vivla_ros.core.safety import SafetyConfig
+    from vivla_ros.nodes.policy_node import LATCHED, STATUS_QOS, PolicyNode
+
+    torch.manual_seed(0)
+    m = TokenViVLA(TokenPolicyConfig())
+    save_checkpoint(tmp_path / "tp", m.state_dict(), m.config.to_dict(), {"kind": KIND})
+    frames, _ = make_demo("touch_red", 1_000_000_031, "ur5", 128)
+    flow = build_flow(Perception.load(DEFAULT_SEGMENTER), frames, 10.0)
+    sim = SimNode(context=ros_context, parameter_overrides=[Parameter("camera_rate", value=10.0),
+                                                            Parameter("seed", value=1_000_000_033)])
+    pol = PolicyNode(context=ros_context, parameter_overrides=[
+        Parameter("checkpoint", value=str(tmp_path / "tp")), Parameter("require_confirm", value=True),
+        Parameter("perception_rate_hz", value=0.0), Parameter("max_obs_age_s", value=1.0)])
+    probe = rclpy.create_node("probe_tokens", context=ros_context)
+    inbox = _Inbox()
+    _sub(probe, inbox, JointTrajectory, C.TOPIC_ACTION_CHUNK, 10)
+    _sub(probe, inbox, PathMsg, C.TOPIC_EE_CHUNK, 10)
+    _sub(probe, inbox, String, C.TOPIC_PLAN, LATCHED)
+    _sub(probe, inbox, String, C.TOPIC_POLICY_STATUS, STATUS_QOS)
+    flow_pub = probe.create_publisher(String, C.TOPIC_DEMO_FLOW, LATCHED)
+    control = probe.create_publisher(String, C.TOPIC_DEMO_CONTROL, 10)
+    for n in (sim, pol, probe):
+        executor.add_node(n)
+    try:
+        flow_pub.publish(String(data=flow.to_json()))
+        wait_until(lambda: inbox.get(C.TOPIC_PLAN), 60.0, what="a plan on /vivla/plan")
+        assert isinstance(inbox.get(C.TOPIC_PLAN)[-1].data, str)
+        wait_until(lambda: any("waiting for 'go'" in json.loads(s.data)["detail"]
+                               for s in inbox.get(C.TOPIC_POLICY_STATUS)), 30.0, what="holding for go")
+        assert not inbox.get(C.TOPIC_ACTION_CHUNK)
+        control.publish(String(data="go"))
+        wait_until(lambda: len(inbox.get(C.TOPIC_ACTION_CHUNK)) >= 2 and inbox.get(C.TOPIC_EE_CHUNK), 60.0,
+                   what="joint and end-effector chunks after go")
+        jc, ee = inbox.get(C.TOPIC_ACTION_CHUNK)[-1], None
+        for p in inbox.get(C.TOPIC_EE_CHUNK):
+            if (p.header.stamp.sec, p.header.stamp.nanosec) == (jc.header.stamp.sec, jc.header.stamp.nanosec):
+                ee = p
+        assert ee is not None, "no end-effector chunk with the joint chunk's stamp"
+        assert len(ee.poses) == len(jc.points) and ee.header.frame_id == C.BASE_FRAME
+        floor = SafetyConfig().z_floor
+        assert all(ps.pose.position.z > floor for ps in ee.poses)
+        assert list(jc.joint_names) == list(C.CHUNK_JOINTS)
+    finally:
+        for n in (probe, pol, sim):
+            executor.remove_node(n)
+            n.destroy_node()

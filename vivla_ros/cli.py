@@ -29,6 +29,8 @@ COMMANDS: dict[tuple[str, str | None], tuple[str, str]] = {
     ("train", "mae"): ("models.train_mae", "MAE pre-training of the ViSA-Flow vision encoder"),
     ("train", "policy"): ("models.train_policy", "train the ViVLA policy"),
     ("train", "segmenter"): ("vivla_ros.perception_cli", "render sim stills and train the perception segmenter"),
+    ("train", "shipped"): ("vivla_ros.learning.shipped_cli", "from nothing to the shipped checkpoints (segmenter + policy v2)"),
+    ("train", "token-policy"): ("vivla_ros.learning.token_cli", "datagen + training of policy v2 (semantic-flow tokens)"),
     ("eval", None): ("vivla_ros.eval_cli", "one-shot evaluation in sim (lockstep)"),
     ("tasks", None): ("vivla_ros.tasks_cli", "list the task suite / write the README's task table"),
     ("publish-demo", None): ("vivla_ros.publish_demo", "publish a video file or bag on /demo/video"),

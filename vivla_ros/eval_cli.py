@@ -137,8 +137,10 @@ def evaluate(policies: dict, tasks: list[str], episodes: int, seed: int, demo_em
     from vivla_ros.core.rollout import RolloutConfig, make_demo, run_episode, wilson_interval
     from vivla_ros.core.safety import SafetyConfig
 
-    cfg = RolloutConfig(image_size=image_size, max_steps=max_steps,
-                        safety=SafetyConfig(outside_workspace=outside_workspace))
+    def rollout_config(policy) -> RolloutConfig:  # a policy may ask for its image size and depth (token policy)
+        return RolloutConfig(image_size=int(getattr(policy, "image_size", image_size)), max_steps=max_steps,
+                             depth=bool(getattr(policy, "needs_depth", False)),
+                             safety=SafetyConfig(outside_workspace=outside_workspace))
     agent_seeds, demo_seeds = eval_seeds(seed, episodes)
     plan = []
     for t in tasks:
@@ -152,13 +154,13 @@ def evaluate(policies: dict, tasks: list[str], episodes: int, seed: int, demo_em
         tqdm = None
     bar = tqdm(total=len(plan) * episodes * len(policies), desc="eval", unit="ep", dynamic_ncols=True,
                disable=not progress or tqdm is None, file=sys.stderr) if tqdm else None
-    demos: dict[tuple[str, str, int], object] = {}
+    demos: dict[tuple[str, str, int, int], object] = {}
 
-    def demo_of(name: str, emb: str, e: int):
-        key = (name, emb, e)
+    def demo_of(name: str, emb: str, e: int, size: int):
+        key = (name, emb, e, size)
         if key not in demos:
             try:
-                demos[key] = make_demo(get_task(name), demo_seeds[e], emb, image_size, camera_jitter,
+                demos[key] = make_demo(get_task(name), demo_seeds[e], emb, size, camera_jitter,
                                        lighting_jitter, max_tries=10)[0]
             except RuntimeError as exc:  # the scripted expert found no demo: the episode is not run
                 demos[key] = None
@@ -168,18 +170,19 @@ def evaluate(policies: dict, tasks: list[str], episodes: int, seed: int, demo_em
     sim = None
     cells, records = [], []
     for pname, policy in policies.items():
+        cfg = rollout_config(policy)
         for t, cond, emb in plan:
             spec = get_task(t)
             if sim is None:
                 sim = FrankaSim(spec, agent_seeds[0])
-            succ = fol = ran = skipped = 0
+            succ = fol = ran = skipped = plan_ok = plan_n = 0
             for e in range(episodes):
                 agent_seed = agent_seeds[e]
                 demo, shown = None, None
                 if cond == "wrong_demo":
                     shown = wrong_demo_task(spec, sample_layout(spec, agent_seed), emb, agent_seed)
                 if cond != "no_demo" and (cond != "wrong_demo" or shown is not None):
-                    demo = demo_of(shown or t, emb, e)
+                    demo = demo_of(shown or t, emb, e, cfg.image_size)
                 if (cond != "no_demo" and demo is None) or (cond == "wrong_demo" and shown is None):
                     skipped += 1
                     if bar is not None:
@@ -189,14 +192,19 @@ def evaluate(policies: dict, tasks: list[str], episodes: int, seed: int, demo_em
                 instruction = spec.instruction if cond in ("demo", "no_demo") else None
                 res = run_episode(policy, spec, agent_seed, demo, instruction, sim=sim, config=cfg, demo_task=shown,
                                   demo_key=None if demo is None else
-                                  f"{shown or t}/{emb}/{e}/{camera_jitter}/{lighting_jitter}")
+                                  f"{shown or t}/{emb}/{e}/{camera_jitter}/{lighting_jitter}/{cfg.image_size}")
                 succ += int(res.success)
                 fol += int(res.followed_demo)
+                if res.plan_correct is not None:
+                    plan_n += 1
+                    plan_ok += int(res.plan_correct)
                 records.append({"policy": pname, "task": t, "condition": cond, "demo_embodiment": emb,
                                 "demo_task": shown or (t if demo is not None else None), "seed": agent_seed,
                                 "success": res.success, "followed_demo": res.followed_demo, "steps": res.steps,
                                 "progress": res.progress, "rejected": res.rejected, "truncated": res.truncated,
-                                "sim_error": res.sim_error, "latency_ms_mean": round(res.latency_ms_mean, 2)})
+                                "sim_error": res.sim_error, "latency_ms_mean": round(res.latency_ms_mean, 2),
+                                **({"plan_correct": res.plan_correct, "plan": res.plan_text}
+                                   if res.plan_text is not None else {})})
                 if bar is not None:
                     bar.update(1)
                     bar.set_postfix_str(f"{pname} {t[:18]} {cond} {emb}: {succ}/{e + 1}")
@@ -207,7 +215,8 @@ def evaluate(policies: dict, tasks: list[str], episodes: int, seed: int, demo_em
                           "successes": succ, "success_rate": succ / ran if ran else 0.0,
                           "ci95": [round(lo, 4), round(hi, 4)], "followed": fol,
                           "followed_demo": fol / ran if ran else 0.0, "followed_ci95": [round(flo, 4), round(fhi, 4)],
-                          "skipped_no_demo": skipped})
+                          "skipped_no_demo": skipped, "plan_correct": plan_ok, "plan_decoded": plan_n,
+                          "rejected_chunks": sum(r["rejected"] for r in records[-ran:]) if ran else 0})
     if bar is not None:
         bar.close()
     summary = summarize(cells)
@@ -231,10 +240,14 @@ def summarize(cells: list[dict]) -> list[dict]:
         f = sum(c.get("followed", c["successes"]) for c in sel)
         lo, hi = wilson_interval(s, n)
         flo, fhi = wilson_interval(f, n)
+        pn, pk = sum(c.get("plan_decoded", 0) for c in sel), sum(c.get("plan_correct", 0) for c in sel)
+        rej = sum(c.get("rejected_chunks", 0) for c in sel)
         summary.append({"policy": pol, "split": split, "family": fam, "condition": cond, "demo_embodiment": emb,
                         "tasks": len(sel), "episodes": n, "successes": s, "success_rate": s / n if n else 0.0,
                         "ci95": [round(lo, 4), round(hi, 4)], "followed": f, "followed_demo": f / n if n else 0.0,
-                        "followed_ci95": [round(flo, 4), round(fhi, 4)]})
+                        "followed_ci95": [round(flo, 4), round(fhi, 4)],
+                        "plan_accuracy": pk / pn if pn else None, "plan_decoded": pn,
+                        "rejected_per_episode": rej / n if n else 0.0})
     order = {k: i for i, k in enumerate(POLICIES)}
     summary.sort(key=lambda r: (order.get(r["policy"], 9), r["split"] != "seen", r["family"] != "all", r["family"],
                                 CONDITIONS.index(r["condition"]) if r["condition"] in CONDITIONS else 9,
@@ -242,16 +255,16 @@ def summarize(cells: list[dict]) -> list[dict]:
     return summary
 
 
-#: the benchmark's targets (ViVLA Table II: 0.65 unseen with a demo vs 0.13 for the best non-video baseline),
-#: on the primary one-shot cell (demo, no instruction) with a Franka demo, pooled over families
-TARGETS = {"seen_one_shot_min": 0.7, "unseen_one_shot_min": 0.4, "unseen_gain_over_no_demo_min": 0.25,
-           "unseen_wrong_demo_followed_min": 0.4, "cross_embodiment_max_gap": 0.1}
+#: the one-shot targets of policy v2 (issue "Policy v2"; ViVLA Table II reads 0.65 unseen with a demo), on the
+#: primary cell (demo, no instruction), pooled over families
+TARGETS = {"seen_one_shot_min": 0.8, "unseen_one_shot_min": 0.6, "unseen_gain_over_no_demo_min": 0.3,
+           "unseen_wrong_demo_followed_min": 0.6, "cross_embodiment_max_gap": 0.1, "unseen_plan_accuracy_min": 0.8}
 
 
 def _rate(summary, policy, split, cond, emb, family="all", key="success_rate"):
     row = next((s for s in summary if (s.get("policy", "checkpoint"), s["split"], s.get("family", "all"),
                                        s["condition"], s["demo_embodiment"]) == (policy, split, family, cond, emb)), None)
-    return None if row is None or not row["episodes"] else row[key]
+    return None if row is None or not row["episodes"] else row.get(key)
 
 
 def check_targets(summary: list[dict], policy: str = "checkpoint") -> dict:
@@ -264,12 +277,13 @@ def check_targets(summary: list[dict], policy: str = "checkpoint") -> dict:
     r = lambda *a, **k: _rate(summary, policy, *a, **k)  # noqa: E731
     seen, unseen = r("seen", "no_instruction", "panda"), r("unseen", "no_instruction", "panda")
     base = r("unseen", "no_demo", "none")
-    out = {"seen_one_shot": row(seen, TARGETS["seen_one_shot_min"]),
-           "unseen_one_shot": row(unseen, TARGETS["unseen_one_shot_min"]),
-           "unseen_gain_over_no_demo": row(None if unseen is None or base is None else unseen - base,
-                                           TARGETS["unseen_gain_over_no_demo_min"]),
-           "unseen_wrong_demo_followed": row(r("unseen", "wrong_demo", "panda", key="followed_demo"),
-                                             TARGETS["unseen_wrong_demo_followed_min"])}
+    out = {"seen_one_shot": row(seen, TARGETS["seen_one_shot_min"])}
+    for emb in ("panda", "ur5", "allegro_hand"):
+        out[f"unseen_one_shot_{emb}"] = row(r("unseen", "no_instruction", emb), TARGETS["unseen_one_shot_min"])
+    out["unseen_gain_over_no_demo"] = row(None if unseen is None or base is None else unseen - base,
+                                          TARGETS["unseen_gain_over_no_demo_min"])
+    out["unseen_wrong_demo_followed"] = row(r("unseen", "wrong_demo", "panda", key="followed_demo"),
+                                            TARGETS["unseen_wrong_demo_followed_min"])
     for emb in ("ur5", "allegro_hand"):
         pairs = [(r(sp, "no_instruction", emb), r(sp, "no_instruction", "panda")) for sp in ("seen", "unseen")]
         pairs = [(a, b) for a, b in pairs if a is not None and b is not None]
@@ -277,6 +291,11 @@ def check_targets(summary: list[dict], policy: str = "checkpoint") -> dict:
         out[f"cross_embodiment_{emb}"] = row(g, TARGETS["cross_embodiment_max_gap"], "max")
         if pairs and all(a == 0 and b == 0 for a, b in pairs):  # 0 vs 0 says nothing about transfer
             out[f"cross_embodiment_{emb}"].update(met=None, note="vacuous: no success with either demo")
+    plans = [s for s in summary if s.get("policy", "checkpoint") == policy and s["split"] == "unseen"
+             and s.get("family", "all") == "all" and s["condition"] == "no_instruction" and s.get("plan_decoded")]
+    pn = sum(s["plan_decoded"] for s in plans)
+    acc = sum(s["plan_accuracy"] * s["plan_decoded"] for s in plans) / pn if pn else None
+    out["unseen_plan_accuracy"] = row(acc, TARGETS["unseen_plan_accuracy_min"])
     return out
 
 
@@ -457,10 +476,17 @@ def main(args) -> int:
         if name == "checkpoint":
             import torch
 
-            from models.policy.inference import ViVLAPolicy
+            from models.tokenpolicy.io import KIND as TOKEN_KIND, checkpoint_kind
 
             torch.set_num_threads(max(1, args.threads))
-            policies[name] = ViVLAPolicy.from_checkpoint(args.checkpoint, device=args.device)
+            if checkpoint_kind(args.checkpoint) == TOKEN_KIND:
+                from vivla_ros.core.token_policy import TokenPolicy
+
+                policies[name] = TokenPolicy(args.checkpoint, threads=args.threads)
+            else:
+                from models.policy.inference import ViVLAPolicy
+
+                policies[name] = ViVLAPolicy.from_checkpoint(args.checkpoint, device=args.device)
             meta = {k: policies[name].meta.get(k) for k in ("step", "git_revision", "command", "data")}
         else:
             policies[name] = ExpertPolicy() if name == "expert" else HoldPolicy()

@@ -26,7 +26,7 @@ import numpy as np
 
 from vivla_ros import constants as C
 
-DEFAULT_CHECKPOINT = Path(__file__).resolve().parent.parent / "models" / "checkpoints" / "policy_tiny"
+DEFAULT_CHECKPOINT = Path(__file__).resolve().parent.parent / "models" / "checkpoints" / "token_policy"
 
 
 def default_task() -> str:
@@ -49,7 +49,7 @@ class OneShotConfig:
     demo_seed_offset: int = 1000
     #: the operator's own demo video (or rosbag2) instead of a rendered one
     video: str | None = None
-    #: policy checkpoint folder ("" = the shipped tiny one)
+    #: policy checkpoint folder ("" = the shipped token policy, models/checkpoints/token_policy)
     checkpoint: str = ""
     #: publish the task's instruction on /instruction
     instruction: bool = True
@@ -112,6 +112,8 @@ def policy_demo_settings(checkpoint: Path) -> dict:
     """What the checkpoint says about the demos it was trained on: image size and preprocessing."""
     cfg = json.loads((checkpoint / "config.json").read_text())
     meta = cfg.get("meta", {}) if isinstance(cfg, dict) else {}
+    if meta.get("kind") == "token_policy":  # policy v2: 128 px RGB + depth, the demo as a SemanticFlow
+        return {"image_size": 128, "preprocess": "identity", "fps": 10.0, "tokens": True}
     model = cfg.get("config", cfg) if isinstance(cfg, dict) else {}
     size = int(model.get("vision", {}).get("img_size", 64)) if isinstance(model.get("vision"), dict) else 64
     return {"image_size": size, "preprocess": str(meta.get("demo_preprocess", "identity")),
@@ -176,6 +178,11 @@ class RunMonitor:
         self.success_time: float | None = None
         self.errors: list[str] = []
         self.policy_status: list[dict] = []
+        #: chunks the controller refused, and why (reason -> count), from /franka/controller_status
+        self.refused = 0
+        self.refusals: dict[str, int] = {}
+        #: the plan the policy decoded from the demo (/vivla/plan)
+        self.plan = ""
         self._n_cmd = 0
         node.create_subscription(Image, C.TOPIC_AGENTVIEW_IMAGE, self._on_image, qos_profile_sensor_data)
         node.create_subscription(JointState, C.TOPIC_JOINT_STATES, self._on_js, qos_profile_sensor_data)
@@ -186,6 +193,30 @@ class RunMonitor:
         from vivla_ros.nodes.policy_node import STATUS_QOS
 
         node.create_subscription(String, C.TOPIC_POLICY_STATUS, self._on_policy_status, STATUS_QOS)
+        from vivla_ros.nodes.controller_node import STATUS_QOS as CONTROLLER_STATUS_QOS
+
+        node.create_subscription(String, C.TOPIC_CONTROLLER_STATUS, self._on_controller_status,
+                                 CONTROLLER_STATUS_QOS)
+        from vivla_ros.nodes.policy_node import LATCHED
+
+        node.create_subscription(String, C.TOPIC_PLAN, self._on_plan, LATCHED)
+
+    def _on_controller_status(self, msg) -> None:
+        try:
+            st = json.loads(msg.data)
+            n = int(st.get("stats", {}).get("chunks_rejected", 0))
+        except (ValueError, TypeError, AttributeError):
+            return
+        with self._lock:
+            if n > self.refused:
+                reason = str(st.get("last_rejection") or "unknown")
+                key = reason.split(": ", 1)[-1].split(" (")[0][:120]
+                self.refusals[key] = self.refusals.get(key, 0) + n - self.refused
+                self.refused = n
+
+    def _on_plan(self, msg) -> None:
+        with self._lock:
+            self.plan = msg.data
 
     def _on_image(self, msg) -> None:
         from vivla_ros.conversions import image_msg_to_array
@@ -368,6 +399,7 @@ def run_oneshot(cfg: OneShotConfig, progress=print) -> dict:
             "chunks": len(snap["chunks"]), "arm_errors": snap["errors"], "run_dir": str(run_dir),
             "checkpoint": str(cfg.checkpoint_dir), "bag": bag, "config": asdict(cfg),
             "policy_status_tail": mon.policy_status[-3:],
+            "plan": mon.plan, "refused_chunks": mon.refused, "refusals": dict(mon.refusals),
         }
     write_run_folder(run_dir, [f for f, _ in frames], snap, summary, cfg.camera_rate, demo_settings["fps"], t0)
     return summary

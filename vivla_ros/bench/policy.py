@@ -10,6 +10,10 @@ Measured in one run on this machine (imports only ``models``):
   ways), decoding the robot-action block after the same cached prefix: parallel = one forward pass of
   [START_ACT_n, n queries]; autoregressive = the same n+1 tokens one at a time with the KV cache.
   ``speedup`` = ar_ms / parallel_ms (medians).
+* ``token_policy`` (policy v2, ``--token-checkpoint``, default the shipped one): one ``TokenPolicy.predict_chunk``
+  on a real 128 px sim frame + depth (the learned segmenter's tokens, the agent memory, one parallel pass of
+  ``TokenViVLA``, IK of the 8 chunk points), and its parts: ``perception_ms``, ``model_ms`` (the network alone),
+  ``ik_ms``. The demo's flow is cached, as in the node.
 """
 
 from __future__ import annotations
@@ -27,6 +31,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     p.add_argument("--device", default="cpu")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--token-checkpoint", default=None,
+                   help="token policy checkpoint (default models/checkpoints/token_policy); 'none' skips it")
 
 
 def _pct(xs: list[float], q: float) -> float:
@@ -124,8 +130,44 @@ def main(args) -> int:
             "full_decode_parallel_ms": _pct(full_par, 50), "full_decode_ar_ms": _pct(full_ar, 50),
             "full_decode_speedup": _pct(full_ar, 50) / _pct(full_par, 50),
         }
+    if (args.token_checkpoint or "").lower() != "none":
+        res["token_policy"] = bench_token_policy(args.token_checkpoint, args.repeats, args.warmup)
     if args.json:
         print(json.dumps(res))
     else:
         print(json.dumps(res, indent=2))
     return 0
+
+
+def bench_token_policy(checkpoint: str | None, repeats: int, warmup: int) -> dict:
+    import os
+
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    import torch
+
+    from sim_bridge.sim import FrankaSim
+    from vivla_ros.core.rollout import make_demo, observation
+    from vivla_ros.core.token_policy import DEFAULT_TOKEN_CHECKPOINT, TokenPolicy
+
+    path = checkpoint or DEFAULT_TOKEN_CHECKPOINT
+    pol = TokenPolicy(path, threads=torch.get_num_threads())
+    frames, _ = make_demo("touch_green_then_red", 1_000_005_000, "ur5", 128)
+    sim = FrankaSim("touch_green_then_red", 1_000_000_000)
+    try:
+        obs = observation(sim, 128, depth=True)
+    finally:
+        sim.close()
+    pol.predict_chunk(frames, obs, None, demo_key="bench")  # builds and caches the demo's flow
+    total = _time(lambda: pol.predict_chunk(frames, obs, None, demo_key="bench"), repeats, warmup, lambda: None)
+    perc = _time(lambda: pol.perception.tokens(obs["agentview"], obs["depth"], obs["camera"], keep_masks=False),
+                 repeats, warmup, lambda: None)
+    flow = pol.demo_flow(frames, "bench")
+    x, _ = pol._inputs(flow, None)
+    with torch.inference_mode():
+        model = _time(lambda: pol.model(x), repeats, warmup, lambda: None)
+    ee = pol.last.ee_chunk
+    q = obs["joint_positions"]
+    ik = _time(lambda: pol._ik(ee, q), repeats, warmup, lambda: None)
+    return {"checkpoint": str(path), "chunk_ms_p50": _pct(total, 50), "chunk_ms_p99": _pct(total, 99),
+            "perception_ms_p50": _pct(perc, 50), "model_ms_p50": _pct(model, 50), "ik_ms_p50": _pct(ik, 50),
+            "chunk_points": int(len(ee)), "parameters": int(sum(p.numel() for p in pol.model.parameters()))}

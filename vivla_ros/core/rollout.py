@@ -44,6 +44,8 @@ class RolloutConfig:
     max_steps: int | None = None
     #: stop the episode as soon as the task's success predicate holds
     stop_on_success: bool = True
+    #: also give the policy the agentview depth image and the calibrated camera (the token policy's 3D)
+    depth: bool = False
     #: keep the agentview frames (at the action rate) for a video
     record_frames: bool = False
     #: keep the 1 kHz commanded / measured joint traces
@@ -88,6 +90,12 @@ class EpisodeResult:
     latency_ms_max: float = 0.0
     #: progress of the task's success steps at the end (0..1)
     progress: float = 0.0
+    #: the plan the policy decoded from the demo on its first call, as text (policies that decode one), and
+    #: whether it is the demo's task step by step (primitive, object, goal; slots matched to the sim's objects)
+    plan_text: str | None = None
+    plan_correct: bool | None = None
+    #: why each refused chunk was refused: reason -> count
+    rejections: dict = field(default_factory=dict)
     #: uint8 [n, S, S, 3] agentview frames at the action rate (record_frames)
     frames: np.ndarray | None = None
     #: [N, 7] commanded / measured arm joints at 1 kHz (record_traces)
@@ -96,12 +104,20 @@ class EpisodeResult:
     wall_s: float = 0.0
 
 
-def observation(sim, image_size: int) -> dict:
-    """What the sim node publishes and the policy node hands to ``predict_chunk``."""
+def observation(sim, image_size: int, depth: bool = False) -> dict:
+    """What the sim node publishes and the policy node hands to ``predict_chunk``; with ``depth`` also the
+    agentview depth image (m) and its calibrated camera (``PinholeCamera``: CameraInfo K + the latched pose)."""
     st = sim.state()
-    return {"agentview": sim.render("agentview", image_size, image_size),
-            "wrist": sim.render("wrist", image_size, image_size),
-            "joint_positions": st.q.copy()}  # [9]: 7 arm + 2 fingers
+    out = {"agentview": sim.render("agentview", image_size, image_size),
+           "wrist": sim.render("wrist", image_size, image_size),
+           "joint_positions": st.q.copy(), "time": float(sim.time)}  # [9]: 7 arm + 2 fingers
+    if depth:
+        from models.perception.camera import PinholeCamera
+
+        out["depth"] = sim.render_depth("agentview", image_size, image_size)
+        out["camera"] = PinholeCamera.from_fovy(sim.camera_fovy("agentview"), image_size, image_size,
+                                                sim.camera_pose("agentview"))
+    return out
 
 
 def run_episode(policy, task, seed: int, demo_frames: np.ndarray | None, instruction: str | None,
@@ -115,7 +131,9 @@ def run_episode(policy, task, seed: int, demo_frames: np.ndarray | None, instruc
     in the same layout): a second tracker follows it (``EpisodeResult.followed_demo``) and the episode also ends
     once it is done. ``start_q``: the arm's 7 start joints (default home).
     A policy with a ``begin_episode(sim, task)`` method (the privileged ``bounds.ExpertPolicy``) is told the
-    task the demo shows (else ``task``) after the reset.
+    task the demo shows (else ``task``) after the reset. A policy with ``reset_episode()`` is told a new episode
+    starts (nothing else); one with ``observe(joint_positions, time)`` gets the measured joints at every action
+    step (as the policy node gets joint states between its inferences).
     """
     from sim_bridge.sim import FrankaSim
     from sim_bridge.tasks import SuccessTracker, get_task
@@ -136,6 +154,9 @@ def run_episode(policy, task, seed: int, demo_frames: np.ndarray | None, instruc
                              f"no {missing}")
     if hasattr(policy, "begin_episode"):
         policy.begin_episode(sim, shown)
+    if hasattr(policy, "reset_episode"):
+        policy.reset_episode()
+    observe = getattr(policy, "observe", None)
     kin, guard_kin = PandaKinematics(), PandaKinematics()
     validator = ChunkValidator(cfg.safety, kin)
     ex = ChunkExecutor(cfg.executor, guard=WorkspaceGuard(guard_kin, cfg.safety, cfg.executor.safety_factor))
@@ -148,17 +169,23 @@ def run_episode(policy, task, seed: int, demo_frames: np.ndarray | None, instruc
     max_steps = cfg.max_steps or int(math.ceil(spec.max_duration_s * rate))
     total_ticks = max_steps * step_ticks
     frames, qc, qm, lat = [], [], [], []
+    first_plan = None
+    reasons: dict[str, int] = {}
     n_chunks = rejected = truncated = 0
     last_rej = ""
     tick = 0
     success = False
     while tick < total_ticks:
+        if observe is not None and tick % step_ticks == 0:
+            observe(sim.state().q, float(sim.time))
         if tick % replan_ticks == 0:
-            obs = observation(sim, cfg.image_size)
+            obs = observation(sim, cfg.image_size, cfg.depth)
             if cfg.record_frames:
                 frames.append(obs["agentview"])
             pred = policy.predict_chunk(demo_frames, obs, instruction, demo_key=demo_key)
             lat.append(pred.latency_ms)
+            if first_plan is None and getattr(pred, "plan", None) is not None:
+                first_plan = (list(pred.plan), getattr(policy, "memory", None))
             n_chunks += 1
             chunk = np.asarray(pred.chunk, np.float64)[: ch.chunk_size]  # [k, 8]: 7 joints + finger position
             v = validator.validate(C.CHUNK_JOINTS, ch.point_times(len(chunk)), chunk.tolist(), stamp=sim.time,
@@ -169,6 +196,8 @@ def run_episode(policy, task, seed: int, demo_frames: np.ndarray | None, instruc
             else:
                 rejected += 1
                 last_rej = v.reason
+                key = v.reason.split(" m ")[0].split("=")[0]
+                reasons[key] = reasons.get(key, 0) + 1
                 ex.note_rejection(v.reason)
         elif cfg.record_frames and tick % step_ticks == 0:
             frames.append(sim.render("agentview", cfg.image_size, cfg.image_size))
@@ -191,14 +220,54 @@ def run_episode(policy, task, seed: int, demo_frames: np.ndarray | None, instruc
     success = success or bool(sim.task_success())
     followed = bool(follow.update(sim)) if follow is not None else success
     lat_a = np.asarray(lat) if lat else np.zeros(1)
+    plan_text = plan_ok = None
+    if first_plan is not None:
+        steps, memory = first_plan
+        plan_text = " -> ".join(getattr(st, "text", str(st)) for st in steps) or "(nothing)"
+        plan_ok = plan_correct(steps, memory, sim, shown)
     return EpisodeResult(task=spec.name, seed=int(seed), success=success, followed_demo=followed,
                          steps=int(math.ceil(tick / step_ticks)),
                          sim_time_s=tick * C.CONTROL_PERIOD_S, chunks=n_chunks, rejected=rejected, truncated=truncated,
                          last_rejection=last_rej, sim_error=sim.error, latency_ms_mean=float(lat_a.mean()),
                          latency_ms_max=float(lat_a.max()), progress=float(sim.tracker.progress()),
+                         plan_text=plan_text, plan_correct=plan_ok, rejections=reasons,
                          frames=np.stack(frames) if frames else None,
                          q_commanded=np.asarray(qc) if qc else None, q_measured=np.asarray(qm) if qm else None,
                          wall_s=time.perf_counter() - t_wall)
+
+
+def plan_correct(steps, memory, sim, task) -> bool | None:
+    """Whether a decoded plan (``PlanStep`` s over the policy's scene slots) is ``task``, step by step: the
+    primitive of every step, its object and its goal (slots matched to the sim's objects by their first-frame 3D
+    positions: ground truth for scoring only). None when the policy keeps no slots."""
+    from models.perception.hungarian import linear_sum_assignment
+    from sim_bridge.tasks import Lifted, PlacedOn, PushedTo, Touch
+
+    if memory is None or not getattr(memory, "started", False):
+        return None
+    names = [o.spec.name for o in sim.layout.objects]
+    pos = np.array([sim.layout.get(n).position for n in names], float)
+    slot_name: dict[int, str] = {}
+    if memory.n:
+        cost = np.linalg.norm(memory.p0[:memory.n, None, :2] - pos[None, :, :2], axis=2)
+        solid = np.array([sim.layout.get(n).spec.kind == "object" for n in names])
+        cost = np.where(memory.solid[:memory.n, None] == solid[None], cost, 1e3)
+        for r, c in zip(*linear_sum_assignment(cost)):
+            if cost[r, c] < 0.05:
+                slot_name[int(r)] = names[c]
+    want = []
+    for st in task.steps:
+        if isinstance(st, Touch):
+            want.append(("touch", st.obj, None))
+        elif isinstance(st, PushedTo):
+            want.append(("push", st.obj, st.goal))
+        elif isinstance(st, Lifted):
+            want.append(("lift", st.obj, None))
+        elif isinstance(st, PlacedOn):
+            want.append(("place", st.obj, st.support))
+    got = [(st.primitive, slot_name.get(st.object_slot), None if st.goal_slot < 0 else slot_name.get(st.goal_slot))
+           for st in steps]
+    return got == want
 
 
 # ------------------------------------------------------------------------------------------ demos

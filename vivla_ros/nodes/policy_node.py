@@ -31,6 +31,7 @@ from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from geometry_msgs.msg import PoseStamped
+from nav_msgs.msg import Path as PathMsg
 from sensor_msgs.msg import CameraInfo, Image, JointState
 from std_msgs.msg import Float32, Int32MultiArray, String, UInt8MultiArray
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
@@ -45,7 +46,9 @@ from vivla_ros.core.scene_perception import marker_specs
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL,
                      history=HistoryPolicy.KEEP_LAST)
 STATUS_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
-DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[2] / "models" / "checkpoints" / "policy_tiny"
+DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[2] / "models" / "checkpoints" / "token_policy"
+LEGACY_CHECKPOINT = Path(__file__).resolve().parents[2] / "models" / "checkpoints" / "policy_tiny"
+MAX_FLOW_CHARS = 4_000_000
 MAX_INSTRUCTION_CHARS = 1000
 
 
@@ -63,7 +66,8 @@ class PolicyNode(Node):
         # input callbacks must not wait for the inference thread's GIL slices (CPython's default is 5 ms)
         sys.setswitchinterval(min(sys.getswitchinterval(), 2e-4))
         P = ParameterType
-        self.declare_parameter("checkpoint", "", _desc("policy checkpoint folder (safetensors + JSON); '' = the shipped tiny one", P.PARAMETER_STRING))
+        self.declare_parameter("checkpoint", "", _desc("policy checkpoint folder (safetensors + JSON); '' = the shipped token policy (models/checkpoints/token_policy)", P.PARAMETER_STRING))
+        self.declare_parameter("require_confirm", False, _desc("hold the chunks of a new demo until 'go' arrives on /demo/control (the operator reads /vivla/plan first)", P.PARAMETER_BOOL))
         self.declare_parameter("device", "cpu", _desc("torch device: cpu or cuda[:i]", P.PARAMETER_STRING))
         self.declare_parameter("action_rate_hz", 10.0, _desc("rate of the actions inside a chunk (the training data's rate)", P.PARAMETER_DOUBLE))
         self.declare_parameter("chunk_size", 8, _desc("actions per published chunk (<= the model's chunk)", P.PARAMETER_INTEGER))
@@ -87,7 +91,14 @@ class PolicyNode(Node):
             import torch
 
             torch.set_num_threads(int(gp("threads").value))
-        self._policy = policy if policy is not None else self._load_policy(gp("checkpoint").value, gp("device").value)
+        self._policy = policy if policy is not None else self._load_policy(gp("checkpoint").value, gp("device").value,
+                                                                           gp("segmenter").value)
+        #: the token policy (policy v2) reads RGB + depth + calibration and a SemanticFlow demo
+        self._tokens = bool(getattr(self._policy, "needs_depth", False))
+        self._require_confirm = bool(gp("require_confirm").value)
+        self._confirmed = not self._require_confirm
+        self._flow = None  # SemanticFlow of the current demo (token policy)
+        self._flow_id = None
         self._cache = ObservationCache(C.CAMERAS)
         self._scheduler = ChunkScheduler(self.cfg)
         self._lock = threading.Lock()
@@ -112,17 +123,25 @@ class PolicyNode(Node):
         self._pub_progress = self.create_publisher(Float32, C.TOPIC_TASK_PROGRESS, 10)
         self._pub_status = self.create_publisher(String, C.TOPIC_POLICY_STATUS, STATUS_QOS)
         self._pub_diag = self.create_publisher(DiagnosticArray, C.TOPIC_DIAGNOSTICS, 10)
+        self._pub_ee = self.create_publisher(PathMsg, C.TOPIC_EE_CHUNK, 10)
+        self._pub_plan = self.create_publisher(String, C.TOPIC_PLAN, LATCHED)
+        self._plan_text = ""
+        if self._tokens:
+            self.create_subscription(String, C.TOPIC_DEMO_FLOW, self._on_flow, LATCHED,
+                                     callback_group=MutuallyExclusiveCallbackGroup())
+        self.create_subscription(String, C.TOPIC_DEMO_CONTROL, self._on_control, 10)
         self.create_timer(1.0, self._publish_diagnostics)
 
         # perception of the robot's own scene (RGB + depth + calibration), on its own thread
         self._perceiver = None
         self._depth = None  # (depth float32 [H, W], receive time)
         rate = float(gp("perception_rate_hz").value)
-        if rate > 0:
+        if rate > 0 or self._tokens:
             from vivla_ros.core.scene_perception import ScenePerceiver
 
-            self._perceiver = ScenePerceiver(gp("segmenter").value or None)
-            self._perception_period = 1.0 / rate
+            self._perceiver = ScenePerceiver(gp("segmenter").value or None,
+                                             perception=getattr(self._policy, "perception", None))
+            self._perception_period = 1.0 / rate if rate > 0 else None
             self.create_subscription(Image, C.TOPIC_AGENTVIEW_DEPTH, self._on_depth, qos_profile_sensor_data)
             self.create_subscription(CameraInfo, C.TOPIC_AGENTVIEW_INFO, self._on_camera_info, qos_profile_sensor_data)
             self.create_subscription(PoseStamped, C.TOPIC_AGENTVIEW_POSE, self._on_camera_pose, LATCHED)
@@ -133,16 +152,24 @@ class PolicyNode(Node):
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._inference_loop, name="vivla_policy_inference", daemon=True)
         self._thread.start()
-        if self._perceiver is not None:
+        if self._perceiver is not None and self._perception_period is not None:
             self._perception_thread.start()
         self._status("ready", "waiting for inputs")
 
     # ------------------------------------------------------------------ setup
-    def _load_policy(self, checkpoint: str, device: str):
-        from models.policy.inference import ViVLAPolicy
+    def _load_policy(self, checkpoint: str, device: str, segmenter: str = ""):
+        from models.tokenpolicy.io import KIND as TOKEN_KIND, checkpoint_kind
 
         path = Path(checkpoint).expanduser().resolve() if checkpoint else DEFAULT_CHECKPOINT
+        if not checkpoint and not (path / "config.json").is_file():
+            path = LEGACY_CHECKPOINT
         self.get_logger().info(f"loading policy checkpoint {path} on {device}")
+        if checkpoint_kind(path) == TOKEN_KIND:
+            from vivla_ros.core.token_policy import TokenPolicy
+
+            return TokenPolicy(path, segmenter or None, chunking=self.cfg)
+        from models.policy.inference import ViVLAPolicy
+
         return ViVLAPolicy.from_checkpoint(path, device=device)
 
     def _now(self) -> float:
@@ -219,7 +246,40 @@ class PolicyNode(Node):
             self._errors += 1
             self._reject(f"joint state refused: {exc!s}")
             return
-        self._cache.put_joints(q, self._now())
+        now = self._now()
+        self._cache.put_joints(q, now)
+        if self._tokens:
+            self._policy.observe(q, now)  # the agent's own flow: TCP history and contacts between inferences
+
+    def _on_flow(self, msg: String) -> None:
+        from models.perception.flow import SemanticFlow
+
+        try:
+            if len(msg.data) > MAX_FLOW_CHARS:
+                raise ValueError(f"{len(msg.data)} characters (most {MAX_FLOW_CHARS})")
+            flow = SemanticFlow.from_json(msg.data)
+        except (ValueError, KeyError, TypeError) as exc:
+            self._errors += 1
+            self._reject(f"semantic flow refused: {exc}")
+            return
+        with self._lock:
+            self._flow = flow
+            self._flow_id = hash(msg.data)
+        self._new_episode(f"semantic flow with {flow.n_objects} objects, {len(flow.keyframes)} keyframes")
+
+    def _new_episode(self, what: str) -> None:
+        """A new demo: the policy forgets the last one's scene memory; with require_confirm, chunks wait for go."""
+        if self._tokens:
+            self._policy.reset_episode()
+        self._confirmed = not self._require_confirm
+        self._plan_text = ""
+        self._scheduler.reset()
+        self._status("demo", what + (" (waiting for 'go' on /demo/control)" if self._require_confirm else ""))
+
+    def _on_control(self, msg: String) -> None:
+        if msg.data.strip().lower() == "go" and self._require_confirm:
+            self._confirmed = True
+            self._status("confirmed", f"go received; plan: {self._plan_text or '(not decoded yet)'}")
 
     def _on_instruction(self, msg: String) -> None:
         text = msg.data
@@ -242,8 +302,10 @@ class PolicyNode(Node):
         self._scheduler.reset()
         if demo is None:
             self._status("demo", "demo cleared")
-        else:
+        elif not self._tokens:
             self._status("demo", f"demo {demo.demo_id[:12]} with {demo.frames.shape[0]} frames")
+        elif self._flow is None:  # the token policy builds the flow itself when the ingest node sends none
+            self._new_episode(f"demo {demo.demo_id[:12]} with {demo.frames.shape[0]} frames")
 
     # ------------------------------------------------------------------ inference thread
     def _inference_loop(self) -> None:
@@ -263,8 +325,8 @@ class PolicyNode(Node):
         if not self._scheduler.due(now):
             return
         with self._lock:
-            demo, instruction = self._demo, self._instruction
-        if demo is None and self.cfg.require_demo:
+            demo, instruction, flow = self._demo, self._instruction, self._flow
+        if demo is None and flow is None and self.cfg.require_demo:
             self._hold("no demo yet (require_demo is true)")
             return
         obs, reason = self._cache.snapshot(now, self.cfg.max_obs_age_s)
@@ -272,16 +334,43 @@ class PolicyNode(Node):
             self._hold(reason)
             return
         t0 = time.perf_counter()
-        pred = self._policy.predict_chunk(
-            demo.frames if demo is not None else None,
-            {"agentview": obs.images["agentview"], "wrist": obs.images["wrist"], "joint_positions": obs.joint_positions},
-            instruction)
+        if self._tokens:
+            if not self._perceiver.calibrated:
+                self._hold("no camera calibration yet (camera_info + /camera/agentview/pose)")
+                return
+            rgb = obs.images["agentview"]
+            depth = self._depth
+            d = depth[0] if depth is not None and abs(depth[1] - obs.stamp) < self.cfg.max_obs_age_s else None
+            if d is not None and d.shape != rgb.shape[:2]:
+                d = None
+            if d is not None:
+                d = np.where(np.isfinite(d) & (d > 0), d, np.nan).astype(np.float32)
+            observation = {"agentview": rgb, "depth": d, "camera": self._perceiver.camera(rgb.shape[1], rgb.shape[0]),
+                           "joint_positions": obs.joint_positions, "time": obs.stamp}
+            pred = self._policy.predict_chunk(flow if flow is not None else demo.frames, observation, instruction,
+                                              demo_key=None if flow is not None else demo.demo_id)
+            if pred.plan_text != self._plan_text:
+                self._plan_text = pred.plan_text
+                self._pub_plan.publish(String(data=self._plan_text))
+                self._status("plan", self._plan_text)
+            if not self._confirmed:
+                self._hold(f"waiting for 'go' on /demo/control (require_confirm); plan: {self._plan_text}")
+                return
+        else:
+            pred = self._policy.predict_chunk(
+                demo.frames if demo is not None else None,
+                {"agentview": obs.images["agentview"], "wrist": obs.images["wrist"],
+                 "joint_positions": obs.joint_positions},
+                instruction)
         latency = time.perf_counter() - t0
         chunk = np.asarray(pred.chunk, dtype=np.float64)[: self.cfg.chunk_size]
         if chunk.ndim != 2 or chunk.shape[1] != len(C.CHUNK_JOINTS) or not np.all(np.isfinite(chunk)):
             self._hold(f"policy output of shape {chunk.shape} is not a finite [n, {len(C.CHUNK_JOINTS)}] chunk")
             return
         self._publish_chunk(chunk, obs.stamp)
+        ee = getattr(pred, "ee_chunk", None)
+        if ee is not None:
+            self._publish_ee_chunk(np.asarray(ee, float)[: len(chunk)], obs.stamp)
         self._scheduler.mark_published(obs.stamp)
         self._latencies = (self._latencies + [latency])[-200:]
         self._obs_ages = (self._obs_ages + [self._now() - obs.stamp])[-200:]
@@ -304,6 +393,25 @@ class PolicyNode(Node):
             p.time_from_start.nanosec = int(round((t - int(t)) * 1e9))
             msg.points.append(p)
         self._pub_chunk.publish(msg)
+
+    def _publish_ee_chunk(self, ee: np.ndarray, stamp_s: float) -> None:
+        """nav_msgs/Path in panda_link0: one pose per chunk point (TCP target, fingers down), stamped with the
+        observation's time + the point's time from start (the joint chunk's timing)."""
+        from models.perception.camera import matrix_to_quat
+
+        msg = PathMsg()
+        msg.header.stamp = ns_to_stamp(int(stamp_s * 1e9))
+        msg.header.frame_id = C.BASE_FRAME
+        qw, qx, qy, qz = matrix_to_quat(self._policy.rot)
+        for t, row in zip(self.cfg.point_times(len(ee)), ee):
+            ps = PoseStamped()
+            ps.header.frame_id = C.BASE_FRAME
+            ps.header.stamp = ns_to_stamp(int((stamp_s + float(t)) * 1e9))
+            ps.pose.position.x, ps.pose.position.y, ps.pose.position.z = (float(v) for v in row[:3])
+            ps.pose.orientation.w, ps.pose.orientation.x = float(qw), float(qx)
+            ps.pose.orientation.y, ps.pose.orientation.z = float(qy), float(qz)
+            msg.poses.append(ps)
+        self._pub_ee.publish(msg)
 
     def _publish_latents(self, pred) -> None:
         agent = getattr(pred, "agent_latents", None)
@@ -331,7 +439,9 @@ class PolicyNode(Node):
     def _status(self, state: str, detail: str) -> None:
         if state != "holding":
             self._last_reason = "" if state == "running" else self._last_reason
-        self._pub_status.publish(String(data=json.dumps({"state": state, "detail": detail, "chunks": self._scheduler.published})))
+        self._pub_status.publish(String(data=json.dumps({"state": state, "detail": detail,
+                                                         "chunks": self._scheduler.published,
+                                                         "plan": getattr(self, "_plan_text", "")})))
 
     def _publish_diagnostics(self) -> None:
         lat = np.array(self._latencies) * 1e3 if self._latencies else np.zeros(1)

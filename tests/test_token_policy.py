@@ -1,0 +1,214 @@
+"""Policy v2 (models.tokenpolicy, vivla_ros.core.token_policy): demo / instruction / agent-memory features, the
+copycat guard (the plan cannot see the arm), a checkpoint golden round trip, a few training steps on real sim data,
+and the run-time policy on a real sim frame (clamped end-effector chunk, IK to joints)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+
+def _inputs(B=3, seed=0):
+    from models.tokenpolicy.config import TokenPolicyConfig
+    from models.tokenpolicy.model import TokenInputs
+
+    c = TokenPolicyConfig()
+    g = torch.Generator().manual_seed(seed)
+    r = lambda *s: torch.randn(*s, generator=g)  # noqa: E731
+    return c, TokenInputs(r(B, c.max_tracks, c.n_track_features), torch.ones(B, c.max_tracks, dtype=torch.bool),
+                          r(B, c.max_keyframes, c.n_keyframe_features), torch.ones(B, c.max_keyframes, dtype=torch.bool),
+                          r(B, c.max_slots, c.n_scene_features), torch.arange(c.max_slots)[None].repeat(B, 1) < 5,
+                          torch.randint(1, c.vocab_size, (B, c.max_words), generator=g),
+                          r(B, c.max_slots, c.n_slot_features), r(B, c.n_agent_features))
+
+
+def test_instruction_ids_keep_every_word():
+    """Two tasks the old 31-byte tokenizer merged get different ids; None gives padding only."""
+    from models.tokenpolicy.features import instruction_ids
+
+    a = instruction_ids("touch the green cube, then the red cube")
+    b = instruction_ids("touch the green cube, then the blue cube")
+    assert (a != b).any() and (a > 1).sum() == 8
+    assert not instruction_ids(None).any()
+    assert instruction_ids("touch the magenta cube")[2] == 1  # out of vocabulary
+
+
+def test_plan_cannot_see_the_arm():
+    """The copycat guard: the plan heads' outputs do not change when the arm's state and history change; the
+    stage and the chunk do."""
+    from models.tokenpolicy.model import TokenViVLA
+
+    c, x = _inputs()
+    torch.manual_seed(0)
+    m = TokenViVLA(c).eval()
+    with torch.no_grad():
+        a = m(x)
+        x.slots = x.slots + torch.randn_like(x.slots)
+        x.agent = x.agent + torch.randn_like(x.agent)
+        b = m(x)
+    for k in ("prim", "obj", "goal"):
+        torch.testing.assert_close(a[k], b[k])
+    assert not torch.allclose(a["chunk"], b["chunk"]) and not torch.allclose(a["stage"], b["stage"])
+    # the pointers never point at a padded slot
+    assert (a["obj"].softmax(-1)[..., 5:] < 1e-6).all()
+
+
+def test_checkpoint_golden_round_trip(tmp_path):
+    from models.checkpoint import save_checkpoint
+    from models.tokenpolicy.io import KIND, checkpoint_kind, load_token_policy
+    from models.tokenpolicy.model import TokenViVLA
+
+    c, x = _inputs()
+    torch.manual_seed(1)
+    m = TokenViVLA(c).eval()
+    save_checkpoint(tmp_path / "tp", m.state_dict(), c.to_dict(), {"kind": KIND})
+    assert checkpoint_kind(tmp_path / "tp") == KIND
+    m2, meta = load_token_policy(tmp_path / "tp")
+    with torch.no_grad():
+        a, b = m(x), m2(x)
+    for k in a:
+        torch.testing.assert_close(a[k], b[k])
+    assert not list(tmp_path.glob("tp/*.pt")) and not list(tmp_path.glob("tp/*.pkl"))
+
+
+def test_configs_refuse_bad_values():
+    from models.tokenpolicy.config import TokenPolicyConfig, TokenTrainConfig
+    from models.tokenpolicy.features import MemoryConfig
+
+    with pytest.raises(ValueError, match="d_model"):
+        TokenPolicyConfig(d_model=66, n_heads=4)
+    with pytest.raises(ValueError, match="p_drop_instruction.*1.5"):
+        TokenTrainConfig(p_drop_instruction=1.5)
+    with pytest.raises(ValueError, match="touch_radius"):
+        MemoryConfig(touch_radius=0.0)
+
+
+class _Obj:
+    def __init__(self, p, lab, solid=True, area=0.01):
+        self.p, self.lab, self.solid, self.area = np.asarray(p, float), np.asarray(lab, float), solid, area
+        self.uv = np.asarray(p[:2], np.float32)
+
+    def vector(self):
+        return np.r_[self.uv, self.area, 0.1, 0.1, self.lab / [100, 128, 128], float(self.solid), self.p, 1.0,
+                     0.0].astype(np.float32)
+
+
+class _Frame:
+    def __init__(self, objs):
+        self.objects = objs
+
+
+def test_agent_memory_keeps_slots_through_occlusion_and_records_touches():
+    from models.tokenpolicy.features import AgentMemory
+
+    red, blue = _Obj([0.5, 0.1, 0.02], [50, 70, 50]), _Obj([0.45, -0.1, 0.02], [35, 40, -75])
+    m = AgentMemory()
+    m.start(_Frame([red, blue]), [0.3, 0.0, 0.4], 0.0, 0.0)
+    assert m.n == 2 and not m.touched.any()
+    m.update(_Frame([_Obj([0.46, -0.1, 0.02], blue.lab)]))  # red occluded, blue moved 1 cm
+    a = m.arrays()
+    i_red = int(np.argmin(np.linalg.norm(a["slot_pos"][:2] - red.p, axis=1)))
+    assert not a["slots"][i_red, 9] and np.allclose(a["slot_pos"][i_red], red.p)  # kept where it was
+    m.observe_tcp([0.5, 0.1, 0.035], 0.0, 0.5)  # on top of red
+    assert m.touched[i_red] and m.touching[i_red] and m.touched.sum() == 1
+    m.observe_tcp([0.3, 0.0, 0.3], 0.0, 1.0)
+    a = m.arrays()
+    assert a["slots"][i_red, 5] == 1 and a["slots"][i_red, 4] == 0  # touched so far, not now
+    assert a["agent"].shape == (17,) and not a["slots"][2:].any()
+
+
+@pytest.fixture(scope="module")
+def token_shard(tmp_path_factory):
+    """One real datagen shard: two seeds, the expert in sim, demos by other embodiments."""
+    from vivla_ros.learning.token_data import generate_shard, load_dataset
+
+    root = tmp_path_factory.mktemp("tokens")
+    st = generate_shard(0, 1, 424242, root)
+    assert st["episodes"] >= 1 and st["samples"] > 5
+    return root, load_dataset(root)
+
+
+def test_datagen_labels_are_consistent(token_shard):
+    """Every episode's plan labels point at slots whose sim names are the task's objects; chunk targets are
+    relative displacements of a few cm per 0.1 s; the stage never runs past the task's steps."""
+    from sim_bridge.tasks import get_task
+
+    _, d = token_shard
+    for e, m in enumerate(d["meta"]):
+        task = get_task(m["task"])
+        objs = [s.objects()[0] for s in task.steps]
+        for s, name in enumerate(objs[:3]):
+            assert m["slot_names"][d["ep_obj"][e, s]] == name, (m, d["ep_obj"][e])
+        assert (d["stage"][d["episode"] == e] <= len(task.steps)).all()
+    step = np.linalg.norm(np.diff(d["chunk"][..., :3], axis=1), axis=-1)
+    assert step.max() < 0.08 and d["demo_track_mask"].any(1).all()
+
+
+def test_training_steps_lower_the_loss_and_save(token_shard, tmp_path):
+    from dataclasses import replace
+
+    from models.tokenpolicy.config import TRAIN_PRESETS
+    from models.tokenpolicy.io import load_token_policy
+    from vivla_ros.learning.token_train import train_token_policy
+
+    root, _ = token_shard
+    meta = train_token_policy(root, tmp_path / "tp", replace(TRAIN_PRESETS["smoke"], steps=60, val_fraction=0.0),
+                              progress=False)
+    first, last = meta["curve"][0]["loss"], meta["curve"][-1]["loss"]
+    assert last < first, meta["curve"]
+    load_token_policy(tmp_path / "tp")
+
+
+def test_runtime_policy_clamps_and_solves_ik(tmp_path):
+    """A (random) token policy on a real sim frame: the joint chunk is finite, its FK lies inside the workspace
+    box above the table floor, and it carries a plan and a stage."""
+    from models.checkpoint import save_checkpoint
+    from models.tokenpolicy.config import TokenPolicyConfig
+    from models.tokenpolicy.io import KIND
+    from models.tokenpolicy.model import TokenViVLA
+    from sim_bridge.sim import FrankaSim
+    from vivla_ros.core.rollout import observation
+    from vivla_ros.core.safety import SafetyConfig
+    from vivla_ros.core.token_policy import TokenPolicy
+
+    torch.manual_seed(3)
+    m = TokenViVLA(TokenPolicyConfig())
+    with torch.no_grad():
+        m.chunk_head[-1].bias[:] = torch.tensor([0.0, 0.0, -40.0, 0.5]).repeat(8)  # push every target far down
+    save_checkpoint(tmp_path / "tp", m.state_dict(), m.config.to_dict(), {"kind": KIND})
+    pol = TokenPolicy(tmp_path / "tp")
+    sim = FrankaSim("touch_red_then_blue", 1_000_000_123)
+    try:
+        obs = observation(sim, 128, depth=True)
+        pred = pol.predict_chunk(None, obs, "touch the red cube, then the blue cube")
+    finally:
+        sim.close()
+    assert pred.chunk.shape == (8, 8) and np.isfinite(pred.chunk).all()
+    floor = SafetyConfig().z_floor
+    z = np.array([pol.kin.position(r[:7])[2] for r in pred.chunk])
+    assert (z > floor).all() and pred.clamped_m > 0.1, (z, pred.clamped_m)
+    assert pol.memory.n >= 4 and isinstance(pred.plan_text, str) and 0 <= pred.stage <= 3
+
+
+@pytest.mark.slow
+def test_train_shipped_smoke(tmp_path):
+    """`vivla train shipped --smoke`: segmenter, token datagen with it, token policy; every checkpoint loads and
+    records its provenance."""
+    import json
+    import subprocess
+    import sys
+
+    out = tmp_path / "shipped"
+    r = subprocess.run([sys.executable, "-m", "vivla_ros.cli", "train", "shipped", "--smoke", "--out", str(out),
+                        "--no-progress"], capture_output=True, text=True, timeout=1500)
+    assert r.returncode == 0, r.stderr[-3000:]
+    summary = json.loads((out / "shipped.json").read_text())
+    assert summary["recipe"] == "smoke" and summary["total_wall_s"] > 0
+    from models.tokenpolicy.io import load_token_policy
+    from vivla_ros.core.token_policy import TokenPolicy
+
+    _, meta = load_token_policy(out / "token_policy")
+    assert meta["git_revision"] and meta["command"].startswith("vivla") and meta["segmenter"] == "../segmenter"
+    pol = TokenPolicy(out / "token_policy")
+    assert pol.perception.meta["preset"] == "smoke"

@@ -1,0 +1,71 @@
+"""``vivla train token-policy``: demo flows + expert episodes in sim (cached shards), then policy v2.
+
+    vivla train token-policy --out models/checkpoints/token_policy          # the shipped recipe
+    vivla train token-policy --smoke --out /tmp/tp                          # a couple of minutes
+
+Datagen (``vivla_ros.learning.token_data``) writes resumable shards under ``--data`` (a finished shard is kept, so
+an interrupted run picks up where it stopped); training (``vivla_ros.learning.token_train``) runs a fixed step
+budget, so a rerun with the same seed gives the same checkpoint. The checkpoint holds the config, the recipe, the
+command, the git revision, the data manifest and the offline validation figures (offline only: closed-loop
+``vivla eval`` is what counts).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+#: the shipped data recipe: shards x agent seeds per shard (two tasks each)
+DATA_PRESETS = {"shipped": {"shards": 32, "seeds_per_shard": 10}, "smoke": {"shards": 2, "seeds_per_shard": 1}}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", default="models/checkpoints/token_policy", help="checkpoint directory")
+    p.add_argument("--data", default=None, help="shard directory (default data/tokens_<preset>_s<seed>)")
+    p.add_argument("--preset", default="shipped", choices=sorted(DATA_PRESETS), help="data + training recipe")
+    p.add_argument("--smoke", action="store_true", help="the smoke recipe (same as --preset smoke)")
+    p.add_argument("--steps", type=int, default=None, help="override the preset's training steps")
+    p.add_argument("--workers", type=int, default=2, help="datagen processes")
+    p.add_argument("--seed", type=int, default=0, help="seed of the scenes, the demos and training")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def run(out: Path, preset: str, seed: int = 0, workers: int = 2, data: Path | None = None, steps: int | None = None,
+        progress: bool = True, segmenter: Path | None = None) -> dict:
+    from dataclasses import replace
+
+    from models.provenance import git_revision
+    from models.tokenpolicy.config import TRAIN_PRESETS
+    from vivla_ros.learning.token_data import generate
+    from vivla_ros.learning.token_train import train_token_policy
+
+    dp = DATA_PRESETS[preset]
+    data = Path(data or f"data/tokens_{preset}_s{seed}")
+    t0 = time.time()
+    generate(data, dp["shards"], dp["seeds_per_shard"], seed=seed, workers=workers, progress=progress,
+             segmenter=str(segmenter) if segmenter else None)
+    t_data = time.time() - t0
+    cfg = replace(TRAIN_PRESETS[preset], seed=seed, **({"steps": steps} if steps else {}))
+    manifest = json.loads((data / "manifest.json").read_text())
+    meta = train_token_policy(data, out, cfg, progress=progress, provenance={
+        "command": "vivla " + " ".join(sys.argv[1:]), "git_revision": git_revision(), "preset": preset,
+        "seed": seed, "data_manifest": manifest, "datagen_wall_s": round(t_data, 1),
+        **({"segmenter": os.path.relpath(Path(segmenter).resolve(), Path(out).resolve())} if segmenter else {})})
+    return meta
+
+
+def main(args) -> int:
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    preset = "smoke" if args.smoke else args.preset
+    if args.steps is not None and args.steps < 1:
+        print(f"vivla train token-policy: --steps must be >= 1, got {args.steps}", file=sys.stderr)
+        return 2
+    meta = run(Path(args.out), preset, args.seed, args.workers, Path(args.data) if args.data else None, args.steps,
+               not args.no_progress)
+    print(json.dumps({k: meta[k] for k in ("episodes", "samples", "pairs", "wall_s", "datagen_wall_s", "val")},
+                     indent=1))
+    return 0

@@ -1,0 +1,422 @@
+"""``vivla datagen tokens``: demo flows and expert episodes for policy v2, in sim, as pickle-free npz shards.
+
+One *episode* is: a training seed's scene (``sample_scene``), a seen task valid in it, a demo of that task by one
+embodiment in ANOTHER training layout (its ``SemanticFlow`` from the learned segmenter, as ``demo_tokens``), and
+the privileged expert (``bounds.ExpertPolicy``) doing the task in the agent's scene through the eval rollout loop
+(``rollout.run_episode``: validator, Ruckig, 1 kHz sim). Recovery coverage: a seeded start-pose offset and DART
+noise (a smooth joint offset added to the executed chunk; the label stays the expert's own chunk).
+
+At every inference point the recorder keeps what the token policy would see (``AgentMemory`` over the agentview
+tokens, perceived exactly as at run time) and the labels: the expert chunk in end-effector space relative to the
+measured TCP, the stage (the success tracker's step), and per task step the primitive, object slot and goal slot
+(slots matched to sim objects by their first-frame 3D positions: training labels only).
+
+Each seed hosts two tasks, so one agent layout comes with different demos and different actions.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from models.tokenpolicy.features import AgentMemory, MemoryConfig, demo_tokens
+
+#: the primitive of a task step (index = class id of the plan head)
+PRIMITIVES: tuple[str, ...] = ("none", "touch", "push", "lift", "place")
+MAX_STEPS = 3
+DATA_VERSION = 1
+
+
+def step_labels(task, slot_names: list[str | None]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per plan slot (MAX_STEPS): primitive id, object slot, goal slot (-1 = none / not in the scene)."""
+    from sim_bridge.tasks import Lifted, PlacedOn, PushedTo, Touch
+
+    prim = np.zeros(MAX_STEPS, np.int64)
+    obj = np.full(MAX_STEPS, -1, np.int64)
+    goal = np.full(MAX_STEPS, -1, np.int64)
+
+    def slot(name):
+        return slot_names.index(name) if name in slot_names else -1
+
+    for s, step in enumerate(task.steps[:MAX_STEPS]):
+        if isinstance(step, Touch):
+            prim[s], obj[s] = 1, slot(step.obj)
+        elif isinstance(step, PushedTo):
+            prim[s], obj[s], goal[s] = 2, slot(step.obj), slot(step.goal)
+        elif isinstance(step, Lifted):
+            prim[s], obj[s] = 3, slot(step.obj)
+        elif isinstance(step, PlacedOn):
+            prim[s], obj[s], goal[s] = 4, slot(step.obj), slot(step.support)
+    return prim, obj, goal
+
+
+def match_slots(memory: AgentMemory, sim, gate: float = 0.05) -> list[str | None]:
+    """Sim object name of every memory slot (Hungarian on first-frame 3D positions; training labels only)."""
+    from models.perception.hungarian import linear_sum_assignment
+
+    names = [o.spec.name for o in sim.layout.objects]
+    pos = np.array([sim.object_position(n) for n in names])
+    out: list[str | None] = [None] * memory.config.max_slots
+    if not memory.n:
+        return out
+    cost = np.linalg.norm(memory.p0[:memory.n, None, :2] - pos[None, :, :2], axis=2)
+    kinds = np.array([sim.layout.get(n).spec.kind == "object" for n in names])
+    cost = np.where(memory.solid[:memory.n, None] == kinds[None], cost, 1e3)
+    rows, cols = linear_sum_assignment(cost)
+    for r, c in zip(rows, cols):
+        if cost[r, c] < gate:
+            out[r] = names[c]
+    return out
+
+
+class Recorder:
+    """Wraps the expert: records (inputs, labels) at every inference and executes the chunk with DART noise."""
+
+    def __init__(self, perception, expert, noise: float, seed: int, memory_config: MemoryConfig | None = None):
+        from vivla_ros.core.kinematics import PandaKinematics
+
+        self.perception, self.expert, self.noise, self.seed = perception, expert, noise, seed
+        self.memory_config = memory_config or MemoryConfig()
+        self.kin = PandaKinematics()
+        self.samples: list[dict] = []
+
+    def begin_episode(self, sim, task) -> None:
+        from sim_bridge.experts import DartNoise
+
+        self.sim, self.task = sim, task
+        self.expert.begin_episode(sim, task)
+        self.memory = AgentMemory(self.memory_config)
+        self.dart = DartNoise(7, self.noise, self.seed) if self.noise > 0 else None
+        self.slot_names = None
+
+    def _tcp(self, q) -> np.ndarray:
+        return self.kin.position(np.asarray(q, float)[:7])
+
+    def observe(self, q, t: float) -> None:
+        if self.memory.started:
+            self.memory.observe_tcp(self._tcp(q), 2 * float(q[7]), t)
+
+    def predict_chunk(self, demo, obs: dict, instruction=None, demo_key=None):
+        q = np.asarray(obs["joint_positions"], float)
+        tcp, grip, t = self._tcp(q), 2 * float(q[7]), float(obs["time"])
+        tokens = self.perception.tokens(obs["agentview"], obs["depth"], obs["camera"], keep_masks=False)
+        if not self.memory.started:
+            self.memory.start(tokens, tcp, grip, t)
+            self.slot_names = match_slots(self.memory, self.sim)
+        else:
+            self.memory.update(tokens)
+            self.memory.observe_tcp(tcp, grip, t)
+        pred = self.expert.predict_chunk(demo, obs, instruction, demo_key)
+        rows = np.asarray(pred.chunk, float)
+        ee = np.array([self.kin.position(r[:7]) for r in rows]) - tcp[None]
+        a = self.memory.arrays()
+        a.update(chunk=np.concatenate([ee, 2 * rows[:, 7:8]], axis=1).astype(np.float32),
+                 stage=np.int64(min(self.sim.tracker.stage, MAX_STEPS)))
+        self.samples.append(a)
+        if self.dart is not None:
+            rows = rows.copy()
+            dt = 1.0 / 10.0
+            for i in range(len(rows)):
+                rows[i, :7] += self.dart(t + (i + 1) * dt)
+        pred.chunk = rows
+        return pred
+
+
+class ExpertLabeler:
+    """The expert's chunk for the sim's *current* state (DAgger relabelling; privileged, training only).
+
+    Touch: press straight down when the tool is already over the object (within ``over_xy`` m), else the expert's
+    plan from here (a straight-up retreat first when the tool is low). Push: the expert's receding-horizon push
+    while the tool is behind the object on the push line, else a fresh approach. Done: rise and hold.
+    """
+
+    def __init__(self, sim, task, over_xy: float = 0.015):
+        from vivla_ros.core.bounds import ExpertPolicy
+
+        self.sim, self.task, self.over_xy = sim, task, over_xy
+        self.exp = ExpertPolicy()
+        self.exp.sim, self.exp.task, self.exp.retries_left, self.exp._push = sim, task, 0, None
+
+    def __call__(self, obs: dict) -> np.ndarray:
+        import pinocchio as pin
+
+        from sim_bridge.experts import Waypoint
+        from sim_bridge.tasks import PushedTo, Touch
+
+        exp, sim = self.exp, self.sim
+        q = np.asarray(obs["joint_positions"], float)
+        p = exp.kin.position(q[:7])
+        now = float(sim.time)
+        stage = sim.tracker.stage
+        exp._push = None
+        if stage >= len(self.task.steps):
+            exp._plan_hover(q[:7], p, now)
+        else:
+            step = self.task.steps[stage]
+            cfg = exp.plan_config
+            if isinstance(step, PushedTo):
+                exp._push = (step.obj, step.goal, min(cfg.push_stop_tol, 0.5 * step.radius))
+                rows, _ = exp._push_chunk(obs)
+                exp._push = None
+                if rows is not None:
+                    return np.concatenate([rows[:, :7], np.zeros((len(rows), 1))], axis=1)
+            over = False
+            if isinstance(step, Touch):
+                o = sim.object_position(step.obj)
+                top = o[2] + sim.layout.get(step.obj).spec.half_height
+                over = np.linalg.norm(p[:2] - o[:2]) < self.over_xy and top - cfg.press < p[2] < top + cfg.hover + 0.02
+            if over:  # already over it: press, then retreat (the rest of the task is planned after the touch)
+                tgt = np.array([o[0], o[1], top - cfg.press])
+                dur = max(cfg.min_duration, float(np.linalg.norm(tgt - p)) / (0.5 * cfg.speed))
+                wps = [Waypoint(tuple(tgt), dur, 0.0, label="touch"),
+                       Waypoint((o[0], o[1], top + cfg.hover), cfg.min_duration, 0.0, label="retreat")]
+                self._timeline(wps, q[:7], p, now)
+            else:
+                exp._plan(q[:7], p, from_step=stage, t0=now, retreat=bool(p[2] < 0.06))
+        k = exp.chunking.chunk_size
+        ts = now + np.arange(1, k + 1) / exp.chunking.action_rate_hz
+        idx = np.clip(np.searchsorted(exp._times, ts - 1e-9, side="left"), 0, len(exp._times) - 1)
+        return np.concatenate([exp._q[idx], 0.5 * exp._g[idx, None]], axis=1)
+
+    def _timeline(self, wps, q, p, t0) -> None:
+        import math
+
+        import pinocchio as pin
+
+        from sim_bridge.experts import min_jerk
+
+        exp = self.exp
+        dt = 1.0 / exp.chunking.action_rate_hz
+        times, qs, grips = [], [], []
+        t, cur = t0, np.asarray(p, float)
+        for wp in wps:
+            n = max(1, int(math.ceil(wp.duration / dt - 1e-9)))
+            s = np.arange(1, n + 1) / n
+            for j, pt in enumerate(cur[None] + min_jerk(s)[:, None] * (np.asarray(wp.pos) - cur)[None]):
+                q = exp.kin.ik(pin.SE3(exp.rot, pt), q_seed=q).q
+                times.append(t + (j + 1) * wp.duration / n)
+                qs.append(q.copy())
+                grips.append(wp.gripper)
+            t += wp.duration
+            cur = np.asarray(wp.pos, float)
+        exp._times, exp._q, exp._g = np.asarray(times), np.asarray(qs), np.asarray(grips)
+        exp._stops = [None] * len(times)
+
+
+class DaggerRecorder:
+    """Runs the learned token policy and records its inputs with the expert's label for the same state."""
+
+    def __init__(self, policy, flow, noise: float, seed: int):
+        self.policy, self.flow, self.noise, self.seed = policy, flow, noise, seed
+        self.samples: list[dict] = []
+
+    def begin_episode(self, sim, task) -> None:
+        from sim_bridge.experts import DartNoise
+
+        self.sim, self.task = sim, task
+        self.labeler = ExpertLabeler(sim, task)
+        self.policy.reset_episode()
+        self.dart = DartNoise(7, self.noise, self.seed) if self.noise > 0 else None
+        self.slot_names = None
+
+    def observe(self, q, t: float) -> None:
+        self.policy.observe(q, t)
+
+    def predict_chunk(self, demo, obs: dict, instruction=None, demo_key=None):
+        pred = self.policy.predict_chunk(self.flow, obs, None)
+        mem = self.policy.memory
+        if self.slot_names is None:
+            self.slot_names = match_slots(mem, self.sim)
+        label = self.labeler(obs)
+        q = np.asarray(obs["joint_positions"], float)
+        tcp = self.policy.kin.position(q[:7])
+        ee = np.array([self.policy.kin.position(r[:7]) for r in label]) - tcp[None]
+        a = mem.arrays()
+        a.update(chunk=np.concatenate([ee, 2 * label[:, 7:8]], axis=1).astype(np.float32),
+                 stage=np.int64(min(self.sim.tracker.stage, MAX_STEPS)))
+        self.samples.append(a)
+        if self.dart is not None:
+            rows = np.asarray(pred.chunk, float).copy()
+            t = float(obs["time"])
+            for i in range(len(rows)):
+                rows[i, :7] += self.dart(t + (i + 1) * 0.1)
+            pred.chunk = rows
+        return pred
+
+
+def _demo_record(task, seed: int, emb: str, perception):
+    """-> (demo_tokens arrays, SemanticFlow) or None when the scripted expert found no demo."""
+    from models.perception.flow import build_flow
+    from vivla_ros.core.rollout import make_demo
+
+    try:
+        frames, _ = make_demo(task, seed, emb, 128, camera_jitter=0.3, lighting_jitter=0.3, max_tries=4)
+    except RuntimeError:
+        return None
+    flow = build_flow(perception, frames, 10.0)
+    return demo_tokens(flow), flow
+
+
+#: templates of the DAgger rounds (the labeler relabels touch and push states; pick-place is not relabelled)
+DAGGER_TEMPLATES = ("touch1", "touch2", "touch3", "push")
+
+
+def generate_shard(index: int, n_seeds: int, seed0: int, out: Path, noise: float = 0.05,
+                   progress: bool = False, segmenter: str | None = None, policy: str | None = None) -> dict:
+    """Episodes for ``n_seeds`` agent seeds (two tasks each) -> ``out/shard_<index>.npz``; returns its stats.
+
+    ``policy``: a token-policy checkpoint: a DAgger round (the policy acts, the expert labels the states it
+    reaches: ``DaggerRecorder``; touch and push templates), else the expert acts (``Recorder``)."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    import torch
+
+    from models.perception.tokens import DEFAULT_SEGMENTER, Perception
+    from sim_bridge.experts import start_offset, supported
+    from sim_bridge.sim import FrankaSim
+    from sim_bridge.tasks import TEMPLATES, check_seeds, get_task, sample_scene, tasks_in
+    from vivla_ros import constants as C
+    from vivla_ros.core.bounds import ExpertPolicy
+    from vivla_ros.core.rollout import RolloutConfig, run_episode
+
+    torch.set_num_threads(1)
+    perception = Perception.load(segmenter or DEFAULT_SEGMENTER)
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed0), int(index), 0x70C5]))
+    from vivla_ros.core.chunking import ChunkingConfig
+
+    # an inference (a recorded sample) every 0.2 s: twice the eval rate, the same chunks
+    cfg = RolloutConfig(image_size=128, depth=True, chunking=ChunkingConfig(replan_fraction=0.25))
+    learner = None
+    if policy is not None:
+        from vivla_ros.core.token_policy import TokenPolicy
+
+        learner = TokenPolicy(policy, segmenter)
+        cfg = RolloutConfig(image_size=128, depth=True, max_steps=150)
+    sim = None
+    samples, episodes, demos = [], [], []
+    t0 = time.time()
+    seeds = [seed0 + index * 100_000 + k for k in range(n_seeds)]
+    check_seeds(seeds, "train")
+    for k, agent_seed in enumerate(seeds):
+        scene = sample_scene(agent_seed)
+        valid = tasks_in(scene, split="seen")
+        by_tpl = {tpl: [n for n in valid if get_task(n).template == tpl] for tpl in TEMPLATES}
+        tpls = [t for t in (DAGGER_TEMPLATES if learner is not None else TEMPLATES) if by_tpl[t]]
+        for tpl in rng.choice(tpls, size=min(2, len(tpls)), replace=False):
+            task = get_task(by_tpl[tpl][int(rng.integers(len(by_tpl[tpl])))])
+            embs = [e for e in ("panda", "ur5", "allegro_hand") if supported(task, e)]
+            emb = embs[int(rng.integers(len(embs)))]
+            rec_demo = _demo_record(task, int(rng.integers(0, 900_000_000)), emb, perception)
+            if rec_demo is None:
+                continue
+            demo, flow = rec_demo
+            if sim is None:
+                sim = FrankaSim(task, agent_seed)
+            start_q = np.asarray(C.Q_HOME) + start_offset(agent_seed * 7 + len(episodes), 7, 0.2)
+            if learner is not None:
+                rec = DaggerRecorder(learner, flow, noise=float(rng.uniform(0, noise)), seed=int(rng.integers(1 << 30)))
+            else:
+                rec = Recorder(perception, ExpertPolicy(), noise=float(rng.uniform(0, noise)),
+                               seed=int(rng.integers(1 << 30)))
+            res = run_episode(rec, task, agent_seed, None, None, sim=sim, config=cfg, start_q=start_q)
+            if not rec.samples:
+                continue
+            prim, obj, goal = step_labels(task, rec.slot_names)
+            e = len(episodes)
+            for s in rec.samples:
+                s["episode"] = np.int64(e)
+            samples += rec.samples
+            demos.append(demo)
+            episodes.append({"task": task.name, "template": task.template, "seed": agent_seed, "embodiment": emb,
+                             "success": bool(res.success), "samples": len(rec.samples),
+                             "source": "dagger" if learner is not None else "expert",
+                             "slot_names": rec.slot_names, "prim": prim, "obj": obj, "goal": goal})
+        if progress:
+            print(f"shard {index}: seed {k + 1}/{n_seeds}, {len(episodes)} episodes, {len(samples)} samples, "
+                  f"{time.time() - t0:.0f} s", file=sys.stderr, flush=True)
+    arrays = {key: np.stack([s[key] for s in samples]) for key in samples[0]} if samples else {}
+    for key in demos[0] if demos else ():
+        arrays["demo_" + key] = np.stack([d[key] for d in demos])
+    arrays["ep_prim"] = np.stack([e["prim"] for e in episodes])
+    arrays["ep_obj"] = np.stack([e["obj"] for e in episodes])
+    arrays["ep_goal"] = np.stack([e["goal"] for e in episodes])
+    meta = [{k: v for k, v in e.items() if k not in ("prim", "obj", "goal")} for e in episodes]
+    arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
+    out.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(out / f"shard_{index:03d}.npz", **arrays)
+    return {"shard": index, "episodes": len(episodes), "samples": len(samples),
+            "expert_success": float(np.mean([e["success"] for e in episodes])) if episodes else 0.0,
+            "wall_s": round(time.time() - t0, 1)}
+
+
+def load_dataset(root: Path) -> dict:
+    """Concatenate the shards under ``root``: episode indices are made global."""
+    parts = sorted(Path(root).glob("shard_*.npz"))
+    if not parts:
+        raise FileNotFoundError(f"no shard_*.npz under {root}")
+    out: dict[str, list] = {}
+    meta: list = []
+    for p in parts:
+        with np.load(p, allow_pickle=False) as z:
+            off = len(meta)
+            m = json.loads(bytes(z["meta"]).decode())
+            for k in z.files:
+                if k == "meta":
+                    continue
+                v = z[k]
+                if k == "episode":
+                    v = v + off
+                out.setdefault(k, []).append(v)
+            meta += m
+    data = {k: np.concatenate(v) for k, v in out.items()}
+    data["meta"] = meta
+    return data
+
+
+def _shard_job(args) -> dict:
+    index, n_seeds, seed0, out, noise, segmenter, policy = args
+    path = Path(out) / f"shard_{index:03d}.npz"
+    if path.is_file():  # resumable: a finished shard is kept
+        return {"shard": index, "cached": True}
+    return generate_shard(index, n_seeds, seed0, Path(out), noise, segmenter=segmenter, policy=policy)
+
+
+def generate(out: Path, shards: int, seeds_per_shard: int, seed: int = 0, workers: int = 2,
+             noise: float = 0.05, progress: bool = True, segmenter: str | None = None, policy: str | None = None,
+             first_shard: int = 0) -> list[dict]:
+    """All shards, ``workers`` processes (spawned: each loads its own MuJoCo / EGL / torch); ``segmenter``: the
+    perception checkpoint (default the shipped one)."""
+    import multiprocessing as mp
+
+    try:
+        from tqdm import tqdm
+    except ImportError:  # pragma: no cover
+        tqdm = None
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    jobs = [(i, seeds_per_shard, 1000 + 1_000_000 * int(seed) + (500_000_000 if policy else 0), str(out), noise, segmenter,
+             policy) for i in range(first_shard, first_shard + shards)]
+    stats = []
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(max(1, workers)) as pool:
+        it = pool.imap_unordered(_shard_job, jobs)
+        bar = tqdm(total=len(jobs), desc="datagen tokens", unit="shard", file=sys.stderr,
+                   disable=not progress or tqdm is None) if tqdm else None
+        for st in it:
+            stats.append(st)
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix_str(f"{sum(s.get('episodes', 0) for s in stats)} episodes")
+        if bar is not None:
+            bar.close()
+    (out / ("manifest.json" if policy is None else f"manifest_dagger_{first_shard}.json")).write_text(json.dumps({"version": DATA_VERSION, "shards": shards,
+                                                   "seeds_per_shard": seeds_per_shard, "seed": seed,
+                                                   "noise": noise, "segmenter": str(segmenter or "shipped"),
+                                                   "stats": sorted(stats, key=lambda s: s["shard"])},
+                                                  indent=1))
+    return stats
