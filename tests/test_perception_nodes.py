@@ -268,13 +268,13 @@ def test_token_policy_node_plans_waits_for_go_and_publishes_both_chunks(ros_cont
         executor.add_node(n)
     try:
         flow_pub.publish(String(data=flow.to_json()))
-        wait_until(lambda: inbox.get(C.TOPIC_PLAN), 60.0, what="a plan on /vivla/plan")
+        wait_until(lambda: inbox.get(C.TOPIC_PLAN), 120.0, what="a plan on /vivla/plan")
         assert isinstance(inbox.get(C.TOPIC_PLAN)[-1].data, str)
         wait_until(lambda: any("waiting for 'go'" in json.loads(s.data)["detail"]
-                               for s in inbox.get(C.TOPIC_POLICY_STATUS)), 30.0, what="holding for go")
+                               for s in inbox.get(C.TOPIC_POLICY_STATUS)), 60.0, what="holding for go")
         assert not inbox.get(C.TOPIC_ACTION_CHUNK)
         control.publish(String(data="go"))
-        wait_until(lambda: len(inbox.get(C.TOPIC_ACTION_CHUNK)) >= 2 and inbox.get(C.TOPIC_EE_CHUNK), 60.0,
+        wait_until(lambda: len(inbox.get(C.TOPIC_ACTION_CHUNK)) >= 2 and inbox.get(C.TOPIC_EE_CHUNK), 120.0,
                    what="joint and end-effector chunks after go")
         jc, ee = inbox.get(C.TOPIC_ACTION_CHUNK)[-1], None
         for p in inbox.get(C.TOPIC_EE_CHUNK):

@@ -130,8 +130,10 @@ class TokenTrainConfig:
                 raise ValueError(f"TokenTrainConfig.{f} must be >= 0, got {getattr(self, f)!r}")
 
 
-#: named recipes: "shipped" (the checkpoint in models/checkpoints/token_policy), "smoke" (a minute, for tests)
+#: named recipes: "shipped" (the checkpoint in models/checkpoints/token_policy: 4000 x 128, about 15 min on the
+#: 2 cores), "warmup" (the policy whose own states the DAgger round relabels), "smoke" (a minute, for tests)
 TRAIN_PRESETS: dict[str, TokenTrainConfig] = {
-    "shipped": TokenTrainConfig(),
+    "shipped": TokenTrainConfig(steps=4000, batch_size=128, plan_batch_size=64),
+    "warmup": TokenTrainConfig(steps=1500, batch_size=64, plan_batch_size=64),
     "smoke": TokenTrainConfig(steps=40, batch_size=16, plan_batch_size=16, warmup_steps=5),
 }

@@ -4,7 +4,8 @@
     vivla train token-policy --smoke --out /tmp/tp                          # a couple of minutes
 
 Datagen (``vivla_ros.learning.token_data``) writes resumable shards under ``--data`` (a finished shard is kept, so
-an interrupted run picks up where it stopped); training (``vivla_ros.learning.token_train``) runs a fixed step
+an interrupted run picks up where it stopped): expert shards, then a warm-up policy trained on them, then DAgger
+shards in which the warm-up policy acts and the expert labels the states it reaches; training (``vivla_ros.learning.token_train``) runs a fixed step
 budget, so a rerun with the same seed gives the same checkpoint. The checkpoint holds the config, the recipe, the
 command, the git revision, the data manifest and the offline validation figures (offline only: closed-loop
 ``vivla eval`` is what counts).
@@ -19,8 +20,10 @@ import sys
 import time
 from pathlib import Path
 
-#: the shipped data recipe: shards x agent seeds per shard (two tasks each)
-DATA_PRESETS = {"shipped": {"shards": 32, "seeds_per_shard": 10}, "smoke": {"shards": 2, "seeds_per_shard": 1}}
+#: the data recipes: expert shards x agent seeds per shard (two tasks each), then DAgger shards in which a warm-up
+#: policy (TRAIN_PRESETS[warmup]) acts and the expert labels its states
+DATA_PRESETS = {"shipped": {"shards": 32, "seeds_per_shard": 10, "dagger_shards": 6, "warmup": "warmup"},
+                "smoke": {"shards": 2, "seeds_per_shard": 1, "dagger_shards": 1, "warmup": "smoke"}}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -46,8 +49,17 @@ def run(out: Path, preset: str, seed: int = 0, workers: int = 2, data: Path | No
     dp = DATA_PRESETS[preset]
     data = Path(data or f"data/tokens_{preset}_s{seed}")
     t0 = time.time()
-    generate(data, dp["shards"], dp["seeds_per_shard"], seed=seed, workers=workers, progress=progress,
-             segmenter=str(segmenter) if segmenter else None)
+    seg = str(segmenter) if segmenter else None
+    generate(data, dp["shards"], dp["seeds_per_shard"], seed=seed, workers=workers, progress=progress, segmenter=seg)
+    warm = None
+    if dp["dagger_shards"] and not list(Path(data).glob("shard_1*.npz")):
+        warm = Path(data) / "warmup_policy"
+        wcfg = replace(TRAIN_PRESETS[dp["warmup"]], seed=seed)
+        train_token_policy(data, warm, wcfg, progress=progress, provenance={"git_revision": git_revision(),
+                                                                             "role": "DAgger warm-up", "seed": seed})
+    if dp["dagger_shards"]:
+        generate(data, dp["dagger_shards"], dp["seeds_per_shard"], seed=seed, workers=workers, progress=progress,
+                 segmenter=seg, policy=str(warm) if warm else str(Path(data) / "warmup_policy"), first_shard=100)
     t_data = time.time() - t0
     cfg = replace(TRAIN_PRESETS[preset], seed=seed, **({"steps": steps} if steps else {}))
     manifest = json.loads((data / "manifest.json").read_text())

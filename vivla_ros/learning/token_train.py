@@ -59,7 +59,8 @@ class TokenDataset:
         E = len(self.meta)
         rng = np.random.default_rng(seed)
         val = np.zeros(E, bool)
-        val[rng.permutation(E)[:max(1, int(round(val_fraction * E)))]] = True
+        n_val = max(1, int(round(val_fraction * E))) if val_fraction > 0 else 0
+        val[rng.permutation(E)[:n_val]] = True
         self.val_episodes = val
         t = lambda a, dt=torch.float32: torch.as_tensor(np.asarray(a), dtype=dt)  # noqa: E731
         self.demo = {k: t(data["demo_" + k], torch.bool if k.endswith("mask") else torch.float32)
@@ -188,8 +189,9 @@ def plan_losses(out: dict, prim, obj, goal) -> tuple[torch.Tensor, dict]:
     lp = F.cross_entropy(out["prim"].reshape(-1, out["prim"].shape[-1]), prim.reshape(-1))
     has_obj = (prim > 0) & (obj >= 0)
     has_goal = ((prim == 2) | (prim == 4)) & (goal >= 0)
-    lo = F.cross_entropy(out["obj"][has_obj], obj[has_obj]) if has_obj.any() else out["obj"].sum() * 0
-    lg = F.cross_entropy(out["goal"][has_goal], goal[has_goal]) if has_goal.any() else out["goal"].sum() * 0
+    # (no target of a kind in the batch: a zero loss; the logits hold -inf-like masked entries, so not logits * 0)
+    lo = F.cross_entropy(out["obj"][has_obj], obj[has_obj]) if has_obj.any() else lp.new_zeros(())
+    lg = F.cross_entropy(out["goal"][has_goal], goal[has_goal]) if has_goal.any() else lp.new_zeros(())
     with torch.no_grad():
         ok = (out["prim"].argmax(-1) == prim) & (~has_obj | (out["obj"].argmax(-1) == obj)) & \
              (~has_goal | (out["goal"].argmax(-1) == goal))
