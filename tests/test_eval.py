@@ -83,8 +83,9 @@ def test_eval_cli_json_schema(tiny_checkpoint, tmp_path, capsys):
     assert wrong and all(e["demo_task"] not in (None, "touch_red") for e in wrong)  # another task, same layout
     t = out["targets"]
     primary = next(c for c in cells if (c["condition"], c["demo_embodiment"]) == ("no_instruction", "panda"))
-    assert t["seen_one_shot"]["value"] == primary["success_rate"] and t["seen_one_shot"]["min"] == 0.7
-    assert t["unseen_one_shot"]["met"] is None  # no unseen task was run
+    assert t["seen_one_shot"]["value"] == primary["success_rate"] and t["seen_one_shot"]["min"] == 0.8
+    assert t["unseen_one_shot_panda"]["met"] is None  # no unseen task was run
+    assert t["unseen_plan_accuracy"]["met"] is None  # the tiny image policy decodes no plan
 
 
 def test_expert_and_hold_bounds_through_the_rollout_loop(tmp_path, capsys):

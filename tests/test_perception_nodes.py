@@ -274,13 +274,17 @@ def test_token_policy_node_plans_waits_for_go_and_publishes_both_chunks(ros_cont
                                for s in inbox.get(C.TOPIC_POLICY_STATUS)), 60.0, what="holding for go")
         assert not inbox.get(C.TOPIC_ACTION_CHUNK)
         control.publish(String(data="go"))
-        wait_until(lambda: len(inbox.get(C.TOPIC_ACTION_CHUNK)) >= 2 and inbox.get(C.TOPIC_EE_CHUNK), 120.0,
-                   what="joint and end-effector chunks after go")
-        jc, ee = inbox.get(C.TOPIC_ACTION_CHUNK)[-1], None
-        for p in inbox.get(C.TOPIC_EE_CHUNK):
-            if (p.header.stamp.sec, p.header.stamp.nanosec) == (jc.header.stamp.sec, jc.header.stamp.nanosec):
-                ee = p
-        assert ee is not None, "no end-effector chunk with the joint chunk's stamp"
+        def pair():  # a joint chunk and the end-effector chunk published with it (same stamp)
+            ees = {(p.header.stamp.sec, p.header.stamp.nanosec): p for p in inbox.get(C.TOPIC_EE_CHUNK)}
+            for j in inbox.get(C.TOPIC_ACTION_CHUNK):
+                key = (j.header.stamp.sec, j.header.stamp.nanosec)
+                if key in ees:
+                    return j, ees[key]
+            return None
+
+        wait_until(lambda: len(inbox.get(C.TOPIC_ACTION_CHUNK)) >= 2 and pair() is not None, 120.0,
+                   what="joint and end-effector chunks with the same stamp after go")
+        jc, ee = pair()
         assert len(ee.poses) == len(jc.points) and ee.header.frame_id == C.BASE_FRAME
         floor = SafetyConfig().z_floor
         assert all(ps.pose.position.z > floor for ps in ee.poses)

@@ -440,7 +440,7 @@ HOSTILE_TOPICS: dict[str, tuple[str, str, object, tuple[str, ...]]] = {
     C.TOPIC_DEMO_PROCESSED: ("UInt8MultiArray", "latched", hostile_multiarray, ("policy",)),
     C.TOPIC_DEMO_VIDEO: ("Image", "reliable", hostile_image, ("ingest",)),
     C.TOPIC_DEMO_VIDEO_COMPRESSED: ("CompressedImage", "reliable", hostile_compressed, ("ingest",)),
-    C.TOPIC_DEMO_CONTROL: ("String", "reliable", hostile_text, ("ingest",)),
+    C.TOPIC_DEMO_CONTROL: ("String", "reliable", hostile_text, ("ingest", "policy")),
 }
 
 

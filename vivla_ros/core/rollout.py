@@ -236,25 +236,36 @@ def run_episode(policy, task, seed: int, demo_frames: np.ndarray | None, instruc
                          wall_s=time.perf_counter() - t_wall)
 
 
+def slot_names(memory, sim, gate: float = 0.05) -> list[str | None]:
+    """The sim object name of every slot of a policy's ``AgentMemory`` (Hungarian on the slots' first-frame
+    positions vs the layout's, solid vs flat kept apart, gated at ``gate`` m): ground truth for training labels
+    and for scoring, never a policy input."""
+    from models.perception.hungarian import linear_sum_assignment
+
+    names = [o.spec.name for o in sim.layout.objects]
+    pos = np.array([sim.layout.get(n).position for n in names], float)
+    out: list[str | None] = [None] * len(memory.p0)
+    if not memory.n:
+        return out
+    cost = np.linalg.norm(memory.p0[:memory.n, None, :2] - pos[None, :, :2], axis=2)
+    solid = np.array([sim.layout.get(n).spec.kind == "object" for n in names])
+    cost = np.where(memory.solid[:memory.n, None] == solid[None], cost, 1e3)
+    for r, c in zip(*linear_sum_assignment(cost)):
+        if cost[r, c] < gate:
+            out[int(r)] = names[c]
+    return out
+
+
 def plan_correct(steps, memory, sim, task) -> bool | None:
     """Whether a decoded plan (``PlanStep`` s over the policy's scene slots) is ``task``, step by step: the
     primitive of every step, its object and its goal (slots matched to the sim's objects by their first-frame 3D
     positions: ground truth for scoring only). None when the policy keeps no slots."""
-    from models.perception.hungarian import linear_sum_assignment
     from sim_bridge.tasks import Lifted, PlacedOn, PushedTo, Touch
 
     if memory is None or not getattr(memory, "started", False):
         return None
-    names = [o.spec.name for o in sim.layout.objects]
-    pos = np.array([sim.layout.get(n).position for n in names], float)
-    slot_name: dict[int, str] = {}
-    if memory.n:
-        cost = np.linalg.norm(memory.p0[:memory.n, None, :2] - pos[None, :, :2], axis=2)
-        solid = np.array([sim.layout.get(n).spec.kind == "object" for n in names])
-        cost = np.where(memory.solid[:memory.n, None] == solid[None], cost, 1e3)
-        for r, c in zip(*linear_sum_assignment(cost)):
-            if cost[r, c] < 0.05:
-                slot_name[int(r)] = names[c]
+    names = slot_names(memory, sim)
+    slot_name = {i: n for i, n in enumerate(names) if n is not None}
     want = []
     for st in task.steps:
         if isinstance(st, Touch):

@@ -56,23 +56,11 @@ def step_labels(task, slot_names: list[str | None]) -> tuple[np.ndarray, np.ndar
     return prim, obj, goal
 
 
-def match_slots(memory: AgentMemory, sim, gate: float = 0.05) -> list[str | None]:
-    """Sim object name of every memory slot (Hungarian on first-frame 3D positions; training labels only)."""
-    from models.perception.hungarian import linear_sum_assignment
+def match_slots(memory: AgentMemory, sim) -> list[str | None]:
+    """Sim object name of every memory slot (training labels only; at the episode's first frame)."""
+    from vivla_ros.core.rollout import slot_names
 
-    names = [o.spec.name for o in sim.layout.objects]
-    pos = np.array([sim.object_position(n) for n in names])
-    out: list[str | None] = [None] * memory.config.max_slots
-    if not memory.n:
-        return out
-    cost = np.linalg.norm(memory.p0[:memory.n, None, :2] - pos[None, :, :2], axis=2)
-    kinds = np.array([sim.layout.get(n).spec.kind == "object" for n in names])
-    cost = np.where(memory.solid[:memory.n, None] == kinds[None], cost, 1e3)
-    rows, cols = linear_sum_assignment(cost)
-    for r, c in zip(rows, cols):
-        if cost[r, c] < gate:
-            out[r] = names[c]
-    return out
+    return slot_names(memory, sim)
 
 
 class Recorder:
