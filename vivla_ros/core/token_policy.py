@@ -14,6 +14,7 @@ does comes from the network; perception and IK only measure and convert.
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -60,22 +61,25 @@ class TokenPrediction:
         return " -> ".join(s.text for s in self.plan) or "(nothing)"
 
 
-def colour_word(lab) -> str:
-    """The nearest palette colour name of an L*a*b* colour (for the operator's plan text only)."""
-    from models.perception.tokens import _lab  # noqa: F401  (same colour space)
+@functools.lru_cache(maxsize=1)
+def _palette_lab() -> tuple[tuple[str, np.ndarray], ...]:
+    """The palette's colours in the perception's L*a*b* (L 0..100, a and b centred), computed once."""
     import cv2
 
     from sim_bridge.tasks import COLOURS
 
-    best, name = 1e9, "?"
+    out = []
     for cname, rgba in COLOURS.items():
         px = (np.array(rgba[:3]) * 255).astype(np.uint8)[None, None]
         ref = cv2.cvtColor(px, cv2.COLOR_RGB2LAB)[0, 0].astype(float)
-        ref = np.array([ref[0] * 100 / 255, ref[1] - 128, ref[2] - 128])
-        d = float(np.linalg.norm(ref - np.asarray(lab, float)))
-        if d < best:
-            best, name = d, cname
-    return name
+        out.append((cname, np.array([ref[0] * 100 / 255, ref[1] - 128, ref[2] - 128])))
+    return tuple(out)
+
+
+def colour_word(lab) -> str:
+    """The nearest palette colour name of an L*a*b* colour (for the operator's plan text only)."""
+    lab = np.asarray(lab, float)
+    return min(_palette_lab(), key=lambda c: float(np.linalg.norm(c[1] - lab)))[0]
 
 
 class TokenPolicy:
@@ -166,7 +170,6 @@ class TokenPolicy:
     def predict_chunk(self, demo, observation: dict, instruction: str | None = None,
                       demo_key: str | None = None) -> TokenPrediction:
         import torch
-        import torch.nn.functional as F
 
         t0 = time.perf_counter()
         q = np.asarray(observation["joint_positions"], float)
