@@ -140,12 +140,20 @@ class Arm:
         return self.status[-1] if self.status else {}
 
 
-def assert_stream_within_limits(P: np.ndarray, scale: float = 1.0) -> None:
-    v = np.diff(P, axis=0) / DT
-    a = np.diff(v, axis=0) / DT
-    j = np.diff(a, axis=0) / DT
-    for x, lim, what in ((v, C.DQ_MAX, "velocity"), (a, C.DDQ_MAX, "acceleration"), (j, C.DDDQ_MAX, "jerk")):
-        ratio = float(np.max(np.abs(x) / np.array(lim)))
+def assert_stream_within_limits(P: np.ndarray, scale: float = 1.0, T: np.ndarray | None = None) -> None:
+    """Velocity, acceleration and jerk of the received stream as divided differences over its stamps ``T`` (s;
+    default the 1 ms grid): k! f[t0..tk] is the k-th derivative at a point between t0 and tk (a weighted mean of it
+    for the piecewise-constant jerk), so a command that arrived late or not at all on a loaded machine does not read
+    as a limit violation, while every real one still does. On the 1 ms grid this is the plain finite difference."""
+    P = np.asarray(P, float)
+    T = np.arange(len(P)) * DT if T is None else np.asarray(T, float)
+    assert len(T) == len(P)
+    f, lims = P, (C.DQ_MAX, C.DDQ_MAX, C.DDDQ_MAX)
+    for k, (lim, what) in enumerate(zip(lims, ("velocity", "acceleration", "jerk")), start=1):
+        span = np.maximum(T[k:] - T[:-k], 1e-9)[:, None]
+        f = (f[1:] - f[:-1]) / span  # f[t_i .. t_i+k]
+        x = f * float(np.prod(np.arange(1, k + 1)))
+        ratio = float(np.max(np.abs(x) / np.array(lim))) if len(x) else 0.0
         assert ratio <= scale * 1.001, f"{what} of the received command stream reached {ratio:.3f} x the limit"
 
 
@@ -225,7 +233,7 @@ def test_chunk_executed_bad_chunks_reported_and_node_keeps_serving(ros_context, 
                what="commands reaching the chunk's last point")
     T, P, _ = arm.commands()
     assert_every_cycle_accounted_for(T, ctrl)
-    assert_stream_within_limits(P[n0 - 3:], scale=0.5)
+    assert_stream_within_limits(P[n0 - 3:], scale=0.5, T=T[n0 - 3:])
     wait_until(lambda: arm.gripper and abs(arm.gripper[-1] - 0.02) < 1e-6, 5.0, what="gripper width 0.02")
 
 
@@ -244,7 +252,7 @@ def test_estop_stops_and_holds_until_released(ros_context, spin):
     wait_until(lambda: arm.last_status().get("state") == "estop", 5.0, what="estop state")
     wait_until(lambda: np.all(arm.commands()[2][-1] == 0), 5.0, what="zero commanded velocity")
     T, P, _ = arm.commands()
-    assert_stream_within_limits(P, scale=1.0)
+    assert_stream_within_limits(P, scale=1.0, T=T)
     held = P[-1].copy()
     arm.send_chunk([0.5], [home])
     wait_until(lambda: "e-stop" in arm.last_status().get("last_rejection", ""), 5.0, what="chunk refused in e-stop")
@@ -418,5 +426,5 @@ def test_end_to_end_with_the_sim_node_chunk_executed_without_limit_trip(ros_cont
     assert errors and all(e == "" for e in errors), f"arm error published: {[e for e in errors if e]}"
     assert arm.last_status().get("arm_error", "") == ""
     # the commands the sim consumed were continuous
-    _, P, _ = arm.commands()
-    assert_stream_within_limits(P, scale=0.5)
+    T, P, _ = arm.commands()
+    assert_stream_within_limits(P, scale=0.5, T=T)

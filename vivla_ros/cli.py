@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 # (group, name or None) -> (module path, one-line help)
@@ -81,7 +82,14 @@ def build_parser(argv: list[str]) -> tuple[argparse.ArgumentParser, list[str]]:
     return parser, argv
 
 
+def headless_default() -> None:
+    """MuJoCo picks its OpenGL platform at import: default it to EGL (headless) unless the caller chose one, so
+    that ``.venv/bin/vivla ...`` run directly renders like ``./run`` does."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+
+
 def main(argv: list[str] | None = None) -> int:
+    headless_default()
     argv = list(sys.argv[1:] if argv is None else argv)
     # ROS arguments (`--ros-args -p name:=value ...`) pass through untouched to the node: everything from
     # the first `--ros-args` on is handed over, without that flag, as ``args.ros_args`` (a list, [] when absent)

@@ -289,6 +289,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="publish no instruction: the policy learns the task from the video alone")
     parser.add_argument("--timeout", type=float, default=40.0, help="sim seconds the policy may drive (default 40)")
     parser.add_argument("--out", default="runs", help="parent folder of the run folder (default runs/)")
+    parser.add_argument("--root", default=".", help="folder that --out must resolve inside (default: the current "
+                        "folder)")
     parser.add_argument("--image-size", dest="image_size", type=int, default=None,
                         help="camera size, px (default: the policy's training size; scripted 128)")
     parser.add_argument("--fps", type=float, default=None, help="camera rate and video fps (default 10; scripted 20)")
@@ -328,6 +330,13 @@ def _main_scripted(args: argparse.Namespace) -> int:
 
 
 def main(args: argparse.Namespace) -> int:
+    from vivla_ros.core.paths import PathRefused, resolve_inside
+
+    try:
+        args.out = str(resolve_inside(args.out, getattr(args, "root", None) or ".", what="--out"))
+    except PathRefused as exc:
+        print(f"vivla demo: {exc}", file=sys.stderr)
+        return 2
     if args.scripted:
         return _main_scripted(args)
     from vivla_ros.oneshot import OneShotConfig, run_oneshot

@@ -256,11 +256,14 @@ DAGGER_TEMPLATES = ("touch1", "touch2", "touch3", "push")
 
 
 def generate_shard(index: int, n_seeds: int, seed0: int, out: Path, noise: float = 0.05,
-                   progress: bool = False, segmenter: str | None = None, policy: str | None = None) -> dict:
+                   progress: bool = False, segmenter: str | None = None, policy: str | None = None,
+                   templates: tuple[str, ...] | None = None) -> dict:
     """Episodes for ``n_seeds`` agent seeds (two tasks each) -> ``out/shard_<index>.npz``; returns its stats.
 
     ``policy``: a token-policy checkpoint: a DAgger round (the policy acts, the expert labels the states it
-    reaches: ``DaggerRecorder``; touch and push templates), else the expert acts (``Recorder``)."""
+    reaches: ``DaggerRecorder``; touch and push templates), else the expert acts (``Recorder``). ``templates``: the
+    templates to draw the two tasks per scene from (default every template, or ``DAGGER_TEMPLATES`` in a DAgger
+    round); a template listed twice is drawn twice as often."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     import torch
 
@@ -294,8 +297,15 @@ def generate_shard(index: int, n_seeds: int, seed0: int, out: Path, noise: float
         scene = sample_scene(agent_seed)
         valid = tasks_in(scene, split="seen")
         by_tpl = {tpl: [n for n in valid if get_task(n).template == tpl] for tpl in TEMPLATES}
-        tpls = [t for t in (DAGGER_TEMPLATES if learner is not None else TEMPLATES) if by_tpl[t]]
-        for tpl in rng.choice(tpls, size=min(2, len(tpls)), replace=False):
+        if templates is None:  # the shipped shards' draw (kept, so that they regenerate bit for bit)
+            tpls = [t for t in (DAGGER_TEMPLATES if learner is not None else TEMPLATES) if by_tpl[t]]
+            chosen = [str(t) for t in rng.choice(tpls, size=min(2, len(tpls)), replace=False)]
+        else:  # two distinct templates, drawn with the pool's multiplicities
+            tpls, chosen = [t for t in templates if by_tpl.get(t)], []
+            while tpls and len(chosen) < 2:
+                chosen.append(str(tpls[int(rng.integers(len(tpls)))]))
+                tpls = [t for t in tpls if t != chosen[-1]]
+        for tpl in chosen:
             task = get_task(by_tpl[tpl][int(rng.integers(len(by_tpl[tpl])))])
             embs = [e for e in ("panda", "ur5", "allegro_hand") if supported(task, e)]
             emb = embs[int(rng.integers(len(embs)))]
@@ -367,16 +377,17 @@ def load_dataset(root: Path) -> dict:
 
 
 def _shard_job(args) -> dict:
-    index, n_seeds, seed0, out, noise, segmenter, policy = args
+    index, n_seeds, seed0, out, noise, segmenter, policy, templates = args
     path = Path(out) / f"shard_{index:03d}.npz"
     if path.is_file():  # resumable: a finished shard is kept
         return {"shard": index, "cached": True}
-    return generate_shard(index, n_seeds, seed0, Path(out), noise, segmenter=segmenter, policy=policy)
+    return generate_shard(index, n_seeds, seed0, Path(out), noise, segmenter=segmenter, policy=policy,
+                          templates=templates)
 
 
 def generate(out: Path, shards: int, seeds_per_shard: int, seed: int = 0, workers: int = 2,
              noise: float = 0.05, progress: bool = True, segmenter: str | None = None, policy: str | None = None,
-             first_shard: int = 0) -> list[dict]:
+             first_shard: int = 0, templates: tuple[str, ...] | None = None) -> list[dict]:
     """All shards, ``workers`` processes (spawned: each loads its own MuJoCo / EGL / torch); ``segmenter``: the
     perception checkpoint (default the shipped one)."""
     import multiprocessing as mp
@@ -388,7 +399,7 @@ def generate(out: Path, shards: int, seeds_per_shard: int, seed: int = 0, worker
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     jobs = [(i, seeds_per_shard, 1000 + 1_000_000 * int(seed) + (500_000_000 if policy else 0), str(out), noise, segmenter,
-             policy) for i in range(first_shard, first_shard + shards)]
+             policy, templates) for i in range(first_shard, first_shard + shards)]
     stats = []
     ctx = mp.get_context("spawn")
     with ctx.Pool(max(1, workers)) as pool:
@@ -405,6 +416,7 @@ def generate(out: Path, shards: int, seeds_per_shard: int, seed: int = 0, worker
     (out / ("manifest.json" if policy is None else f"manifest_dagger_{first_shard}.json")).write_text(json.dumps({"version": DATA_VERSION, "shards": shards,
                                                    "seeds_per_shard": seeds_per_shard, "seed": seed,
                                                    "noise": noise, "segmenter": str(segmenter or "shipped"),
+                                                   "templates": list(templates) if templates else None,
                                                    "stats": sorted(stats, key=lambda s: s["shard"])},
                                                   indent=1))
     return stats
