@@ -118,6 +118,72 @@ def test_agent_memory_keeps_slots_through_occlusion_and_records_touches():
     assert a["agent"].shape == (17,) and not a["slots"][2:].any()
 
 
+def test_agent_memory_reidentifies_a_far_slot_and_carries_a_held_one():
+    """A slot lost while hidden and found far away (a drop) is re-identified by its colour; an object in the fingers
+    (touching, gripper width of a held cube) that the camera cannot see moves with the TCP, and stays where it was
+    let go; a closed empty gripper (a touch or a push) never holds anything."""
+    from models.tokenpolicy.features import AgentMemory
+
+    yellow, green = _Obj([0.40, -0.12, 0.02], [85, 0, 80]), _Obj([0.60, 0.08, 0.02], [55, -60, 50])
+    m = AgentMemory()
+    m.start(_Frame([yellow, green]), [0.3, 0.0, 0.4], 0.08, 0.0)
+    iy = int(np.argmin(np.linalg.norm(m.p[:2] - yellow.p, axis=1)))
+    m.observe_tcp([0.40, -0.12, 0.022], 0.04, 0.5)  # fingers closed on the yellow cube
+    assert m.held[iy] and m.held.sum() == 1
+    for k, tcp in enumerate(([0.40, -0.12, 0.12], [0.50, 0.0, 0.12], [0.55, 0.05, 0.12])):
+        m.update(_Frame([green]))  # the cube is hidden by the gripper
+        m.observe_tcp(tcp, 0.04, 1.0 + k)
+        assert np.allclose(m.p[iy], np.asarray(tcp) + [0, 0, -0.002], atol=1e-9), (k, m.p[iy])
+    m.observe_tcp([0.55, 0.05, 0.12], 0.08, 4.0)  # released in the air
+    assert not m.held.any()
+    m.observe_tcp([0.55, 0.05, 0.30], 0.08, 4.5)
+    assert np.allclose(m.p[iy], [0.55, 0.05, 0.118])  # where it was let go, not with the TCP
+    dropped = _Obj([0.70, 0.25, 0.02], yellow.lab)  # it fell and rolled far (> max_jump): found by its colour
+    m.update(_Frame([dropped, green]))
+    assert m.seen[iy] and np.allclose(m.p[iy], dropped.p)
+    # a closed, empty gripper on top of an object (a touch) holds nothing
+    m2 = AgentMemory()
+    m2.start(_Frame([yellow, green]), [0.40, -0.12, 0.045], 0.0, 0.0)
+    m2.observe_tcp([0.40, -0.12, 0.3], 0.0, 1.0)
+    assert not m2.held.any() and np.allclose(m2.p[iy], yellow.p)
+
+
+def test_dagger_labeler_finishes_pick_and_place_from_its_own_states():
+    """The DAgger labeler relabels pick-and-place states: acting on its own labels in closed loop (every 0.1 s
+    a fresh label from the state it reached, including a drop in mid-carry) it solves the task in sim."""
+    from sim_bridge.sim import FrankaSim
+    from sim_bridge.tasks import get_task, sample_scene, tasks_in
+    from vivla_ros.core.bounds import BoundPrediction
+    from vivla_ros.core.rollout import RolloutConfig, run_episode
+    from vivla_ros.learning.token_data import ExpertLabeler
+
+    class Labeler:
+        def __init__(self, drop_at):
+            self.drop_at, self.n, self.dropped = drop_at, 0, False
+
+        def begin_episode(self, sim, task):
+            self.lab, self.sim, self.task = ExpertLabeler(sim, task), sim, task
+
+        def predict_chunk(self, demo, obs, instruction=None, demo_key=None):
+            rows = self.lab(obs)
+            self.n += 1
+            if self.sim.tracker.stage == 1 and not self.dropped and self.n >= self.drop_at:  # open the fingers
+                rows = rows.copy()
+                rows[:, 7] = 0.04
+                self.dropped = True
+            return BoundPrediction(rows, 0.0)
+
+    seed = 1000
+    name = next(n for n in tasks_in(sample_scene(seed), split="seen") if get_task(n).template == "pick_place")
+    task = get_task(name)
+    sim = FrankaSim(task, seed)
+    for drop_at in (10**6, 0):
+        pol = Labeler(drop_at)
+        r = run_episode(pol, task, seed, None, None, sim=sim, config=RolloutConfig(image_size=32, max_steps=400))
+        assert r.success and r.rejected == 0, (name, drop_at, r.progress, r.last_rejection)
+        assert pol.dropped == (drop_at == 0)
+
+
 @pytest.fixture(scope="module")
 def token_shard(tmp_path_factory):
     """One real datagen shard: two seeds, the expert in sim, demos by other embodiments."""

@@ -107,6 +107,11 @@ class MemoryConfig:
     #: Hungarian gates: L*a*b* distance and 3D jump (m) beyond which a detection is not a slot's
     max_colour_distance: float = 40.0
     max_jump: float = 0.12
+    #: re-identification: a slot not matched within ``max_jump`` takes an unmatched detection of its colour (L*a*b*
+    #: distance at most this) wherever it is (an object dropped or pushed far while hidden)
+    reid_colour_distance: float = 20.0
+    #: m, gripper widths between these mean the fingers hold something (0 = closed empty, as for a touch or a push)
+    grasp_width: tuple[float, float] = (0.015, 0.07)
     #: TCP history: this many past points, spaced by this many seconds
     history: int = 4
     history_dt: float = 0.2
@@ -114,7 +119,10 @@ class MemoryConfig:
     def __post_init__(self) -> None:
         if not 1 <= self.max_slots <= 16:
             raise ValueError(f"MemoryConfig.max_slots must be in [1, 16], got {self.max_slots!r}")
-        for f in ("touch_radius", "max_colour_distance", "max_jump", "history_dt"):
+        lo, hi = self.grasp_width
+        if not 0 <= lo < hi:
+            raise ValueError(f"MemoryConfig.grasp_width must be (lo, hi) with 0 <= lo < hi, got {self.grasp_width!r}")
+        for f in ("touch_radius", "max_colour_distance", "max_jump", "reid_colour_distance", "history_dt"):
             if not getattr(self, f) > 0:
                 raise ValueError(f"MemoryConfig.{f} must be > 0, got {getattr(self, f)!r}")
         if self.history != 4:
@@ -124,7 +132,13 @@ class MemoryConfig:
 @dataclass
 class AgentMemory:
     """The agent's own flow so far. ``start(tokens)`` on the first frame, then ``observe_tcp(p, g, t)`` as often
-    as joint states come and ``update(tokens)`` per perceived frame; ``arrays()`` gives the policy's inputs."""
+    as joint states come and ``update(tokens)`` per perceived frame; ``arrays()`` gives the policy's inputs.
+
+    Tracking (measurement only, no decision): a slot takes the detection of its colour near its last position
+    (Hungarian on colour + 3D jump); one not found there takes an unmatched detection of its colour anywhere
+    (re-identification: it was dropped, or pushed while the arm hid it); a slot the fingers hold (touching, gripper
+    width in ``grasp_width``) and the camera cannot see moves with the TCP. Otherwise a hidden slot keeps its last
+    position."""
 
     config: MemoryConfig = field(default_factory=MemoryConfig)
 
@@ -150,18 +164,22 @@ class AgentMemory:
         self.seen[:n] = True
         self.touched = np.zeros(cfg.max_slots, bool)
         self.touching = np.zeros(cfg.max_slots, bool)
+        self.held = np.zeros(cfg.max_slots, bool)
+        self.grip_offset = np.zeros((cfg.max_slots, 3))
+        self._fresh = True
         self.t0 = float(t)
         self._hist: list[tuple[float, np.ndarray]] = []
         self.started = True
         self.observe_tcp(tcp, gripper, t)
 
     def update(self, tokens) -> None:
-        """Associate a frame's detections with the slots; a slot not seen keeps its last position."""
+        """Associate a frame's detections with the slots (near its last position, else re-identified by colour)."""
         from models.perception.hungarian import linear_sum_assignment
 
         cfg = self.config
         dets = [o for o in tokens.objects if o.p is not None]
         self.seen[:] = False
+        self._fresh = True
         if not dets or not self.n:
             return
         cost = np.full((len(dets), self.n), 1e6)
@@ -174,10 +192,25 @@ class AgentMemory:
                 if dc <= cfg.max_colour_distance and dp <= cfg.max_jump:
                     cost[i, j] = dc / 20.0 + dp / 0.03
         rows, cols = linear_sum_assignment(cost)
+        used = set()
         for r, c in zip(rows, cols):
             if cost[r, c] < 1e5:
                 self.p[c] = dets[r].p
                 self.seen[c] = True
+                used.add(r)
+        free = [i for i in range(len(dets)) if i not in used]
+        lost = [j for j in range(self.n) if not self.seen[j]]
+        if free and lost:  # re-identification by colour, any distance
+            cost2 = np.full((len(free), len(lost)), 1e6)
+            for a, i in enumerate(free):
+                for b, j in enumerate(lost):
+                    dc = float(np.linalg.norm(dets[i].lab - self.lab[j]))
+                    if dets[i].solid == self.solid[j] and dc <= cfg.reid_colour_distance:
+                        cost2[a, b] = dc
+            for a, b in zip(*linear_sum_assignment(cost2)):
+                if cost2[a, b] < 1e5:
+                    self.p[lost[b]] = dets[free[a]].p
+                    self.seen[lost[b]] = True
 
     def observe_tcp(self, tcp, gripper: float, t: float) -> None:
         tcp = np.asarray(tcp, float)
@@ -187,9 +220,24 @@ class AgentMemory:
             keep = self.config.history * self.config.history_dt + 0.2
             while len(self._hist) > 2 and self._hist[0][0] < t - keep:
                 self._hist.pop(0)
+        lo, hi = self.config.grasp_width
+        holding = lo < self.gripper < hi
+        held = self.held & holding
+        if self._fresh:  # the first TCP after a perceived frame: a held slot seen in it re-anchors to the fingers
+            m = held & self.seen
+            self.grip_offset[m] = self.p[m] - tcp[None]
+            self._fresh = False
+        self.p[held] = tcp[None] + self.grip_offset[held]  # a held slot moves with the fingers
         d = np.linalg.norm(self.p - tcp[None], axis=1)
         self.touching = (d < self.config.touch_radius) & (np.arange(len(d)) < self.n)
         self.touched |= self.touching
+        if holding and not held.any():  # the fingers closed on something: the nearest solid slot they touch
+            cand = np.flatnonzero(self.touching & self.solid)
+            if len(cand):
+                j = int(cand[np.argmin(d[cand])])
+                held[j] = True
+                self.grip_offset[j] = self.p[j] - tcp
+        self.held = held
 
     def _history(self) -> np.ndarray:
         out = np.zeros((self.config.history, 3), np.float32)

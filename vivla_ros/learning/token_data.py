@@ -121,7 +121,9 @@ class ExpertLabeler:
 
     Touch: press straight down when the tool is already over the object (within ``over_xy`` m), else the expert's
     plan from here (a straight-up retreat first when the tool is low). Push: the expert's receding-horizon push
-    while the tool is behind the object on the push line, else a fresh approach. Done: rise and hold.
+    while the tool is behind the object on the push line, else a fresh approach. Pick and place: with the object
+    in the fingers, lift (if not yet) and place it; with it placed, release and rise; else open, rise and pick it
+    again from where it lies (a drop, a missed grasp). Done: rise and hold.
     """
 
     def __init__(self, sim, task, over_xy: float = 0.015):
@@ -135,7 +137,7 @@ class ExpertLabeler:
         import pinocchio as pin
 
         from sim_bridge.experts import Waypoint
-        from sim_bridge.tasks import PushedTo, Touch
+        from sim_bridge.tasks import Lifted, PlacedOn, PushedTo, Touch
 
         exp, sim = self.exp, self.sim
         q = np.asarray(obs["joint_positions"], float)
@@ -154,6 +156,9 @@ class ExpertLabeler:
                 exp._push = None
                 if rows is not None:
                     return np.concatenate([rows[:, :7], np.zeros((len(rows), 1))], axis=1)
+            if isinstance(step, (Lifted, PlacedOn)):
+                self._timeline(self._pick_place(stage, p), q[:7], p, now)
+                return self._rows(now)
             over = False
             if isinstance(step, Touch):
                 o = sim.object_position(step.obj)
@@ -167,10 +172,89 @@ class ExpertLabeler:
                 self._timeline(wps, q[:7], p, now)
             else:
                 exp._plan(q[:7], p, from_step=stage, t0=now, retreat=bool(p[2] < 0.06))
+        return self._rows(now)
+
+    def _rows(self, now: float) -> np.ndarray:
+        """The chunk [k, 8] of the expert's current timeline from ``now``."""
+        exp = self.exp
         k = exp.chunking.chunk_size
         ts = now + np.arange(1, k + 1) / exp.chunking.action_rate_hz
         idx = np.clip(np.searchsorted(exp._times, ts - 1e-9, side="left"), 0, len(exp._times) - 1)
         return np.concatenate([exp._q[idx], 0.5 * exp._g[idx, None]], axis=1)
+
+    def _pick_place(self, stage: int, p: np.ndarray) -> list:
+        """Tool waypoints that finish a pick-and-place task (Lifted(obj), PlacedOn(obj, support)) from the sim's
+        current state (true state: the labeler is privileged). Each phase is recognised from the state, so the
+        label of every state continues the same motion: around the object with open fingers -> close and lift;
+        above it, open -> down; held -> lift, over the support, lower, release; placed -> release and rise; else
+        (a drop, a missed grasp) open, rise and pick it again from where it lies."""
+        from sim_bridge.experts import Waypoint
+        from sim_bridge.tasks import Lifted, PlacedOn
+        from vivla_ros import constants as C
+
+        sim, cfg, task = self.sim, self.exp.plan_config, self.task
+        lift = next(s for s in task.steps if isinstance(s, Lifted))
+        place = next(s for s in task.steps if isinstance(s, PlacedOn))
+        o, sup = sim.object_position(lift.obj), sim.object_position(place.support)
+        hh, sh = sim.object_spec(lift.obj).half_height, sim.object_spec(place.support).half_height
+        width = float(sim.gripper_width())
+        closed, opened = 0.0, C.GRIPPER_WIDTH_MAX
+        dxy = float(np.linalg.norm(o[:2] - p[:2]))
+        held = 0.015 < width < 0.05 and dxy < 0.03 and abs(o[2] - p[2]) < 0.04 and sim.robot_touches(lift.obj)
+        zs = sup[2] + sh
+        z_place = zs + hh + 0.004
+        placed = o[2] > sup[2] + 0.5 * sh and float(np.linalg.norm(o[:2] - sup[:2])) < place.xy_tol
+        cur = np.asarray(p, float)
+        out: list = []
+
+        def go(pt, gripper, speed=cfg.speed, duration=None, label=""):
+            nonlocal cur
+            pt = np.asarray(pt, float)
+            d = duration if duration is not None else max(cfg.min_duration, float(np.linalg.norm(pt - cur)) / speed)
+            out.append(Waypoint(tuple(map(float, pt)), float(d), float(gripper), None, label))
+            cur = pt
+
+        def carry_and_place():
+            at = float(np.linalg.norm(cur[:2] - sup[:2])) < 0.01
+            if not at:
+                go([sup[0], sup[1], max(cur[2], zs + 2 * hh + 0.04)], closed, label=f"over {place.support}")
+            if cur[2] > z_place + 0.01:
+                go([sup[0], sup[1], z_place], closed, speed=0.4 * cfg.speed, label="lower")
+            go(cur, opened, duration=cfg.gripper_pause, label="release")
+            go([cur[0], cur[1], zs + hh + cfg.hover], opened, label="retreat")
+
+        def grasp_lift_place(grasp_z):
+            go([o[0], o[1], grasp_z], closed, duration=cfg.gripper_pause, label="grasp")
+            go([o[0], o[1], o[2] + max(lift.height + 0.04, cfg.hover)], closed, speed=0.5 * cfg.speed, label="lift")
+            carry_and_place()
+
+        if stage >= 1 and placed and not held:  # on the support: let go and rise
+            go(cur, opened, duration=cfg.gripper_pause, label="release")
+            go([cur[0], cur[1], max(cur[2], zs + 2 * hh + cfg.hover)], opened, label="retreat")
+            return out
+        if held:
+            if stage == 0:
+                go([cur[0], cur[1], max(cur[2] + lift.height + 0.03 - (o[2] - hh), cur[2], cfg.hover)], closed,
+                   speed=0.5 * cfg.speed, label="lift")
+            carry_and_place()
+            return out
+        grasp_z = o[2] + 0.1 * hh
+        if dxy < 0.012 and abs(cur[2] - grasp_z) < 0.015 and width > 0.03:  # around it, fingers open(ing): close
+            grasp_lift_place(cur[2])
+            return out
+        if dxy < 0.012 and grasp_z < cur[2] < o[2] + hh + cfg.hover + 0.02 and width > 0.07:  # above it: down
+            go([o[0], o[1], grasp_z], opened, speed=0.5 * cfg.speed, label=f"around {lift.obj}")
+            grasp_lift_place(grasp_z)
+            return out
+        # anything else: open, rise clear of the objects, go above the object, then down, grasp, lift, place
+        top = o[2] + hh
+        if cur[2] < top + cfg.hover - 0.01:
+            go([cur[0], cur[1], top + cfg.hover], opened, label="open, rise")
+        go([o[0], o[1], top + cfg.hover], opened, label=f"above {lift.obj}")
+        go([o[0], o[1], grasp_z], opened, speed=0.5 * cfg.speed, label=f"around {lift.obj}")
+        grasp_lift_place(grasp_z)
+        return out
+
 
     def _timeline(self, wps, q, p, t0) -> None:
         import math
@@ -251,7 +335,7 @@ def _demo_record(task, seed: int, emb: str, perception):
     return demo_tokens(flow), flow
 
 
-#: templates of the DAgger rounds (the labeler relabels touch and push states; pick-place is not relabelled)
+#: templates of the DAgger rounds by default (the shipped round 1; the labeler also relabels pick-place states)
 DAGGER_TEMPLATES = ("touch1", "touch2", "touch3", "push")
 
 
