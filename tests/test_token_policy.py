@@ -245,16 +245,28 @@ def test_runtime_policy_clamps_and_solves_ik(tmp_path):
     save_checkpoint(tmp_path / "tp", m.state_dict(), m.config.to_dict(), {"kind": KIND})
     pol = TokenPolicy(tmp_path / "tp")
     sim = FrankaSim("touch_red_then_blue", 1_000_000_123)
+    instr = "touch the red cube, then the blue cube"
     try:
         obs = observation(sim, 128, depth=True)
-        pred = pol.predict_chunk(None, obs, "touch the red cube, then the blue cube")
+        pred = pol.predict_chunk(None, obs, instr)
+        # the plan encoding is cached for the episode: a later call gives what a full forward pass gives
+        sim.step(200)
+        obs2 = observation(sim, 128, depth=True)
+        cached = pol.predict_chunk(None, obs2, instr)
+        assert pol._plan_cache is not None
+        pol._plan_cache = None
+        fresh = pol.predict_chunk(None, obs2, instr)
+        assert np.allclose(cached.ee_chunk, fresh.ee_chunk, atol=1e-6) and cached.plan_text == fresh.plan_text
+        n_slots = pol.memory.n
+        pol.reset_episode()
+        assert pol._plan_cache is None
     finally:
         sim.close()
     assert pred.chunk.shape == (8, 8) and np.isfinite(pred.chunk).all()
     floor = SafetyConfig().z_floor
     z = np.array([pol.kin.position(r[:7])[2] for r in pred.chunk])
     assert (z > floor).all() and pred.clamped_m > 0.1, (z, pred.clamped_m)
-    assert pol.memory.n >= 4 and isinstance(pred.plan_text, str) and 0 <= pred.stage <= 3
+    assert n_slots >= 4 and isinstance(pred.plan_text, str) and 0 <= pred.stage <= 3
 
 
 @pytest.mark.slow

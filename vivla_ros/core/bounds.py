@@ -83,8 +83,6 @@ class ExpertPolicy:
         self._plan(q, self.kin.position(q), from_step=0, t0=sim.time)
 
     def _plan(self, q: np.ndarray, p: np.ndarray, from_step: int, t0: float, retreat: bool = False) -> None:
-        import pinocchio as pin
-
         sim, cfg = self.sim, self.plan_config
         live = {o.spec.name: sim.object_position(o.spec.name) for o in sim.layout.objects}
         pre, start = [], np.asarray(p, float)
@@ -93,6 +91,13 @@ class ExpertPolicy:
             pre = [Waypoint(tuple(start), max(cfg.min_duration, cfg.hover / (0.5 * cfg.speed)),
                             sim.gripper_width(), label="retreat")]
         wps = pre + plan_task(self.task, sim.layout, start, "panda", cfg, positions=live, from_step=from_step)
+        self.set_timeline(wps, q, p, t0)
+
+    def set_timeline(self, wps, q: np.ndarray, p: np.ndarray, t0: float) -> None:
+        """The joint timeline (one point per action step, min-jerk between the tool waypoints ``wps``, IK seeded
+        along the way from ``q``) that the chunks are cut from, starting at the tool point ``p`` at ``t0``."""
+        import pinocchio as pin
+
         dt = 1.0 / self.chunking.action_rate_hz
         times, qs, grips, stops = [], [], [], []
         t, cur = t0, np.asarray(p, float)

@@ -121,6 +121,9 @@ class TokenPolicy:
         with self._lock:
             self.memory = AgentMemory(MemoryConfig(max_slots=self.config.max_slots))
             self.last: TokenPrediction | None = None
+            # the arm-free plan encoding depends only on (demo, first-frame scene, instruction): one per episode
+            self._plan_cache: tuple | None = None
+            self._demo_cache: tuple | None = None
 
     def observe(self, joint_positions, t: float) -> None:
         """Joint states between inferences: the TCP history and contacts of the agent's own flow."""
@@ -152,8 +155,12 @@ class TokenPolicy:
         from models.tokenpolicy.model import TokenInputs
 
         c = self.config
-        if flow is not None:
+        cached = self._demo_cache
+        if flow is not None and cached is not None and cached[0] is flow:
+            d = cached[1]
+        elif flow is not None:
             d = demo_tokens(flow, c.max_tracks, c.max_keyframes)
+            self._demo_cache = (flow, d)  # the flow object is held, so its identity stays its own
         else:
             from models.tokenpolicy.features import DEMO_KEYFRAME_FEATURES, DEMO_TRACK_FEATURES
 
@@ -185,7 +192,14 @@ class TokenPolicy:
                 self.memory.observe_tcp(tcp, grip, now)
             x, arrays = self._inputs(flow, instruction)
         with torch.no_grad():
-            out = self.model(x)
+            key = self._plan_cache
+            if key is not None and key[0] is flow and key[1] == instruction:
+                plan = key[2]
+            else:  # the plan queries never see the arm: the same all episode for the same demo and instruction
+                plan = self.model.encode_plan(x)
+                self._plan_cache = (flow, instruction, plan)
+            act = self.model.decode_action(x, plan)
+            out = {**{k: plan[k] for k in ("prim", "obj", "goal")}, **act}
         c = self.config
         raw = out["chunk"][0].numpy().astype(float)  # [T, 4]
         k = min(self.chunking.chunk_size, len(raw))

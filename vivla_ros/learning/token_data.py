@@ -17,7 +17,6 @@ Each seed hosts two tasks, so one agent layout comes with different demos and di
 from __future__ import annotations
 
 import json
-import math
 import os
 import sys
 import time
@@ -134,7 +133,6 @@ class ExpertLabeler:
         self.exp.sim, self.exp.task, self.exp.retries_left, self.exp._push = sim, task, 0, None
 
     def __call__(self, obs: dict) -> np.ndarray:
-        import pinocchio as pin
 
         from sim_bridge.experts import Waypoint
         from sim_bridge.tasks import Lifted, PlacedOn, PushedTo, Touch
@@ -157,7 +155,7 @@ class ExpertLabeler:
                 if rows is not None:
                     return np.concatenate([rows[:, :7], np.zeros((len(rows), 1))], axis=1)
             if isinstance(step, (Lifted, PlacedOn)):
-                self._timeline(self._pick_place(stage, p), q[:7], p, now)
+                self.exp.set_timeline(self._pick_place(stage, p), q[:7], p, now)
                 return self._rows(now)
             over = False
             if isinstance(step, Touch):
@@ -169,7 +167,7 @@ class ExpertLabeler:
                 dur = max(cfg.min_duration, float(np.linalg.norm(tgt - p)) / (0.5 * cfg.speed))
                 wps = [Waypoint(tuple(tgt), dur, 0.0, label="touch"),
                        Waypoint((o[0], o[1], top + cfg.hover), cfg.min_duration, 0.0, label="retreat")]
-                self._timeline(wps, q[:7], p, now)
+                self.exp.set_timeline(wps, q[:7], p, now)
             else:
                 exp._plan(q[:7], p, from_step=stage, t0=now, retreat=bool(p[2] < 0.06))
         return self._rows(now)
@@ -254,31 +252,6 @@ class ExpertLabeler:
         go([o[0], o[1], grasp_z], opened, speed=0.5 * cfg.speed, label=f"around {lift.obj}")
         grasp_lift_place(grasp_z)
         return out
-
-
-    def _timeline(self, wps, q, p, t0) -> None:
-        import math
-
-        import pinocchio as pin
-
-        from sim_bridge.experts import min_jerk
-
-        exp = self.exp
-        dt = 1.0 / exp.chunking.action_rate_hz
-        times, qs, grips = [], [], []
-        t, cur = t0, np.asarray(p, float)
-        for wp in wps:
-            n = max(1, int(math.ceil(wp.duration / dt - 1e-9)))
-            s = np.arange(1, n + 1) / n
-            for j, pt in enumerate(cur[None] + min_jerk(s)[:, None] * (np.asarray(wp.pos) - cur)[None]):
-                q = exp.kin.ik(pin.SE3(exp.rot, pt), q_seed=q).q
-                times.append(t + (j + 1) * wp.duration / n)
-                qs.append(q.copy())
-                grips.append(wp.gripper)
-            t += wp.duration
-            cur = np.asarray(wp.pos, float)
-        exp._times, exp._q, exp._g = np.asarray(times), np.asarray(qs), np.asarray(grips)
-        exp._stops = [None] * len(times)
 
 
 class DaggerRecorder:
