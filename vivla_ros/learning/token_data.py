@@ -134,7 +134,7 @@ class ExpertLabeler:
 
     def __call__(self, obs: dict) -> np.ndarray:
 
-        from sim_bridge.experts import Waypoint
+        from sim_bridge.experts import Waypoint, _dur
         from sim_bridge.tasks import Lifted, PlacedOn, PushedTo, Touch
 
         exp, sim = self.exp, self.sim
@@ -164,7 +164,7 @@ class ExpertLabeler:
                 over = np.linalg.norm(p[:2] - o[:2]) < self.over_xy and top - cfg.press < p[2] < top + cfg.hover + 0.02
             if over:  # already over it: press, then retreat (the rest of the task is planned after the touch)
                 tgt = np.array([o[0], o[1], top - cfg.press])
-                dur = max(cfg.min_duration, float(np.linalg.norm(tgt - p)) / (0.5 * cfg.speed))
+                dur = _dur(p, tgt, 0.5 * cfg.speed, cfg)
                 wps = [Waypoint(tuple(tgt), dur, 0.0, label="touch"),
                        Waypoint((o[0], o[1], top + cfg.hover), cfg.min_duration, 0.0, label="retreat")]
                 self.exp.set_timeline(wps, q[:7], p, now)
@@ -186,7 +186,7 @@ class ExpertLabeler:
         label of every state continues the same motion: around the object with open fingers -> close and lift;
         above it, open -> down; held -> lift, over the support, lower, release; placed -> release and rise; else
         (a drop, a missed grasp) open, rise and pick it again from where it lies."""
-        from sim_bridge.experts import Waypoint
+        from sim_bridge.experts import Waypoint, _dur
         from sim_bridge.tasks import Lifted, PlacedOn
         from vivla_ros import constants as C
 
@@ -208,7 +208,7 @@ class ExpertLabeler:
         def go(pt, gripper, speed=cfg.speed, duration=None, label=""):
             nonlocal cur
             pt = np.asarray(pt, float)
-            d = duration if duration is not None else max(cfg.min_duration, float(np.linalg.norm(pt - cur)) / speed)
+            d = duration if duration is not None else _dur(cur, pt, speed, cfg)
             out.append(Waypoint(tuple(map(float, pt)), float(d), float(gripper), None, label))
             cur = pt
 
