@@ -122,6 +122,7 @@ class TokenPolicy:
             self.memory = AgentMemory(MemoryConfig(max_slots=self.config.max_slots))
             self.last: TokenPrediction | None = None
             # the arm-free plan encoding depends only on (demo, first-frame scene, instruction): one per episode
+            # (keyed by the episode's AgentMemory, whose first frame fixes the scene)
             self._plan_cache: tuple | None = None
             self._demo_cache: tuple | None = None
 
@@ -191,13 +192,16 @@ class TokenPolicy:
                 self.memory.update(tokens)
                 self.memory.observe_tcp(tcp, grip, now)
             x, arrays = self._inputs(flow, instruction)
+            memory = self.memory  # the episode these inputs belong to (reset_episode may run from a callback)
         with torch.no_grad():
             key = self._plan_cache
-            if key is not None and key[0] is flow and key[1] == instruction:
-                plan = key[2]
+            if key is not None and key[0] is flow and key[1] == instruction and key[2] is memory:
+                plan = key[3]
             else:  # the plan queries never see the arm: the same all episode for the same demo and instruction
                 plan = self.model.encode_plan(x)
-                self._plan_cache = (flow, instruction, plan)
+                with self._lock:
+                    if self.memory is memory:  # not an episode that was reset meanwhile
+                        self._plan_cache = (flow, instruction, memory, plan)
             act = self.model.decode_action(x, plan)
             out = {**{k: plan[k] for k in ("prim", "obj", "goal")}, **act}
         c = self.config
