@@ -1,8 +1,10 @@
 """ControllerNode over real DDS: activation on the arm state, the 1 kHz stream, rejections with reasons,
 e-stop, an external lifecycle manager, Cartesian targets, and end to end with the MuJoCo sim node.
 
-The nodes here spin on a SingleThreadedExecutor of the test's context: rclpy's MultiThreadedExecutor cannot
-take a 1 kHz subscription in the same process on this machine (it dropped about half of the commands).
+The controller spins on a SingleThreadedExecutor of the test's context. The 1 kHz stream is recorded by a
+stand-in arm in its own process (``vivla_ros.testing.ArmProcess``), as a robot driver would take it: a recorder
+in the controller's process competes with its 1 kHz loop for the GIL, and on two loaded cores it took fewer than
+half of the commands.
 Every test runs in its own ROS domain so that nodes of parallel runs never see each other.
 """
 
@@ -64,65 +66,66 @@ def spin(ros_context):
     assert not errors, f"the executor failed while the test ran: {errors!r}"
 
 
+@pytest.fixture
+def make_arm(ros_context):
+    """Yields Arm(...) for the test's context; every arm process is stopped at teardown."""
+    arms = []
+
+    def make(**kw):
+        arms.append(Arm(ros_context, **kw))
+        return arms[-1]
+
+    yield make
+    for a in arms:
+        a.close()
+
+
 class Arm:
-    """Test-side helper node: records commands and status, optionally echoes commands as joint states."""
+    """Test-side arm: an :class:`ArmProcess` (its own process) records the 1 kHz commands and echoes them as joint
+    states; this node in the test's process sends chunks, targets and e-stops and records the status."""
 
     def __init__(self, context, loopback: bool = True, publish_states: bool = True):
         import rclpy
         from geometry_msgs.msg import PoseStamped
-        from sensor_msgs.msg import JointState
-        from std_msgs.msg import Bool, Float64, String
+        from std_msgs.msg import Bool, String
         from trajectory_msgs.msg import JointTrajectory
 
+        from vivla_ros.testing import ArmProcess
+
+        self.proc = ArmProcess(loopback=loopback, publish_states=publish_states)
         self.node = rclpy.create_node("controller_test_arm", context=context)
-        self.lock = threading.Lock()
-        self.stamps: list[int] = []  # ns: a float of seconds since 1970 cannot hold a 1 ms grid exactly
-        self.positions: list[list[float]] = []
-        self.velocities: list[list[float]] = []
         self.status: list[dict] = []
-        self.gripper: list[float] = []
-        self.q = np.array(C.Q_HOME)
-        self.loopback = loopback
-        self.publish_states = publish_states
-        self.node.create_subscription(JointState, C.TOPIC_JOINT_COMMAND, self._on_cmd, 2000)
         self.node.create_subscription(String, C.TOPIC_CONTROLLER_STATUS, self._on_status, 50)
-        self.node.create_subscription(Float64, C.TOPIC_GRIPPER_COMMAND, lambda m: self.gripper.append(m.data), 100)
-        self.js_pub = self.node.create_publisher(JointState, C.TOPIC_JOINT_STATES, 10)
         self.chunk_pub = self.node.create_publisher(JointTrajectory, C.TOPIC_ACTION_CHUNK, 10)
         self.pose_pub = self.node.create_publisher(PoseStamped, C.TOPIC_TARGET_POSE, 10)
         self.estop_pub = self.node.create_publisher(Bool, C.TOPIC_ESTOP, 10)
-        self.node.create_timer(0.01, self._publish_state)
-
-    def _on_cmd(self, msg):
-        with self.lock:
-            self.stamps.append(msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec)
-            self.positions.append(list(msg.position))
-            self.velocities.append(list(msg.velocity))
-        if self.loopback:
-            self.q = np.array(msg.position)
 
     def _on_status(self, msg):
         self.status.append(json.loads(msg.data))
 
-    def _publish_state(self):
-        from sensor_msgs.msg import JointState
-
-        if not self.publish_states:
-            return
-        m = JointState()
-        m.name = list(C.ALL_JOINTS)
-        m.position = [float(x) for x in self.q] + [0.04, 0.04]
-        self.js_pub.publish(m)
+    def set(self, key: str, value) -> None:
+        """``q`` (the measured position the arm publishes), ``loopback`` or ``publish_states``."""
+        self.proc.set(key, value)
 
     def commands(self):
-        with self.lock:
-            ns = np.array(self.stamps, dtype=np.int64)
-            t = (ns - ns[0]) * 1e-9 if len(ns) else np.zeros(0)  # s since the first command
-            return t, np.array(self.positions), np.array(self.velocities)
+        return self.proc.commands()
+
+    def last_q(self) -> np.ndarray:
+        last = self.proc.last()
+        return np.full(7, np.nan) if last is None else last[0]
+
+    def last_dq(self) -> np.ndarray:
+        last = self.proc.last()
+        return np.full(7, np.nan) if last is None else last[1]
+
+    def gripper(self) -> list[float]:
+        return self.proc.gripper()
 
     def n(self) -> int:
-        with self.lock:
-            return len(self.stamps)
+        return self.proc.n()
+
+    def close(self) -> None:
+        self.proc.close()
 
     def send_chunk(self, times, positions, names=C.CHUNK_JOINTS, gripper=0.04):
         from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
@@ -143,20 +146,23 @@ class Arm:
 
 
 def assert_stream_within_limits(P: np.ndarray, scale: float = 1.0, T: np.ndarray | None = None) -> None:
-    """Velocity, acceleration and jerk of the received stream as divided differences over its stamps ``T`` (s;
-    default the 1 ms grid): k! f[t0..tk] is the k-th derivative at a point between t0 and tk (a weighted mean of it
-    for the piecewise-constant jerk), so a command that arrived late or not at all on a loaded machine does not read
-    as a limit violation, while every real one still does. On the 1 ms grid this is the plain finite difference."""
+    """Velocity, acceleration and jerk of the received stream as finite differences on the 1 ms grid.
+
+    ``T`` (s, the stamps; default the 1 ms grid) splits the stream into chains of consecutive cycles: a cycle the
+    controller skipped after a stall of the machine is not a time step of the motion (each command is one Ruckig
+    step from the previous one), so no difference is taken across it. That every missing cycle is a skipped one,
+    not a lost one, is :func:`assert_every_cycle_accounted_for`'s check."""
     P = np.asarray(P, float)
     T = np.arange(len(P)) * DT if T is None else np.asarray(T, float)
     assert len(T) == len(P)
-    f, lims = P, (C.DQ_MAX, C.DDQ_MAX, C.DDDQ_MAX)
-    for k, (lim, what) in enumerate(zip(lims, ("velocity", "acceleration", "jerk")), start=1):
-        span = np.maximum(T[k:] - T[:-k], 1e-9)[:, None]
-        f = (f[1:] - f[:-1]) / span  # f[t_i .. t_i+k]
-        x = f * float(np.prod(np.arange(1, k + 1)))
-        ratio = float(np.max(np.abs(x) / np.array(lim))) if len(x) else 0.0
-        assert ratio <= scale * 1.001, f"{what} of the received command stream reached {ratio:.3f} x the limit"
+    cuts = np.flatnonzero(np.round(np.diff(T) / DT).astype(int) != 1) + 1
+    lims = (C.DQ_MAX, C.DDQ_MAX, C.DDDQ_MAX)
+    for chain in np.split(P, cuts):
+        f = chain
+        for k, (lim, what) in enumerate(zip(lims, ("velocity", "acceleration", "jerk")), start=1):
+            f = np.diff(f, axis=0) / DT
+            ratio = float(np.max(np.abs(f) / np.array(lim))) if len(f) else 0.0
+            assert ratio <= scale * 1.001, f"{what} of the received command stream reached {ratio:.3f} x the limit"
 
 
 def assert_every_cycle_accounted_for(T: np.ndarray, ctrl) -> None:
@@ -164,9 +170,7 @@ def assert_every_cycle_accounted_for(T: np.ndarray, ctrl) -> None:
     (after a stall of the machine), so no command was lost in transport."""
     steps = np.diff(T) / DT
     gaps = np.round(steps).astype(int)
-    # the controller's stamps step by 999,936 ns, not 1,000,000 (a float of seconds since 1970): the grid check
-    # allows that 6.4e-5 relative error, which a 21 ms gap turns into 1.3 us
-    assert np.allclose(steps, gaps, rtol=1e-4, atol=1e-3) and np.all(gaps >= 1), "stamps are not on the 1 ms grid"
+    assert np.allclose(steps, gaps, rtol=0, atol=1e-6) and np.all(gaps >= 1), "stamps are not on the 1 ms grid"
     missing = int(np.sum(gaps - 1))
     assert missing <= ctrl._loop["skipped"], f"{missing} commands missing, only {ctrl._loop['skipped']} skipped"
 
@@ -186,9 +190,9 @@ def wait_active(arm, ctrl, timeout=15.0):
 # ---------------------------------------------------------------- tests
 
 
-def test_activates_on_joint_state_and_streams_every_millisecond(ros_context, spin):
-    arm = Arm(ros_context)
-    arm.publish_states = False
+def test_activates_on_joint_state_and_streams_every_millisecond(ros_context, spin, make_arm):
+    arm = make_arm()
+    arm.set("publish_states", False)
     ctrl = spin(make_controller(ros_context))
     spin(arm.node)
     wait_until(lambda: arm.status, 10.0, what="a status message")
@@ -197,7 +201,7 @@ def test_activates_on_joint_state_and_streams_every_millisecond(ros_context, spi
     time.sleep(0.3)
     assert ctrl.lifecycle_state == "unconfigured" and arm.n() == 0, "commands before the arm state was known"
     assert arm.last_status()["lifecycle"] == "unconfigured"
-    arm.publish_states = True
+    arm.set("publish_states", True)
     wait_active(arm, ctrl)
     n0 = arm.n()
     wait_until(lambda: arm.n() > n0 + 500, 15.0, what="500 more commands")
@@ -208,8 +212,8 @@ def test_activates_on_joint_state_and_streams_every_millisecond(ros_context, spi
     assert arm.last_status()["state"] == "holding"
 
 
-def test_chunk_executed_bad_chunks_reported_and_node_keeps_serving(ros_context, spin):
-    arm = Arm(ros_context)
+def test_chunk_executed_bad_chunks_reported_and_node_keeps_serving(ros_context, spin, make_arm):
+    arm = make_arm()
     ctrl = spin(make_controller(ros_context, watchdog_timeout=5.0))
     spin(arm.node)
     wait_active(arm, ctrl)
@@ -233,28 +237,28 @@ def test_chunk_executed_bad_chunks_reported_and_node_keeps_serving(ros_context, 
     target = home + np.array([0.3, -0.2, 0.25, 0.3, -0.3, 0.25, 0.4])
     pts = [home + (target - home) * f for f in (0.25, 0.5, 0.75, 1.0)]
     arm.send_chunk([0.2, 0.4, 0.6, 0.8], pts, gripper=0.01)
-    wait_until(lambda: arm.n() > n0 and np.allclose(arm.commands()[1][-1], target, atol=1e-6), 15.0,
+    wait_until(lambda: arm.n() > n0 and np.allclose(arm.last_q(), target, atol=1e-6), 15.0,
                what="commands reaching the chunk's last point")
     T, P, _ = arm.commands()
     assert_every_cycle_accounted_for(T, ctrl)
     assert_stream_within_limits(P[n0 - 3:], scale=0.5, T=T[n0 - 3:])
-    wait_until(lambda: arm.gripper and abs(arm.gripper[-1] - 0.02) < 1e-6, 5.0, what="gripper width 0.02")
+    wait_until(lambda: (g := arm.gripper()) and abs(g[-1] - 0.02) < 1e-6, 5.0, what="gripper width 0.02")
 
 
-def test_estop_stops_and_holds_until_released(ros_context, spin):
+def test_estop_stops_and_holds_until_released(ros_context, spin, make_arm):
     from std_msgs.msg import Bool
 
-    arm = Arm(ros_context)
+    arm = make_arm()
     ctrl = spin(make_controller(ros_context, watchdog_timeout=10.0))
     spin(arm.node)
     wait_active(arm, ctrl)
     home = np.array(C.Q_HOME)
     far = home + np.array([0.5, 0.4, -0.5, 0.6, 0.6, -0.4, 1.0])  # TCP stays inside the workspace box
     arm.send_chunk([2.0], [far])
-    wait_until(lambda: np.max(np.abs(arm.commands()[2][-1])) > 0.3, 10.0, what="the arm moving")
+    wait_until(lambda: np.max(np.abs(arm.last_dq())) > 0.3, 10.0, what="the arm moving")
     arm.estop_pub.publish(Bool(data=True))
     wait_until(lambda: arm.last_status().get("state") == "estop", 5.0, what="estop state")
-    wait_until(lambda: np.all(arm.commands()[2][-1] == 0), 5.0, what="zero commanded velocity")
+    wait_until(lambda: np.all(arm.last_dq() == 0), 5.0, what="zero commanded velocity")
     T, P, _ = arm.commands()
     assert_stream_within_limits(P, scale=1.0, T=T)
     held = P[-1].copy()
@@ -266,15 +270,15 @@ def test_estop_stops_and_holds_until_released(ros_context, spin):
     arm.estop_pub.publish(Bool(data=False))
     wait_until(lambda: arm.last_status().get("state") == "holding", 5.0, what="holding after release")
     arm.send_chunk([0.8], [home])
-    wait_until(lambda: np.allclose(arm.commands()[1][-1], home, atol=1e-6), 15.0, what="moving again after release")
+    wait_until(lambda: np.allclose(arm.last_q(), home, atol=1e-6), 15.0, what="moving again after release")
 
 
-def test_resync_on_a_measured_jump_and_hold_while_the_arm_reports_an_error(ros_context, spin):
+def test_resync_on_a_measured_jump_and_hold_while_the_arm_reports_an_error(ros_context, spin, make_arm):
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
     from std_msgs.msg import String
 
-    arm = Arm(ros_context)
+    arm = make_arm()
     diags: list = []
     arm.node.create_subscription(DiagnosticArray, C.TOPIC_DIAGNOSTICS, diags.append, 10)
     latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
@@ -285,12 +289,12 @@ def test_resync_on_a_measured_jump_and_hold_while_the_arm_reports_an_error(ros_c
     wait_until(lambda: any(st.name.startswith(C.NODE_CONTROLLER) for d in diags for st in d.status), 5.0,
                what="diagnostics")
     # the robot restarted elsewhere: the command follows the measured pose, at rest, without a jump in motion
-    arm.loopback = False
+    arm.set("loopback", False)
     moved = np.array(C.Q_HOME) + np.array([0.4, 0, 0, 0, 0, 0, 0])
-    arm.q = moved
-    wait_until(lambda: np.allclose(arm.commands()[1][-1], moved, atol=1e-9), 15.0, what="resync to measured")
+    arm.set("q", moved)
+    wait_until(lambda: np.allclose(arm.last_q(), moved, atol=1e-9), 15.0, what="resync to measured")
     wait_until(lambda: arm.last_status().get("stats", {}).get("resyncs", 0) >= 1, 5.0, what="resync in status")
-    assert np.all(arm.commands()[2][-1] == 0)
+    assert np.all(arm.last_dq() == 0)
     # the arm reports an error: chunks are refused and the command follows the measured pose
     err_pub.publish(String(data="joint_motion_generator_velocity_discontinuity: test"))
     wait_until(lambda: "velocity_discontinuity" in arm.last_status().get("arm_error", ""), 5.0, what="arm error status")
@@ -298,15 +302,15 @@ def test_resync_on_a_measured_jump_and_hold_while_the_arm_reports_an_error(ros_c
     wait_until(lambda: "arm reports an error" in arm.last_status().get("last_rejection", ""), 5.0,
                what="chunk refused during the arm error")
     drift = moved + 0.01  # small drift under the error: below the resync tolerance, still followed
-    arm.q = drift
-    wait_until(lambda: np.allclose(arm.commands()[1][-1], drift, atol=1e-9), 5.0, what="following the measured pose")
+    arm.set("q", drift)
+    wait_until(lambda: np.allclose(arm.last_q(), drift, atol=1e-9), 5.0, what="following the measured pose")
     wait_until(lambda: any(st.level == DiagnosticStatus.ERROR for d in diags[-3:] for st in d.status), 5.0,
                what="an ERROR diagnostic")
     err_pub.publish(String(data=""))
     wait_until(lambda: arm.last_status().get("arm_error", "x") == "", 5.0, what="error cleared")
-    arm.loopback = True  # the arm follows its commands again
+    arm.set("loopback", True)  # the arm follows its commands again
     arm.send_chunk([0.5], [np.array(C.Q_HOME)])
-    wait_until(lambda: np.allclose(arm.commands()[1][-1], C.Q_HOME, atol=1e-6), 10.0, what="moving after the error")
+    wait_until(lambda: np.allclose(arm.last_q(), C.Q_HOME, atol=1e-6), 10.0, what="moving after the error")
 
 
 def test_activation_is_refused_while_the_arm_state_is_unknown(ros_context):
@@ -332,13 +336,13 @@ def test_bad_parameters_fail_at_construction_with_the_value(ros_context):
         make_controller(ros_context, outside_workspace="maybe")
 
 
-def test_without_autostart_an_external_lifecycle_manager_activates_it(ros_context, spin):
+def test_without_autostart_an_external_lifecycle_manager_activates_it(ros_context, spin, make_arm):
     import time
 
     from lifecycle_msgs.msg import Transition
     from lifecycle_msgs.srv import ChangeState, GetState
 
-    arm = Arm(ros_context)
+    arm = make_arm()
     ctrl = spin(make_controller(ros_context, autostart=False))
     spin(arm.node)
     wait_until(lambda: ctrl._q_meas is not None, 10.0, what="joint states at the controller")
@@ -357,13 +361,13 @@ def test_without_autostart_an_external_lifecycle_manager_activates_it(ros_contex
     wait_until(lambda: arm.n() > 100, 10.0, what="commands after external activation")
 
 
-def test_cartesian_target_through_ik_and_unreachable_target_refused(ros_context, spin):
+def test_cartesian_target_through_ik_and_unreachable_target_refused(ros_context, spin, make_arm):
     import pinocchio as pin
     from geometry_msgs.msg import PoseStamped
 
     from vivla_ros.core.kinematics import PandaKinematics
 
-    arm = Arm(ros_context)
+    arm = make_arm()
     ctrl = spin(make_controller(ros_context, watchdog_timeout=10.0))
     spin(arm.node)
     wait_active(arm, ctrl)
@@ -382,7 +386,7 @@ def test_cartesian_target_through_ik_and_unreachable_target_refused(ros_context,
     arm.pose_pub.publish(pose(goal))
 
     def reached():
-        T = kin.fk(arm.commands()[1][-1])
+        T = kin.fk(arm.last_q())
         return np.linalg.norm(T.translation - goal.translation) < 1e-3 and \
             np.linalg.norm(pin.log3(T.rotation.T @ goal.rotation)) < 0.01
 
@@ -397,7 +401,7 @@ def test_cartesian_target_through_ik_and_unreachable_target_refused(ros_context,
     assert ctrl.lifecycle_state == "active"
 
 
-def test_end_to_end_with_the_sim_node_chunk_executed_without_limit_trip(ros_context, spin):
+def test_end_to_end_with_the_sim_node_chunk_executed_without_limit_trip(ros_context, spin, make_arm):
     pytest.importorskip("mujoco")
     from rclpy.parameter import Parameter
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -410,7 +414,7 @@ def test_end_to_end_with_the_sim_node_chunk_executed_without_limit_trip(ros_cont
     # at most sim_lead_time ahead of it, so every command is consumed in order whatever the machine's load
     sim = spin(SimNode(context=ros_context, parameter_overrides=[
         Parameter("camera_rate", value=0.0), Parameter("lockstep", value=True)]))
-    arm = Arm(ros_context, loopback=False, publish_states=False)  # the sim is the arm here
+    arm = make_arm(loopback=False, publish_states=False)  # the sim is the arm here
     measured: list[np.ndarray] = []
     errors: list[str] = []
     arm.node.create_subscription(JointState, C.TOPIC_JOINT_STATES,

@@ -32,7 +32,6 @@ import threading
 import time
 
 import numpy as np
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
@@ -252,6 +251,9 @@ class ControllerNode(LifecycleNode):
     def _now(self) -> float:
         return self.get_clock().now().nanoseconds * 1e-9
 
+    def _now_ns(self) -> int:
+        return self.get_clock().now().nanoseconds
+
     def _stop_loop(self) -> None:
         self._stop.set()
         t = self._thread
@@ -267,39 +269,42 @@ class ControllerNode(LifecycleNode):
         a sim that runs on its own never gets more than it consumes. Up to MAX_CATCHUP late cycles are sent
         back to back; after a longer stall the stream skips ahead (positions stay continuous).
         """
+        # the stream clock is integer ns: a float of seconds since 1970 holds the 1 ms grid only to ~240 ns, so
+        # its stamps would step by 999,936 ns
         dt = C.CONTROL_PERIOD_S
+        dt_ns = int(round(dt * 1e9))
         sim_time = bool(self.get_parameter("use_sim_time").value)
-        lead = float(self.get_parameter("sim_lead_time").value) if sim_time else 0.0
+        lead_ns = int(round(float(self.get_parameter("sim_lead_time").value) * 1e9)) if sim_time else 0
         stall_restart = float(self.get_parameter("stall_restart_time").value)
         state_timeout = float(self.get_parameter("state_timeout").value)
         msg = JointState()
         msg.name = list(C.ARM_JOINTS)
         grip = Float64()
         last_grip = math.nan
-        t_next = self._now()
+        t_next = self._now_ns()
         back_since = None
         rate_t0, rate_n = time.monotonic(), 0
         try:
             while not self._stop.is_set():
-                now = self._now()
-                horizon = now + lead
-                if horizon < t_next - lead - 0.5:  # clock jumped back: a sim reset if it stays back
+                now = self._now_ns()
+                horizon = now + lead_ns
+                if horizon < t_next - lead_ns - 500_000_000:  # clock jumped back: a sim reset if it stays back
                     back_since = time.monotonic() if back_since is None else back_since
                     if time.monotonic() - back_since > 0.2:
-                        self._reanchor(f"clock jumped back from {t_next:.3f} s to {now:.3f} s")
+                        self._reanchor(f"clock jumped back from {t_next * 1e-9:.3f} s to {now * 1e-9:.3f} s")
                         t_next = now
                     else:  # a one-off glitch of the clock: wait for it
                         time.sleep(2e-4)
                         continue
                 back_since = None
                 if horizon < t_next:
-                    time.sleep(min(t_next - horizon, dt) if not sim_time else 2e-4)
+                    time.sleep(min(t_next - horizon, dt_ns) * 1e-9 if not sim_time else 2e-4)
                     continue
-                if t_next < horizon - dt * MAX_CATCHUP:  # stalled (or the clock leapt): skip ahead
-                    behind = horizon - t_next
-                    skipped = int(behind / dt) - MAX_CATCHUP
+                if t_next < horizon - dt_ns * MAX_CATCHUP:  # stalled (or the clock leapt): skip ahead
+                    behind = (horizon - t_next) * 1e-9
+                    skipped = (horizon - t_next) // dt_ns - MAX_CATCHUP
                     self._loop["skipped"] += skipped
-                    t_next += skipped * dt
+                    t_next += skipped * dt_ns
                     if stall_restart > 0 and behind >= stall_restart:
                         why = f"command stream stalled for {1e3 * behind:.0f} ms; restarting the motion from rest"
                         self._reanchor(why)
@@ -308,12 +313,13 @@ class ControllerNode(LifecycleNode):
                                 self._executor_core.restart_from_rest(why, self._q_meas)
                     elif skipped > 50:
                         self._reanchor(f"command stream stalled for {1e3 * behind:.0f} ms; resuming where it left off")
-                if state_timeout > 0 and (self._state_lost or now - self._t_meas > state_timeout):
+                now_s = now * 1e-9
+                if state_timeout > 0 and (self._state_lost or now_s - self._t_meas > state_timeout):
                     # no measured state: never stream to a robot that may have restarted elsewhere (it would take
                     # the stale command as a jump); the next joint state restarts the stream at rest from there
                     if not self._state_lost:
                         self._state_lost = True
-                        self.get_logger().error(f"no joint state for {now - self._t_meas:.2f} s: command stream "
+                        self.get_logger().error(f"no joint state for {now_s - self._t_meas:.2f} s: command stream "
                                                 "paused until the arm state is back")
                     t_next = horizon
                     time.sleep(dt)
@@ -324,10 +330,9 @@ class ControllerNode(LifecycleNode):
                         core = self._executor_core
                         if core is None or not core.initialised:
                             break
-                        q, dq = core.update(t_next)
+                        q, dq = core.update(t_next * 1e-9)
                         width = core.gripper_width
-                    ns = int(round(t_next * 1e9))
-                    msg.header.stamp.sec, msg.header.stamp.nanosec = ns // 1_000_000_000, ns % 1_000_000_000
+                    msg.header.stamp.sec, msg.header.stamp.nanosec = t_next // 1_000_000_000, t_next % 1_000_000_000
                     msg.position = q.tolist()
                     msg.velocity = dq.tolist()
                     self._cmd_pub.publish(msg)
@@ -337,12 +342,12 @@ class ControllerNode(LifecycleNode):
                         grip.data = float(width)
                         self._grip_pub.publish(grip)
                         last_grip = width
-                    t_next += dt
+                    t_next += dt_ns
                 if n > 1:
                     self._loop["bursts"] += 1
                     self._loop["max_burst"] = max(self._loop["max_burst"], n)
                 rate_n += n
-                self._loop["ahead_ms"] = 1e3 * (t_next - now)
+                self._loop["ahead_ms"] = 1e-6 * (t_next - now)
                 el = time.monotonic() - rate_t0
                 if el >= 1.0:
                     self._loop["rate_hz"] = rate_n / el
