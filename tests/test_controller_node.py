@@ -313,6 +313,32 @@ def test_resync_on_a_measured_jump_and_hold_while_the_arm_reports_an_error(ros_c
     wait_until(lambda: np.allclose(arm.last_q(), C.Q_HOME, atol=1e-6), 10.0, what="moving after the error")
 
 
+def test_an_impossible_joint_state_after_a_gap_is_never_commanded(ros_context, spin, make_arm):
+    """The arm state is lost (the stream pauses); the next states read 100 rad on joint 1 (a sensor fault or a
+    malformed message): the stream stays paused instead of restarting there, and resumes on a real state."""
+    import time
+
+    arm = make_arm()
+    ctrl = spin(make_controller(ros_context, watchdog_timeout=10.0, state_timeout=0.3))
+    spin(arm.node)
+    wait_active(arm, ctrl)
+    arm.set("loopback", False)
+    arm.set("publish_states", False)
+    wait_until(lambda: ctrl._state_lost, 5.0, what="the stream paused without an arm state")
+    absurd = np.array(C.Q_HOME)
+    absurd[0] = 100.0
+    arm.set("q", absurd)
+    arm.set("publish_states", True)
+    time.sleep(1.0)
+    assert ctrl._state_lost, "an impossible joint state restarted the stream"
+    arm.set("q", C.Q_HOME)
+    wait_until(lambda: not ctrl._state_lost, 5.0, what="the stream back on a real state")
+    n0 = arm.n()
+    wait_until(lambda: arm.n() > n0 + 100, 10.0, what="commands after the real state")
+    _, P, _ = arm.commands()
+    assert np.all(P >= np.array(C.Q_MIN) - 1e-9) and np.all(P <= np.array(C.Q_MAX) + 1e-9), "commanded off limits"
+
+
 def test_activation_is_refused_while_the_arm_state_is_unknown(ros_context):
     from rclpy.lifecycle import TransitionCallbackReturn
 

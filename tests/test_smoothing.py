@@ -214,6 +214,28 @@ def test_resync_from_a_measured_state_away_from_the_command_and_start_from_it():
     assert np.allclose(Q[-1], target, atol=1e-9)
 
 
+def test_an_impossible_measured_state_is_never_taken_as_the_arm():
+    """NaN or far outside the joint limits (a sensor fault, a hostile message): observe ignores it, reset refuses it,
+    so no resync / restart can make the stream command it; a state just over a limit (encoder noise) is fine."""
+    from vivla_ros.core.smoothing import MEASURED_LIMIT_SLACK, measured_state_problem
+
+    q0 = np.array(C.Q_HOME)
+    absurd = q0.copy()
+    absurd[0] = 100.0
+    assert "outside the joint limits" in measured_state_problem(absurd)
+    assert "not finite" in measured_state_problem(np.r_[q0[:6], np.nan])
+    noisy = q0.copy()
+    noisy[3] = C.Q_MAX[3] + 0.5 * MEASURED_LIMIT_SLACK
+    assert measured_state_problem(noisy) == "" and measured_state_problem(q0) == ""
+    ex = make_executor(watchdog_timeout_s=0.0)
+    ex.reset(q0, 0.0)
+    assert not ex.observe(absurd, 0.0) and "ignored" in ex.last_reason
+    with pytest.raises(ValueError, match="outside the joint limits"):
+        ex.reset(absurd, 0.0)
+    q, _ = ex.update(0.0)
+    assert np.allclose(q, q0)
+
+
 def test_gripper_is_rate_limited():
     ex = make_executor(watchdog_timeout_s=0.0)
     ex.reset(C.Q_HOME, 0.0, gripper_width=0.08)

@@ -24,7 +24,7 @@ Units: rad, rad/s, s; gripper width in m.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
@@ -36,6 +36,19 @@ from vivla_ros import constants as C
 NDOF = len(C.ARM_JOINTS)
 #: rad beyond the position limits that a measured joint may read (encoder noise, overshoot); further out is a fault
 MEASURED_LIMIT_SLACK = 0.05
+
+
+def measured_state_problem(q, q_min=C.Q_MIN, q_max=C.Q_MAX) -> str:
+    """Why a measured arm position cannot be a real one ("" when it can): non-finite, or beyond the joint limits by
+    more than MEASURED_LIMIT_SLACK. No arm can be there: never resync, restart or hold at such a state."""
+    q = np.asarray(q, float).reshape(-1)
+    if not np.all(np.isfinite(q)):
+        return f"measured joint positions are not finite ({q.tolist()})"
+    lo, hi = np.asarray(q_min, float), np.asarray(q_max, float)
+    if np.any(q < lo - MEASURED_LIMIT_SLACK) or np.any(q > hi + MEASURED_LIMIT_SLACK):
+        return (f"measured state outside the joint limits by more than {MEASURED_LIMIT_SLACK} rad "
+                f"({[float(f'{v:.4g}') for v in q]})")
+    return ""
 
 
 # ---------------------------------------------------------------- config
@@ -202,8 +215,9 @@ class ChunkExecutor:
     def reset(self, q_measured, now: float, gripper_width: float | None = None) -> None:
         """(Re)initialise from a measured position at rest (activation, resync); drops any chunk."""
         q = np.asarray(q_measured, float).reshape(NDOF)
-        if not np.all(np.isfinite(q)):
-            raise ValueError(f"measured joint positions must be finite, got {q.tolist()!r}")
+        problem = measured_state_problem(q, self.q_min, self.q_max)
+        if problem:  # the stream would command it
+            raise ValueError(f"cannot reset onto {problem}")
         self.q, self.dq, self.ddq = q.copy(), np.zeros(NDOF), np.zeros(NDOF)
         self._set_current(self.q, self.dq, self.ddq)
         self._hist_n = self._hist_i = 0
@@ -219,10 +233,9 @@ class ChunkExecutor:
         q = np.asarray(q_measured, float).reshape(NDOF)
         if not np.all(np.isfinite(q)):
             return False
-        if np.any(q < self.q_min - MEASURED_LIMIT_SLACK) or np.any(q > self.q_max + MEASURED_LIMIT_SLACK):
-            # a sensor fault (no arm can be there): never resync to it, never command it
-            self.last_reason = (f"measured state ignored: outside the joint limits by more than "
-                                f"{MEASURED_LIMIT_SLACK} rad ({[float(f'{v:.4g}') for v in q]})")
+        problem = measured_state_problem(q, self.q_min, self.q_max)
+        if problem:  # a sensor fault (no arm can be there): never resync to it, never command it
+            self.last_reason = f"{problem}: ignored"
             return False
         if self.state == State.UNINITIALISED:
             self.reset(q, now, gripper_width)

@@ -45,7 +45,7 @@ from trajectory_msgs.msg import JointTrajectory
 from vivla_ros import constants as C
 from vivla_ros.core.kinematics import PandaKinematics
 from vivla_ros.core.safety import ChunkValidator, SafetyConfig, WorkspaceGuard, workspace_violation
-from vivla_ros.core.smoothing import ChunkExecutor, ExecutorConfig, State
+from vivla_ros.core.smoothing import ChunkExecutor, ExecutorConfig, State, measured_state_problem
 
 #: commands queued for a slow subscriber before the oldest is dropped (a dropped command trips libfranka)
 COMMAND_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST, depth=1000,
@@ -81,6 +81,10 @@ class ControllerNode(LifecycleNode):
 
     def __init__(self, *, context=None, parameter_overrides=None, node_name: str = C.NODE_CONTROLLER, **kwargs) -> None:
         super().__init__(node_name, context=context, parameter_overrides=parameter_overrides or [], **kwargs)
+        # the 1 kHz loop thread wakes every millisecond and needs the GIL at once; with CPython's default 5 ms
+        # switch interval an executor thread busy in Python (chunk validation, IK) holds it for up to 5 ms per
+        # handoff, so the loop bursts and the executor queues lag (same measure as the sim node's)
+        sys.setswitchinterval(min(sys.getswitchinterval(), 2e-4))
         # the 1 kHz thread must get the GIL back within a cycle when executor threads share the process
         # (CPython's default switch interval is 5 ms): see sim_bridge.node
         sys.setswitchinterval(min(sys.getswitchinterval(), 2e-4))
@@ -373,8 +377,9 @@ class ControllerNode(LifecycleNode):
             q = np.array([msg.position[i] for i in idx], float)
         except (ValueError, IndexError):
             return  # a joint state without the arm joints (another robot, a gripper driver)
-        if not np.all(np.isfinite(q)):
-            self.get_logger().warn("joint state with NaN/inf ignored", throttle_duration_sec=5.0)
+        problem = measured_state_problem(q)
+        if problem:  # NaN/inf or far outside the limits: never stored, so no reset / restart / hold can land on it
+            self.get_logger().warn(f"joint state ignored: {problem}", throttle_duration_sec=5.0)
             return
         width = None
         if all(f in msg.name for f in C.FINGER_JOINTS):
