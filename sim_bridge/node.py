@@ -55,6 +55,7 @@ from sim_bridge.scene import EMBODIMENTS, SceneConfig
 from sim_bridge.sim import FrankaSim, SimConfig
 from sim_bridge.tasks import DEFAULT_TASK, TASKS
 from vivla_ros import constants as C
+from vivla_ros.throttle import LogGate
 from vivla_ros.bringup import run_node
 
 #: QoS of the command topics: reliable and deep (one second of 1 kHz commands), so that a busy CPU delays
@@ -105,8 +106,12 @@ class SimNode(Node):
     ``parameter_overrides`` (a list of ``rclpy.parameter.Parameter``), forwarded to ``rclpy.node.Node``.
     """
 
+    #: ``vivla_ros.bringup.run_node`` spins this node on a SingleThreadedExecutor (see there why)
+    EXECUTOR_THREADS = 1
+
     def __init__(self, *, node_name: str = C.NODE_SIM, context=None, parameter_overrides=None, **kwargs):
         super().__init__(node_name, context=context, parameter_overrides=parameter_overrides, **kwargs)
+        self._log_gate = LogGate()  # repeated log lines: see vivla_ros.throttle
         # the physics thread gives up the GIL several times per 1 ms step (DDS take/publish, MuJoCo, sleep); with
         # executor threads busy in the same process, CPython's default 5 ms switch interval lets it get the GIL
         # back only every few ms and the sim crawls (measured: 0.07x real time with one /joint_states subscriber
@@ -154,6 +159,8 @@ class SimNode(Node):
         self._cmd_sub = self.create_subscription(JointState, C.TOPIC_JOINT_COMMAND, self._on_joint_command,
                                                  COMMAND_QOS, callback_group=group)
         self._subscriptions.remove(self._cmd_sub)
+        for handler in self._cmd_sub.event_handlers:  # its QoS events too: nothing of it in any wait set
+            self.remove_waitable(handler)
         self.create_subscription(Float64, C.TOPIC_GRIPPER_COMMAND, self._on_gripper_command, COMMAND_QOS,
                                  callback_group=group)
         services = MutuallyExclusiveCallbackGroup()
@@ -162,6 +169,7 @@ class SimNode(Node):
 
         self._arm_index = {n: i for i, n in enumerate(self.sim.joint_names[:len(C.ARM_JOINTS)] if self.sim.is_panda
                                                       else self.sim.joint_names)}
+        self._arm_names = list(self._arm_index)  # in index order: the fast path of _on_joint_command
         self._running = True
         self._thread = threading.Thread(target=self._loop, name="vivla_sim_physics", daemon=True)
         self._thread.start()
@@ -203,11 +211,19 @@ class SimNode(Node):
     # ------------------------------------------------------------------ callbacks (short: validate, enqueue)
     def _reject(self, why: str) -> None:
         self._rejected += 1
-        self.get_logger().error(f"ignored command: {why}", throttle_duration_sec=1.0)
+        if self._log_gate.due("reject", 1.0):
+            self.get_logger().error(f"ignored command: {why}")
 
     def _on_joint_command(self, msg: JointState) -> None:
-        names = list(msg.name)
         n = len(self._arm_index)
+        pos, vel = msg.position, msg.velocity
+        # fast path (the controller's own commands, 1 kHz on the sim thread): arm joints in index order, sizes
+        # right, a finite sum (NaN/inf, or values so large that the sum overflows, take the full check below)
+        if msg.name == self._arm_names and len(pos) == n and len(vel) in (0, n) and math.isfinite(
+                sum(pos) + sum(vel)):
+            self._enqueue(np.array(pos, float), np.array(vel, float) if len(vel) else np.zeros(n))
+            return
+        names = list(msg.name)
         if len(names) != n or set(names) != set(self._arm_index):
             unknown = sorted(set(names) - set(self._arm_index))
             missing = sorted(set(self._arm_index) - set(names))
@@ -226,10 +242,13 @@ class SimNode(Node):
         if not (np.all(np.isfinite(q)) and np.all(np.isfinite(dq))):
             self._reject(f"non-finite values in position={list(msg.position)} velocity={list(msg.velocity)}")
             return
+        self._enqueue(q, dq)
+
+    def _enqueue(self, q: np.ndarray, dq: np.ndarray) -> None:
         if len(self._commands) == self._commands.maxlen:
-            self.get_logger().error(f"sim is {len(self._commands)} commands behind its command stream: dropping the "
-                                    "oldest (the arm will see a jump); stream no faster than the sim's /clock",
-                                    throttle_duration_sec=1.0)
+            if self._log_gate.due("behind", 1.0):
+                self.get_logger().error(f"sim is {len(self._commands)} commands behind its command stream: dropping "
+                                        "the oldest (the arm will see a jump); stream no faster than the sim's /clock")
         self._commands.append((q, dq))
         self._received += 1
 
@@ -239,8 +258,8 @@ class SimNode(Node):
             self._reject(f"gripper width {width!r} is not finite")
             return
         if not 0.0 <= width <= C.GRIPPER_WIDTH_MAX:
-            self.get_logger().warn(f"gripper width {width:.4f} clipped to [0, {C.GRIPPER_WIDTH_MAX}]",
-                                   throttle_duration_sec=1.0)
+            if self._log_gate.due("gripper", 1.0):
+                self.get_logger().warn(f"gripper width {width:.4f} clipped to [0, {C.GRIPPER_WIDTH_MAX}]")
         self._gripper = min(max(width, 0.0), C.GRIPPER_WIDTH_MAX)
 
     def _run_on_sim_thread(self, what: str, timeout_s: float = 10.0) -> tuple[bool, str]:
@@ -389,9 +408,14 @@ class SimNode(Node):
                 wall0, sim0 = time.monotonic(), t
 
     def _poll_commands(self, limit: int = 5000) -> int:
-        """Take every joint command DDS has delivered (validated by ``_on_joint_command``), in order."""
+        """Take the joint commands DDS has delivered (validated by ``_on_joint_command``), in order.
+
+        No more than the queue has room for (at least one): once the sim is that far behind, what a take would
+        add only pushes out older commands, and each take costs ~0.1 ms of this thread's time, so a sim that
+        took everything fell further behind the more it was behind."""
         sub = self._cmd_sub
         n = 0
+        limit = min(limit, max(1, self._commands.maxlen - len(self._commands)))
         while sub is not None and n < limit:
             try:
                 with sub.handle:

@@ -307,7 +307,7 @@ class FrankaSim:
         dq = np.zeros(N_ARM) if dq is None else np.asarray(dq, dtype=float).reshape(-1)
         if q.shape != (N_ARM,) or dq.shape != (N_ARM,):
             raise ValueError(f"arm command needs {N_ARM} positions and {N_ARM} velocities, got {q.size} and {dq.size}")
-        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(dq))):
+        if not (np.isfinite(q).all() and np.isfinite(dq).all()):
             raise ValueError(f"arm command has non-finite values: q={q.tolist()} dq={dq.tolist()}")
         if self._error is not None:
             return
@@ -391,17 +391,26 @@ class FrankaSim:
                 return
         self._q_cmd, self._dq_cmd = q, dq
 
-    def _check(self, q: np.ndarray, dq: np.ndarray, paused: bool = False) -> str | None:
+    def _limits(self) -> tuple[np.ndarray, ...]:
+        """(q_lo, q_hi, |dq|, |ddq|, |dddq|) with the config's tolerances, computed once (1 kHz hot path)."""
+        lim = getattr(self, "_lim_cache", None)
         cfg = self.config
-        tol = 1.0 + cfg.limit_tolerance
-        bad = np.flatnonzero((q < Q_MIN - cfg.position_tolerance) | (q > Q_MAX + cfg.position_tolerance))
-        if bad.size:
-            j = bad[0]
+        key = (cfg.limit_tolerance, cfg.position_tolerance)
+        if lim is None or lim[0] != key:
+            tol = 1.0 + cfg.limit_tolerance
+            lim = (key, (Q_MIN - cfg.position_tolerance, Q_MAX + cfg.position_tolerance, DQ_MAX * tol,
+                         DDQ_MAX * tol, DDDQ_MAX * tol))
+            self._lim_cache = lim
+        return lim[1]
+
+    def _check(self, q: np.ndarray, dq: np.ndarray, paused: bool = False) -> str | None:
+        q_lo, q_hi, dq_lim, _, _ = self._limits()
+        if ((q < q_lo) | (q > q_hi)).any():
+            j = np.flatnonzero((q < q_lo) | (q > q_hi))[0]
             return (f"joint_motion_generator_position_limits_violation: {C.ARM_JOINTS[j]} q={q[j]:.4f} outside "
                     f"[{Q_MIN[j]:.4f}, {Q_MAX[j]:.4f}]")
-        bad = np.flatnonzero(np.abs(dq) > DQ_MAX * tol)
-        if bad.size:
-            j = bad[0]
+        if (np.abs(dq) > dq_lim).any():
+            j = np.flatnonzero(np.abs(dq) > dq_lim)[0]
             return f"joint_motion_generator_velocity_limits_violation: {C.ARM_JOINTS[j]} dq={dq[j]:.4f} > {DQ_MAX[j]}"
         if self._stream_fresh:  # first command after reset / clear_error: a motion starts at rest at the arm
             reason = self._start_pose_reason(q)
@@ -430,19 +439,21 @@ class FrankaSim:
 
     def _continuation_reason(self, q: np.ndarray) -> str | None:
         """Velocity / acceleration / jerk implied by this command after the previous one (one 1 ms cycle)."""
-        tol = 1.0 + self.config.limit_tolerance
         dt = C.CONTROL_PERIOD_S
+        _, _, v_lim, a_lim, j_lim = self._limits()
         v = (q - self._prev_q) / dt
         a = (v - self._prev_v) / dt
         jerk = (a - self._prev_a) / dt
-        for values, limit, name, what in ((v, DQ_MAX, "velocity_limits_violation", "implied velocity"),
-                                          (a, DDQ_MAX, "velocity_discontinuity", "implied acceleration"),
-                                          (jerk, DDDQ_MAX, "acceleration_discontinuity", "implied jerk")):
-            bad = np.flatnonzero(np.abs(values) > limit * tol)
-            if bad.size:
-                j = bad[0]
-                return (f"joint_motion_generator_{name}: {C.ARM_JOINTS[j]} {what} {values[j]:.4g} exceeds {limit[j]:.4g} "
-                        f"(consecutive commands at {1 / dt:.0f} Hz)")
+        if (np.abs(v) > v_lim).any() or (np.abs(a) > a_lim).any() or (np.abs(jerk) > j_lim).any():
+            for values, limit, lim, name, what in (
+                    (v, DQ_MAX, v_lim, "velocity_limits_violation", "implied velocity"),
+                    (a, DDQ_MAX, a_lim, "velocity_discontinuity", "implied acceleration"),
+                    (jerk, DDDQ_MAX, j_lim, "acceleration_discontinuity", "implied jerk")):
+                bad = np.flatnonzero(np.abs(values) > lim)
+                if bad.size:
+                    j = bad[0]
+                    return (f"joint_motion_generator_{name}: {C.ARM_JOINTS[j]} {what} {values[j]:.4g} exceeds "
+                            f"{limit[j]:.4g} (consecutive commands at {1 / dt:.0f} Hz)")
         self._prev_q, self._prev_v, self._prev_a = q.copy(), v, a
         return None
 
@@ -468,11 +479,11 @@ class FrankaSim:
                 q = d.qpos[self._arm_qpos]
                 dq = d.qvel[self._arm_dof]
                 tau = self._kp * (self._q_cmd - q) + self._kd * (self._dq_cmd - dq) + d.qfrc_bias[self._arm_dof]
-                tau = np.clip(tau, -TAU_MAX, TAU_MAX)
+                tau = np.minimum(np.maximum(tau, -TAU_MAX), TAU_MAX)
                 d.qfrc_applied[self._arm_dof] = tau
                 d.qfrc_applied[self._finger_dof] = d.qfrc_bias[self._finger_dof]
                 step = C.GRIPPER_SPEED_MAX * m.opt.timestep
-                self._gripper_ctrl += float(np.clip(self._gripper_target - self._gripper_ctrl, -step, step))
+                self._gripper_ctrl += min(max(self._gripper_target - self._gripper_ctrl, -step), step)
                 d.ctrl[self._finger_act] = self._gripper_ctrl / 2
                 self._effort[:N_ARM] = tau
             mujoco.mj_step2(m, d)

@@ -126,10 +126,15 @@ def to_parameters(params: dict[str, Any]):
 
 def run_node(node_cls, ros_args: list[str] | None = None, parameter_overrides=None, **node_kwargs) -> int:
     """Init rclpy with ``ros_args`` (what follows ``--ros-args``), build ``node_cls`` on its own context and
-    spin it on a MultiThreadedExecutor until Ctrl-C / SIGINT / SIGTERM; returns an exit code.
-    Every node module's ``main`` uses this."""
+    spin it until Ctrl-C / SIGINT / SIGTERM; returns an exit code. Every node module's ``main`` uses this.
+
+    The executor is a MultiThreadedExecutor of 4 threads, or a SingleThreadedExecutor where the node class sets
+    ``EXECUTOR_THREADS = 1``. rclpy's MultiThreadedExecutor rebuilds its wait set in Python after every wake and
+    wakes again at once while a ready callback waits for its busy group, so a node that takes a steady stream (the
+    controller's 250 Hz joint states) kept its main thread at 60-85% of a core doing no callback work (measured
+    with ``top -H`` on this 2-core machine), which the 1 kHz threads of the same process then lacked."""
     import rclpy
-    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
 
     from rclpy.signals import SignalHandlerOptions
 
@@ -138,7 +143,9 @@ def run_node(node_cls, ros_args: list[str] | None = None, parameter_overrides=No
     rclpy.init(args=["vivla", "--ros-args", *ros_args] if ros_args else ["vivla"], context=context,
                signal_handler_options=SignalHandlerOptions.ALL)
     node = None
-    executor = MultiThreadedExecutor(num_threads=4, context=context)
+    threads = int(getattr(node_cls, "EXECUTOR_THREADS", 4))
+    executor = (SingleThreadedExecutor(context=context) if threads == 1
+                else MultiThreadedExecutor(num_threads=threads, context=context))
     code = 0
     try:
         node = node_cls(context=context, parameter_overrides=list(parameter_overrides or []), **node_kwargs)

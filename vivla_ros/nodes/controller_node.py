@@ -43,6 +43,7 @@ from std_msgs.msg import Bool, Float64, String
 from trajectory_msgs.msg import JointTrajectory
 
 from vivla_ros import constants as C
+from vivla_ros.throttle import LogGate
 from vivla_ros.core.kinematics import PandaKinematics
 from vivla_ros.core.safety import ChunkValidator, SafetyConfig, WorkspaceGuard, workspace_violation
 from vivla_ros.core.smoothing import ChunkExecutor, ExecutorConfig, State, measured_state_problem
@@ -76,11 +77,15 @@ def _desc(description: str, type_: int, lo: float | None = None, hi: float | Non
 class ControllerNode(LifecycleNode):
     """Ruckig-smoothed 1 kHz Franka controller (lifecycle node ``vivla_controller``)."""
 
+    #: ``vivla_ros.bringup.run_node`` spins this node on a SingleThreadedExecutor (see there why)
+    EXECUTOR_THREADS = 1
+
     #: bring-up waits for a publisher on these
     READY_TOPICS = (C.TOPIC_CONTROLLER_STATUS,)
 
     def __init__(self, *, context=None, parameter_overrides=None, node_name: str = C.NODE_CONTROLLER, **kwargs) -> None:
         super().__init__(node_name, context=context, parameter_overrides=parameter_overrides or [], **kwargs)
+        self._log_gate = LogGate()  # repeated log lines: see vivla_ros.throttle
         # the 1 kHz loop thread wakes every millisecond and needs the GIL at once; with CPython's default 5 ms
         # switch interval an executor thread busy in Python (chunk validation, IK) holds it for up to 5 ms per
         # handoff, so the loop bursts and the executor queues lag (same measure as the sim node's)
@@ -363,14 +368,16 @@ class ControllerNode(LifecycleNode):
     def _reanchor(self, why: str) -> None:
         self._loop["reanchors"] += 1
         self._loop["last_reanchor"] = why
-        self.get_logger().warn(f"1 kHz stream re-anchored: {why}", throttle_duration_sec=1.0)
+        if self._log_gate.due("reanchor", 1.0):
+            self.get_logger().warn(f"1 kHz stream re-anchored: {why}")
 
     # ------------------------------------------------------------ inputs
 
     def _on_joint_state(self, msg: JointState) -> None:
         if len(msg.position) != len(msg.name) or len(set(msg.name)) != len(msg.name):
-            self.get_logger().warn(f"malformed joint state ignored: {len(msg.name)} names ({len(set(msg.name))} "
-                                   f"distinct) for {len(msg.position)} positions", throttle_duration_sec=5.0)
+            if self._log_gate.due("malformed_state", 5.0):
+                self.get_logger().warn(f"malformed joint state ignored: {len(msg.name)} names ({len(set(msg.name))} "
+                                       f"distinct) for {len(msg.position)} positions")
             return
         try:
             idx = [msg.name.index(j) for j in C.ARM_JOINTS]
@@ -379,7 +386,8 @@ class ControllerNode(LifecycleNode):
             return  # a joint state without the arm joints (another robot, a gripper driver)
         problem = measured_state_problem(q)
         if problem:  # NaN/inf or far outside the limits: never stored, so no reset / restart / hold can land on it
-            self.get_logger().warn(f"joint state ignored: {problem}", throttle_duration_sec=5.0)
+            if self._log_gate.due("impossible_state", 5.0):
+                self.get_logger().warn(f"joint state ignored: {problem}")
             return
         width = None
         if all(f in msg.name for f in C.FINGER_JOINTS):
@@ -426,7 +434,8 @@ class ControllerNode(LifecycleNode):
 
     def _reject(self, reason: str) -> None:
         self._last_rejection = reason
-        self.get_logger().error(f"rejected: {reason}")
+        if self._log_gate.due("rejected", 0.2):  # a storm of bad chunks must not cost 2.5 ms of log per chunk
+            self.get_logger().error(f"rejected: {reason}{self._log_gate.suffix()}")
         core = self._executor_core
         if core is not None:
             with self._lock:
@@ -454,7 +463,8 @@ class ControllerNode(LifecycleNode):
             self._reject(f"chunk {seq}: {v.reason}")
             return
         if v.clamped or v.truncated:
-            self.get_logger().warn(f"chunk {seq}: {v.reason}", throttle_duration_sec=2.0)
+            if self._log_gate.due("chunk_clamped", 2.0):
+                self.get_logger().warn(f"chunk {seq}: {v.reason}")
         if self._arm_error:
             self._reject(f"chunk {seq} ignored: the arm reports an error ({self._arm_error})")
             return

@@ -73,7 +73,6 @@ import argparse
 import collections
 import dataclasses
 import json
-import os
 import threading
 import time
 from typing import Any
@@ -89,6 +88,7 @@ from std_msgs.msg import String, UInt8MultiArray
 from std_srvs.srv import Trigger
 
 from vivla_ros import constants as C
+from vivla_ros.throttle import LogGate
 from vivla_ros.conversions import (ImageValidationError, compressed_msg_to_array, empty_processed_multiarray,
                                    array_to_image_msg, image_msg_to_array, processed_demo_to_multiarray,
                                    stamp_to_ns)
@@ -230,6 +230,7 @@ class IngestNode(Node):
         if isinstance(parameter_overrides, dict):
             parameter_overrides = [Parameter(k, value=v) for k, v in parameter_overrides.items()]
         super().__init__(node_name, context=context, parameter_overrides=parameter_overrides, **kw)
+        self._log_gate = LogGate()  # repeated log lines: see vivla_ros.throttle
         for name, (default, description) in PARAMETERS.items():
             self.declare_parameter(name, default, ParameterDescriptor(
                 description=description, type=_PTYPES[type(default)], read_only=name in READ_ONLY))
@@ -360,10 +361,9 @@ class IngestNode(Node):
             except Exception:  # context shutting down
                 pass
         log = self.get_logger()
-        if event == "frame_refused":
-            log.warning(f"{event}: {reason}", throttle_duration_sec=1.0)
-        elif event == "control_refused":
-            log.warning(f"{event}: {reason}", throttle_duration_sec=1.0)
+        if event in ("frame_refused", "control_refused"):
+            if self._log_gate.due(event, 1.0):
+                log.warning(f"{event}: {reason}")
         elif event == "refused":
             log.error(f"demo refused: {reason}")
         else:

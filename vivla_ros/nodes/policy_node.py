@@ -24,7 +24,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterDescriptor, ParameterType
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
@@ -38,6 +37,7 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 from visualization_msgs.msg import MarkerArray
 
 from vivla_ros import constants as C
+from vivla_ros.throttle import LogGate
 from vivla_ros.conversions import (ImageValidationError, image_msg_to_array, markers_to_msg,
                                    multiarray_to_processed_demo, ns_to_stamp)
 from vivla_ros.core.chunking import ChunkingConfig, ChunkScheduler, ObservationCache
@@ -63,6 +63,7 @@ class PolicyNode(Node):
 
     def __init__(self, *, context=None, parameter_overrides=None, node_name: str = C.NODE_POLICY, policy=None, **kwargs):
         super().__init__(node_name, context=context, parameter_overrides=parameter_overrides or [], **kwargs)
+        self._log_gate = LogGate()  # repeated log lines: see vivla_ros.throttle
         # input callbacks must not wait for the inference thread's GIL slices (CPython's default is 5 ms)
         sys.setswitchinterval(min(sys.getswitchinterval(), 2e-4))
         P = ParameterType
@@ -433,7 +434,8 @@ class PolicyNode(Node):
         self._last_reason = reason
 
     def _reject(self, reason: str) -> None:
-        self.get_logger().error(reason, throttle_duration_sec=1.0)
+        if self._log_gate.due("reject", 1.0):
+            self.get_logger().error(reason)
         self._status("rejected", reason)
 
     def _status(self, state: str, detail: str) -> None:
