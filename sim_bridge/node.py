@@ -484,7 +484,9 @@ class SimNode(Node):
         if self._thread.is_alive() and threading.current_thread() is not self._thread:
             self._thread.join(timeout=5.0)
         if self._cmd_sub is not None:
-            self._subscriptions.append(self._cmd_sub)  # so that Node.destroy_node destroys it
+            self._subscriptions.append(self._cmd_sub)  # so that Node.destroy_node destroys it (and its handlers)
+            for handler in self._cmd_sub.event_handlers:
+                self.add_waitable(handler)
             self._cmd_sub = None
         return super().destroy_node()
 
