@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import json
 import math
 import sys
 import threading
@@ -136,6 +137,7 @@ class SimNode(Node):
         self.pub_joint_states = self.create_publisher(JointState, C.TOPIC_JOINT_STATES, STATE_QOS)
         self.pub_clock = self.create_publisher(Clock, C.TOPIC_CLOCK, CLOCK_QOS)
         self.pub_success = self.create_publisher(Bool, C.TOPIC_TASK_SUCCESS, LATCHED_QOS)
+        self.pub_stage = self.create_publisher(String, C.TOPIC_TASK_STAGE, LATCHED_QOS)
         self.pub_error = self.create_publisher(String, C.TOPIC_ARM_ERROR, LATCHED_QOS)
         self.pub_images = {}
         for cam in self.sim.cameras:
@@ -345,6 +347,10 @@ class SimNode(Node):
                 self.get_logger().info(f"task {self.sim.task.name} solved at t={t:.3f}s")
             self._last_success = success
             self._last_success_pub = now
+            stage = self.sim.tracker.state()
+            if stage != self._last_stage or now - self._last_stage_pub > 1.0:  # on change, and once a second
+                self.pub_stage.publish(String(data=json.dumps(stage)))
+                self._last_stage, self._last_stage_pub = stage, now
             self._next["success"] = t + 1.0 / self._params["success_rate"]
         err = self.sim.error
         if err != self._last_error or now - self._last_error_pub > 1.0:
@@ -359,6 +365,8 @@ class SimNode(Node):
         self._last_error_pub = -math.inf
         self._last_success: bool | None = None
         self._last_success_pub = -math.inf
+        self._last_stage: dict | None = None
+        self._last_stage_pub = -math.inf
         wall0, sim0 = time.monotonic(), self.sim.time
         last_idle_pub = -math.inf
         dt = C.SIM_TIMESTEP_S

@@ -620,6 +620,13 @@ class SuccessTracker:
         """Fraction of the steps done, 0..1."""
         return self.stage / len(self.task.steps)
 
+    def state(self) -> dict:
+        """The predicate's state: steps done and the one it waits for (JSON-friendly)."""
+        steps = self.task.steps
+        return {"task": self.task.name, "stage": self.stage, "steps": len(steps), "success": self.success,
+                "done": [repr(c) for c in steps[:self.stage]],
+                "waiting_for": None if self.success else repr(steps[self.stage])}
+
 
 def describe(tasks: Sequence[TaskSpec] | None = None) -> list[dict]:
     """A JSON-friendly table of the suite (for ``--help`` texts, docs and data-generation manifests)."""

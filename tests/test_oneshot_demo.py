@@ -43,6 +43,16 @@ def test_whole_stack_demo_to_motion(safe_policy, tmp_path):
     run = tmp_path / summary["run_dir"]
     saved = json.loads((run / "summary.json").read_text())
     assert {"task", "success", "duration_s", "run_dir"} <= set(saved)
+    # the summary explains the run: refusals by reason, edited chunks, arm errors, time to the first chunk after
+    # the demo was accepted, the sim's success predicate (steps done of all, what it waited for), a timeout
+    assert summary["refused_chunks"] == sum(summary["refusals"].values())
+    assert summary["truncated_chunks"] >= 0 and summary["clamped_chunks"] >= 0
+    assert summary["time_to_first_chunk_s"] is not None and 0.0 <= summary["time_to_first_chunk_s"] < 3.0
+    st = summary["stage"]
+    assert st["steps"] >= 1 and 0 <= st["stage"] <= st["steps"] and len(st["done"]) == st["stage"], st
+    assert st["success"] == summary["success"] and (st["waiting_for"] is None) == st["success"], st
+    assert summary["timed_out"] == (not summary["success"] and not summary["arm_errors"])
+    assert saved["stage"] == st and saved["time_to_first_chunk_s"] == summary["time_to_first_chunk_s"]
     assert (run / "joints.png").stat().st_size > 1000
     assert (run / "side_by_side.mp4").stat().st_size > 1000
     assert (run / "bag" / "metadata.yaml").is_file()
@@ -78,3 +88,21 @@ def test_config_rejects_bad_values():
         OneShotConfig(demo_embodiment="octopus")
     with pytest.raises(ValueError, match="video"):
         OneShotConfig(video="/nonexistent.mp4")
+
+
+def test_summary_helpers_and_the_predicate_state():
+    from sim_bridge.tasks import SuccessTracker, get_task
+    from vivla_ros.oneshot import first_chunk_delay, stage_reached
+
+    assert first_chunk_delay([0.5, 2.25, 3.0], 2.0) == 0.25 and first_chunk_delay([0.5], 2.0) is None
+    assert stage_reached({}) == {"stage": None, "steps": None, "done": [], "waiting_for": None, "success": None}
+    task = get_task("touch_green_then_red")
+    tr = SuccessTracker(task)
+    st = tr.state()
+    assert st["stage"] == 0 and st["steps"] == len(task.steps) and st["done"] == [] and not st["success"]
+    assert "green" in st["waiting_for"], st
+    tr.stage = 1
+    st = stage_reached(tr.state())
+    assert st["done"] and "green" in st["done"][0] and "red" in st["waiting_for"], st
+    tr.stage = len(task.steps)
+    assert tr.state()["success"] and tr.state()["waiting_for"] is None

@@ -58,6 +58,8 @@ TOPIC_AGENTVIEW_POSE = "/camera/agentview/pose"  # latched PoseStamped: the opti
 TOPIC_WRIST_IMAGE = "/camera/wrist/image_raw"
 TOPIC_WRIST_INFO = "/camera/wrist/camera_info"
 TOPIC_TASK_SUCCESS = "/sim/task_success"
+#: std_msgs/String JSON: the sim's success predicate, step by step (ground truth for benches; never a policy input)
+TOPIC_TASK_STAGE = "/sim/task_stage"
 SERVICE_SIM_RESET = "/sim/reset"
 SERVICE_SIM_CLEAR_ERROR = "/sim/clear_error"
 TOPIC_ACTION_CHUNK = "/vivla/action_chunk"

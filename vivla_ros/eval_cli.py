@@ -203,6 +203,8 @@ def evaluate(policies: dict, tasks: list[str], episodes: int, seed: int, demo_em
                                 "success": res.success, "followed_demo": res.followed_demo, "steps": res.steps,
                                 "progress": res.progress, "rejected": res.rejected, "truncated": res.truncated,
                                 "sim_error": res.sim_error, "latency_ms_mean": round(res.latency_ms_mean, 2),
+                                "refusals": dict(res.rejections),
+                                "stage": {k: res.stage.get(k) for k in ("stage", "steps", "waiting_for")},
                                 **({"plan_correct": res.plan_correct, "plan": res.plan_text}
                                    if res.plan_text is not None else {})})
                 if bar is not None:

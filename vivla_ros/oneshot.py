@@ -183,6 +183,11 @@ class RunMonitor:
         self.refusals: dict[str, int] = {}
         #: the plan the policy decoded from the demo (/vivla/plan)
         self.plan = ""
+        #: chunks the controller accepted after cutting waypoints off / clamping them (controller status stats)
+        self.truncated = 0
+        self.clamped = 0
+        #: the sim's success predicate, step by step (/sim/task_stage; ground truth, shown, never fed back)
+        self.stage: dict = {}
         self._n_cmd = 0
         node.create_subscription(Image, C.TOPIC_AGENTVIEW_IMAGE, self._on_image, qos_profile_sensor_data)
         node.create_subscription(JointState, C.TOPIC_JOINT_STATES, self._on_js, qos_profile_sensor_data)
@@ -200,14 +205,27 @@ class RunMonitor:
         from vivla_ros.nodes.policy_node import LATCHED
 
         node.create_subscription(String, C.TOPIC_PLAN, self._on_plan, LATCHED)
+        node.create_subscription(String, C.TOPIC_TASK_STAGE, self._on_stage, LATCHED_QOS)
+
+    def _on_stage(self, msg) -> None:
+        try:
+            stage = json.loads(msg.data)
+        except ValueError:
+            return
+        if isinstance(stage, dict):
+            with self._lock:
+                self.stage = stage
 
     def _on_controller_status(self, msg) -> None:
         try:
             st = json.loads(msg.data)
-            n = int(st.get("stats", {}).get("chunks_rejected", 0))
+            stats = st.get("stats", {})
+            n = int(stats.get("chunks_rejected", 0))
+            truncated, clamped = int(stats.get("chunks_truncated", 0)), int(stats.get("chunks_clamped", 0))
         except (ValueError, TypeError, AttributeError):
             return
         with self._lock:
+            self.truncated, self.clamped = max(self.truncated, truncated), max(self.clamped, clamped)
             if n > self.refused:
                 reason = str(st.get("last_rejection") or "unknown")
                 key = reason.split(": ", 1)[-1].split(" (")[0][:120]
@@ -337,6 +355,19 @@ def write_run_folder(run_dir: Path, demo_frames: list[np.ndarray], snap: dict, s
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
 
 
+def first_chunk_delay(chunk_times: list[float], t0: float) -> float | None:
+    """Sim seconds from the demo's acceptance (``t0``) to the first chunk after it; None if none came."""
+    after = [t for t in chunk_times if t >= t0]
+    return round(after[0] - t0, 3) if after else None
+
+
+def stage_reached(stage: dict) -> dict:
+    """The summary's view of the sim's success predicate (``/sim/task_stage``): steps done of all, what it waits for."""
+    if not stage:
+        return {"stage": None, "steps": None, "done": [], "waiting_for": None, "success": None}
+    return {k: stage.get(k) for k in ("stage", "steps", "done", "waiting_for", "success")}
+
+
 # ------------------------------------------------------------------------------------------ the run
 def run_oneshot(cfg: OneShotConfig, progress=print) -> dict:
     from sim_bridge.tasks import get_task
@@ -400,6 +431,10 @@ def run_oneshot(cfg: OneShotConfig, progress=print) -> dict:
             "checkpoint": str(cfg.checkpoint_dir), "bag": bag, "config": asdict(cfg),
             "policy_status_tail": mon.policy_status[-3:],
             "plan": mon.plan, "refused_chunks": mon.refused, "refusals": dict(mon.refusals),
+            "truncated_chunks": mon.truncated, "clamped_chunks": mon.clamped,
+            "time_to_first_chunk_s": first_chunk_delay(snap["chunks"], t0),
+            "stage": stage_reached(mon.stage),
+            "timed_out": not mon.success and not mon.errors and sim_s >= cfg.timeout_s,
         }
     write_run_folder(run_dir, [f for f, _ in frames], snap, summary, cfg.camera_rate, demo_settings["fps"], t0)
     return summary

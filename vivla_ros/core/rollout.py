@@ -96,6 +96,8 @@ class EpisodeResult:
     plan_correct: bool | None = None
     #: why each refused chunk was refused: reason -> count
     rejections: dict = field(default_factory=dict)
+    #: the sim's success predicate at the end (``SuccessTracker.state``: steps done, the one it waited for)
+    stage: dict = field(default_factory=dict)
     #: uint8 [n, S, S, 3] agentview frames at the action rate (record_frames)
     frames: np.ndarray | None = None
     #: [N, 7] commanded / measured arm joints at 1 kHz (record_traces)
@@ -230,7 +232,7 @@ def run_episode(policy, task, seed: int, demo_frames: np.ndarray | None, instruc
                          sim_time_s=tick * C.CONTROL_PERIOD_S, chunks=n_chunks, rejected=rejected, truncated=truncated,
                          last_rejection=last_rej, sim_error=sim.error, latency_ms_mean=float(lat_a.mean()),
                          latency_ms_max=float(lat_a.max()), progress=float(sim.tracker.progress()),
-                         plan_text=plan_text, plan_correct=plan_ok, rejections=reasons,
+                         plan_text=plan_text, plan_correct=plan_ok, rejections=reasons, stage=sim.tracker.state(),
                          frames=np.stack(frames) if frames else None,
                          q_commanded=np.asarray(qc) if qc else None, q_measured=np.asarray(qm) if qm else None,
                          wall_s=time.perf_counter() - t_wall)

@@ -134,6 +134,8 @@ class ControllerNode(LifecycleNode):
         self._stop = threading.Event()
         self._lifecycle = "unconfigured"
         self._chunk_seq = 0
+        #: chunks accepted after the validator cut waypoints off (truncated) or clamped them into the limits
+        self._edited = {"truncated": 0, "clamped": 0}
         self._last_rejection = ""
         self._arm_error = ""
         self._loop = {"cycles": 0, "bursts": 0, "reanchors": 0, "rate_hz": 0.0, "max_burst": 0, "ahead_ms": 0.0,
@@ -472,6 +474,8 @@ class ControllerNode(LifecycleNode):
             ok, reason = self._executor_core.set_chunk(v.chunk, self._now())
         if not ok:
             self._reject(f"chunk {seq}: {reason}")
+        elif v.clamped or v.truncated:
+            self._edited["truncated" if v.truncated else "clamped"] += 1
 
     def _on_target_pose(self, msg: PoseStamped) -> None:
         self._chunk_seq += 1
@@ -551,6 +555,8 @@ class ControllerNode(LifecycleNode):
                 s = core.status()
             base.update(state=s["state"], active_chunk=s["active_chunk"], last_reason=s["last_reason"],
                         stats=s["stats"])
+        base["stats"] = {**base["stats"], "chunks_truncated": self._edited["truncated"],
+                         "chunks_clamped": self._edited["clamped"]}
         if self._lifecycle != "active":
             base["state"] = f"{self._lifecycle}:{base['state']}"
         return base
