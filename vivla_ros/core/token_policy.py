@@ -216,7 +216,7 @@ class TokenPolicy:
         moved = float(np.abs(clamped - ee[:, :3]).max()) if k else 0.0
         ee[:, :3] = clamped
         rows, fails = self._ik(ee, q)
-        plan, stage, sconf = self._decode(out, arrays)
+        plan, stage, sconf = self._decode(out)
         pred = TokenPrediction(rows, ee, (time.perf_counter() - t0) * 1e3, plan, stage, sconf, moved, fails)
         self.last = pred
         return pred
@@ -235,7 +235,7 @@ class TokenPolicy:
             rows[i, NDOF] = 0.5 * p[3]
         return rows, fails
 
-    def _decode(self, out: dict, arrays: dict) -> tuple[list[PlanStep], int, float]:
+    def _decode(self, out: dict) -> tuple[list[PlanStep], int, float]:
         import torch.nn.functional as F
 
         prim = F.softmax(out["prim"][0], -1).numpy()  # [P, 5]
