@@ -61,7 +61,9 @@ ARM_ERROR_GRACE_S = 1.0
 RESYNC_TOL_RAD = 1e-3
 #: s the watch waits before refereeing a command, so that the measured states after a resync have arrived (a
 #: restarted sim's first states can reach the controller before this watch has discovered the new publisher)
-RESYNC_LOOKAHEAD_S = 1.0
+RESYNC_LOOKAHEAD_S = 5.0
+#: s: a measured state this long before a resync command still counts (it is the one the controller reset onto)
+RESYNC_BEFORE_S = 0.5
 #: sim errors that a bad command stream causes, but also commands lost or a stream paused > stream_gap_s (50 ms)
 #: on the way to the sim while the arm moves (a paused stream restarts at rest, and its first command must lie
 #: within 0.02 rad of the *measured* arm): reported separately as timing errors; the command stream itself is
@@ -150,7 +152,7 @@ class Watch:
         self.js_n = 0
         self.js_last_wall = 0.0
         self.js_q: np.ndarray | None = None
-        self.js_recent: deque = deque(maxlen=750)  # the last measured arm positions (~3 s at 250 Hz)
+        self.js_recent: deque = deque(maxlen=3000)  # (wall, q) of the last measured arm positions (~12 s at 250 Hz)
         self.js_stamp = 0.0
         self.js_stamp_gaps = 0
         self.ctrl: dict = {}
@@ -238,15 +240,15 @@ class Watch:
         self._confirm_resyncs(math.inf)
 
     def _confirm_resyncs(self, until_wall: float) -> None:
-        """A jump to rest that matched no measured state yet: a resync if the arm was measured there within
-        RESYNC_LOOKAHEAD_S after it (a restarted sim's first states can reach the controller before this watch
+        """A jump to rest that matched no measured state yet: a resync if the arm was measured there from
+        RESYNC_BEFORE_S before to RESYNC_LOOKAHEAD_S after it (a restarted sim's first states can reach the controller before this watch
         has discovered the new publisher), else a violation (the jump is refereed as the commands it was)."""
         with self.lock:
             keep = []
             for item in self._unconfirmed:
                 stamp, q, wall, prev = item
-                near = any(abs(w - wall) <= RESYNC_LOOKAHEAD_S and float(np.max(np.abs(q - m))) < RESYNC_TOL_RAD
-                           for w, m in self.js_recent)
+                near = any(wall - RESYNC_BEFORE_S <= w <= wall + RESYNC_LOOKAHEAD_S and
+                           float(np.max(np.abs(q - m))) < RESYNC_TOL_RAD for w, m in self.js_recent)
                 if near:
                     self.cmd_resyncs += 1
                 elif wall <= until_wall:
@@ -301,7 +303,8 @@ class Watch:
                 # not have that very state yet (best effort, discovery of a restarted sim): a jump that matches
                 # none now is decided RESYNC_LOOKAHEAD_S later (_confirm_resyncs)
                 jump = bool(np.any(np.abs(q - self.cmd_last_q) > np.asarray(C.DQ_MAX) * C.CONTROL_PERIOD_S))
-                if any(float(np.max(np.abs(q - m))) < RESYNC_TOL_RAD for _, m in self.js_recent):
+                if any(w >= wall - RESYNC_BEFORE_S and float(np.max(np.abs(q - m))) < RESYNC_TOL_RAD
+                       for w, m in self.js_recent):
                     self.cmd_resyncs += 1
                     self.monitor.reset_chain()
                 elif jump and self._last_stamp is not None:
