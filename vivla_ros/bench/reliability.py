@@ -64,6 +64,9 @@ RESYNC_TOL_RAD = 1e-3
 RESYNC_LOOKAHEAD_S = 5.0
 #: s: a measured state this long before a resync command still counts (it is the one the controller reset onto)
 RESYNC_BEFORE_S = 0.5
+#: s: the controller hears of an arm error before this watch does; a position change at rest this long before
+#: the watch's report is the controller following the arm in error (velocity-carrying commands stay refereed)
+ARM_ERROR_LEAD_S = 0.5
 #: sim errors that a bad command stream causes, but also commands lost or a stream paused > stream_gap_s (50 ms)
 #: on the way to the sim while the arm moves (a paused stream restarts at rest, and its first command must lie
 #: within 0.02 rad of the *measured* arm): reported separately as timing errors; the command stream itself is
@@ -137,7 +140,7 @@ class Watch:
         self.cmd_last_wall = 0.0
         self.cmd_last_q: np.ndarray | None = None
         self.cmd_last_dq: np.ndarray | None = None
-        self._last_stamp: float | None = None
+        self._hist: deque = deque(maxlen=3)  # (stamp, q) of the last refereed commands
         self.cmd_last_moving_wall = 0.0
         self.cmd_resyncs = 0
         self.foreign_cmds = 0
@@ -240,20 +243,25 @@ class Watch:
         self._confirm_resyncs(math.inf)
 
     def _confirm_resyncs(self, until_wall: float) -> None:
-        """A jump to rest that matched no measured state yet: a resync if the arm was measured there from
-        RESYNC_BEFORE_S before to RESYNC_LOOKAHEAD_S after it (a restarted sim's first states can reach the controller before this watch
-        has discovered the new publisher), else a violation (the jump is refereed as the commands it was)."""
+        """A position change at zero velocity that matched no measured state yet: a resync if the arm was measured
+        there from RESYNC_BEFORE_S before to RESYNC_LOOKAHEAD_S after it, or following the measured pose if the
+        arm reported an error within ARM_ERROR_LEAD_S after it (this watch hears of an error later than the
+        controller does); else a violation: refereed as the commands it was, after the ones before it."""
         with self.lock:
             keep = []
             for item in self._unconfirmed:
-                stamp, q, wall, prev = item
+                stamp, q, wall, hist = item
                 near = any(wall - RESYNC_BEFORE_S <= w <= wall + RESYNC_LOOKAHEAD_S and
                            float(np.max(np.abs(q - m))) < RESYNC_TOL_RAD for w, m in self.js_recent)
+                err_soon = any(text and wall <= w <= wall + ARM_ERROR_LEAD_S for w, text in self._err_tl)
                 if near:
                     self.cmd_resyncs += 1
+                elif err_soon:
+                    self.cmds_during_arm_error += 1
                 elif wall <= until_wall:
                     self.monitor.reset_chain()
-                    self.monitor.add(*prev)
+                    for t_prev, q_prev in hist:
+                        self.monitor.add(t_prev, q_prev)
                     self.monitor.add(stamp, q)
                     self.monitor.reset_chain()
                 else:
@@ -298,20 +306,20 @@ class Watch:
                 return
             if trust and not np.any(dq) and self.cmd_last_q is not None and np.any(
                     q != self.cmd_last_q):
-                # a resync / restart at rest: the command *is* a measured arm position (the controller reset onto
-                # the joint state it received), at zero velocity: the robot is there, not a jump. This watch may
-                # not have that very state yet (best effort, discovery of a restarted sim): a jump that matches
-                # none now is decided RESYNC_LOOKAHEAD_S later (_confirm_resyncs)
-                jump = bool(np.any(np.abs(q - self.cmd_last_q) > np.asarray(C.DQ_MAX) * C.CONTROL_PERIOD_S))
+                # a position change at zero velocity is not a Ruckig step: a resync / restart at rest onto a
+                # measured arm position (the controller reset onto the joint state it received: the robot is there,
+                # not a jump), or the controller following the measured pose of an arm in error. This watch may
+                # not have that state, or that error report, yet (best effort, discovery of a restarted sim, its
+                # own latency): one that matches no measured state now is decided later (_confirm_resyncs)
                 if any(w >= wall - RESYNC_BEFORE_S and float(np.max(np.abs(q - m))) < RESYNC_TOL_RAD
                        for w, m in self.js_recent):
                     self.cmd_resyncs += 1
                     self.monitor.reset_chain()
-                elif jump and self._last_stamp is not None:
-                    self._unconfirmed.append((stamp, q, wall, (self._last_stamp, self.cmd_last_q)))
+                elif self._hist:
+                    self._unconfirmed.append((stamp, q, wall, list(self._hist)))
                     self.monitor.reset_chain()
             self.monitor.add(stamp, q)
-            self._last_stamp = stamp
+            self._hist.append((stamp, q))
             self.cmd_n += 1
             self.cmd_last_wall = wall
             self.cmd_last_q, self.cmd_last_dq = q, dq
