@@ -65,8 +65,9 @@ RESYNC_LOOKAHEAD_S = 5.0
 #: s: a measured state this long before a resync command still counts (it is the one the controller reset onto)
 RESYNC_BEFORE_S = 0.5
 #: s: the controller hears of an arm error before this watch does; a position change at rest this long before
-#: the watch's report is the controller following the arm in error (velocity-carrying commands stay refereed)
-ARM_ERROR_LEAD_S = 0.5
+#: the watch's report is the controller following the arm in error (velocity-carrying commands stay refereed); the
+#: watch heard of errors more than 0.5 s after the controller on two loaded cores (fault-sequence probe)
+ARM_ERROR_LEAD_S = 3.0
 #: sim errors that a bad command stream causes, but also commands lost or a stream paused > stream_gap_s (50 ms)
 #: on the way to the sim while the arm moves (a paused stream restarts at rest, and its first command must lie
 #: within 0.02 rad of the *measured* arm): reported separately as timing errors; the command stream itself is
