@@ -297,3 +297,19 @@ def test_a_robot_lagging_its_command_queue_is_not_resynced_but_a_restarted_one_i
     assert np.max(np.abs(lagging - ex.q)) > 0.3
     assert not ex.observe(lagging, 1.2) and ex.stats.resyncs == 0
     assert ex.observe(q0 - 0.3, 1.2) and ex.stats.resyncs == 1  # matches no recent command: a jump
+
+
+def test_out_of_order_needs_two_stamped_chunks():
+    """A stamped chunk older than the active stamped one is refused; a chunk without a stamp (taken as its arrival
+    time) neither refuses a later-arriving stamped chunk computed before it arrived nor is refused itself."""
+    q0 = np.array(C.Q_HOME)
+    ex = make_executor(watchdog_timeout_s=0.0)
+    ex.reset(q0, 0.0)
+    ok, _ = ex.set_chunk(Chunk(1.0, np.array([0.5, 1.0]), np.vstack([q0, q0 + 0.05])), 1.0)
+    assert ok
+    ok, why = ex.set_chunk(Chunk(0.9, np.array([0.5, 1.0]), np.vstack([q0, q0 + 0.05])), 1.01)
+    assert not ok and "out-of-order" in why
+    unstamped = Chunk(1.2, np.array([0.5, 1.0]), np.vstack([q0, q0 + 0.02]), stamped=False)  # arrived at 1.2
+    assert ex.set_chunk(unstamped, 1.2)[0]
+    ok, why = ex.set_chunk(Chunk(1.1, np.array([0.5, 1.0]), np.vstack([q0, q0 + 0.05])), 1.21)
+    assert ok, why

@@ -122,6 +122,9 @@ class Chunk:
     source: str = "chunk"
     #: sequence number for status messages
     chunk_id: int = 0
+    #: False when the sender gave no stamp and ``stamp`` is the arrival time: such a chunk says nothing about how
+    #: old its observation was, so it neither makes a stamped chunk out of order nor is one itself
+    stamped: bool = True
 
 
 class State:
@@ -293,7 +296,7 @@ class ChunkExecutor:
             return self._reject(f"stale chunk: all {len(t_abs)} points lie in the past "
                                 f"(latest {1e3 * (now - t_abs[-1]):.1f} ms ago)")
         active = self._chunk if self.state == State.TRACKING else None
-        if active is not None and chunk.stamp < active.stamp:
+        if active is not None and chunk.stamped and active.stamped and chunk.stamp < active.stamp:
             # out of order: computed from an older observation than the chunk being executed
             self.stats.out_of_order += 1
             return self._reject(f"out-of-order chunk: stamped {1e3 * (active.stamp - chunk.stamp):.1f} ms before "
@@ -306,7 +309,7 @@ class ChunkExecutor:
         if self.state == State.TRACKING:
             self.stats.preemptions += 1
         self._chunk = Chunk(stamp=chunk.stamp, times=t_abs - chunk.stamp, positions=pos, velocities=vel,
-                            gripper=grip, source=chunk.source, chunk_id=chunk.chunk_id)
+                            gripper=grip, source=chunk.source, chunk_id=chunk.chunk_id, stamped=chunk.stamped)
         self._t_abs = t_abs
         self._v_targets = self._waypoint_velocities(t_abs, pos, vel)
         self._k = 0

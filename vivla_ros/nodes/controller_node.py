@@ -452,7 +452,8 @@ class ControllerNode(LifecycleNode):
             return
         stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
         now = self._now()
-        if stamp == 0.0:
+        stamped = stamp != 0.0
+        if not stamped:  # "now on arrival" (see Chunk.stamped)
             stamp = now
         if stamp > now + self._safety_cfg.max_horizon_s:
             self._reject(f"chunk {seq}: stamped {stamp - now:.1f} s in the future (clock skew or a bad stamp; "
@@ -470,6 +471,8 @@ class ControllerNode(LifecycleNode):
         if self._arm_error:
             self._reject(f"chunk {seq} ignored: the arm reports an error ({self._arm_error})")
             return
+        if not stamped:
+            v.chunk.stamped = False
         with self._lock:
             ok, reason = self._executor_core.set_chunk(v.chunk, self._now())
         if not ok:
