@@ -527,7 +527,6 @@ def _check_stack_after(h, results, rss_before, max_growth_mb):
         assert r["sent"] > 0, (topic, r)
         assert r["all_batches_ok"], (topic, r)  # every node alive and answering a good input after each batch
         assert sorted(r["nodes_alive_after"]) == sorted(h.kinds), (topic, r)
-    h.watch.settle()  # every command received so far is refereed, every pending resync decided
     assert h.watch.monitor.n_violations == 0, h.watch.monitor.summary()
     assert not h.watch.limit_errors(), h.watch.limit_errors()
     rss_after = h.rss.sample()

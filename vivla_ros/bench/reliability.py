@@ -57,17 +57,6 @@ from vivla_ros.core.limit_monitor import CommandLimitMonitor
 SIM_LIMIT_ERRORS = ("position_limits_violation",)
 #: s after an arm error is cleared during which the command stream is not refereed yet (see Watch._on_cmd)
 ARM_ERROR_GRACE_S = 1.0
-#: rad: a command at zero velocity this close to a recently measured arm position is a resync onto it
-RESYNC_TOL_RAD = 1e-3
-#: s the watch waits before refereeing a command, so that the measured states after a resync have arrived (a
-#: restarted sim's first states can reach the controller before this watch has discovered the new publisher)
-RESYNC_LOOKAHEAD_S = 5.0
-#: s: a measured state this long before a resync command still counts (it is the one the controller reset onto)
-RESYNC_BEFORE_S = 0.5
-#: s: the controller hears of an arm error before this watch does; a position change at rest this long before
-#: the watch's report is the controller following the arm in error (velocity-carrying commands stay refereed); the
-#: watch heard of errors more than 0.5 s after the controller on two loaded cores (fault-sequence probe)
-ARM_ERROR_LEAD_S = 3.0
 #: sim errors that a bad command stream causes, but also commands lost or a stream paused > stream_gap_s (50 ms)
 #: on the way to the sim while the arm moves (a paused stream restarts at rest, and its first command must lie
 #: within 0.02 rad of the *measured* arm): reported separately as timing errors; the command stream itself is
@@ -113,13 +102,7 @@ def processed_demo_msg(n_frames: int = 8, size: int = 64, seed: int = 0):
 
 # ================================================================================ the watch node
 class Watch:
-    """Records the stack's outputs over DDS (own context, single-threaded executor on a thread).
-
-    The 1 kHz command stream is recorded by a separate process (``vivla_ros.testing.ArmProcess``, deep reliable
-    queue, arrival times on the machine's monotonic clock) and refereed here in arrival order by a pump thread:
-    a subscriber in this process, next to the hostile publishers, lost commands on two loaded cores. What the
-    referee needs to know at a command's arrival (the arm's error state, whether the suite trusts it) is kept as
-    a timeline, so the delay of the pump changes nothing."""
+    """Records the stack's outputs over DDS (own context, single-threaded executor on a thread)."""
 
     def __init__(self, name: str = "vivla_reliability_watch"):
         import rclpy
@@ -133,7 +116,7 @@ class Watch:
         self.context = rclpy.Context()
         rclpy.init(context=self.context, args=["vivla_reliability"])
         self.node = Node(f"{name}_{os.getpid()}", context=self.context)
-        self.lock = threading.RLock()  # re-entered by the trust_arm_error setter
+        self.lock = threading.Lock()
         self.monitor = CommandLimitMonitor(keep=1_000_000)
         #: (t0, t1) command-stamp windows whose violations are not counted (the spoofing case, reported apart)
         self.excluded_windows: list[tuple[float, float]] = []
@@ -141,22 +124,19 @@ class Watch:
         self.cmd_last_wall = 0.0
         self.cmd_last_q: np.ndarray | None = None
         self.cmd_last_dq: np.ndarray | None = None
-        self._hist: deque = deque(maxlen=3)  # (stamp, q) of the last refereed commands
         self.cmd_last_moving_wall = 0.0
         self.cmd_resyncs = 0
         self.foreign_cmds = 0
         self.cmds_during_arm_error = 0
         #: False while the suite itself spoofs /franka/error: then every command is refereed, and a command that
         #: lands on a measured pose counts as a jump too (for an arm that is not in error it is one)
-        #: (wall, value) changes of trust_arm_error and of the arm's error report (see _state_at)
-        self._trust_tl: list[tuple[float, bool]] = [(-math.inf, True)]
-        self._err_tl: list[tuple[float, str]] = [(-math.inf, "")]
+        self.trust_arm_error = True
         self.arm_error_wall = -1e9
         self.cmd_log: deque = deque(maxlen=60000)  # (wall, stamp, max|dq|)
         self.js_n = 0
         self.js_last_wall = 0.0
         self.js_q: np.ndarray | None = None
-        self.js_recent: deque = deque(maxlen=3000)  # (wall, q) of the last measured arm positions (~12 s at 250 Hz)
+        self.js_recent: deque = deque(maxlen=50)  # the last measured arm positions
         self.js_stamp = 0.0
         self.js_stamp_gaps = 0
         self.ctrl: dict = {}
@@ -167,17 +147,11 @@ class Watch:
         self.demo_status: deque = deque(maxlen=2000)
         self.arm_errors: list[tuple[float, str]] = []
         self.arm_error = ""
+        reliable = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
         latched = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
         n = self.node
-        from vivla_ros.testing import ArmProcess
-
-        self._rec = ArmProcess(loopback=False, publish_states=False)  # the command stream's recorder
-        self._rec_i = 0
-        self._feed_lock = threading.Lock()
-        #: (stamp, q, wall, (prev stamp, prev q)) jumps to rest not yet matched to a measured state
-        self._unconfirmed: list = []
-        self._pump_stop = threading.Event()
+        n.create_subscription(JointState, C.TOPIC_JOINT_COMMAND, self._on_cmd, reliable)
         n.create_subscription(JointState, C.TOPIC_JOINT_STATES, self._on_js, qos_profile_sensor_data)
         n.create_subscription(String, C.TOPIC_CONTROLLER_STATUS, self._on_ctrl, QoSProfile(depth=10))
         n.create_subscription(String, C.TOPIC_POLICY_STATUS, self._on_policy, latched)
@@ -191,83 +165,6 @@ class Watch:
         self.executor.add_node(n)
         self._thread = threading.Thread(target=self._spin, daemon=True, name="reliability_watch")
         self._thread.start()
-        self._pump_thread = threading.Thread(target=self._pump, daemon=True, name="reliability_watch_commands")
-        self._pump_thread.start()
-
-    # ------------------------------------------------------------------ the command stream, from the recorder
-    @property
-    def trust_arm_error(self) -> bool:
-        """False while the suite itself spoofs /franka/error: then every command is refereed, and a command that
-        lands on a measured pose counts as a jump too (for an arm that is not in error it is one)."""
-        return self._trust_tl[-1][1]
-
-    @trust_arm_error.setter
-    def trust_arm_error(self, value: bool) -> None:
-        with self.lock:
-            self._trust_tl.append((time.monotonic(), bool(value)))
-
-    @staticmethod
-    def _state_at(timeline: list, wall: float):
-        """(value, wall of the change) in force at ``wall`` of a [(wall, value), ...] timeline."""
-        import bisect
-
-        i = bisect.bisect_right([w for w, _ in timeline], wall) - 1
-        return timeline[max(i, 0)][1], timeline[max(i, 0)][0]
-
-    def _pump(self) -> None:
-        while not self._pump_stop.is_set():
-            self.flush()
-            self._confirm_resyncs(time.monotonic() - RESYNC_LOOKAHEAD_S)
-            self._pump_stop.wait(0.02)
-
-    def flush(self) -> int:
-        """Referee every command the recorder has received so far; returns how many."""
-        with self._feed_lock:
-            try:
-                stamps, qs, dqs, walls = self._rec.raw_since(self._rec_i)
-            except Exception:  # noqa: BLE001 - the recorder is gone (closing)
-                return 0
-            self._rec_i += len(stamps)
-            for stamp, q, dq, wall in zip(stamps, qs, dqs, walls):
-                self._on_cmd_data(stamp, q, dq, wall)
-            return len(stamps)
-
-    def settle(self) -> None:
-        """Referee everything received, and decide every pending resync (waits RESYNC_LOOKAHEAD_S for the
-        measured states after the newest one)."""
-        self.flush()
-        with self.lock:
-            pending = bool(self._unconfirmed)
-        if pending:
-            time.sleep(RESYNC_LOOKAHEAD_S)
-        self.flush()
-        self._confirm_resyncs(math.inf)
-
-    def _confirm_resyncs(self, until_wall: float) -> None:
-        """A position change at zero velocity that matched no measured state yet: a resync if the arm was measured
-        there from RESYNC_BEFORE_S before to RESYNC_LOOKAHEAD_S after it, or following the measured pose if the
-        arm reported an error within ARM_ERROR_LEAD_S after it (this watch hears of an error later than the
-        controller does); else a violation: refereed as the commands it was, after the ones before it."""
-        with self.lock:
-            keep = []
-            for item in self._unconfirmed:
-                stamp, q, wall, hist = item
-                near = any(wall - RESYNC_BEFORE_S <= w <= wall + RESYNC_LOOKAHEAD_S and
-                           float(np.max(np.abs(q - m))) < RESYNC_TOL_RAD for w, m in self.js_recent)
-                err_soon = any(text and wall <= w <= wall + ARM_ERROR_LEAD_S for w, text in self._err_tl)
-                if near:
-                    self.cmd_resyncs += 1
-                elif err_soon:
-                    self.cmds_during_arm_error += 1
-                elif wall <= until_wall:
-                    self.monitor.reset_chain()
-                    for t_prev, q_prev in hist:
-                        self.monitor.add(t_prev, q_prev)
-                    self.monitor.add(stamp, q)
-                    self.monitor.reset_chain()
-                else:
-                    keep.append(item)
-            self._unconfirmed = keep
 
     def _spin(self):
         from rclpy.executors import ExternalShutdownException
@@ -278,22 +175,22 @@ class Watch:
             pass
 
     # ------------------------------------------------------------------ callbacks
-    def _on_cmd_data(self, stamp_ns: int, q, dq, wall: float) -> None:
-        """One command as the recorder received it (``q`` None: not the 7 arm joints), at arrival time ``wall``."""
-        if stamp_ns == 0:
+    def _on_cmd(self, msg) -> None:
+        wall = time.monotonic()
+        if msg.header.stamp.sec == 0 and msg.header.stamp.nanosec == 0:
             self.foreign_cmds += 1  # not the controller's (it stamps every command): the suite's own hostile ones
             return
-        if q is None or len(q) != 7:
+        try:
+            idx = [list(msg.name).index(j) for j in C.ARM_JOINTS]
+            q = np.array([msg.position[i] for i in idx], float)
+            dq = np.array([msg.velocity[i] for i in idx], float) if len(msg.velocity) else np.zeros(7)
+        except (ValueError, IndexError):
             with self.lock:
                 self.monitor.add(0.0, [math.nan] * 7)  # a malformed command from the controller is a violation
             return
-        q = np.asarray(q, float)
-        dq = np.asarray(dq, float) if len(dq) == 7 else np.zeros(7)
-        stamp = stamp_ns * 1e-9
+        stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
         with self.lock:
-            trust, _ = self._state_at(self._trust_tl, wall)
-            arm_error, error_wall = self._state_at(self._err_tl, wall)
-            if trust and (arm_error or wall - error_wall < ARM_ERROR_GRACE_S):
+            if self.trust_arm_error and (self.arm_error or wall - self.arm_error_wall < ARM_ERROR_GRACE_S):
                 # the arm ignores commands in an error state and the controller follows its measured pose (so the
                 # stream restarts from rest once cleared): not refereed; positions must still be within limits
                 self.cmds_during_arm_error += 1
@@ -305,22 +202,14 @@ class Watch:
                 self.cmd_last_wall = wall
                 self.cmd_last_q, self.cmd_last_dq = q, dq
                 return
-            if trust and not np.any(dq) and self.cmd_last_q is not None and np.any(
-                    q != self.cmd_last_q):
-                # a position change at zero velocity is not a Ruckig step: a resync / restart at rest onto a
-                # measured arm position (the controller reset onto the joint state it received: the robot is there,
-                # not a jump), or the controller following the measured pose of an arm in error. This watch may
-                # not have that state, or that error report, yet (best effort, discovery of a restarted sim, its
-                # own latency): one that matches no measured state now is decided later (_confirm_resyncs)
-                if any(w >= wall - RESYNC_BEFORE_S and float(np.max(np.abs(q - m))) < RESYNC_TOL_RAD
-                       for w, m in self.js_recent):
-                    self.cmd_resyncs += 1
-                    self.monitor.reset_chain()
-                elif self._hist:
-                    self._unconfirmed.append((stamp, q, wall, list(self._hist)))
-                    self.monitor.reset_chain()
+            if self.trust_arm_error and not np.any(dq) and self.cmd_last_q is not None and np.any(
+                    q != self.cmd_last_q) and any(
+                    float(np.max(np.abs(q - m))) < 1e-9 for m in self.js_recent):
+                # a resync / restart at rest: the command *is* a measured arm position (exactly: the controller
+                # reset onto the joint state it received), at zero velocity: the robot is there, not a jump
+                self.cmd_resyncs += 1
+                self.monitor.reset_chain()
             self.monitor.add(stamp, q)
-            self._hist.append((stamp, q))
             self.cmd_n += 1
             self.cmd_last_wall = wall
             self.cmd_last_q, self.cmd_last_dq = q, dq
@@ -342,7 +231,7 @@ class Watch:
             if self.js_n and 0 < stamp - self.js_stamp > 3 * 1 / 250:
                 self.js_stamp_gaps += 1
             self.js_n += 1
-            self.js_recent.append((time.monotonic(), q))
+            self.js_recent.append(q)
             self.js_last_wall = time.monotonic()
             self.js_q, self.js_stamp = q, stamp
 
@@ -378,7 +267,6 @@ class Watch:
         with self.lock:
             if msg.data != self.arm_error:
                 self.arm_error_wall = time.monotonic()
-                self._err_tl.append((self.arm_error_wall, msg.data))
             self.arm_error = msg.data
             if msg.data and (not self.arm_errors or self.arm_errors[-1][1] != msg.data):
                 self.arm_errors.append((time.monotonic(), msg.data))
@@ -425,9 +313,6 @@ class Watch:
     def close(self) -> None:
         import rclpy
 
-        self._pump_stop.set()
-        self._pump_thread.join(timeout=5.0)
-        self._rec.close()
         try:
             self.executor.shutdown(timeout_sec=2.0)
             self.node.destroy_node()
@@ -662,7 +547,6 @@ class Harness:
     def limit_violations(self) -> int:
         """Command-stream violations (outside excluded windows) + sim position-limit errors."""
         w = self.watch
-        w.settle()  # every command received so far is refereed, every pending resync decided
         with w.lock:
             wins = list(w.excluded_windows)
             n = sum(1 for v in w.monitor.violations if not any(a <= v.t <= b for a, b in wins))
@@ -1035,7 +919,6 @@ def spoofed_arm_error(h: Harness, n: int = 12, seed: int = 0) -> dict:
     h.clear_sim_error()
     arm_in_error_at_start = bool(w.arm_error)
     t_spoof0 = w.now()
-    w.flush()
     with w.lock:
         v0, d0, a0 = w.monitor.n_violations, w.cmds_during_arm_error, len(w.arm_errors)
         w.trust_arm_error = False  # the referee must not be fooled by the spoof itself
@@ -1051,7 +934,6 @@ def spoofed_arm_error(h: Harness, n: int = 12, seed: int = 0) -> dict:
         time.sleep(0.05)
     pub.publish(String(data=""))
     time.sleep(1.0)
-    w.flush()
     with w.lock:
         viol = w.monitor.n_violations - v0
         skipped = w.cmds_during_arm_error - d0
@@ -1061,7 +943,6 @@ def spoofed_arm_error(h: Harness, n: int = 12, seed: int = 0) -> dict:
     caused = [e for _, e in w.arm_errors[a0:]]
     h.clear_sim_error()
     serving = h.controller_serving()
-    w.flush()
     with w.lock:  # the spoof's effects, up to the arm's recovery, are reported here, not in limit_violations
         w.excluded_windows.append((t_spoof0, w.now()))
         viol = sum(1 for v in w.monitor.violations if t_spoof0 <= v.t <= w.now())
