@@ -146,6 +146,11 @@ class FrankaSim:
 
     def __init__(self, task: TaskSpec | str = DEFAULT_TASK, seed: int = 0, config: SimConfig | None = None):
         self.config = config or SimConfig()
+        cfg = self.config
+        tol = 1.0 + cfg.limit_tolerance
+        #: (q_lo, q_hi, |dq|, |ddq|, |dddq|) the 1 kHz checks compare against (the config is frozen)
+        self._lim = (Q_MIN - cfg.position_tolerance, Q_MAX + cfg.position_tolerance, DQ_MAX * tol, DDQ_MAX * tol,
+                     DDDQ_MAX * tol)
         self._kp = np.array(self.config.kp)
         self._kd = np.array(self.config.kd)
         self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
@@ -391,20 +396,8 @@ class FrankaSim:
                 return
         self._q_cmd, self._dq_cmd = q, dq
 
-    def _limits(self) -> tuple[np.ndarray, ...]:
-        """(q_lo, q_hi, |dq|, |ddq|, |dddq|) with the config's tolerances, computed once (1 kHz hot path)."""
-        lim = getattr(self, "_lim_cache", None)
-        cfg = self.config
-        key = (cfg.limit_tolerance, cfg.position_tolerance)
-        if lim is None or lim[0] != key:
-            tol = 1.0 + cfg.limit_tolerance
-            lim = (key, (Q_MIN - cfg.position_tolerance, Q_MAX + cfg.position_tolerance, DQ_MAX * tol,
-                         DDQ_MAX * tol, DDDQ_MAX * tol))
-            self._lim_cache = lim
-        return lim[1]
-
     def _check(self, q: np.ndarray, dq: np.ndarray, paused: bool = False) -> str | None:
-        q_lo, q_hi, dq_lim, _, _ = self._limits()
+        q_lo, q_hi, dq_lim, _, _ = self._lim
         if ((q < q_lo) | (q > q_hi)).any():
             j = np.flatnonzero((q < q_lo) | (q > q_hi))[0]
             return (f"joint_motion_generator_position_limits_violation: {C.ARM_JOINTS[j]} q={q[j]:.4f} outside "
@@ -440,7 +433,7 @@ class FrankaSim:
     def _continuation_reason(self, q: np.ndarray) -> str | None:
         """Velocity / acceleration / jerk implied by this command after the previous one (one 1 ms cycle)."""
         dt = C.CONTROL_PERIOD_S
-        _, _, v_lim, a_lim, j_lim = self._limits()
+        _, _, v_lim, a_lim, j_lim = self._lim
         v = (q - self._prev_q) / dt
         a = (v - self._prev_v) / dt
         jerk = (a - self._prev_a) / dt

@@ -54,28 +54,17 @@ def _arm_main(conn, domain_id: int, loopback: bool, publish_states: bool, depth:
     lock = threading.Lock()
     st = {"q": list(C.Q_HOME), "loopback": loopback, "publish_states": publish_states}
     stamps: list[int] = []
-    pos: list[list[float] | None] = []  # None: a command without the 7 arm joints (malformed)
+    pos: list[list[float]] = []
     vel: list[list[float]] = []
-    walls: list[float] = []  # time.monotonic() on arrival (one clock for every process of the machine)
     grip: list[float] = []
-    arm = list(C.ARM_JOINTS)
 
     def on_cmd(m):
-        wall = time.monotonic()
-        names, p, v = m.name, list(m.position), list(m.velocity)
-        if names != arm:  # another order, or not the arm's joints at all
-            try:
-                idx = [names.index(j) for j in arm]
-                p = [p[i] for i in idx]
-                v = [v[i] for i in idx] if len(v) else []
-            except (ValueError, IndexError):
-                p, v = None, []
+        p = list(m.position)
         with lock:
             stamps.append(m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec)
             pos.append(p)
-            vel.append(v)
-            walls.append(wall)
-            if st["loopback"] and p is not None:
+            vel.append(list(m.velocity))
+            if st["loopback"]:
                 st["q"] = p
 
     def on_grip(m):
@@ -110,9 +99,9 @@ def _arm_main(conn, domain_id: int, loopback: bool, publish_states: bool, depth:
                 if op == "n":
                     out = len(stamps)
                 elif op == "since":
-                    out = (stamps[arg:], pos[arg:], vel[arg:], walls[arg:])
+                    out = (stamps[arg:], pos[arg:], vel[arg:])
                 elif op == "last":
-                    out = (pos[-1], vel[-1]) if pos and pos[-1] is not None else None
+                    out = (pos[-1], vel[-1]) if pos else None
                 elif op == "gripper":
                     out = list(grip)
                 elif op == "set":
@@ -144,10 +133,7 @@ class ArmProcess:
         import multiprocessing as mp
         import os
 
-        import threading
-
         ctx = mp.get_context("spawn")
-        self._call_lock = threading.Lock()
         self._conn, child = ctx.Pipe()
         self._proc = ctx.Process(target=_arm_main, name="vivla_test_arm", daemon=True,
                                  args=(child, int(os.environ.get("ROS_DOMAIN_ID", "0")), loopback, publish_states,
@@ -163,15 +149,10 @@ class ArmProcess:
         self._vel: list[list[float]] = []
 
     def _call(self, op: str, arg=None, timeout_s: float = 10.0):
-        with self._call_lock:  # one request at a time on the pipe, from any thread
-            self._conn.send((op, arg))
-            if not self._conn.poll(timeout_s):
-                raise WaitTimeout(f"the arm process did not answer {op!r} in {timeout_s:.0f} s")
-            return self._conn.recv()
-
-    def raw_since(self, i: int):
-        """(stamps ns, q lists or None, dq lists, arrival walls) of the commands from index ``i`` on."""
-        return self._call("since", i)
+        self._conn.send((op, arg))
+        if not self._conn.poll(timeout_s):
+            raise WaitTimeout(f"the arm process did not answer {op!r} in {timeout_s:.0f} s")
+        return self._conn.recv()
 
     def set(self, key: str, value) -> None:
         """``q`` (the measured position it publishes), ``loopback`` or ``publish_states``."""
@@ -190,7 +171,7 @@ class ArmProcess:
 
     def commands(self):
         """(t s since the first command, q[N,7], dq[N,7]) of every command so far."""
-        s, p, v, _ = self._call("since", len(self._stamps))
+        s, p, v = self._call("since", len(self._stamps))
         self._stamps += s
         self._pos += p
         self._vel += v
