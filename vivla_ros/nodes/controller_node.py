@@ -86,10 +86,6 @@ class ControllerNode(LifecycleNode):
     def __init__(self, *, context=None, parameter_overrides=None, node_name: str = C.NODE_CONTROLLER, **kwargs) -> None:
         super().__init__(node_name, context=context, parameter_overrides=parameter_overrides or [], **kwargs)
         self._log_gate = LogGate()  # repeated log lines: see vivla_ros.throttle
-        # the 1 kHz loop thread wakes every millisecond and needs the GIL at once; with CPython's default 5 ms
-        # switch interval an executor thread busy in Python (chunk validation, IK) holds it for up to 5 ms per
-        # handoff, so the loop bursts and the executor queues lag (same measure as the sim node's)
-        sys.setswitchinterval(min(sys.getswitchinterval(), 2e-4))
         # the 1 kHz thread must get the GIL back within a cycle when executor threads share the process
         # (CPython's default switch interval is 5 ms): see sim_bridge.node
         sys.setswitchinterval(min(sys.getswitchinterval(), 2e-4))
