@@ -447,31 +447,41 @@ class SimNode(Node):
         self.pub_joint_states.publish(msg)
 
     def _publish_images(self, width: int, height: int) -> None:
+        """Render and publish what some node subscribes to (a lazy publisher, as image_transport does): a camera
+        nobody reads is not rendered (the token policy reads no wrist camera; an offscreen render is a few ms of
+        this 1 kHz thread on a 2-core machine). Camera info goes out with its image or to its own subscribers."""
+        from std_msgs.msg import Header
+
         stamp = _stamp(self.sim.time)
         for cam, (pub_img, pub_info) in self.pub_images.items():
-            rgb = self.sim.render(cam, width, height)
-            img = Image()
-            img.header.stamp = stamp
-            img.header.frame_id = f"{cam}_optical_frame"
-            img.height, img.width = rgb.shape[0], rgb.shape[1]
-            img.encoding = "rgb8"
-            img.is_bigendian = 0
-            img.step = rgb.shape[1] * 3
-            img.data = rgb.tobytes()
-            pub_img.publish(img)
-            info = camera_info(img.header, width, height, self.sim.camera_fovy(cam))
-            pub_info.publish(info)
+            header = Header(stamp=stamp, frame_id=f"{cam}_optical_frame")
+            info = camera_info(header, width, height, self.sim.camera_fovy(cam))
+            if pub_img.get_subscription_count() > 0:
+                rgb = self.sim.render(cam, width, height)
+                img = Image()
+                img.header = header
+                img.height, img.width = rgb.shape[0], rgb.shape[1]
+                img.encoding = "rgb8"
+                img.is_bigendian = 0
+                img.step = rgb.shape[1] * 3
+                img.data = rgb.tobytes()
+                pub_img.publish(img)
+                pub_info.publish(info)
+            elif pub_info.get_subscription_count() > 0:
+                pub_info.publish(info)
             if cam == "agentview" and self.pub_depth is not None:
-                depth = self.sim.render_depth(cam, width, height)
-                d = Image()
-                d.header = img.header
-                d.height, d.width = depth.shape
-                d.encoding = "32FC1"
-                d.is_bigendian = 0
-                d.step = depth.shape[1] * 4
-                d.data = depth.astype("<f4").tobytes()
-                self.pub_depth[0].publish(d)
-                self.pub_depth[1].publish(info)
+                if self.pub_depth[0].get_subscription_count() > 0:
+                    depth = self.sim.render_depth(cam, width, height)
+                    d = Image()
+                    d.header = header
+                    d.height, d.width = depth.shape
+                    d.encoding = "32FC1"
+                    d.is_bigendian = 0
+                    d.step = depth.shape[1] * 4
+                    d.data = depth.astype("<f4").tobytes()
+                    self.pub_depth[0].publish(d)
+                if self.pub_depth[0].get_subscription_count() > 0 or self.pub_depth[1].get_subscription_count() > 0:
+                    self.pub_depth[1].publish(info)
 
     def _publish_camera_pose(self) -> None:
         """The agentview optical frame in panda_link0, latched (what a hand-eye calibration gives)."""

@@ -51,3 +51,51 @@ def test_node_spec_validation_and_param_formatting():
     assert _param_arg("real_time_factor", 2.0) == "real_time_factor:=2.0"
     assert _param_arg("lockstep", True) == "lockstep:=true"
     assert NodeSpec("sim").resolve().__name__ == "SimNode"
+
+
+def test_container_runs_two_nodes_in_one_process_with_a_params_file_and_exits_on_sigint():
+    """Composition: sim + controller in one child process, each with its own section of the params file."""
+    from std_msgs.msg import String
+
+    from vivla_ros.nodes.controller_node import STATUS_QOS
+
+    specs = [NodeSpec("sim", params=SIM_PARAMS), NodeSpec("controller", params={"status_rate": 20.0})]
+    stack = Stack(specs, mode="process", timeout_s=90.0, compose=("sim", "controller"))
+    with stack:
+        assert set(stack.processes) == {"container"}  # one child for both
+        r = stack.call(Trigger, C.SERVICE_SIM_RESET, timeout_s=20.0)
+        assert r.success and "task=touch_blue seed=3" in r.message  # the sim's own section reached it
+        status = stack.wait_for_message(C.TOPIC_CONTROLLER_STATUS, String, timeout_s=30.0, qos=STATUS_QOS,
+                                        predicate=lambda m: '"lifecycle": "active"' in m.data)
+        assert "active" in status.data  # the controller streams to the composed sim
+        assert stack.processes["container"].poll() is None
+        params = (stack._log_dir() / "container_params.yaml").read_text()
+        assert '"vivla_sim"' in params and '"vivla_controller"' in params
+    assert stack.returncodes() == {"container": 0}, stack.log_tail("container")
+
+
+def test_container_node_list_and_compose_validation():
+    from vivla_ros.bringup import container_params_yaml, parse_container_nodes
+
+    specs = parse_container_nodes("sim, ingest=my_ingest ,policy")
+    assert [(s.kind, s.name) for s in specs] == [("sim", None), ("ingest", "my_ingest"), ("policy", None)]
+    for bad, why in (("", "at least one"), ("sim,sim", "distinct"), ("sim,teleporter", "kind")):
+        with pytest.raises(ValueError, match=why):
+            parse_container_nodes(bad)
+    with pytest.raises(ValueError, match="process"):
+        Stack([NodeSpec("sim")], mode="thread", compose=("sim",))
+    with pytest.raises(ValueError, match="not among"):
+        Stack([NodeSpec("sim")], mode="process", compose=("policy",))
+    import json
+
+    doc = json.loads(container_params_yaml([NodeSpec("sim", params={"seed": 3, "task": "touch_red"}),
+                                            NodeSpec("ingest", name="my_ingest", params={"fps": 10.0})]))
+    assert doc == {"vivla_sim": {"ros__parameters": {"seed": 3, "task": "touch_red"}},
+                   "my_ingest": {"ros__parameters": {"fps": 10.0}}}
+
+
+def test_vivla_node_container_refuses_a_bad_node_list(capsys):
+    from vivla_ros.cli import main
+
+    assert main(["node", "container", "sim,teleporter"]) == 2
+    assert "teleporter" in capsys.readouterr().err

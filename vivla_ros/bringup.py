@@ -9,6 +9,9 @@
 with their own ``rclpy.Context`` (so several stacks and the test fixtures never share global state).
 ``mode="process"``: each node runs as a child process (``python -m vivla_ros.bringup <kind> --ros-args -p
 name:=value ...``) in the same ROS domain; shutdown sends SIGINT, then SIGKILL after ``stop_timeout_s``.
+``compose=("sim", "ingest", "policy")`` (process mode) puts those nodes in one child process instead, a container
+(``python -m vivla_ros.bringup container sim,ingest,policy --ros-args --params-file ...``, see
+:func:`run_container`; ``vivla node container`` is the same from the CLI).
 Either way ``start()`` returns once every node's *ready topics* have a publisher visible to the helper node
 (bounded by ``timeout_s``), and ``stop()`` (or leaving the ``with`` block) shuts everything down.
 
@@ -53,6 +56,11 @@ NODE_KINDS: dict[str, tuple[str, str, tuple[str, ...]]] = {
     "ingest": ("vivla_ros.nodes.ingest_node", "IngestNode", (C.TOPIC_DEMO_STATUS,)),
     "policy": ("vivla_ros.nodes.policy_node", "PolicyNode", (C.TOPIC_POLICY_STATUS,)),
 }
+#: kind -> the node's default name (its section in a params file)
+DEFAULT_NODE_NAMES: dict[str, str] = {"sim": C.NODE_SIM, "controller": C.NODE_CONTROLLER, "ingest": C.NODE_INGEST,
+                                      "policy": C.NODE_POLICY}
+#: the label of the child process of a composed group (``Stack(compose=...)``)
+CONTAINER_LABEL = "container"
 REPO_ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -133,6 +141,32 @@ def run_node(node_cls, ros_args: list[str] | None = None, parameter_overrides=No
     wakes again at once while a ready callback waits for its busy group, so a node that takes a steady stream (the
     controller's 250 Hz joint states) kept its main thread at 60-85% of a core doing no callback work (measured
     with ``top -H`` on this 2-core machine), which the 1 kHz threads of the same process then lacked."""
+    return run_nodes([(node_cls, dict(node_kwargs, parameter_overrides=list(parameter_overrides or [])))], ros_args)
+
+
+def run_container(specs: list[NodeSpec], ros_args: list[str] | None = None) -> int:
+    """Composition: the nodes of ``specs`` in this one process, each on an executor of its own (what rclcpp's
+    ``component_container_isolated`` does; SingleThreaded where the class sets ``EXECUTOR_THREADS = 1``).
+
+    Every vivla node does its heavy work on threads of its own (sim physics, ingest processing, policy perception
+    and inference) and keeps its callbacks short, so a node needs no more than its own executor; one executor for
+    all would let a blocking callback (the ingest's ``load`` service waits for its file) hold up the others.
+    Parameters come from ``ros_args``: ``--params-file FILE.yaml`` with a section per node name
+    (``vivla_sim: {ros__parameters: {...}}``) is the ROS 2 way, and what :class:`Stack` writes for a composed
+    group; ``-p vivla_sim:task:=touch_red`` sets one node's; ``NodeSpec.params`` apply on top."""
+    entries = []
+    for spec in specs:
+        kwargs: dict[str, Any] = {"parameter_overrides": to_parameters(spec.params)}
+        if spec.name:
+            kwargs["node_name"] = spec.name
+        entries.append((spec.resolve(), kwargs))
+    return run_nodes(entries, ros_args)
+
+
+def run_nodes(entries: list[tuple[Any, dict[str, Any]]], ros_args: list[str] | None = None) -> int:
+    """Build each ``(node_cls, kwargs)`` on one new context, each node on its own executor (see :func:`run_node`
+    for which), the first spun on this thread and the others on threads of their own, until Ctrl-C / SIGINT /
+    SIGTERM; returns an exit code (2: bad parameters)."""
     import rclpy
     from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
 
@@ -142,27 +176,60 @@ def run_node(node_cls, ros_args: list[str] | None = None, parameter_overrides=No
     # SIGINT/SIGTERM shut this context down (rclpy installs handlers only for the default context unless asked)
     rclpy.init(args=["vivla", "--ros-args", *ros_args] if ros_args else ["vivla"], context=context,
                signal_handler_options=SignalHandlerOptions.ALL)
-    node = None
-    threads = int(getattr(node_cls, "EXECUTOR_THREADS", 4))
-    executor = (SingleThreadedExecutor(context=context) if threads == 1
-                else MultiThreadedExecutor(num_threads=threads, context=context))
+    nodes, executors, threads = [], [], []
+
+    def spin(executor) -> None:
+        try:
+            executor.spin()
+        except (KeyboardInterrupt, ExternalShutdownException):
+            pass
+        except Exception:  # noqa: BLE001 - a take interrupted by the shutdown (SIGINT) is not a crash
+            if context.ok():
+                raise
+
     code = 0
     try:
-        node = node_cls(context=context, parameter_overrides=list(parameter_overrides or []), **node_kwargs)
-        executor.add_node(node)
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
+        for node_cls, kwargs in entries:
+            n = int(getattr(node_cls, "EXECUTOR_THREADS", 4))
+            executor = (SingleThreadedExecutor(context=context) if n == 1
+                        else MultiThreadedExecutor(num_threads=n, context=context))
+            nodes.append(node_cls(context=context, **kwargs))
+            executor.add_node(nodes[-1])
+            executors.append(executor)
+        for i, executor in enumerate(executors[1:], 1):
+            threads.append(threading.Thread(target=spin, args=(executor,), daemon=True,
+                                            name=f"vivla_executor_{nodes[i].get_name()}"))
+            threads[-1].start()
+        spin(executors[0])
+    except KeyboardInterrupt:
         pass
     except ValueError as exc:  # bad parameters: clear message, no traceback
-        print(f"vivla node {getattr(node_cls, '__name__', node_cls)}: {exc}", file=sys.stderr)
+        names = ", ".join(getattr(c, "__name__", str(c)) for c, _ in entries)
+        print(f"vivla node {names}: {exc}", file=sys.stderr)
         code = 2
     finally:
-        executor.shutdown(timeout_sec=2.0)
-        if node is not None:
-            node.destroy_node()
         if context.ok():
             rclpy.shutdown(context=context)
+        for executor in executors:
+            executor.shutdown(timeout_sec=2.0)
+        for t in threads:
+            t.join(timeout=5.0)
+        for node in reversed(nodes):
+            node.destroy_node()
     return code
+
+
+def container_params_yaml(specs: list[NodeSpec]) -> str:
+    """A ROS 2 params file (YAML; written as JSON, which YAML reads) with one section per node of ``specs``."""
+    import json
+
+    doc = {}
+    for spec in specs:
+        name = spec.name or DEFAULT_NODE_NAMES.get(spec.kind)
+        if name is None:
+            raise ValueError(f"NodeSpec {spec.kind!r} in a container needs a name (no default for that kind)")
+        doc[name] = {"ros__parameters": {k: list(v) if isinstance(v, tuple) else v for k, v in spec.params.items()}}
+    return json.dumps(doc, indent=2) + "\n"
 
 
 class Stack:
@@ -170,12 +237,20 @@ class Stack:
 
     def __init__(self, specs: list[NodeSpec] | tuple[NodeSpec, ...], mode: str = "thread", *, timeout_s: float = 30.0,
                  stop_timeout_s: float = 5.0, num_threads: int = 8, context=None, log_dir: str | Path | None = None,
-                 env: dict[str, str] | None = None, helper_name: str | None = None):
+                 env: dict[str, str] | None = None, helper_name: str | None = None, compose: tuple[str, ...] = ()):
         if mode not in ("thread", "process"):
             raise ValueError(f"Stack mode must be 'thread' or 'process', got {mode!r}")
         labels = [s.label for s in specs]
         if len(set(labels)) != len(labels):
             raise ValueError(f"Stack: node names must be unique, got {labels}; give NodeSpec.name")
+        compose = tuple(compose)
+        if compose and mode != "process":
+            raise ValueError(f"Stack compose={compose!r} needs mode='process' (thread mode composes everything)")
+        unknown = [c for c in compose if c not in labels]
+        if unknown:
+            raise ValueError(f"Stack compose names {unknown} that are not among the nodes {labels}")
+        #: labels of the nodes that share one child process (a container, see run_container); the rest get one each
+        self.compose = compose
         self.specs = list(specs)
         self.mode = mode
         self.timeout_s = float(timeout_s)
@@ -205,7 +280,7 @@ class Stack:
 
     def start(self) -> "Stack":
         import rclpy
-        from rclpy.executors import MultiThreadedExecutor
+        from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor
         from rclpy.node import Node
 
         if self._started:
@@ -215,11 +290,18 @@ class Stack:
             if self.context is None:
                 self.context = rclpy.Context()
                 rclpy.init(context=self.context, args=["vivla_bringup"])
-            self.executor = MultiThreadedExecutor(num_threads=self.num_threads, context=self.context)
+            self.executor = (SingleThreadedExecutor(context=self.context) if self.num_threads == 1 else
+                             MultiThreadedExecutor(num_threads=self.num_threads, context=self.context))
             self.node = Node(self.helper_name, context=self.context)
             self.executor.add_node(self.node)
             wait_for: list[tuple[str, str]] = []
+            composed = [spec for spec in self.specs if spec.label in self.compose]
+            if composed:
+                self._spawn_container(composed)
+                wait_for += [(CONTAINER_LABEL, t) for spec in composed for t in spec.topics_to_wait_for()]
             for spec in self.specs:
+                if spec.label in self.compose:
+                    continue
                 if self.mode == "thread":
                     cls = spec.resolve()
                     kwargs = {"context": self.context, "parameter_overrides": to_parameters(spec.params)}
@@ -269,28 +351,41 @@ class Stack:
                     return
                 raise
 
-    def _spawn(self, spec: NodeSpec) -> None:
+    def _log_dir(self) -> Path:
         if self.log_dir is None:
             self._tmp = self._tmp or tempfile.TemporaryDirectory(prefix="vivla_bringup_")
-            log_dir = Path(self._tmp.name)
-        else:
-            log_dir = self.log_dir
-            log_dir.mkdir(parents=True, exist_ok=True)
+            return Path(self._tmp.name)
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        return self.log_dir
+
+    def _spawn(self, spec: NodeSpec) -> None:
         ros = []
         for k, v in spec.params.items():
             ros += ["-p", _param_arg(k, v)]
         if spec.name:
             ros += ["-r", f"__node:={spec.name}"]
         ros += list(spec.ros_args)
-        cmd = [sys.executable, "-m", "vivla_ros.bringup", spec.kind, "--ros-args", *ros]
+        self._popen(spec.label, [spec.kind, "--ros-args", *ros])
+
+    def _spawn_container(self, specs: list[NodeSpec]) -> None:
+        """One child process for ``specs`` (``python -m vivla_ros.bringup container sim,ingest=NAME,...``), their
+        parameters in a ROS 2 params file beside the logs."""
+        params = self._log_dir() / f"{CONTAINER_LABEL}_params.yaml"
+        params.write_text(container_params_yaml(specs))
+        which = ",".join(f"{s.kind}={s.name}" if s.name else s.kind for s in specs)
+        ros = ["--params-file", str(params)] + [a for s in specs for a in s.ros_args]
+        self._popen(CONTAINER_LABEL, [CONTAINER_LABEL, which, "--ros-args", *ros])
+
+    def _popen(self, label: str, argv: list[str]) -> None:
+        cmd = [sys.executable, "-m", "vivla_ros.bringup", *argv]
         env = dict(os.environ if self.env is None else self.env)
         env["PYTHONPATH"] = os.pathsep.join([str(REPO_ROOT)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
         env.setdefault("PYTHONUNBUFFERED", "1")
-        log = log_dir / f"{spec.label}.log"
-        self.logs[spec.label] = log
+        log = self._log_dir() / f"{label}.log"
+        self.logs[label] = log
         with open(log, "wb") as fh:
-            self.processes[spec.label] = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, env=env,
-                                                          cwd=str(REPO_ROOT))
+            self.processes[label] = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, env=env,
+                                                     cwd=str(REPO_ROOT))
 
     def _wait_up(self, wait_for: list[tuple[str, str]]) -> None:
         deadline = time.monotonic() + self.timeout_s
@@ -393,15 +488,38 @@ class Stack:
             self.node.destroy_client(client)
 
 
+def parse_container_nodes(text: str) -> list[NodeSpec]:
+    """``"sim,ingest=my_ingest,policy"`` -> NodeSpecs (kind, optional ``=name``); ValueError quoting a bad entry."""
+    specs = []
+    for item in (x.strip() for x in text.split(",")):
+        if not item:
+            continue
+        kind, _, name = item.partition("=")
+        specs.append(NodeSpec(kind.strip(), name=name.strip() or None))
+    if not specs:
+        raise ValueError(f"a container needs at least one node kind (e.g. 'sim,ingest,policy'), got {text!r}")
+    labels = [s.label for s in specs]
+    if len(set(labels)) != len(labels):
+        raise ValueError(f"container nodes must have distinct names, got {labels} from {text!r}")
+    return specs
+
+
 def _child_main(argv: list[str]) -> int:
-    """``python -m vivla_ros.bringup <kind|module:Class> [--ros-args ...]``: run one node (process mode)."""
+    """``python -m vivla_ros.bringup <kind|module:Class> [--ros-args ...]``: run one node (process mode);
+    ``python -m vivla_ros.bringup container sim,ingest,policy [--ros-args ...]``: several in one process."""
+    usage = ("usage: python -m vivla_ros.bringup <kind|module:Class> [--ros-args ...]\n"
+             "       python -m vivla_ros.bringup container <kind[=name],...> [--ros-args ...]")
     if not argv or argv[0].startswith("-"):
-        print("usage: python -m vivla_ros.bringup <kind|module:Class> [--ros-args ...]", file=sys.stderr)
+        print(usage, file=sys.stderr)
         return 2
-    spec = NodeSpec(argv[0])
     rest = argv[1:]
     ros = rest[rest.index("--ros-args") + 1:] if "--ros-args" in rest else []
-    return run_node(spec.resolve(), ros)
+    if argv[0] == CONTAINER_LABEL:
+        if not rest or rest[0].startswith("-"):
+            print(usage, file=sys.stderr)
+            return 2
+        return run_container(parse_container_nodes(rest[0]), ros)
+    return run_node(NodeSpec(argv[0]).resolve(), ros)
 
 
 if __name__ == "__main__":

@@ -68,12 +68,25 @@ class ObservationCache:
     def __init__(self, cameras: tuple[str, ...] = CAMERAS):
         self.cameras = tuple(cameras)
         self._lock = threading.Lock()
+        self._new_image = threading.Condition(self._lock)
         self._images: dict[str, _Stamped] = {}
         self._joints: _Stamped | None = None
 
     def put_image(self, camera: str, image: np.ndarray, stamp: float) -> None:
         with self._lock:
             self._images[camera] = _Stamped(image, stamp)
+            self._new_image.notify_all()
+
+    def wait_for_image(self, camera: str, newer_than: float | None, timeout_s: float) -> bool:
+        """Block until ``camera`` has a frame stamped after ``newer_than`` (None: any frame) or ``timeout_s`` wall
+        seconds pass; True when there is one. The policy calls this when a chunk is due, so that it infers on a
+        frame that has just arrived instead of one up to a camera period old."""
+        def ready() -> bool:
+            st = self._images.get(camera)
+            return st is not None and (newer_than is None or st.stamp > newer_than)
+
+        with self._new_image:
+            return self._new_image.wait_for(ready, timeout=max(0.0, float(timeout_s)))
 
     def latest(self, camera: str) -> tuple[np.ndarray, float] | None:
         """(image, stamp) of the newest frame of ``camera``, or None."""

@@ -73,9 +73,13 @@ class ScenePerceiver:
         if depth is not None:
             depth = np.where(np.isfinite(depth) & (depth > 0), depth, np.nan).astype(np.float32)
         tokens = self.perception.tokens(rgb, depth, self.camera(w, h), keep_masks=False)
+        self.note(tokens, stamp)
+        return tokens
+
+    def note(self, tokens, stamp=None) -> None:
+        """Tokens of a frame perceived elsewhere (the token policy's own pass) become the newest."""
         self.latest, self.latest_stamp = tokens, stamp
         self.n_frames += 1
-        return tokens
 
 
 def marker_specs(tokens) -> list[dict]:

@@ -121,6 +121,7 @@ class TokenPolicy:
         with self._lock:
             self.memory = AgentMemory(MemoryConfig(max_slots=self.config.max_slots))
             self.last: TokenPrediction | None = None
+            self.last_tokens = None
             # the arm-free plan encoding depends only on (demo, first-frame scene, instruction): one per episode
             # (keyed by the episode's AgentMemory, whose first frame fixes the scene)
             self._plan_cache: tuple | None = None
@@ -147,6 +148,17 @@ class TokenPolicy:
                 self._flows.pop(next(iter(self._flows)))
             self._flows[demo_key] = flow
         return flow
+
+    def warm_up(self) -> float:
+        """One call on a blank frame (no demo), then a fresh episode: torch's first call here costs ~0.5 s (its
+        allocations and kernels), which would otherwise make the first real chunk stale. Returns its ms."""
+        t0 = time.perf_counter()
+        blank = {"agentview": np.zeros((self.image_size, self.image_size, 3), np.uint8), "depth": None,
+                 "camera": None, "joint_positions": np.array(list(C.Q_HOME) + [0.5 * C.GRIPPER_WIDTH_MAX]),
+                 "time": 0.0}
+        self.predict_chunk(None, blank, None)
+        self.reset_episode()
+        return (time.perf_counter() - t0) * 1e3
 
     # ------------------------------------------------------------------ inference
     def _inputs(self, flow, instruction: str | None):
@@ -184,6 +196,7 @@ class TokenPolicy:
         tcp, grip, now = self.kin.position(q[:NDOF]), 2 * float(q[NDOF]), float(observation.get("time", 0.0))
         tokens = self.perception.tokens(observation["agentview"], observation.get("depth"),
                                         observation.get("camera"), keep_masks=False)
+        self.last_tokens = tokens  # what this call saw (the node publishes them as /vivla/objects)
         flow = self.demo_flow(demo, demo_key)
         with self._lock:
             if not self.memory.started:

@@ -25,6 +25,7 @@ command after a minute with sim + controller on one MultiThreadedExecutor on a l
 
 from __future__ import annotations
 
+import collections
 import json
 import math
 import sys
@@ -132,6 +133,9 @@ class ControllerNode(LifecycleNode):
         self._chunk_seq = 0
         #: chunks accepted after the validator cut waypoints off (truncated) or clamped them into the limits
         self._edited = {"truncated": 0, "clamped": 0}
+        #: (chunk seq, ms from its stamp to its acceptance here) of the last stamped chunks taken: the age of the
+        #: observation a chunk acts on when the next 1 kHz cycle starts following it (``vivla bench e2e``)
+        self._chunk_ages: collections.deque = collections.deque(maxlen=32)
         self._last_rejection = ""
         self._arm_error = ""
         self._loop = {"cycles": 0, "bursts": 0, "reanchors": 0, "rate_hz": 0.0, "max_burst": 0, "ahead_ms": 0.0,
@@ -473,7 +477,10 @@ class ControllerNode(LifecycleNode):
             ok, reason = self._executor_core.set_chunk(v.chunk, self._now())
         if not ok:
             self._reject(f"chunk {seq}: {reason}")
-        elif v.clamped or v.truncated:
+            return
+        if stamped:
+            self._chunk_ages.append((seq, round((self._now() - stamp) * 1e3, 3)))
+        if v.clamped or v.truncated:
             self._edited["truncated" if v.truncated else "clamped"] += 1
 
     def _on_target_pose(self, msg: PoseStamped) -> None:
@@ -556,6 +563,7 @@ class ControllerNode(LifecycleNode):
                         stats=s["stats"])
         base["stats"] = {**base["stats"], "chunks_truncated": self._edited["truncated"],
                          "chunks_clamped": self._edited["clamped"]}
+        base["chunk_ages_ms"] = [list(x) for x in list(self._chunk_ages)[-8:]]
         if self._lifecycle != "active":
             base["state"] = f"{self._lifecycle}:{base['state']}"
         return base

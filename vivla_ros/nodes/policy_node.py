@@ -50,6 +50,10 @@ DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[2] / "models" / "checkpoin
 LEGACY_CHECKPOINT = Path(__file__).resolve().parents[2] / "models" / "checkpoints" / "policy_tiny"
 MAX_FLOW_CHARS = 4_000_000
 MAX_INSTRUCTION_CHARS = 1000
+#: a frame received this recently (s) counts as fresh: the inference starts on it without waiting for the next
+FRESH_FRAME_S = 0.01
+#: while the inference published the scene's objects this recently (s), the perception loop does not segment again
+PERCEPTION_YIELD_S = 1.0
 
 
 def _desc(text: str, type_: int) -> ParameterDescriptor:
@@ -60,6 +64,10 @@ class PolicyNode(Node):
     """Runs ``models.policy.inference.ViVLAPolicy`` on the latest observations on its own thread."""
 
     READY_TOPICS = (C.TOPIC_POLICY_STATUS,)
+    #: ``vivla_ros.bringup.run_node`` spins this node on a SingleThreadedExecutor: its callbacks only store (the
+    #: heavy work is on the perception and inference threads), and a MultiThreadedExecutor's main thread took about
+    #: half a core here re-building its wait set for the 250 Hz joint states (py-spy, ``vivla bench e2e``)
+    EXECUTOR_THREADS = 1
 
     def __init__(self, *, context=None, parameter_overrides=None, node_name: str = C.NODE_POLICY, policy=None, **kwargs):
         super().__init__(node_name, context=context, parameter_overrides=parameter_overrides or [], **kwargs)
@@ -77,6 +85,7 @@ class PolicyNode(Node):
         self.declare_parameter("require_demo", True, _desc("publish nothing until a processed demo arrived", P.PARAMETER_BOOL))
         self.declare_parameter("demo_fps", 10.0, _desc("frame rate of the processed demo (the ingest node's fps)", P.PARAMETER_DOUBLE))
         self.declare_parameter("threads", 1, _desc("torch CPU threads for inference (0 = torch's default)", P.PARAMETER_INTEGER))
+        self.declare_parameter("frame_wait_s", 0.15, _desc("when a chunk is due, wait at most this long (wall s) for a camera frame newer than the newest one, unless that one arrived within 10 ms (0 = infer on the newest frame as it is)", P.PARAMETER_DOUBLE))
         self.declare_parameter("loop_period_s", 0.01, _desc("how often the inference thread checks whether a chunk is due", P.PARAMETER_DOUBLE))
         self.declare_parameter("perception_rate_hz", 5.0, _desc("rate of the learned perception on the agentview camera (objects on /vivla/objects); 0 = off", P.PARAMETER_DOUBLE))
         self.declare_parameter("segmenter", "", _desc("segmenter checkpoint folder; '' = models/checkpoints/segmenter", P.PARAMETER_STRING))
@@ -100,23 +109,39 @@ class PolicyNode(Node):
         self._confirmed = not self._require_confirm
         self._flow = None  # SemanticFlow of the current demo (token policy)
         self._flow_id = None
-        self._cache = ObservationCache(C.CAMERAS)
+        # the token policy reads the agentview camera only: the wrist camera is not subscribed to, not waited for
+        self._cameras = ("agentview",) if self._tokens else C.CAMERAS
+        self._cache = ObservationCache(self._cameras)
         self._scheduler = ChunkScheduler(self.cfg)
         self._lock = threading.Lock()
         self._demo = None  # ProcessedDemo | None
         self._instruction: str | None = None
         self._latencies: list[float] = []
         self._obs_ages: list[float] = []
+        self._start_ages: list[float] = []  # observation age when its inference started
+        self._frame_wait_s = max(0.0, float(gp("frame_wait_s").value))
+        self._tokens_published = -1e9  # monotonic time the inference last published the scene's objects
         self._last_reason = ""
         self._errors = 0
 
         # inputs: cameras and joints best-effort (matches reliable and best-effort publishers); demo and
         # instruction latched so a late-joining policy node still gets them
         self.create_subscription(Image, C.TOPIC_AGENTVIEW_IMAGE, lambda m: self._on_image("agentview", m), qos_profile_sensor_data)
-        self.create_subscription(Image, C.TOPIC_WRIST_IMAGE, lambda m: self._on_image("wrist", m), qos_profile_sensor_data)
-        self.create_subscription(JointState, C.TOPIC_JOINT_STATES, self._on_joints, qos_profile_sensor_data)
+        if "wrist" in self._cameras:
+            self.create_subscription(Image, C.TOPIC_WRIST_IMAGE, lambda m: self._on_image("wrist", m),
+                                     qos_profile_sensor_data)
+        # The joint states (250 Hz) bypass the executor: the inference thread takes them itself, before each
+        # decision and every loop period (rclpy's executor spent ~70% of a core here re-building its wait set for
+        # them: py-spy during ``vivla bench e2e``). Keep-last 10: a take after a long inference gets the newest.
+        self._js_sub = self.create_subscription(JointState, C.TOPIC_JOINT_STATES, self._on_joints,
+                                                QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT,
+                                                           durability=DurabilityPolicy.VOLATILE))
+        self._subscriptions.remove(self._js_sub)
+        for handler in self._js_sub.event_handlers:
+            self.remove_waitable(handler)
         self.create_subscription(String, C.TOPIC_INSTRUCTION, self._on_instruction, LATCHED)
-        # decoding a demo (a few MB) is not instant: its own callback group keeps images flowing meanwhile
+        # decoding a demo (a few MB) is not instant: its own callback group keeps images flowing meanwhile under a
+        # multi-threaded executor
         self.create_subscription(UInt8MultiArray, C.TOPIC_DEMO_PROCESSED, self._on_demo, LATCHED,
                                  callback_group=MutuallyExclusiveCallbackGroup())
         self._pub_chunk = self.create_publisher(JointTrajectory, C.TOPIC_ACTION_CHUNK, 10)
@@ -218,6 +243,8 @@ class PolicyNode(Node):
         last_stamp = None
         while not self._stop.wait(self._perception_period):
             try:
+                if time.monotonic() - self._tokens_published < max(self._perception_period, PERCEPTION_YIELD_S):
+                    continue  # the inference perceives every frame it uses and publishes their objects itself
                 img = self._cache.latest("agentview")
                 if img is None or img[1] == last_stamp:
                     continue
@@ -230,8 +257,25 @@ class PolicyNode(Node):
                 self._perception_ms = (time.perf_counter() - t0) * 1e3
                 self._pub_objects.publish(markers_to_msg(marker_specs(tokens), self.get_clock().now().to_msg()))
             except Exception as exc:  # noqa: BLE001 - perception must not take the policy down
+                if not self.context.ok():  # shutting down (SIGINT): publishers are gone, nothing to report
+                    return
                 self._errors += 1
                 self._reject(f"perception failed: {exc!r}")
+
+    def _take_joint_states(self, limit: int = 50) -> int:
+        """Take the joint states DDS holds (each through ``_on_joints``, stamped now), on the calling thread."""
+        sub, n = self._js_sub, 0
+        while n < limit:
+            try:
+                with sub.handle:
+                    got = sub.handle.take_message(sub.msg_type, False)
+            except Exception:  # noqa: BLE001 - destroyed at shutdown
+                return n
+            if got is None:
+                return n
+            self._on_joints(got[0])
+            n += 1
+        return n
 
     def _on_joints(self, msg: JointState) -> None:
         try:
@@ -310,6 +354,12 @@ class PolicyNode(Node):
 
     # ------------------------------------------------------------------ inference thread
     def _inference_loop(self) -> None:
+        warm_up = getattr(self._policy, "warm_up", None)
+        if warm_up is not None:  # before any demo: the first real chunk must not pay torch's first-call cost
+            try:
+                self.get_logger().info(f"policy warmed up in {warm_up():.0f} ms")
+            except Exception as exc:  # noqa: BLE001 - a failed warm-up only costs the first chunk's latency
+                self.get_logger().warn(f"policy warm-up failed: {exc!r}")
         while not self._stop.wait(self._period):
             if not self.context.ok():
                 return
@@ -322,6 +372,7 @@ class PolicyNode(Node):
                 self._reject(f"inference failed: {type(exc).__name__}: {exc}")
 
     def _maybe_infer(self) -> None:
+        self._take_joint_states()
         now = self._now()
         if not self._scheduler.due(now):
             return
@@ -330,10 +381,17 @@ class PolicyNode(Node):
         if demo is None and flow is None and self.cfg.require_demo:
             self._hold("no demo yet (require_demo is true)")
             return
+        if self._frame_wait_s > 0:  # infer on a frame that has just arrived, not on one a camera period old
+            newest = self._cache.latest(self._cameras[0])
+            if newest is None or now - newest[1] > FRESH_FRAME_S:
+                self._cache.wait_for_image(self._cameras[0], newest[1] if newest else None, self._frame_wait_s)
+                self._take_joint_states()
+                now = self._now()
         obs, reason = self._cache.snapshot(now, self.cfg.max_obs_age_s)
         if obs is None:
             self._hold(reason)
             return
+        self._start_ages = (self._start_ages + [now - obs.stamp])[-200:]
         t0 = time.perf_counter()
         if self._tokens:
             if not self._perceiver.calibrated:
@@ -375,6 +433,11 @@ class PolicyNode(Node):
         self._scheduler.mark_published(obs.stamp)
         self._latencies = (self._latencies + [latency])[-200:]
         self._obs_ages = (self._obs_ages + [self._now() - obs.stamp])[-200:]
+        tokens = getattr(self._policy, "last_tokens", None) if self._tokens else None
+        if tokens is not None and self._perceiver is not None:  # the objects the policy saw: no second segmentation
+            self._perceiver.note(tokens, obs.stamp)
+            self._pub_objects.publish(markers_to_msg(marker_specs(tokens), self.get_clock().now().to_msg()))
+            self._tokens_published = time.monotonic()
         self._publish_latents(pred)
         progress = getattr(pred, "progress", None)
         if progress is not None:
@@ -448,12 +511,14 @@ class PolicyNode(Node):
     def _publish_diagnostics(self) -> None:
         lat = np.array(self._latencies) * 1e3 if self._latencies else np.zeros(1)
         age = np.array(self._obs_ages) * 1e3 if self._obs_ages else np.zeros(1)
+        start_age = np.array(self._start_ages) * 1e3 if self._start_ages else np.zeros(1)
         st = DiagnosticStatus(name=f"{self.get_name()}: inference", hardware_id="vivla_policy")
         st.level = DiagnosticStatus.OK if not self._last_reason else DiagnosticStatus.WARN
         st.message = self._last_reason or "publishing chunks"
         st.values = [KeyValue(key=k, value=f"{v:.3f}") for k, v in (
             ("inference_ms_p50", float(np.percentile(lat, 50))), ("inference_ms_p95", float(np.percentile(lat, 95))),
-            ("obs_age_ms_p95", float(np.percentile(age, 95))), ("chunk_hz", self._scheduler.chunk_rate_hz()),
+            ("obs_age_ms_p95", float(np.percentile(age, 95))),
+            ("obs_age_at_start_ms_p95", float(np.percentile(start_age, 95))), ("chunk_hz", self._scheduler.chunk_rate_hz()),
             ("chunks_published", float(self._scheduler.published)), ("input_errors", float(self._errors)),
             ("perception_ms", float(getattr(self, "_perception_ms", 0.0))),
             ("perceived_frames", float(self._perceiver.n_frames if self._perceiver is not None else 0)))]
@@ -465,6 +530,10 @@ class PolicyNode(Node):
         self._stop.set()
         if self._thread.is_alive() and threading.current_thread() is not self._thread:
             self._thread.join(timeout=5.0)
+        if self._js_sub not in self._subscriptions:  # taken by the inference thread: give it back to be destroyed
+            self._subscriptions.append(self._js_sub)
+            for handler in self._js_sub.event_handlers:
+                self.add_waitable(handler)
         pt = getattr(self, "_perception_thread", None)
         if pt is not None and pt.is_alive() and threading.current_thread() is not pt:
             pt.join(timeout=5.0)
