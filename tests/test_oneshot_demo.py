@@ -12,7 +12,8 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from vivla_ros import constants as C  # noqa: E402
-from vivla_ros.oneshot import OneShotConfig, run_oneshot, side_by_side  # noqa: E402
+from vivla_ros.oneshot import OneShotConfig, run_oneshot  # noqa: E402
+from vivla_ros.run_video import PANEL_PX, RobotOverlay, side_by_side, write_mp4  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -55,6 +56,8 @@ def test_whole_stack_demo_to_motion(safe_policy, tmp_path):
     assert saved["stage"] == st and saved["time_to_first_chunk_s"] == summary["time_to_first_chunk_s"]
     assert (run / "joints.png").stat().st_size > 1000
     assert (run / "side_by_side.mp4").stat().st_size > 1000
+    assert (run / "top_view.png").stat().st_size > 1000
+    assert summary["video_size"][0] >= 2 * 320 and summary["video_size"][1] >= 320
     assert (run / "bag" / "metadata.yaml").is_file()
     counts = summary["bag"]["messages"]
     for topic in (C.TOPIC_ACTION_CHUNK, C.TOPIC_JOINT_COMMAND, C.TOPIC_JOINT_STATES, C.TOPIC_DEMO_VIDEO):
@@ -72,13 +75,59 @@ def test_whole_stack_demo_to_motion(safe_policy, tmp_path):
     assert np.abs(q - q[0]).max() > 0.005, "the arm never moved"
 
 
-def test_side_by_side_composes_demo_and_robot_frames():
-    demo = [np.full((32, 32, 3), i, np.uint8) for i in range(3)]
+def test_side_by_side_composes_demo_and_robot_frames_with_overlays():
+    from models.perception.camera import PinholeCamera
+
+    demo = [np.full((32, 32, 3), 40 * i, np.uint8) for i in range(3)]
     robot = [np.full((64, 64, 3), 200, np.uint8) for _ in range(10)]
-    out = side_by_side(demo, robot, fps=10.0, demo_fps=5.0)
-    assert len(out) == 10 and out[0].shape == (64, 128, 3)
-    assert out[0][0, 0, 0] == 0 and out[2][0, 0, 0] == 1 and out[9][0, 0, 0] == 2  # demo at its own rate, then held
-    assert (out[0][:, 64:] == 200).all()
+    times = [0.1 * i for i in range(10)]
+    out = side_by_side(demo, robot, times, fps=10.0, demo_fps=5.0, t0=0.0)
+    assert len(out) == 10 and out[0].shape == (PANEL_PX, 2 * PANEL_PX, 3) and PANEL_PX >= 320
+    mid = (PANEL_PX // 2, PANEL_PX // 2)
+    # the demo plays at its own rate, then holds its last frame
+    assert out[0][mid][0] == 0 and out[2][mid][0] == 40 and out[9][mid][0] == 80
+    assert (out[0][100:300, PANEL_PX + 100:PANEL_PX + 300] == 200).all()  # no overlay without data
+    # a camera looking down the z axis of panda_link0 from 1 m: an object at (0, 0, 0) projects to the centre
+    T = np.eye(4)
+    T[:3, :3] = np.diag([1.0, -1.0, -1.0])
+    T[2, 3] = 1.0
+    cam = PinholeCamera.from_fovy(45.0, 64, 64, T)
+    ov = RobotOverlay(camera=cam, objects=[(0.0, [((0.0, 0.0, 0.0), (1.0, 0.0, 0.0), "0", True)])],
+                      ee_chunks=[(0.0, np.array([[0.0, 0.0, 0.0], [0.05, 0.0, 0.0]]))],
+                      stages=[(0.0, {"steps": 2, "done": ["a"], "waiting_for": "touch b", "success": False})],
+                      refusals=[(0.45, "end effector below the table floor")], plan="touch red -> touch blue")
+    out = side_by_side(demo, robot, times, fps=10.0, demo_fps=5.0, t0=0.0, overlay=ov)
+    right = [f[:, PANEL_PX:].astype(int) for f in out]
+    box = right[0][PANEL_PX // 2 - 11, PANEL_PX // 2 - 5:PANEL_PX // 2 + 5]  # the object's red box edge
+    assert (box[:, 0] > 180).all() and (box[:, 1] < 80).all(), box
+    banner = lambda f: (f[30:50, :, 0] > 150).mean() > 0.5 and (f[30:50, :, 1] < 80).mean() > 0.3  # noqa: E731
+    assert banner(right[5]) and not banner(right[3])  # the refusal at 0.45 s shows for a second after it
+
+
+def test_the_video_is_h264_that_other_decoders_read(tmp_path):
+    """Written by imageio-ffmpeg's ffmpeg; read back by PyAV (libav) and by OpenCV's own FFmpeg build."""
+    import av
+    import cv2
+
+    frames = [np.full((PANEL_PX, 2 * PANEL_PX, 3), (10 * i, 100, 200 - 10 * i), np.uint8) for i in range(12)]
+    path = tmp_path / "v.mp4"
+    write_mp4(path, frames, fps=10.0)
+    with av.open(str(path)) as container:
+        stream = container.streams.video[0]
+        assert stream.codec_context.name == "h264" and stream.codec_context.pix_fmt == "yuv420p"
+        decoded = [f.to_ndarray(format="rgb24") for f in container.decode(stream)]
+    assert len(decoded) == 12 and decoded[0].shape == (PANEL_PX, 2 * PANEL_PX, 3)
+    assert np.abs(decoded[5].astype(int) - frames[5]).mean() < 6  # the colours survive the encoding
+    cap = cv2.VideoCapture(str(path))
+    n = 0
+    while True:
+        ok, bgr = cap.read()
+        if not ok:
+            break
+        n += 1
+        assert bgr.shape == (PANEL_PX, 2 * PANEL_PX, 3)
+    cap.release()
+    assert n == 12
 
 
 def test_config_rejects_bad_values():

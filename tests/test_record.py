@@ -155,3 +155,41 @@ def test_record_cli_duration(tmp_path):
                               cwd=str(REPO))
         assert proc.returncode == 2 and "outside the run folder" in proc.stderr, proc.stderr[-500:]
     assert not (tmp_path.parent / "escaped_bag").exists()
+
+
+def test_topic_recorder_keeps_every_message_of_a_1khz_stream(ros_context, executor, tmp_path):
+    """The recorder's own take thread keeps up with the controller's 1 kHz command stream (through an executor
+    it lost 9 of 10 in a ``vivla demo`` run, uncounted)."""
+    import time
+
+    from rclpy.node import Node
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import JointState
+
+    talker = Node("talker_1khz", context=ros_context)
+    pub = talker.create_publisher(JointState, "/test_rec/cmd", QoSProfile(depth=1000,
+                                                                          reliability=ReliabilityPolicy.RELIABLE))
+    rec_node = Node("recorder_1khz", context=ros_context)
+    executor.add_node(rec_node)
+    rec = TopicRecorder(rec_node, BagRecorder(tmp_path / "bag"), ["/test_rec/cmd"], discover_period_s=0.2)
+    n = 2000
+    try:
+        wait_until(lambda: pub.get_subscription_count() > 0, 10.0, what="recorder subscription")
+        msg = JointState(name=[f"j{i}" for i in range(7)])
+        t_next = time.monotonic()
+        for i in range(n):
+            msg.header.stamp.nanosec = i
+            msg.position = [float(i)] * 7
+            pub.publish(msg)
+            t_next += 1e-3
+            time.sleep(max(0.0, t_next - time.monotonic()))
+        wait_until(lambda: rec.recorder.counts.get("/test_rec/cmd", 0) >= n, 20.0, what=f"all {n} recorded")
+    finally:
+        summary = rec.stop()
+        executor.remove_node(rec_node)
+        rec_node.destroy_node()
+        talker.destroy_node()
+    assert summary["messages"]["/test_rec/cmd"] == n and summary["dropped"] == 0
+    bag = read_bag(tmp_path / "bag")
+    assert [deserialize_message(raw, JointState).header.stamp.nanosec for _, raw, _ in bag["/test_rec/cmd"]] == \
+        list(range(n))

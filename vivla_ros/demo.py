@@ -294,8 +294,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--image-size", dest="image_size", type=int, default=None,
                         help="camera size, px (default: the policy's training size; scripted 128)")
     parser.add_argument("--fps", type=float, default=None, help="camera rate and video fps (default 10; scripted 20)")
-    parser.add_argument("--mode", choices=("thread", "process"), default=None,
-                        help="nodes as child processes (default) or all in this process (default with --scripted)")
+    parser.add_argument("--mode", choices=("thread", "process", "container"), default=None,
+                        help="nodes as child processes (default), ingest + policy composed in one child process "
+                             "(container), or all in this process (thread; default with --scripted)")
     parser.add_argument("--no-bag", dest="no_bag", action="store_true", help="do not record a rosbag2")
     parser.add_argument("--device", default="cpu", help="policy device: cpu or cuda (default cpu)")
     parser.add_argument("--scripted", action="store_true",

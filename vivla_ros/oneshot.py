@@ -26,6 +26,8 @@ import numpy as np
 
 from vivla_ros import constants as C
 
+#: bring-up layouts of ``vivla demo`` (see OneShotConfig.mode)
+BRINGUP_MODES = ("process", "container", "thread")
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent.parent / "models" / "checkpoints" / "token_policy"
 
 
@@ -57,7 +59,8 @@ class OneShotConfig:
     out: str = "runs"
     #: most sim seconds the policy may drive before the run counts as failed
     timeout_s: float = 40.0
-    #: bring-up: "process" (a child process per node: real parallelism) or "thread" (one process)
+    #: bring-up: "process" (a child process per node: real parallelism), "container" (ingest + policy composed in
+    #: one child process, sim and controller one each) or "thread" (all in this process)
     mode: str = "process"
     #: camera image size (square, px) of the sim; None = the policy's training image size (from the checkpoint)
     image_size: int | None = None
@@ -84,8 +87,8 @@ class OneShotConfig:
             raise ValueError(f"--video {self.video!r} does not exist")
         if not 1.0 <= self.timeout_s <= 3600.0:
             raise ValueError(f"timeout_s must be in [1, 3600], got {self.timeout_s!r}")
-        if self.mode not in ("thread", "process"):
-            raise ValueError(f"mode must be 'thread' or 'process', got {self.mode!r}")
+        if self.mode not in BRINGUP_MODES:
+            raise ValueError(f"mode must be one of {BRINGUP_MODES}, got {self.mode!r}")
         if self.image_size is not None and not 16 <= self.image_size <= 640:
             raise ValueError(f"image_size must be in [16, 640], got {self.image_size!r}")
         if not 1.0 <= self.camera_rate <= 60.0:
@@ -152,14 +155,21 @@ def bring_up(cfg: OneShotConfig, demo: dict, log_dir: Path):
               "require_demo": True, "demo_fps": float(demo["fps"]), "action_rate_hz": float(demo["fps"])}
     specs = [NodeSpec("sim", params=sim), NodeSpec("controller", params=controller),
              NodeSpec("ingest", params=ingest), NodeSpec("policy", params=policy)]
-    return Stack(specs, mode=cfg.mode, timeout_s=cfg.startup_timeout_s, log_dir=log_dir)
+    # the helper node (run monitor, recorder discovery, demo publisher) spins on one thread: the high-rate topics
+    # are taken by the recorder's own thread, nothing here needs more
+    return Stack(specs, mode="thread" if cfg.mode == "thread" else "process", timeout_s=cfg.startup_timeout_s,
+                 log_dir=log_dir, num_threads=1 if cfg.mode != "thread" else 8,
+                 compose=("ingest", "policy") if cfg.mode == "container" else ())
 
 
 # ------------------------------------------------------------------------------------------ 3. monitoring
 class RunMonitor:
     """Everything the run folder shows, collected from the topics (callbacks only append under a lock)."""
 
-    def __init__(self, node, max_frames: int = 20000):
+    def __init__(self, node, max_frames: int = 20000, recorder=None):
+        """``recorder``: a ``TopicRecorder`` of the run; the 250 Hz joint states and the 1 kHz commands are then
+        read from its take thread (``add_tap``) instead of by subscriptions of their own on ``node``'s executor,
+        which cost ~1-2 ms of Python per message here and slowed the lockstep sim down."""
         from rclpy.qos import qos_profile_sensor_data
         from sensor_msgs.msg import Image, JointState
         from std_msgs.msg import Bool, String
@@ -170,6 +180,15 @@ class RunMonitor:
         self._lock = threading.Lock()
         self.max_frames = max_frames
         self.frames: list[np.ndarray] = []
+        self.frame_times: list[float] = []  # sim time of each frame (its stamp)
+        #: what the video draws (vivla_ros.run_video.RobotOverlay): objects, ee chunks, stages, refusals over time
+        self.objects: list = []
+        self.ee_chunks: list = []
+        self.stages: list = []
+        self.refusal_times: list = []
+        self.camera_k: tuple | None = None  # (K 3x3 row-major, width, height) of the agentview camera
+        self.camera_pose = None  # 4x4 optical frame in panda_link0
+        self.flow_json: str | None = None  # the ingest node's SemanticFlow of the demo
         self.measured: list[tuple[float, np.ndarray]] = []  # (sim t, q[7]) at the joint-state rate
         self.commanded: list[tuple[float, np.ndarray]] = []  # (cycle time stamped by the controller, q[7]), every 10th
         self.chunks: list[float] = []  # arrival sim time of each chunk
@@ -190,8 +209,14 @@ class RunMonitor:
         self.stage: dict = {}
         self._n_cmd = 0
         node.create_subscription(Image, C.TOPIC_AGENTVIEW_IMAGE, self._on_image, qos_profile_sensor_data)
-        node.create_subscription(JointState, C.TOPIC_JOINT_STATES, self._on_js, qos_profile_sensor_data)
-        node.create_subscription(JointState, C.TOPIC_JOINT_COMMAND, self._on_cmd, 1000)
+        if recorder is not None:
+            from rclpy.serialization import deserialize_message
+
+            recorder.add_tap(C.TOPIC_JOINT_STATES, lambda data, _t: self._on_js(deserialize_message(data, JointState)))
+            recorder.add_tap(C.TOPIC_JOINT_COMMAND, lambda data, _t: self._on_cmd(data, raw=JointState))
+        else:
+            node.create_subscription(JointState, C.TOPIC_JOINT_STATES, self._on_js, qos_profile_sensor_data)
+            node.create_subscription(JointState, C.TOPIC_JOINT_COMMAND, self._on_cmd, 1000)
         node.create_subscription(JointTrajectory, C.TOPIC_ACTION_CHUNK, self._on_chunk, 10)
         node.create_subscription(Bool, C.TOPIC_TASK_SUCCESS, self._on_success, LATCHED_QOS)
         node.create_subscription(String, C.TOPIC_ARM_ERROR, self._on_error, LATCHED_QOS)
@@ -206,6 +231,48 @@ class RunMonitor:
 
         node.create_subscription(String, C.TOPIC_PLAN, self._on_plan, LATCHED)
         node.create_subscription(String, C.TOPIC_TASK_STAGE, self._on_stage, LATCHED_QOS)
+        from geometry_msgs.msg import PoseStamped
+        from nav_msgs.msg import Path as PathMsg
+        from sensor_msgs.msg import CameraInfo
+        from visualization_msgs.msg import MarkerArray
+
+        from vivla_ros.nodes.ingest_node import PROCESSED_QOS
+
+        node.create_subscription(CameraInfo, C.TOPIC_AGENTVIEW_INFO, self._on_camera_info, qos_profile_sensor_data)
+        node.create_subscription(PoseStamped, C.TOPIC_AGENTVIEW_POSE, self._on_camera_pose, LATCHED_QOS)
+        node.create_subscription(MarkerArray, C.TOPIC_OBJECTS, self._on_objects, 10)
+        node.create_subscription(PathMsg, C.TOPIC_EE_CHUNK, self._on_ee_chunk, 10)
+        node.create_subscription(String, C.TOPIC_DEMO_FLOW, self._on_flow, PROCESSED_QOS)
+
+    def _on_camera_info(self, msg) -> None:
+        if self.camera_k is None and msg.width > 0 and msg.height > 0:
+            self.camera_k = (list(msg.k), int(msg.width), int(msg.height))
+
+    def _on_camera_pose(self, msg) -> None:
+        from models.perception.camera import pose_to_matrix
+
+        p, q = msg.pose.position, msg.pose.orientation
+        try:
+            self.camera_pose = pose_to_matrix((p.x, p.y, p.z), (q.w, q.x, q.y, q.z))
+        except ValueError:
+            pass
+
+    def _on_objects(self, msg) -> None:
+        labels = {m.id: m.text for m in msg.markers if m.ns == "labels"}
+        objs = [((m.pose.position.x, m.pose.position.y, m.pose.position.z), (m.color.r, m.color.g, m.color.b),
+                 labels.get(m.id, str(m.id)).split(" ")[0], m.ns == "objects")
+                for m in msg.markers if m.ns in ("objects", "targets")]
+        with self._lock:
+            self.objects.append((self.sim_time, objs))
+
+    def _on_ee_chunk(self, msg) -> None:
+        pts = np.array([[ps.pose.position.x, ps.pose.position.y, ps.pose.position.z] for ps in msg.poses])
+        with self._lock:
+            self.ee_chunks.append((self.sim_time, pts))
+
+    def _on_flow(self, msg) -> None:
+        with self._lock:
+            self.flow_json = msg.data
 
     def _on_stage(self, msg) -> None:
         try:
@@ -215,6 +282,7 @@ class RunMonitor:
         if isinstance(stage, dict):
             with self._lock:
                 self.stage = stage
+                self.stages.append((self.sim_time, stage))
 
     def _on_controller_status(self, msg) -> None:
         try:
@@ -231,6 +299,7 @@ class RunMonitor:
                 key = reason.split(": ", 1)[-1].split(" (")[0][:120]
                 self.refusals[key] = self.refusals.get(key, 0) + n - self.refused
                 self.refused = n
+                self.refusal_times.append((self.sim_time, key))
 
     def _on_plan(self, msg) -> None:
         with self._lock:
@@ -246,6 +315,7 @@ class RunMonitor:
         with self._lock:
             if len(self.frames) < self.max_frames:
                 self.frames.append(img)
+                self.frame_times.append(msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec)
 
     def _on_js(self, msg) -> None:
         pos = dict(zip(msg.name, msg.position))
@@ -258,9 +328,15 @@ class RunMonitor:
             self.sim_time = t
             self.measured.append((t, q))
 
-    def _on_cmd(self, msg) -> None:
+    def _on_cmd(self, msg, raw=None) -> None:
         self._n_cmd += 1
-        if self._n_cmd % 10 or len(msg.position) != 7:
+        if self._n_cmd % 10:
+            return
+        if raw is not None:  # CDR bytes from the recorder's tap: only every 10th is decoded
+            from rclpy.serialization import deserialize_message
+
+            msg = deserialize_message(msg, raw)
+        if len(msg.position) != 7:
             return
         t = msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec  # the 1 kHz cycle the command is for
         with self._lock:
@@ -291,26 +367,15 @@ class RunMonitor:
 
     def snapshot(self) -> dict:
         with self._lock:
-            return {"frames": list(self.frames), "measured": list(self.measured), "commanded": list(self.commanded),
-                    "chunks": list(self.chunks), "errors": list(self.errors)}
+            return {"frames": list(self.frames), "frame_times": list(self.frame_times),
+                    "measured": list(self.measured), "commanded": list(self.commanded),
+                    "chunks": list(self.chunks), "errors": list(self.errors), "objects": list(self.objects),
+                    "ee_chunks": list(self.ee_chunks), "stages": list(self.stages),
+                    "refusal_times": list(self.refusal_times), "camera_k": self.camera_k,
+                    "camera_pose": self.camera_pose, "flow_json": self.flow_json, "plan": self.plan}
 
 
 # ------------------------------------------------------------------------------------------ 6. outputs
-def side_by_side(demo: list[np.ndarray], robot: list[np.ndarray], fps: float, demo_fps: float) -> list[np.ndarray]:
-    """Frames [H, 2W, 3]: the demo (played at its own rate, then held on its last frame) | the robot."""
-    import cv2
-
-    if not robot:
-        return []
-    h, w = robot[0].shape[:2]
-    out = []
-    for i, frame in enumerate(robot):
-        k = min(int(i * demo_fps / fps), len(demo) - 1) if demo else -1
-        left = cv2.resize(demo[k], (w, h), interpolation=cv2.INTER_NEAREST) if k >= 0 else np.zeros_like(frame)
-        out.append(np.concatenate([left, frame], axis=1))
-    return out
-
-
 def plot_joints(path: Path, measured, commanded, chunks, t0: float, title: str) -> None:
     import matplotlib
 
@@ -340,18 +405,46 @@ def plot_joints(path: Path, measured, commanded, chunks, t0: float, title: str) 
 
 def write_run_folder(run_dir: Path, demo_frames: list[np.ndarray], snap: dict, summary: dict, fps: float,
                      demo_fps: float, t0: float) -> None:
-    frames = side_by_side(demo_frames, snap["frames"], fps, demo_fps)
-    if frames:
-        import imageio.v2 as imageio
+    """``side_by_side.mp4`` (demo with its semantic flow | robot with what the policy saw and did), ``joints.png``,
+    ``top_view.png`` and ``summary.json`` (see ``vivla_ros.run_video``); after the run, off the hot path."""
+    from vivla_ros import run_video
+    from vivla_ros.core.safety import SafetyConfig
 
-        with imageio.get_writer(run_dir / "side_by_side.mp4", fps=fps, codec="libx264", macro_block_size=1,
-                                ffmpeg_log_level="error") as writer:
-            for f in frames:
-                writer.append_data(f)
+    t_write = time.monotonic()
+    flow = None
+    if snap.get("flow_json"):
+        from models.perception.flow import SemanticFlow
+
+        try:
+            flow = SemanticFlow.from_json(snap["flow_json"])
+        except (ValueError, KeyError, TypeError):
+            flow = None
+    camera = None
+    if snap.get("camera_k") and snap.get("camera_pose") is not None:
+        from models.perception.camera import PinholeCamera
+
+        k, w, h = snap["camera_k"]
+        camera = PinholeCamera.from_k(k, w, h, snap["camera_pose"])
+    overlay = run_video.RobotOverlay(camera=camera, objects=snap.get("objects", []),
+                                     ee_chunks=snap.get("ee_chunks", []), stages=snap.get("stages", []),
+                                     refusals=snap.get("refusal_times", []), plan=snap.get("plan", ""))
+    masks = run_video.demo_masks(demo_frames) if snap["frames"] else []
+    frames = run_video.side_by_side(demo_frames, snap["frames"], snap.get("frame_times", []), fps, demo_fps, t0,
+                                    flow=flow, masks=masks, overlay=overlay)
+    if frames:
+        run_video.write_mp4(run_dir / "side_by_side.mp4", frames, fps)
         summary["video"] = str(run_dir / "side_by_side.mp4")
+        summary["video_size"] = [int(frames[0].shape[1]), int(frames[0].shape[0])]
     plot_joints(run_dir / "joints.png", snap["measured"], snap["commanded"], snap["chunks"], t0,
                 f"{summary['task']}: success={summary['success']}")
     summary["plot"] = str(run_dir / "joints.png")
+    sc = SafetyConfig()
+    run_video.plot_top_view(run_dir / "top_view.png", snap["measured"], snap.get("objects", []), snap["chunks"], t0,
+                            f"{summary['task']}: success={summary['success']}",
+                            workspace=((sc.workspace_min[0], sc.workspace_min[1]),
+                                       (sc.workspace_max[0], sc.workspace_max[1])))
+    summary["top_view"] = str(run_dir / "top_view.png")
+    summary.setdefault("timing", {})["outputs_wall_s"] = round(time.monotonic() - t_write, 3)
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
 
 
@@ -386,12 +479,13 @@ def run_oneshot(cfg: OneShotConfig, progress=print) -> dict:
     progress(f"[vivla demo] demo video: {what}, {len(frames)} frames")
     recorder = None
     with bring_up(cfg, demo_settings, run_dir / "logs") as stack:
+        wall_up = time.monotonic()
         node = stack.node
-        mon = RunMonitor(node)
         if cfg.record_bag:
             from vivla_ros.record import BagRecorder, TopicRecorder
 
             recorder = TopicRecorder(node, BagRecorder(run_dir / "bag"))
+        mon = RunMonitor(node, recorder=recorder)
         if cfg.instruction:
             from std_msgs.msg import String
 
@@ -407,6 +501,7 @@ def run_oneshot(cfg: OneShotConfig, progress=print) -> dict:
         if result is None or result.get("event") != "published":
             raise RuntimeError(f"the ingest node did not publish the demo: {result}")
         t0 = mon.sim_time
+        wall_accepted = time.monotonic()
         progress(f"[vivla demo] demo accepted ({result.get('n_output_frames', '?')} frames); the policy drives "
                  f"for at most {cfg.timeout_s:g} sim s")
         wall_deadline = time.monotonic() + 20.0 * cfg.timeout_s + 60.0
@@ -418,6 +513,7 @@ def run_oneshot(cfg: OneShotConfig, progress=print) -> dict:
                 last_print = mon.sim_time
                 progress(f"[vivla demo]   sim t={mon.sim_time - t0:5.1f} s, {len(mon.chunks)} chunks")
             time.sleep(0.05)
+        wall_end = time.monotonic()
         snap = mon.snapshot()
         bag = recorder.stop() if recorder is not None else None
         sim_s = mon.sim_time - t0
@@ -435,6 +531,13 @@ def run_oneshot(cfg: OneShotConfig, progress=print) -> dict:
             "time_to_first_chunk_s": first_chunk_delay(snap["chunks"], t0),
             "stage": stage_reached(mon.stage),
             "timed_out": not mon.success and not mon.errors and sim_s >= cfg.timeout_s,
+            # wall seconds per phase; *_over_sim: wall time per sim second (lockstep: a busy CPU slows the world)
+            "timing": {"bring_up_wall_s": round(wall_up - wall0, 3),
+                       "demo_wall_s": round(wall_accepted - wall_up, 3),
+                       "driving_wall_s": round(wall_end - wall_accepted, 3), "driving_sim_s": round(sim_s, 3),
+                       "driving_wall_over_sim": round((wall_end - wall_accepted) / sim_s, 3) if sim_s > 0 else None,
+                       "sim_total_s": round(mon.sim_time, 3),
+                       "wall_over_sim": round((wall_end - wall_up) / mon.sim_time, 3) if mon.sim_time > 0 else None},
         }
     write_run_folder(run_dir, [f for f, _ in frames], snap, summary, cfg.camera_rate, demo_settings["fps"], t0)
     return summary

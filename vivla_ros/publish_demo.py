@@ -76,9 +76,18 @@ class DemoPublisher:
         return False
 
     def _acked(self, pub, timeout_s: float) -> bool:
+        """True once every subscriber acknowledged what ``pub`` sent, within ``timeout_s``. Polled: rclpy's
+        ``wait_for_all_acked`` holds the GIL while it blocks, which froze every other thread of this process (the
+        run's recorder lost 3.5 s of every topic while the ingest node was busy acknowledging)."""
         from rclpy.duration import Duration
 
-        return bool(pub.wait_for_all_acked(Duration(seconds=float(timeout_s))))
+        deadline = time.monotonic() + float(timeout_s)
+        while True:
+            if pub.wait_for_all_acked(Duration(seconds=0)):
+                return True
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.005)
 
     def send_control(self, cmd: str, timeout_s: float = 5.0) -> bool:
         self.control.publish(self._String(data=cmd))

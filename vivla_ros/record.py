@@ -11,8 +11,11 @@ Two reusable parts (``vivla demo`` uses them for its run folder):
   ``max_bytes`` bound) stops the recording with ``error`` set and a clear message; later writes are ignored
   and nothing is raised into the caller's callbacks.
 * ``TopicRecorder(node, recorder, topics)``: raw (already serialised CDR) subscriptions on an rclpy node, QoS
-  matched to the publishers (reliable / transient local when every publisher is), a bounded queue (oldest
-  dropped and counted) and a writer thread, so a slow disk never blocks the executor.
+  matched to the publishers (reliable / transient local when every publisher is), taken by a thread of its own
+  instead of the node's executor, a bounded queue (oldest dropped and counted) and a writer thread, so a slow
+  disk never blocks anything. Through an executor, each message cost ~1-2 ms of Python here: the 1 kHz command
+  stream overflowed the DDS queues and 9 of 10 commands never reached the bag (a ``vivla demo`` bag held 1209
+  of ~12,600), uncounted.
 """
 
 from __future__ import annotations
@@ -173,7 +176,9 @@ class TopicRecorder:
     """Raw subscriptions on ``node`` feeding a ``BagRecorder`` (see the module docstring).
 
     ``topics``: names to record (those not yet published are picked up when they appear); None: every topic
-    except ``IGNORED_TOPICS``. Discovery runs every ``discover_period_s`` on a timer of ``node``.
+    except ``IGNORED_TOPICS``. Discovery runs every ``discover_period_s`` on a timer of ``node``; the messages are
+    taken by the ``vivla-record-take`` thread (the subscriptions are not in any executor's wait set), stamped with
+    ``node``'s clock when taken.
     """
 
     def __init__(self, node, recorder: BagRecorder, topics: Iterable[str] | None = None, *,
@@ -188,11 +193,16 @@ class TopicRecorder:
         self._queue: collections.deque = collections.deque(maxlen=int(queue_size))
         self._cond = threading.Condition()
         self.dropped = 0
+        self.tap_errors = 0
         self._stop = threading.Event()
         self._reported = False
         self._group = MutuallyExclusiveCallbackGroup()
+        self._subs_lock = threading.Lock()
+        self._taps: dict[str, list] = {}  # topic -> [fn(cdr bytes, t_ns)], called on the take thread
         self._thread = threading.Thread(target=self._write_loop, name="vivla-record-writer", daemon=True)
         self._thread.start()
+        self._taker = threading.Thread(target=self._take_loop, name="vivla-record-take", daemon=True)
+        self._taker.start()
         self.discover()
         self._timer = node.create_timer(discover_period_s, self.discover, callback_group=self._group)
 
@@ -229,17 +239,59 @@ class TopicRecorder:
             if cls is None or not self.recorder.add_topic(topic, types[0]):
                 self.recorder.skipped.setdefault(topic, f"type {types[0]} cannot be imported")
                 continue
-            self._subs[topic] = self.node.create_subscription(
+            sub = self.node.create_subscription(
                 cls, topic, lambda data, t=topic: self._on_message(t, data), self._qos_for(topic),
                 callback_group=self._group, raw=True)
+            # taken by the take thread: out of every executor's wait set (its QoS events too)
+            self.node._subscriptions.remove(sub)
+            for handler in sub.event_handlers:
+                self.node.remove_waitable(handler)
+            with self._subs_lock:
+                self._subs[topic] = sub
 
-    def _on_message(self, topic: str, data: bytes) -> None:
-        t_ns = self.node.get_clock().now().nanoseconds
+    def _on_message(self, topic: str, data: bytes, t_ns: int | None = None) -> None:
+        t_ns = self.node.get_clock().now().nanoseconds if t_ns is None else t_ns
         with self._cond:
             if len(self._queue) == self._queue.maxlen:
                 self.dropped += 1  # deque drops the oldest
             self._queue.append((topic, t_ns, data))
             self._cond.notify()
+
+    def add_tap(self, topic: str, fn) -> None:
+        """Also hand every message of ``topic`` (raw CDR bytes, the take time in ns) to ``fn``, on the take thread:
+        a reader of a high-rate topic then costs no subscription and no executor callback of its own. ``fn`` must
+        be quick; an exception in it is counted in ``tap_errors``, never raised."""
+        self._taps.setdefault(topic, []).append(fn)
+
+    def _tap(self, topic: str, data: bytes, t_ns: int) -> None:
+        for fn in self._taps.get(topic, ()):
+            try:
+                fn(data, t_ns)
+            except Exception:  # noqa: BLE001 - a reader's bug must not stop the recording
+                self.tap_errors += 1
+
+    def _take_loop(self) -> None:
+        """Take every raw message DDS holds for each subscription, in turn; sleep 1 ms when there is none."""
+        while not self._stop.is_set():
+            with self._subs_lock:
+                subs = list(self._subs.items())
+            taken = 0
+            for topic, sub in subs:
+                for _ in range(500):  # bounded per round, so one busy topic cannot starve the others
+                    try:
+                        with sub.handle:
+                            got = sub.handle.take_message(sub.msg_type, True)
+                    except Exception:  # noqa: BLE001 - destroyed at shutdown
+                        break
+                    if got is None:
+                        break
+                    t_ns = self.node.get_clock().now().nanoseconds
+                    self._on_message(topic, got[0], t_ns)
+                    if topic in self._taps:
+                        self._tap(topic, got[0], t_ns)
+                    taken += 1
+            if not taken:
+                time.sleep(0.001)
 
     def _write_loop(self) -> None:
         while True:
@@ -264,12 +316,18 @@ class TopicRecorder:
             self.node.destroy_timer(self._timer)
         except Exception:
             pass
-        for sub in list(self._subs.values()):
+        self._taker.join(timeout=5.0)
+        with self._subs_lock:
+            subs = list(self._subs.values())
+            self._subs.clear()
+        for sub in subs:
             try:
+                self.node._subscriptions.append(sub)  # back in the node's list, so that it is destroyed properly
+                for handler in sub.event_handlers:
+                    self.node.add_waitable(handler)
                 self.node.destroy_subscription(sub)
             except Exception:
                 pass
-        self._subs.clear()
         with self._cond:
             self._cond.notify_all()
         self._thread.join(timeout=10.0)
