@@ -293,6 +293,10 @@ class SimNode(Node):
         try:
             if what == "reset":
                 task, seed = self._params["task"], int(self._params["seed"])
+                # the commands DDS still holds belong to the stream before the reset (from where the arm was): a
+                # reset arm takes the next command as the first of a new motion, so none of them may reach it
+                while self._poll_commands():
+                    self._commands.clear()
                 self.sim.reset(task, seed)
                 self._commands.clear()
                 self._gripper = None
@@ -384,6 +388,8 @@ class SimNode(Node):
                     now = time.monotonic()
                     if now - last_idle_pub > 0.1:  # keep late subscribers fed while waiting for commands
                         self._publish_joint_states()
+                        if int(p["clock_period_steps"]):  # the time too: after a reset, the controller learns of
+                            self.pub_clock.publish(Clock(clock=_stamp(self.sim.time)))  # it from the clock only
                         self._publish_status(self.sim.time)
                         last_idle_pub = now
                     if not self._commands:

@@ -99,3 +99,58 @@ def test_vivla_node_container_refuses_a_bad_node_list(capsys):
 
     assert main(["node", "container", "sim,teleporter"]) == 2
     assert "teleporter" in capsys.readouterr().err
+
+
+def test_sim_reset_with_the_controller_streaming_restarts_at_the_reset_pose_without_an_arm_error():
+    """/sim/reset while the arm is away from home (lockstep, sim time): the commands still queued from before the
+    reset never reach the reset arm, and the controller restarts its stream at rest from the reset pose."""
+    import time
+
+    import numpy as np
+    from geometry_msgs.msg import PoseStamped
+    from rclpy.qos import qos_profile_sensor_data
+    from std_msgs.msg import String
+
+    from sim_bridge.node import LATCHED_QOS
+
+    specs = [NodeSpec("sim", params={**SIM_PARAMS, "lockstep": True, "camera_rate": 0.0}),
+             NodeSpec("controller", params={"use_sim_time": True})]
+    with Stack(specs, mode="process", timeout_s=90.0, num_threads=1) as stack:
+        errors: list[str] = []
+        stack.node.create_subscription(String, C.TOPIC_ARM_ERROR, lambda m: m.data and errors.append(m.data),
+                                       LATCHED_QOS)
+        target = stack.node.create_publisher(PoseStamped, C.TOPIC_TARGET_POSE, 10)
+        home = np.array(C.Q_HOME)
+
+        def q_now():
+            msg = stack.wait_for_message(C.TOPIC_JOINT_STATES, JointState, timeout_s=20.0, qos=qos_profile_sensor_data)
+            return np.array(msg.position[:7])
+
+        pose = PoseStamped()
+        pose.header.frame_id = C.BASE_FRAME
+        pose.pose.position.x, pose.pose.position.y, pose.pose.position.z = 0.45, 0.25, 0.35
+        pose.pose.orientation.x, pose.pose.orientation.w = 1.0, 0.0  # fingers down
+        deadline = time.monotonic() + 60.0
+        while np.abs(q_now() - home).max() < 0.2:  # move the arm well away from the reset pose
+            assert time.monotonic() < deadline, "the arm never moved to the target pose"
+            target.publish(pose)
+            time.sleep(0.5)
+        assert not errors, errors
+        r = stack.call(Trigger, C.SERVICE_SIM_RESET, timeout_s=20.0)
+        assert r.success, r.message
+        deadline = time.monotonic() + 30.0
+        while np.abs(q_now() - home).max() > 0.02:
+            assert time.monotonic() < deadline, "the arm did not come back to the reset pose"
+            time.sleep(0.2)
+        t_reset = stack.wait_for_message(C.TOPIC_JOINT_STATES, JointState, timeout_s=20.0,
+                                         qos=qos_profile_sensor_data).header.stamp
+        deadline = time.monotonic() + 30.0  # the stream runs again: sim time advances past 1 s after the reset
+        while True:
+            st = stack.wait_for_message(C.TOPIC_JOINT_STATES, JointState, timeout_s=20.0,
+                                        qos=qos_profile_sensor_data).header.stamp
+            if st.sec + 1e-9 * st.nanosec > t_reset.sec + 1e-9 * t_reset.nanosec + 1.0:
+                break
+            assert time.monotonic() < deadline, "the command stream did not resume after the reset"
+            time.sleep(0.1)
+        time.sleep(0.5)
+        assert not errors, f"the reset arm refused the controller's stream: {errors}"

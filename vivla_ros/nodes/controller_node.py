@@ -304,6 +304,10 @@ class ControllerNode(LifecycleNode):
                     if time.monotonic() - back_since > 0.2:
                         self._reanchor(f"clock jumped back from {t_next * 1e-9:.3f} s to {now * 1e-9:.3f} s")
                         t_next = now
+                        # a clock that went back is a restarted robot (a sim reset): it now stands where its
+                        # reset put it and takes the next command as the start of a motion, so the stream
+                        # pauses until a joint state says where that is and restarts at rest from there
+                        self._state_lost = True
                     else:  # a one-off glitch of the clock: wait for it
                         time.sleep(2e-4)
                         continue

@@ -1,0 +1,309 @@
+"""``vivla bench soak --minutes 30 --json``: the main job in a loop, with hostile messages mixed in; flat memory?
+
+The stack of ``vivla demo`` (sim in lockstep, controller, ingest, policy as child processes) stays up for the whole
+run. Each episode: set the sim's task and layout seed (parameters), ``/sim/reset``, publish a demo of that task on
+``/demo/video`` as an operator would, let the policy drive until ``/sim/task_success`` or ``--episode-timeout``
+sim seconds. Every other episode is *hostile*: malformed messages (``vivla_ros.bench.hostile``) on the topics the
+stack reads, ``--hostile-rate`` a second, while it drives.
+
+Reported (JSON):
+
+* ``rss_mb``: each node's resident memory (psutil) every ``--sample-s`` wall seconds; ``rss_growth_mb``: per node,
+  the last sample minus the first one of the final ``--window-min`` minutes (default 20, or the last two thirds of
+  a shorter run): target at most 5 MB;
+* ``episodes``, ``successes``; ``chunks_refereed`` (chunks the controller accepted or refused), ``commands_observed``
+  and ``limit_violations`` (arm errors, plus observed commands outside the joint limits): target 0;
+* ``missed_cycles``: gaps in the controller's 1 kHz cycle sequence (the stamps of ``/franka/joint_command``, a
+  1 ms grid of sim time) seen by an independent subscriber (a raw subscription taken on a thread of its own, no
+  executor), for clean and hostile episodes apart: ``missed / (observed + missed)``, target at most 0.1%. A stamp
+  that goes back (a reset) or leaps more than a second starts a new sequence (``restarts``), not a gap.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import threading
+import time
+
+import numpy as np
+
+from vivla_ros import constants as C
+
+#: where malformed messages go during hostile episodes (not /joint_states: its readable families carry the true arm
+#: position, which the soak does not follow at 250 Hz; ``vivla bench reliability`` covers that topic)
+HOSTILE_SOAK_TOPICS = (C.TOPIC_ACTION_CHUNK, C.TOPIC_AGENTVIEW_IMAGE, C.TOPIC_AGENTVIEW_DEPTH, C.TOPIC_AGENTVIEW_INFO,
+                       C.TOPIC_INSTRUCTION, C.TOPIC_DEMO_VIDEO_COMPRESSED, C.TOPIC_GRIPPER_COMMAND)
+NODES = ("sim", "controller", "ingest", "policy")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--json", action="store_true", help="print only the JSON object")
+    p.add_argument("--minutes", type=float, default=30.0, help="wall minutes of the soak (default 30)")
+    p.add_argument("--window-min", dest="window_min", type=float, default=20.0,
+                   help="memory growth is measured over the last this many minutes (default 20)")
+    p.add_argument("--episode-timeout", dest="episode_timeout", type=float, default=20.0,
+                   help="sim seconds an episode may drive (default 20)")
+    p.add_argument("--hostile-rate", dest="hostile_rate", type=float, default=20.0,
+                   help="malformed messages a second during hostile episodes (default 20)")
+    p.add_argument("--sample-s", dest="sample_s", type=float, default=10.0, help="RSS sampling period, wall s")
+    p.add_argument("--tasks", default="touch_green_then_red,touch_red,push_red_to_blue",
+                   help="comma-separated tasks the episodes cycle through")
+    p.add_argument("--seed", type=int, default=0, help="hostile messages and layouts")
+
+
+class CycleWatch:
+    """The independent subscriber of ``/franka/joint_command``: a raw subscription out of every executor's wait set,
+    taken on its own thread; counts cycles, gaps and out-of-limit commands per mode ("clean" / "hostile")."""
+
+    def __init__(self, node):
+        from rclpy.qos import QoSProfile, ReliabilityPolicy
+        from sensor_msgs.msg import JointState
+
+        self._type = JointState
+        self.sub = node.create_subscription(JointState, C.TOPIC_JOINT_COMMAND, lambda _m: None,
+                                            QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE), raw=True)
+        node._subscriptions.remove(self.sub)
+        for handler in self.sub.event_handlers:
+            node.remove_waitable(handler)
+        self._node = node
+        self.q_min, self.q_max = np.asarray(C.Q_MIN), np.asarray(C.Q_MAX)
+        self.mode = "clean"
+        self.stats = {m: {"observed": 0, "missed": 0, "gaps": 0, "restarts": 0} for m in ("clean", "hostile")}
+        self.out_of_limits = 0
+        self.last_stamp_ns: int | None = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name="vivla-soak-watch", daemon=True)
+        self._thread.start()
+
+    def _loop(self) -> None:
+        from rclpy.serialization import deserialize_message
+
+        dt = 1_000_000
+        while not self._stop.is_set():
+            n = 0
+            while n < 2000:
+                try:
+                    with self.sub.handle:
+                        got = self.sub.handle.take_message(self._type, True)
+                except Exception:  # noqa: BLE001 - destroyed at shutdown
+                    return
+                if got is None:
+                    break
+                n += 1
+                msg = deserialize_message(got[0], self._type)
+                t = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+                st = self.stats[self.mode]
+                st["observed"] += 1
+                if len(msg.position) == 7 and (np.any(np.asarray(msg.position) < self.q_min - 1e-6)
+                                               or np.any(np.asarray(msg.position) > self.q_max + 1e-6)):
+                    self.out_of_limits += 1
+                prev, self.last_stamp_ns = self.last_stamp_ns, t
+                if prev is None:
+                    continue
+                d = t - prev
+                if d <= 0 or d > 1_000_000_000:
+                    st["restarts"] += 1
+                elif d > dt:
+                    st["gaps"] += 1
+                    st["missed"] += int(round(d / dt)) - 1
+            if not n:
+                time.sleep(0.002)
+
+    @property
+    def sim_time(self) -> float:
+        return (self.last_stamp_ns or 0) * 1e-9
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5.0)
+        self._node._subscriptions.append(self.sub)
+        for handler in self.sub.event_handlers:
+            self._node.add_waitable(handler)
+
+
+def _set_param(node, node_name: str, name: str, value, timeout_s: float = 10.0) -> bool:
+    from rcl_interfaces.srv import SetParameters
+    from rclpy.parameter import Parameter
+
+    client = node.create_client(SetParameters, f"/{node_name}/set_parameters")
+    try:
+        if not client.wait_for_service(timeout_sec=timeout_s):
+            return False
+        fut = client.call_async(SetParameters.Request(parameters=[Parameter(name, value=value).to_parameter_msg()]))
+        ev = threading.Event()
+        fut.add_done_callback(lambda _f: ev.set())
+        if not ev.wait(timeout_s):
+            return False
+        res = fut.result()
+        return bool(res and res.results and res.results[0].successful)
+    finally:
+        node.destroy_client(client)
+
+
+def _rss_mb(pid: int) -> float | None:
+    import psutil
+
+    try:
+        return psutil.Process(pid).memory_info().rss / 2**20
+    except psutil.Error:
+        return None
+
+
+def growth(samples: list[tuple[float, float]], window_min: float, minutes: float) -> float | None:
+    """Last sample minus the first one of the final ``window_min`` minutes (or of the last 2/3 of a shorter run)."""
+    if len(samples) < 2:
+        return None
+    span = window_min if minutes >= window_min + 1e-9 else minutes * 2 / 3
+    start = samples[-1][0] - span
+    inside = [mb for t, mb in samples if t >= start - 1e-9]
+    return round(inside[-1] - inside[0], 2) if len(inside) >= 2 else None
+
+
+def run(args) -> dict:
+    from std_msgs.msg import Bool, String
+    from std_srvs.srv import Trigger
+
+    from sim_bridge.node import LATCHED_QOS, SERVICE_SIM_CLEAR_ERROR
+    from sim_bridge.tasks import get_task
+    from vivla_ros.bench import hostile
+    from vivla_ros.nodes.controller_node import STATUS_QOS
+    from vivla_ros.nodes.policy_node import LATCHED
+    from vivla_ros.oneshot import OneShotConfig, bring_up, expert_video, policy_demo_settings
+    from vivla_ros.publish_demo import DemoPublisher
+
+    if not args.minutes > 0:
+        raise ValueError(f"--minutes must be > 0, got {args.minutes!r}")
+    tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
+    for t in tasks:
+        get_task(t)  # ValueError quoting an unknown task
+    cfg = OneShotConfig(task=tasks[0], record_bag=False)
+    settings = policy_demo_settings(cfg.checkpoint_dir)
+    cfg = OneShotConfig(task=tasks[0], record_bag=False, image_size=settings["image_size"])
+    rng = np.random.default_rng(args.seed)
+    demos = {}  # (task, seed) -> frames; a few layouts per task, rendered once
+    layouts = [(task, s) for s in range(2) for task in tasks]
+    for task, s in layouts:
+        demos[(task, s)] = expert_video(OneShotConfig(task=task, seed=args.seed + s, record_bag=False),
+                                        max(cfg.image_size, 128))[0]
+    t_start = time.monotonic()
+    deadline = t_start + 60.0 * args.minutes
+    rss: dict[str, list] = {n: [] for n in NODES}
+    episodes: list[dict] = []
+    hostile_sent = 0
+    with tempfile.TemporaryDirectory() as logs, bring_up(cfg, settings, logs) as stack:
+        node = stack.node
+        watch = CycleWatch(node)
+        state = {"success": False, "errors": [], "ctl": {}}
+        node.create_subscription(Bool, C.TOPIC_TASK_SUCCESS,
+                                 lambda m: state.__setitem__("success", bool(m.data)), LATCHED_QOS)
+        node.create_subscription(String, C.TOPIC_ARM_ERROR,
+                                 lambda m: m.data and m.data not in state["errors"] and state["errors"].append(m.data),
+                                 LATCHED_QOS)
+
+        def on_status(m):
+            try:
+                state["ctl"] = json.loads(m.data).get("stats", {})
+            except ValueError:
+                pass
+
+        node.create_subscription(String, C.TOPIC_CONTROLLER_STATUS, on_status, STATUS_QOS)
+        instruction = node.create_publisher(String, C.TOPIC_INSTRUCTION, LATCHED)
+        pubs = {topic: hostile.make_publisher(node, topic) for topic in HOSTILE_SOAK_TOPICS}
+        demo_pub = DemoPublisher(node)
+        if not demo_pub.wait_for_subscribers(30.0):
+            raise RuntimeError("the ingest node's /demo/video subscription did not appear within 30 s")
+        next_sample = time.monotonic()
+
+        def sample() -> None:
+            nonlocal next_sample
+            if time.monotonic() < next_sample:
+                return
+            next_sample += args.sample_s
+            t_min = (time.monotonic() - t_start) / 60.0
+            for n in NODES:
+                mb = _rss_mb(stack.processes[n].pid)
+                if mb is not None:
+                    rss[n].append((round(t_min, 3), round(mb, 2)))
+
+        k = 0
+        while time.monotonic() < deadline:
+            task, s = layouts[k % len(layouts)]
+            mode = "hostile" if k % 2 else "clean"
+            k += 1
+            ep = {"episode": k, "task": task, "seed": args.seed + s, "mode": mode}
+            ok = _set_param(node, C.NODE_SIM, "task", task) and _set_param(node, C.NODE_SIM, "seed", args.seed + s)
+            reset = stack.call(Trigger, C.SERVICE_SIM_RESET, timeout_s=30.0)
+            if not ok or not reset.success:
+                ep["error"] = f"reset failed: {reset.message}"
+                episodes.append(ep)
+                continue
+            state["success"] = False
+            watch.mode = "clean"
+            instruction.publish(String(data=""))  # the demo alone tells the task
+            demo_pub.publish_frames(demos[(task, s)], speed=4.0)
+            result = demo_pub.wait_result(120.0)
+            if not result or result.get("event") != "published":
+                ep["error"] = f"demo not accepted: {result}"
+                episodes.append(ep)
+                continue
+            watch.mode = mode
+            t0 = watch.sim_time
+            errors0 = len(state["errors"])
+            next_hostile = time.monotonic()
+            while time.monotonic() < deadline + 120.0:
+                sample()
+                if state["success"] or watch.sim_time - t0 >= args.episode_timeout:
+                    break
+                if mode == "hostile" and time.monotonic() >= next_hostile:
+                    topic = HOSTILE_SOAK_TOPICS[int(rng.integers(len(HOSTILE_SOAK_TOPICS)))]
+                    try:
+                        pubs[topic].publish(hostile.generate(topic, rng, {"q": list(C.Q_HOME)}))
+                        hostile_sent += 1
+                    except Exception:  # noqa: BLE001 - a message rclpy itself refuses to build is not sent
+                        pass
+                    next_hostile += 1.0 / args.hostile_rate
+                time.sleep(0.01)
+            watch.mode = "clean"
+            ep.update(success=bool(state["success"]), sim_s=round(watch.sim_time - t0, 2),
+                      arm_errors=state["errors"][errors0:])
+            episodes.append(ep)
+            if ep["arm_errors"]:  # let the next episode start: clear the arm error the way an operator would
+                stack.call(Trigger, SERVICE_SIM_CLEAR_ERROR, timeout_s=10.0)
+            sample()
+        watch.stop()
+        ctl = dict(state["ctl"])
+        arm_errors = list(state["errors"])
+    missed = {m: {**st, "fraction": (st["missed"] / (st["observed"] + st["missed"]))
+                  if st["observed"] + st["missed"] else None} for m, st in watch.stats.items()}
+    chunks = int(ctl.get("chunks_accepted", 0)) + int(ctl.get("chunks_rejected", 0))
+    return {
+        "minutes": round((time.monotonic() - t_start) / 60.0, 2), "episodes": len(episodes),
+        "successes": sum(bool(e.get("success")) for e in episodes),
+        "hostile_messages": hostile_sent, "chunks_refereed": chunks, "controller_stats": ctl,
+        "commands_observed": sum(st["observed"] for st in watch.stats.values()),
+        "limit_violations": len(arm_errors) + watch.out_of_limits, "arm_errors": arm_errors,
+        "commands_out_of_limits": watch.out_of_limits, "missed_cycles": missed,
+        "rss_growth_mb": {n: growth(v, args.window_min, args.minutes) for n, v in rss.items()},
+        "window_min": args.window_min if args.minutes >= args.window_min else round(args.minutes * 2 / 3, 2),
+        "rss_mb": rss, "episodes_detail": episodes,
+    }
+
+
+def main(args) -> int:
+    res = run(args)
+    if args.json:
+        print(json.dumps(res, indent=2))
+    else:
+        print(f"{res['episodes']} episodes ({res['successes']} solved) in {res['minutes']} min, "
+              f"{res['hostile_messages']} hostile messages; limit violations {res['limit_violations']}; "
+              f"missed 1 kHz cycles: {json.dumps({m: v['fraction'] for m, v in res['missed_cycles'].items()})}; "
+              f"RSS growth over the last {res['window_min']} min: {json.dumps(res['rss_growth_mb'])} MB")
+    return 0
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(prog="vivla bench soak")
+    add_arguments(parser)
+    raise SystemExit(main(parser.parse_args()))
