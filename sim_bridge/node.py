@@ -128,6 +128,9 @@ class SimNode(Node):
         cfg = SimConfig(check_limits=bool(self._params["check_limits"]), scene=SceneConfig(embodiment=embodiment))
         self.sim = FrankaSim(self._params["task"], int(self._params["seed"]), cfg)
         self._lock = threading.Lock()  # guards the inboxes and the request slots below
+        self._last_cmd_stamp: float | None = None  # stamp of the newest command taken (s)
+        self._drop_after: float | None = None  # after a reset: commands stamped later belong to the old stream
+        self._stale_dropped = 0  # such commands dropped
         self._commands: collections.deque = collections.deque(maxlen=2000)
         self._gripper: float | None = None
         self._request: tuple[str, threading.Event, list] | None = None
@@ -217,6 +220,16 @@ class SimNode(Node):
             self.get_logger().error(f"ignored command: {why}")
 
     def _on_joint_command(self, msg: JointState) -> None:
+        stamp = msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
+        if self._drop_after is not None:  # just reset: a command of the stream before the reset is stale
+            if stamp > self._drop_after:
+                self._stale_dropped += 1
+                return
+            self._drop_after = None
+            if self._stale_dropped:
+                self.get_logger().info(f"dropped {self._stale_dropped} commands of the stream before the reset")
+                self._stale_dropped = 0
+        self._last_cmd_stamp = stamp
         n = len(self._arm_index)
         pos, vel = msg.position, msg.velocity
         # fast path (the controller's own commands, 1 kHz on the sim thread): arm joints in index order, sizes
@@ -297,8 +310,16 @@ class SimNode(Node):
                 # reset arm takes the next command as the first of a new motion, so none of them may reach it
                 while self._poll_commands():
                     self._commands.clear()
+                t_old = self.sim.time
                 self.sim.reset(task, seed)
                 self._commands.clear()
+                # commands still in flight arrive after the drain; a stream stamped on this sim's clock (a
+                # controller on sim time) says which ones: stamps from the old timeline are dropped until the
+                # first command stamped on the new one (a stream on the wall clock cannot be told apart: the
+                # controller's resync restarts that one)
+                if self._last_cmd_stamp is not None and abs(self._last_cmd_stamp - t_old) < 1.0 \
+                        and t_old > self.sim.time + 1.0:
+                    self._drop_after = self.sim.time + 0.5
                 self._gripper = None
                 self._next = {k: self.sim.time for k in self._next}
                 self._publish_camera_pose()

@@ -10,7 +10,7 @@ from vivla_ros.bench import soak
 
 
 def test_memory_growth_is_measured_over_the_final_window():
-    samples = [(t, 100.0 + (5.0 if t >= 10 else 0.0) + 0.1 * t) for t in range(0, 31)]
+    samples = [(t, 100.0 + (5.0 if t >= 10 else 0.0) + 0.1 * t) for t in range(31)]
     assert soak.growth(samples, window_min=20.0, minutes=30.0) == pytest.approx(2.0)  # 10 .. 30 min: +0.1 MB/min
     assert soak.growth(samples[:10], window_min=20.0, minutes=9.0) == pytest.approx(0.6)  # a short run: last 2/3
     assert soak.growth(samples[:1], window_min=20.0, minutes=30.0) is None

@@ -154,3 +154,61 @@ def test_sim_reset_with_the_controller_streaming_restarts_at_the_reset_pose_with
             time.sleep(0.1)
         time.sleep(0.5)
         assert not errors, f"the reset arm refused the controller's stream: {errors}"
+
+
+def test_a_reset_sim_drops_commands_stamped_on_the_timeline_before_the_reset():
+    """Lockstep sim fed by this test: after /sim/reset, a late command of the old stream (stamped on the old
+    timeline, far from the reset pose) is dropped, not taken as the first of a new motion; the new stream runs."""
+    import time
+
+    import numpy as np
+    from rclpy.qos import qos_profile_sensor_data
+    from std_msgs.msg import String
+
+    from sim_bridge.node import COMMAND_QOS, LATCHED_QOS
+
+    with Stack([NodeSpec("sim", params={**SIM_PARAMS, "lockstep": True, "camera_rate": 0.0})], mode="process",
+               timeout_s=60.0, num_threads=1) as stack:
+        errors: list[str] = []
+        stack.node.create_subscription(String, C.TOPIC_ARM_ERROR, lambda m: m.data and errors.append(m.data),
+                                       LATCHED_QOS)
+        pub = stack.node.create_publisher(JointState, C.TOPIC_JOINT_COMMAND, COMMAND_QOS)
+        deadline = time.monotonic() + 10.0
+        while pub.get_subscription_count() == 0:
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+
+        def send(q, t_ms: int) -> None:
+            msg = JointState(name=list(C.ARM_JOINTS), position=[float(x) for x in q])
+            msg.header.stamp.sec, msg.header.stamp.nanosec = t_ms // 1000, (t_ms % 1000) * 1_000_000
+            pub.publish(msg)
+
+        def sim_time() -> float:
+            st = stack.wait_for_message(C.TOPIC_JOINT_STATES, JointState, timeout_s=10.0,
+                                        qos=qos_profile_sensor_data).header.stamp
+            return st.sec + 1e-9 * st.nanosec
+
+        home = np.array(C.Q_HOME)
+        for t in range(1, 1501):  # 1.5 s of a stream on the sim's clock, holding home
+            send(home, t)
+            if t % 100 == 0:
+                time.sleep(0.05)
+        deadline = time.monotonic() + 30.0
+        while sim_time() < 1.45:
+            assert time.monotonic() < deadline, "the sim did not take the stream"
+            time.sleep(0.1)
+        r = stack.call(Trigger, C.SERVICE_SIM_RESET, timeout_s=20.0)
+        assert r.success, r.message
+        away = home + np.r_[0.3, np.zeros(6)]
+        for t in range(1501, 1506):  # late commands of the old stream, far from the reset pose
+            send(away, t)
+        time.sleep(0.5)
+        for t in range(1, 301):  # the new stream, stamped on the new timeline, from the reset pose
+            send(home, t)
+        deadline = time.monotonic() + 20.0
+        while sim_time() < 0.25:
+            assert time.monotonic() < deadline, "the new stream was not taken"
+            time.sleep(0.1)
+        time.sleep(0.3)
+        assert not errors, errors
+        assert "dropped 5 commands of the stream before the reset" in stack.log_tail("sim")

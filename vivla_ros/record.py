@@ -31,6 +31,8 @@ import time
 from pathlib import Path
 from typing import Any, Iterable
 
+from vivla_ros.taken import detach, reattach, take
+
 from vivla_ros import constants as C
 
 #: the stack's topics (recorded by default when they exist)
@@ -242,10 +244,7 @@ class TopicRecorder:
             sub = self.node.create_subscription(
                 cls, topic, lambda data, t=topic: self._on_message(t, data), self._qos_for(topic),
                 callback_group=self._group, raw=True)
-            # taken by the take thread: out of every executor's wait set (its QoS events too)
-            self.node._subscriptions.remove(sub)
-            for handler in sub.event_handlers:
-                self.node.remove_waitable(handler)
+            detach(self.node, sub)  # taken by the take thread: out of every executor's wait set
             with self._subs_lock:
                 self._subs[topic] = sub
 
@@ -278,17 +277,13 @@ class TopicRecorder:
             taken = 0
             for topic, sub in subs:
                 for _ in range(500):  # bounded per round, so one busy topic cannot starve the others
-                    try:
-                        with sub.handle:
-                            got = sub.handle.take_message(sub.msg_type, True)
-                    except Exception:  # noqa: BLE001 - destroyed at shutdown
-                        break
-                    if got is None:
+                    data = take(sub, raw=True)
+                    if data is None:
                         break
                     t_ns = self.node.get_clock().now().nanoseconds
-                    self._on_message(topic, got[0], t_ns)
+                    self._on_message(topic, data, t_ns)
                     if topic in self._taps:
-                        self._tap(topic, got[0], t_ns)
+                        self._tap(topic, data, t_ns)
                     taken += 1
             if not taken:
                 time.sleep(0.001)
@@ -322,9 +317,7 @@ class TopicRecorder:
             self._subs.clear()
         for sub in subs:
             try:
-                self.node._subscriptions.append(sub)  # back in the node's list, so that it is destroyed properly
-                for handler in sub.event_handlers:
-                    self.node.add_waitable(handler)
+                reattach(self.node, sub)  # back in the node's list, so that it is destroyed properly
                 self.node.destroy_subscription(sub)
             except Exception:
                 pass

@@ -26,10 +26,12 @@ import json
 import tempfile
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 
 from vivla_ros import constants as C
+from vivla_ros.taken import detach, reattach, take
 
 #: where malformed messages go during hostile episodes (not /joint_states: its readable families carry the true arm
 #: position, which the soak does not follow at 250 Hz; ``vivla bench reliability`` covers that topic)
@@ -51,6 +53,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--tasks", default="touch_green_then_red,touch_red,push_red_to_blue",
                    help="comma-separated tasks the episodes cycle through")
     p.add_argument("--seed", type=int, default=0, help="hostile messages and layouts")
+    p.add_argument("--record", default=None, metavar="BAG",
+                   help="also record the command stream, joint states, clock, chunks and arm errors to this rosbag2")
+    p.add_argument("--log-dir", dest="log_dir", default=None, help="keep the nodes' logs in DIR (default: temporary)")
 
 
 class CycleWatch:
@@ -64,9 +69,7 @@ class CycleWatch:
         self._type = JointState
         self.sub = node.create_subscription(JointState, C.TOPIC_JOINT_COMMAND, lambda _m: None,
                                             QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE), raw=True)
-        node._subscriptions.remove(self.sub)
-        for handler in self.sub.event_handlers:
-            node.remove_waitable(handler)
+        detach(node, self.sub)
         self._node = node
         self.q_min, self.q_max = np.asarray(C.Q_MIN), np.asarray(C.Q_MAX)
         self.mode = "clean"
@@ -84,15 +87,11 @@ class CycleWatch:
         while not self._stop.is_set():
             n = 0
             while n < 2000:
-                try:
-                    with self.sub.handle:
-                        got = self.sub.handle.take_message(self._type, True)
-                except Exception:  # noqa: BLE001 - destroyed at shutdown
-                    return
-                if got is None:
+                data = take(self.sub, raw=True)
+                if data is None:
                     break
                 n += 1
-                msg = deserialize_message(got[0], self._type)
+                msg = deserialize_message(data, self._type)
                 t = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
                 st = self.stats[self.mode]
                 st["observed"] += 1
@@ -107,7 +106,7 @@ class CycleWatch:
                     st["restarts"] += 1
                 elif d > dt:
                     st["gaps"] += 1
-                    st["missed"] += int(round(d / dt)) - 1
+                    st["missed"] += round(d / dt) - 1
             if not n:
                 time.sleep(0.002)
 
@@ -118,9 +117,7 @@ class CycleWatch:
     def stop(self) -> None:
         self._stop.set()
         self._thread.join(timeout=5.0)
-        self._node._subscriptions.append(self.sub)
-        for handler in self.sub.event_handlers:
-            self._node.add_waitable(handler)
+        reattach(self._node, self.sub)
 
 
 def _set_param(node, node_name: str, name: str, value, timeout_s: float = 10.0) -> bool:
@@ -170,7 +167,12 @@ def run(args) -> dict:
     from vivla_ros.bench import hostile
     from vivla_ros.nodes.controller_node import STATUS_QOS
     from vivla_ros.nodes.policy_node import LATCHED
-    from vivla_ros.oneshot import OneShotConfig, bring_up, expert_video, policy_demo_settings
+    from vivla_ros.oneshot import (
+        OneShotConfig,
+        bring_up,
+        expert_video,
+        policy_demo_settings,
+    )
     from vivla_ros.publish_demo import DemoPublisher
 
     if not args.minutes > 0:
@@ -191,9 +193,17 @@ def run(args) -> dict:
     deadline = t_start + 60.0 * args.minutes
     rss: dict[str, list] = {n: [] for n in NODES}
     episodes: list[dict] = []
-    hostile_sent = 0
-    with tempfile.TemporaryDirectory() as logs, bring_up(cfg, settings, logs) as stack:
+    hostile_sent = hostile_unsendable = 0
+    with tempfile.TemporaryDirectory() as tmp, \
+            bring_up(cfg, settings, Path(args.log_dir) if args.log_dir else Path(tmp)) as stack:
         node = stack.node
+        recorder = None
+        if args.record:
+            from vivla_ros.record import BagRecorder, TopicRecorder
+
+            recorder = TopicRecorder(node, BagRecorder(args.record), [
+                C.TOPIC_JOINT_COMMAND, C.TOPIC_JOINT_STATES, C.TOPIC_CLOCK, C.TOPIC_ARM_ERROR, C.TOPIC_ACTION_CHUNK,
+                C.TOPIC_CONTROLLER_STATUS])
         watch = CycleWatch(node)
         state = {"success": False, "errors": [], "ctl": {}}
         node.create_subscription(Bool, C.TOPIC_TASK_SUCCESS,
@@ -262,7 +272,7 @@ def run(args) -> dict:
                         pubs[topic].publish(hostile.generate(topic, rng, {"q": list(C.Q_HOME)}))
                         hostile_sent += 1
                     except Exception:  # noqa: BLE001 - a message rclpy itself refuses to build is not sent
-                        pass
+                        hostile_unsendable += 1
                     next_hostile += 1.0 / args.hostile_rate
                 time.sleep(0.01)
             watch.mode = "clean"
@@ -273,6 +283,8 @@ def run(args) -> dict:
                 stack.call(Trigger, SERVICE_SIM_CLEAR_ERROR, timeout_s=10.0)
             sample()
         watch.stop()
+        if recorder is not None:
+            recorder.stop()
         ctl = dict(state["ctl"])
         arm_errors = list(state["errors"])
     missed = {m: {**st, "fraction": (st["missed"] / (st["observed"] + st["missed"]))
@@ -281,7 +293,7 @@ def run(args) -> dict:
     return {
         "minutes": round((time.monotonic() - t_start) / 60.0, 2), "episodes": len(episodes),
         "successes": sum(bool(e.get("success")) for e in episodes),
-        "hostile_messages": hostile_sent, "chunks_refereed": chunks, "controller_stats": ctl,
+        "hostile_messages": hostile_sent, "hostile_unsendable": hostile_unsendable, "chunks_refereed": chunks, "controller_stats": ctl,
         "commands_observed": sum(st["observed"] for st in watch.stats.values()),
         "limit_violations": len(arm_errors) + watch.out_of_limits, "arm_errors": arm_errors,
         "commands_out_of_limits": watch.out_of_limits, "missed_cycles": missed,

@@ -44,6 +44,7 @@ from std_msgs.msg import Bool, Float64, String
 from trajectory_msgs.msg import JointTrajectory
 
 from vivla_ros import constants as C
+from vivla_ros.taken import ClockTaker
 from vivla_ros.throttle import LogGate
 from vivla_ros.core.kinematics import PandaKinematics
 from vivla_ros.core.safety import ChunkValidator, SafetyConfig, WorkspaceGuard, workspace_violation
@@ -216,6 +217,9 @@ class ControllerNode(LifecycleNode):
         if ret != TransitionCallbackReturn.SUCCESS:
             return ret
         self._stop.clear()
+        # on sim time the 1 kHz thread takes /clock itself (vivla_ros.taken.ClockTaker): through the executor the
+        # 1 kHz clock of a lockstep sim kept this node's main thread at about half a core
+        self._clock_taker = ClockTaker(self)
         self._thread = threading.Thread(target=self._control_loop, name="vivla_controller_1khz", daemon=True)
         self._thread.start()
         self._lifecycle = "active"
@@ -271,6 +275,9 @@ class ControllerNode(LifecycleNode):
         if t is not None and t is not threading.current_thread():
             t.join(timeout=2.0)
         self._thread = None
+        taker, self._clock_taker = getattr(self, "_clock_taker", None), None
+        if taker is not None:  # the executor delivers /clock again
+            taker.restore()
 
     def _control_loop(self) -> None:
         """One command per millisecond of the node clock; late cycles are caught up back to back.
@@ -296,7 +303,10 @@ class ControllerNode(LifecycleNode):
         back_since = None
         rate_t0, rate_n = time.monotonic(), 0
         try:
+            clock = self._clock_taker
             while not self._stop.is_set():
+                if clock is not None:
+                    clock.update()
                 now = self._now_ns()
                 horizon = now + lead_ns
                 if horizon < t_next - lead_ns - 500_000_000:  # clock jumped back: a sim reset if it stays back

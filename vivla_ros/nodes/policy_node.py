@@ -37,6 +37,7 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 from visualization_msgs.msg import MarkerArray
 
 from vivla_ros import constants as C
+from vivla_ros.taken import ClockTaker, detach, reattach, take
 from vivla_ros.throttle import LogGate
 from vivla_ros.conversions import (ImageValidationError, image_msg_to_array, markers_to_msg,
                                    multiarray_to_processed_demo, ns_to_stamp)
@@ -136,9 +137,10 @@ class PolicyNode(Node):
         self._js_sub = self.create_subscription(JointState, C.TOPIC_JOINT_STATES, self._on_joints,
                                                 QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT,
                                                            durability=DurabilityPolicy.VOLATILE))
-        self._subscriptions.remove(self._js_sub)
-        for handler in self._js_sub.event_handlers:
-            self.remove_waitable(handler)
+        detach(self, self._js_sub)
+        # on sim time, /clock too: the inference thread takes it every loop period (at 1 kHz through the executor
+        # it cost about half a core here)
+        self._clock_taker = ClockTaker(self)
         self.create_subscription(String, C.TOPIC_INSTRUCTION, self._on_instruction, LATCHED)
         # decoding a demo (a few MB) is not instant: its own callback group keeps images flowing meanwhile under a
         # multi-threaded executor
@@ -264,16 +266,13 @@ class PolicyNode(Node):
 
     def _take_joint_states(self, limit: int = 50) -> int:
         """Take the joint states DDS holds (each through ``_on_joints``, stamped now), on the calling thread."""
-        sub, n = self._js_sub, 0
+        self._clock_taker.update()
+        n = 0
         while n < limit:
-            try:
-                with sub.handle:
-                    got = sub.handle.take_message(sub.msg_type, False)
-            except Exception:  # noqa: BLE001 - destroyed at shutdown
+            msg = take(self._js_sub)
+            if msg is None:
                 return n
-            if got is None:
-                return n
-            self._on_joints(got[0])
+            self._on_joints(msg)
             n += 1
         return n
 
@@ -530,10 +529,8 @@ class PolicyNode(Node):
         self._stop.set()
         if self._thread.is_alive() and threading.current_thread() is not self._thread:
             self._thread.join(timeout=5.0)
-        if self._js_sub not in self._subscriptions:  # taken by the inference thread: give it back to be destroyed
-            self._subscriptions.append(self._js_sub)
-            for handler in self._js_sub.event_handlers:
-                self.add_waitable(handler)
+        reattach(self, self._js_sub)  # taken by the inference thread: give it back to be destroyed
+        self._clock_taker.restore()
         pt = getattr(self, "_perception_thread", None)
         if pt is not None and pt.is_alive() and threading.current_thread() is not pt:
             pt.join(timeout=5.0)
