@@ -376,13 +376,21 @@ class RunMonitor:
 
 
 # ------------------------------------------------------------------------------------------ 6. outputs
-def plot_joints(path: Path, measured, commanded, chunks, t0: float, title: str) -> None:
+def plot_joints(path: Path, measured, commanded, chunks, t0: float, title: str, objects=None, workspace=None) -> None:
+    """Commanded vs measured joints (chunk arrivals marked), and beside them the end-effector path seen from above
+    against the objects the policy perceived (``vivla_ros.run_video.draw_top_view``)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(7, 1, figsize=(10, 12), sharex=True)
+    from vivla_ros.run_video import draw_top_view
+
+    fig = plt.figure(figsize=(16, 12))
+    grid = fig.add_gridspec(7, 2, width_ratios=(1.6, 1.0))
+    axes = [fig.add_subplot(grid[j, 0]) for j in range(7)]
+    for ax in axes[1:]:
+        ax.sharex(axes[0])
     tm = np.array([t for t, _ in measured]) - t0 if measured else np.zeros(0)
     qm = np.array([q for _, q in measured]) if measured else np.zeros((0, 7))
     tc = np.array([t for t, _ in commanded]) - t0 if commanded else np.zeros(0)
@@ -398,6 +406,10 @@ def plot_joints(path: Path, measured, commanded, chunks, t0: float, title: str) 
     axes[0].legend(loc="upper right", fontsize=8)
     axes[0].set_title(title + " (grey lines: chunk arrivals)")
     axes[-1].set_xlabel("sim time since the demo was processed [s]")
+    top = fig.add_subplot(grid[1:6, 1])
+    draw_top_view(top, measured, objects or [], chunks, t0, workspace, colorbar_fig=fig)
+    top.set_title("end-effector path from above (+: chunk arrivals; objects as the policy first perceived them)",
+                  fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=80)
     plt.close(fig)
@@ -435,14 +447,14 @@ def write_run_folder(run_dir: Path, demo_frames: list[np.ndarray], snap: dict, s
         run_video.write_mp4(run_dir / "side_by_side.mp4", frames, fps)
         summary["video"] = str(run_dir / "side_by_side.mp4")
         summary["video_size"] = [int(frames[0].shape[1]), int(frames[0].shape[0])]
-    plot_joints(run_dir / "joints.png", snap["measured"], snap["commanded"], snap["chunks"], t0,
-                f"{summary['task']}: success={summary['success']}")
-    summary["plot"] = str(run_dir / "joints.png")
     sc = SafetyConfig()
+    workspace = ((sc.workspace_min[0], sc.workspace_min[1]), (sc.workspace_max[0], sc.workspace_max[1]))
+    plot_joints(run_dir / "joints.png", snap["measured"], snap["commanded"], snap["chunks"], t0,
+                f"{summary['task']}: success={summary['success']}", objects=snap.get("objects", []),
+                workspace=workspace)
+    summary["plot"] = str(run_dir / "joints.png")
     run_video.plot_top_view(run_dir / "top_view.png", snap["measured"], snap.get("objects", []), snap["chunks"], t0,
-                            f"{summary['task']}: success={summary['success']}",
-                            workspace=((sc.workspace_min[0], sc.workspace_min[1]),
-                                       (sc.workspace_max[0], sc.workspace_max[1])))
+                            f"{summary['task']}: success={summary['success']}", workspace=workspace)
     summary["top_view"] = str(run_dir / "top_view.png")
     summary.setdefault("timing", {})["outputs_wall_s"] = round(time.monotonic() - t_write, 3)
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")

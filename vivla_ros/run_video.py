@@ -209,30 +209,29 @@ def write_mp4(path: Path, frames: list[np.ndarray], fps: float) -> None:
 
 
 # ------------------------------------------------------------------------------------------ top view
-def plot_top_view(path: Path, measured: list, objects: list, chunk_times: list[float], t0: float, title: str,
-                  workspace=None) -> None:
-    """End-effector path seen from above (x, y in panda_link0) against the first objects the policy perceived."""
-    import matplotlib
-
-    matplotlib.use("Agg")
+def draw_top_view(ax, measured: list, objects: list, chunk_times: list[float], t0: float, workspace=None,
+                  colorbar_fig=None) -> None:
+    """Draw the end-effector path seen from above (x, y in panda_link0) against the first objects the policy
+    perceived, on matplotlib axes ``ax`` (chunk arrivals marked +)."""
     import matplotlib.pyplot as plt
 
     from vivla_ros.core.kinematics import PandaKinematics
 
-    fig, ax = plt.subplots(figsize=(6, 6))
     if measured:
         kin = PandaKinematics()
-        ts = np.array([t for t, _ in measured])
         step = max(1, len(measured) // 600)
+        ts = np.array([t for t, _ in measured[::step]])
         xyz = np.array([kin.position(np.asarray(q, float)) for _, q in measured[::step]])
-        sc = ax.scatter(xyz[:, 0], xyz[:, 1], c=ts[::step] - t0, s=4, cmap="viridis", zorder=2)
+        sc = ax.scatter(xyz[:, 0], xyz[:, 1], c=ts - t0, s=4, cmap="viridis", zorder=2)
         ax.plot(xyz[:, 0], xyz[:, 1], lw=0.6, color="0.5", zorder=1)
-        fig.colorbar(sc, ax=ax, label="sim time since the demo was processed [s]", shrink=0.8)
+        if colorbar_fig is not None:
+            colorbar_fig.colorbar(sc, ax=ax, label="sim time since the demo was processed [s]", shrink=0.8)
         for tc in chunk_times:
-            j = int(np.searchsorted(ts[::step], tc))
+            j = int(np.searchsorted(ts, tc))
             if 0 <= j < len(xyz):
                 ax.plot(xyz[j, 0], xyz[j, 1], "k+", ms=6, zorder=3)
         ax.plot(xyz[0, 0], xyz[0, 1], "ko", ms=7, mfc="none", label="start")
+        ax.legend(loc="upper right", fontsize=8)
     first = next((objs for _, objs in objects if objs), [])
     for p, rgb, label, solid in first:
         ax.scatter([p[0]], [p[1]], s=260 if solid else 600, marker="s" if solid else "o", color=rgb,
@@ -244,8 +243,19 @@ def plot_top_view(path: Path, measured: list, objects: list, chunk_times: list[f
     ax.set_xlabel("x [m] (panda_link0)")
     ax.set_ylabel("y [m]")
     ax.set_aspect("equal")
+
+
+def plot_top_view(path: Path, measured: list, objects: list, chunk_times: list[float], t0: float, title: str,
+                  workspace=None) -> None:
+    """``draw_top_view`` alone, in a file of its own."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 6))
+    draw_top_view(ax, measured, objects, chunk_times, t0, workspace, colorbar_fig=fig)
     ax.set_title(title + "\n(+: chunk arrivals; objects as the policy first perceived them)", fontsize=9)
-    ax.legend(loc="upper right", fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)

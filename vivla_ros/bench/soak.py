@@ -9,8 +9,9 @@ stack reads, ``--hostile-rate`` a second, while it drives.
 Reported (JSON):
 
 * ``rss_mb``: each node's resident memory (psutil) every ``--sample-s`` wall seconds; ``rss_growth_mb``: per node,
-  the last sample minus the first one of the final ``--window-min`` minutes (default 20, or the last two thirds of
-  a shorter run): target at most 5 MB;
+  over the final ``--window-min`` minutes (default 20, or the last two thirds of a shorter run), the median of its
+  last 3 minutes minus the median of its first 3 (target at most 5 MB); ``rss_growth_endpoints_mb``: last sample
+  minus first (an RSS swings ~10 MB with the phase of an episode);
 * ``episodes``, ``successes``; ``chunks_refereed`` (chunks the controller accepted or refused), ``commands_observed``
   and ``limit_violations`` (arm errors, plus observed commands outside the joint limits): target 0;
 * ``missed_cycles``: gaps in the controller's 1 kHz cycle sequence (the stamps of ``/franka/joint_command``, a
@@ -148,13 +149,29 @@ def _rss_mb(pid: int) -> float | None:
         return None
 
 
-def growth(samples: list[tuple[float, float]], window_min: float, minutes: float) -> float | None:
-    """Last sample minus the first one of the final ``window_min`` minutes (or of the last 2/3 of a shorter run)."""
+def growth(samples: list[tuple[float, float]], window_min: float, minutes: float, edge_min: float = 3.0) -> float | None:
+    """RSS growth over the final ``window_min`` minutes (the last 2/3 of a shorter run): the median of the window's
+    last ``edge_min`` minutes minus the median of its first ``edge_min`` (a node's RSS swings by ~10 MB with the
+    phase of an episode, e.g. a demo being processed, so two single samples would measure the phase, not a trend)."""
     if len(samples) < 2:
         return None
     span = window_min if minutes >= window_min + 1e-9 else minutes * 2 / 3
-    start = samples[-1][0] - span
-    inside = [mb for t, mb in samples if t >= start - 1e-9]
+    end = samples[-1][0]
+    start = end - span
+    edge = min(edge_min, span / 3)
+    head = [mb for t, mb in samples if start - 1e-9 <= t <= start + edge + 1e-9]
+    tail = [mb for t, mb in samples if t >= end - edge - 1e-9]
+    if not head or not tail:
+        return None
+    return round(float(np.median(tail)) - float(np.median(head)), 2)
+
+
+def endpoint_growth(samples: list[tuple[float, float]], window_min: float, minutes: float) -> float | None:
+    """Last sample minus the first of the final window (noisy: see ``growth``)."""
+    if len(samples) < 2:
+        return None
+    span = window_min if minutes >= window_min + 1e-9 else minutes * 2 / 3
+    inside = [mb for t, mb in samples if t >= samples[-1][0] - span - 1e-9]
     return round(inside[-1] - inside[0], 2) if len(inside) >= 2 else None
 
 
@@ -298,6 +315,7 @@ def run(args) -> dict:
         "limit_violations": len(arm_errors) + watch.out_of_limits, "arm_errors": arm_errors,
         "commands_out_of_limits": watch.out_of_limits, "missed_cycles": missed,
         "rss_growth_mb": {n: growth(v, args.window_min, args.minutes) for n, v in rss.items()},
+        "rss_growth_endpoints_mb": {n: endpoint_growth(v, args.window_min, args.minutes) for n, v in rss.items()},
         "window_min": args.window_min if args.minutes >= args.window_min else round(args.minutes * 2 / 3, 2),
         "rss_mb": rss, "episodes_detail": episodes,
     }
