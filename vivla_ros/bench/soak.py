@@ -121,23 +121,20 @@ class CycleWatch:
         reattach(self._node, self.sub)
 
 
-def _set_param(node, node_name: str, name: str, value, timeout_s: float = 10.0) -> bool:
+def _set_param(stack, node_name: str, name: str, value, timeout_s: float = 10.0) -> bool:
+    """Set one parameter of a running node through its ``set_parameters`` service (``Stack.call``)."""
     from rcl_interfaces.srv import SetParameters
     from rclpy.parameter import Parameter
 
-    client = node.create_client(SetParameters, f"/{node_name}/set_parameters")
+    from vivla_ros.testing import WaitTimeout
+
     try:
-        if not client.wait_for_service(timeout_sec=timeout_s):
-            return False
-        fut = client.call_async(SetParameters.Request(parameters=[Parameter(name, value=value).to_parameter_msg()]))
-        ev = threading.Event()
-        fut.add_done_callback(lambda _f: ev.set())
-        if not ev.wait(timeout_s):
-            return False
-        res = fut.result()
-        return bool(res and res.results and res.results[0].successful)
-    finally:
-        node.destroy_client(client)
+        res = stack.call(SetParameters, f"/{node_name}/set_parameters",
+                         SetParameters.Request(parameters=[Parameter(name, value=value).to_parameter_msg()]),
+                         timeout_s=timeout_s)
+    except WaitTimeout:
+        return False
+    return bool(res and res.results and res.results[0].successful)
 
 
 def _rss_mb(pid: int) -> float | None:
@@ -260,7 +257,7 @@ def run(args) -> dict:
             mode = "hostile" if k % 2 else "clean"
             k += 1
             ep = {"episode": k, "task": task, "seed": args.seed + s, "mode": mode}
-            ok = _set_param(node, C.NODE_SIM, "task", task) and _set_param(node, C.NODE_SIM, "seed", args.seed + s)
+            ok = _set_param(stack, C.NODE_SIM, "task", task) and _set_param(stack, C.NODE_SIM, "seed", args.seed + s)
             reset = stack.call(Trigger, C.SERVICE_SIM_RESET, timeout_s=30.0)
             if not ok or not reset.success:
                 ep["error"] = f"reset failed: {reset.message}"
