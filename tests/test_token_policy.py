@@ -225,6 +225,18 @@ def test_training_steps_lower_the_loss_and_save(token_shard, tmp_path):
     assert last < first, meta["curve"]
     load_token_policy(tmp_path / "tp")
 
+    # a fine-tuning round starts from those weights (its first loss is near the end of the first run's, far below
+    # a fresh start's) and records where it started
+    ft = train_token_policy(root, tmp_path / "ft", replace(TRAIN_PRESETS["smoke"], steps=5, val_fraction=0.0,
+                                                           lr=1e-6), progress=False, init=tmp_path / "tp")
+    assert ft["init"] == str(tmp_path / "tp") and ft["init_git_revision"] == meta.get("git_revision")
+    assert ft["curve"][0]["loss"] < 0.5 * (first + last), (ft["curve"][0], first, last)
+    with pytest.raises(ValueError, match="either init or model_cfg"):
+        from models.tokenpolicy.config import TokenPolicyConfig
+
+        train_token_policy(root, tmp_path / "x", TRAIN_PRESETS["smoke"], TokenPolicyConfig(), progress=False,
+                           init=tmp_path / "tp")
+
 
 def test_runtime_policy_clamps_and_solves_ik(tmp_path):
     """A (random) token policy on a real sim frame: the joint chunk is finite, its FK lies inside the workspace

@@ -131,9 +131,11 @@ class TokenTrainConfig:
 
 
 #: named recipes: "shipped" (the checkpoint in models/checkpoints/token_policy: 4000 x 128, about 15 min on the
-#: 2 cores), "warmup" (the policy whose own states the DAgger round relabels), "smoke" (a minute, for tests)
+#: 2 cores), "warmup" (the policy whose own states the DAgger round relabels), "finetune" (a round started from a
+#: checkpoint, ``vivla train token-policy --init``: fewer steps, a lower peak rate), "smoke" (a minute, for tests)
 TRAIN_PRESETS: dict[str, TokenTrainConfig] = {
     "shipped": TokenTrainConfig(steps=4000, batch_size=128, plan_batch_size=64),
+    "finetune": TokenTrainConfig(steps=1500, batch_size=128, plan_batch_size=64, lr=5e-4, warmup_steps=50),
     "warmup": TokenTrainConfig(steps=1500, batch_size=64, plan_batch_size=64),
     "smoke": TokenTrainConfig(steps=40, batch_size=16, plan_batch_size=16, warmup_steps=5),
 }

@@ -34,11 +34,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--steps", type=int, default=None, help="override the preset's training steps")
     p.add_argument("--workers", type=int, default=2, help="datagen processes")
     p.add_argument("--seed", type=int, default=0, help="seed of the scenes, the demos and training")
+    p.add_argument("--init", default=None, help="token-policy checkpoint to start training from (a fine-tuning "
+                   "round, e.g. after a DAgger round); with it the training preset defaults to 'finetune'")
+    p.add_argument("--train-preset", default=None,
+                   help="training preset (models.tokenpolicy.config.TRAIN_PRESETS; default: --preset, or "
+                        "'finetune' with --init)")
+    p.add_argument("--no-datagen", action="store_true",
+                   help="train on the shards already under --data (no datagen, no DAgger round)")
     p.add_argument("--no-progress", action="store_true")
 
 
 def run(out: Path, preset: str, seed: int = 0, workers: int = 2, data: Path | None = None, steps: int | None = None,
-        progress: bool = True, segmenter: Path | None = None) -> dict:
+        progress: bool = True, segmenter: Path | None = None, init: Path | None = None,
+        train_preset: str | None = None, datagen: bool = True) -> dict:
     from dataclasses import replace
 
     from models.provenance import git_revision
@@ -50,21 +58,25 @@ def run(out: Path, preset: str, seed: int = 0, workers: int = 2, data: Path | No
     data = Path(data or f"data/tokens_{preset}_s{seed}")
     t0 = time.time()
     seg = str(segmenter) if segmenter else None
-    generate(data, dp["shards"], dp["seeds_per_shard"], seed=seed, workers=workers, progress=progress, segmenter=seg)
+    if datagen:
+        generate(data, dp["shards"], dp["seeds_per_shard"], seed=seed, workers=workers, progress=progress,
+                 segmenter=seg)
     warm = None
-    if dp["dagger_shards"] and not list(Path(data).glob("shard_1*.npz")):
+    if datagen and dp["dagger_shards"] and not list(Path(data).glob("shard_1*.npz")):
         warm = Path(data) / "warmup_policy"
         wcfg = replace(TRAIN_PRESETS[dp["warmup"]], seed=seed)
         train_token_policy(data, warm, wcfg, progress=progress, provenance={"git_revision": git_revision(),
                                                                              "role": "DAgger warm-up", "seed": seed})
-    if dp["dagger_shards"]:
+    if datagen and dp["dagger_shards"]:
         generate(data, dp["dagger_shards"], dp["seeds_per_shard"], seed=seed, workers=workers, progress=progress,
                  segmenter=seg, policy=str(warm) if warm else str(Path(data) / "warmup_policy"), first_shard=100)
     t_data = time.time() - t0
-    cfg = replace(TRAIN_PRESETS[preset], seed=seed, **({"steps": steps} if steps else {}))
+    tp = train_preset or ("finetune" if init else preset)
+    cfg = replace(TRAIN_PRESETS[tp], seed=seed, **({"steps": steps} if steps else {}))
     manifest = json.loads((data / "manifest.json").read_text())
-    meta = train_token_policy(data, out, cfg, progress=progress, provenance={
+    meta = train_token_policy(data, out, cfg, progress=progress, init=init, provenance={
         "command": "vivla " + " ".join(sys.argv[1:]), "git_revision": git_revision(), "preset": preset,
+        "train_preset": tp,
         "seed": seed, "data_manifest": manifest, "datagen_wall_s": round(t_data, 1),
         **({"segmenter": os.path.relpath(Path(segmenter).resolve(), Path(out).resolve())} if segmenter else {})})
     return meta
@@ -76,8 +88,23 @@ def main(args) -> int:
     if args.steps is not None and args.steps < 1:
         print(f"vivla train token-policy: --steps must be >= 1, got {args.steps}", file=sys.stderr)
         return 2
-    meta = run(Path(args.out), preset, args.seed, args.workers, Path(args.data) if args.data else None, args.steps,
-               not args.no_progress)
+    from models.tokenpolicy.config import TRAIN_PRESETS
+    from models.tokenpolicy.io import KIND, checkpoint_kind
+
+    if args.train_preset is not None and args.train_preset not in TRAIN_PRESETS:
+        print(f"vivla train token-policy: unknown --train-preset {args.train_preset!r}; have {sorted(TRAIN_PRESETS)}",
+              file=sys.stderr)
+        return 2
+    if args.init is not None and checkpoint_kind(args.init) != KIND:
+        print(f"vivla train token-policy: --init {args.init!r} is not a token-policy checkpoint", file=sys.stderr)
+        return 2
+    data = Path(args.data) if args.data else None
+    if args.no_datagen and not ((data or Path(f"data/tokens_{preset}_s{args.seed}")) / "manifest.json").is_file():
+        print("vivla train token-policy: --no-datagen needs --data with shards (a manifest.json)", file=sys.stderr)
+        return 2
+    meta = run(Path(args.out), preset, args.seed, args.workers, data, args.steps, not args.no_progress,
+               init=Path(args.init) if args.init else None, train_preset=args.train_preset,
+               datagen=not args.no_datagen)
     print(json.dumps({k: meta[k] for k in ("episodes", "samples", "pairs", "wall_s", "datagen_wall_s", "val")},
                      indent=1))
     return 0

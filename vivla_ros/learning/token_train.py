@@ -268,7 +268,11 @@ def evaluate_offline(model: TokenViVLA, ds: TokenDataset, cfg: TokenTrainConfig,
 
 
 def train_token_policy(data_root: Path, out: Path, cfg: TokenTrainConfig, model_cfg: TokenPolicyConfig | None = None,
-                       progress: bool = True, provenance: dict | None = None) -> dict:
+                       progress: bool = True, provenance: dict | None = None, init: Path | None = None) -> dict:
+    """Train policy v2 on the shards under ``data_root`` -> checkpoint ``out``; returns its meta.
+
+    ``init``: a token-policy checkpoint to start from (a fine-tuning round, e.g. after a DAgger round); its model
+    config is used (``model_cfg`` must then be None) and its path and meta's role are recorded in the new meta."""
     from models.checkpoint import save_checkpoint
     from vivla_ros.learning.token_data import load_dataset
 
@@ -277,8 +281,18 @@ def train_token_policy(data_root: Path, out: Path, cfg: TokenTrainConfig, model_
     t0 = time.time()
     data = load_dataset(Path(data_root))
     ds = TokenDataset(data, cfg.val_fraction, cfg.seed)
-    model_cfg = model_cfg or TokenPolicyConfig()
-    model = TokenViVLA(model_cfg)
+    init_meta = None
+    if init is not None:
+        from models.tokenpolicy.io import load_token_policy
+
+        if model_cfg is not None:
+            raise ValueError("train_token_policy: pass either init or model_cfg, not both")
+        model, init_meta = load_token_policy(init)
+        model.train()
+        model_cfg = model.config
+    else:
+        model_cfg = model_cfg or TokenPolicyConfig()
+        model = TokenViVLA(model_cfg)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min(1.0, (s + 1) / cfg.warmup_steps) * 0.5 * (
         1 + math.cos(math.pi * min(1.0, s / cfg.steps))))
@@ -309,7 +323,9 @@ def train_token_policy(data_root: Path, out: Path, cfg: TokenTrainConfig, model_
     val = evaluate_offline(model, ds, cfg)
     meta = {"kind": "token_policy", "train": cfg.__dict__, "steps": cfg.steps, "data": str(data_root),
             "episodes": len(ds.meta), "samples": int(len(ds.episode)), "pairs": int(len(ds.pairs)),
-            "wall_s": round(time.time() - t0, 1), "val": val, "curve": curve[-40:], **(provenance or {})}
+            "wall_s": round(time.time() - t0, 1), "val": val, "curve": curve[-40:],
+            **({"init": str(init), "init_role": init_meta.get("role"), "init_git_revision":
+                init_meta.get("git_revision")} if init_meta is not None else {}), **(provenance or {})}
     save_checkpoint(out, model.state_dict(), model_cfg.to_dict(), meta)
     (Path(out) / "curve.json").write_text(json.dumps(curve))
     return meta
