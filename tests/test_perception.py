@@ -107,6 +107,33 @@ def test_hungarian_matches_brute_force():
 
 
 # ------------------------------------------------------------------------------------------ training
+def test_mask_colour_on_a_crop_equals_the_whole_image_erosion():
+    """``_lab_pixels`` erodes on the mask's bounding box; it must give what the erosion of the whole image gives,
+    also for masks on the image's edges and corners and for tiny ones."""
+    import cv2
+
+    from models.perception.tokens import _lab_pixels
+
+    rng = np.random.default_rng(3)
+    rgb = rng.integers(0, 256, (64, 64, 3), dtype=np.uint8)
+    for k in range(60):
+        m = np.zeros((64, 64), np.uint8)
+        cy, cx = rng.choice([0, 1, 20, 62, 63]), rng.choice([0, 2, 31, 63])
+        r = int(rng.integers(0, 7))
+        cv2.circle(m, (int(cx), int(cy)), r, 1, -1)
+        if k % 3 == 0:
+            m[rng.integers(0, 64, 5), rng.integers(0, 64, 5)] = 1  # stray pixels
+        ys, xs = np.nonzero(m)
+        ref = m.astype(bool)
+        if ref.sum() > 8:
+            er = cv2.erode(m, np.ones((3, 3), np.uint8)).astype(bool)
+            if er.sum() >= 3:
+                ref = er
+        mean = rgb[ref].reshape(-1, 3).astype(np.float32).mean(0) / 255.0
+        want = cv2.cvtColor(mean.reshape(1, 1, 3), cv2.COLOR_RGB2LAB).reshape(3)
+        assert np.array_equal(_lab_pixels(rgb, ys, xs), want), (k, cy, cx, r)
+
+
 def test_segmenter_trains_a_few_steps_and_round_trips(tmp_path):
     """Render tiny labelled data in sim (all three embodiments), train a few steps: the loss falls; the
     checkpoint (safetensors + JSON) loads back to identical outputs."""

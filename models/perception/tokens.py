@@ -106,18 +106,33 @@ def lab_to_rgb(lab) -> np.ndarray:
     return np.clip(rgb, 0.0, 1.0)
 
 
-def _lab(rgb: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    m = mask
-    if m.sum() > 8:
-        er = cv2.erode(m.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
-        if er.sum() >= 3:
-            m = er
-    mean = rgb[m].reshape(-1, 3).astype(np.float32).mean(0) / 255.0
+def _lab_pixels(rgb: np.ndarray, ys: np.ndarray, xs: np.ndarray) -> np.ndarray:
+    """(3,) mean L*a*b* colour of the mask made of pixels (ys, xs) (row-major, as ``np.nonzero`` gives them), its
+    rim dropped (a 3x3 erosion) when more than 8 px and at least 3 remain. The erosion runs on the mask's bounding
+    box + 1 px, which gives what it gives on the whole image: inside the image the pad is background, at the
+    image's edge the crop's edge is the image's (OpenCV's erosion border)."""
+    if len(ys) <= 8:
+        return _lab_mean(rgb[ys, xs])
+    H, W = rgb.shape[:2]
+    y0, y1 = max(0, int(ys.min()) - 1), min(H, int(ys.max()) + 2)
+    x0, x1 = max(0, int(xs.min()) - 1), min(W, int(xs.max()) + 2)
+    crop = np.zeros((y1 - y0, x1 - x0), np.uint8)
+    crop[ys - y0, xs - x0] = 1
+    ey, ex = np.nonzero(cv2.erode(crop, np.ones((3, 3), np.uint8)))
+    if len(ey) >= 3:
+        return _lab_mean(rgb[ey + y0, ex + x0])
+    return _lab_mean(rgb[ys, xs])
+
+
+def _lab_mean(pixels: np.ndarray) -> np.ndarray:
+    """uint8 [n, 3] RGB pixels -> (3,) mean colour in CIE L*a*b*"""
+    mean = pixels.reshape(-1, 3).astype(np.float32).mean(0) / 255.0
     return cv2.cvtColor(mean.reshape(1, 1, 3), cv2.COLOR_RGB2LAB).reshape(3).astype(np.float32)
 
 
-def _instances(cls_map: np.ndarray, cls: int, peaks, cfg: TokenConfig) -> list[tuple[np.ndarray, tuple, float]]:
-    """-> [(mask, (u, v) px, score)] instances of one class."""
+def _instances(cls_map: np.ndarray, cls: int, peaks, cfg: TokenConfig) -> list[tuple[np.ndarray, np.ndarray, tuple,
+                                                                                           float]]:
+    """-> [(ys, xs, (u, v) px, score)] instances of one class: each one's pixels in row-major order."""
     pix = cls_map == cls
     if not pix.any():
         return []
@@ -134,16 +149,15 @@ def _instances(cls_map: np.ndarray, cls: int, peaks, cfg: TokenConfig) -> list[t
             sel = ok & (near == k)
             if sel.sum() < cfg.min_area_px:
                 continue
-            m = np.zeros_like(pix)
-            m[ys[sel], xs[sel]] = True
-            out.append((m, (u, v), s))
-    rest = np.zeros_like(pix)
-    rest[ys[~assigned], xs[~assigned]] = True
-    if rest.sum() >= 2 * cfg.min_area_px:
-        n, lab, stats, cents = cv2.connectedComponentsWithStats(rest.astype(np.uint8), connectivity=8)
+            out.append((ys[sel], xs[sel], (u, v), s))
+    if len(ys) - int(assigned.sum()) >= 2 * cfg.min_area_px:
+        rest = np.zeros(pix.shape, np.uint8)
+        rest[ys[~assigned], xs[~assigned]] = 1
+        n, lab, stats, cents = cv2.connectedComponentsWithStats(rest, connectivity=8)
         for i in range(1, n):
             if stats[i, cv2.CC_STAT_AREA] >= 2 * cfg.min_area_px:
-                out.append((lab == i, (float(cents[i, 0]), float(cents[i, 1])), 0.0))
+                cy, cx = np.nonzero(lab == i)
+                out.append((cy, cx, (float(cents[i, 0]), float(cents[i, 1])), 0.0))
     return out
 
 
@@ -165,15 +179,18 @@ def frame_tokens(rgb: np.ndarray, probs: np.ndarray, heat: np.ndarray, stride: i
     objects: list[ObjectToken] = []
     for cls, ch in ((SOLID, 1), (FLAT, 2)):
         peaks = heatmap_peaks(heat[ch], cfg.peak_threshold, stride)
-        for m, (u, v), score in _instances(cls_map, cls, peaks, cfg):
-            ys, xs = np.nonzero(m)
+        for ys, xs, (u, v), score in _instances(cls_map, cls, peaks, cfg):
             ext = np.array([(xs.max() - xs.min() + 1) / S, (ys.max() - ys.min() + 1) / S], np.float32)
             p = None
             if camera is not None:
-                p = _position(np.array([u, v]), m, cls == SOLID, depth, camera, cfg)
-            objects.append(ObjectToken(np.array([u / (S - 1), v / (S - 1)], np.float32), float(m.sum()) / (S * S),
-                                       ext, _lab(rgb, m), cls == SOLID, score, p, _at(heat[3], u, v, stride),
-                                       m if keep_masks else None))
+                p = _position(np.array([u, v]), ys, xs, cls == SOLID, depth, camera, cfg)
+            m = None
+            if keep_masks:
+                m = np.zeros(cls_map.shape, bool)
+                m[ys, xs] = True
+            objects.append(ObjectToken(np.array([u / (S - 1), v / (S - 1)], np.float32), float(len(ys)) / (S * S),
+                                       ext, _lab_pixels(rgb, ys, xs), cls == SOLID, score, p,
+                                       _at(heat[3], u, v, stride), m))
     eff = None
     em = cls_map == EFFECTOR
     if em.sum() >= cfg.min_effector_px:
@@ -198,11 +215,12 @@ def frame_tokens(rgb: np.ndarray, probs: np.ndarray, heat: np.ndarray, stride: i
     return FrameTokens(objects, eff, S)
 
 
-def _position(uv: np.ndarray, mask: np.ndarray, solid: bool, depth, camera: PinholeCamera, cfg: TokenConfig):
+def _position(uv: np.ndarray, ys: np.ndarray, xs: np.ndarray, solid: bool, depth, camera: PinholeCamera,
+              cfg: TokenConfig):
+    """(3,) position in panda_link0 of the object whose mask is the pixels (ys, xs)."""
     if not solid:
         return camera.intersect_plane_z(uv, cfg.table_z)
     if depth is not None:
-        ys, xs = np.nonzero(mask)
         near = (xs - uv[0]) ** 2 + (ys - uv[1]) ** 2 <= 4.0
         d = depth[ys[near], xs[near]] if near.any() else depth[ys, xs]
         d = d[np.isfinite(d) & (d > 0)]
