@@ -352,13 +352,20 @@ class FrankaSim:
             self.data.mocap_quat[0] = q / np.linalg.norm(q)
 
     def set_joint_positions(self, q) -> None:
-        """Teleport the embodiment's joints (kinematic rendering; not for the panda's control loop)."""
+        """Teleport the embodiment's joints (kinematic rendering; not for the panda's control loop).
+
+        Before the first step of an episode this is its start pose: the success tracker starts again from it (the
+        reset pose of a non-panda embodiment is its zero configuration, which can reach into the objects, e.g.
+        the UR5 lying across the table, and a touch seen there is not one of the episode)."""
         q = np.asarray(q, dtype=float).reshape(-1)
         self.data.qpos[self._joint_qpos] = q
         self.data.qvel[self._joint_dof] = 0.0
         if not self.is_panda:
             self.data.ctrl[:] = q
         mujoco.mj_forward(self.model, self.data)
+        if self._steps == 0:
+            self.tracker = SuccessTracker(self.task)
+            self.tracker.update(self)
 
     def place_object(self, name: str, position, quat=None) -> None:
         """Teleport a free object (kinematic rendering, e.g. an object held in the hand), then mj_forward."""

@@ -309,6 +309,25 @@ def test_other_embodiments_compile_render_and_move(embodiment):
     s.close()
 
 
+def test_a_start_pose_set_before_the_first_step_restarts_the_success_tracker():
+    """A UR5 reset lies in its zero configuration, across the table: in this layout it touches the red cube there.
+    The expert then sets its home pose; that touch must not count as the first step of the episode."""
+    from sim_bridge.tasks import get_task
+
+    spec = get_task("touch_red_then_green")
+    s = FrankaSim(spec, 1003, SimConfig(scene=SceneConfig(embodiment="ur5")))
+    try:
+        s.reset(spec, 1003)
+        zero_pose_touch = s.robot_touches("red_cube")
+        s.set_joint_positions([0.0, -1.57, 1.57, -1.57, -1.57, 0.0])  # the UR5 expert's home
+        assert not s.robot_touches("red_cube") and s.tracker.stage == 0, (zero_pose_touch, s.tracker.state())
+        s.step(20)
+        s.set_joint_positions([0.0, -1.57, 1.57, -1.57, -1.57, 0.0])  # mid-episode: the tracker keeps its state
+        assert s.tracker.stage == 0
+    finally:
+        s.close()
+
+
 def test_core_imports_neither_torch_nor_rclpy():
     code = ("import sys, sim_bridge.sim, sim_bridge.scene, sim_bridge.tasks, sim_bridge.robots, sim_bridge.scripted; "
             "bad = [m for m in ('torch', 'rclpy') if m in sys.modules]; print(bad); sys.exit(1 if bad else 0)")
