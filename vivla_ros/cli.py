@@ -26,6 +26,7 @@ COMMANDS: dict[tuple[str, str | None], tuple[str, str]] = {
     ("bench", "perception"): ("vivla_ros.bench.perception", "learned perception vs sim truth + HSV baseline (JSON)"),
     ("bench", "e2e"): ("vivla_ros.bench.e2e", "camera-to-command latency over a sim run (JSON)"),
     ("bench", "soak"): ("vivla_ros.bench.soak", "the main job in a loop with hostile input: memory, cycles (JSON)"),
+    ("bench", "a3c"): ("vivla_ros.bench.a3c", "does A3C make latent actions agree across embodiments? (JSON)"),
     ("bench", "reliability"): ("vivla_ros.bench.reliability", "fault injection and hostile inputs (JSON)"),
     ("datagen", None): ("vivla_ros.datagen_cli", "generate expert-agent pairs in sim"),
     ("train", "lat"): ("models.train_lat", "train the latent action tokenizer"),
