@@ -54,6 +54,24 @@ def test_plan_cannot_see_the_arm():
     assert (a["obj"].softmax(-1)[..., 5:] < 1e-6).all()
 
 
+def test_plan_parameters_are_exactly_what_the_plan_uses():
+    """``plan_parameters`` (frozen by a train_plan=False round) holds every parameter that ``encode_plan`` reaches
+    and none that it does not."""
+    from models.tokenpolicy.model import TokenViVLA
+
+    c, x = _inputs()
+    m = TokenViVLA(c)
+    plan = m.encode_plan(x)
+    sum(v.float().sum() for k, v in plan.items() if k != "memory_pad").backward()
+    names = {id(p): n for n, p in m.named_parameters()}
+    ids = {id(p) for p in m.plan_parameters()}
+    used = {id(p) for p in m.parameters() if p.grad is not None and p.grad.abs().sum() > 0}
+    assert used <= ids, sorted(names[i] for i in used - ids)
+    unused = sorted(names[i] for i in ids - used)  # keyframe tokens are off in this config
+    assert all(n.startswith("key_") for n in unused) and (unused == []) == c.keyframe_tokens, unused
+    assert len(ids) < len(list(m.parameters()))
+
+
 def test_checkpoint_golden_round_trip(tmp_path):
     from models.checkpoint import save_checkpoint
     from models.tokenpolicy.io import KIND, checkpoint_kind, load_token_policy
@@ -231,6 +249,16 @@ def test_training_steps_lower_the_loss_and_save(token_shard, tmp_path):
                                                            lr=1e-6), progress=False, init=tmp_path / "tp")
     assert ft["init"] == str(tmp_path / "tp") and ft["init_git_revision"] == meta.get("git_revision")
     assert ft["curve"][0]["loss"] < 0.5 * (first + last), (ft["curve"][0], first, last)
+    # train_plan=False: the plan side keeps the init's weights, the arm side learns
+    arm = train_token_policy(root, tmp_path / "arm", replace(TRAIN_PRESETS["smoke"], steps=5, val_fraction=0.0,
+                                                             train_plan=False), progress=False, init=tmp_path / "tp")
+    a, _ = load_token_policy(tmp_path / "tp")
+    b, _ = load_token_policy(tmp_path / "arm")
+    assert arm["train"]["train_plan"] is False
+    assert all(torch.equal(p, q) for p, q in zip(a.plan_parameters(), b.plan_parameters()))
+    assert not all(torch.equal(p, q) for p, q in zip(a.chunk_head.parameters(), b.chunk_head.parameters()))
+    with pytest.raises(ValueError, match="needs init"):
+        train_token_policy(root, tmp_path / "y", replace(TRAIN_PRESETS["smoke"], train_plan=False), progress=False)
     with pytest.raises(ValueError, match="either init or model_cfg"):
         from models.tokenpolicy.config import TokenPolicyConfig
 

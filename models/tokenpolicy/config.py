@@ -107,6 +107,9 @@ class TokenTrainConfig:
     w_plan: float = 1.0
     w_stage: float = 1.0
     w_chunk: float = 1.0
+    #: train the plan side (``TokenViVLA.PLAN_SIDE``); False freezes it: a round that teaches the arm side from new
+    #: (DAgger) states and keeps the plan it started from (``--init``), which a few hundred demos would over-fit
+    train_plan: bool = True
     #: fraction of the episodes held out for validation (offline only; closed-loop eval decides)
     val_fraction: float = 0.05
     #: random seed (data order, dropout of inputs, initialisation)
@@ -132,10 +135,13 @@ class TokenTrainConfig:
 
 #: named recipes: "shipped" (the checkpoint in models/checkpoints/token_policy: 4000 x 128, about 15 min on the
 #: 2 cores), "warmup" (the policy whose own states the DAgger round relabels), "finetune" (a round started from a
-#: checkpoint, ``vivla train token-policy --init``: fewer steps, a lower peak rate), "smoke" (a minute, for tests)
+#: checkpoint, ``vivla train token-policy --init``: fewer steps, a lower peak rate; "finetune_arm": the same with the
+#: plan side frozen), "smoke" (a minute, for tests)
 TRAIN_PRESETS: dict[str, TokenTrainConfig] = {
     "shipped": TokenTrainConfig(steps=4000, batch_size=128, plan_batch_size=64),
     "finetune": TokenTrainConfig(steps=1500, batch_size=128, plan_batch_size=64, lr=5e-4, warmup_steps=50),
+    "finetune_arm": TokenTrainConfig(steps=1500, batch_size=128, plan_batch_size=64, lr=5e-4, warmup_steps=50,
+                                     train_plan=False),
     "warmup": TokenTrainConfig(steps=1500, batch_size=64, plan_batch_size=64),
     "smoke": TokenTrainConfig(steps=40, batch_size=16, plan_batch_size=16, warmup_steps=5),
 }

@@ -81,6 +81,18 @@ class TokenViVLA(nn.Module):
                   self.arm_type):
             nn.init.normal_(p, std=0.02)
 
+    #: the modules and parameters of the arm-free side (``encode_plan``): the plan and the memory the arm side reads
+    PLAN_SIDE = ("track_in", "key_in", "key_pos", "scene_in", "word_emb", "word_pos", "plan_queries", "type_emb",
+                 "plan_encoder", "plan_norm", "prim_head", "obj_q", "obj_k", "goal_q", "goal_k")
+
+    def plan_parameters(self) -> list[nn.Parameter]:
+        """The parameters ``encode_plan`` uses (a round that trains the arm side only freezes these)."""
+        out = []
+        for name in self.PLAN_SIDE:
+            m = getattr(self, name)
+            out += [m] if isinstance(m, nn.Parameter) else list(m.parameters())
+        return out
+
     # ------------------------------------------------------------------ arm-free: the plan
     def encode_plan(self, x: TokenInputs) -> dict[str, torch.Tensor]:
         c = self.config

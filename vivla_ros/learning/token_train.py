@@ -293,7 +293,13 @@ def train_token_policy(data_root: Path, out: Path, cfg: TokenTrainConfig, model_
     else:
         model_cfg = model_cfg or TokenPolicyConfig()
         model = TokenViVLA(model_cfg)
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    if not cfg.train_plan:
+        if init is None:
+            raise ValueError("train_token_policy: train_plan=False freezes the plan side, which needs init")
+        for p in model.plan_parameters():
+            p.requires_grad_(False)
+    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=cfg.lr,
+                            weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min(1.0, (s + 1) / cfg.warmup_steps) * 0.5 * (
         1 + math.cos(math.pi * min(1.0, s / cfg.steps))))
     g = torch.Generator().manual_seed(cfg.seed)
@@ -307,7 +313,7 @@ def train_token_policy(data_root: Path, out: Path, cfg: TokenTrainConfig, model_
     for step in bar:
         idx = ds.train_idx[torch.randint(len(ds.train_idx), (cfg.batch_size,), generator=g)]
         pidx = None
-        if ds.train_pairs is not None and len(ds.train_pairs):
+        if cfg.train_plan and ds.train_pairs is not None and len(ds.train_pairs):
             pidx = ds.train_pairs[torch.randint(len(ds.train_pairs), (cfg.plan_batch_size,), generator=g)]
         loss, st = batch_loss(model, ds, idx, cfg, g, pidx)
         opt.zero_grad(set_to_none=True)
