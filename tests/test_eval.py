@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -155,3 +156,18 @@ def test_eval_cli_bad_arguments(tiny_checkpoint, tmp_path):
     assert eval_cli.main(p.parse_args(["--checkpoint", str(tiny_checkpoint), "--camera-jitter", "2"])) == 2
     assert eval_cli.main(p.parse_args(["--checkpoint", str(tiny_checkpoint), "--seed", "-5"])) == 2
     assert eval_cli.main(p.parse_args(["--policy", "oracle"])) == 2
+
+
+def test_every_entry_point_defaults_to_the_shipped_policy():
+    """`vivla eval`, `vivla demo` and the policy node all default to the shipped token policy (one definition)."""
+    from models.tokenpolicy.io import KIND, checkpoint_kind
+    from vivla_ros import constants as C
+    from vivla_ros import oneshot
+    from vivla_ros.core import token_policy
+
+    p = argparse.ArgumentParser()
+    eval_cli.add_arguments(p)
+    assert Path(p.parse_args([]).checkpoint) == C.DEFAULT_POLICY_CHECKPOINT
+    assert oneshot.DEFAULT_CHECKPOINT == token_policy.DEFAULT_TOKEN_CHECKPOINT == C.DEFAULT_POLICY_CHECKPOINT
+    assert checkpoint_kind(C.DEFAULT_POLICY_CHECKPOINT) == KIND
+    assert (C.LEGACY_POLICY_CHECKPOINT / "config.json").is_file()

@@ -8,6 +8,8 @@ numbers in the tests.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 # ---------------------------------------------------------------- joints
 ARM_JOINTS: tuple[str, ...] = tuple(f"panda_joint{i}" for i in range(1, 8))
 FINGER_JOINTS: tuple[str, ...] = ("panda_finger_joint1", "panda_finger_joint2")
@@ -86,3 +88,11 @@ NODE_SIM = "vivla_sim"
 NODE_CONTROLLER = "vivla_controller"
 NODE_INGEST = "vivla_ingest"
 NODE_POLICY = "vivla_policy"
+
+# ---------------------------------------------------------------- shipped checkpoints (folders of safetensors + JSON)
+#: the repository's checkpoint folder
+CHECKPOINTS_DIR = Path(__file__).resolve().parents[1] / "models" / "checkpoints"
+#: the shipped policy: policy v2 on semantic-flow tokens (the default of the policy node, `vivla demo` and `vivla eval`)
+DEFAULT_POLICY_CHECKPOINT = CHECKPOINTS_DIR / "token_policy"
+#: the legacy pixel policy (the image path's ViVLA, kept for bigger machines and as a baseline)
+LEGACY_POLICY_CHECKPOINT = CHECKPOINTS_DIR / "policy_tiny"

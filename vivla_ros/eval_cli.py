@@ -39,9 +39,12 @@ import sys
 import time
 from pathlib import Path
 
+from vivla_ros import constants as C
+
 CONDITIONS = ("no_instruction", "demo", "no_demo", "wrong_demo")
 POLICIES = ("checkpoint", "expert", "hold")
-DEFAULT_CHECKPOINT = Path(__file__).resolve().parent.parent / "models" / "checkpoints" / "policy_tiny"
+#: the shipped policy (the legacy pixel policy is vivla_ros.constants.LEGACY_POLICY_CHECKPOINT)
+DEFAULT_CHECKPOINT = C.DEFAULT_POLICY_CHECKPOINT
 #: the expert (upper bound) must reach this on every family and demo embodiment, else the harness is broken
 EXPERT_MIN = 0.95
 #: seeds per --seed step (agent layouts base + e, demo layouts base + DEMO_SEED_OFFSET + e)

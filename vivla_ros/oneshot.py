@@ -28,7 +28,7 @@ from vivla_ros import constants as C
 
 #: bring-up layouts of ``vivla demo`` (see OneShotConfig.mode)
 BRINGUP_MODES = ("process", "container", "thread")
-DEFAULT_CHECKPOINT = Path(__file__).resolve().parent.parent / "models" / "checkpoints" / "token_policy"
+DEFAULT_CHECKPOINT = C.DEFAULT_POLICY_CHECKPOINT
 
 
 def default_task() -> str:

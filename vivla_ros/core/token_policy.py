@@ -27,7 +27,7 @@ from vivla_ros.core.safety import SafetyConfig
 
 NDOF = len(C.ARM_JOINTS)
 PRIMITIVE_WORDS = ("-", "touch", "push", "lift", "place")
-DEFAULT_TOKEN_CHECKPOINT = Path(__file__).resolve().parents[2] / "models" / "checkpoints" / "token_policy"
+DEFAULT_TOKEN_CHECKPOINT = C.DEFAULT_POLICY_CHECKPOINT
 #: m kept inside the controller's workspace box (and above its table floor) by the clamp before IK
 CLAMP_MARGIN = 0.008
 

@@ -47,8 +47,8 @@ from vivla_ros.core.scene_perception import marker_specs
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL,
                      history=HistoryPolicy.KEEP_LAST)
 STATUS_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
-DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[2] / "models" / "checkpoints" / "token_policy"
-LEGACY_CHECKPOINT = Path(__file__).resolve().parents[2] / "models" / "checkpoints" / "policy_tiny"
+DEFAULT_CHECKPOINT = C.DEFAULT_POLICY_CHECKPOINT
+LEGACY_CHECKPOINT = C.LEGACY_POLICY_CHECKPOINT
 MAX_FLOW_CHARS = 4_000_000
 MAX_INSTRUCTION_CHARS = 1000
 #: a frame received this recently (s) counts as fresh: the inference starts on it without waiting for the next
