@@ -206,7 +206,7 @@ class TokenPolicy:
                 self.memory.observe_tcp(tcp, grip, now)
             x, arrays = self._inputs(flow, instruction)
             memory = self.memory  # the episode these inputs belong to (reset_episode may run from a callback)
-        with torch.no_grad():
+        with torch.inference_mode():  # (no autograd bookkeeping at all: ~0.5 ms of a ~4 ms decode here)
             key = self._plan_cache
             if key is not None and key[0] is flow and key[1] == instruction and key[2] is memory:
                 plan = key[3]
