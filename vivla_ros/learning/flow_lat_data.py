@@ -35,6 +35,9 @@ def _tasks(n: int, seed: int) -> list[str]:
     return [str(t) for t in rng.choice(names, size=n, replace=len(names) < n)]
 
 
+_WORKER: dict = {}
+
+
 def _job(args) -> list[dict]:
     task, seed, n_objects = args
     os.environ.setdefault("MUJOCO_GL", "egl")
@@ -46,16 +49,16 @@ def _job(args) -> list[dict]:
     from vivla_ros.core.rollout import make_demo
 
     torch.set_num_threads(1)
-    global _PERCEPTION
-    if "_PERCEPTION" not in globals():
-        _PERCEPTION = Perception.load(DEFAULT_SEGMENTER)
+    if "perception" not in _WORKER:  # one segmenter per worker process
+        _WORKER["perception"] = Perception.load(DEFAULT_SEGMENTER)
+    perception = _WORKER["perception"]
     out = []
     for e, emb in enumerate(EMBODIMENTS):
         try:
             frames, ep = make_demo(task, seed, emb, 128)
         except RuntimeError:
             continue
-        flow = build_flow(_PERCEPTION, frames, 1.0 / ep.dt)
+        flow = build_flow(perception, frames, 1.0 / ep.dt)
         stage = np.asarray(ep.stage, int)
         ends = [int(np.argmax(stage >= k)) for k in range(1, int(stage.max()) + 1)]  # frame each step is seen done
         start = 0
