@@ -125,3 +125,35 @@ def test_a3c_step_trains_the_generator_not_the_discriminator():
     assert off.disc is None
     off.step(X[:16], Y[:16], E[:16])
     assert "cycle_acc" not in off.step(X[16:], Y[16:], E[16:])
+
+
+def test_bench_a3c_refuses_bad_arguments():
+    import argparse
+
+    from vivla_ros.bench import a3c
+
+    p = argparse.ArgumentParser()
+    a3c.add_arguments(p)
+    assert a3c.main(p.parse_args(["--layouts", "2"])) == 2
+    assert a3c.main(p.parse_args(["--test-fraction", "1.5"])) == 2
+
+
+@pytest.mark.slow
+def test_bench_a3c_end_to_end(tmp_path, capsys):
+    """Real expert demos of three embodiments in sim, the shipped segmenter, both arms trained: the JSON holds
+    both arms' agreement figures and the transitions come in triples of the same step."""
+    import argparse
+    import json
+
+    from vivla_ros.bench import a3c
+
+    p = argparse.ArgumentParser()
+    a3c.add_arguments(p)
+    rc = a3c.main(p.parse_args(["--layouts", "4", "--seeds", "1", "--steps", "30", "--cache", str(tmp_path),
+                                "--workers", "1", "--json", "--no-progress"]))
+    assert rc == 0
+    r = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert set(r["arms"]) == {"no_a3c", "a3c"} and r["transitions"] >= 9 and r["test_layouts"] == 1
+    for arm in r["arms"].values():
+        assert 0.0 <= arm["agreement"] <= 1.0 and arm["kappa"] is not None
+    assert list(tmp_path.glob("transitions_*.npz"))  # cached for the next run
