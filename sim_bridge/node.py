@@ -131,7 +131,8 @@ class SimNode(Node):
         self._last_cmd_stamp: float | None = None  # stamp of the newest command taken (s)
         self._drop_after: float | None = None  # after a reset: commands stamped later belong to the old stream
         self._stale_dropped = 0  # such commands dropped
-        self._commands: collections.deque = collections.deque(maxlen=2000)
+        self._commands: collections.deque = collections.deque(maxlen=2000)  # (q, dq, stamp s)
+        self._fed_stamps: collections.deque = collections.deque(maxlen=6)  # stamps of the last commands fed
         self._gripper: float | None = None
         self._request: tuple[str, threading.Event, list] | None = None
         self._rejected = 0  # malformed commands ignored
@@ -264,7 +265,7 @@ class SimNode(Node):
             if self._log_gate.due("behind", 1.0):
                 self.get_logger().error(f"sim is {len(self._commands)} commands behind its command stream: dropping "
                                         "the oldest (the arm will see a jump); stream no faster than the sim's /clock")
-        self._commands.append((q, dq))
+        self._commands.append((q, dq, self._last_cmd_stamp))
         self._received += 1
 
     def _on_gripper_command(self, msg: Float64) -> None:
@@ -340,7 +341,8 @@ class SimNode(Node):
     def _feed_commands(self, limit: int | None = None) -> int:
         fed = 0
         while self._commands and (limit is None or fed < limit):
-            q, dq = self._commands.popleft()
+            q, dq, stamp = self._commands.popleft()
+            self._fed_stamps.append(stamp)
             if self.sim.is_panda:
                 self.sim.set_command(q, dq)
             else:
@@ -380,7 +382,10 @@ class SimNode(Node):
         err = self.sim.error
         if err != self._last_error or now - self._last_error_pub > 1.0:
             if err != self._last_error and err:
-                self.get_logger().error(f"arm error: {err}")
+                st = list(self._fed_stamps)
+                gaps = ", ".join(f"{1e3 * (b - a):.1f}" for a, b in zip(st, st[1:]))
+                self.get_logger().error(f"arm error: {err} (stamp gaps of the last commands fed, ms: {gaps}; 1.0 = "
+                                        f"a gapless 1 kHz stream; last stamp {st[-1] if st else None!r})")
             self.pub_error.publish(String(data=err or ""))
             self._last_error, self._last_error_pub = err, now
 
