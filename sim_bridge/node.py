@@ -137,6 +137,8 @@ class SimNode(Node):
         self._request: tuple[str, threading.Event, list] | None = None
         self._rejected = 0  # malformed commands ignored
         self._received = 0  # valid joint commands received
+        self._stamp_gaps = 0  # gaps (1.5 ms .. 1 s) between the stamps of consecutive commands taken
+        self._stamp_gap_missing = 0  # 1 ms cycles inside those gaps
 
         self.pub_joint_states = self.create_publisher(JointState, C.TOPIC_JOINT_STATES, STATE_QOS)
         self.pub_clock = self.create_publisher(Clock, C.TOPIC_CLOCK, CLOCK_QOS)
@@ -230,6 +232,15 @@ class SimNode(Node):
             if self._stale_dropped:
                 self.get_logger().info(f"dropped {self._stale_dropped} commands of the stream before the reset")
                 self._stale_dropped = 0
+        last = self._last_cmd_stamp
+        if last is not None and 0.0015 < stamp - last < 1.0:  # a 1 kHz stream with commands missing (or skipped)
+            self._stamp_gaps += 1
+            self._stamp_gap_missing += int(round((stamp - last) * 1e3)) - 1
+            if self._log_gate.due("stamp_gap", 1.0):
+                self.get_logger().warn(
+                    f"command stream gap: {1e3 * (stamp - last):.1f} ms between consecutive commands "
+                    f"({self._stamp_gaps} gaps, {self._stamp_gap_missing} cycles missing so far; a controller that "
+                    "skipped cycles after a stall also leaves gaps, a lost command makes the arm see a jump)")
         self._last_cmd_stamp = stamp
         n = len(self._arm_index)
         pos, vel = msg.position, msg.velocity

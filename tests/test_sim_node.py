@@ -59,8 +59,10 @@ class Probe:
     def q(self) -> np.ndarray:
         return np.array(self.latest["js"].position)
 
-    def send(self, q, dq=None, names=C.ARM_JOINTS):
+    def send(self, q, dq=None, names=C.ARM_JOINTS, stamp_ns=None):
         msg = JointState(name=list(names), position=[float(x) for x in q])
+        if stamp_ns is not None:
+            msg.header.stamp.sec, msg.header.stamp.nanosec = stamp_ns // 1_000_000_000, stamp_ns % 1_000_000_000
         if dq is not None:
             msg.velocity = [float(x) for x in dq]
         self.cmd.publish(msg)
@@ -168,6 +170,19 @@ def test_jump_command_triggers_error_state_and_clear_and_reset(sim_and_probe):
     assert r.success, r.message
     wait_until(lambda: probe.latest["error"] == "" and np.abs(probe.q()[:7] - Q_HOME).max() < 1e-3, 10.0,
                what="reset to home without error")
+
+
+def test_gaps_in_the_command_stamps_are_counted(sim_and_probe):
+    """Commands missing from a stamped 1 kHz stream (lost on the way, or skipped by a stalled controller) are
+    counted and logged: a lost command is what makes the arm see a velocity jump."""
+    node, probe = sim_and_probe()
+    t0 = 5_000_000_000
+    stamps = [t0 + k * 1_000_000 for k in (0, 1, 2, 3, 7, 8, 9, 12)]  # 3 + 2 cycles missing, in 2 gaps
+    for ns in stamps:
+        probe.send(Q_HOME, np.zeros(7), stamp_ns=ns)
+        time.sleep(0.001)
+    wait_until(lambda: node.commands_received >= len(stamps), 10.0, what="commands delivered")
+    assert (node._stamp_gaps, node._stamp_gap_missing) == (2, 5)
 
 
 def test_reset_restores_layout_for_seed_parameter(sim_and_probe):
