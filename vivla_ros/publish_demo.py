@@ -54,6 +54,7 @@ class DemoPublisher:
         # volatile: no history of earlier demos' status, only what comes after we subscribe
         status_qos = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE,
                                 durability=DurabilityPolicy.VOLATILE)
+        self.status_topic = status_topic
         self.status_sub = node.create_subscription(String, status_topic, self._on_status, status_qos)
 
     def _on_status(self, msg) -> None:
@@ -67,10 +68,13 @@ class DemoPublisher:
 
     # ------------------------------------------------------------------ steps
     def wait_for_subscribers(self, timeout_s: float = 10.0) -> bool:
-        """True once the frame and control topics each have a subscriber (within ``timeout_s``)."""
+        """True once the frame and control topics each have a subscriber and the status topic a publisher (within
+        ``timeout_s``): the status is volatile, so a verdict sent before the ingest node's status writer knows our
+        reader would never reach ``wait_result`` (a fresh process on a busy machine can take a second for that)."""
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
-            if self.video.get_subscription_count() > 0 and self.control.get_subscription_count() > 0:
+            if (self.video.get_subscription_count() > 0 and self.control.get_subscription_count() > 0
+                    and self.node.count_publishers(self.status_topic) > 0):
                 return True
             time.sleep(0.05)
         return False
