@@ -330,3 +330,22 @@ def test_train_shipped_smoke(tmp_path):
     assert meta["git_revision"] and meta["command"].startswith("vivla") and meta["segmenter"] == "../segmenter"
     pol = TokenPolicy(out / "token_policy")
     assert pol.perception.meta["preset"] == "smoke"
+
+
+def test_train_cli_refuses_bad_fine_tuning_arguments(tmp_path, capsys):
+    """`vivla train token-policy`: an unknown training preset, an --init that is not a token-policy checkpoint
+    and --no-datagen without shards are refused with exit code 2 and a message, before any work starts."""
+    import argparse
+
+    from vivla_ros.learning import token_cli
+
+    p = argparse.ArgumentParser()
+    token_cli.add_arguments(p)
+    assert token_cli.main(p.parse_args(["--out", str(tmp_path / "o"), "--train-preset", "magic"])) == 2
+    assert "unknown --train-preset 'magic'" in capsys.readouterr().err
+    assert token_cli.main(p.parse_args(["--out", str(tmp_path / "o"), "--init", str(tmp_path)])) == 2
+    assert "is not a token-policy checkpoint" in capsys.readouterr().err
+    assert token_cli.main(p.parse_args(["--out", str(tmp_path / "o"), "--no-datagen", "--data",
+                                        str(tmp_path / "none")])) == 2
+    assert "--no-datagen needs --data" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()

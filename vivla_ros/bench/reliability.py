@@ -290,6 +290,10 @@ class Watch:
         with self.lock:
             return dict(self.ctrl.get("stats", {}))
 
+    def ctrl_last_rejection(self) -> str:
+        with self.lock:
+            return str(self.ctrl.get("last_rejection", ""))
+
     def ctrl_state(self) -> str:
         with self.lock:
             return str(self.ctrl.get("state", ""))
@@ -766,6 +770,11 @@ def fault_chunk_timing(h: Harness, kind: str, duration_s: float = 3.0) -> dict:
     """Chunks late / out of order / duplicated / at 10x the policy's rate, straight to the controller."""
     w = h.watch
     pub = w.publisher(C.TOPIC_ACTION_CHUNK)
+    # from a controller that accepts a good chunk now: an arm error of an earlier case that the controller has not
+    # yet seen cleared would refuse every chunk of this one and measure nothing about its timing
+    if not h.controller_serving(timeout_s=10.0):
+        return _fault(f"chunks_{kind}", False, None, reason="controller not serving before the fault",
+                      last_rejection=w.ctrl_last_rejection())
     ctx = h.refresh_ctx()
     if ctx["q"] is None:
         return _fault(f"chunks_{kind}", False, None, reason="no joint state")
@@ -802,7 +811,7 @@ def fault_chunk_timing(h: Harness, kind: str, duration_s: float = 3.0) -> dict:
                   rejected=st1.get("chunks_rejected", 0) - st0.get("chunks_rejected", 0),
                   points_dropped_late=st1.get("points_dropped_late", 0) - st0.get("points_dropped_late", 0),
                   out_of_order_rejected=st1.get("out_of_order", 0) - st0.get("out_of_order", 0),
-                  sim_errors=w.limit_errors())
+                  last_rejection=w.ctrl_last_rejection(), sim_errors=w.limit_errors())
 
 
 def fault_camera_stall(h: Harness, stall_s: float = 2.5, timeout_s: float = 30.0) -> dict:
