@@ -46,7 +46,6 @@ def main(args) -> int:
         print(f"vivla bench a3c: need --layouts >= 4 (got {args.layouts}), --seeds >= 1 (got {args.seeds}) and "
               f"0 < --test-fraction < 1 (got {args.test_fraction})", file=sys.stderr)
         return 2
-    import numpy as np
     import torch
 
     from models.lat.flow_lat import FlowLATConfig, code_agreement, motion_loss, train_flow_lat
