@@ -62,6 +62,13 @@ from vivla_ros.bringup import run_node
 #: QoS of the command topics: reliable and deep (one second of 1 kHz commands), so that a busy CPU delays
 #: commands instead of dropping them (every dropped command is a jump for the libfranka-style checks)
 COMMAND_QOS = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+#: s of commands (at 1 kHz) that may wait before the sim catches up on its stream (no sleep, holds and frames
+#: skipped)
+CATCHUP_AFTER_S = 0.02
+#: rad: queued commands this close to the last one fed (and at zero velocity) hold the arm, and may be skipped
+HOLD_TOL_RAD = 1e-9
+#: s of wall time between counts of /clock's readers (no reader: no /clock; a new one waits at most this long)
+CLOCK_READERS_CHECK_S = 0.1
 #: QoS of /joint_states
 STATE_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
 #: QoS of latched status topics (task success, arm error)
@@ -133,6 +140,10 @@ class SimNode(Node):
         self._stale_dropped = 0  # such commands dropped
         self._commands: collections.deque = collections.deque(maxlen=2000)  # (q, dq, stamp s)
         self._fed_stamps: collections.deque = collections.deque(maxlen=6)  # stamps of the last commands fed
+        self._last_fed_q: np.ndarray | None = None  # positions of the last command fed
+        self._held_skipped = 0  # commands of a hold skipped while catching up (_skip_held_commands)
+        self._clock_checked = -math.inf  # wall time /clock's readers were last counted
+        self._clock_readers = 0
         self._gripper: float | None = None
         self._request: tuple[str, threading.Event, list] | None = None
         self._rejected = 0  # malformed commands ignored
@@ -190,6 +201,11 @@ class SimNode(Node):
     def commands_received(self) -> int:
         """Valid joint commands received so far."""
         return self._received
+
+    @property
+    def held_commands_skipped(self) -> int:
+        """Queued commands that held the arm still, skipped while the sim was behind real time."""
+        return self._held_skipped
 
     @property
     def commands_rejected(self) -> int:
@@ -325,6 +341,7 @@ class SimNode(Node):
                 t_old = self.sim.time
                 self.sim.reset(task, seed)
                 self._commands.clear()
+                self._last_fed_q = None
                 # commands still in flight arrive after the drain; a stream stamped on this sim's clock (a
                 # controller on sim time) says which ones: stamps from the old timeline are dropped until the
                 # first command stamped on the new one (a stream on the wall clock cannot be told apart: the
@@ -340,6 +357,7 @@ class SimNode(Node):
                 was = self.sim.error
                 self.sim.clear_error()
                 self._commands.clear()
+                self._last_fed_q = None
                 msg = f"cleared error: {was}" if was else "no error to clear"
             result.append((True, msg))
             self.get_logger().info(msg)
@@ -349,11 +367,31 @@ class SimNode(Node):
         finally:
             done.set()
 
+    def _skip_held_commands(self) -> int:
+        """Behind real time: drop queued commands that hold the arm where the last one fed left it (the same
+        positions, zero velocity), keeping the last of them. Skipping a hold moves nothing, so the stream stays
+        continuous; a queue that built up while the CPU was short (bring-up) is gone at once instead of being
+        executed seconds late. A queued motion is never skipped: the sim catches up on it step by step."""
+        if not self._fed_stamps or not self.sim.is_panda or self.sim.queued_commands:
+            return 0
+        q_last = self._last_fed_q
+        n = 0
+        while len(self._commands) > 1 and q_last is not None:
+            q, dq, _ = self._commands[0]
+            if not (np.max(np.abs(q - q_last)) < HOLD_TOL_RAD and not np.any(dq)):
+                break
+            self._commands.popleft()
+            n += 1
+        if n:
+            self._held_skipped += n
+        return n
+
     def _feed_commands(self, limit: int | None = None) -> int:
         fed = 0
         while self._commands and (limit is None or fed < limit):
             q, dq, stamp = self._commands.popleft()
             self._fed_stamps.append(stamp)
+            self._last_fed_q = q
             if self.sim.is_panda:
                 self.sim.set_command(q, dq)
             else:
@@ -410,6 +448,8 @@ class SimNode(Node):
         self._last_stage_pub = -math.inf
         wall0, sim0 = time.monotonic(), self.sim.time
         last_idle_pub = -math.inf
+        last_render = -math.inf
+        catching_up = False
         dt = C.SIM_TIMESTEP_S
         while self._running and self.context.ok():
             self._handle_request()
@@ -431,19 +471,25 @@ class SimNode(Node):
                         last_idle_pub = now
                     if not self._commands:
                         continue
+            if catching_up:
+                self._skip_held_commands()
             # the sim consumes one command per step: feed one, keep the rest here (in order, bounded)
             self._feed_commands(limit=1 if self.sim.queued_commands == 0 else 0)
             self.sim.step(1)
             t = self.sim.time
             steps = int(round(t / dt))
             cps = int(p["clock_period_steps"])
-            if cps and steps % cps == 0:
+            if cps and steps % cps == 0 and self._clock_wanted():
                 self.pub_clock.publish(Clock(clock=_stamp(t)))
             if t + 1e-9 >= self._next["js"]:
                 self._publish_joint_states()
                 self._next["js"] = t + 1.0 / p["joint_state_rate"]
             if p["camera_rate"] > 0 and self.pub_images and t + 1e-9 >= self._next["cam"]:
-                self._publish_images(int(p["image_width"]), int(p["image_height"]))
+                # catching up (behind the wall clock, commands queued): a frame of the past is of no use to
+                # anyone and rendering it slows the catch-up, so render at the camera rate of wall time only
+                if not catching_up or time.monotonic() - last_render >= 1.0 / p["camera_rate"]:
+                    self._publish_images(int(p["image_width"]), int(p["image_height"]))
+                    last_render = time.monotonic()
                 self._next["cam"] = t + 1.0 / p["camera_rate"]
             self._publish_status(t)
             # pacing
@@ -451,22 +497,30 @@ class SimNode(Node):
             if not lockstep and rtf > 0:
                 target = wall0 + (t - sim0) / rtf
                 delay = target - time.monotonic()
-                if delay > 0.0003:
+                # behind the stream: commands wait (a burst, or a stream the sim fell behind of) longer than
+                # CATCHUP_AFTER_S. The commands are stamped on the wall clock; a sim that let them wait would
+                # execute them later and later (seconds, measured) and, once its queues were full, lose them (an
+                # arm error). So it steps without sleeping, skips holds and frames of the past, until they are
+                # consumed.
+                catching_up = len(self._commands) > CATCHUP_AFTER_S / dt
+                if catching_up:
+                    if delay > 0:  # ahead of the clock on commands of the past (a burst): the stream sets the
+                        wall0, sim0 = time.monotonic(), t  # pace, or the sim would sleep off a queue of them
+                elif delay > 0.0003:
                     time.sleep(delay)
-                elif delay < -0.2:  # too far behind (heavy rendering, busy CPU): do not try to catch up
-                    wall0, sim0 = time.monotonic(), t
-            else:
+                elif delay < -0.2:  # behind the clock (heavy rendering, busy CPU) but not the stream: no
+                    wall0, sim0 = time.monotonic(), t  # catching up, the time lost is lost
+            else:  # lockstep (commands queue by design: the controller leads), or unpaced
                 wall0, sim0 = time.monotonic(), t
+                catching_up = False
 
     def _poll_commands(self, limit: int = 5000) -> int:
         """Take the joint commands DDS has delivered (validated by ``_on_joint_command``), in order.
 
-        No more than the queue has room for (at least one): once the sim is that far behind, what a take would
-        add only pushes out older commands, and each take costs ~0.1 ms of this thread's time, so a sim that
-        took everything fell further behind the more it was behind."""
+        All of them, even when the queue is full (``_enqueue`` then drops its oldest, loudly): a command left in
+        DDS is pushed out of the reader's history (keep-last) without a word, and the arm sees the jump."""
         sub = self._cmd_sub
         n = 0
-        limit = min(limit, max(1, self._commands.maxlen - len(self._commands)))
         while sub is not None and n < limit:
             try:
                 with sub.handle:
@@ -479,14 +533,23 @@ class SimNode(Node):
             n += 1
         return n
 
+    def _clock_wanted(self) -> bool:
+        """Whether /clock has a subscriber (checked at most every CLOCK_READERS_CHECK_S of wall time). A stack on
+        the wall clock reads no /clock, and publishing it each step was a fifth of this 1 kHz thread (py-spy)."""
+        now = time.monotonic()
+        if now - self._clock_checked > CLOCK_READERS_CHECK_S:
+            self._clock_checked = now
+            self._clock_readers = self.pub_clock.get_subscription_count()
+        return self._clock_readers > 0
+
     def _publish_joint_states(self) -> None:
-        st = self.sim.state()
+        t, names, q, dq, effort = self.sim.joint_state()
         msg = JointState()
-        msg.header.stamp = _stamp(st.time)
-        msg.name = list(st.names)
-        msg.position = st.q.tolist()
-        msg.velocity = st.dq.tolist()
-        msg.effort = st.effort.tolist()
+        msg.header.stamp = _stamp(t)
+        msg.name = list(names)
+        msg.position = q.tolist()
+        msg.velocity = dq.tolist()
+        msg.effort = effort.tolist()
         self.pub_joint_states.publish(msg)
 
     def _publish_images(self, width: int, height: int) -> None:

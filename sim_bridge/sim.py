@@ -535,6 +535,13 @@ class FrankaSim:
         return self.tracker.success
 
     # ------------------------------------------------------------------ state
+    def joint_state(self) -> tuple[float, tuple[str, ...], np.ndarray, np.ndarray, np.ndarray]:
+        """(time, names, q, dq, effort): the part of ``state()`` a joint state message needs (copies), without
+        the objects, TCP and task progress (the 250 Hz /joint_states path)."""
+        d = self.data
+        return (float(d.time), self.joint_names, d.qpos[self._joint_qpos].copy(), d.qvel[self._joint_dof].copy(),
+                self._effort.copy())
+
     def state(self) -> SimState:
         d = self.data
         objects = {o.spec.name: (d.xpos[self._obj_body[o.spec.name]].copy(), d.xquat[self._obj_body[o.spec.name]].copy())

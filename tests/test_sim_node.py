@@ -185,6 +185,31 @@ def test_gaps_in_the_command_stamps_are_counted(sim_and_probe):
     assert (node._stamp_gaps, node._stamp_gap_missing) == (2, 5)
 
 
+def test_a_backlog_of_holds_is_skipped_and_a_backlog_of_motion_is_caught_up(sim_and_probe):
+    """A real-time sim whose commands pile up (a burst, a stream it fell behind of while the CPU was short) must
+    not execute them seconds late, nor let them overflow (a lost command is a jump): queued commands that hold the
+    arm still are skipped at once, a queued motion is executed in full (without sleeping), without error."""
+    node, probe = sim_and_probe(real_time_factor=1.0, camera_rate=0.0)
+    q0 = probe.q()[:7].copy()
+    t0 = time.time_ns()
+    n_hold = 1500  # 1.5 s of holding, sent as one burst
+    for k in range(n_hold):
+        probe.send(q0, np.zeros(7), stamp_ns=t0 + k * 1_000_000)
+    wait_until(lambda: node.commands_received >= n_hold and not node._commands, 10.0, what="the hold burst taken")
+    assert node.held_commands_skipped >= n_hold - 100, node.held_commands_skipped
+    skipped = node.held_commands_skipped
+    goal = q0 + np.array([0.05, 0.04, -0.04, 0.05, 0.0, -0.04, 0.05])
+    motion = list(min_jerk(q0, goal, 800))
+    t1 = t0 + n_hold * 1_000_000
+    for k, (q, dq) in enumerate(motion):  # 0.8 s of motion as one burst
+        probe.send(q, dq, stamp_ns=t1 + k * 1_000_000)
+    wait_until(lambda: node.commands_received >= n_hold + len(motion) and not node._commands, 10.0,
+               what="the motion burst consumed")
+    wait_until(lambda: np.abs(probe.q()[:7] - goal).max() < 5e-3, 10.0, what="arm at the end of the motion")
+    assert node.sim.error is None and probe.latest["error"] == "", probe.latest["error"]
+    assert node.held_commands_skipped == skipped  # no command of the motion was skipped
+
+
 def test_reset_restores_layout_for_seed_parameter(sim_and_probe):
     node, probe = sim_and_probe(task="push_red_to_green", seed=1)
     assert node.sim.layout == sample_layout("push_red_to_green", 1)
