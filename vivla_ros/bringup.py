@@ -163,6 +163,20 @@ def run_container(specs: list[NodeSpec], ros_args: list[str] | None = None) -> i
     return run_nodes(entries, ros_args)
 
 
+def freeze_heap() -> None:
+    """Collect once, then move every object alive to the collector's permanent generation (``gc.freeze``).
+
+    Call it once a process's nodes are built (modules imported, checkpoints loaded). Without it each full
+    (generation 2) collection walks the whole heap of torch, MuJoCo and rclpy objects while holding the GIL: during
+    ``vivla bench e2e`` these took 95 ms in the controller (its 1 kHz stream stalled for ~100 ms, the gaps in the
+    command stream), 87 ms in the sim and up to 337 ms in the policy node (measured with ``gc.callbacks``). Objects
+    made later are still collected as before."""
+    import gc
+
+    gc.collect()
+    gc.freeze()
+
+
 def run_nodes(entries: list[tuple[Any, dict[str, Any]]], ros_args: list[str] | None = None) -> int:
     """Build each ``(node_cls, kwargs)`` on one new context, each node on its own executor (see :func:`run_node`
     for which), the first spun on this thread and the others on threads of their own, until Ctrl-C / SIGINT /
@@ -196,6 +210,7 @@ def run_nodes(entries: list[tuple[Any, dict[str, Any]]], ros_args: list[str] | N
             nodes.append(node_cls(context=context, **kwargs))
             executor.add_node(nodes[-1])
             executors.append(executor)
+        freeze_heap()
         for i, executor in enumerate(executors[1:], 1):
             threads.append(threading.Thread(target=spin, args=(executor,), daemon=True,
                                             name=f"vivla_executor_{nodes[i].get_name()}"))

@@ -59,11 +59,13 @@ STATUS_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryP
 #: the arm's latched error topic (reliable, transient local, as the sim publishes it)
 LATCHED_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST, depth=1,
                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
-#: most cycles computed back to back to catch up after a short stall; beyond, the stream skips ahead (each
-#: command is one Ruckig step from the previous one, so skipping cycles never makes the commanded positions jump;
-#: a long catch-up burst would only overflow the consumer's queue, or be collapsed to its last command by a
-#: robot that samples the latest command)
-MAX_CATCHUP = 10
+#: most cycles computed back to back to catch up after a stall; beyond, the stream skips ahead (each command is
+#: one Ruckig step from the previous one, so skipping cycles never makes the commanded positions jump, but it
+#: leaves a gap in the stream's 1 kHz stamps). 100: the CPU stalls of a 2-core host running the whole stack last
+#: 10-100 ms (``vivla bench e2e``: 10 cycles left 250 of ~35,000 cycles missing a run); the sim executes a burst
+#: without sleeping (``sim_bridge.node``). A robot that only samples the latest command would see the burst as its
+#: last command, a jump of the stall's length: such a driver should keep this small.
+MAX_CATCHUP = 100
 
 
 def _desc(description: str, type_: int, lo: float | None = None, hi: float | None = None,
