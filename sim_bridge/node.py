@@ -10,7 +10,11 @@ Publishes (names from ``vivla_ros.constants``):
   ``.../depth/camera_info``, with the RGB (parameter ``depth``, default on), sensor-data QoS.
 * ``/camera/agentview/pose`` geometry_msgs/PoseStamped: the agentview optical frame (x right, y down, z forward)
   in ``panda_link0``, latched (reliable, transient local; again after each reset). There is no tf2 in our wheels.
-* ``/clock`` rosgraph_msgs/Clock, sim time, every ``clock_period_steps`` physics steps (best effort).
+* ``/clock`` rosgraph_msgs/Clock, sim time, every ``clock_period_steps`` physics steps (best effort), while it
+  has a subscriber.
+* ``/diagnostics`` diagnostic_msgs/DiagnosticArray, once a second: the command stream's counters (commands
+  received and rejected, gaps in their 1 kHz stamps and the cycles missing in them, holds skipped and queue
+  overflows while behind, commands waiting; ``SimNode.command_stream_stats``).
 * ``/sim/task_success`` std_msgs/Bool (reliable, transient local: late joiners get the latest), 10 Hz.
 * ``/franka/error`` std_msgs/String: the arm's error reason, "" when it is fine (reliable, transient local;
   published on every change and once a second).
@@ -27,7 +31,10 @@ clears any error) and ``/sim/clear_error`` (std_srvs/Trigger; leaves the error s
 
 Physics, rendering and publishing run on one dedicated thread (one GL context), stepping 1 ms per step;
 ``real_time_factor`` paces it (1 = real time, 2 = twice as fast, 0 = as fast as possible), ``lockstep``
-instead advances one step per received joint command (deterministic runs over DDS for tests/eval).
+instead advances one step per received joint command (deterministic runs over DDS for tests/eval). Paced, the
+sim never lets its commands wait: with more than ``CATCHUP_AFTER_S`` of them queued it steps without sleeping,
+skips the queued ones that only hold the arm still, and renders at the camera rate of wall time, until it has
+caught up (a real arm executes a command when it is sent, not seconds later).
 """
 
 from __future__ import annotations
@@ -42,6 +49,7 @@ import time
 
 import numpy as np
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -142,6 +150,9 @@ class SimNode(Node):
         self._fed_stamps: collections.deque = collections.deque(maxlen=6)  # stamps of the last commands fed
         self._last_fed_q: np.ndarray | None = None  # positions of the last command fed
         self._held_skipped = 0  # commands of a hold skipped while catching up (_skip_held_commands)
+        self._overflows = 0  # commands dropped from a full queue (each one a jump for the arm)
+        self._queued_max = 0  # most commands waiting since the last diagnostics
+        self._last_diag_pub = -math.inf
         self._clock_checked = -math.inf  # wall time /clock's readers were last counted
         self._clock_readers = 0
         self._gripper: float | None = None
@@ -156,6 +167,7 @@ class SimNode(Node):
         self.pub_success = self.create_publisher(Bool, C.TOPIC_TASK_SUCCESS, LATCHED_QOS)
         self.pub_stage = self.create_publisher(String, C.TOPIC_TASK_STAGE, LATCHED_QOS)
         self.pub_error = self.create_publisher(String, C.TOPIC_ARM_ERROR, LATCHED_QOS)
+        self.pub_diag = self.create_publisher(DiagnosticArray, C.TOPIC_DIAGNOSTICS, 10)
         self.pub_images = {}
         for cam in self.sim.cameras:
             if cam in CAMERA_TOPICS:
@@ -289,11 +301,14 @@ class SimNode(Node):
 
     def _enqueue(self, q: np.ndarray, dq: np.ndarray) -> None:
         if len(self._commands) == self._commands.maxlen:
+            self._overflows += 1
             if self._log_gate.due("behind", 1.0):
                 self.get_logger().error(f"sim is {len(self._commands)} commands behind its command stream: dropping "
                                         "the oldest (the arm will see a jump); stream no faster than the sim's /clock")
         self._commands.append((q, dq, self._last_cmd_stamp))
         self._received += 1
+        if len(self._commands) > self._queued_max:
+            self._queued_max = len(self._commands)
 
     def _on_gripper_command(self, msg: Float64) -> None:
         width = float(msg.data)
@@ -428,6 +443,9 @@ class SimNode(Node):
                 self.pub_stage.publish(String(data=json.dumps(stage)))
                 self._last_stage, self._last_stage_pub = stage, now
             self._next["success"] = t + 1.0 / self._params["success_rate"]
+        if now - self._last_diag_pub >= 1.0:
+            self._publish_diagnostics()
+            self._last_diag_pub = now
         err = self.sim.error
         if err != self._last_error or now - self._last_error_pub > 1.0:
             if err != self._last_error and err:
@@ -532,6 +550,24 @@ class SimNode(Node):
             self._on_joint_command(got[0])
             n += 1
         return n
+
+    def command_stream_stats(self) -> dict[str, int]:
+        """Counters of the joint command stream, as ``/diagnostics`` reports them once a second."""
+        return {"commands_received": self._received, "stamp_gaps": self._stamp_gaps,
+                "missing_cycles": self._stamp_gap_missing, "held_commands_skipped": self._held_skipped,
+                "queue_overflows": self._overflows, "queued": len(self._commands),
+                "queued_max": self._queued_max, "commands_rejected": self._rejected}
+
+    def _publish_diagnostics(self) -> None:
+        stats = self.command_stream_stats()
+        self._queued_max = len(self._commands)
+        st = DiagnosticStatus(name=f"{self.get_name()}: command stream", hardware_id="vivla_sim")
+        st.level = DiagnosticStatus.WARN if stats["queued"] > CATCHUP_AFTER_S / C.SIM_TIMESTEP_S else DiagnosticStatus.OK
+        st.message = (f"{stats['queued']} commands waiting" if st.level else "keeping up") + (
+            f"; arm error: {self.sim.error}" if self.sim.error else "")
+        st.values = [KeyValue(key=k, value=str(v)) for k, v in stats.items()]
+        st.values.append(KeyValue(key="sim_time", value=f"{self.sim.time:.3f}"))
+        self.pub_diag.publish(DiagnosticArray(status=[st]))
 
     def _clock_wanted(self) -> bool:
         """Whether /clock has a subscriber (checked at most every CLOCK_READERS_CHECK_S of wall time). A stack on

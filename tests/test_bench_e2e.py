@@ -22,6 +22,8 @@ def test_bench_e2e_reports_both_layouts_with_no_arm_error():
         assert r["chunks"] > 0 and r["chunks_accepted"] > 0 and r["e2e_ms_p50"] > 0, (layout, r)
         assert r["arm_errors"] == [], (layout, r)
         assert r["sim_real_time_factor"] > 0.5, (layout, r)
+        cs = r["command_stream"]  # from the sim's /diagnostics
+        assert cs["commands_received"] > 1000 and cs["queue_overflows"] == 0, (layout, cs)
 
 
 def test_bench_e2e_refuses_an_unknown_layout():

@@ -10,6 +10,7 @@ import pytest
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import qos_profile_sensor_data
+from diagnostic_msgs.msg import DiagnosticArray
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import CameraInfo, Image, JointState
 from std_msgs.msg import Bool, Float64, String
@@ -183,6 +184,14 @@ def test_gaps_in_the_command_stamps_are_counted(sim_and_probe):
         time.sleep(0.001)
     wait_until(lambda: node.commands_received >= len(stamps), 10.0, what="commands delivered")
     assert (node._stamp_gaps, node._stamp_gap_missing) == (2, 5)
+    # the same counters on /diagnostics, once a second
+    got = []
+    probe.node.create_subscription(DiagnosticArray, C.TOPIC_DIAGNOSTICS,
+                                   lambda m: got.extend(s for s in m.status if s.hardware_id == "vivla_sim"), 10)
+    wait_until(lambda: got, 5.0, what="the sim's diagnostics")
+    values = {kv.key: kv.value for kv in got[-1].values}
+    assert (values["stamp_gaps"], values["missing_cycles"]) == ("2", "5"), values
+    assert int(values["commands_received"]) == len(stamps) and values["queue_overflows"] == "0", values
 
 
 def test_a_backlog_of_holds_is_skipped_and_a_backlog_of_motion_is_caught_up(sim_and_probe):

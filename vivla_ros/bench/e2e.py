@@ -15,7 +15,10 @@ A probe node measures, per chunk on ``/vivla/action_chunk``:
   cycle after the chunk reached the probe (``command_e2e_ms``), at the cost of a 1 kHz Python subscriber;
 * ``obs_age_ms``: from the chunk's stamp to its arrival at the probe (the age of the observation it acts on when
   it can act); ``policy_obs_age_ms_p95``: the policy node's own figure (``/diagnostics``, its last 200 chunks);
-* ``chunk_hz``: chunks per second.
+* ``chunk_hz``: chunks per second;
+* ``command_stream``: the sim's counters of the 1 kHz command stream over the window (its ``/diagnostics``):
+  commands received, gaps in their stamps and the cycles missing in them (``missed_cycle_fraction``, target at
+  most 0.001), holds skipped and queue overflows while it was behind, the most commands waiting.
 
 The top-level figures are those of the first layout measured (``--layouts``, default ``container,process``);
 ``layouts`` holds each layout's, ``process_over_container`` the ratios. Baseline in the same run: the same
@@ -89,6 +92,8 @@ class _Probe:
         self.obs_age_p95: list[float] = []
         self.obs_age_ms: list[float] = []  # chunk arrival at the probe - chunk stamp
         self.policy_diag: dict[str, float] = {}  # the policy node's last /diagnostics values
+        self.sim_diag: dict[str, float] = {}  # the sim's last command-stream counters (/diagnostics)
+        self.sim_queued_max = 0.0  # most commands waiting in the sim, since clear()
         self.commands = 0
         self.controller: dict = {}  # the controller's refusals (last status)
         self.arm_errors: list[str] = []
@@ -107,6 +112,7 @@ class _Probe:
         with self._lock:
             for x in (self.e2e_ms, self.command_e2e_ms, self.chunk_times, self.obs_age_p95, self.obs_age_ms):
                 x.clear()
+            self.sim_queued_max = 0.0
 
     def _on_chunk(self, msg) -> None:
         now = self._now()
@@ -148,12 +154,29 @@ class _Probe:
 
     def _on_diag(self, msg) -> None:
         for st in msg.status:
+            if st.hardware_id == "vivla_sim":
+                with self._lock:
+                    self.sim_diag = {kv.key: float(kv.value) for kv in st.values}
+                    self.sim_queued_max = max(self.sim_queued_max, self.sim_diag.get("queued_max", 0.0))
             if st.hardware_id == "vivla_policy":
                 values = {kv.key: float(kv.value) for kv in st.values}
                 with self._lock:
                     self.policy_diag = values
                     if "obs_age_ms_p95" in values:
                         self.obs_age_p95.append(values["obs_age_ms_p95"])
+
+
+def _stream_delta(before: dict, after: dict) -> dict:
+    """The sim's command-stream counters over the measured window; ``missed_cycle_fraction``: cycles missing from
+    the 1 kHz stamps the sim received, over received + missing (target at most 0.001)."""
+    keys = ("commands_received", "stamp_gaps", "missing_cycles", "held_commands_skipped", "queue_overflows")
+    if not before or not after:
+        return {"error": "no /diagnostics from the sim in the window"}
+    out = {k: int(after.get(k, 0) - before.get(k, 0)) for k in keys}
+    n = out["commands_received"] + out["missing_cycles"]
+    out["missed_cycle_fraction"] = out["missing_cycles"] / n if n else None
+    out["queued_max"] = int(after.get("queued_max", 0))
+    return out
 
 
 def _baseline_inference_ms(checkpoint: Path, image_size: int, repeats: int) -> float:
@@ -233,9 +256,11 @@ def measure_layout(layout: str, args, cfg, settings: dict, frames: list, image_s
         clock0 = _sim_clock(stack)
         with probe._lock:
             errors0 = len(probe.arm_errors)
+            stream0 = dict(probe.sim_diag)
         time.sleep(args.duration)
-        time.sleep(0.3)  # the controller's status on the last chunks
+        time.sleep(1.2)  # the controller's status on the last chunks, the sim's next counters
         with probe._lock:
+            stream1 = dict(probe.sim_diag, queued_max=probe.sim_queued_max)
             e2e, chunks, cmds = list(probe.e2e_ms), list(probe.chunk_times), probe.commands
             ages, node_ages, diag = list(probe.obs_age_ms), list(probe.obs_age_p95), dict(probe.policy_diag)
             cmd_e2e = list(probe.command_e2e_ms)
@@ -249,7 +274,8 @@ def measure_layout(layout: str, args, cfg, settings: dict, frames: list, image_s
            "obs_age_ms_p50": _pct(ages, 50), "obs_age_ms_p95": _pct(ages, 95),
            "policy_obs_age_ms_p95": node_ages[-1] if node_ages else None, "chunks": len(chunks),
            "chunks_accepted": len(e2e), "controller": controller, "arm_errors": arm_errors,
-           "sim_real_time_factor": sim_rtf, "policy_diagnostics": diag}
+           "sim_real_time_factor": sim_rtf, "policy_diagnostics": diag,
+           "command_stream": _stream_delta(stream0, stream1)}
     if args.command_probe:
         out.update({"command_e2e_ms_p50": _pct(cmd_e2e, 50), "command_e2e_ms_p95": _pct(cmd_e2e, 95),
                     "commands_seen": cmds})
