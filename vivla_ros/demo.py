@@ -21,12 +21,12 @@ import sys
 import threading
 import time
 from dataclasses import asdict, dataclass
-from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
 
 from vivla_ros import constants as C
+from vivla_ros.core.paths import make_run_dir  # noqa: F401 - where the run folders are made
 
 DEFAULT_TASK = "touch_red"
 
@@ -69,17 +69,6 @@ class DemoConfig:
             raise ValueError(f"DemoConfig.mode must be 'thread' or 'process', got {self.mode!r}")
         if not 0.05 <= self.speed <= 2.0:
             raise ValueError(f"DemoConfig.speed must be in [0.05, 2.0] rad/s, got {self.speed!r}")
-
-
-def make_run_dir(out: str | Path) -> Path:
-    stamp = datetime.now(timezone.utc).strftime("%Y%m%d-%H%M%S")
-    base = Path(out) / stamp
-    run_dir, i = base, 1
-    while run_dir.exists():
-        run_dir = Path(f"{base}-{i}")
-        i += 1
-    run_dir.mkdir(parents=True)
-    return run_dir
 
 
 def bring_up(cfg: DemoConfig):

@@ -476,7 +476,7 @@ def stage_reached(stage: dict) -> dict:
 # ------------------------------------------------------------------------------------------ the run
 def run_oneshot(cfg: OneShotConfig, progress=print) -> dict:
     from sim_bridge.tasks import get_task
-    from vivla_ros.demo import make_run_dir
+    from vivla_ros.core.paths import make_run_dir
     from vivla_ros.publish_demo import DemoPublisher
 
     wall0 = time.monotonic()

@@ -589,7 +589,7 @@ def iter_rosbag_frames(path: str | os.PathLike, topic: str = "/demo/video", *, m
     from rosbags.rosbag2 import Reader
     from rosbags.typesys import Stores, get_typestore
 
-    from vivla_ros.conversions import ImageValidationError, compressed_msg_to_array, image_msg_to_array
+    from vivla_ros.core.image_decoding import ImageValidationError, compressed_msg_to_array, image_msg_to_array
 
     lim = limits or FileLimits()
     p = _bag_reader_path(Path(path))

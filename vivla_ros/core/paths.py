@@ -17,9 +17,10 @@ from __future__ import annotations
 
 import os
 import stat
+from datetime import datetime, timezone
 from pathlib import Path
 
-__all__ = ["PathRefused", "resolve_inside", "check_readable_file", "check_readable_dir"]
+__all__ = ["PathRefused", "resolve_inside", "check_readable_file", "check_readable_dir", "make_run_dir"]
 
 #: longest path text accepted (bytes of its UTF-8 form); Linux PATH_MAX is 4096
 MAX_PATH_CHARS = 4096
@@ -116,3 +117,15 @@ def check_readable_dir(path: str | os.PathLike, *, what: str = "folder") -> Path
     if not os.access(p, os.R_OK | os.X_OK):
         raise PathRefused(f"{what} {text!r} is not readable by this process")
     return p
+
+
+def make_run_dir(out: str | Path) -> Path:
+    """A new folder ``<out>/<UTC timestamp>`` (``-1``, ``-2``, ... when that exists) for one run's outputs."""
+    stamp = datetime.now(timezone.utc).strftime("%Y%m%d-%H%M%S")
+    base = Path(out) / stamp
+    run_dir, i = base, 1
+    while run_dir.exists():
+        run_dir = Path(f"{base}-{i}")
+        i += 1
+    run_dir.mkdir(parents=True)
+    return run_dir
