@@ -96,6 +96,7 @@ from vivla_ros.core.demo_processing import (DemoAssembler, DemoConfig, DemoRefus
                                             Preprocessor, RawDemo, check_demo_path, load_demo_file,
                                             make_preprocessor, process_demo, resample_demo, resize_frame)
 from vivla_ros.core.flow_stage import flow_overlay
+from vivla_ros.core.heap import release_free_heap
 
 CONTROL_COMMANDS = ("start", "end", "clear")
 
@@ -625,6 +626,9 @@ class IngestNode(Node):
             except Exception as exc:  # a bug or a preprocessor failure: report, keep serving
                 self._status("refused", f"processing failed: {exc!r}", source=job.get("path", "topic"))
                 self._finish_job(job, False, f"processing failed: {exc!r}")
+            finally:
+                del job
+                release_free_heap()  # the job's frames and arrays are garbage now: give their pages back
 
     def _run_job(self, job: dict) -> None:
         config: DemoConfig = job["config"]
