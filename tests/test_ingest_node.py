@@ -155,6 +155,10 @@ def test_topic_demo_is_processed_and_latched(stack):
     events = [e["event"] for e in op.status if e["event"] != "started"]
     assert op.status[0]["event"] == "started" and events[:3] == ["accepted", "processing", "published"]
     assert published["preprocessor"] == "visaflow" and published["has_flow_mask"]
+    # every status of this demo carries its number: a verdict can be told from one on another demo
+    sessions = {e.get("session") for e in op.status if e["event"] in ("started", "accepted", "processing",
+                                                                       "published")}
+    assert len(sessions) == 1 and isinstance(sessions.pop(), int), op.status
     # the frames are the input's (every other frame, resized), ViSA-Flow amplified (alpha 1, renormalised):
     # full brightness inside the flow mask M_t, half outside
     import cv2
@@ -320,6 +324,37 @@ def test_clear_and_gap_end(stack):
     cleared = op.wait_processed(2)
     assert cleared.layout.dim[0].size == 0 and multiarray_to_processed_demo(cleared) is None
     op.wait_event("cleared")
+
+
+def test_demo_publisher_takes_the_verdict_on_its_own_demo(ros_context):
+    """A verdict on another demo (stray frames that opened one of their own and were refused while ours was being
+    sent: a clean soak episode after a hostile one got \"no effector found in 0 of 256 frames\") is not ours."""
+    import json
+
+    from rclpy.node import Node
+    from std_msgs.msg import String
+
+    from vivla_ros.publish_demo import DemoPublisher
+
+    node = Node("verdicts", context=ros_context)
+    try:
+        pub = DemoPublisher(node)
+        pub._sent_start = True  # as publish_frames(control=True) leaves it
+        for e in ({"event": "started", "reason": "first frame without 'start'", "session": 4},
+                  {"event": "accepted", "reason": "ended by no frames for end_gap_s=2 s", "session": 4},
+                  {"event": "restarted", "reason": "'start' discarded a demo in progress (4 frames)"},
+                  {"event": "started", "reason": "", "session": 5},
+                  {"event": "refused", "reason": "no effector found", "session": 4}):
+            pub._on_status(String(data=json.dumps(e)))
+        assert pub.wait_result(0.2) is None  # the refusal is session 4's; ours (5) has no verdict yet
+        pub._on_status(String(data=json.dumps({"event": "published", "session": 5, "n_frames": 5})))
+        assert pub.wait_result(1.0) == {"event": "published", "session": 5, "n_frames": 5}
+        # an ingest node that numbers no demo: the first verdict, as before
+        pub._events.clear()
+        pub._on_status(String(data=json.dumps({"event": "refused", "reason": "too short"})))
+        assert pub.wait_result(1.0)["reason"] == "too short"
+    finally:
+        node.destroy_node()
 
 
 def test_publish_demo_cli_gives_the_same_demo_as_the_file(stack, tmp_path):

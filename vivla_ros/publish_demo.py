@@ -51,6 +51,7 @@ class DemoPublisher:
         self._String = String
         self._events: list[dict] = []
         self._cond = threading.Condition()
+        self._sent_start = False  # the last publish_frames opened its demo with 'start'
         # volatile: no history of earlier demos' status, only what comes after we subscribe
         status_qos = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE,
                                 durability=DurabilityPolicy.VOLATILE)
@@ -107,6 +108,7 @@ class DemoPublisher:
 
         with self._cond:
             self._events.clear()
+            self._sent_start = bool(control)
         acked = True
         if control:
             acked &= self.send_control("start")
@@ -137,17 +139,38 @@ class DemoPublisher:
         return {"frames": n, "duration_s": rel * 1e-9, "acked": bool(acked)}
 
     def wait_result(self, timeout_s: float = 60.0) -> dict | None:
-        """The ingest node's verdict after the demo: the first ``published`` or ``refused`` status (or None)."""
+        """The ingest node's verdict on this demo: its ``published`` or ``refused`` status (or None).
+
+        The ingest numbers each demo it assembles from the topics (``session`` in its statuses). The demo of
+        ``publish_frames`` is the one its ``start`` opened (a ``started`` status that is not "first frame without
+        'start'"; without control messages, the first one started); a verdict on another demo (stray frames that
+        opened one of their own, e.g. during a hostile run, refused while ours was being sent) is not ours. An
+        ingest node that sends no ``session`` gets the first verdict, as before."""
         deadline = time.monotonic() + timeout_s
         with self._cond:
             while True:
+                ours = self._our_session()
                 for e in self._events:
-                    if e.get("event") in ("published", "refused"):
+                    if e.get("event") not in ("published", "refused"):
+                        continue
+                    session = e.get("session")
+                    if session is None:  # a file's verdict, or an ingest node that numbers no demo
+                        return e
+                    if ours is None and self._sent_start:
+                        continue  # ours has not started yet: a verdict on an earlier demo
+                    if ours is None or session == ours:
                         return e
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
                     return None
                 self._cond.wait(min(remaining, 0.1))
+
+    def _our_session(self) -> int | None:
+        for e in self._events:
+            if e.get("event") == "started" and e.get("session") is not None and (
+                    not self._sent_start or e.get("reason") != "first frame without 'start'"):
+                return int(e["session"])
+        return None
 
     def events(self) -> list[dict]:
         with self._cond:

@@ -275,6 +275,7 @@ class IngestNode(Node):
         self._last_frame_t = 0.0
         self._dropped_in_demo = 0
         self._generation = 0  # bumped by 'clear': jobs of older generations are not published
+        self._session = 0  # number of the newest demo from the topics (its statuses carry it as ``session``)
         self.processed_count = 0  # demos published (for tests/bench)
         self.last_demo = None  # the last ProcessedDemo published
 
@@ -464,15 +465,19 @@ class IngestNode(Node):
         with self._lock:
             config = self._config
         self._assembler = DemoAssembler(self._assembly_config(config), source="topic")
+        self._session += 1
+        self._assembler.session = self._session  # echoed by every status of this demo: whose verdict is whose
         self._start_src = src
         self._implicit = not explicit
         self._discarding = False
         self._queue.take_dropped()
         self._dropped_in_demo = 0
-        self._status("started", "" if explicit else "first frame without 'start'", source="topic")
+        self._status("started", "" if explicit else "first frame without 'start'", source="topic",
+                     session=self._session)
 
     def _refuse_current(self, asm: DemoAssembler, reason: str) -> None:
-        self._status("refused", reason, source="topic", n_input_frames=asm.n_input, n_refused_frames=asm.n_refused)
+        self._status("refused", reason, source="topic", n_input_frames=asm.n_input, n_refused_frames=asm.n_refused,
+                     session=asm.session)
         if self._closing is not None and self._closing[0] is asm:
             self._closing = None  # its 'end' came already: _floor_src drops the rest
             self._status("ended", "end of a refused demo")
@@ -526,7 +531,8 @@ class IngestNode(Node):
                 # its frames were published after this 'start' but handled before it: they are this demo's
                 self._implicit = False
                 self._start_src = src
-                self._status("started", f"'start' joined {asm.n_input} frame(s) handled before it", source="topic")
+                self._status("started", f"'start' joined {asm.n_input} frame(s) handled before it", source="topic",
+                             session=asm.session)
                 return
             if asm is not None and not asm.empty:
                 self._status("restarted", f"'start' discarded a demo in progress ({asm.n_input} frames)")
@@ -569,16 +575,17 @@ class IngestNode(Node):
         try:
             raw = asm.finish()
         except DemoRefused as exc:
-            self._status("refused", exc.reason, source="topic", ended_by=why)
+            self._status("refused", exc.reason, source="topic", ended_by=why, session=asm.session)
             return
-        self._status("accepted", f"ended by {why}", source="topic", n_input_frames=raw.n_input_frames,
+        self._status("accepted", f"ended by {why}", source="topic", session=asm.session,
+                     n_input_frames=raw.n_input_frames,
                      n_held_frames=int(raw.frames.shape[0]), n_refused_frames=raw.n_refused_frames,
                      n_dropped_frames=dropped, keep_every=raw.keep_every)
         config = asm.config
         if self._flow_stage is not None:  # held at the perception's size: process at the policy's
             with self._lock:
                 config = self._config
-        self._submit({"kind": "raw", "raw": raw, "config": config, "dropped": dropped})
+        self._submit({"kind": "raw", "raw": raw, "config": config, "dropped": dropped, "session": asm.session})
 
     # ------------------------------------------------------------------ processing thread
     def _submit(self, job: dict) -> None:
@@ -588,7 +595,7 @@ class IngestNode(Node):
             while len(self._jobs) >= 2:  # bounded: the oldest waiting demo is superseded
                 old = self._jobs.popleft()
                 self._status("refused", "superseded by a newer demo while processing",
-                             source=old.get("path", "topic"))
+                             source=old.get("path", "topic"), session=old.get("session"))
                 self._finish_job(old, False, "superseded by a newer demo")
             self._jobs.append(job)
             self._jobs_cond.notify()
@@ -624,7 +631,8 @@ class IngestNode(Node):
             try:
                 self._run_job(job)
             except Exception as exc:  # a bug or a preprocessor failure: report, keep serving
-                self._status("refused", f"processing failed: {exc!r}", source=job.get("path", "topic"))
+                self._status("refused", f"processing failed: {exc!r}", source=job.get("path", "topic"),
+                             session=job.get("session"))
                 self._finish_job(job, False, f"processing failed: {exc!r}")
             finally:
                 del job
@@ -645,7 +653,8 @@ class IngestNode(Node):
                 return
         else:
             raw = job["raw"]
-            self._status("processing", "", source=raw.source, n_frames_in=int(raw.frames.shape[0]))
+            self._status("processing", "", source=raw.source, n_frames_in=int(raw.frames.shape[0]),
+                         session=job.get("session"))
         with self._lock:
             pre = self._preprocessor
         flow = None
@@ -658,13 +667,14 @@ class IngestNode(Node):
                         [resize_frame(f, config.height, config.width) for f in raw.frames]))
             demo = process_demo(raw, config, pre)
         except DemoRefused as exc:
-            self._status("refused", exc.reason, source=raw.source)
+            self._status("refused", exc.reason, source=raw.source, session=job.get("session"))
             self._finish_job(job, False, exc.reason)
             return
         with self._lock:
             stale = job["generation"] != self._generation
         if stale:
-            self._status("refused", "cleared while processing", source=raw.source, demo_id=demo.demo_id)
+            self._status("refused", "cleared while processing", source=raw.source, demo_id=demo.demo_id,
+                         session=job.get("session"))
             self._finish_job(job, False, "cleared while processing")
             return
         extra = {}
@@ -682,7 +692,8 @@ class IngestNode(Node):
         self._pub_processed.publish(processed_demo_to_multiarray(demo))
         self.processed_count += 1
         self.last_demo = demo
-        self._status("published", "", n_dropped_frames=int(job.get("dropped", 0)), **demo.summary(), **extra)
+        self._status("published", "", n_dropped_frames=int(job.get("dropped", 0)), session=job.get("session"),
+                     **demo.summary(), **extra)
         self._finish_job(job, True, f"published demo {demo.demo_id}: {demo.n_frames} frames at {demo.fps:g} fps")
 
     # ------------------------------------------------------------------ teardown
