@@ -423,6 +423,7 @@ def test_hostile_batch_then_good_demo(stack):
 
     node, op = stack(max_frames=64)
     rng = np.random.default_rng(123)
+    sent: list[str] = []
     encodings = ["rgb8", "bgr8", "mono8", "rgba8", "16UC1", "", "x" * 300, "RGB8"]
     controls = ["start", "end", "clear", "START ", "stop", "", "\x00\x01", "é" * 500, "end" * 1000, "{json}"]
     for i in range(60):
@@ -441,16 +442,28 @@ def test_hostile_batch_then_good_demo(stack):
                                                   data=head + rng.integers(0, 256, int(rng.integers(0, 800)),
                                                                            dtype=np.uint8).tobytes()))
         else:
-            op.send_control(str(rng.choice(controls)))
+            sent.append(str(rng.choice(controls)))
+            op.send_control(sent[-1])
     wait_until(lambda: len(op.events("control_refused")) >= 5 and len(op.events("frame_refused")) >= 10, 15.0,
                what="control and frame refusals")
-    # 'clear' (ordered by publication time) drops whatever of the batch is still queued
+    # 'clear' (ordered by publication time) drops whatever of the batch is still queued. The batch has 'clear's
+    # of its own: ours is handled once there is one 'cleared' more than the batch sent (the control topic keeps
+    # its order), and then no control of the batch is left to act on our demo
+    n_clear = sum(c.strip().lower() == "clear" for c in sent)
     op.send_control("clear")
-    wait_until(lambda: op.events("cleared"), 10.0, what="cleared")
-    n_pub = len(op.events("published"))
+    wait_until(lambda: len(op.events("cleared")) >= n_clear + 1, 10.0, what="our 'clear' handled")
+    n_started = len(op.events("started"))
     frames = make_frames(10, seed=9)
     op.publish_demo(frames)
-    published = op.wait_event("published", n_pub + 1, timeout=20.0)
+    # ours is the demo its 'start' opened (a stray frame of the batch may have opened one of its own)
+    def our_sessions():
+        return [e["session"] for e in op.events("started")[n_started:] if e["reason"] != "first frame without 'start'"]
+
+    wait_until(our_sessions, 10.0, what="our demo started")
+    ours = our_sessions()
+    wait_until(lambda: any(e.get("session") == ours[-1] for e in op.events("published")), 20.0,
+               what="our demo published")
+    published = next(e for e in op.events("published") if e.get("session") == ours[-1])
     assert published["n_frames"] == 5 and published["n_refused_frames"] == 0
 
 

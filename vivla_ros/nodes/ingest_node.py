@@ -557,18 +557,18 @@ class IngestNode(Node):
             self._closing = None
             self._discarding = False
             self._floor_src = max(self._floor_src, src)
-            with self._lock:
+            with self._lock:  # a demo being published finishes first (see _run_job); later ones are stale
                 self._generation += 1
                 config = self._config
-            with self._jobs_cond:
-                self._jobs.clear()
-            try:
-                self._pub_processed.publish(empty_processed_multiarray(config.height, config.width))
-                if self._flow_stage is not None:
-                    self._pub_flow.publish(String(data=""))  # latched consumers: no demo
-            except Exception:
-                pass
-            self._status("cleared", "demo discarded; empty array published on " + C.TOPIC_DEMO_PROCESSED)
+                with self._jobs_cond:
+                    self._jobs.clear()
+                try:
+                    self._pub_processed.publish(empty_processed_multiarray(config.height, config.width))
+                    if self._flow_stage is not None:
+                        self._pub_flow.publish(String(data=""))  # latched consumers: no demo
+                except Exception:
+                    pass
+                self._status("cleared", "demo discarded; empty array published on " + C.TOPIC_DEMO_PROCESSED)
 
     def _finalize(self, asm: DemoAssembler, why: str) -> None:
         dropped = self._dropped_in_demo + self._queue.take_dropped()
@@ -670,30 +670,37 @@ class IngestNode(Node):
             self._status("refused", exc.reason, source=raw.source, session=job.get("session"))
             self._finish_job(job, False, exc.reason)
             return
+        extra = {}
+        if flow is not None:
+            doc = flow.to_dict()
+            doc["demo_id"] = demo.demo_id
+            flow_msg = String(data=json.dumps(doc, separators=(",", ":")))
+            overlay_msg = array_to_image_msg(flow_overlay(frames, flow, class_maps), "rgb8", frame_id="demo")
+            kinds = [k for kf in flow.keyframes for k in kf.kinds]
+            extra = {"encoder": "tokens", "n_objects": flow.n_objects, "n_keyframes": len(flow.keyframes),
+                     "n_contacts": kinds.count("contact"), "contact_order": flow.contact_order(),
+                     "flow": flow.describe()}
+        processed_msg = processed_demo_to_multiarray(demo)
+        # the check and the publishing under one lock with 'clear' (which bumps the generation under it, then
+        # publishes the empty demo): a 'clear' that comes while this demo is being published waits for it, so
+        # the latched topics end with what the last 'clear' or demo said, never with a demo cleared before
         with self._lock:
             stale = job["generation"] != self._generation
+            if not stale:
+                if flow is not None:
+                    self._pub_flow.publish(flow_msg)
+                    self._pub_flow_image.publish(overlay_msg)
+                    self.last_flow = flow
+                self._pub_processed.publish(processed_msg)
+                self.processed_count += 1
+                self.last_demo = demo
+                self._status("published", "", n_dropped_frames=int(job.get("dropped", 0)),
+                             session=job.get("session"), **demo.summary(), **extra)  # before any 'cleared'
         if stale:
             self._status("refused", "cleared while processing", source=raw.source, demo_id=demo.demo_id,
                          session=job.get("session"))
             self._finish_job(job, False, "cleared while processing")
             return
-        extra = {}
-        if flow is not None:
-            doc = flow.to_dict()
-            doc["demo_id"] = demo.demo_id
-            self._pub_flow.publish(String(data=json.dumps(doc, separators=(",", ":"))))
-            self._pub_flow_image.publish(array_to_image_msg(flow_overlay(frames, flow, class_maps), "rgb8",
-                                                            frame_id="demo"))
-            self.last_flow = flow
-            kinds = [k for kf in flow.keyframes for k in kf.kinds]
-            extra = {"encoder": "tokens", "n_objects": flow.n_objects, "n_keyframes": len(flow.keyframes),
-                     "n_contacts": kinds.count("contact"), "contact_order": flow.contact_order(),
-                     "flow": flow.describe()}
-        self._pub_processed.publish(processed_demo_to_multiarray(demo))
-        self.processed_count += 1
-        self.last_demo = demo
-        self._status("published", "", n_dropped_frames=int(job.get("dropped", 0)), session=job.get("session"),
-                     **demo.summary(), **extra)
         self._finish_job(job, True, f"published demo {demo.demo_id}: {demo.n_frames} frames at {demo.fps:g} fps")
 
     # ------------------------------------------------------------------ teardown
