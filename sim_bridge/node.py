@@ -562,8 +562,9 @@ class SimNode(Node):
         stats = self.command_stream_stats()
         self._queued_max = len(self._commands)
         st = DiagnosticStatus(name=f"{self.get_name()}: command stream", hardware_id="vivla_sim")
-        st.level = DiagnosticStatus.WARN if stats["queued"] > CATCHUP_AFTER_S / C.SIM_TIMESTEP_S else DiagnosticStatus.OK
-        st.message = (f"{stats['queued']} commands waiting" if st.level else "keeping up") + (
+        behind = stats["queued"] > CATCHUP_AFTER_S / C.SIM_TIMESTEP_S
+        st.level = DiagnosticStatus.WARN if behind or self.sim.error else DiagnosticStatus.OK
+        st.message = (f"{stats['queued']} commands waiting" if behind else "keeping up") + (
             f"; arm error: {self.sim.error}" if self.sim.error else "")
         st.values = [KeyValue(key=k, value=str(v)) for k, v in stats.items()]
         st.values.append(KeyValue(key="sim_time", value=f"{self.sim.time:.3f}"))

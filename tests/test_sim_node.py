@@ -10,7 +10,7 @@ import pytest
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import qos_profile_sensor_data
-from diagnostic_msgs.msg import DiagnosticArray
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import CameraInfo, Image, JointState
 from std_msgs.msg import Bool, Float64, String
@@ -192,6 +192,7 @@ def test_gaps_in_the_command_stamps_are_counted(sim_and_probe):
     values = {kv.key: kv.value for kv in got[-1].values}
     assert (values["stamp_gaps"], values["missing_cycles"]) == ("2", "5"), values
     assert int(values["commands_received"]) == len(stamps) and values["queue_overflows"] == "0", values
+    assert got[-1].level == DiagnosticStatus.OK and got[-1].message == "keeping up", got[-1]
 
 
 def test_a_backlog_of_holds_is_skipped_and_a_backlog_of_motion_is_caught_up(sim_and_probe):
