@@ -63,8 +63,8 @@ LATCHED_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=History
 #: one Ruckig step from the previous one, so skipping cycles never makes the commanded positions jump, but it
 #: leaves a gap in the stream's 1 kHz stamps). 100: the CPU stalls of a 2-core host running the whole stack last
 #: 10-100 ms (``vivla bench e2e``: 10 cycles left 250 of ~35,000 cycles missing a run); the sim executes a burst
-#: without sleeping (``sim_bridge.node``). A robot that only samples the latest command would see the burst as its
-#: last command, a jump of the stall's length: such a driver should keep this small.
+#: without sleeping (``sim_bridge.node``). A robot that only samples the latest command would take a burst for
+#: one command, a jump the length of the stall: behind a driver like that, this must be small again.
 MAX_CATCHUP = 100
 
 
