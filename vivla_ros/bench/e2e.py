@@ -51,6 +51,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--joint-state-rate", dest="joint_state_rate", type=float, default=None,
                    help="/joint_states Hz of the sim (default: the sim's)")
     p.add_argument("--repeats", type=int, default=20, help="in-process inference calls for the baseline")
+    p.add_argument("--policy-threads", dest="policy_threads", type=int, default=1,
+                   help="torch threads of the policy node (its parameter threads; default 1)")
     p.add_argument("--log-dir", dest="log_dir", default=None,
                    help="keep the nodes' logs under DIR/<layout>/ (default: a temporary folder)")
     p.add_argument("--command-probe", dest="command_probe", action="store_true",
@@ -237,6 +239,7 @@ def measure_layout(layout: str, args, cfg, settings: dict, frames: list, image_s
         NodeSpec("ingest", params={"fps": settings["fps"], "height": settings["image_size"],
                                    "width": settings["image_size"], "preprocess": settings["preprocess"]}),
         NodeSpec("policy", params={"checkpoint": str(cfg.checkpoint_dir), "require_demo": True,
+                                   "threads": int(args.policy_threads),
                                    "demo_fps": settings["fps"], "action_rate_hz": settings["fps"]}),
     ]
     compose = tuple(x.strip() for x in args.compose.split(",") if x.strip()) if layout == "container" else ()
@@ -303,7 +306,7 @@ def run(args) -> dict:
         res["process_over_container"] = {
             k: (per["process"][k] / per["container"][k]) if per["process"][k] and per["container"][k] else None
             for k in FIGURES}
-    res.update({"duration_s": args.duration, "image_size": image_size, "camera_rate": args.camera_rate,
+    res.update({"duration_s": args.duration, "image_size": image_size, "camera_rate": args.camera_rate, "policy_threads": args.policy_threads,
                 "task": cfg.task_name, "demo": what, "checkpoint": str(cfg.checkpoint_dir)})
     return res
 
