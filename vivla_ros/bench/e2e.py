@@ -306,8 +306,8 @@ def run(args) -> dict:
         res["process_over_container"] = {
             k: (per["process"][k] / per["container"][k]) if per["process"][k] and per["container"][k] else None
             for k in FIGURES}
-    res.update({"duration_s": args.duration, "image_size": image_size, "camera_rate": args.camera_rate, "policy_threads": args.policy_threads,
-                "task": cfg.task_name, "demo": what, "checkpoint": str(cfg.checkpoint_dir)})
+    res.update({"duration_s": args.duration, "image_size": image_size, "camera_rate": args.camera_rate,
+                "policy_threads": args.policy_threads, "task": cfg.task_name, "demo": what, "checkpoint": str(cfg.checkpoint_dir)})
     return res
 
 
