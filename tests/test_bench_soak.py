@@ -18,6 +18,11 @@ def test_memory_growth_is_a_trend_over_the_final_window_not_the_phase_of_two_sam
     assert abs(soak.endpoint_growth(samples, 20.0, 30.0) - 2.0) < 9.0
     assert soak.growth(samples[:55], window_min=20.0, minutes=9.0) == pytest.approx(0.4, abs=0.2)  # a short run
     assert soak.growth(samples[:1], window_min=20.0, minutes=30.0) is None
+    # the trend: 0.1 MB/min over the 20-min window, the swings averaged out
+    assert soak.trend_growth(samples, 20.0, 30.0) == pytest.approx(2.0, abs=0.3)
+    flat = [(t / 6, 100.0 + (8.0 if t % 7 == 0 else 0.0)) for t in range(0, 181)]
+    assert abs(soak.trend_growth(flat, 20.0, 30.0)) < 0.5
+    assert soak.trend_growth(samples[:2], 20.0, 30.0) is None
 
 
 def test_soak_refuses_bad_arguments():

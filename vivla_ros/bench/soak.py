@@ -11,7 +11,8 @@ Reported (JSON):
 * ``rss_mb``: each node's resident memory (psutil) every ``--sample-s`` wall seconds; ``rss_growth_mb``: per node,
   over the final ``--window-min`` minutes (default 20, or the last two thirds of a shorter run), the median of its
   last 3 minutes minus the median of its first 3 (target at most 5 MB); ``rss_growth_endpoints_mb``: last sample
-  minus first (an RSS swings ~10 MB with the phase of an episode);
+  minus first (an RSS swings ~10 MB with the phase of an episode); ``rss_growth_trend_mb``: the slope of a line
+  fitted to the window's samples times its length;
 * ``episodes``, ``successes``; ``chunks_refereed`` (chunks the controller accepted or refused), ``commands_observed``
   and ``limit_violations`` (arm errors, plus observed commands outside the joint limits): target 0;
 * ``missed_cycles``: gaps in the controller's 1 kHz cycle sequence (the stamps of ``/franka/joint_command``, a
@@ -161,6 +162,19 @@ def growth(samples: list[tuple[float, float]], window_min: float, minutes: float
     if not head or not tail:
         return None
     return round(float(np.median(tail)) - float(np.median(head)), 2)
+
+
+def trend_growth(samples: list[tuple[float, float]], window_min: float, minutes: float) -> float | None:
+    """The least-squares slope of RSS over the final window (as ``growth``) times its length: the trend, with every
+    sample of the window weighing in (``growth`` uses the two ends only, so the phase of the episodes in those
+    minutes moves it by a few MB)."""
+    if len(samples) < 3:
+        return None
+    span = window_min if minutes >= window_min + 1e-9 else minutes * 2 / 3
+    inside = np.array([(t, mb) for t, mb in samples if t >= samples[-1][0] - span - 1e-9], float)
+    if len(inside) < 3 or np.ptp(inside[:, 0]) <= 0:
+        return None
+    return round(float(np.polyfit(inside[:, 0], inside[:, 1], 1)[0]) * span, 2)
 
 
 def endpoint_growth(samples: list[tuple[float, float]], window_min: float, minutes: float) -> float | None:
@@ -313,6 +327,7 @@ def run(args) -> dict:
         "commands_out_of_limits": watch.out_of_limits, "missed_cycles": missed,
         "rss_growth_mb": {n: growth(v, args.window_min, args.minutes) for n, v in rss.items()},
         "rss_growth_endpoints_mb": {n: endpoint_growth(v, args.window_min, args.minutes) for n, v in rss.items()},
+        "rss_growth_trend_mb": {n: trend_growth(v, args.window_min, args.minutes) for n, v in rss.items()},
         "window_min": args.window_min if args.minutes >= args.window_min else round(args.minutes * 2 / 3, 2),
         "rss_mb": rss, "episodes_detail": episodes,
     }
