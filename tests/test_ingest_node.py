@@ -340,10 +340,11 @@ def test_demo_publisher_takes_the_verdict_on_its_own_demo(ros_context):
     try:
         pub = DemoPublisher(node)
         pub._sent_start = True  # as publish_frames(control=True) leaves it
-        for e in ({"event": "started", "reason": "first frame without 'start'", "session": 4},
+        for e in ({"event": "started", "reason": "first frame without 'start'", "session": 4,
+                   "opened_by_start": False},
                   {"event": "accepted", "reason": "ended by no frames for end_gap_s=2 s", "session": 4},
                   {"event": "restarted", "reason": "'start' discarded a demo in progress (4 frames)"},
-                  {"event": "started", "reason": "", "session": 5},
+                  {"event": "started", "reason": "", "session": 5, "opened_by_start": True},
                   {"event": "refused", "reason": "no effector found", "session": 4}):
             pub._on_status(String(data=json.dumps(e)))
         assert pub.wait_result(0.2) is None  # the refusal is session 4's; ours (5) has no verdict yet
@@ -457,7 +458,7 @@ def test_hostile_batch_then_good_demo(stack):
     op.publish_demo(frames)
     # ours is the demo its 'start' opened (a stray frame of the batch may have opened one of its own)
     def our_sessions():
-        return [e["session"] for e in op.events("started")[n_started:] if e["reason"] != "first frame without 'start'"]
+        return [e["session"] for e in op.events("started")[n_started:] if e["opened_by_start"]]
 
     wait_until(our_sessions, 10.0, what="our demo started")
     ours = our_sessions()

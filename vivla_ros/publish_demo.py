@@ -142,8 +142,8 @@ class DemoPublisher:
         """The ingest node's verdict on this demo: its ``published`` or ``refused`` status (or None).
 
         The ingest numbers each demo it assembles from the topics (``session`` in its statuses). The demo of
-        ``publish_frames`` is the one its ``start`` opened (a ``started`` status that is not "first frame without
-        'start'"; without control messages, the first one started); a verdict on another demo (stray frames that
+        ``publish_frames`` is the one its ``start`` opened (a ``started`` status with ``opened_by_start``; without
+        control messages, the first one started); a verdict on another demo (stray frames that
         opened one of their own, e.g. during a hostile run, refused while ours was being sent) is not ours. An
         ingest node that sends no ``session`` gets the first verdict, as before."""
         deadline = time.monotonic() + timeout_s
@@ -168,7 +168,7 @@ class DemoPublisher:
     def _our_session(self) -> int | None:
         for e in self._events:
             if e.get("event") == "started" and e.get("session") is not None and (
-                    not self._sent_start or e.get("reason") != "first frame without 'start'"):
+                    not self._sent_start or e.get("opened_by_start")):
                 return int(e["session"])
         return None
 

@@ -147,13 +147,18 @@ def _rss_mb(pid: int) -> float | None:
         return None
 
 
+def window_span(window_min: float, minutes: float) -> float:
+    """Minutes of the final window the growth figures cover: ``window_min``, or the last 2/3 of a shorter run."""
+    return window_min if minutes >= window_min + 1e-9 else minutes * 2 / 3
+
+
 def growth(samples: list[tuple[float, float]], window_min: float, minutes: float, edge_min: float = 3.0) -> float | None:
     """RSS growth over the final ``window_min`` minutes (the last 2/3 of a shorter run): the median of the window's
     last ``edge_min`` minutes minus the median of its first ``edge_min`` (a node's RSS swings by ~10 MB with the
     phase of an episode, e.g. a demo being processed, so two single samples would measure the phase, not a trend)."""
     if len(samples) < 2:
         return None
-    span = window_min if minutes >= window_min + 1e-9 else minutes * 2 / 3
+    span = window_span(window_min, minutes)
     end = samples[-1][0]
     start = end - span
     edge = min(edge_min, span / 3)
@@ -170,7 +175,7 @@ def trend_growth(samples: list[tuple[float, float]], window_min: float, minutes:
     minutes moves it by a few MB)."""
     if len(samples) < 3:
         return None
-    span = window_min if minutes >= window_min + 1e-9 else minutes * 2 / 3
+    span = window_span(window_min, minutes)
     inside = np.array([(t, mb) for t, mb in samples if t >= samples[-1][0] - span - 1e-9], float)
     if len(inside) < 3 or np.ptp(inside[:, 0]) <= 0:
         return None
@@ -181,7 +186,7 @@ def endpoint_growth(samples: list[tuple[float, float]], window_min: float, minut
     """Last sample minus the first of the final window (noisy: see ``growth``)."""
     if len(samples) < 2:
         return None
-    span = window_min if minutes >= window_min + 1e-9 else minutes * 2 / 3
+    span = window_span(window_min, minutes)
     inside = [mb for t, mb in samples if t >= samples[-1][0] - span - 1e-9]
     return round(inside[-1] - inside[0], 2) if len(inside) >= 2 else None
 
@@ -328,7 +333,7 @@ def run(args) -> dict:
         "rss_growth_mb": {n: growth(v, args.window_min, args.minutes) for n, v in rss.items()},
         "rss_growth_endpoints_mb": {n: endpoint_growth(v, args.window_min, args.minutes) for n, v in rss.items()},
         "rss_growth_trend_mb": {n: trend_growth(v, args.window_min, args.minutes) for n, v in rss.items()},
-        "window_min": args.window_min if args.minutes >= args.window_min else round(args.minutes * 2 / 3, 2),
+        "window_min": round(window_span(args.window_min, args.minutes), 2),
         "rss_mb": rss, "episodes_detail": episodes,
     }
 

@@ -152,8 +152,10 @@ class DemoAssembler:
 
     MAX_REASONS = 5
 
-    def __init__(self, config: DemoConfig | None = None, source: str = "topic"):
+    def __init__(self, config: DemoConfig | None = None, source: str = "topic", session: int | None = None):
         self.config = config or DemoConfig()
+        #: the ingest node's number of this demo (its statuses carry it), or None
+        self.session = session
         self.reset(source)
 
     def reset(self, source: str | None = None) -> None:

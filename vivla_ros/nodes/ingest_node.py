@@ -464,16 +464,15 @@ class IngestNode(Node):
     def _new_demo(self, src: int, explicit: bool) -> None:
         with self._lock:
             config = self._config
-        self._assembler = DemoAssembler(self._assembly_config(config), source="topic")
-        self._session += 1
-        self._assembler.session = self._session  # echoed by every status of this demo: whose verdict is whose
+        self._session += 1  # echoed by every status of this demo: whose verdict is whose
+        self._assembler = DemoAssembler(self._assembly_config(config), source="topic", session=self._session)
         self._start_src = src
         self._implicit = not explicit
         self._discarding = False
         self._queue.take_dropped()
         self._dropped_in_demo = 0
         self._status("started", "" if explicit else "first frame without 'start'", source="topic",
-                     session=self._session)
+                     session=self._session, opened_by_start=explicit)
 
     def _refuse_current(self, asm: DemoAssembler, reason: str) -> None:
         self._status("refused", reason, source="topic", n_input_frames=asm.n_input, n_refused_frames=asm.n_refused,
@@ -532,7 +531,7 @@ class IngestNode(Node):
                 self._implicit = False
                 self._start_src = src
                 self._status("started", f"'start' joined {asm.n_input} frame(s) handled before it", source="topic",
-                             session=asm.session)
+                             session=asm.session, opened_by_start=True)
                 return
             if asm is not None and not asm.empty:
                 self._status("restarted", f"'start' discarded a demo in progress ({asm.n_input} frames)")
