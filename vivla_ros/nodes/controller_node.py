@@ -61,11 +61,11 @@ LATCHED_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=History
                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
 #: most cycles computed back to back to catch up after a stall; beyond, the stream skips ahead (each command is
 #: one Ruckig step from the previous one, so skipping cycles never makes the commanded positions jump, but it
-#: leaves a gap in the stream's 1 kHz stamps). 100: the CPU stalls of a 2-core host running the whole stack last
-#: 10-100 ms (``vivla bench e2e``: 10 cycles left 250 of ~35,000 cycles missing a run); the sim executes a burst
-#: without sleeping (``sim_bridge.node``). A robot that only samples the latest command would take a burst for
-#: one command, a jump the length of the stall: behind a driver like that, this must be small again.
-MAX_CATCHUP = 100
+#: leaves a gap in the stream's 1 kHz stamps). 100 closed most of those gaps in ``vivla bench e2e`` (about 250
+#: missing cycles of ~35,000 a run -> 31 and 5), but two of three fresh-clone CI runs then failed the reliability
+#: watch (velocity steps without a position jump, in test_hostile_inputs and test_faults): back at 10 until that
+#: is understood.
+MAX_CATCHUP = 10
 
 
 def _desc(description: str, type_: int, lo: float | None = None, hi: float | None = None,
