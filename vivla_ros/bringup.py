@@ -224,7 +224,11 @@ def run_nodes(entries: list[tuple[Any, dict[str, Any]]], ros_args: list[str] | N
         code = 2
     finally:
         if context.ok():
-            rclpy.shutdown(context=context)
+            try:
+                rclpy.shutdown(context=context)
+            except Exception:  # noqa: BLE001 - SIGINT's handler shut it down between the check and the call
+                if context.ok():
+                    raise
         for executor in executors:
             executor.shutdown(timeout_sec=2.0)
         for t in threads:
