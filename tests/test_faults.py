@@ -64,6 +64,60 @@ def clean(harness):
     harness.clear_sim_error()
 
 
+# ------------------------------------------------------------------------------------------ the referee
+def test_the_watch_knows_a_resync_onto_a_state_from_a_burst(monkeypatch):
+    """A sim catching up publishes its joint states in bursts; a controller that resyncs at rest onto one of them
+    sends that exact position at zero velocity. The watch must take it for a resync, not a jump, however many
+    states came after it, and must still flag a step at rest onto a position no joint state ever had."""
+    import time
+
+    from builtin_interfaces.msg import Time
+    from sensor_msgs.msg import JointState
+
+    from vivla_ros.bench.reliability import JS_HISTORY, Watch, wait_for
+
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(150 + (os.getpid() + 3) % 80))
+    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    w = Watch(name="watch_under_test")
+    try:
+        js_pub = w.publisher(C.TOPIC_JOINT_STATES, JointState, 1000)
+        cmd_pub = w.publisher(C.TOPIC_JOINT_COMMAND, JointState, 1000)
+        home = np.asarray(C.Q_HOME, float)
+        states = [home + 1e-3 * np.sin(0.01 * k + np.arange(7)) for k in range(600)]
+        deadline = time.monotonic() + 10.0
+        while not (js_pub.get_subscription_count() and cmd_pub.get_subscription_count()):
+            assert time.monotonic() < deadline, "the watch never subscribed"
+            time.sleep(0.02)
+
+        def msg(q, ns: int, dq=None):
+            m = JointState()
+            m.header.stamp = Time(sec=1 + ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+            m.name = list(C.ARM_JOINTS)
+            m.position = [float(x) for x in q]
+            m.velocity = [0.0] * 7 if dq is None else [float(x) for x in dq]
+            return m
+
+        for k, q in enumerate(states):  # a burst: 600 states back to back, far more than sensor-data's depth
+            js_pub.publish(msg(q, 4_000_000 * k))
+        assert wait_for(lambda: w.js_n == len(states), 10.0), f"the watch got {w.js_n} of {len(states)} states"
+        assert len(states) - 1 - 450 < JS_HISTORY
+        t = 0
+        for _ in range(5):  # holding at home, then a resync at rest onto a state 450 messages old
+            cmd_pub.publish(msg(home, t))
+            t += 1_000_000
+        for _ in range(5):
+            cmd_pub.publish(msg(states[150], t))
+            t += 1_000_000
+        assert wait_for(lambda: w.cmd_n == 10, 10.0), w.cmd_n
+        assert w.cmd_resyncs == 1 and w.monitor.n_violations == 0, (w.cmd_resyncs, w.monitor.summary())
+        # a step at rest of the same size onto a position that was never measured is a jump
+        cmd_pub.publish(msg(states[150] + 1e-3, t))
+        assert wait_for(lambda: w.cmd_n == 11, 10.0), w.cmd_n
+        assert w.cmd_resyncs == 1 and w.monitor.n_violations > 0, (w.cmd_resyncs, w.monitor.summary())
+    finally:
+        w.close()
+
+
 # ------------------------------------------------------------------------------------------ checkpoints
 def test_corrupt_checkpoints_give_a_clear_error_at_load(work, checkpoint):
     """Truncated, bit-flipped, empty, pickle, wrong shapes, huge config, unknown field, bad JSON, missing file:

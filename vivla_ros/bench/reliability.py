@@ -57,6 +57,9 @@ from vivla_ros.core.limit_monitor import CommandLimitMonitor
 SIM_LIMIT_ERRORS = ("position_limits_violation",)
 #: s after an arm error is cleared during which the command stream is not refereed yet (see Watch._on_cmd)
 ARM_ERROR_GRACE_S = 1.0
+#: measured arm positions the watch remembers for recognising a resync at rest (about 4 s of 250 Hz states
+#: when they come at the sim's own pace; at least 1 s of a sim catching up at 4x real time)
+JS_HISTORY = 1000
 #: sim errors that a bad command stream causes, but also commands lost or a stream paused > stream_gap_s (50 ms)
 #: on the way to the sim while the arm moves (a paused stream restarts at rest, and its first command must lie
 #: within 0.02 rad of the *measured* arm): reported separately as timing errors; the command stream itself is
@@ -108,7 +111,7 @@ class Watch:
         import rclpy
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.node import Node
-        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
         from sensor_msgs.msg import JointState
         from std_msgs.msg import String
         from trajectory_msgs.msg import JointTrajectory
@@ -136,7 +139,10 @@ class Watch:
         self.js_n = 0
         self.js_last_wall = 0.0
         self.js_q: np.ndarray | None = None
-        self.js_recent: deque = deque(maxlen=50)  # the last measured arm positions
+        #: the last JS_HISTORY measured arm positions (a ring): a sim that catches up publishes its 250 Hz states
+        #: in bursts, and the state a controller resyncs onto can be hundreds of messages old by the time its
+        #: command arrives here
+        self.js_hist = np.full((JS_HISTORY, 7), np.nan)
         self.js_stamp = 0.0
         self.js_stamp_gaps = 0
         self.ctrl: dict = {}
@@ -151,15 +157,19 @@ class Watch:
         latched = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
         n = self.node
+        # the arm's error first, then its states, then the commands: of messages ready in the same wait the
+        # executor takes them in this order, and a command may be the controller's answer to either
+        n.create_subscription(String, C.TOPIC_ARM_ERROR, self._on_err,
+                              QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                                         durability=DurabilityPolicy.TRANSIENT_LOCAL))
+        # every joint state, not the sensor-data keep-last 5: a state dropped here that the controller then resyncs
+        # onto would read as a jump
+        n.create_subscription(JointState, C.TOPIC_JOINT_STATES, self._on_js, reliable)
         n.create_subscription(JointState, C.TOPIC_JOINT_COMMAND, self._on_cmd, reliable)
-        n.create_subscription(JointState, C.TOPIC_JOINT_STATES, self._on_js, qos_profile_sensor_data)
         n.create_subscription(String, C.TOPIC_CONTROLLER_STATUS, self._on_ctrl, QoSProfile(depth=10))
         n.create_subscription(String, C.TOPIC_POLICY_STATUS, self._on_policy, latched)
         n.create_subscription(JointTrajectory, C.TOPIC_ACTION_CHUNK, self._on_chunk, QoSProfile(depth=50))
         n.create_subscription(String, C.TOPIC_DEMO_STATUS, self._on_demo, latched)
-        n.create_subscription(String, C.TOPIC_ARM_ERROR, self._on_err,
-                              QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                                         durability=DurabilityPolicy.TRANSIENT_LOCAL))
         self._pubs: dict = {}
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(n)
@@ -203,8 +213,7 @@ class Watch:
                 self.cmd_last_q, self.cmd_last_dq = q, dq
                 return
             if self.trust_arm_error and not np.any(dq) and self.cmd_last_q is not None and np.any(
-                    q != self.cmd_last_q) and any(
-                    float(np.max(np.abs(q - m))) < 1e-9 for m in self.js_recent):
+                    q != self.cmd_last_q) and self._measured_recently(q):
                 # a resync / restart at rest: the command *is* a measured arm position (exactly: the controller
                 # reset onto the joint state it received), at zero velocity: the robot is there, not a jump
                 self.cmd_resyncs += 1
@@ -230,10 +239,17 @@ class Watch:
         with self.lock:
             if self.js_n and 0 < stamp - self.js_stamp > 3 * 1 / 250:
                 self.js_stamp_gaps += 1
+            self.js_hist[self.js_n % JS_HISTORY] = q
             self.js_n += 1
-            self.js_recent.append(q)
             self.js_last_wall = time.monotonic()
             self.js_q, self.js_stamp = q, stamp
+
+    def _measured_recently(self, q: np.ndarray) -> bool:
+        """``q`` is exactly one of the last JS_HISTORY measured arm positions (caller holds the lock)."""
+        if not self.js_n:
+            return False
+        h = self.js_hist[:min(self.js_n, JS_HISTORY)]
+        return bool(np.min(np.max(np.abs(h - q), axis=1)) < 1e-9)
 
     def _on_ctrl(self, msg) -> None:
         try:

@@ -65,7 +65,7 @@ LATCHED_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=History
 #: missing cycles of ~35,000 a run -> 31 and 5), but two of three fresh-clone CI runs then failed the reliability
 #: watch (velocity steps without a position jump, in test_hostile_inputs and test_faults): back at 10 until that
 #: is understood.
-MAX_CATCHUP = 10
+MAX_CATCHUP = 100
 
 
 def _desc(description: str, type_: int, lo: float | None = None, hi: float | None = None,
