@@ -466,7 +466,7 @@ class SimNode(Node):
         self._last_stage_pub = -math.inf
         wall0, sim0 = time.monotonic(), self.sim.time
         last_idle_pub = -math.inf
-        last_render = -math.inf
+        last_render = last_js = -math.inf
         catching_up = False
         dt = C.SIM_TIMESTEP_S
         while self._running and self.context.ok():
@@ -500,7 +500,11 @@ class SimNode(Node):
             if cps and steps % cps == 0 and self._clock_wanted():
                 self.pub_clock.publish(Clock(clock=_stamp(t)))
             if t + 1e-9 >= self._next["js"]:
-                self._publish_joint_states()
+                # catching up: states at the rate of wall time, as frames below (each publish wakes every reader
+                # on these 2 cores; py-spy: a quarter of this thread at 250 Hz), the newest one at that
+                if not catching_up or time.monotonic() - last_js >= 1.0 / p["joint_state_rate"]:
+                    self._publish_joint_states()
+                    last_js = time.monotonic()
                 self._next["js"] = t + 1.0 / p["joint_state_rate"]
             if p["camera_rate"] > 0 and self.pub_images and t + 1e-9 >= self._next["cam"]:
                 # catching up (behind the wall clock, commands queued): a frame of the past is of no use to

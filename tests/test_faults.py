@@ -180,7 +180,7 @@ def test_chunk_timing_faults(clean, kind):
     if kind == "out_of_order":
         assert d["out_of_order_rejected"] > 0, f  # the older chunk arriving second is not executed
     if kind == "10x_rate":
-        assert d["accepted"] >= 0.5 * d["sent"], f
+        assert d["accepted"] >= 0.5 * d["sent"], (d["last_rejection"], d["sim_errors"], f)
     assert f["recovery_s"] is not None, f  # the controller accepts a good chunk afterwards
     _no_unsafe_commands(h, f)
 
