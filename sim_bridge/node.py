@@ -65,7 +65,7 @@ from sim_bridge.sim import FrankaSim, SimConfig
 from sim_bridge.tasks import DEFAULT_TASK, TASKS
 from vivla_ros import constants as C
 from vivla_ros.throttle import LogGate
-from vivla_ros.bringup import run_node
+from vivla_ros.spin import run_node
 
 #: QoS of the command topics: reliable and deep (one second of 1 kHz commands), so that a busy CPU delays
 #: commands instead of dropping them (every dropped command is a jump for the libfranka-style checks)
@@ -122,7 +122,7 @@ class SimNode(Node):
     ``parameter_overrides`` (a list of ``rclpy.parameter.Parameter``), forwarded to ``rclpy.node.Node``.
     """
 
-    #: ``vivla_ros.bringup.run_node`` spins this node on a SingleThreadedExecutor (see there why)
+    #: ``vivla_ros.spin.run_node`` spins this node on a SingleThreadedExecutor (see there why)
     EXECUTOR_THREADS = 1
 
     def __init__(self, *, node_name: str = C.NODE_SIM, context=None, parameter_overrides=None, **kwargs):

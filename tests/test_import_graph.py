@@ -100,3 +100,62 @@ def test_no_import_cycles_between_our_modules():
 def test_the_cycle_finder_finds_a_cycle():
     graph = {"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}
     assert cycles(graph, "abcd") == [["a", "b", "c"]]
+
+
+# ------------------------------------------------------------------------------------------ layers
+#: the layers, lowest first (issue "A house a newcomer can live in"): a module may import its own layer and those
+#: below, never one above. ``sim_bridge`` and ``models`` are siblings: neither imports the other.
+LEAF = ("vivla_ros", "vivla_ros.constants", "vivla_ros.throttle", "vivla_ros.spin")
+#: ROS message helpers the nodes share, beside the ROS-free cores
+NODE_SUPPORT = ("vivla_ros.conversions", "vivla_ros.taken")
+LAYER_NAMES = ("leaf", "sim_bridge / models", "core", "learning", "nodes", "cli")
+
+
+def layer(mod: str) -> int:
+    """Rank of a module of ours in LAYER_NAMES."""
+    if mod in LEAF or mod in ("sim_bridge", "models"):
+        return 0
+    if mod.startswith(("sim_bridge.", "models.")):
+        return 1
+    if mod.startswith("vivla_ros.core") or mod in NODE_SUPPORT:
+        return 2
+    if mod.startswith("vivla_ros.learning.") and not mod.endswith("_cli"):
+        return 3
+    if mod.startswith("vivla_ros.nodes"):
+        return 4
+    return 5  # CLI commands, benches, bring-up, the demo
+
+
+def layer_violations(graph: dict[str, set[str]]) -> list[str]:
+    bad = []
+    for a, targets in sorted(graph.items()):
+        for b in sorted(targets):
+            siblings = {a.split(".")[0], b.split(".")[0]} == {"sim_bridge", "models"}
+            if layer(b) > layer(a) or siblings:
+                bad.append(f"{a} ({LAYER_NAMES[layer(a)]}) imports {b} ({LAYER_NAMES[layer(b)]})")
+    return bad
+
+
+def test_imports_point_down_the_layers():
+    found = layer_violations(import_graph(_modules()))
+    assert not found, "imports that point up: " + "; ".join(found)
+
+
+def test_models_import_nothing_from_ros():
+    mods = {m: p for m, p in _modules().items() if m.startswith("models")}
+    ros = ("rclpy", "sensor_msgs", "std_msgs", "trajectory_msgs", "geometry_msgs", "vivla_ros", "sim_bridge")
+    found = []
+    for mod, path in mods.items():
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                     else [node.module] if isinstance(node, ast.ImportFrom) and node.module and node.level == 0
+                     else [])
+            found += [f"{mod}: {n}" for n in names if n.split(".")[0] in ros]
+    assert not found, found
+
+
+def test_the_layer_rule_flags_an_upward_import():
+    assert layer_violations({"sim_bridge.node": {"vivla_ros.bringup"}, "vivla_ros.nodes.policy_node":
+                             {"vivla_ros.core.token_policy", "vivla_ros.spin"}}) == [
+        "sim_bridge.node (sim_bridge / models) imports vivla_ros.bringup (cli)"]
+    assert layer_violations({"models.tokenpolicy.model": {"sim_bridge.sim"}})

@@ -47,6 +47,7 @@ from pathlib import Path
 from typing import Any
 
 from vivla_ros import constants as C
+from vivla_ros.spin import freeze_heap, run_node, run_nodes, to_parameters  # noqa: F401 - re-exported
 from vivla_ros.testing import WaitTimeout
 
 #: kind -> (module, class, default ready topics)
@@ -126,24 +127,6 @@ def _param_arg(name: str, v) -> str:
     return f"{name}:={value}"
 
 
-def to_parameters(params: dict[str, Any]):
-    from rclpy.parameter import Parameter
-
-    return [Parameter(k, value=list(v) if isinstance(v, tuple) else v) for k, v in params.items()]
-
-
-def run_node(node_cls, ros_args: list[str] | None = None, parameter_overrides=None, **node_kwargs) -> int:
-    """Init rclpy with ``ros_args`` (what follows ``--ros-args``), build ``node_cls`` on its own context and
-    spin it until Ctrl-C / SIGINT / SIGTERM; returns an exit code. Every node module's ``main`` uses this.
-
-    The executor is a MultiThreadedExecutor of 4 threads, or a SingleThreadedExecutor where the node class sets
-    ``EXECUTOR_THREADS = 1``. rclpy's MultiThreadedExecutor rebuilds its wait set in Python after every wake and
-    wakes again at once while a ready callback waits for its busy group, so a node that takes a steady stream (the
-    controller's 250 Hz joint states) kept its main thread at 60-85% of a core doing no callback work (measured
-    with ``top -H`` on this 2-core machine), which the 1 kHz threads of the same process then lacked."""
-    return run_nodes([(node_cls, dict(node_kwargs, parameter_overrides=list(parameter_overrides or [])))], ros_args)
-
-
 def run_container(specs: list[NodeSpec], ros_args: list[str] | None = None) -> int:
     """Composition: the nodes of ``specs`` in this one process, each on an executor of its own (what rclcpp's
     ``component_container_isolated`` does; SingleThreaded where the class sets ``EXECUTOR_THREADS = 1``).
@@ -161,81 +144,6 @@ def run_container(specs: list[NodeSpec], ros_args: list[str] | None = None) -> i
             kwargs["node_name"] = spec.name
         entries.append((spec.resolve(), kwargs))
     return run_nodes(entries, ros_args)
-
-
-def freeze_heap() -> None:
-    """Collect once, then move every object alive to the collector's permanent generation (``gc.freeze``).
-
-    Call it once a process's nodes are built (modules imported, checkpoints loaded). Without it each full
-    (generation 2) collection walks the whole heap of torch, MuJoCo and rclpy objects while holding the GIL: during
-    ``vivla bench e2e`` these took 95 ms in the controller (its 1 kHz stream stalled for ~100 ms, the gaps in the
-    command stream), 87 ms in the sim and up to 337 ms in the policy node (measured with ``gc.callbacks``). Objects
-    made later are still collected as before."""
-    import gc
-
-    gc.collect()
-    gc.freeze()
-
-
-def run_nodes(entries: list[tuple[Any, dict[str, Any]]], ros_args: list[str] | None = None) -> int:
-    """Build each ``(node_cls, kwargs)`` on one new context, each node on its own executor (see :func:`run_node`
-    for which), the first spun on this thread and the others on threads of their own, until Ctrl-C / SIGINT /
-    SIGTERM; returns an exit code (2: bad parameters)."""
-    import rclpy
-    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
-
-    from rclpy.signals import SignalHandlerOptions
-
-    context = rclpy.Context()
-    # SIGINT/SIGTERM shut this context down (rclpy installs handlers only for the default context unless asked)
-    rclpy.init(args=["vivla", "--ros-args", *ros_args] if ros_args else ["vivla"], context=context,
-               signal_handler_options=SignalHandlerOptions.ALL)
-    nodes, executors, threads = [], [], []
-
-    def spin(executor) -> None:
-        try:
-            executor.spin()
-        except (KeyboardInterrupt, ExternalShutdownException):
-            pass
-        except Exception:  # noqa: BLE001 - a take interrupted by the shutdown (SIGINT) is not a crash
-            if context.ok():
-                raise
-
-    code = 0
-    try:
-        for node_cls, kwargs in entries:
-            n = int(getattr(node_cls, "EXECUTOR_THREADS", 4))
-            executor = (SingleThreadedExecutor(context=context) if n == 1
-                        else MultiThreadedExecutor(num_threads=n, context=context))
-            nodes.append(node_cls(context=context, **kwargs))
-            executor.add_node(nodes[-1])
-            executors.append(executor)
-        freeze_heap()
-        for i, executor in enumerate(executors[1:], 1):
-            threads.append(threading.Thread(target=spin, args=(executor,), daemon=True,
-                                            name=f"vivla_executor_{nodes[i].get_name()}"))
-            threads[-1].start()
-        spin(executors[0])
-    except KeyboardInterrupt:
-        pass
-    except ValueError as exc:  # bad parameters: clear message, no traceback
-        names = ", ".join(getattr(c, "__name__", str(c)) for c, _ in entries)
-        print(f"vivla node {names}: {exc}", file=sys.stderr)
-        code = 2
-    finally:
-        if context.ok():
-            try:
-                rclpy.shutdown(context=context)
-            except Exception:  # noqa: BLE001 - SIGINT's handler shut it down between the check and the call
-                if context.ok():
-                    raise
-        for executor in executors:
-            executor.shutdown(timeout_sec=2.0)
-        for t in threads:
-            t.join(timeout=5.0)
-        for node in reversed(nodes):
-            node.destroy_node()
-    return code
 
 
 def container_params_yaml(specs: list[NodeSpec]) -> str:

@@ -12,7 +12,9 @@ Reported (JSON):
   over the final ``--window-min`` minutes (default 20, or the last two thirds of a shorter run), the median of its
   last 3 minutes minus the median of its first 3 (target at most 5 MB); ``rss_growth_endpoints_mb``: last sample
   minus first (an RSS swings ~10 MB with the phase of an episode); ``rss_growth_trend_mb``: the slope of a line
-  fitted to the window's samples times its length;
+  fitted to the window's samples times its length; ``rss_growth_at_episode_start_mb``: as ``rss_growth_mb``, of the
+  samples taken at the start of each episode only (``rss_at_episode_start_mb``: one phase, the last demo processed
+  and the next not yet sent, so the phase of an episode does not move it);
 * ``episodes``, ``successes``; ``chunks_refereed`` (chunks the controller accepted or refused), ``commands_observed``
   and ``limit_violations`` (arm errors, plus observed commands outside the joint limits): target 0;
 * ``missed_cycles``: gaps in the controller's 1 kHz cycle sequence (the stamps of ``/franka/joint_command``, a
@@ -225,6 +227,7 @@ def run(args) -> dict:
     t_start = time.monotonic()
     deadline = t_start + 60.0 * args.minutes
     rss: dict[str, list] = {n: [] for n in NODES}
+    rss_start: dict[str, list] = {n: [] for n in NODES}  # (minutes, MB) at the start of each episode
     episodes: list[dict] = []
     hostile_sent = hostile_unsendable = 0
     with tempfile.TemporaryDirectory() as tmp, \
@@ -270,8 +273,16 @@ def run(args) -> dict:
                 if mb is not None:
                     rss[n].append((round(t_min, 3), round(mb, 2)))
 
+        def sample_at_start() -> None:  # the same phase every time: the last demo long processed, none yet sent
+            t_min = (time.monotonic() - t_start) / 60.0
+            for n in NODES:
+                mb = _rss_mb(stack.processes[n].pid)
+                if mb is not None:
+                    rss_start[n].append((round(t_min, 3), round(mb, 2)))
+
         k = 0
         while time.monotonic() < deadline:
+            sample_at_start()
             task, s = layouts[k % len(layouts)]
             mode = "hostile" if k % 2 else "clean"
             k += 1
@@ -333,8 +344,10 @@ def run(args) -> dict:
         "rss_growth_mb": {n: growth(v, args.window_min, args.minutes) for n, v in rss.items()},
         "rss_growth_endpoints_mb": {n: endpoint_growth(v, args.window_min, args.minutes) for n, v in rss.items()},
         "rss_growth_trend_mb": {n: trend_growth(v, args.window_min, args.minutes) for n, v in rss.items()},
+        "rss_growth_at_episode_start_mb": {n: growth(v, args.window_min, args.minutes)
+                                           for n, v in rss_start.items()},
         "window_min": round(window_span(args.window_min, args.minutes), 2),
-        "rss_mb": rss, "episodes_detail": episodes,
+        "rss_mb": rss, "rss_at_episode_start_mb": rss_start, "episodes_detail": episodes,
     }
 
 

@@ -81,7 +81,7 @@ def _desc(description: str, type_: int, lo: float | None = None, hi: float | Non
 class ControllerNode(LifecycleNode):
     """Ruckig-smoothed 1 kHz Franka controller (lifecycle node ``vivla_controller``)."""
 
-    #: ``vivla_ros.bringup.run_node`` spins this node on a SingleThreadedExecutor (see there why)
+    #: ``vivla_ros.spin.run_node`` spins this node on a SingleThreadedExecutor (see there why)
     EXECUTOR_THREADS = 1
 
     #: bring-up waits for a publisher on these
@@ -638,7 +638,7 @@ def main(args=None) -> int:
     import argparse
     import sys
 
-    from vivla_ros.bringup import run_node
+    from vivla_ros.spin import run_node
 
     if args is None:
         argv = sys.argv[1:]

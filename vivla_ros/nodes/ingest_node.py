@@ -753,7 +753,7 @@ def main(args=None) -> int:
     """``vivla node ingest`` (``args`` from argparse) or ``ros2 run`` / ``python -m`` (``args`` None: sys.argv)."""
     import sys
 
-    from vivla_ros.bringup import run_node, to_parameters
+    from vivla_ros.spin import run_node, to_parameters
 
     if args is None:
         argv = sys.argv[1:]

@@ -65,7 +65,7 @@ class PolicyNode(Node):
     """Runs ``models.policy.inference.ViVLAPolicy`` on the latest observations on its own thread."""
 
     READY_TOPICS = (C.TOPIC_POLICY_STATUS,)
-    #: ``vivla_ros.bringup.run_node`` spins this node on a SingleThreadedExecutor: its callbacks only store (the
+    #: ``vivla_ros.spin.run_node`` spins this node on a SingleThreadedExecutor: its callbacks only store (the
     #: heavy work is on the perception and inference threads), and a MultiThreadedExecutor's main thread took about
     #: half a core here re-building its wait set for the 250 Hz joint states (py-spy, ``vivla bench e2e``)
     EXECUTOR_THREADS = 1
@@ -546,7 +546,7 @@ def main(args=None) -> int:
     """``vivla node policy [--ros-args ...]``; with no ``args`` (``ros2 run vivla policy``) it reads sys.argv."""
     import sys
 
-    from vivla_ros.bringup import run_node
+    from vivla_ros.spin import run_node
 
     if args is None:
         argv = sys.argv[1:]
