@@ -53,7 +53,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from rosgraph_msgs.msg import Clock
 from geometry_msgs.msg import PoseStamped
 from sensor_msgs.msg import CameraInfo, Image, JointState
@@ -65,11 +65,9 @@ from sim_bridge.sim import FrankaSim, SimConfig
 from sim_bridge.tasks import DEFAULT_TASK, TASKS
 from vivla_ros import constants as C
 from vivla_ros.throttle import LogGate
+from vivla_ros.qos import COMMAND_QOS, LATCHED_QOS  # noqa: F401 - LATCHED_QOS is imported from here too
 from vivla_ros.spin import run_node
 
-#: QoS of the command topics: reliable and deep (one second of 1 kHz commands), so that a busy CPU delays
-#: commands instead of dropping them (every dropped command is a jump for the libfranka-style checks)
-COMMAND_QOS = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
 #: s of commands (at 1 kHz) that may wait before the sim catches up on its stream (no sleep, holds and frames
 #: skipped)
 CATCHUP_AFTER_S = 0.02
@@ -79,8 +77,6 @@ HOLD_TOL_RAD = 1e-9
 CLOCK_READERS_CHECK_S = 0.1
 #: QoS of /joint_states
 STATE_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
-#: QoS of latched status topics (task success, arm error)
-LATCHED_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 #: QoS of /clock (as rclpy's TimeSource subscribes: best effort)
 CLOCK_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)
 #: image and camera_info QoS

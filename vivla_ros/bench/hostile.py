@@ -30,11 +30,12 @@ WEIRD_TEXT = ("", " ", "\x00", "\x00" * 64, "\u202e\u202dstart", "\ufeffstart", 
 
 
 def _qos(kind: str):
-    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
     if kind == "latched":
-        return QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL,
-                          history=HistoryPolicy.KEEP_LAST)
+        from vivla_ros.qos import LATCHED_QOS
+
+        return LATCHED_QOS
     if kind == "best_effort":
         return QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT, history=HistoryPolicy.KEEP_LAST)
     return QoSProfile(depth=200, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)

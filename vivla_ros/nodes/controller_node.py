@@ -38,7 +38,7 @@ from geometry_msgs.msg import PoseStamped
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, Float64, String
 from trajectory_msgs.msg import JointTrajectory
@@ -49,16 +49,11 @@ from vivla_ros.throttle import LogGate
 from vivla_ros.core.kinematics import PandaKinematics
 from vivla_ros.core.safety import ChunkValidator, SafetyConfig, WorkspaceGuard, workspace_violation
 from vivla_ros.core.smoothing import ChunkExecutor, ExecutorConfig, State, measured_state_problem
+from vivla_ros.qos import COMMAND_QOS, LATCHED_QOS
 
-#: commands queued for a slow subscriber before the oldest is dropped (a dropped command trips libfranka)
-COMMAND_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST, depth=1000,
-                         durability=DurabilityPolicy.VOLATILE)
 #: chunks / targets / e-stop: reliable, a few queued (the newest chunk preempts anyway)
 INPUT_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST, depth=10)
 STATUS_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST, depth=10)
-#: the arm's latched error topic (reliable, transient local, as the sim publishes it)
-LATCHED_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST, depth=1,
-                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
 #: most cycles computed back to back to catch up after a stall; beyond, the stream skips ahead (each command is
 #: one Ruckig step from the previous one, so skipping cycles never makes the commanded positions jump, but it
 #: leaves a gap in the stream's 1 kHz stamps). 100 closed most of those gaps in ``vivla bench e2e`` (about 250
