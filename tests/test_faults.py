@@ -28,14 +28,14 @@ def checkpoint(work):
     import torch
 
     torch.set_num_threads(1)
-    from vivla_ros.bench.reliability import make_tiny_policy_checkpoint
+    from vivla_ros.bench.harness import make_tiny_policy_checkpoint
 
     return make_tiny_policy_checkpoint(work / "policy_tiny")
 
 
 @pytest.fixture(scope="module")
 def harness(work, checkpoint):
-    from vivla_ros.bench.reliability import Harness
+    from vivla_ros.bench.harness import Harness
 
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("ROS_DOMAIN_ID", str(150 + os.getpid() % 80))
@@ -74,7 +74,7 @@ def test_the_watch_knows_a_resync_onto_a_state_from_a_burst(monkeypatch):
     from builtin_interfaces.msg import Time
     from sensor_msgs.msg import JointState
 
-    from vivla_ros.bench.reliability import JS_HISTORY, Watch, wait_for
+    from vivla_ros.bench.harness import JS_HISTORY, Watch, wait_for
 
     monkeypatch.setenv("ROS_DOMAIN_ID", str(150 + (os.getpid() + 3) % 80))
     monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")

@@ -505,7 +505,7 @@ def stack(tmp_path_factory):
 
     import torch
 
-    from vivla_ros.bench.reliability import Harness, make_tiny_policy_checkpoint
+    from vivla_ros.bench.harness import Harness, make_tiny_policy_checkpoint
 
     torch.set_num_threads(1)
     work = tmp_path_factory.mktemp("hostile_stack")
