@@ -403,9 +403,9 @@ def test_publish_demo_cli_gives_the_same_demo_as_the_file(stack, tmp_path):
 
 
 def test_event_queue_bounds_count_and_bytes_and_keeps_control():
-    from vivla_ros.nodes.ingest_node import _EventQueue
+    from vivla_ros.core.ingest_queue import EventQueue
 
-    q = _EventQueue(maxlen=4, max_bytes=100)
+    q = EventQueue(maxlen=4, max_bytes=100)
     for i in range(3):
         assert q.put("frame", i, 40)  # the third pushes the first out (bytes)
     assert len(q) == 2 and q.bytes == 80 and q.dropped_frames == 1
@@ -416,6 +416,19 @@ def test_event_queue_bounds_count_and_bytes_and_keeps_control():
     for i in range(8):  # control is never dropped for a frame; bounded at 2 x maxlen
         assert q.put("control", i)
     assert not q.put("control", "one too many") and not q.put("frame", "x", 1)
+
+
+def test_status_token_bucket_lets_a_rate_through_and_counts_the_rest():
+    from vivla_ros.core.ingest_queue import TokenBucket
+
+    b = TokenBucket(rate_hz=20.0, burst=20.0, now=0.0)
+    assert all(b.take(0.0) == (True, 0) for _ in range(20))  # the burst
+    assert [b.take(0.0) for _ in range(5)] == [(False, 0)] * 5  # then refused, counted
+    assert b.take(0.06) == (True, 5)  # 1.2 tokens back after 60 ms: one goes, and says 5 were held back
+    assert b.take(0.06) == (False, 0)
+    assert sum(b.take(10.0 + k / 1000)[0] for k in range(1001)) == 20 + 20  # a 1 kHz flood for 1 s: burst + 20/s
+    with pytest.raises(ValueError, match="rate_hz"):
+        TokenBucket(rate_hz=0.0, burst=5.0)
 
 
 def test_hostile_batch_then_good_demo(stack):

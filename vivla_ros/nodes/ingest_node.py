@@ -92,6 +92,7 @@ from vivla_ros.throttle import LogGate
 from vivla_ros.conversions import (ImageValidationError, compressed_msg_to_array, empty_processed_multiarray,
                                    array_to_image_msg, image_msg_to_array, processed_demo_to_multiarray,
                                    stamp_to_ns)
+from vivla_ros.core.ingest_queue import EventQueue, TokenBucket
 from vivla_ros.core.demo_processing import (DemoAssembler, DemoConfig, DemoRefused, FileLimits, FrameRefused,
                                             Preprocessor, RawDemo, check_demo_path, load_demo_file,
                                             make_preprocessor, process_demo, resample_demo, resize_frame)
@@ -159,63 +160,6 @@ _PTYPES = {bool: ParameterType.PARAMETER_BOOL, int: ParameterType.PARAMETER_INTE
            float: ParameterType.PARAMETER_DOUBLE, str: ParameterType.PARAMETER_STRING}
 
 
-class _EventQueue:
-    """Bounded FIFO of (kind, payload) by count and by bytes of frame payloads; when full, the oldest
-    *frame* is dropped (and counted); control messages are kept (a flood of them is bounded at 2x)."""
-
-    def __init__(self, maxlen: int, max_bytes: int = 256 * 1024 * 1024):
-        self.maxlen = int(maxlen)
-        self.max_bytes = int(max_bytes)
-        self._items: collections.deque = collections.deque()  # (kind, payload, nbytes)
-        self._cond = threading.Condition()
-        self.bytes = 0
-        self.dropped_frames = 0
-
-    def _drop_oldest_frame(self) -> bool:
-        for i, (k, _, nb) in enumerate(self._items):
-            if k == "frame":
-                del self._items[i]
-                self.bytes -= nb
-                self.dropped_frames += 1
-                return True
-        return False
-
-    def put(self, kind: str, payload: Any, nbytes: int = 0) -> bool:
-        with self._cond:
-            if nbytes > self.max_bytes:
-                self.dropped_frames += 1
-                return False
-            while self._items and (self.bytes + nbytes > self.max_bytes):
-                if not self._drop_oldest_frame():
-                    break
-            if len(self._items) >= self.maxlen and not self._drop_oldest_frame():
-                if kind == "frame" or len(self._items) >= 2 * self.maxlen:
-                    return False  # full of control messages: refuse the new one
-            self._items.append((kind, payload, nbytes))
-            self.bytes += nbytes
-            self._cond.notify()
-            return True
-
-    def get(self, timeout: float) -> tuple[str, Any] | None:
-        with self._cond:
-            if not self._items:
-                self._cond.wait(timeout)
-            if not self._items:
-                return None
-            kind, payload, nb = self._items.popleft()
-            self.bytes -= nb
-            return kind, payload
-
-    def take_dropped(self) -> int:
-        with self._cond:
-            n, self.dropped_frames = self.dropped_frames, 0
-            return n
-
-    def __len__(self) -> int:
-        with self._cond:
-            return len(self._items)
-
-
 class IngestNode(Node):
     """The demo-video ingestion node (see the module docstring)."""
 
@@ -237,7 +181,7 @@ class IngestNode(Node):
                 description=description, type=_PTYPES[type(default)], read_only=name in READ_ONLY))
         self._lock = threading.RLock()
         self._status_lock = threading.Lock()
-        self._limits_state = {e: [20.0, time.monotonic(), 0] for e in ("frame_refused", "control_refused")}
+        self._status_buckets = {e: TokenBucket(rate_hz=20.0, burst=20.0) for e in ("frame_refused", "control_refused")}
         if self._p("video_reliability") not in ("reliable", "best_effort"):
             raise ValueError(f"video_reliability={self._p('video_reliability')!r} must be 'reliable' or 'best_effort'")
         for name in ("video_depth", "queue_size", "queue_max_bytes", "max_compressed_bytes"):
@@ -260,7 +204,7 @@ class IngestNode(Node):
         self._pub_flow_image = self.create_publisher(Image, C.TOPIC_DEMO_FLOW_IMAGE, PROCESSED_QOS)
         self.last_flow = None  # the last SemanticFlow published
 
-        self._queue = _EventQueue(self._p("queue_size"), self._p("queue_max_bytes"))
+        self._queue = EventQueue(self._p("queue_size"), self._p("queue_max_bytes"))
         self._jobs: collections.deque = collections.deque()
         self._jobs_cond = threading.Condition()
         self._stop = threading.Event()
@@ -341,19 +285,14 @@ class IngestNode(Node):
 
     # ------------------------------------------------------------------ status
     def _status(self, event: str, reason: str = "", **fields) -> None:
-        if event in self._limits_state:  # per-message events: at most ~20/s each (token bucket)
-            now = time.monotonic()
+        bucket = self._status_buckets.get(event)
+        if bucket is not None:  # per-message events: at most ~20/s each
             with self._status_lock:
-                st = self._limits_state[event]  # [tokens, last time, suppressed]
-                st[0] = min(20.0, st[0] + (now - st[1]) * 20.0)
-                st[1] = now
-                if st[0] < 1.0:
-                    st[2] += 1
-                    return
-                st[0] -= 1.0
-                if st[2]:
-                    fields["suppressed_before"] = st[2]
-                    st[2] = 0
+                ok, suppressed = bucket.take(time.monotonic())
+            if not ok:
+                return
+            if suppressed:
+                fields["suppressed_before"] = suppressed
         payload = {"event": event, "reason": reason, **fields,
                    "stamp": round(self.get_clock().now().nanoseconds * 1e-9, 6)}
         msg = String(data=json.dumps(payload, default=str))
