@@ -288,6 +288,25 @@ def test_restart_from_rest_after_a_broken_stream_keeps_the_chunk():
     assert np.allclose(Q2[-1], target, atol=1e-9)
 
 
+def test_resume_after_state_loss_restarts_the_same_robot_and_resyncs_a_moved_one():
+    ex = make_executor(safety_factor=0.5, watchdog_timeout_s=0.0)
+    q0 = np.array(C.Q_HOME)
+    target = q0 + 0.4
+    ex.set_chunk(Chunk(0.0, np.array([1.0]), target[None]), 0.0)
+    _, Q1, _ = run(ex, 0.0, 0.3)
+    # the same robot, held at its last command while its state was gone: no jump, the chunk goes on from rest
+    assert not ex.resume_after_state_loss(Q1[-1] + 0.001, 0.35)
+    assert ex.stats.stream_restarts == 1 and ex.stats.resyncs == 0 and ex.state == State.TRACKING
+    assert np.array_equal(ex.q, Q1[-1]) and not np.any(ex.dq)
+    _, Q2, _ = run(ex, 0.35, 2.0)
+    assert_within(np.vstack([Q1[-1], Q1[-1], Q1[-1], Q2]), 0.5, "resumed")
+    # a robot that came back elsewhere (restarted, moved by hand): reset onto it at rest, the chunk dropped
+    moved = q0 - 0.1
+    assert ex.resume_after_state_loss(moved, 2.1)
+    assert ex.stats.resyncs == 1 and ex.state == State.HOLDING and np.array_equal(ex.q, moved)
+    assert "measured pose" in ex.last_reason
+
+
 def test_a_robot_lagging_its_command_queue_is_not_resynced_but_a_restarted_one_is():
     ex = make_executor(safety_factor=0.5, watchdog_timeout_s=0.0, resync_tolerance=0.1)
     q0 = np.array(C.Q_HOME)

@@ -256,6 +256,21 @@ class ChunkExecutor:
             return True
         return False
 
+    def resume_after_state_loss(self, q_measured, now: float, gripper_width: float | None = None,
+                                moved_tol: float = 0.02) -> bool:
+        """The arm's state is back after a gap in it (the stream was paused meanwhile). A robot more than
+        ``moved_tol`` rad from the last command restarted or was moved: reset onto where it is (a resync, counted).
+        Otherwise it is the same robot, held at the last command: restart at rest from there, no position jump.
+        Returns True on a resync."""
+        q = np.asarray(q_measured, float).reshape(NDOF)
+        if self.state == State.UNINITIALISED or float(np.max(np.abs(q - self.q))) > moved_tol:
+            self.reset(q, now, gripper_width)
+            self.stats.resyncs += 1
+            self.last_reason = "arm state back after a gap: stream restarted at rest from the measured pose"
+            return True
+        self.restart_from_rest("arm state back after a gap: stream restarted at rest")
+        return False
+
     def restart_from_rest(self, reason: str, q_measured=None) -> None:
         """The command stream was interrupted (the robot held its last command and, as libfranka does, starts the
         next motion at rest from its measured pose): continue from ``q_measured`` (default: the last command) with

@@ -412,12 +412,7 @@ class ControllerNode(LifecycleNode):
         core = self._executor_core
         if core is not None and self._lifecycle == "active" and self._state_lost:
             with self._lock:
-                if float(np.max(np.abs(q - core.q))) > 0.02:  # the robot restarted / was moved: start where it is
-                    core.reset(q, self._now(), width)
-                    core.stats.resyncs += 1
-                    core.last_reason = "arm state back after a gap: stream restarted at rest from the measured pose"
-                else:  # the same robot, held at the last command: no position jump, restart at rest from there
-                    core.restart_from_rest("arm state back after a gap: stream restarted at rest")
+                core.resume_after_state_loss(q, self._now(), width)
             self._state_lost = False
             self.get_logger().warn(core.last_reason)
             return
