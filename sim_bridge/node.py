@@ -48,7 +48,7 @@ import threading
 import time
 
 import numpy as np
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
+from rcl_interfaces.msg import SetParametersResult
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
@@ -65,6 +65,7 @@ from sim_bridge.sim import FrankaSim, SimConfig
 from sim_bridge.tasks import DEFAULT_TASK, TASKS
 from vivla_ros import constants as C
 from vivla_ros.throttle import LogGate
+from vivla_ros.params import Param, ParamTable
 from vivla_ros.qos import COMMAND_QOS, LATCHED_QOS  # noqa: F401 - LATCHED_QOS is imported from here too
 from vivla_ros.spin import run_node
 
@@ -86,29 +87,29 @@ CAMERA_TOPICS = {"agentview": (C.TOPIC_AGENTVIEW_IMAGE, C.TOPIC_AGENTVIEW_INFO),
                  "wrist": (C.TOPIC_WRIST_IMAGE, C.TOPIC_WRIST_INFO)}
 SERVICE_SIM_CLEAR_ERROR = getattr(C, "SERVICE_SIM_CLEAR_ERROR", "/sim/clear_error")
 
-# name -> (default, description, extra descriptor fields)
-PARAMETERS: dict[str, tuple[object, str, dict]] = {
-    "task": (DEFAULT_TASK, f"task of the suite (sim_bridge.tasks, {len(TASKS)} tasks; `vivla tasks` lists them); applied by /sim/reset", {}),
-    "seed": (0, "layout seed; applied by /sim/reset", {}),
-    "embodiment": ("panda", f"robot at the table: one of {EMBODIMENTS} (read at start only)", {"read_only": True}),
-    "joint_state_rate": (250.0, "Hz of sim time for /joint_states (>= 100 for the controller)",
-                         {"floating_point_range": [FloatingPointRange(from_value=1.0, to_value=1000.0)]}),
-    "camera_rate": (30.0, "Hz of sim time for the camera images; 0 disables the cameras",
-                    {"floating_point_range": [FloatingPointRange(from_value=0.0, to_value=200.0)]}),
-    "image_width": (128, "camera image width, px", {"integer_range": [IntegerRange(from_value=16, to_value=640)]}),
-    "image_height": (128, "camera image height, px", {"integer_range": [IntegerRange(from_value=16, to_value=640)]}),
-    "depth": (True, "publish the agentview depth image (32FC1, m) and its camera_info with the RGB (read at start)",
-              {"read_only": True}),
-    "real_time_factor": (1.0, "sim speed vs wall clock: 1 real time, >1 faster, 0 as fast as possible",
-                         {"floating_point_range": [FloatingPointRange(from_value=0.0, to_value=1000.0)]}),
-    "lockstep": (False, "advance one 1 ms step per received joint command (ignores real_time_factor)",
-                 {"read_only": True}),
-    "clock_period_steps": (1, "publish /clock every this many physics steps; 0 disables /clock",
-                           {"integer_range": [IntegerRange(from_value=0, to_value=1000)]}),
-    "success_rate": (10.0, "Hz of sim time for /sim/task_success",
-                     {"floating_point_range": [FloatingPointRange(from_value=0.1, to_value=1000.0)]}),
-    "check_limits": (True, "libfranka-style limit checks on every command (off only for debugging)", {}),
-}
+#: the sim node's parameters (``config/vivla_sim.yaml`` is generated from this table: ``vivla node params``)
+SIM_PARAMS = ParamTable(C.NODE_SIM, [
+    Param("task", DEFAULT_TASK, f"task of the suite (sim_bridge.tasks, {len(TASKS)} tasks; `vivla tasks` lists "
+          "them); applied by /sim/reset"),
+    Param("seed", 0, "layout seed; applied by /sim/reset"),
+    Param("embodiment", "panda", "robot at the table", choices=tuple(EMBODIMENTS), read_only=True),
+    Param("joint_state_rate", 250.0, "Hz of sim time for /joint_states (>= 100 for the controller)", lo=1.0,
+          hi=1000.0),
+    Param("camera_rate", 30.0, "Hz of sim time for the camera images; 0 disables the cameras", lo=0.0, hi=200.0),
+    Param("image_width", 128, "camera image width, px", lo=16, hi=640),
+    Param("image_height", 128, "camera image height, px", lo=16, hi=640),
+    Param("depth", True, "publish the agentview depth image (32FC1, m) and its camera_info with the RGB",
+          read_only=True, cli=False),
+    Param("real_time_factor", 1.0, "sim speed vs wall clock: 1 real time, >1 faster, 0 as fast as possible",
+          lo=0.0, hi=1000.0),
+    Param("lockstep", False, "advance one 1 ms step per received joint command (ignores real_time_factor)",
+          read_only=True),
+    Param("clock_period_steps", 1, "publish /clock every this many physics steps; 0 disables /clock", lo=0,
+          hi=1000, cli=False),
+    Param("success_rate", 10.0, "Hz of sim time for /sim/task_success", lo=0.1, hi=1000.0, cli=False),
+    Param("check_limits", True, "libfranka-style limit checks on every command (off only for debugging)",
+          cli=False),
+])
 
 
 class SimNode(Node):
@@ -129,9 +130,7 @@ class SimNode(Node):
         # back only every few ms and the sim crawls (measured: 0.07x real time with one /joint_states subscriber
         # in-process; 1.0x with 0.2 ms)
         sys.setswitchinterval(min(sys.getswitchinterval(), 2e-4))
-        for name, (default, description, extra) in PARAMETERS.items():
-            self.declare_parameter(name, default, ParameterDescriptor(description=description, **extra))
-        self._params = {name: self.get_parameter(name).value for name in PARAMETERS}
+        self._params = SIM_PARAMS.declare(self)
         self._validate(self._params)
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
@@ -232,6 +231,9 @@ class SimNode(Node):
     def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
         new = dict(self._params)
         for p in params:
+            problem = SIM_PARAMS.check(p.name, p.value)
+            if problem:
+                return SetParametersResult(successful=False, reason=problem)
             new[p.name] = p.value
         try:
             self._validate(new)
@@ -683,32 +685,15 @@ def camera_info(header, width: int, height: int, fovy_deg: float) -> CameraInfo:
 
 
 # ---------------------------------------------------------------------- command line
-_CLI_PARAMS = ("task", "seed", "embodiment", "joint_state_rate", "camera_rate", "image_width", "image_height",
-               "real_time_factor")
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--task", help=f"task (default {DEFAULT_TASK}; {len(TASKS)} tasks, `vivla tasks` lists them)")
-    parser.add_argument("--seed", type=int, help="layout seed (default 0)")
-    parser.add_argument("--embodiment", choices=EMBODIMENTS, help="robot at the table (default panda)")
-    parser.add_argument("--joint-state-rate", dest="joint_state_rate", type=float, help="Hz (default 250)")
-    parser.add_argument("--camera-rate", dest="camera_rate", type=float, help="Hz (default 30; 0 = no cameras)")
-    parser.add_argument("--image-width", dest="image_width", type=int, help="px (default 128)")
-    parser.add_argument("--image-height", dest="image_height", type=int, help="px (default 128)")
-    parser.add_argument("--real-time-factor", dest="real_time_factor", type=float,
-                        help="1 real time (default), >1 faster, 0 as fast as possible")
-    parser.add_argument("--lockstep", action="store_true", default=None, help="one physics step per joint command")
+    SIM_PARAMS.add_arguments(parser)
     parser.add_argument("--ros-args", dest="ros_args", nargs=argparse.REMAINDER, default=[],
-                        help="ROS arguments, e.g. --ros-args -p task:=push_red_to_green -r __ns:=/robot1")
+                        help="ROS arguments, e.g. --ros-args -p task:=push_red_to_green -r __ns:=/robot1 "
+                             "--params-file config/vivla_sim.yaml")
 
 
 def overrides_from_args(args: argparse.Namespace) -> list[Parameter]:
-    out = []
-    for name in _CLI_PARAMS + ("lockstep",):
-        value = getattr(args, name, None)
-        if value is not None:
-            out.append(Parameter(name, value=value))
-    return out
+    return SIM_PARAMS.overrides(args)
 
 
 def main(args: argparse.Namespace | None = None) -> int:

@@ -18,6 +18,7 @@ COMMANDS: dict[tuple[str, str | None], tuple[str, str]] = {
     ("node", "controller"): ("vivla_ros.nodes.controller_node", "Ruckig-smoothed 1 kHz Franka controller node"),
     ("node", "ingest"): ("vivla_ros.nodes.ingest_node", "demo-video ingestion node"),
     ("node", "policy"): ("vivla_ros.nodes.policy_node", "ViVLA policy inference node"),
+    ("node", "params"): ("vivla_ros.params_cli", "write / check each node's config/<node>.yaml params file"),
     ("node", "container"): ("vivla_ros.container", "several nodes in one process (composition), e.g. sim,ingest,policy"),
     ("demo", None): ("vivla_ros.demo", "the main job: one-shot demo end to end in sim"),
     ("bench", "controller"): ("vivla_ros.bench.controller", "controller smoothing benchmark (JSON)"),
