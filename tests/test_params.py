@@ -42,6 +42,19 @@ def test_flags_become_overrides_only_when_given():
     assert table.check("hidden", 2) is None and "not a parameter" in table.check("nope", 1)
 
 
+def test_a_double_array_param_round_trips():
+    table = ParamTable("n", [Param("box_min", (0.1, -0.5, 0.0), "m, corner")])
+    assert table["box_min"].check([0.0, 0.0, 0.0]) is None
+    assert "3 finite numbers" in table["box_min"].check([0.0, 0.0]) and table["box_min"].check([0, "a", 0])
+    parser = argparse.ArgumentParser()
+    table.add_arguments(parser)
+    (p,) = table.overrides(parser.parse_args(["--box-min", "0.2", "-0.4", "0.01"]))
+    assert p.name == "box_min" and p.value == [0.2, -0.4, 0.01]
+    assert "box_min: [0.1, -0.5, 0.0]" in table.params_yaml()
+    with pytest.raises(ValueError, match="tuple of floats"):
+        Param("bad", (1, 2), "ints")
+
+
 def test_the_params_files_in_config_are_what_the_tables_give():
     from vivla_ros import params_cli
 

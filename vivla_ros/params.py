@@ -16,12 +16,13 @@ A leaf module (imports nothing of ours). The params file is plain ROS 2: rcl par
 from __future__ import annotations
 
 import argparse
+import array
 import json
 import math
 from dataclasses import dataclass
 from typing import Any, Iterator, Sequence
 
-_TYPES = (bool, int, float, str)
+_TYPES = (bool, int, float, str, tuple)
 
 
 @dataclass(frozen=True)
@@ -30,7 +31,8 @@ class Param:
 
     #: parameter name, as ROS sees it (``-p name:=value``); the CLI flag is ``--name-with-dashes``
     name: str
-    #: default value; its type (bool, int, float or str) is the parameter's type
+    #: default value; its type (bool, int, float, str, or a tuple of floats: a double array) is the parameter's
+    #: type
     default: Any
     #: one line: what the parameter does, with its unit
     description: str
@@ -48,8 +50,10 @@ class Param:
     def __post_init__(self) -> None:
         if not self.name.isidentifier():
             raise ValueError(f"Param name must be an identifier, got {self.name!r}")
-        if type(self.default) not in _TYPES:
-            raise ValueError(f"Param {self.name}: default must be a bool, int, float or str, got {self.default!r}")
+        if type(self.default) not in _TYPES or (isinstance(self.default, tuple) and not all(
+                type(x) is float for x in self.default)):
+            raise ValueError(f"Param {self.name}: default must be a bool, int, float, str or a tuple of floats, got "
+                             f"{self.default!r}")
         numeric = type(self.default) in (int, float)
         if (self.lo is not None or self.hi is not None) and not numeric:
             raise ValueError(f"Param {self.name}: a range needs a number default, got {self.default!r}")
@@ -70,6 +74,11 @@ class Param:
         t = self.type
         if t is float and type(value) is int:
             value = float(value)
+        if t is tuple:
+            if not isinstance(value, (list, tuple, array.array)) or len(value) != len(self.default) or not all(
+                    type(x) in (int, float) and math.isfinite(x) for x in value):
+                return f"{self.name}={value!r} is not {len(self.default)} finite numbers"
+            return None
         if type(value) is not t:
             return f"{self.name}={value!r} is not a {t.__name__}"
         if t in (int, float):
@@ -85,7 +94,8 @@ class Param:
         from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
 
         ptype = {bool: ParameterType.PARAMETER_BOOL, int: ParameterType.PARAMETER_INTEGER,
-                 float: ParameterType.PARAMETER_DOUBLE, str: ParameterType.PARAMETER_STRING}[self.type]
+                 float: ParameterType.PARAMETER_DOUBLE, str: ParameterType.PARAMETER_STRING,
+                 tuple: ParameterType.PARAMETER_DOUBLE_ARRAY}[self.type]
         d = ParameterDescriptor(name=self.name, type=ptype, description=self.description, read_only=self.read_only)
         if self.lo is not None or self.hi is not None:
             lo = -1e300 if self.lo is None else self.lo
@@ -142,12 +152,12 @@ class ParamTable:
         a bad value (a params file, ``-p``) raises ValueError naming it."""
         values = {}
         for p in self:
-            node.declare_parameter(p.name, p.default, p.descriptor())
+            node.declare_parameter(p.name, list(p.default) if p.type is tuple else p.default, p.descriptor())
             v = node.get_parameter(p.name).value
             problem = p.check(v)
             if problem:
                 raise ValueError(f"{self.node_name}: parameter {problem}")
-            values[p.name] = float(v) if p.type is float else v
+            values[p.name] = float(v) if p.type is float else tuple(float(x) for x in v) if p.type is tuple else v
         return values
 
     # ------------------------------------------------------------------ CLI and params file
@@ -160,6 +170,8 @@ class ParamTable:
             if p.type is bool:
                 parser.add_argument(p.flag, dest=p.name, action=argparse.BooleanOptionalAction, default=None,
                                     help=help_)
+            elif p.type is tuple:
+                parser.add_argument(p.flag, dest=p.name, type=float, nargs=len(p.default), default=None, help=help_)
             else:
                 parser.add_argument(p.flag, dest=p.name, type=p.type, default=None, help=help_,
                                     choices=list(p.choices) if p.choices else None)
@@ -176,7 +188,7 @@ class ParamTable:
             problem = p.check(value)
             if problem:
                 raise ValueError(f"{self.node_name}: {problem}")
-            out.append(Parameter(p.name, value=value))
+            out.append(Parameter(p.name, value=[float(x) for x in value] if p.type is tuple else value))
         return out
 
     def params_yaml(self) -> str:
@@ -188,5 +200,5 @@ class ParamTable:
             rng = f" [{p.lo}, {p.hi}]" if p.lo is not None or p.hi is not None else ""
             rng += f" (one of {', '.join(p.choices)})" if p.choices else ""
             lines.append(f"    # {p.description}{rng}" + (" (read at start only)" if p.read_only else ""))
-            lines.append(f"    {p.name}: {json.dumps(p.default)}")
+            lines.append(f"    {p.name}: {json.dumps(list(p.default) if p.type is tuple else p.default)}")
         return "\n".join(lines) + "\n"

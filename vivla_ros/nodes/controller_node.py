@@ -35,7 +35,6 @@ import time
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
@@ -49,6 +48,7 @@ from vivla_ros.throttle import LogGate
 from vivla_ros.core.kinematics import PandaKinematics
 from vivla_ros.core.safety import ChunkValidator, SafetyConfig, WorkspaceGuard, workspace_violation
 from vivla_ros.core.smoothing import ChunkExecutor, ExecutorConfig, State, measured_state_problem
+from vivla_ros.params import Param, ParamTable
 from vivla_ros.qos import COMMAND_QOS, LATCHED_QOS
 
 #: chunks / targets / e-stop: reliable, a few queued (the newest chunk preempts anyway)
@@ -63,14 +63,39 @@ STATUS_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryP
 MAX_CATCHUP = 100
 
 
-def _desc(description: str, type_: int, lo: float | None = None, hi: float | None = None,
-          step: float = 0.0, read_only: bool = False) -> ParameterDescriptor:
-    d = ParameterDescriptor(description=description, type=type_, read_only=read_only)
-    if lo is not None and type_ == ParameterType.PARAMETER_DOUBLE:
-        d.floating_point_range = [FloatingPointRange(from_value=float(lo), to_value=float(hi), step=step)]
-    elif lo is not None and type_ == ParameterType.PARAMETER_INTEGER:
-        d.integer_range = [IntegerRange(from_value=int(lo), to_value=int(hi), step=1)]
-    return d
+#: the controller's parameters (``config/vivla_controller.yaml`` is generated from this table: ``vivla node params``)
+CONTROLLER_PARAMS = ParamTable(C.NODE_CONTROLLER, [
+    Param("autostart", True, "configure + activate on the first joint state (false: wait for a lifecycle manager)"),
+    Param("safety_factor", 0.5, "fraction of the Franka velocity/acceleration/jerk limits used for motion", lo=0.01,
+          hi=1.0),
+    Param("estop_factor", 1.0, "fraction of the Franka acceleration/jerk limits used to brake on e-stop", lo=0.1,
+          hi=1.0),
+    Param("watchdog_timeout", 1.0, "s without a valid chunk/target before a moving arm is stopped (0 = off)",
+          lo=0.0, hi=60.0),
+    Param("resync_tolerance", 0.25, "rad between measured and commanded joints that forces a resync", lo=0.01,
+          hi=3.0),
+    Param("max_points", 256, "most points a chunk may hold", lo=1, hi=100000),
+    Param("out_of_limits", "reject", "positions outside the joint limits: 'clamp' them or 'reject' the chunk",
+          choices=("clamp", "reject")),
+    Param("outside_workspace", "reject", "a chunk waypoint outside the box / below the table: 'reject' the chunk "
+          "or 'truncate' it before that waypoint", choices=("reject", "truncate")),
+    Param("check_workspace", True, "check end-effector waypoints and the streamed command against the box"),
+    Param("workspace_min", tuple(float(x) for x in C.WORKSPACE_MIN),
+          "m, workspace box lower corner (x, y, z) in panda_link0"),
+    Param("workspace_max", tuple(float(x) for x in C.WORKSPACE_MAX),
+          "m, workspace box upper corner (x, y, z) in panda_link0"),
+    Param("table_height", float(C.TABLE_HEIGHT), "m, table top z in panda_link0", lo=-2.0, hi=2.0),
+    Param("table_margin", 0.01, "m, clearance the end effector keeps above the table", lo=0.0, hi=0.5),
+    Param("sim_lead_time", 0.02, "s; with use_sim_time, stream at most this far ahead of /clock (flow control: a "
+          "lockstep sim advances one step per command)", lo=0.001, hi=0.5),
+    Param("stall_restart_time", 0.0, "s; 0 = off: after a stall the stream resumes where it left off (positions "
+          "continuous). > 0: a gap this long restarts the motion from rest at the measured pose, for a robot driver "
+          "that starts a new motion after a gap", lo=0.0, hi=10.0),
+    Param("state_timeout", 1.0, "s without a joint state: the robot is gone (driver/sim down), the stream pauses; "
+          "the next joint state restarts it at rest (from the measured pose when that is more than 0.02 rad from "
+          "the last command: a restarted robot) (0 = off)", lo=0.0, hi=10.0),
+    Param("status_rate", 10.0, "Hz, status topic rate (diagnostics at 1 Hz)", lo=0.1, hi=100.0),
+])
 
 
 class ControllerNode(LifecycleNode):
@@ -88,33 +113,7 @@ class ControllerNode(LifecycleNode):
         # the 1 kHz thread must get the GIL back within a cycle when executor threads share the process
         # (CPython's default switch interval is 5 ms): see sim_bridge.node
         sys.setswitchinterval(min(sys.getswitchinterval(), 2e-4))
-        D, B, I, S, DA = (ParameterType.PARAMETER_DOUBLE, ParameterType.PARAMETER_BOOL, ParameterType.PARAMETER_INTEGER,
-                          ParameterType.PARAMETER_STRING, ParameterType.PARAMETER_DOUBLE_ARRAY)
-        p = self.declare_parameter
-        p("autostart", True, _desc("configure + activate on the first joint state (false: wait for a lifecycle manager)", B))
-        p("safety_factor", 0.5, _desc("fraction of the Franka velocity/acceleration/jerk limits used for motion", D, 0.01, 1.0))
-        p("estop_factor", 1.0, _desc("fraction of the Franka acceleration/jerk limits used to brake on e-stop", D, 0.1, 1.0))
-        p("watchdog_timeout", 1.0, _desc("s without a valid chunk/target before a moving arm is stopped (0 = off)", D, 0.0, 60.0))
-        p("resync_tolerance", 0.25, _desc("rad between measured and commanded joints that forces a resync", D, 0.01, 3.0))
-        p("max_points", 256, _desc("most points a chunk may hold", I, 1, 100000))
-        p("out_of_limits", "reject", _desc("positions outside the joint limits: 'clamp' them or 'reject' the chunk", S))
-        p("outside_workspace", "reject", _desc("a chunk waypoint outside the box / below the table: 'reject' the chunk "
-                                               "or 'truncate' it before that waypoint", S))
-        p("check_workspace", True, _desc("check end-effector waypoints and the streamed command against the box", B))
-        p("workspace_min", list(C.WORKSPACE_MIN), _desc("m, workspace box lower corner (x, y, z) in panda_link0", DA))
-        p("workspace_max", list(C.WORKSPACE_MAX), _desc("m, workspace box upper corner (x, y, z) in panda_link0", DA))
-        p("table_height", C.TABLE_HEIGHT, _desc("m, table top z in panda_link0", D, -2.0, 2.0))
-        p("table_margin", 0.01, _desc("m, clearance the end effector keeps above the table", D, 0.0, 0.5))
-        p("sim_lead_time", 0.02, _desc("s; with use_sim_time, stream at most this far ahead of /clock (flow control: "
-                                       "a lockstep sim advances one step per command)", D, 0.001, 0.5))
-        p("stall_restart_time", 0.0, _desc("s; 0 = off: after a stall the stream resumes where it left off (positions "
-                                           "continuous). > 0: a gap this long restarts the motion from rest at the "
-                                           "measured pose, for a robot driver that starts a new motion after a gap", D, 0.0, 10.0))
-        p("state_timeout", 1.0, _desc("s without a joint state: the robot is gone (driver/sim down), the stream pauses; "
-                                      "the next joint state restarts it at rest (from the measured pose when that is "
-                                      "more than 0.02 rad from the last command: a restarted robot) (0 = off)",
-                                      D, 0.0, 10.0))
-        p("status_rate", 10.0, _desc("Hz, status topic rate (diagnostics at 1 Hz)", D, 0.1, 100.0))
+        CONTROLLER_PARAMS.declare(self)
         self._state_lost = False
         self._configs()  # fail fast on bad parameters (ValueError with the bad value)
         self._lock = threading.Lock()  # guards the executor (1 kHz thread vs callbacks)
@@ -607,24 +606,15 @@ class ControllerNode(LifecycleNode):
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("--no-autostart", action="store_true",
-                        help="wait for an external lifecycle manager instead of activating on the first joint state")
-    parser.add_argument("--safety-factor", type=float, default=None, help="fraction of the Franka limits (default 0.5)")
+    CONTROLLER_PARAMS.add_arguments(parser)
 
 
 def overrides_from_args(args) -> list:
-    from rclpy.parameter import Parameter
-
-    out = []
-    if getattr(args, "no_autostart", False):
-        out.append(Parameter("autostart", Parameter.Type.BOOL, False))
-    if getattr(args, "safety_factor", None) is not None:
-        out.append(Parameter("safety_factor", Parameter.Type.DOUBLE, float(args.safety_factor)))
-    return out
+    return CONTROLLER_PARAMS.overrides(args)
 
 
 def main(args=None) -> int:
-    """``vivla node controller [--no-autostart] [--ros-args ...]``; with no ``args`` (ros2 run) it reads sys.argv."""
+    """``vivla node controller [--no-autostart] [--safety-factor F ...] [--ros-args ...]``; with no ``args`` (ros2 run) it reads sys.argv."""
     import argparse
     import sys
 
