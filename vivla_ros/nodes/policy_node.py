@@ -25,7 +25,6 @@ from pathlib import Path
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rcl_interfaces.msg import ParameterDescriptor, ParameterType
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
@@ -43,6 +42,7 @@ from vivla_ros.conversions import (ImageValidationError, image_msg_to_array, mar
                                    multiarray_to_processed_demo, ns_to_stamp)
 from vivla_ros.core.chunking import ChunkingConfig, ChunkScheduler, ObservationCache
 from vivla_ros.core.scene_perception import marker_specs
+from vivla_ros.params import Param, ParamTable
 from vivla_ros.qos import LATCHED_QOS
 
 LATCHED = LATCHED_QOS
@@ -57,8 +57,31 @@ FRESH_FRAME_S = 0.01
 PERCEPTION_YIELD_S = 1.0
 
 
-def _desc(text: str, type_: int) -> ParameterDescriptor:
-    return ParameterDescriptor(description=text, type=type_)
+#: the policy node's parameters (``config/vivla_policy.yaml`` is generated from this table: ``vivla node params``)
+POLICY_PARAMS = ParamTable(C.NODE_POLICY, [
+    Param("checkpoint", "", "policy checkpoint folder (safetensors + JSON); '' = the shipped token policy "
+          "(models/checkpoints/token_policy)"),
+    Param("require_confirm", False, "hold the chunks of a new demo until 'go' arrives on /demo/control (the "
+          "operator reads /vivla/plan first)"),
+    Param("device", "cpu", "torch device: cpu or cuda[:i]"),
+    Param("action_rate_hz", 10.0, "rate of the actions inside a chunk (the training data's rate)", lo=0.1,
+          hi=1000.0),
+    Param("chunk_size", 8, "actions per published chunk (<= the model's chunk)", lo=1, hi=256),
+    Param("replan_fraction", 0.5, "start the next inference once this fraction of a chunk has elapsed", lo=0.01,
+          hi=1.0),
+    Param("max_obs_age_s", 0.5, "inputs older than this are stale and not used", lo=0.001, hi=60.0),
+    Param("require_demo", True, "publish nothing until a processed demo arrived"),
+    Param("demo_fps", 10.0, "frame rate of the processed demo (the ingest node's fps)", lo=0.1, hi=240.0),
+    Param("threads", 1, "torch CPU threads for inference (0 = torch's default)", lo=0, hi=256),
+    Param("frame_wait_s", 0.15, "when a chunk is due, wait at most this long (wall s) for a camera frame newer "
+          "than the newest one, unless that one arrived within 10 ms (0 = infer on the newest frame as it is)",
+          lo=0.0, hi=5.0),
+    Param("loop_period_s", 0.01, "how often the inference thread checks whether a chunk is due", lo=0.001,
+          hi=1.0),
+    Param("perception_rate_hz", 5.0, "rate of the learned perception on the agentview camera (objects on "
+          "/vivla/objects); 0 = off", lo=0.0, hi=100.0),
+    Param("segmenter", "", "segmenter checkpoint folder; '' = models/checkpoints/segmenter"),
+])
 
 
 class PolicyNode(Node):
@@ -75,21 +98,7 @@ class PolicyNode(Node):
         self._log_gate = LogGate()  # repeated log lines: see vivla_ros.throttle
         # input callbacks must not wait for the inference thread's GIL slices (CPython's default is 5 ms)
         sys.setswitchinterval(min(sys.getswitchinterval(), 2e-4))
-        P = ParameterType
-        self.declare_parameter("checkpoint", "", _desc("policy checkpoint folder (safetensors + JSON); '' = the shipped token policy (models/checkpoints/token_policy)", P.PARAMETER_STRING))
-        self.declare_parameter("require_confirm", False, _desc("hold the chunks of a new demo until 'go' arrives on /demo/control (the operator reads /vivla/plan first)", P.PARAMETER_BOOL))
-        self.declare_parameter("device", "cpu", _desc("torch device: cpu or cuda[:i]", P.PARAMETER_STRING))
-        self.declare_parameter("action_rate_hz", 10.0, _desc("rate of the actions inside a chunk (the training data's rate)", P.PARAMETER_DOUBLE))
-        self.declare_parameter("chunk_size", 8, _desc("actions per published chunk (<= the model's chunk)", P.PARAMETER_INTEGER))
-        self.declare_parameter("replan_fraction", 0.5, _desc("start the next inference once this fraction of a chunk has elapsed", P.PARAMETER_DOUBLE))
-        self.declare_parameter("max_obs_age_s", 0.5, _desc("inputs older than this are stale and not used", P.PARAMETER_DOUBLE))
-        self.declare_parameter("require_demo", True, _desc("publish nothing until a processed demo arrived", P.PARAMETER_BOOL))
-        self.declare_parameter("demo_fps", 10.0, _desc("frame rate of the processed demo (the ingest node's fps)", P.PARAMETER_DOUBLE))
-        self.declare_parameter("threads", 1, _desc("torch CPU threads for inference (0 = torch's default)", P.PARAMETER_INTEGER))
-        self.declare_parameter("frame_wait_s", 0.15, _desc("when a chunk is due, wait at most this long (wall s) for a camera frame newer than the newest one, unless that one arrived within 10 ms (0 = infer on the newest frame as it is)", P.PARAMETER_DOUBLE))
-        self.declare_parameter("loop_period_s", 0.01, _desc("how often the inference thread checks whether a chunk is due", P.PARAMETER_DOUBLE))
-        self.declare_parameter("perception_rate_hz", 5.0, _desc("rate of the learned perception on the agentview camera (objects on /vivla/objects); 0 = off", P.PARAMETER_DOUBLE))
-        self.declare_parameter("segmenter", "", _desc("segmenter checkpoint folder; '' = models/checkpoints/segmenter", P.PARAMETER_STRING))
+        POLICY_PARAMS.declare(self)
         gp = self.get_parameter
         self.cfg = ChunkingConfig(
             action_rate_hz=gp("action_rate_hz").value, chunk_size=gp("chunk_size").value,
@@ -539,21 +548,29 @@ class PolicyNode(Node):
 
 # ---------------------------------------------------------------------- CLI
 def add_arguments(parser) -> None:
+    POLICY_PARAMS.add_arguments(parser)
     parser.epilog = "ROS arguments follow --ros-args, e.g. --ros-args -p checkpoint:=DIR -p device:=cuda"
 
 
 def main(args=None) -> int:
-    """``vivla node policy [--ros-args ...]``; with no ``args`` (``ros2 run vivla policy``) it reads sys.argv."""
+    """``vivla node policy [--checkpoint DIR ...] [--ros-args ...]``; with no ``args`` (``ros2 run vivla policy``) it reads sys.argv."""
     import sys
 
     from vivla_ros.spin import run_node
 
     if args is None:
+        import argparse
+
         argv = sys.argv[1:]
-        ros = argv[argv.index("--ros-args") + 1:] if "--ros-args" in argv else []
-    else:
-        ros = list(getattr(args, "ros_args", None) or [])
-    return run_node(PolicyNode, ros)
+        i = argv.index("--ros-args") if "--ros-args" in argv else len(argv)
+        parser = argparse.ArgumentParser(prog="policy", description="ViVLA policy inference node")
+        add_arguments(parser)
+        args = parser.parse_args(argv[:i])
+        args.ros_args = argv[i + 1:]
+    ros = list(getattr(args, "ros_args", None) or [])
+    if ros[:1] == ["--ros-args"]:
+        ros = ros[1:]
+    return run_node(PolicyNode, ros, POLICY_PARAMS.overrides(args))
 
 
 if __name__ == "__main__":
