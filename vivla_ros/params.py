@@ -150,9 +150,19 @@ class ParamTable:
     def declare(self, node) -> dict[str, Any]:
         """Declare every parameter on ``node`` (with its descriptor) and return the values it got, validated:
         a bad value (a params file, ``-p``) raises ValueError naming it."""
+        from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
+
         values = {}
+        overrides = getattr(node, "_parameter_overrides", {})  # rclpy's: from -p, a params file, the constructor
         for p in self:
-            node.declare_parameter(p.name, list(p.default) if p.type is tuple else p.default, p.descriptor())
+            given = overrides.get(p.name)
+            problem = p.check(given.value) if given is not None else None
+            if problem:  # the same refusal rclpy's range check would raise, in our words
+                raise ValueError(f"{self.node_name}: parameter {problem}")
+            try:
+                node.declare_parameter(p.name, list(p.default) if p.type is tuple else p.default, p.descriptor())
+            except (InvalidParameterValueException, InvalidParameterTypeException) as exc:
+                raise ValueError(f"{self.node_name}: parameter {p.name}: {exc}") from exc
             v = node.get_parameter(p.name).value
             problem = p.check(v)
             if problem:

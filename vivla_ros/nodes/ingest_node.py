@@ -75,10 +75,9 @@ import dataclasses
 import json
 import threading
 import time
-from typing import Any
 
 import numpy as np
-from rcl_interfaces.msg import ParameterDescriptor, ParameterType, SetParametersResult
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -93,6 +92,7 @@ from vivla_ros.conversions import (ImageValidationError, compressed_msg_to_array
                                    array_to_image_msg, image_msg_to_array, processed_demo_to_multiarray,
                                    stamp_to_ns)
 from vivla_ros.core.ingest_queue import EventQueue, TokenBucket
+from vivla_ros.params import Param, ParamTable
 from vivla_ros.core.demo_processing import (DemoAssembler, DemoConfig, DemoRefused, FileLimits, FrameRefused,
                                             Preprocessor, RawDemo, check_demo_path, load_demo_file,
                                             make_preprocessor, process_demo, resample_demo, resize_frame)
@@ -101,41 +101,50 @@ from vivla_ros.core.heap import release_free_heap
 
 CONTROL_COMMANDS = ("start", "end", "clear")
 
-# name -> (default, description); the type follows the default
-PARAMETERS: dict[str, tuple[Any, str]] = {
-    "fps": (10.0, "policy frame rate the demo is resampled to (Hz)"),
-    "height": (128, "policy image height (px)"),
-    "width": (128, "policy image width (px)"),
-    "resize_mode": ("stretch", "stretch (whole frame) or crop (centre crop to the aspect ratio first)"),
-    "max_frames": (600, "bound on frames held while a demo is assembled"),
-    "max_bytes": (64 * 1024 * 1024, "bound on bytes of frames held while a demo is assembled"),
-    "max_duration_s": (120.0, "a demo whose stamps span more than this is refused (s)"),
-    "max_output_frames": (256, "bound on frames of the processed demo"),
-    "min_frames": (2, "a demo with fewer accepted frames is refused"),
-    "overflow": ("subsample", "too many frames: subsample (uniform, bounded memory) or refuse"),
-    "on_non_monotonic": ("drop_frame", "a frame whose stamp is not after the previous: drop_frame or refuse_demo"),
-    "max_image_side": (4096, "frames with a larger width or height are refused (px)"),
-    "max_compressed_bytes": (32 * 1024 * 1024, "CompressedImage payloads larger than this are refused (bytes)"),
-    "end_gap_s": (2.0, "a demo ends after this long without frames (s; 0 disables)"),
-    "end_settle_s": (0.2, "after 'end', frames arriving within this time still belong to the demo (s)"),
-    "require_start": (False, "frames outside a demo are refused instead of starting one"),
-    "preprocess": ("visaflow", "preprocessing stage: visaflow or identity"),
-    "encoder": ("tokens", "demo encoding: tokens (SemanticFlow from the learned segmenter, plus the image path) or "
-                          "image (the /demo/processed frames only)"),
-    "segmenter": ("", "segmenter checkpoint folder of the token encoder (empty: models/checkpoints/segmenter)"),
-    "demo_file": ("", "video file or rosbag2 to load as the demo (set at run time to load)"),
-    "bag_topic": (C.TOPIC_DEMO_VIDEO, "image topic read from a rosbag2 demo file"),
-    "file_fps": (0.0, "frame rate for a video file's stamps (0: the container's rate)"),
-    "allowed_root": ("", "when set, demo files must lie inside this folder"),
-    "max_file_bytes": (2 * 1024 ** 3, "demo files larger than this are refused (bytes)"),
-    "max_file_frames": (100_000, "demo files with more frames than this are refused"),
-    "load_timeout_s": (120.0, "how long /demo/load waits for the result before answering (s)"),
-    "video_reliability": ("reliable", "QoS reliability of the frame subscriptions: reliable or best_effort"),
-    "video_depth": (100, "QoS history depth of the frame subscriptions"),
-    "queue_size": (256, "bound on messages waiting for the assembler thread (oldest frame dropped)"),
-    "queue_max_bytes": (256 * 1024 * 1024, "bound on bytes of frames waiting for the assembler thread"),
-}
-READ_ONLY = ("video_reliability", "video_depth", "queue_size", "queue_max_bytes", "encoder", "segmenter")
+#: the ingest node's parameters (``config/vivla_ingest.yaml`` is generated from this table: ``vivla node params``)
+INGEST_PARAMS = ParamTable(C.NODE_INGEST, [
+    Param("fps", 10.0, "policy frame rate the demo is resampled to (Hz)"),
+    Param("height", 128, "policy image height (px)"),
+    Param("width", 128, "policy image width (px)"),
+    Param("resize_mode", "stretch", "stretch (whole frame) or crop (centre crop to the aspect ratio first)",
+          choices=("stretch", "crop")),
+    Param("max_frames", 600, "bound on frames held while a demo is assembled"),
+    Param("max_bytes", 64 * 1024 * 1024, "bound on bytes of frames held while a demo is assembled"),
+    Param("max_duration_s", 120.0, "a demo whose stamps span more than this is refused (s)"),
+    Param("max_output_frames", 256, "bound on frames of the processed demo"),
+    Param("min_frames", 2, "a demo with fewer accepted frames is refused"),
+    Param("overflow", "subsample", "too many frames: subsample (uniform, bounded memory) or refuse",
+          choices=("subsample", "refuse")),
+    Param("on_non_monotonic", "drop_frame", "a frame whose stamp is not after the previous: drop_frame or "
+          "refuse_demo", choices=("drop_frame", "refuse_demo")),
+    Param("max_image_side", 4096, "frames with a larger width or height are refused (px)"),
+    Param("max_compressed_bytes", 32 * 1024 * 1024, "CompressedImage payloads larger than this are refused (bytes)",
+          lo=1),
+    Param("end_gap_s", 2.0, "a demo ends after this long without frames (s; 0 disables)", lo=0.0, hi=1e6),
+    Param("end_settle_s", 0.2, "after 'end', frames arriving within this time still belong to the demo (s)",
+          lo=0.0, hi=1e6),
+    Param("require_start", False, "frames outside a demo are refused instead of starting one"),
+    Param("preprocess", "visaflow", "preprocessing stage: visaflow or identity", choices=("visaflow", "identity")),
+    Param("encoder", "tokens", "demo encoding: tokens (SemanticFlow from the learned segmenter, plus the image "
+          "path) or image (the /demo/processed frames only)", choices=("tokens", "image"), read_only=True),
+    Param("segmenter", "", "segmenter checkpoint folder of the token encoder (empty: models/checkpoints/segmenter)",
+          read_only=True),
+    Param("demo_file", "", "video file or rosbag2 to load as the demo (set at run time to load)"),
+    Param("bag_topic", C.TOPIC_DEMO_VIDEO, "image topic read from a rosbag2 demo file"),
+    Param("file_fps", 0.0, "frame rate for a video file's stamps (0: the container's rate)", lo=0.0, hi=1e6),
+    Param("allowed_root", "", "when set, demo files must lie inside this folder"),
+    Param("max_file_bytes", 2 * 1024 ** 3, "demo files larger than this are refused (bytes)"),
+    Param("max_file_frames", 100_000, "demo files with more frames than this are refused"),
+    Param("load_timeout_s", 120.0, "how long /demo/load waits for the result before answering (s)", lo=0.0,
+          hi=1e6),
+    Param("video_reliability", "reliable", "QoS reliability of the frame subscriptions: reliable or best_effort",
+          choices=("reliable", "best_effort"), read_only=True),
+    Param("video_depth", 100, "QoS history depth of the frame subscriptions", lo=1, hi=100000, read_only=True),
+    Param("queue_size", 256, "bound on messages waiting for the assembler thread (oldest frame dropped)", lo=1,
+          hi=1000000, read_only=True),
+    Param("queue_max_bytes", 256 * 1024 * 1024, "bound on bytes of frames waiting for the assembler thread", lo=1,
+          read_only=True),
+])
 CONFIG_FIELDS = ("fps", "height", "width", "resize_mode", "max_frames", "max_bytes", "max_duration_s",
                  "max_output_frames", "min_frames", "overflow", "on_non_monotonic", "max_image_side")
 FILE_FIELDS = ("max_file_bytes", "max_file_frames", "allowed_root")
@@ -156,9 +165,6 @@ def video_qos(reliability: str = "reliable", depth: int = 100) -> QoSProfile:
                       history=HistoryPolicy.KEEP_LAST)
 
 
-_PTYPES = {bool: ParameterType.PARAMETER_BOOL, int: ParameterType.PARAMETER_INTEGER,
-           float: ParameterType.PARAMETER_DOUBLE, str: ParameterType.PARAMETER_STRING}
-
 
 class IngestNode(Node):
     """The demo-video ingestion node (see the module docstring)."""
@@ -176,9 +182,7 @@ class IngestNode(Node):
             parameter_overrides = [Parameter(k, value=v) for k, v in parameter_overrides.items()]
         super().__init__(node_name, context=context, parameter_overrides=parameter_overrides, **kw)
         self._log_gate = LogGate()  # repeated log lines: see vivla_ros.throttle
-        for name, (default, description) in PARAMETERS.items():
-            self.declare_parameter(name, default, ParameterDescriptor(
-                description=description, type=_PTYPES[type(default)], read_only=name in READ_ONLY))
+        INGEST_PARAMS.declare(self)  # ValueError naming a bad value: refuse to start
         self._lock = threading.RLock()
         self._status_lock = threading.Lock()
         self._status_buckets = {e: TokenBucket(rate_hz=20.0, burst=20.0) for e in ("frame_refused", "control_refused")}
@@ -260,6 +264,10 @@ class IngestNode(Node):
     def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
         changes = {p.name: p.value for p in params}
         try:
+            for name, value in changes.items():
+                problem = INGEST_PARAMS.check(name, value)
+                if problem:
+                    raise ValueError(problem)
             if "preprocess" in changes:
                 make_preprocessor(changes["preprocess"])  # validates the name
             for name in ("end_gap_s", "end_settle_s", "load_timeout_s", "file_fps"):
@@ -653,53 +661,29 @@ class IngestNode(Node):
 
 # ---------------------------------------------------------------------- CLI
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--demo-file", default=None, help="video file or rosbag2 to load at start")
-    parser.add_argument("--fps", type=float, default=None, help="policy frame rate (Hz, default 10)")
-    parser.add_argument("--preprocess", choices=("visaflow", "identity"), default=None,
-                        help="preprocessing stage (default visaflow)")
-    parser.add_argument("-p", "--param", action="append", default=[], metavar="NAME=VALUE",
-                        help="any node parameter (repeatable), e.g. -p end_gap_s=3.0")
+    INGEST_PARAMS.add_arguments(parser)
     parser.add_argument("--ros-args", dest="ros_args", nargs=argparse.REMAINDER, default=[],
-                        help="ROS arguments (remappings, -p name:=value, --log-level), as for ros2 run")
-
-
-def _parse_value(text: str, default: Any) -> Any:
-    if isinstance(default, bool):
-        if text.lower() not in ("true", "false", "1", "0"):
-            raise ValueError(f"expected true/false, got {text!r}")
-        return text.lower() in ("true", "1")
-    return type(default)(text)
-
-
-def overrides_from_args(args) -> dict:
-    """CLI arguments -> parameter overrides dict."""
-    out: dict[str, Any] = {}
-    for item in getattr(args, "param", []) or []:
-        name, sep, value = item.partition("=")
-        if not sep or name not in PARAMETERS:
-            raise SystemExit(f"vivla node ingest: bad -p {item!r} (known parameters: {', '.join(PARAMETERS)})")
-        out[name] = _parse_value(value, PARAMETERS[name][0])
-    if getattr(args, "demo_file", None):
-        out["demo_file"] = args.demo_file
-    if getattr(args, "fps", None) is not None:
-        out["fps"] = float(args.fps)
-    if getattr(args, "preprocess", None):
-        out["preprocess"] = args.preprocess
-    return out
+                        help="ROS arguments (remappings, -p name:=value, --params-file FILE, --log-level), as for "
+                             "ros2 run")
 
 
 def main(args=None) -> int:
     """``vivla node ingest`` (``args`` from argparse) or ``ros2 run`` / ``python -m`` (``args`` None: sys.argv)."""
     import sys
 
-    from vivla_ros.spin import run_node, to_parameters
+    from vivla_ros.spin import run_node
 
     if args is None:
         argv = sys.argv[1:]
-        ros = argv[argv.index("--ros-args") + 1:] if "--ros-args" in argv else []
-        return run_node(IngestNode, ros)
-    return run_node(IngestNode, list(getattr(args, "ros_args", None) or []),
-                    parameter_overrides=to_parameters(overrides_from_args(args)))
+        i = argv.index("--ros-args") if "--ros-args" in argv else len(argv)
+        parser = argparse.ArgumentParser(prog="ingest", description="demo-video ingestion node")
+        add_arguments(parser)
+        args = parser.parse_args(argv[:i])
+        args.ros_args = argv[i + 1:]
+    ros = list(getattr(args, "ros_args", None) or [])
+    if ros[:1] == ["--ros-args"]:
+        ros = ros[1:]
+    return run_node(IngestNode, ros, parameter_overrides=INGEST_PARAMS.overrides(args))
 
 
 if __name__ == "__main__":
