@@ -1,1 +1,2 @@
-"""PyTorch models (ViSA-Flow encoder, latent action tokenizer, ViVLA policy) and training code. Imports nothing from ROS."""
+"""PyTorch models (ViSA-Flow encoder, latent action tokenizer, ViVLA policy) and training code.
+Imports nothing from ROS."""

@@ -110,7 +110,8 @@ def check_state_dict(model: torch.nn.Module, state: dict[str, torch.Tensor], whe
     if missing:
         problems.append(f"missing {len(missing)}: {', '.join(missing[:8])}{' ...' if len(missing) > 8 else ''}")
     if unexpected:
-        problems.append(f"unexpected {len(unexpected)}: {', '.join(unexpected[:8])}{' ...' if len(unexpected) > 8 else ''}")
+        problems.append(f"unexpected {len(unexpected)}: {', '.join(unexpected[:8])}"
+                        f"{' ...' if len(unexpected) > 8 else ''}")
     if shapes:
         problems.append(f"wrong shape {len(shapes)}: {'; '.join(shapes[:8])}")
     if problems:
@@ -123,7 +124,8 @@ def load_into(model: torch.nn.Module, state: dict[str, torch.Tensor], where: str
     model.load_state_dict(state, strict=True)
 
 
-def optimizer_state_to_tensors(opt: torch.optim.Optimizer, prefix: str = "opt.") -> tuple[dict[str, torch.Tensor], dict]:
+def optimizer_state_to_tensors(opt: torch.optim.Optimizer,
+                               prefix: str = "opt.") -> tuple[dict[str, torch.Tensor], dict]:
     """Optimizer state -> (flat tensors ``{prefix}{param_id}.{key}``, JSON-able dict: param_groups + scalar state)."""
     sd = opt.state_dict()
     tensors: dict[str, torch.Tensor] = {}

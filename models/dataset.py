@@ -97,7 +97,8 @@ def load_demos(root: str | os.PathLike, embodiments: tuple[str, ...] | None = No
                 if embodiments and emb not in embodiments:
                     continue
                 obs = g["obs"]
-                out.append(Demo(name=f"{task}/{name}", task=task, instruction=str(a.get("instruction", h.attrs["instruction"])),
+                out.append(Demo(name=f"{task}/{name}", task=task,
+                                instruction=str(a.get("instruction", h.attrs["instruction"])),
                                 embodiment=emb, seed=int(a["seed"]), agentview=obs["agentview"][()],
                                 wrist=obs["wrist"][()] if "wrist" in obs else None,
                                 joint_pos=obs["joint_pos"][()].astype(np.float32),
@@ -182,7 +183,8 @@ class PolicyDataset(torch.utils.data.Dataset):
     """
 
     def __init__(self, root: str | os.PathLike, chunk_size: int = 8, demo_frames: int = 16, lat=None,
-                 latent_gap: int | None = None, num_latent_tokens: int = 4, expert_embodiments: tuple[str, ...] | None = None,
+                 latent_gap: int | None = None, num_latent_tokens: int = 4,
+                 expert_embodiments: tuple[str, ...] | None = None,
                  p_drop_instruction: float = 0.15, seed: int = 0, cache_latents: bool = True,
                  demos: list[Demo] | None = None, split: str = "all", val_fraction: float = 0.0):
         if chunk_size < 1 or demo_frames < 2:

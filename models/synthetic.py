@@ -1,7 +1,8 @@
 """Synthetic videos with known motion, for tests and ``--data synthetic`` until the real dataset format lands.
 
 A "manipulator" shape moves over a noisy dark tinted background next to a static "task object". Two embodiments are
-drawn differently: 0 = light red square, 1 = light blue circle (both brighter than the background). Motion classes (MOTIONS): 0 right, 1 left, 2 down, 3 up. Everything is
+drawn differently: 0 = light red square, 1 = light blue circle (both brighter than the background).
+Motion classes (MOTIONS): 0 right, 1 left, 2 down, 3 up. Everything is
 deterministic in the seed. Segmentation ids: 0 background, SEG_MANIPULATOR, SEG_OBJECT.
 """
 
@@ -30,7 +31,8 @@ def shape_mask(size: int, centre: np.ndarray, embodiment: int, half: float) -> n
 
 
 class Scene:
-    """One scene: background, object, manipulator appearance. ``render(pos) -> (rgb uint8 [H,W,3], seg int32 [H,W])``."""
+    """One scene: background, object, manipulator appearance.
+    ``render(pos) -> (rgb uint8 [H,W,3], seg int32 [H,W])``."""
 
     def __init__(self, size: int, embodiment: int, rng: np.random.Generator, textured: bool = True,
                  noise: float = 4.0):

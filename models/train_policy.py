@@ -369,7 +369,8 @@ def main(args) -> int:
                     checkpoint(step)
                     gates(step, log)
                 if args.max_minutes > 0 and time.time() - t0 > 60 * args.max_minutes:
-                    print(f"vivla train policy: --max-minutes {args.max_minutes} reached at step {step}", file=sys.stderr)
+                    print(f"vivla train policy: --max-minutes {args.max_minutes} reached at step {step}",
+                          file=sys.stderr)
                     args.steps = step  # ends both loops; the final checkpoint + evaluation follow
                     break
     if bar is not None:

@@ -63,7 +63,8 @@ def main() -> int:
         if extra["init"]:
             extra["init"]["path"] = start
     ship(Path(args.policy), out / "policy_tiny", extra,
-         ("loss", "loss_action", "loss_latent", "loss_progress", "grad_norm"), "ViVLA policy (tiny, CPU) on vivla datagen data")
+         ("loss", "loss_action", "loss_latent", "loss_progress", "grad_norm"),
+         "ViVLA policy (tiny, CPU) on vivla datagen data")
     return 0
 
 

@@ -279,7 +279,8 @@ class ArmIK:
             pin.framesForwardKinematics(self.model, self.data, q)
             cur = self.data.oMf[self.fid]
             err = pin.log6(cur.actInv(target)).vector
-            if np.linalg.norm(target.translation - cur.translation) < self.pos_tol and np.linalg.norm(err[3:]) < self.rot_tol:
+            if (np.linalg.norm(target.translation - cur.translation) < self.pos_tol
+                    and np.linalg.norm(err[3:]) < self.rot_tol):
                 return q, True
             J = pin.computeFrameJacobian(self.model, self.data, q, self.fid, pin.LOCAL)
             dq = J.T @ np.linalg.solve(J @ J.T + self.damping ** 2 * eye6, err)

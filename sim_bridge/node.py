@@ -85,7 +85,7 @@ IMAGE_QOS = qos_profile_sensor_data
 
 CAMERA_TOPICS = {"agentview": (C.TOPIC_AGENTVIEW_IMAGE, C.TOPIC_AGENTVIEW_INFO),
                  "wrist": (C.TOPIC_WRIST_IMAGE, C.TOPIC_WRIST_INFO)}
-SERVICE_SIM_CLEAR_ERROR = getattr(C, "SERVICE_SIM_CLEAR_ERROR", "/sim/clear_error")
+SERVICE_SIM_CLEAR_ERROR = C.SERVICE_SIM_CLEAR_ERROR
 
 #: the sim node's parameters (``config/vivla_sim.yaml`` is generated from this table: ``vivla node params``)
 SIM_PARAMS = ParamTable(C.NODE_SIM, [

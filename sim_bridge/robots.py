@@ -39,7 +39,8 @@ ROBOTS: dict[str, RobotSpec] = {
 @lru_cache(maxsize=1)
 def example_robot_data_root() -> Path:
     """``<prefix>/share/example-robot-data`` of the installed wheel (cmeel prefix)."""
-    candidates = [Path(p) for p in site.getsitepackages() + [site.getusersitepackages()]] + [Path(p) for p in sys.path if p]
+    candidates = ([Path(p) for p in site.getsitepackages() + [site.getusersitepackages()]]
+                  + [Path(p) for p in sys.path if p])
     for base in candidates:
         root = base / "cmeel.prefix" / "share" / "example-robot-data"
         if (root / "robots").is_dir():
@@ -79,7 +80,8 @@ def mujoco_urdf_text(name: str = "panda") -> str:
     """
     path = urdf_path(name)
     text = path.read_text()
-    root = example_robot_data_root().parent  # .../share, so package://example-robot-data/... -> share/example-robot-data/...
+    # .../share, so package://example-robot-data/... -> share/example-robot-data/...
+    root = example_robot_data_root().parent
 
     def resolve(uri: str) -> str:
         if uri.startswith("package://"):

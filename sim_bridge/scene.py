@@ -73,7 +73,8 @@ class SceneConfig:
         if not 16 <= self.max_render_size <= 4096:
             raise ValueError(f"SceneConfig.max_render_size must be in [16, 4096], got {self.max_render_size!r}")
         if self.finger_kp <= 0 or self.finger_force <= 0:
-            raise ValueError(f"SceneConfig finger gains must be > 0, got kp={self.finger_kp!r} force={self.finger_force!r}")
+            raise ValueError(f"SceneConfig finger gains must be > 0, got kp={self.finger_kp!r} "
+                             f"force={self.finger_force!r}")
 
 
 @dataclass
@@ -127,7 +128,8 @@ def _world_bodies_xml(layout: Layout, config: SceneConfig) -> str:
             bodies.append(
                 f'<body name="{s.name}" pos="{_fmt(o.position)}" quat="{_fmt(quat)}">'
                 f'<freejoint name="{s.name}_joint"/>'
-                f'<geom name="{s.name}_geom" type="{gtype}" size="{_fmt(s.size)}" rgba="{_fmt(o.rgba)}" mass="{s.mass}" '
+                f'<geom name="{s.name}_geom" type="{gtype}" size="{_fmt(s.size)}" rgba="{_fmt(o.rgba)}" '
+                f'mass="{s.mass}" '
                 f'friction="{OBJECT_FRICTION}" condim="4" priority="1" conaffinity="3" group="{VISUAL_GROUP}"/></body>')
         else:
             bodies.append(
@@ -140,7 +142,8 @@ def _world_bodies_xml(layout: Layout, config: SceneConfig) -> str:
     <geom name="table" type="box" pos="0.35 0 {C.TABLE_HEIGHT - 0.02}" size="0.65 0.8 0.02" rgba="0.62 0.52 0.40 1"
           group="{VISUAL_GROUP}" friction="0.8 0.02 0.001" conaffinity="3"/>
     <geom name="floor" type="plane" pos="0 0 -0.75" size="4 4 0.1" rgba="0.25 0.26 0.28 1" group="{VISUAL_GROUP}"/>
-    <camera name="agentview" pos="{_fmt(config.agentview_pos)}" xyaxes="{_look_at(config.agentview_pos, config.agentview_target)}"
+    <camera name="agentview" pos="{_fmt(config.agentview_pos)}" xyaxes="{_look_at(config.agentview_pos,
+                                                                                  config.agentview_target)}"
             fovy="{config.agentview_fovy}"/>
     {''.join(bodies)}
 """

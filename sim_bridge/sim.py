@@ -12,7 +12,8 @@ gripper follows a width command (two finger position actuators, 0..0.04 m each),
 Command stream semantics (libfranka): every command is one 1 kHz control cycle. ``set_command`` queues a
 command (bounded FIFO); each ``step`` consumes at most one. When none is queued the last position command
 is held (zero-order hold, with zero velocity feedforward so the arm settles at it) without an error; the
-checks compare consecutive *commands*, so a stream fed with gaps or jitter passes when the stream is smooth. Each consumed command is checked against Franka's limits, with the
+checks compare consecutive *commands*, so a stream fed with gaps or jitter passes when the stream is smooth.
+Each consumed command is checked against Franka's limits, with the
 velocity / acceleration / jerk *implied by consecutive commands* (finite differences at 1 ms):
 
 * ``joint_motion_generator_position_limits_violation``: q_cmd outside [Q_MIN, Q_MAX]
@@ -203,7 +204,8 @@ class FrankaSim:
         ``layout``: place this layout instead of the seed's (e.g. another task's, to run a task in the same scene);
         it must hold the task's objects. ``start_q``: the panda's 7 arm joints at the start (default: home).
         """
-        task_spec = get_task(task) if isinstance(task, str) else (task or (self.scene.task if self.scene else get_task(DEFAULT_TASK)))
+        task_spec = get_task(task) if isinstance(task, str) else (
+            task or (self.scene.task if self.scene else get_task(DEFAULT_TASK)))
         self.seed = int(seed if seed is not None else (layout.seed if layout is not None else getattr(self, "seed", 0)))
         if layout is None:
             layout = sample_layout(task_spec, self.seed)
@@ -268,7 +270,8 @@ class FrankaSim:
             self._arm_dof = self._joint_dof[:N_ARM]
             self._finger_qpos = self._joint_qpos[N_ARM:]
             self._finger_dof = self._joint_dof[N_ARM:]
-            self._finger_act = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, f"finger{i}") for i in (1, 2)])
+            self._finger_act = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, f"finger{i}")
+                                         for i in (1, 2)])
             self._tcp_site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "tcp")
             if tuple(self.joint_names) != C.ALL_JOINTS:
                 raise RuntimeError(f"panda scene joints {self.joint_names} differ from constants.ALL_JOINTS")
@@ -544,7 +547,8 @@ class FrankaSim:
 
     def state(self) -> SimState:
         d = self.data
-        objects = {o.spec.name: (d.xpos[self._obj_body[o.spec.name]].copy(), d.xquat[self._obj_body[o.spec.name]].copy())
+        objects = {o.spec.name: (d.xpos[self._obj_body[o.spec.name]].copy(),
+                                 d.xquat[self._obj_body[o.spec.name]].copy())
                    for o in self.layout.objects}
         return SimState(time=float(d.time), names=self.joint_names, q=d.qpos[self._joint_qpos].copy(),
                         dq=d.qvel[self._joint_dof].copy(), effort=self._effort.copy(),

@@ -124,7 +124,8 @@ def target(colour: str, radius: float = TARGET_RADIUS, name: str | None = None) 
 
 
 def solid(colour: str, shape: str) -> ObjectSpec:
-    """The suite's solid object of ``colour`` and ``shape`` ("box" or "cylinder"), named ``<colour>_<cube|cylinder>``."""
+    """The suite's solid object of ``colour`` and ``shape`` ("box" or "cylinder"),
+    named ``<colour>_<cube|cylinder>``."""
     if shape not in SHAPES:
         raise ValueError(f"shape must be one of {SHAPES}, got {shape!r}")
     return cube(colour) if shape == "box" else cylinder(colour)

@@ -25,7 +25,8 @@ def test_demo_touches_the_cube_without_arm_errors_and_writes_a_video(tmp_path, c
 
     frames = [f for f in imageio.get_reader(summary["video"])]  # list() would ask len() = inf
     assert len(frames) == summary["frames"] and frames[0].shape[:2] == (48, 48)
-    assert json.loads((tmp_path.joinpath(summary["run_dir"]).resolve() / "summary.json").read_text())["task"] == "touch_red"
+    assert json.loads(
+        (tmp_path.joinpath(summary["run_dir"]).resolve() / "summary.json").read_text())["task"] == "touch_red"
 
 
 def test_demo_out_is_confined_to_its_root(tmp_path, capsys):

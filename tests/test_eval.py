@@ -124,9 +124,11 @@ def test_targets_from_pooled_rows():
     t = eval_cli.check_targets(summary)
     assert t["seen_one_shot"]["met"] and t["unseen_one_shot_panda"]["met"] and t["unseen_wrong_demo_followed"]["met"]
     assert t["unseen_one_shot_ur5"]["met"] and t["unseen_one_shot_allegro_hand"]["met"] is False
-    assert t["unseen_gain_over_no_demo"]["value"] == pytest.approx(0.2) and t["unseen_gain_over_no_demo"]["met"] is False
+    assert (t["unseen_gain_over_no_demo"]["value"] == pytest.approx(0.2)
+            and t["unseen_gain_over_no_demo"]["met"] is False)
     assert t["cross_embodiment_ur5"]["value"] == pytest.approx(0.05) and t["cross_embodiment_ur5"]["met"]
-    assert t["cross_embodiment_allegro_hand"]["value"] == pytest.approx(0.3) and not t["cross_embodiment_allegro_hand"]["met"]
+    assert (t["cross_embodiment_allegro_hand"]["value"] == pytest.approx(0.3)
+            and not t["cross_embodiment_allegro_hand"]["met"])
     assert t["unseen_plan_accuracy"]["value"] == pytest.approx(0.8) and t["unseen_plan_accuracy"]["met"]
     zero = [dict(r, success_rate=0.0) for r in summary]
     assert eval_cli.check_targets(zero)["cross_embodiment_ur5"]["met"] is None  # 0 vs 0 is no evidence

@@ -158,7 +158,7 @@ def test_processed_demo_layout_lies_are_refused(dims, offset, n):
     from vivla_ros.conversions import MultiArrayValidationError, multiarray_to_processed_demo
 
     m = UInt8MultiArray()
-    m.layout.dim = [MultiArrayDimension(label=l, size=s, stride=r) for l, s, r in dims]
+    m.layout.dim = [MultiArrayDimension(label=label, size=s, stride=r) for label, s, r in dims]
     m.layout.data_offset = offset
     m.data = bytes(n)
     try:
@@ -439,7 +439,8 @@ def test_pose_outside_workspace_never_becomes_motion(pose):
     if np.all(np.isfinite(p)):
         assert workspace_violation(p, cfg)  # the box check alone already refuses it
     norm = math.sqrt(w * w + x * x + y * y + z * z) if all(map(math.isfinite, (w, x, y, z))) else 0.0
-    R = pin.Quaternion(w / norm, x / norm, y / norm, z / norm).toRotationMatrix() if norm > 1e-9 else np.full((3, 3), np.nan)
+    R = (pin.Quaternion(w / norm, x / norm, y / norm, z / norm).toRotationMatrix() if norm > 1e-9
+         else np.full((3, 3), np.nan))
     res = _kin().ik(pin.SE3(R, np.nan_to_num(p, nan=np.nan)) if np.all(np.isfinite(R)) else
                     pin.SE3(np.eye(3), np.array(p, float)), q_seed=_HOME)
     assert res.reason or res.success

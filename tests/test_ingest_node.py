@@ -33,7 +33,8 @@ def _own_ros_domain(monkeypatch):
     import random
 
     monkeypatch.setenv("ROS_DOMAIN_ID", str(random.Random(os.getpid()).randint(1, 100)))
-FAST = {"preprocess": "identity", "encoder": "image", "end_settle_s": 0.3, "end_gap_s": 0.0}  # the image path: synthetic blobs hold no robot
+# the image path: synthetic blobs hold no robot
+FAST = {"preprocess": "identity", "encoder": "image", "end_settle_s": 0.3, "end_gap_s": 0.0}
 
 
 def make_frames(n: int = 24, h: int = 48, w: int = 64, seed: int = 0) -> np.ndarray:

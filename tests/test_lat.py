@@ -1,4 +1,5 @@
-"""Latent action tokenizer: shapes (tiny + paper configs), VQ straight-through, buffer, losses, checkpoints, learning."""
+"""Latent action tokenizer: shapes (tiny + paper configs), VQ straight-through, buffer, losses,
+checkpoints, learning."""
 
 from __future__ import annotations
 
@@ -33,7 +34,8 @@ def _pairs(n, size=32, seed=0):
 # ------------------------------------------------------------------ config
 def test_presets_and_validation():
     p = LATConfig.paper()
-    assert (p.st_depth, p.dim, p.decoder_depth, p.disc_depth, p.codebook_size, p.buffer_batches) == (12, 768, 12, 12, 16, 4)
+    assert ((p.st_depth, p.dim, p.decoder_depth, p.disc_depth, p.codebook_size, p.buffer_batches)
+            == (12, 768, 12, 12, 16, 4))
     assert (p.lr, p.weight_decay) == (1e-4, 1e-2)
     t = LATConfig.tiny()
     assert t.img_size == 64 and t.patch_size == 8 and t.num_latent_tokens == 4 and t.codebook_size == 16

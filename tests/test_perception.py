@@ -79,7 +79,8 @@ def test_mujoco_camera_model_matches_the_render():
         r.close()
     cam = PinholeCamera.from_fovy(float(m.cam_fovy[0]), S, S, mujoco_camera_pose(d.cam_xpos[0], d.cam_xmat[0]))
     centre = np.array([0.42, -0.08, 0.03])
-    ball = (seg[..., 0] == mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "ball")) & (seg[..., 1] == mujoco.mjtObj.mjOBJ_GEOM)
+    ball = ((seg[..., 0] == mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "ball"))
+            & (seg[..., 1] == mujoco.mjtObj.mjOBJ_GEOM))
     ys, xs = np.nonzero(ball)
     uv = cam.project(centre)
     assert np.hypot(xs.mean() - uv[0], ys.mean() - uv[1]) < 0.6, (xs.mean(), ys.mean(), uv)
@@ -239,7 +240,6 @@ def _contact_colours(flow) -> list[np.ndarray]:
 def test_flow_finds_the_demo_structure(perception, touch2_video):
     """touch red, then blue: two contact keyframes, on the red object first, then the blue one; the JSON form
     round-trips."""
-    import cv2
 
     from models.perception.flow import SemanticFlow, build_flow
 
@@ -247,7 +247,6 @@ def test_flow_finds_the_demo_structure(perception, touch2_video):
     flow = build_flow(perception, frames, 10.0)
     order = _contact_colours(flow)
     assert len(order) == 2, flow.describe()
-    red = cv2.cvtColor(np.array([[[1.0, 0.1, 0.1]]], np.float32), cv2.COLOR_RGB2LAB).reshape(3)
     hue = [np.degrees(np.arctan2(lab[2], lab[1])) % 360 for lab in order]
     assert hue[0] < 60 or hue[0] > 330, hue  # red first
     assert 200 < hue[1] < 330, hue  # then blue

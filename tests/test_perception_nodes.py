@@ -7,7 +7,6 @@ import json
 import threading
 
 import numpy as np
-import pytest
 from rclpy.parameter import Parameter
 
 from vivla_ros import constants as C

@@ -134,8 +134,10 @@ def test_spatial_keypoints_find_a_coloured_blob():
         prob = (f[b, 0].flatten() / kp.log_temperature.exp()).softmax(0).view(32, 32)
         g = torch.linspace(-1, 1, 32)
         xy.append(((prob.sum(0) * g).sum().item(), (prob.sum(1) * g).sum().item()))
-    assert xy[0][0] == pytest.approx(2 * 41.5 / 63 - 1, abs=0.08) and xy[0][1] == pytest.approx(2 * 9.5 / 63 - 1, abs=0.08)
-    assert xy[1][0] == pytest.approx(2 * 5.5 / 63 - 1, abs=0.08) and xy[1][1] == pytest.approx(2 * 51.5 / 63 - 1, abs=0.08)
+    assert (xy[0][0] == pytest.approx(2 * 41.5 / 63 - 1, abs=0.08)
+            and xy[0][1] == pytest.approx(2 * 9.5 / 63 - 1, abs=0.08))
+    assert (xy[1][0] == pytest.approx(2 * 5.5 / 63 - 1, abs=0.08)
+            and xy[1][1] == pytest.approx(2 * 51.5 / 63 - 1, abs=0.08))
     out = kp(img)
     assert out.shape == (2, 2, 8) and torch.isfinite(out).all()
     # the token moves with the blob: the two images give different keypoint tokens for the red detector
@@ -467,7 +469,8 @@ def test_train_cli_checkpoints_metrics_and_resume(tmp_path):
              "--eval-samples", "0", "--ckpt-every", "2", "--init", str(tmp_path / "last")]
     assert train_policy.main(p.parse_args(argv2)) == 0
     init = json.loads((warm / "last" / "config.json").read_text())["meta"]["init"]
-    assert init["step"] == 6 and init["path"] == str(tmp_path / "last") and init["git_revision"] and init["init"] is None
+    assert (init["step"] == 6 and init["path"] == str(tmp_path / "last") and init["git_revision"]
+            and init["init"] is None)
     argv2[argv2.index("2")] = "4"
     assert train_policy.main(p.parse_args(argv2[:-2] + ["--resume"])) == 0
     meta = json.loads((warm / "last" / "config.json").read_text())["meta"]

@@ -124,7 +124,8 @@ def test_topic_recorder_records_latched_and_streamed(ros_context, executor, tmp_
                    what="recorder subscriptions")
         for i in range(20):
             stream.publish(String(data=f"m{i}"))
-        wait_until(lambda: rec.recorder.counts["/test_rec/stream"] == 20 and rec.recorder.counts["/test_rec/latched"] == 1,
+        wait_until(lambda: (rec.recorder.counts["/test_rec/stream"] == 20
+                            and rec.recorder.counts["/test_rec/latched"] == 1),
                    10.0, what="all messages recorded")
     finally:
         summary = rec.stop()
@@ -133,7 +134,8 @@ def test_topic_recorder_records_latched_and_streamed(ros_context, executor, tmp_
             n.destroy_node()
     assert summary["error"] is None and summary["dropped"] == 0
     bag = read_bag(tmp_path / "bag")
-    assert [deserialize_message(raw, String).data for _, raw, _ in bag["/test_rec/stream"]] == [f"m{i}" for i in range(20)]
+    assert ([deserialize_message(raw, String).data for _, raw, _ in bag["/test_rec/stream"]]
+            == [f"m{i}" for i in range(20)])
     assert deserialize_message(bag["/test_rec/latched"][0][1], String).data == "before the recorder"
 
 

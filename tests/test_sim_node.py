@@ -102,7 +102,8 @@ def sim_and_probe(ros_context, executor):
         node = make_sim(ros_context, executor, **params)
         probe = Probe(ros_context, executor)
         created.extend([node, probe.node])
-        wait_until(lambda: "js" in probe.latest and "error" in probe.latest, 20.0, what="first joint state and error status")
+        wait_until(lambda: "js" in probe.latest and "error" in probe.latest, 20.0,
+                   what="first joint state and error status")
         return node, probe
 
     yield factory
@@ -153,7 +154,8 @@ def test_jump_command_triggers_error_state_and_clear_and_reset(sim_and_probe):
         time.sleep(0.0008)
     wait_until(lambda: node.sim.queued_commands == 0 and len(node._commands) == 0, 10.0, what="stream consumed")
     probe.send(traj[100][0] + 0.2, traj[100][1])  # 0.2 rad jump in one cycle
-    wait_until(lambda: "discontinuity" in str(probe.latest.get("error")) or "velocity" in str(probe.latest.get("error")),
+    wait_until(lambda: ("discontinuity" in str(probe.latest.get("error"))
+                        or "velocity" in str(probe.latest.get("error"))),
                10.0, what="arm error published")
     held = probe.q()[:7].copy()
     for q, dq in traj[101:]:  # ignored while in error
@@ -280,7 +282,8 @@ def test_lockstep_runs_are_deterministic_for_a_seed(ros_context, executor):
             traj = list(min_jerk(Q_HOME, Q_HOME + np.array([0.3, 0.3, 0.0, -0.3, 0.0, 0.3, 0.0]), 300))
             for q, dq in traj:
                 probe.send(q, dq)
-            wait_until(lambda: node.commands_received - n0 == len(traj) and abs(node.sim.time - len(traj) * 1e-3) < 1e-9,
+            wait_until(lambda: (node.commands_received - n0 == len(traj)
+                                and abs(node.sim.time - len(traj) * 1e-3) < 1e-9),
                        20.0, what="all lockstep commands consumed")
             time.sleep(0.1)
             finals.append(node.sim.data.qpos.copy())

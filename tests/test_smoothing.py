@@ -29,7 +29,8 @@ def assert_within(Q: np.ndarray, scale: float, what: str) -> None:
     v, a, j = finite_differences(Q)
     for name, x, lim in (("velocity", v, VMAX), ("acceleration", a, AMAX), ("jerk", j, JMAX)):
         ratio = np.max(np.abs(x) / lim) if len(x) else 0.0
-        assert ratio <= scale * (1 + TOL) + 1e-9, f"{what}: {name} reached {ratio:.4f} x the Franka limit (allowed {scale})"
+        assert ratio <= scale * (1 + TOL) + 1e-9, (
+            f"{what}: {name} reached {ratio:.4f} x the Franka limit (allowed {scale})")
     assert np.all(Q >= QMIN - 1e-9) and np.all(Q <= QMAX + 1e-9), f"{what}: position limit crossed"
 
 

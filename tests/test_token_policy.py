@@ -17,7 +17,8 @@ def _inputs(B=3, seed=0):
     g = torch.Generator().manual_seed(seed)
     r = lambda *s: torch.randn(*s, generator=g)  # noqa: E731
     return c, TokenInputs(r(B, c.max_tracks, c.n_track_features), torch.ones(B, c.max_tracks, dtype=torch.bool),
-                          r(B, c.max_keyframes, c.n_keyframe_features), torch.ones(B, c.max_keyframes, dtype=torch.bool),
+                          r(B, c.max_keyframes, c.n_keyframe_features),
+                          torch.ones(B, c.max_keyframes, dtype=torch.bool),
                           r(B, c.max_slots, c.n_scene_features), torch.arange(c.max_slots)[None].repeat(B, 1) < 5,
                           torch.randint(1, c.vocab_size, (B, c.max_words), generator=g),
                           r(B, c.max_slots, c.n_slot_features), r(B, c.n_agent_features))

@@ -196,7 +196,8 @@ def test_encoder_golden_save_load_and_mae_weights(tmp_path):
     # MAE pre-training output (full MAE state dict with encoder.* keys) loads as phi
     mae = MAE(cfg.vit)
     save_file(mae.state_dict(), str(tmp_path / "mae.safetensors"))
-    enc3 = ViSAFlowEncoder(ViSAFlowConfig.tiny(pretrained_kind="mae", pretrained_path=str(tmp_path / "mae.safetensors")))
+    enc3 = ViSAFlowEncoder(ViSAFlowConfig.tiny(pretrained_kind="mae",
+                                               pretrained_path=str(tmp_path / "mae.safetensors")))
     with torch.no_grad():
         assert torch.equal(enc3.eval().encode(x), mae.encoder.eval().forward_features(x))
     with pytest.raises(CheckpointError):

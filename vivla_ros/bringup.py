@@ -306,7 +306,8 @@ class Stack:
     def _popen(self, label: str, argv: list[str]) -> None:
         cmd = [sys.executable, "-m", "vivla_ros.bringup", *argv]
         env = dict(os.environ if self.env is None else self.env)
-        env["PYTHONPATH"] = os.pathsep.join([str(REPO_ROOT)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
+        env["PYTHONPATH"] = os.pathsep.join(
+            [str(REPO_ROOT)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
         env.setdefault("PYTHONUNBUFFERED", "1")
         log = self._log_dir() / f"{label}.log"
         self.logs[label] = log

@@ -1,4 +1,5 @@
-"""``vivla demo``: the main job (see ``vivla_ros.oneshot``); ``--scripted``: the sim arm runs a scripted motion in the task scene, on video (a smoke run without a policy).
+"""``vivla demo``: the main job (see ``vivla_ros.oneshot``);
+``--scripted``: the sim arm runs a scripted motion in the task scene, on video (a smoke run without a policy).
 
 Steps (each a function, so later stages can swap the scripted expert for ingest + policy + controller):
 

@@ -62,7 +62,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--episodes", type=int, default=10, help="episodes per cell")
     p.add_argument("--seed", type=int, default=0, help="evaluation seed block (layouts 1e9 + 10000 seed + e)")
     p.add_argument("--demo-embodiment", default="panda,ur5,allegro_hand", help="comma-separated demo embodiments")
-    p.add_argument("--conditions", default=",".join(CONDITIONS), help="comma-separated subset of " + ",".join(CONDITIONS))
+    p.add_argument("--conditions", default=",".join(CONDITIONS),
+                   help="comma-separated subset of " + ",".join(CONDITIONS))
     p.add_argument("--camera-jitter", type=float, default=0.0, help="0..1: demo camera pose differs from the agent's")
     p.add_argument("--lighting-jitter", type=float, default=0.0, help="0..1: demo lighting differs from the agent's")
     p.add_argument("--max-steps", type=int, default=None,
@@ -79,7 +80,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--markdown", action="store_true",
                    help="print the pooled rows as a Markdown table (policy x split x condition x demo embodiment)")
     p.add_argument("--merge", nargs="+", default=None, metavar="EVAL_JSON",
-                   help="combine eval.json files of shards (e.g. seen / unseen tasks run in parallel) instead of running")
+                   help="combine eval.json files of shards (e.g. seen / unseen tasks run in parallel) "
+                        "instead of running")
     p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
 
 
@@ -268,7 +270,8 @@ TARGETS = {"seen_one_shot_min": 0.8, "unseen_one_shot_min": 0.6, "unseen_gain_ov
 
 def _rate(summary, policy, split, cond, emb, family="all", key="success_rate"):
     row = next((s for s in summary if (s.get("policy", "checkpoint"), s["split"], s.get("family", "all"),
-                                       s["condition"], s["demo_embodiment"]) == (policy, split, family, cond, emb)), None)
+                                       s["condition"], s["demo_embodiment"]) == (policy, split, family, cond, emb)),
+                None)
     return None if row is None or not row["episodes"] else row.get(key)
 
 
@@ -443,8 +446,8 @@ def main(args) -> int:
         (out / "eval.json").write_text(json.dumps(res, indent=1))
         if (args.plot or "").lower() != "none":
             plot(res, Path(args.plot) if args.plot else out / "eval.png", title="vivla eval (merged shards)")
-        print(json.dumps({k: res[k] for k in ("cells", "summary", "targets", "bounds", "config")}, indent=1) if args.json
-              else format_markdown(res) if args.markdown else format_table(res))
+        print(json.dumps({k: res[k] for k in ("cells", "summary", "targets", "bounds", "config")}, indent=1)
+              if args.json else format_markdown(res) if args.markdown else format_table(res))
         return 0
 
     tasks = [t.strip() for t in args.tasks.split(",") if t.strip()] or default_tasks(args.seed, args.tasks_per_template)
@@ -500,7 +503,9 @@ def main(args) -> int:
                    args.max_steps, args.image_size, progress=not args.no_progress,
                    outside_workspace=args.outside_workspace)
     res["config"] = {"checkpoint": str(args.checkpoint), "policies": pols, "tasks": tasks, "episodes": args.episodes,
-                     "seed": args.seed, "seeds": {k: [v[0], v[-1]] for k, v in zip(("agent", "demo"), eval_seeds(args.seed, args.episodes))},
+                     "seed": args.seed,
+                     "seeds": {k: [v[0], v[-1]]
+                               for k, v in zip(("agent", "demo"), eval_seeds(args.seed, args.episodes))},
                      "demo_embodiments": embs, "conditions": conds, "camera_jitter": args.camera_jitter,
                      "lighting_jitter": args.lighting_jitter, "max_steps": args.max_steps,
                      "outside_workspace": args.outside_workspace,

@@ -14,9 +14,12 @@ import sys
 from pathlib import Path
 
 #: node kind -> (module, ParamTable attribute): the nodes whose parameters are declared by a table
-TABLES = {"sim": ("sim_bridge.node", "SIM_PARAMS"), "controller": ("vivla_ros.nodes.controller_node", "CONTROLLER_PARAMS"),
-          "policy": ("vivla_ros.nodes.policy_node", "POLICY_PARAMS"),
-          "ingest": ("vivla_ros.nodes.ingest_node", "INGEST_PARAMS")}
+TABLES = {
+    "sim": ("sim_bridge.node", "SIM_PARAMS"),
+    "controller": ("vivla_ros.nodes.controller_node", "CONTROLLER_PARAMS"),
+    "ingest": ("vivla_ros.nodes.ingest_node", "INGEST_PARAMS"),
+    "policy": ("vivla_ros.nodes.policy_node", "POLICY_PARAMS"),
+}
 
 
 def tables() -> dict:

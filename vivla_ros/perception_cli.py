@@ -30,7 +30,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--images", type=int, default=2400, help="posed training renders, split over the embodiments")
     p.add_argument("--val-images", type=int, default=120, help="validation renders (other scene seeds)")
     p.add_argument("--per-scene", type=int, default=8, help="renders per sampled scene")
-    p.add_argument("--episodes", type=int, default=30, help="expert episodes per embodiment (frames with real contacts)")
+    p.add_argument("--episodes", type=int, default=30,
+                   help="expert episodes per embodiment (frames with real contacts)")
     p.add_argument("--cache", default=None, help="npz cache of the renders (default: <out>/../segmenter_stills_<n>.npz"
                                                  " under data/perception)")
     p.add_argument("--workers", type=int, default=2, help="rendering processes")
@@ -166,7 +167,8 @@ def main(args) -> int:
     bar.close()
     metrics.close()
     plot_curves(out / "metrics.jsonl", out / "curves.png", ("loss", "ce", "heatmap"), "segmenter")
-    meta = {"kind": "segmenter", "command": "vivla " + " ".join(sys.argv[1:]) if sys.argv[1:] else "vivla train segmenter",
+    meta = {"kind": "segmenter",
+            "command": "vivla " + " ".join(sys.argv[1:]) if sys.argv[1:] else "vivla train segmenter",
             "seed": args.seed, "git_revision": git_revision(), "preset": args.preset, "train": tcfg.__dict__,
             "data": {"images": len(train), "val_images": len(val) if val else 0, "per_scene": args.per_scene,
                      "posed_images": args.images, "episodes_per_embodiment": args.episodes,

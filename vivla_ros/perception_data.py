@@ -235,7 +235,8 @@ def render_stills(embodiment: str, seeds: list[int], per_scene: int = 8, size: i
         if sim is not None:
             sim.close()
     n = len(rgbs)
-    return Stills(np.asarray(rgbs, np.uint8).reshape(n, size, size, 3), np.asarray(labs, np.uint8).reshape(n, size, size),
+    return Stills(np.asarray(rgbs, np.uint8).reshape(n, size, size, 3),
+                  np.asarray(labs, np.uint8).reshape(n, size, size),
                   np.asarray(pts, np.float32).reshape(n, 4, MAX_POINTS, 2),
                   np.full(n, EMBODIMENTS.index(embodiment), np.int8), np.asarray(seeds_out, np.int64),
                   meta={"size": size, "per_scene": per_scene, "camera_jitter": camera_jitter,
@@ -287,7 +288,8 @@ def render_episodes(embodiment: str, seeds: list[int], size: int = 128, *, camer
         if progress is not None:
             progress(1)
     n = len(rgbs)
-    return Stills(np.asarray(rgbs, np.uint8).reshape(n, size, size, 3), np.asarray(labs, np.uint8).reshape(n, size, size),
+    return Stills(np.asarray(rgbs, np.uint8).reshape(n, size, size, 3),
+                  np.asarray(labs, np.uint8).reshape(n, size, size),
                   np.asarray(pts, np.float32).reshape(n, 4, MAX_POINTS, 2),
                   np.full(n, EMBODIMENTS.index(embodiment), np.int8), np.asarray(seeds_out, np.int64),
                   meta={"size": size, "camera_jitter": camera_jitter, "lighting_jitter": lighting_jitter})

@@ -110,7 +110,8 @@ class BagRecorder:
                 return False
             try:
                 self._conns[topic] = self._run(
-                    self._writer.add_connection, topic, msgtype, typestore=self.typestore, offered_qos_profiles=list(offered_qos_profiles))
+                    self._writer.add_connection, topic, msgtype, typestore=self.typestore,
+                    offered_qos_profiles=list(offered_qos_profiles))
             except Exception as exc:
                 self._fail(f"cannot add topic {topic}: {exc}")
                 return False

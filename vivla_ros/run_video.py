@@ -125,7 +125,8 @@ def demo_panel(frame: np.ndarray, index: int, flow=None, masks=None, size: int =
         if ok[k]:
             cv2.circle(img, tuple(int(x) for x in pts[k]), 5, (255, 255, 255), -1, cv2.LINE_AA)
         for kf in flow.keyframes:
-            if kf.index <= k and ("contact" in kf.kinds or "moved" in kf.kinds) and kf.index < len(pts) and ok[kf.index]:
+            if (kf.index <= k and ("contact" in kf.kinds or "moved" in kf.kinds) and kf.index < len(pts)
+                    and ok[kf.index]):
                 cv2.circle(img, tuple(int(x) for x in pts[kf.index]), 8, (255, 220, 0), 2, cv2.LINE_AA)
         touched = [t for f, t, kind in flow.events if f <= k and kind == "touch"]
         if touched:

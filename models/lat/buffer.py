@@ -24,7 +24,8 @@ class LatentActionBuffer:
 
     def push(self, codes: torch.Tensor, embodiment: torch.Tensor) -> None:
         if codes.dim() != 2 or embodiment.shape != codes.shape[:1]:
-            raise ValueError(f"push: codes {tuple(codes.shape)} must be [b, l_z], embodiment {tuple(embodiment.shape)} [b]")
+            raise ValueError(f"push: codes {tuple(codes.shape)} must be [b, l_z], "
+                             f"embodiment {tuple(embodiment.shape)} [b]")
         self._batches.append((codes.detach().long().cpu().clone(), embodiment.detach().long().cpu().clone()))
 
     def batches(self) -> list[tuple[torch.Tensor, torch.Tensor]]:

@@ -25,7 +25,8 @@ class LATConfig:
     st_depth: int = 3  # L: spatial-temporal blocks of the encoder (each = spatial + temporal attention)
     decoder_depth: int = 2  # spatial blocks of the decoder
     disc_depth: int = 2  # spatial blocks of the discriminator
-    maxpool_readout: bool = False  # add a per-token projection of max-pooled last-frame patch tokens to the latent tokens
+    # add a per-token projection of max-pooled last-frame patch tokens to the latent tokens
+    maxpool_readout: bool = False
     # ---- latent actions and vector quantisation
     num_latent_tokens: int = 4  # l_z: tokens per latent action
     codebook_size: int = 16  # K: codebook entries
@@ -83,7 +84,8 @@ class LATConfig:
             bad("usage_decay", "must be in [0, 1)")
         if self.cycle_tau <= 0:
             bad("cycle_tau", "must be > 0")
-        for name in ("beta", "recon_weight", "motion_weight", "cycle_weight", "gan_weight", "lr", "weight_decay", "grad_clip", "dead_code_threshold"):
+        for name in ("beta", "recon_weight", "motion_weight", "cycle_weight", "gan_weight", "lr", "weight_decay",
+                     "grad_clip", "dead_code_threshold"):
             if getattr(self, name) < 0:
                 bad(name, "must be >= 0")
         if self.restart_every < 0:

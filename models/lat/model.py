@@ -5,7 +5,8 @@ Frames are float [B, 3, H, W] in [0, 1] (uint8 [B, 3, H, W] is accepted and divi
 
 - ``encode(frame_t, frame_tH) -> codes LongTensor [B, l_z]`` (values in [0, cfg.codebook_size))
 - ``encode_video(frames [T, 3, H, W], gap=None) -> codes [T - gap, l_z]`` (gap defaults to ``cfg.frame_gap``)
-- ``codes_to_embeddings(codes [B, l_z]) -> z_q [B, l_z, c_z]``; ``decode(frame_t, codes or z_q) -> frame [B, 3, img, img]``
+- ``codes_to_embeddings(codes [B, l_z]) -> z_q [B, l_z, c_z]``;
+  ``decode(frame_t, codes or z_q) -> frame [B, 3, img, img]``
 - ``cfg.codebook_size``, ``cfg.num_latent_tokens``; ``save(dir)`` / ``LatentActionTokenizer.load(dir)``.
 The discriminator is not part of this module (see ``models.lat.trainer``).
 """
@@ -64,9 +65,11 @@ class LatentActionTokenizer(nn.Module):
     def codes_to_embeddings(self, codes: torch.Tensor) -> torch.Tensor:
         """codes Long [B, l_z] -> z_q [B, l_z, c_z]"""
         if codes.dtype != torch.long or codes.dim() != 2 or codes.shape[1] != self.cfg.num_latent_tokens:
-            raise ValueError(f"codes must be Long [B, {self.cfg.num_latent_tokens}], got {codes.dtype} {tuple(codes.shape)}")
+            raise ValueError(f"codes must be Long [B, {self.cfg.num_latent_tokens}], "
+                             f"got {codes.dtype} {tuple(codes.shape)}")
         if codes.numel() and (int(codes.min()) < 0 or int(codes.max()) >= self.cfg.codebook_size):
-            raise ValueError(f"codes must be in [0, {self.cfg.codebook_size}), got [{int(codes.min())}, {int(codes.max())}]")
+            raise ValueError(f"codes must be in [0, {self.cfg.codebook_size}), "
+                             f"got [{int(codes.min())}, {int(codes.max())}]")
         return self.vq.lookup(codes.to(self.vq.codebook.device))
 
     def decode(self, frame_t: torch.Tensor, z: torch.Tensor) -> torch.Tensor:

@@ -124,7 +124,8 @@ class LATTrainer:
         self.step += 1
         usage = self.model.vq.usage
         m.update(step=self.step, loss=float(loss.detach()), recon=float(recon.detach()),
-                 codebook=float(out.vq_losses["codebook"].detach()), commitment=float(out.vq_losses["commitment"].detach()),
+                 codebook=float(out.vq_losses["codebook"].detach()),
+                 commitment=float(out.vq_losses["commitment"].detach()),
                  perplexity=perplexity(out.codes, cfg.codebook_size),
                  codes_used=float(torch.unique(out.codes).numel()),
                  usage_active=float((usage > cfg.dead_code_threshold / cfg.codebook_size).sum()))

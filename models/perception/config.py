@@ -174,7 +174,8 @@ class FlowConfig:
     def __post_init__(self) -> None:
         if isinstance(self.tokens, dict):
             self.tokens = TokenConfig(**self.tokens)
-        for name in ("colour_scale", "position_scale", "max_cost", "motion_px_per_frame", "min_displacement_px", "pause_speed"):
+        for name in ("colour_scale", "position_scale", "max_cost", "motion_px_per_frame", "min_displacement_px",
+                     "pause_speed"):
             v = getattr(self, name)
             _check(float(v) > 0, f"FlowConfig.{name}", v, "> 0")
         _check(int(self.contact_hold) >= 1, "FlowConfig.contact_hold", self.contact_hold, ">= 1")

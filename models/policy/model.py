@@ -154,11 +154,11 @@ class ViVLA(nn.Module):
                                 ((self.proprio_loc, self.proprio_scale), proprio)):
             x = x.to(loc.device, torch.float32)
             if self.cfg.normalization == "meanstd":
-                l, s = x.mean(0), x.std(0, unbiased=False)
+                centre, s = x.mean(0), x.std(0, unbiased=False)
             else:
                 lo, hi = x.min(0).values, x.max(0).values
-                l, s = (lo + hi) / 2, (hi - lo) / 2
-            loc.copy_(l)
+                centre, s = (lo + hi) / 2, (hi - lo) / 2
+            loc.copy_(centre)
             scale.copy_(s.clamp_min(1e-3))
 
     def normalization_stats(self) -> dict:

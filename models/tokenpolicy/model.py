@@ -128,7 +128,6 @@ class TokenViVLA(nn.Module):
         """``roles``: {"prim" [B, P, 5], "obj" [B, P, S], "goal" [B, P, S]} probabilities (default: the plan's
         softmax, detached); ``stage`` [B, P + 1] probabilities used for the chunk, or a function of the predicted
         ones (default: the stage head's)."""
-        c = self.config
         if roles is None:
             roles = {k: F.softmax(plan[k], -1).detach() for k in ("prim", "obj", "goal")}
         B, S = x.slots.shape[:2]

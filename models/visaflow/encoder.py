@@ -24,7 +24,8 @@ PRETRAINED_KINDS = ("none", "mae", "dinov2")
 
 @dataclass
 class ViSAFlowConfig:
-    vit: ViTConfig = field(default_factory=lambda: ViTConfig(img_size=128, patch_size=16, dim=128, depth=4, heads=4))  # phi
+    # phi
+    vit: ViTConfig = field(default_factory=lambda: ViTConfig(img_size=128, patch_size=16, dim=128, depth=4, heads=4))
     radius: float = 4.0  # r of Eq. 1, pixels at the preprocessed frame's resolution
     alpha: float = 1.0  # amplification factor of Eq. 2
     renormalise: bool = True  # divide amplified frames by (1 + alpha) to stay in [0, 1] (False: clip)
@@ -141,7 +142,8 @@ class ViSAFlowEncoder(nn.Module):
 
     # ------------------------------------------------------------ checkpoints
     def save(self, directory: str | os.PathLike, extra_meta: dict | None = None):
-        return save_checkpoint(directory, self.state_dict(), self.cfg.to_dict(), {"kind": MODEL_KIND, **(extra_meta or {})})
+        return save_checkpoint(directory, self.state_dict(), self.cfg.to_dict(),
+                               {"kind": MODEL_KIND, **(extra_meta or {})})
 
     @classmethod
     def load(cls, directory: str | os.PathLike, map_location: str | torch.device = "cpu") -> "ViSAFlowEncoder":

@@ -146,7 +146,8 @@ class SamMaskSource:
             from segment_anything import SamAutomaticMaskGenerator, SamPredictor, sam_model_registry
         except ImportError as exc:
             raise ImportError("SamMaskSource needs the optional package 'segment_anything' "
-                              "(pip install segment-anything); or use SegmentationMaskSource / SaliencyMaskSource") from exc
+                              "(pip install segment-anything); "
+                              "or use SegmentationMaskSource / SaliencyMaskSource") from exc
         if model_type not in sam_model_registry:
             raise ValueError(f"model_type={model_type!r} not in {sorted(sam_model_registry)}")
         sam = sam_model_registry[model_type](checkpoint=str(path)).to(device)

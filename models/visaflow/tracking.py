@@ -49,7 +49,8 @@ class PointTracker:
             raise ValueError(f"bad tracker settings: stride={stride!r} win_size={win_size!r} "
                              f"max_level={max_level!r} max_points={max_points!r}")
         if fb_threshold <= 0 or not 0.0 <= reseed_fraction <= 1.0:
-            raise ValueError(f"fb_threshold={fb_threshold!r} must be > 0, reseed_fraction={reseed_fraction!r} in [0, 1]")
+            raise ValueError(f"fb_threshold={fb_threshold!r} must be > 0, "
+                             f"reseed_fraction={reseed_fraction!r} in [0, 1]")
         self.stride, self.fb_threshold, self.reseed_fraction = stride, fb_threshold, reseed_fraction
         self.lk = dict(winSize=(win_size, win_size), maxLevel=max_level,
                        criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))

@@ -13,7 +13,8 @@ consecutive chunks (0.2-0.5 rad), ``late`` stamps chunks 50-150 ms before they a
 already past). Metrics of each commanded stream, from finite differences at 1 kHz against the *unscaled*
 Franka limits: ``violations`` (1 ms samples over a velocity, acceleration or jerk limit, summed over the three),
 ``max_jerk`` (rad/s^3), ``tracking_rms`` (rad, against the newest chunk's linear interpolation, i.e. what the
-chunks asked for; ``naive`` executes exactly that, so its value is 0 by construction), ``tracking_rms_reference`` (rad, against the smooth motion the chunks were sampled from);
+chunks asked for; ``naive`` executes exactly that, so its value is 0 by construction),
+``tracking_rms_reference`` (rad, against the smooth motion the chunks were sampled from);
 for ``ruckig`` also the per-cycle compute time ``cycle_us_p50`` / ``cycle_us_p99`` of ``update``.
 """
 

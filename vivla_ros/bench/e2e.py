@@ -234,7 +234,8 @@ def measure_layout(layout: str, args, cfg, settings: dict, frames: list, image_s
         NodeSpec("sim", params={"task": cfg.task_name, "seed": 0, "real_time_factor": 1.0,
                                 "image_width": image_size, "image_height": image_size,
                                 "camera_rate": float(args.camera_rate),
-                                **({"joint_state_rate": float(args.joint_state_rate)} if args.joint_state_rate else {})}),
+                                **({"joint_state_rate": float(args.joint_state_rate)}
+                                   if args.joint_state_rate else {})}),
         NodeSpec("controller"),
         NodeSpec("ingest", params={"fps": settings["fps"], "height": settings["image_size"],
                                    "width": settings["image_size"], "preprocess": settings["preprocess"]}),
@@ -307,7 +308,8 @@ def run(args) -> dict:
             k: (per["process"][k] / per["container"][k]) if per["process"][k] and per["container"][k] else None
             for k in FIGURES}
     res.update({"duration_s": args.duration, "image_size": image_size, "camera_rate": args.camera_rate,
-                "policy_threads": args.policy_threads, "task": cfg.task_name, "demo": what, "checkpoint": str(cfg.checkpoint_dir)})
+                "policy_threads": args.policy_threads, "task": cfg.task_name, "demo": what,
+                "checkpoint": str(cfg.checkpoint_dir)})
     return res
 
 
@@ -317,7 +319,8 @@ def main(args) -> int:
         print(json.dumps(res, indent=2))
     else:
         for layout, r in res["layouts"].items():
-            print(f"{layout:9s}: e2e p50 {r['e2e_ms_p50']} ms, p95 {r['e2e_ms_p95']} ms, chunks {r['chunk_hz']:.2f} Hz, "
+            print(f"{layout:9s}: e2e p50 {r['e2e_ms_p50']} ms, p95 {r['e2e_ms_p95']} ms, "
+                  f"chunks {r['chunk_hz']:.2f} Hz, "
                   f"obs age p95 {r['obs_age_ms_p95']} ms")
         print(f"in-process inference p50 {res['inference_ms_p50']:.1f} ms (e2e/inference {res['e2e_over_inference']})")
     return 0

@@ -453,7 +453,6 @@ class Harness:
         return p is not None and p.poll() is None
 
     def set_param(self, node_name: str, name: str, value, timeout_s: float = 10.0) -> bool:
-        from rcl_interfaces.msg import Parameter as PMsg
         from rcl_interfaces.srv import SetParameters
         from rclpy.parameter import Parameter
 

@@ -419,8 +419,8 @@ def _types():
     from std_msgs.msg import Bool, Float64, String, UInt8MultiArray
     from trajectory_msgs.msg import JointTrajectory
 
-    return {"Image": Image, "CompressedImage": CompressedImage, "JointState": JointState, "Float64": Float64, "Bool": Bool,
-            "String": String, "UInt8MultiArray": UInt8MultiArray, "JointTrajectory": JointTrajectory,
+    return {"Image": Image, "CompressedImage": CompressedImage, "JointState": JointState, "Float64": Float64,
+            "Bool": Bool, "String": String, "UInt8MultiArray": UInt8MultiArray, "JointTrajectory": JointTrajectory,
             "PoseStamped": PoseStamped, "CameraInfo": CameraInfo}
 
 

@@ -1,7 +1,8 @@
 """``vivla bench perception --json``: the learned perception against sim ground truth, with an HSV baseline.
 
 Videos: the scripted expert of each embodiment (panda, ur5, allegro_hand) runs tasks of the suite (each template
-the expert supports in turn: touch1, touch2, touch3, push, and pick-and-place for the Franka, seen and unseen) on held-out
+the expert supports in turn: touch1, touch2, touch3, push, and pick-and-place for the Franka,
+seen and unseen) on held-out
 scene seeds (>= ``sim_bridge.tasks.EVAL_SEED_MIN``), recorded at 10 Hz from the agentview camera at 128 px, with
 camera and lighting jitter (``sim_bridge.experts.ViewJitter``). Per frame the sim gives the truth: object
 centres, the tool point, and which objects the robot touches. Perception sees the RGB (+ depth and calibration
@@ -190,7 +191,8 @@ def score(perception, vids: list[dict], tolerance: int = 3) -> dict:
                 track_votes.setdefault(t, {}).setdefault(g, 0)
                 track_votes[t][g] += 1
             if fr["tip_visible"] and ft.effector is not None:
-                tip_err.setdefault(emb, []).append(float(np.linalg.norm(ft.effector.uv * (cam.width - 1) - fr["tip_uv"])))
+                tip_err.setdefault(emb, []).append(
+                    float(np.linalg.norm(ft.effector.uv * (cam.width - 1) - fr["tip_uv"])))
             elif fr["tip_visible"]:
                 tip_err.setdefault(emb, []).append(float("inf"))
         identity = {t: max(votes, key=votes.get) for t, votes in track_votes.items()}
@@ -238,7 +240,8 @@ def fps(perception, frames: list[dict], n: int) -> float:
     return n / (time.perf_counter() - t0)
 
 
-def run_bench(checkpoint: str | None = None, episodes: int = 6, camera_jitter: float = 0.5, lighting_jitter: float = 0.5,
+def run_bench(checkpoint: str | None = None, episodes: int = 6, camera_jitter: float = 0.5,
+              lighting_jitter: float = 0.5,
               tolerance: int = 3, fps_frames: int = 100, seed: int = 0, baseline: bool = True,
               overlay: str | None = None) -> dict:
     import torch
@@ -261,11 +264,13 @@ def run_bench(checkpoint: str | None = None, episodes: int = 6, camera_jitter: f
            "fps_per_camera": round(fps(perc, all_frames, fps_frames), 1), **score(perc, vids, tolerance)}
     if baseline:
         hsv = HSVPerception(perc.size)
-        res["hsv_baseline"] = {"fps_per_camera": round(fps(hsv, all_frames, fps_frames), 1), **score(hsv, vids, tolerance)}
+        res["hsv_baseline"] = {"fps_per_camera": round(fps(hsv, all_frames, fps_frames), 1),
+                               **score(hsv, vids, tolerance)}
     res["goals"] = GOALS
     kr = res["keyframe_recall"]
     res["goals_met"] = {"fps_per_camera": res["fps_per_camera"] >= GOALS["fps_per_camera"],
-                        "object_position_err_cm_p50": res["object_position_err_cm_p50"] <= GOALS["object_position_err_cm_p50"],
+                        "object_position_err_cm_p50":
+                            res["object_position_err_cm_p50"] <= GOALS["object_position_err_cm_p50"],
                         "association_accuracy": res["association_accuracy"] >= GOALS["association_accuracy"],
                         "keyframe_recall": bool(kr) and all(v >= GOALS["keyframe_recall"] for v in kr.values())}
     res["wall_s"] = {"record": round(record_s, 1), "total": round(time.monotonic() - t0, 1)}

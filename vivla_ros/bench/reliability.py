@@ -526,7 +526,6 @@ def fault_checkpoints(work: Path, good: Path | None = None, in_process_only: boo
 def _policy_node_on_bad_checkpoint(h: Harness, bad: Path, timeout_s: float) -> dict:
     from vivla_ros.bringup import NodeSpec
 
-    w = h.watch
     v0 = h.limit_violations()
     good_spec = h.specs["policy"]
     if h.alive("policy"):
@@ -626,7 +625,8 @@ def run(args) -> dict:
     batches = args.batches or (1 if args.quick else 5)
     per_batch = args.per_batch or (15 if args.quick else 40)
     only = {s.strip() for s in (args.only or "").split(",") if s.strip()}
-    want = (lambda name: not only or name in only)
+    def want(name):
+        return not only or name in only
     faults: list[dict] = []
     hostile: dict = {}
     peak: dict[str, float] = {}
@@ -635,7 +635,6 @@ def run(args) -> dict:
     notes: list[str] = []
     arm_errors: list[dict] = []
     spoof: dict = {}
-    spoof_violations = 0
     work = Path(tempfile.mkdtemp(prefix="vivla_reliability_"))
     try:
         ckpt = make_tiny_policy_checkpoint(work / "policy_tiny")
@@ -667,7 +666,6 @@ def run(args) -> dict:
                 if want("spoofing"):
                     notes.append("command stream before the spoofing case: " + json.dumps(h.watch.monitor.summary()))
                     spoof = spoofed_arm_error(h)
-                    spoof_violations = spoof["command_limit_violations"]
                 cases = [("policy_killed_mid_chunk", lambda: fault_policy_killed(h)),
                          ("camera_stall", lambda: fault_camera_stall(h)),
                          ("chunks_late", lambda: fault_chunk_timing(h, "late")),
@@ -700,7 +698,8 @@ def run(args) -> dict:
                 violations += h.limit_violations()
                 sim_errors += h.recovered_errors
                 notes.append(f"command stream at the end (the spoofing case's violations included in these "
-                             f"counters, not in limit_violations): {json.dumps(h.watch.monitor.summary())}; resyncs seen "
+                             f"counters, not in limit_violations): {json.dumps(h.watch.monitor.summary())}; "
+                             "resyncs seen "
                              f"{h.watch.cmd_resyncs}; commands not refereed while the arm was in error "
                              f"{h.watch.cmds_during_arm_error}")
             finally:

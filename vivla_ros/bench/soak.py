@@ -154,7 +154,8 @@ def window_span(window_min: float, minutes: float) -> float:
     return window_min if minutes >= window_min + 1e-9 else minutes * 2 / 3
 
 
-def growth(samples: list[tuple[float, float]], window_min: float, minutes: float, edge_min: float = 3.0) -> float | None:
+def growth(samples: list[tuple[float, float]], window_min: float, minutes: float,
+           edge_min: float = 3.0) -> float | None:
     """RSS growth over the final ``window_min`` minutes (the last 2/3 of a shorter run): the median of the window's
     last ``edge_min`` minutes minus the median of its first ``edge_min`` (a node's RSS swings by ~10 MB with the
     phase of an episode, e.g. a demo being processed, so two single samples would measure the phase, not a trend)."""
@@ -337,7 +338,8 @@ def run(args) -> dict:
     return {
         "minutes": round((time.monotonic() - t_start) / 60.0, 2), "episodes": len(episodes),
         "successes": sum(bool(e.get("success")) for e in episodes),
-        "hostile_messages": hostile_sent, "hostile_unsendable": hostile_unsendable, "chunks_refereed": chunks, "controller_stats": ctl,
+        "hostile_messages": hostile_sent, "hostile_unsendable": hostile_unsendable, "chunks_refereed": chunks,
+        "controller_stats": ctl,
         "commands_observed": sum(st["observed"] for st in watch.stats.values()),
         "limit_violations": len(arm_errors) + watch.out_of_limits, "arm_errors": arm_errors,
         "commands_out_of_limits": watch.out_of_limits, "missed_cycles": missed,

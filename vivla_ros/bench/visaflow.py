@@ -101,7 +101,8 @@ def run_bench(frames: int = 48, videos: int = 2, size: int = 128, lat_config: st
     return {
         "device": "cpu", "threads": threads, "img_size": size, "frames_timed": n,
         "visaflow_fps": visaflow_fps, "vit_only_fps": vit_fps, "flow_overhead_ratio": vit_fps / visaflow_fps,
-        "visaflow_fps_from_p50": 1e3 / (_pct(pre_s, 50) + _pct(encd_s, 50)), "vit_only_fps_from_p50": 1e3 / _pct(base_s, 50),
+        "visaflow_fps_from_p50": 1e3 / (_pct(pre_s, 50) + _pct(encd_s, 50)),
+        "vit_only_fps_from_p50": 1e3 / _pct(base_s, 50),
         "preprocess_ms_p50": _pct(pre_s, 50), "preprocess_ms_p90": _pct(pre_s, 90),
         "encode_ms_p50": _pct(encd_s, 50), "vit_only_ms_p50": _pct(base_s, 50),
         "tracked_points_mean": float(np.mean(n_pts)),

@@ -68,7 +68,8 @@ def image_msg_to_array(msg: Any, *, max_width: int = MAX_IMAGE_SIDE, max_height:
     if step < row:
         raise ImageValidationError(f"step mismatch: step={step} < width*channels={width}*{channels}={row}")
     if step > row + 4096:
-        raise ImageValidationError(f"step mismatch: step={step} pads rows by more than 4096 bytes (width*channels={row})")
+        raise ImageValidationError(f"step mismatch: step={step} pads rows by more than 4096 bytes "
+                                   f"(width*channels={row})")
     data = _as_uint8(msg.data)
     if data.size != step * height:
         if data.size % height == 0 and data.size // height >= row:

@@ -50,7 +50,8 @@ class IKConfig:
             if not (v > 0 and math.isfinite(v)):
                 raise ValueError(f"IKConfig.{name} must be finite and > 0, got {v!r}")
         if self.max_iters < 1 or self.restarts < 0:
-            raise ValueError(f"IKConfig needs max_iters >= 1 and restarts >= 0, got {self.max_iters!r}, {self.restarts!r}")
+            raise ValueError("IKConfig needs max_iters >= 1 and restarts >= 0, "
+                             f"got {self.max_iters!r}, {self.restarts!r}")
         if not 0.0 <= self.null_gain < 1.0:
             raise ValueError(f"IKConfig.null_gain must lie in [0, 1), got {self.null_gain!r}")
 

@@ -64,7 +64,8 @@ class SafetyConfig:
             raise ValueError(f"limit_tolerance must lie in [0, 0.1) rad, got {self.limit_tolerance!r}")
         if len(self.workspace_min) != 3 or len(self.workspace_max) != 3 or any(
                 not (lo < hi) for lo, hi in zip(self.workspace_min, self.workspace_max)):
-            raise ValueError(f"workspace box must be 3 increasing pairs, got {self.workspace_min!r} .. {self.workspace_max!r}")
+            raise ValueError(f"workspace box must be 3 increasing pairs, got {self.workspace_min!r} .. "
+                             f"{self.workspace_max!r}")
         if not self.table_margin >= 0.0:
             raise ValueError(f"table_margin must be >= 0 m, got {self.table_margin!r}")
 
@@ -147,7 +148,8 @@ class ChunkValidator:
             i = int(np.argmax(np.diff(t) <= 0))
             return Validation(False, f"times not strictly increasing at point {i + 1} ({t[i]:.4f} -> {t[i + 1]:.4f} s)")
         if t[-1] > cfg.max_horizon_s:
-            return Validation(False, f"chunk ends {t[-1]:.2f} s after its stamp, beyond max_horizon_s={cfg.max_horizon_s}")
+            return Validation(False, f"chunk ends {t[-1]:.2f} s after its stamp, "
+                                     f"beyond max_horizon_s={cfg.max_horizon_s}")
         idx = [names.index(j) for j in C.ARM_JOINTS]
         q = P[:, idx]  # [n, 7]
         dq = None if vel is None else vel[:, idx]

@@ -86,7 +86,8 @@ class ExecutorConfig:
         if not 0.0 < self.estop_factor <= 1.0:
             raise ValueError(f"estop_factor must lie in (0, 1], got {self.estop_factor!r}")
         if not (self.watchdog_timeout_s >= 0.0 and math.isfinite(self.watchdog_timeout_s)):
-            raise ValueError(f"watchdog_timeout_s must be finite and >= 0 (0 disables), got {self.watchdog_timeout_s!r}")
+            raise ValueError("watchdog_timeout_s must be finite and >= 0 (0 disables), "
+                             f"got {self.watchdog_timeout_s!r}")
         if not 0.0 <= self.position_margin < 0.2:
             raise ValueError(f"position_margin must lie in [0, 0.2) rad, got {self.position_margin!r}")
         if not self.resync_tolerance > 0.0:
@@ -94,10 +95,12 @@ class ExecutorConfig:
         if not 0.0 <= self.resync_history_s <= 60.0:
             raise ValueError(f"resync_history_s must lie in [0, 60] s, got {self.resync_history_s!r}")
         if not 0.0 < self.gripper_speed <= 10 * C.GRIPPER_SPEED_MAX:
-            raise ValueError(f"gripper_speed must lie in (0, {10 * C.GRIPPER_SPEED_MAX}] m/s, got {self.gripper_speed!r}")
+            raise ValueError(f"gripper_speed must lie in (0, {10 * C.GRIPPER_SPEED_MAX}] m/s, "
+                             f"got {self.gripper_speed!r}")
         if not 0.0 < self.cycle_s <= 0.1:
             raise ValueError(f"cycle_s must lie in (0, 0.1] s, got {self.cycle_s!r}")
-        if len(self.q_min) != NDOF or len(self.q_max) != NDOF or any(lo >= hi for lo, hi in zip(self.q_min, self.q_max)):
+        if (len(self.q_min) != NDOF or len(self.q_max) != NDOF
+                or any(lo >= hi for lo, hi in zip(self.q_min, self.q_max))):
             raise ValueError(f"q_min/q_max must be {NDOF} increasing pairs, got {self.q_min!r} / {self.q_max!r}")
 
 

@@ -17,14 +17,14 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 import time
 from pathlib import Path
 
 #: segmenter arguments of each recipe: a step budget (900 steps, the shipped run did 901 in its 345 s budget) so
 #: a rerun is deterministic; the smoke one: tiny renders, a few steps
-SEGMENTER_ARGS = {"shipped": ["--steps", "900", "--time-budget", "3600"], "smoke": ["--preset", "smoke", "--images", "24", "--val-images", "6",
-                                            "--episodes", "1"]}
+SEGMENTER_ARGS = {"shipped": ["--steps", "900", "--time-budget", "3600"],
+                  "smoke": ["--preset", "smoke", "--images", "24", "--val-images", "6",
+                            "--episodes", "1"]}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -5,7 +5,8 @@
 
 Datagen (``vivla_ros.learning.token_data``) writes resumable shards under ``--data`` (a finished shard is kept, so
 an interrupted run picks up where it stopped): expert shards, then a warm-up policy trained on them, then DAgger
-shards in which the warm-up policy acts and the expert labels the states it reaches; training (``vivla_ros.learning.token_train``) runs a fixed step
+shards in which the warm-up policy acts and the expert labels the states it reaches;
+training (``vivla_ros.learning.token_train``) runs a fixed step
 budget, so a rerun with the same seed gives the same checkpoint. The checkpoint holds the config, the recipe, the
 command, the git revision, the data manifest and the offline validation figures (offline only: closed-loop
 ``vivla eval`` is what counts).

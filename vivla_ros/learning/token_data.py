@@ -455,8 +455,8 @@ def generate(out: Path, shards: int, seeds_per_shard: int, seed: int = 0, worker
         tqdm = None
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    jobs = [(i, seeds_per_shard, 1000 + 1_000_000 * int(seed) + (500_000_000 if policy else 0), str(out), noise, segmenter,
-             policy, templates) for i in range(first_shard, first_shard + shards)]
+    jobs = [(i, seeds_per_shard, 1000 + 1_000_000 * int(seed) + (500_000_000 if policy else 0), str(out), noise,
+             segmenter, policy, templates) for i in range(first_shard, first_shard + shards)]
     stats = []
     ctx = mp.get_context("spawn")
     with ctx.Pool(max(1, workers)) as pool:
@@ -470,7 +470,8 @@ def generate(out: Path, shards: int, seeds_per_shard: int, seed: int = 0, worker
                 bar.set_postfix_str(f"{sum(s.get('episodes', 0) for s in stats)} episodes")
         if bar is not None:
             bar.close()
-    (out / ("manifest.json" if policy is None else f"manifest_dagger_{first_shard}.json")).write_text(json.dumps({"version": DATA_VERSION, "shards": shards,
+    (out / ("manifest.json" if policy is None else f"manifest_dagger_{first_shard}.json")).write_text(json.dumps(
+                                                  {"version": DATA_VERSION, "shards": shards,
                                                    "seeds_per_shard": seeds_per_shard, "seed": seed,
                                                    "noise": noise, "segmenter": str(segmenter or "shipped"),
                                                    "templates": list(templates) if templates else None,

@@ -196,7 +196,8 @@ class ControllerNode(LifecycleNode):
             self._last_rejection = f"configure failed: {exc}"
             return TransitionCallbackReturn.FAILURE
         self._lifecycle = "inactive"
-        self.get_logger().info(f"configured: safety_factor={ex_cfg.safety_factor}, watchdog={ex_cfg.watchdog_timeout_s}s, "
+        self.get_logger().info(f"configured: safety_factor={ex_cfg.safety_factor}, "
+                               f"watchdog={ex_cfg.watchdog_timeout_s}s, "
                                f"out_of_limits={self._safety_cfg.out_of_limits}")
         return TransitionCallbackReturn.SUCCESS
 
@@ -614,7 +615,8 @@ def overrides_from_args(args) -> list:
 
 
 def main(args=None) -> int:
-    """``vivla node controller [--no-autostart] [--safety-factor F ...] [--ros-args ...]``; with no ``args`` (ros2 run) it reads sys.argv."""
+    """``vivla node controller [--no-autostart] [--safety-factor F ...] [--ros-args ...]``;
+    with no ``args`` (ros2 run) it reads sys.argv."""
     import argparse
     import sys
 

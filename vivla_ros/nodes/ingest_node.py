@@ -28,7 +28,8 @@ Demo life cycle
   With ``encoder`` = ``tokens`` (the default) the resampled frames also go through the learned perception
   (``vivla_ros.core.flow_stage``): a video in which no effector or no object is found is refused with the
   reason; otherwise its SemanticFlow and an overlay image are published (latched) with the processed demo.
-  (With frames and control from two hosts, their clocks should agree to better than a frame period.) The demo is then validated, resampled to ``fps``, resized,
+  (With frames and control from two hosts, their clocks should agree to better than a frame period.)
+  The demo is then validated, resampled to ``fps``, resized,
   preprocessed (ViSA-Flow) on a worker thread and published on ``/demo/processed``.
 - ``clear`` discards the demo in progress and publishes an empty array (frame size 0) on
   ``/demo/processed``: latched consumers then know there is no demo (see

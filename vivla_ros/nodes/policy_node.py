@@ -93,7 +93,8 @@ class PolicyNode(Node):
     #: half a core here re-building its wait set for the 250 Hz joint states (py-spy, ``vivla bench e2e``)
     EXECUTOR_THREADS = 1
 
-    def __init__(self, *, context=None, parameter_overrides=None, node_name: str = C.NODE_POLICY, policy=None, **kwargs):
+    def __init__(self, *, context=None, parameter_overrides=None, node_name: str = C.NODE_POLICY, policy=None,
+                 **kwargs):
         super().__init__(node_name, context=context, parameter_overrides=parameter_overrides or [], **kwargs)
         self._log_gate = LogGate()  # repeated log lines: see vivla_ros.throttle
         # input callbacks must not wait for the inference thread's GIL slices (CPython's default is 5 ms)
@@ -136,7 +137,8 @@ class PolicyNode(Node):
 
         # inputs: cameras and joints best-effort (matches reliable and best-effort publishers); demo and
         # instruction latched so a late-joining policy node still gets them
-        self.create_subscription(Image, C.TOPIC_AGENTVIEW_IMAGE, lambda m: self._on_image("agentview", m), qos_profile_sensor_data)
+        self.create_subscription(Image, C.TOPIC_AGENTVIEW_IMAGE, lambda m: self._on_image("agentview", m),
+                                 qos_profile_sensor_data)
         if "wrist" in self._cameras:
             self.create_subscription(Image, C.TOPIC_WRIST_IMAGE, lambda m: self._on_image("wrist", m),
                                      qos_profile_sensor_data)
@@ -526,7 +528,8 @@ class PolicyNode(Node):
         st.values = [KeyValue(key=k, value=f"{v:.3f}") for k, v in (
             ("inference_ms_p50", float(np.percentile(lat, 50))), ("inference_ms_p95", float(np.percentile(lat, 95))),
             ("obs_age_ms_p95", float(np.percentile(age, 95))),
-            ("obs_age_at_start_ms_p95", float(np.percentile(start_age, 95))), ("chunk_hz", self._scheduler.chunk_rate_hz()),
+            ("obs_age_at_start_ms_p95", float(np.percentile(start_age, 95))),
+            ("chunk_hz", self._scheduler.chunk_rate_hz()),
             ("chunks_published", float(self._scheduler.published)), ("input_errors", float(self._errors)),
             ("perception_ms", float(getattr(self, "_perception_ms", 0.0))),
             ("perceived_frames", float(self._perceiver.n_frames if self._perceiver is not None else 0)))]
@@ -553,7 +556,8 @@ def add_arguments(parser) -> None:
 
 
 def main(args=None) -> int:
-    """``vivla node policy [--checkpoint DIR ...] [--ros-args ...]``; with no ``args`` (``ros2 run vivla policy``) it reads sys.argv."""
+    """``vivla node policy [--checkpoint DIR ...] [--ros-args ...]``;
+    with no ``args`` (``ros2 run vivla policy``) it reads sys.argv."""
     import sys
 
     from vivla_ros.spin import run_node
