@@ -65,6 +65,7 @@ from sim_bridge.sim import FrankaSim, SimConfig
 from sim_bridge.tasks import DEFAULT_TASK, TASKS
 from vivla_ros import constants as C
 from vivla_ros.throttle import LogGate
+from vivla_ros.heap import release_free_heap
 from vivla_ros.params import Param, ParamTable
 from vivla_ros.qos import COMMAND_QOS, LATCHED_QOS  # noqa: F401 - LATCHED_QOS is imported from here too
 from vivla_ros.spin import run_node
@@ -365,6 +366,9 @@ class SimNode(Node):
                 self._gripper = None
                 self._next = {k: self.sim.time for k in self._next}
                 self._publish_camera_pose()
+                # the old scene's model, data and renders are garbage now: give their pages back (a soak saw the
+                # sim's RSS step up by 12.5 MB once, from a peak glibc kept)
+                release_free_heap()
                 msg = f"reset to task={task} seed={seed}"
             else:
                 was = self.sim.error

@@ -98,7 +98,7 @@ from vivla_ros.core.demo_processing import (DemoAssembler, DemoConfig, DemoRefus
                                             Preprocessor, RawDemo, check_demo_path, load_demo_file,
                                             make_preprocessor, process_demo, resample_demo, resize_frame)
 from vivla_ros.core.flow_stage import flow_overlay
-from vivla_ros.core.heap import release_free_heap
+from vivla_ros.heap import release_free_heap
 
 CONTROL_COMMANDS = ("start", "end", "clear")
 

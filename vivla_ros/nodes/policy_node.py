@@ -42,6 +42,7 @@ from vivla_ros.conversions import (ImageValidationError, image_msg_to_array, mar
                                    multiarray_to_processed_demo, ns_to_stamp)
 from vivla_ros.core.chunking import ChunkingConfig, ChunkScheduler, ObservationCache
 from vivla_ros.core.scene_perception import marker_specs
+from vivla_ros.heap import release_free_heap
 from vivla_ros.params import Param, ParamTable
 from vivla_ros.qos import LATCHED_QOS
 
@@ -326,6 +327,7 @@ class PolicyNode(Node):
         """A new demo: the policy forgets the last one's scene memory; with require_confirm, chunks wait for go."""
         if self._tokens:
             self._policy.reset_episode()
+        release_free_heap()  # the last episode's tensors and arrays are garbage now: give their pages back
         self._confirmed = not self._require_confirm
         self._plan_text = ""
         self._scheduler.reset()
