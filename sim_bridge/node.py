@@ -68,7 +68,7 @@ from vivla_ros.throttle import LogGate
 from vivla_ros.heap import release_free_heap
 from vivla_ros.params import Param, ParamTable
 from vivla_ros.qos import COMMAND_QOS, LATCHED_QOS  # noqa: F401 - LATCHED_QOS is imported from here too
-from vivla_ros.spin import run_node
+from vivla_ros.spin import node_main
 
 #: s of commands (at 1 kHz) that may wait before the sim catches up on its stream (no sleep, holds and frames
 #: skipped)
@@ -696,24 +696,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "--params-file config/vivla_sim.yaml")
 
 
-def overrides_from_args(args: argparse.Namespace) -> list[Parameter]:
-    return SIM_PARAMS.overrides(args)
-
-
 def main(args: argparse.Namespace | None = None) -> int:
     """``vivla node sim [options] [--ros-args ...]``; with no ``args`` (``ros2 run vivla sim``) it reads sys.argv."""
-    if args is None:
-        argv = sys.argv[1:]
-        if "--ros-args" in argv:
-            i = argv.index("--ros-args")
-            cli, ros = argv[:i], argv[i + 1:]
-        else:
-            cli, ros = argv, []
-        parser = argparse.ArgumentParser(prog="sim", description="MuJoCo simulated Franka node")
-        add_arguments(parser)
-        args = parser.parse_args(cli)
-        args.ros_args = ros
-    return run_node(SimNode, list(args.ros_args or []), overrides_from_args(args))
+    return node_main(SimNode, SIM_PARAMS, add_arguments, args, "sim", "MuJoCo simulated Franka node")
 
 
 if __name__ == "__main__":

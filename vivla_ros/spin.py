@@ -28,6 +28,25 @@ def run_node(node_cls, ros_args: list[str] | None = None, parameter_overrides=No
     return run_nodes([(node_cls, dict(node_kwargs, parameter_overrides=list(parameter_overrides or [])))], ros_args)
 
 
+def node_main(node_cls, table, add_arguments, args=None, prog: str = "", description: str = "") -> int:
+    """The ``main`` of a node module: ``vivla node <kind>`` hands ``args`` (its flags parsed, what followed
+    ``--ros-args`` in ``args.ros_args``); ``python -m`` / ``ros2 run`` give none, and ``sys.argv`` is parsed here the
+    same way. The flags the user gave become parameter overrides (``table``: the node's ``ParamTable``)."""
+    import argparse
+
+    if args is None:
+        argv = sys.argv[1:]
+        i = argv.index("--ros-args") if "--ros-args" in argv else len(argv)
+        parser = argparse.ArgumentParser(prog=prog, description=description)
+        add_arguments(parser)
+        args = parser.parse_args(argv[:i])
+        args.ros_args = argv[i + 1:]
+    ros = list(getattr(args, "ros_args", None) or [])
+    if ros[:1] == ["--ros-args"]:
+        ros = ros[1:]
+    return run_node(node_cls, ros, table.overrides(args))
+
+
 def freeze_heap() -> None:
     """Collect once, then move every object alive to the collector's permanent generation (``gc.freeze``).
 

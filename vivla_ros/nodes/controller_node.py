@@ -56,10 +56,9 @@ INPUT_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPo
 STATUS_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST, depth=10)
 #: most cycles computed back to back to catch up after a stall; beyond, the stream skips ahead (each command is
 #: one Ruckig step from the previous one, so skipping cycles never makes the commanded positions jump, but it
-#: leaves a gap in the stream's 1 kHz stamps). 100 closed most of those gaps in ``vivla bench e2e`` (about 250
-#: missing cycles of ~35,000 a run -> 31 and 5), but two of three fresh-clone CI runs then failed the reliability
-#: watch (velocity steps without a position jump, in test_hostile_inputs and test_faults): back at 10 until that
-#: is understood.
+#: leaves a gap in the stream's 1 kHz stamps). 100 (was 10) closed those gaps in ``vivla bench e2e``: about 250
+#: missing cycles of ~35,000 a run with 10, 0-31 with 100. (The CI failures once blamed on it were the reliability
+#: watch's: see ``vivla_ros.bench.harness.JS_HISTORY``.)
 MAX_CATCHUP = 100
 
 
@@ -610,29 +609,13 @@ def add_arguments(parser) -> None:
     CONTROLLER_PARAMS.add_arguments(parser)
 
 
-def overrides_from_args(args) -> list:
-    return CONTROLLER_PARAMS.overrides(args)
-
-
 def main(args=None) -> int:
-    """``vivla node controller [--no-autostart] [--safety-factor F ...] [--ros-args ...]``;
-    with no ``args`` (ros2 run) it reads sys.argv."""
-    import argparse
-    import sys
+    """``vivla node controller [--no-autostart] [--safety-factor F ...] [--ros-args ...]``; with no ``args``
+    (ros2 run) it reads sys.argv."""
+    from vivla_ros.spin import node_main
 
-    from vivla_ros.spin import run_node
-
-    if args is None:
-        argv = sys.argv[1:]
-        i = argv.index("--ros-args") if "--ros-args" in argv else len(argv)
-        parser = argparse.ArgumentParser(prog="controller", description="Ruckig-smoothed 1 kHz Franka controller")
-        add_arguments(parser)
-        args = parser.parse_args(argv[:i])
-        args.ros_args = argv[i:]
-    ros_args = list(getattr(args, "ros_args", None) or [])
-    if ros_args[:1] == ["--ros-args"]:
-        ros_args = ros_args[1:]
-    return run_node(ControllerNode, ros_args, overrides_from_args(args))
+    return node_main(ControllerNode, CONTROLLER_PARAMS, add_arguments, args, "controller",
+                     "Ruckig-smoothed 1 kHz Franka controller")
 
 
 if __name__ == "__main__":

@@ -670,21 +670,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def main(args=None) -> int:
     """``vivla node ingest`` (``args`` from argparse) or ``ros2 run`` / ``python -m`` (``args`` None: sys.argv)."""
-    import sys
+    from vivla_ros.spin import node_main
 
-    from vivla_ros.spin import run_node
-
-    if args is None:
-        argv = sys.argv[1:]
-        i = argv.index("--ros-args") if "--ros-args" in argv else len(argv)
-        parser = argparse.ArgumentParser(prog="ingest", description="demo-video ingestion node")
-        add_arguments(parser)
-        args = parser.parse_args(argv[:i])
-        args.ros_args = argv[i + 1:]
-    ros = list(getattr(args, "ros_args", None) or [])
-    if ros[:1] == ["--ros-args"]:
-        ros = ros[1:]
-    return run_node(IngestNode, ros, parameter_overrides=INGEST_PARAMS.overrides(args))
+    return node_main(IngestNode, INGEST_PARAMS, add_arguments, args, "ingest", "demo-video ingestion node")
 
 
 if __name__ == "__main__":

@@ -560,23 +560,9 @@ def add_arguments(parser) -> None:
 def main(args=None) -> int:
     """``vivla node policy [--checkpoint DIR ...] [--ros-args ...]``;
     with no ``args`` (``ros2 run vivla policy``) it reads sys.argv."""
-    import sys
+    from vivla_ros.spin import node_main
 
-    from vivla_ros.spin import run_node
-
-    if args is None:
-        import argparse
-
-        argv = sys.argv[1:]
-        i = argv.index("--ros-args") if "--ros-args" in argv else len(argv)
-        parser = argparse.ArgumentParser(prog="policy", description="ViVLA policy inference node")
-        add_arguments(parser)
-        args = parser.parse_args(argv[:i])
-        args.ros_args = argv[i + 1:]
-    ros = list(getattr(args, "ros_args", None) or [])
-    if ros[:1] == ["--ros-args"]:
-        ros = ros[1:]
-    return run_node(PolicyNode, ros, POLICY_PARAMS.overrides(args))
+    return node_main(PolicyNode, POLICY_PARAMS, add_arguments, args, "policy", "ViVLA policy inference node")
 
 
 if __name__ == "__main__":
