@@ -105,7 +105,8 @@ def test_the_cycle_finder_finds_a_cycle():
 # ------------------------------------------------------------------------------------------ layers
 #: the layers, lowest first (issue "A house a newcomer can live in"): a module may import its own layer and those
 #: below, never one above. ``sim_bridge`` and ``models`` are siblings: neither imports the other.
-LEAF = ("vivla_ros", "vivla_ros.constants", "vivla_ros.heap", "vivla_ros.params", "vivla_ros.qos", "vivla_ros.throttle", "vivla_ros.spin")
+LEAF = ("vivla_ros", "vivla_ros.constants", "vivla_ros.heap", "vivla_ros.params", "vivla_ros.qos", "vivla_ros.throttle",
+        "vivla_ros.spin")
 #: ROS message helpers the nodes share, beside the ROS-free cores
 NODE_SUPPORT = ("vivla_ros.conversions", "vivla_ros.taken")
 LAYER_NAMES = ("leaf", "sim_bridge / models", "core", "learning", "nodes", "cli")
