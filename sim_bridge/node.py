@@ -226,8 +226,6 @@ class SimNode(Node):
         if p["task"] not in TASKS:
             raise ValueError(f"parameter task={p['task']!r} is not a task of the suite ({len(TASKS)} tasks, e.g. "
                              f"{list(TASKS)[:4]}; `vivla tasks` lists them)")
-        if p["embodiment"] not in EMBODIMENTS:
-            raise ValueError(f"parameter embodiment={p['embodiment']!r} not one of {EMBODIMENTS}")
 
     def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
         new = dict(self._params)

@@ -131,13 +131,6 @@ class ParamTable:
     def __contains__(self, name: str) -> bool:
         return name in self._params
 
-    @property
-    def names(self) -> tuple[str, ...]:
-        return tuple(self._params)
-
-    def defaults(self) -> dict[str, Any]:
-        return {p.name: p.default for p in self}
-
     def check(self, name: str, value: Any) -> str | None:
         """Why ``name=value`` is refused (None: accepted), for an on-set-parameters callback."""
         p = self._params.get(name)

@@ -263,27 +263,23 @@ def run(args) -> dict:
             raise RuntimeError("the ingest node's /demo/video subscription did not appear within 30 s")
         next_sample = time.monotonic()
 
+        def record(into: dict[str, list]) -> None:
+            t_min = (time.monotonic() - t_start) / 60.0
+            for n in NODES:
+                mb = _rss_mb(stack.processes[n].pid)
+                if mb is not None:
+                    into[n].append((round(t_min, 3), round(mb, 2)))
+
         def sample() -> None:
             nonlocal next_sample
             if time.monotonic() < next_sample:
                 return
             next_sample += args.sample_s
-            t_min = (time.monotonic() - t_start) / 60.0
-            for n in NODES:
-                mb = _rss_mb(stack.processes[n].pid)
-                if mb is not None:
-                    rss[n].append((round(t_min, 3), round(mb, 2)))
-
-        def sample_at_start() -> None:  # the same phase every time: the last demo long processed, none yet sent
-            t_min = (time.monotonic() - t_start) / 60.0
-            for n in NODES:
-                mb = _rss_mb(stack.processes[n].pid)
-                if mb is not None:
-                    rss_start[n].append((round(t_min, 3), round(mb, 2)))
+            record(rss)
 
         k = 0
         while time.monotonic() < deadline:
-            sample_at_start()
+            record(rss_start)  # the same phase every time: the last demo long processed, none yet sent
             task, s = layouts[k % len(layouts)]
             mode = "hostile" if k % 2 else "clean"
             k += 1

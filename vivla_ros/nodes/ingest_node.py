@@ -187,11 +187,6 @@ class IngestNode(Node):
         self._lock = threading.RLock()
         self._status_lock = threading.Lock()
         self._status_buckets = {e: TokenBucket(rate_hz=20.0, burst=20.0) for e in ("frame_refused", "control_refused")}
-        if self._p("video_reliability") not in ("reliable", "best_effort"):
-            raise ValueError(f"video_reliability={self._p('video_reliability')!r} must be 'reliable' or 'best_effort'")
-        for name in ("video_depth", "queue_size", "queue_max_bytes", "max_compressed_bytes"):
-            if self._p(name) <= 0:
-                raise ValueError(f"{name}={self._p(name)!r} must be > 0")
         self._config = self._build_config({})  # raises ValueError on bad overrides: refuse to start
         self._limits = self._build_limits({})
         self._preprocessor = preprocessor if preprocessor is not None else make_preprocessor(self._p("preprocess"))
@@ -274,8 +269,6 @@ class IngestNode(Node):
             for name in ("end_gap_s", "end_settle_s", "load_timeout_s", "file_fps"):
                 if name in changes and not (isinstance(changes[name], float) and 0.0 <= changes[name] < 1e6):
                     raise ValueError(f"{name}={changes[name]!r} must be a number in [0, 1e6)")
-            if "max_compressed_bytes" in changes and not changes["max_compressed_bytes"] > 0:
-                raise ValueError(f"max_compressed_bytes={changes['max_compressed_bytes']!r} must be > 0")
             config = self._build_config(changes)
             limits = self._build_limits(changes)
             if changes.get("demo_file"):
