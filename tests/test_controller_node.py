@@ -172,7 +172,8 @@ def assert_every_cycle_accounted_for(T: np.ndarray, ctrl) -> None:
     gaps = np.round(steps).astype(int)
     assert np.allclose(steps, gaps, rtol=0, atol=1e-6) and np.all(gaps >= 1), "stamps are not on the 1 ms grid"
     missing = int(np.sum(gaps - 1))
-    assert missing <= ctrl._loop["skipped"], f"{missing} commands missing, only {ctrl._loop['skipped']} skipped"
+    skipped = ctrl._stream_stats.skipped
+    assert missing <= skipped, f"{missing} commands missing, only {skipped} skipped"
 
 
 def make_controller(ros_context, **params):

@@ -26,6 +26,7 @@ command after a minute with sim + controller on one MultiThreadedExecutor on a l
 from __future__ import annotations
 
 import collections
+import dataclasses
 import json
 import math
 import sys
@@ -47,6 +48,7 @@ from vivla_ros.taken import ClockTaker
 from vivla_ros.throttle import LogGate
 from vivla_ros.core.kinematics import PandaKinematics
 from vivla_ros.core.safety import ChunkValidator, SafetyConfig, WorkspaceGuard, workspace_violation
+from vivla_ros.core.stream_clock import StreamClock, StreamClockConfig, StreamStats
 from vivla_ros.core.smoothing import ChunkExecutor, ExecutorConfig, State, measured_state_problem
 from vivla_ros.params import Param, ParamTable
 from vivla_ros.qos import COMMAND_QOS, LATCHED_QOS
@@ -134,8 +136,7 @@ class ControllerNode(LifecycleNode):
         self._chunk_ages: collections.deque = collections.deque(maxlen=32)
         self._last_rejection = ""
         self._arm_error = ""
-        self._loop = {"cycles": 0, "bursts": 0, "reanchors": 0, "rate_hz": 0.0, "max_burst": 0, "ahead_ms": 0.0,
-                      "skipped": 0, "last_reanchor": ""}
+        self._stream_stats = StreamStats()  # the 1 kHz stream's counts, over all activations (status "loop")
         self._autostarting = False
         self._in_group = ReentrantCallbackGroup()
         self._slow_group = MutuallyExclusiveCallbackGroup()  # IK and validation off the joint-state path
@@ -276,81 +277,46 @@ class ControllerNode(LifecycleNode):
             taker.restore()
 
     def _control_loop(self) -> None:
-        """One command per millisecond of the node clock; late cycles are caught up back to back.
-
-        Wall clock: command ``t`` is sent once the clock reaches ``t``. Sim time (``use_sim_time``): up to
-        ``sim_lead_time`` ahead of /clock, so a sim that steps per command (lockstep) always has a few queued and
-        a sim that runs on its own never gets more than it consumes. Up to MAX_CATCHUP late cycles are sent
-        back to back; after a longer stall the stream skips ahead (positions stay continuous).
-        """
-        # the stream clock is integer ns: a float of seconds since 1970 holds the 1 ms grid only to ~240 ns, so
-        # its stamps would step by 999,936 ns
-        dt = C.CONTROL_PERIOD_S
-        dt_ns = int(round(dt * 1e9))
-        sim_time = bool(self.get_parameter("use_sim_time").value)
-        lead_ns = int(round(float(self.get_parameter("sim_lead_time").value) * 1e9)) if sim_time else 0
-        stall_restart = float(self.get_parameter("stall_restart_time").value)
-        state_timeout = float(self.get_parameter("state_timeout").value)
+        """One command per millisecond of the node clock (``vivla_ros.core.stream_clock`` says which are due)."""
+        gp = lambda n: self.get_parameter(n).value  # noqa: E731
+        sim_time = bool(gp("use_sim_time"))
+        clock = StreamClock(StreamClockConfig(
+            dt_ns=int(round(C.CONTROL_PERIOD_S * 1e9)), sim_time=sim_time,
+            lead_ns=int(round(float(gp("sim_lead_time")) * 1e9)) if sim_time else 0,
+            stall_restart_s=float(gp("stall_restart_time")), state_timeout_s=float(gp("state_timeout")),
+            max_catchup=MAX_CATCHUP), self._now_ns(), stats=self._stream_stats)
         msg = JointState()
         msg.name = list(C.ARM_JOINTS)
         grip = Float64()
         last_grip = math.nan
-        t_next = self._now_ns()
-        back_since = None
-        rate_t0, rate_n = time.monotonic(), 0
         try:
-            clock = self._clock_taker
+            taker = self._clock_taker
             while not self._stop.is_set():
-                if clock is not None:
-                    clock.update()
+                if taker is not None:
+                    taker.update()
                 now = self._now_ns()
-                horizon = now + lead_ns
-                if horizon < t_next - lead_ns - 500_000_000:  # clock jumped back: a sim reset if it stays back
-                    back_since = time.monotonic() if back_since is None else back_since
-                    if time.monotonic() - back_since > 0.2:
-                        self._reanchor(f"clock jumped back from {t_next * 1e-9:.3f} s to {now * 1e-9:.3f} s")
-                        t_next = now
-                        # a clock that went back is a restarted robot (a sim reset): it now stands where its
-                        # reset put it and takes the next command as the start of a motion, so the stream
-                        # pauses until a joint state says where that is and restarts at rest from there
-                        self._state_lost = True
-                    else:  # a one-off glitch of the clock: wait for it
-                        time.sleep(2e-4)
-                        continue
-                back_since = None
-                if horizon < t_next:
-                    time.sleep(min(t_next - horizon, dt_ns) * 1e-9 if not sim_time else 2e-4)
-                    continue
-                if t_next < horizon - dt_ns * MAX_CATCHUP:  # stalled (or the clock leapt): skip ahead
-                    behind = (horizon - t_next) * 1e-9
-                    skipped = (horizon - t_next) // dt_ns - MAX_CATCHUP
-                    self._loop["skipped"] += skipped
-                    t_next += skipped * dt_ns
-                    if stall_restart > 0 and behind >= stall_restart:
-                        why = f"command stream stalled for {1e3 * behind:.0f} ms; restarting the motion from rest"
-                        self._reanchor(why)
-                        with self._lock:
-                            if self._executor_core is not None:
-                                self._executor_core.restart_from_rest(why, self._q_meas)
-                    elif skipped > 50:
-                        self._reanchor(f"command stream stalled for {1e3 * behind:.0f} ms; resuming where it left off")
-                now_s = now * 1e-9
-                if state_timeout > 0 and (self._state_lost or now_s - self._t_meas > state_timeout):
-                    # no measured state: never stream to a robot that may have restarted elsewhere (it would take
-                    # the stale command as a jump); the next joint state restarts the stream at rest from there
-                    if not self._state_lost:
-                        self._state_lost = True
-                        self.get_logger().error(f"no joint state for {now_s - self._t_meas:.2f} s: command stream "
-                                                "paused until the arm state is back")
-                    t_next = horizon
-                    time.sleep(dt)
+                step = clock.plan(now, self._t_meas, self._state_lost)
+                for why in step.reanchored:
+                    if self._log_gate.due("reanchor", 1.0):
+                        self.get_logger().warn(f"1 kHz stream re-anchored: {why}")
+                if step.restart_from_rest:
+                    with self._lock:
+                        if self._executor_core is not None:
+                            self._executor_core.restart_from_rest(step.restart_from_rest, self._q_meas)
+                if step.lose_state:
+                    self._state_lost = True
+                if step.error:
+                    self.get_logger().error(step.error)
+                if step.sleep_s > 0:
+                    time.sleep(step.sleep_s)
                     continue
                 n = 0
-                while t_next <= horizon and not self._stop.is_set():
+                while clock.due() and not self._stop.is_set():
                     with self._lock:
                         core = self._executor_core
                         if core is None or not core.initialised:
                             break
+                        t_next = clock.take()
                         q, dq = core.update(t_next * 1e-9)
                         width = core.gripper_width
                     msg.header.stamp.sec, msg.header.stamp.nanosec = t_next // 1_000_000_000, t_next % 1_000_000_000
@@ -358,30 +324,14 @@ class ControllerNode(LifecycleNode):
                     msg.velocity = dq.tolist()
                     self._cmd_pub.publish(msg)
                     n += 1
-                    self._loop["cycles"] += 1
-                    if abs(width - last_grip) > 1e-6 or self._loop["cycles"] % 100 == 0:
+                    if abs(width - last_grip) > 1e-6 or clock.stats.cycles % 100 == 0:
                         grip.data = float(width)
                         self._grip_pub.publish(grip)
                         last_grip = width
-                    t_next += dt_ns
-                if n > 1:
-                    self._loop["bursts"] += 1
-                    self._loop["max_burst"] = max(self._loop["max_burst"], n)
-                rate_n += n
-                self._loop["ahead_ms"] = 1e-6 * (t_next - now)
-                el = time.monotonic() - rate_t0
-                if el >= 1.0:
-                    self._loop["rate_hz"] = rate_n / el
-                    rate_t0, rate_n = time.monotonic(), 0
+                clock.end_pass(n, now)
         except Exception as exc:  # context shut down under us, or a bug: never leave silently
             if self.context.ok():
                 self.get_logger().error(f"1 kHz loop stopped: {exc!r}")
-
-    def _reanchor(self, why: str) -> None:
-        self._loop["reanchors"] += 1
-        self._loop["last_reanchor"] = why
-        if self._log_gate.due("reanchor", 1.0):
-            self.get_logger().warn(f"1 kHz stream re-anchored: {why}")
 
     # ------------------------------------------------------------ inputs
 
@@ -560,7 +510,7 @@ class ControllerNode(LifecycleNode):
         core = self._executor_core
         base = {"lifecycle": self._lifecycle, "state": State.UNINITIALISED, "estop": self._estop_requested,
                 "active_chunk": None, "last_rejection": self._last_rejection, "last_reason": "",
-                "arm_error": self._arm_error, "loop": dict(self._loop), "stats": {}}
+                "arm_error": self._arm_error, "loop": dataclasses.asdict(self._stream_stats), "stats": {}}
         if core is not None:
             with self._lock:
                 s = core.status()
