@@ -19,7 +19,7 @@ Topics (names from ``vivla_ros.constants``)
 ``/demo/load``              srv std_srvs/Trigger             load the file named by parameter demo_file
 ==========================  =============================  ==========================================
 
-Demo life cycle
+Demo life cycle (``vivla_ros.core.ingest_session``, unit-tested without DDS)
 - ``start`` begins a demo (discarding one in progress); without ``start`` the first frame begins one
   (unless ``require_start``). ``end`` ends it; a gap of ``end_gap_s`` without frames ends it too.
   DDS does not order messages across topics, so frames and control are ordered by their publication
@@ -93,14 +93,13 @@ from vivla_ros.conversions import (ImageValidationError, compressed_msg_to_array
                                    array_to_image_msg, image_msg_to_array, processed_demo_to_multiarray,
                                    stamp_to_ns)
 from vivla_ros.core.ingest_queue import EventQueue, TokenBucket
+from vivla_ros.core.ingest_session import DemoSessions, UndecodableFrame
 from vivla_ros.params import Param, ParamTable
-from vivla_ros.core.demo_processing import (DemoAssembler, DemoConfig, DemoRefused, FileLimits, FrameRefused,
-                                            Preprocessor, RawDemo, check_demo_path, load_demo_file,
+from vivla_ros.core.demo_processing import (DemoConfig, DemoRefused, FileLimits, Preprocessor, RawDemo,
+                                            check_demo_path, load_demo_file,
                                             make_preprocessor, process_demo, resample_demo, resize_frame)
 from vivla_ros.core.flow_stage import flow_overlay
 from vivla_ros.heap import release_free_heap
-
-CONTROL_COMMANDS = ("start", "end", "clear")
 
 #: the ingest node's parameters (``config/vivla_ingest.yaml`` is generated from this table: ``vivla node params``)
 INGEST_PARAMS = ParamTable(C.NODE_INGEST, [
@@ -208,18 +207,11 @@ class IngestNode(Node):
         self._jobs: collections.deque = collections.deque()
         self._jobs_cond = threading.Condition()
         self._stop = threading.Event()
-        # assembler-thread state
-        self._assembler: DemoAssembler | None = None
-        self._discarding = False
-        self._closing: tuple[DemoAssembler, int, float, int] | None = None
-        self._start_src = 0
-        self._implicit = False
-        self._floor_src = 0
-        self._late_frames = 0  # frames of earlier demos handled after their end (ignored)
-        self._last_frame_t = 0.0
-        self._dropped_in_demo = 0
+        # the demo life cycle of the topics (vivla_ros.core.ingest_session), driven by the assembler thread
+        self._sessions = DemoSessions(queue=self._queue, setting=self._p, assembly_config=self._current_assembly_config,
+                                      process_config=self._process_config, decode=self._decode, status=self._status,
+                                      submit=self._submit, on_clear=self._clear)
         self._generation = 0  # bumped by 'clear': jobs of older generations are not published
-        self._session = 0  # number of the newest demo from the topics (its statuses carry it as ``session``)
         self.processed_count = 0  # demos published (for tests/bench)
         self.last_demo = None  # the last ProcessedDemo published
 
@@ -323,7 +315,7 @@ class IngestNode(Node):
 
     def _enqueue_frame(self, kind: str, msg, info) -> None:
         recv_ns = self.get_clock().now().nanoseconds
-        self._last_frame_t = time.monotonic()
+        self._sessions.note_frame_arrival()
         self._queue.put("frame", (kind, msg, recv_ns, self._source_ns(info)), len(msg.data))
 
     def _on_image(self, msg: Image, info) -> None:
@@ -353,44 +345,53 @@ class IngestNode(Node):
         return response
 
     # ------------------------------------------------------------------ assembler thread
-    # DDS does not order messages across topics, and the executor takes one message per subscription
-    # at a time, so 'end' can be handled before the last frames and 'start' after the first ones. Frames
-    # and control are therefore ordered by their *publication* time (the DDS source timestamp, ``src``):
-    # a frame belongs to the demo whose 'start' was published before it and whose 'end' after it.
-    # State (touched by this thread only):
-    #   _assembler   the demo receiving frames (None: no demo in progress); _start_src its 'start'
-    #   _closing     (assembler, end_src, deadline, start_src): a demo after its 'end'; frames published
-    #                between its start and end_src still go to it until the deadline (handled time of 'end' +
-    #                end_settle_s), then it is finalised
-    #   _floor_src   frames published before this belong to an earlier (ended or restarted) demo: ignored
-    #   _discarding  the demo in progress was refused: its frames are ignored until end/start/clear/gap
     def _assemble_loop(self) -> None:
         while not self._stop.is_set():
             item = self._queue.get(timeout=0.05)
             try:
                 if item is not None:
-                    kind, payload = item
-                    if kind == "frame":
-                        self._handle_frame(*payload)
-                    else:
-                        self._handle_control(*payload)
-                self._check_end()
+                    self._sessions.handle(*item)
+                self._sessions.check_end()
             except Exception as exc:  # never let the thread die
                 self.get_logger().error(f"ingest assembler error: {exc!r}")
 
-    def _check_end(self) -> None:
-        now = time.monotonic()
-        if self._closing is not None and now >= self._closing[2] and len(self._queue) == 0:
-            asm = self._closing[0]
-            self._closing = None
-            self._finalize(asm, "end")
-        gap = float(self._p("end_gap_s"))
-        if gap > 0 and now - self._last_frame_t > gap and len(self._queue) == 0:
-            if self._assembler is not None and not self._assembler.empty:
-                asm, self._assembler = self._assembler, None
-                self._finalize(asm, f"no frames for end_gap_s={gap:g} s")
-            elif self._discarding:
-                self._discarding = False
+    def _decode(self, kind: str, msg, side: int) -> tuple[np.ndarray, int]:
+        """A demo frame message as RGB and its header stamp (ns; 0 if unset)."""
+        try:
+            if kind == "raw":
+                rgb = image_msg_to_array(msg, max_width=side, max_height=side)
+            else:
+                rgb = compressed_msg_to_array(msg, max_width=side, max_height=side,
+                                              max_bytes=int(self._p("max_compressed_bytes")))
+        except ImageValidationError as exc:
+            raise UndecodableFrame(str(exc)) from exc
+        return rgb, stamp_to_ns(msg.header.stamp)
+
+    def _current_assembly_config(self) -> DemoConfig:
+        with self._lock:
+            return self._assembly_config(self._config)
+
+    def _process_config(self, assembled_at: DemoConfig) -> DemoConfig:
+        """Frames held at the perception's size are processed at the policy's (the current config)."""
+        if self._flow_stage is None:
+            return assembled_at
+        with self._lock:
+            return self._config
+
+    def _clear(self) -> None:
+        """'clear': jobs waiting or in progress are stale; latched consumers are told there is no demo."""
+        with self._lock:  # a demo being published finishes first (see _run_job); later ones are stale
+            self._generation += 1
+            config = self._config
+            with self._jobs_cond:
+                self._jobs.clear()
+            try:
+                self._pub_processed.publish(empty_processed_multiarray(config.height, config.width))
+                if self._flow_stage is not None:
+                    self._pub_flow.publish(String(data=""))  # latched consumers: no demo
+            except Exception:
+                pass
+            self._status("cleared", "demo discarded; empty array published on " + C.TOPIC_DEMO_PROCESSED)
 
     def _assembly_config(self, config: DemoConfig) -> DemoConfig:
         """Frames are held at the policy size, or at the perception's size when the token encoder needs more
@@ -401,131 +402,6 @@ class IngestNode(Node):
         if config.height >= S and config.width >= S:
             return config
         return dataclasses.replace(config, height=max(config.height, S), width=max(config.width, S))
-
-    def _new_demo(self, src: int, explicit: bool) -> None:
-        with self._lock:
-            config = self._config
-        self._session += 1  # echoed by every status of this demo: whose verdict is whose
-        self._assembler = DemoAssembler(self._assembly_config(config), source="topic", session=self._session)
-        self._start_src = src
-        self._implicit = not explicit
-        self._discarding = False
-        self._queue.take_dropped()
-        self._dropped_in_demo = 0
-        self._status("started", "" if explicit else "first frame without 'start'", source="topic",
-                     session=self._session, opened_by_start=explicit)
-
-    def _refuse_current(self, asm: DemoAssembler, reason: str) -> None:
-        self._status("refused", reason, source="topic", n_input_frames=asm.n_input, n_refused_frames=asm.n_refused,
-                     session=asm.session)
-        if self._closing is not None and self._closing[0] is asm:
-            self._closing = None  # its 'end' came already: _floor_src drops the rest
-            self._status("ended", "end of a refused demo")
-        else:
-            self._assembler = None
-            self._discarding = True  # the rest of this video is ignored until end/start/clear/gap
-
-    def _handle_frame(self, kind: str, msg, recv_ns: int, src: int) -> None:
-        dropped = self._queue.take_dropped()
-        if self._closing is not None and self._closing[3] <= src < self._closing[1]:
-            asm = self._closing[0]
-        elif src < self._floor_src or self._discarding:
-            self._late_frames += 1
-            return  # a frame of an earlier demo (published before its 'end' / the next 'start'), or refused
-        else:
-            if self._assembler is None:
-                if self._p("require_start"):
-                    self._status("frame_refused", "frame outside a demo: send 'start' on "
-                                 f"{C.TOPIC_DEMO_CONTROL} first (require_start is true)")
-                    return
-                self._new_demo(src, explicit=False)
-            asm = self._assembler
-        self._dropped_in_demo += dropped
-        side = asm.config.max_image_side
-        try:
-            if kind == "raw":
-                rgb = image_msg_to_array(msg, max_width=side, max_height=side)
-            else:
-                rgb = compressed_msg_to_array(msg, max_width=side, max_height=side,
-                                              max_bytes=int(self._p("max_compressed_bytes")))
-            stamp = stamp_to_ns(msg.header.stamp)
-            asm.add_frame(rgb, stamp if stamp > 0 else recv_ns)
-        except (ImageValidationError, FrameRefused) as exc:
-            if isinstance(exc, ImageValidationError):
-                asm.note_refused(str(exc))
-            self._status("frame_refused", str(exc), topic=C.TOPIC_DEMO_VIDEO if kind == "raw"
-                         else C.TOPIC_DEMO_VIDEO_COMPRESSED, n_input_frames=asm.n_input,
-                         n_refused_frames=asm.n_refused)
-        except DemoRefused as exc:
-            self._refuse_current(asm, exc.reason)
-
-    def _handle_control(self, data: str, src: int) -> None:
-        cmd = str(data).strip().lower()
-        if cmd not in CONTROL_COMMANDS:
-            shown = repr(data if len(data) <= 64 else data[:64] + "...")
-            self._status("control_refused", f"unknown control {shown} (accepted: {', '.join(CONTROL_COMMANDS)})")
-            return
-        if cmd == "start":
-            asm = self._assembler
-            if asm is not None and self._implicit and self._start_src >= src:
-                # its frames were published after this 'start' but handled before it: they are this demo's
-                self._implicit = False
-                self._start_src = src
-                self._status("started", f"'start' joined {asm.n_input} frame(s) handled before it", source="topic",
-                             session=asm.session, opened_by_start=True)
-                return
-            if asm is not None and not asm.empty:
-                self._status("restarted", f"'start' discarded a demo in progress ({asm.n_input} frames)")
-            self._floor_src = max(self._floor_src, src)
-            self._new_demo(src, explicit=True)
-        elif cmd == "end":
-            if self._assembler is not None:
-                if self._closing is not None:  # an earlier demo still settling: finish it now
-                    self._finalize(self._closing[0], "end")
-                self._closing = (self._assembler, src, time.monotonic() + float(self._p("end_settle_s")),
-                                 self._start_src)
-                self._assembler = None
-                self._floor_src = max(self._floor_src, src)
-            elif self._discarding:
-                self._discarding = False
-                self._floor_src = max(self._floor_src, src)
-                self._status("ended", "end of a refused demo")
-            else:
-                self._status("control_refused", "'end' without a demo in progress")
-        else:  # clear
-            self._assembler = None
-            self._closing = None
-            self._discarding = False
-            self._floor_src = max(self._floor_src, src)
-            with self._lock:  # a demo being published finishes first (see _run_job); later ones are stale
-                self._generation += 1
-                config = self._config
-                with self._jobs_cond:
-                    self._jobs.clear()
-                try:
-                    self._pub_processed.publish(empty_processed_multiarray(config.height, config.width))
-                    if self._flow_stage is not None:
-                        self._pub_flow.publish(String(data=""))  # latched consumers: no demo
-                except Exception:
-                    pass
-                self._status("cleared", "demo discarded; empty array published on " + C.TOPIC_DEMO_PROCESSED)
-
-    def _finalize(self, asm: DemoAssembler, why: str) -> None:
-        dropped = self._dropped_in_demo + self._queue.take_dropped()
-        try:
-            raw = asm.finish()
-        except DemoRefused as exc:
-            self._status("refused", exc.reason, source="topic", ended_by=why, session=asm.session)
-            return
-        self._status("accepted", f"ended by {why}", source="topic", session=asm.session,
-                     n_input_frames=raw.n_input_frames,
-                     n_held_frames=int(raw.frames.shape[0]), n_refused_frames=raw.n_refused_frames,
-                     n_dropped_frames=dropped, keep_every=raw.keep_every)
-        config = asm.config
-        if self._flow_stage is not None:  # held at the perception's size: process at the policy's
-            with self._lock:
-                config = self._config
-        self._submit({"kind": "raw", "raw": raw, "config": config, "dropped": dropped, "session": asm.session})
 
     # ------------------------------------------------------------------ processing thread
     def _submit(self, job: dict) -> None:
