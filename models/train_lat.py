@@ -13,17 +13,22 @@ The A3C buffer is not checkpointed: after --resume it refills within B steps.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 from pathlib import Path
 
+from models.train_args import add_recipe_arguments, config_overrides, known_fields, take_legacy_preset
+
 TRAINER_KIND = "lat_trainer"
+#: LATConfig.preset names (``--preset``)
+LAT_PRESETS = ("tiny", "paper")
 #: metrics plotted into <out>/curves.png
 CURVES = ("loss", "recon", "perplexity", "codes_used", "cycle_acc")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", choices=("tiny", "paper"), default="tiny", help="LATConfig preset")
+    add_recipe_arguments(p, LAT_PRESETS, "tiny", "LATConfig")
     p.add_argument("--data", default="synthetic",
                    help="'synthetic' (generated two-embodiment videos) or a `vivla datagen` dataset directory")
     p.add_argument("--out", default="runs/lat", help="output directory")
@@ -50,7 +55,8 @@ def build_config(args):
     from models.lat import LATConfig
     from models.train_common import parse_overrides
 
-    over = parse_overrides(args.set)
+    over = known_fields({**config_overrides(args.config), **parse_overrides(args.set)},
+                        (f.name for f in dataclasses.fields(LATConfig)), "LATConfig")
     if args.no_cycle:
         over["use_cycle"] = False
     if args.no_discriminator:
@@ -59,7 +65,7 @@ def build_config(args):
         over["use_buffer"] = False
     if args.discriminator_mode:
         over["discriminator_mode"] = args.discriminator_mode
-    return LATConfig.preset(args.config, **over)
+    return LATConfig.preset(args.preset, **over)
 
 
 def build_dataset(data: str, cfg, seed: int):
@@ -105,6 +111,7 @@ def main(args) -> int:
 
     if args.threads:
         torch.set_num_threads(args.threads)
+    take_legacy_preset(args, LAT_PRESETS, "vivla train lat")
     out = Path(args.out)
     try:
         cfg = build_config(args)
@@ -131,8 +138,8 @@ def main(args) -> int:
     from models.train_common import data_provenance, git_revision, parse_overrides
 
     meta = {"kind": "latent_action_tokenizer", "command": "vivla " + " ".join(sys.argv[1:]), "seed": args.seed,
-            "git_revision": git_revision(), "pairs": len(dataset), "preset": args.config,
-            "overrides": parse_overrides(args.set),
+            "git_revision": git_revision(), "pairs": len(dataset), "preset": args.preset,
+            "overrides": {**config_overrides(args.config), **parse_overrides(args.set)},
             **(data_provenance(args.data) if args.data != "synthetic" else {"data": "synthetic"})}
     t0 = time.time()
     batches = infinite_batches(dataset, args.batch_size, info, args.seed + trainer.step, args.num_workers)

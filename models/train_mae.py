@@ -11,11 +11,15 @@ import argparse
 import sys
 from pathlib import Path
 
+from models.train_args import add_recipe_arguments, config_overrides, take_legacy_preset
+
 TRAINER_KIND = "mae_trainer"
+#: ViSAFlowConfig presets (``--preset``): ViSAFlowConfig.tiny() or the default ViSAFlowConfig()
+MAE_PRESETS = ("tiny", "default")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", choices=("tiny", "default"), default="tiny", help="ViSAFlowConfig preset")
+    add_recipe_arguments(p, MAE_PRESETS, "tiny", "ViSAFlowConfig")
     p.add_argument("--data", default="synthetic", help="'synthetic' or a dataset path")
     p.add_argument("--out", default="runs/mae", help="output directory")
     p.add_argument("--steps", type=int, default=2000)
@@ -68,9 +72,13 @@ def main(args) -> int:
 
     if args.threads:
         torch.set_num_threads(args.threads)
+    take_legacy_preset(args, MAE_PRESETS, "vivla train mae")
     out = Path(args.out)
     try:
-        cfg = ViSAFlowConfig.tiny() if args.config == "tiny" else ViSAFlowConfig()
+        cfg = ViSAFlowConfig.tiny() if args.preset == "tiny" else ViSAFlowConfig()
+        over = config_overrides(args.config)
+        if over:
+            cfg = ViSAFlowConfig.from_dict({**cfg.to_dict(), **over})
         if args.mask_ratio is not None:
             cfg = ViSAFlowConfig.from_dict({**cfg.to_dict(), "mask_ratio": args.mask_ratio})
         state = None

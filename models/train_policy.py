@@ -19,6 +19,7 @@ import sys
 import time
 from pathlib import Path
 
+from models.train_args import add_recipe_arguments, config_overrides
 from models.train_common import git_revision, init_provenance
 
 
@@ -36,8 +37,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
-    p.add_argument("--preset", choices=("tiny", "paper"), default="tiny")
-    p.add_argument("--config", default=None, help="JSON file or string of ViVLAConfig overrides")
+    add_recipe_arguments(p, ("tiny", "paper"), "tiny", "ViVLAConfig")
     p.add_argument("--decoding", choices=("parallel", "autoregressive"), default=None)
     p.add_argument("--num-samples", type=int, default=512, help="synthetic dataset size")
     p.add_argument("--log-every", type=int, default=10)
@@ -239,10 +239,7 @@ def learning_rate(args, step: int) -> float:
 def build_config(args):
     from models.policy.config import ViVLAConfig
 
-    over = {}
-    if args.config:
-        text = Path(args.config).read_text() if Path(args.config).is_file() else args.config
-        over = json.loads(text)
+    over = config_overrides(args.config)
     if args.decoding:
         over["decoding"] = args.decoding
     return ViVLAConfig.paper(**over) if args.preset == "paper" else ViVLAConfig.tiny(**over)

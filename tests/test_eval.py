@@ -170,6 +170,7 @@ def test_every_entry_point_defaults_to_the_shipped_policy():
     p = argparse.ArgumentParser()
     eval_cli.add_arguments(p)
     assert Path(p.parse_args([]).checkpoint) == C.DEFAULT_POLICY_CHECKPOINT
-    assert oneshot.DEFAULT_CHECKPOINT == token_policy.DEFAULT_TOKEN_CHECKPOINT == C.DEFAULT_POLICY_CHECKPOINT
+    for mod in (oneshot, token_policy):  # one name for the default: vivla_ros.constants.DEFAULT_POLICY_CHECKPOINT
+        assert not any(n.startswith("DEFAULT_") and n.endswith("CHECKPOINT") for n in vars(mod))
     assert checkpoint_kind(C.DEFAULT_POLICY_CHECKPOINT) == KIND
     assert (C.LEGACY_POLICY_CHECKPOINT / "config.json").is_file()

@@ -325,3 +325,22 @@ def test_cycle_consistency_beats_genie_style_lam():
     print({"with_cycle": with_cycle, "without_cycle": without})
     assert with_cycle["eval_perplexity"] > 4.0
     assert with_cycle["cross_embodiment_acc"] >= without["cross_embodiment_acc"], (with_cycle, without)
+
+
+def test_train_lat_takes_config_json_and_the_old_preset_spelling(tmp_path, capsys):
+    import json
+
+    from vivla_ros.cli import main as cli
+
+    base = ["train", "lat", "--data", "synthetic", "--batch-size", "2", "--no-progress", "--steps", "1",
+            "--ckpt-every", "1"]
+    assert cli(base + ["--out", str(tmp_path / "a"), "--preset", "tiny", "--config", json.dumps(SMALL)]) == 0
+    meta = json.loads((tmp_path / "a" / "lat" / "config.json").read_text())["meta"]
+    assert meta["preset"] == "tiny" and meta["overrides"] == SMALL
+    assert LatentActionTokenizer.load(tmp_path / "a" / "lat").cfg.dim == SMALL["dim"]
+    # the old spelling: --config NAME is the preset, with a warning
+    assert cli(base + ["--out", str(tmp_path / "b"), "--config", "tiny", "--set"]
+               + [f"{k}={v}" for k, v in SMALL.items()]) == 0
+    assert "use --preset tiny" in capsys.readouterr().err
+    assert cli(base + ["--out", str(tmp_path / "c"), "--config", '{"dimm": 3}']) == 2
+    assert "['dimm'] are not fields of LATConfig" in capsys.readouterr().err

@@ -43,8 +43,6 @@ from vivla_ros import constants as C
 
 CONDITIONS = ("no_instruction", "demo", "no_demo", "wrong_demo")
 POLICIES = ("checkpoint", "expert", "hold")
-#: the shipped policy (the legacy pixel policy is vivla_ros.constants.LEGACY_POLICY_CHECKPOINT)
-DEFAULT_CHECKPOINT = C.DEFAULT_POLICY_CHECKPOINT
 #: the expert (upper bound) must reach this on every family and demo embodiment, else the harness is broken
 EXPERT_MIN = 0.95
 #: seeds per --seed step (agent layouts base + e, demo layouts base + DEMO_SEED_OFFSET + e)
@@ -52,7 +50,7 @@ SEED_STRIDE, DEMO_SEED_OFFSET = 10_000, 5_000
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT), help="policy checkpoint directory")
+    p.add_argument("--checkpoint", default=str(C.DEFAULT_POLICY_CHECKPOINT), help="policy checkpoint directory")
     p.add_argument("--policy", default="checkpoint",
                    help="comma-separated: checkpoint (the --checkpoint), expert (upper bound), hold (floor)")
     p.add_argument("--tasks", default="",

@@ -28,7 +28,6 @@ from vivla_ros import constants as C
 
 #: bring-up layouts of ``vivla demo`` (see OneShotConfig.mode)
 BRINGUP_MODES = ("process", "container", "thread")
-DEFAULT_CHECKPOINT = C.DEFAULT_POLICY_CHECKPOINT
 
 
 def default_task() -> str:
@@ -104,7 +103,7 @@ class OneShotConfig:
 
     @property
     def checkpoint_dir(self) -> Path:
-        return Path(self.checkpoint).resolve() if self.checkpoint else DEFAULT_CHECKPOINT
+        return Path(self.checkpoint).resolve() if self.checkpoint else C.DEFAULT_POLICY_CHECKPOINT
 
 
 #: smallest side of a rendered demo video (the learned perception reads 128 px frames)

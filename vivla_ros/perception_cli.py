@@ -11,11 +11,14 @@ Typical: ``vivla train segmenter --out models/checkpoints/segmenter`` (the shipp
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
 import time
 from pathlib import Path
+
+from models.train_args import add_recipe_arguments, config_overrides, known_fields
 
 #: bump when what the renders hold changes (a cache of another version is rendered again)
 DATA_VERSION = 2
@@ -26,7 +29,8 @@ VAL_SEED_BASE = 3_000_000
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="models/checkpoints/segmenter", help="checkpoint directory")
-    p.add_argument("--preset", default="shipped", help="training preset (models.perception.config.TRAIN_PRESETS)")
+    add_recipe_arguments(p, None, "shipped", "SegmenterTrainConfig",
+                         "training preset (models.perception.config.TRAIN_PRESETS; default shipped)")
     p.add_argument("--images", type=int, default=2400, help="posed training renders, split over the embodiments")
     p.add_argument("--val-images", type=int, default=120, help="validation renders (other scene seeds)")
     p.add_argument("--per-scene", type=int, default=8, help="renders per sampled scene")
@@ -126,6 +130,8 @@ def main(args) -> int:
         over["time_budget_s"] = args.time_budget
     over["seed"] = args.seed
     try:
+        fields = (f.name for f in dataclasses.fields(SegmenterTrainConfig))
+        over.update(known_fields(config_overrides(args.config), fields, "SegmenterTrainConfig"))
         cfg = SegmenterConfig()
         tcfg = SegmenterTrainConfig(**over)
     except (TypeError, ValueError) as exc:

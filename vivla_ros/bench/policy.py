@@ -147,9 +147,10 @@ def bench_token_policy(checkpoint: str | None, repeats: int, warmup: int) -> dic
 
     from sim_bridge.sim import FrankaSim
     from vivla_ros.core.rollout import make_demo, observation
-    from vivla_ros.core.token_policy import DEFAULT_TOKEN_CHECKPOINT, TokenPolicy
+    from vivla_ros import constants as C
+    from vivla_ros.core.token_policy import TokenPolicy
 
-    path = checkpoint or DEFAULT_TOKEN_CHECKPOINT
+    path = checkpoint or C.DEFAULT_POLICY_CHECKPOINT
     pol = TokenPolicy(path, threads=torch.get_num_threads())
     frames, _ = make_demo("touch_green_then_red", 1_000_005_000, "ur5", 128)
     sim = FrankaSim("touch_green_then_red", 1_000_000_000)

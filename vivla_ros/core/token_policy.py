@@ -27,7 +27,6 @@ from vivla_ros.core.safety import SafetyConfig
 
 NDOF = len(C.ARM_JOINTS)
 PRIMITIVE_WORDS = ("-", "touch", "push", "lift", "place")
-DEFAULT_TOKEN_CHECKPOINT = C.DEFAULT_POLICY_CHECKPOINT
 #: m kept inside the controller's workspace box (and above its table floor) by the clamp before IK
 CLAMP_MARGIN = 0.008
 
@@ -88,7 +87,7 @@ class TokenPolicy:
     image_size = 128
     needs_depth = True
 
-    def __init__(self, checkpoint: str | Path = DEFAULT_TOKEN_CHECKPOINT, segmenter: str | Path | None = None,
+    def __init__(self, checkpoint: str | Path = C.DEFAULT_POLICY_CHECKPOINT, segmenter: str | Path | None = None,
                  chunking: ChunkingConfig | None = None, safety: SafetyConfig | None = None, threads: int = 1):
         import torch
 

@@ -15,11 +15,15 @@ command, the git revision, the data manifest and the offline validation figures 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
+
+from models.train_args import add_config_argument, config_overrides, known_fields
 
 #: the data recipes: expert shards x agent seeds per shard (two tasks each), then DAgger shards in which a warm-up
 #: policy (TRAIN_PRESETS[warmup]) acts and the expert labels its states
@@ -40,6 +44,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--train-preset", default=None,
                    help="training preset (models.tokenpolicy.config.TRAIN_PRESETS; default: --preset, or "
                         "'finetune' with --init)")
+    add_config_argument(p, "TokenTrainConfig")
     p.add_argument("--no-datagen", action="store_true",
                    help="train on the shards already under --data (no datagen, no DAgger round)")
     p.add_argument("--no-progress", action="store_true")
@@ -47,9 +52,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(out: Path, preset: str, seed: int = 0, workers: int = 2, data: Path | None = None, steps: int | None = None,
         progress: bool = True, segmenter: Path | None = None, init: Path | None = None,
-        train_preset: str | None = None, datagen: bool = True) -> dict:
-    from dataclasses import replace
-
+        train_preset: str | None = None, datagen: bool = True, overrides: dict | None = None) -> dict:
     from models.provenance import git_revision
     from models.tokenpolicy.config import TRAIN_PRESETS
     from vivla_ros.learning.token_data import generate
@@ -73,11 +76,11 @@ def run(out: Path, preset: str, seed: int = 0, workers: int = 2, data: Path | No
                  segmenter=seg, policy=str(warm) if warm else str(Path(data) / "warmup_policy"), first_shard=100)
     t_data = time.time() - t0
     tp = train_preset or ("finetune" if init else preset)
-    cfg = replace(TRAIN_PRESETS[tp], seed=seed, **({"steps": steps} if steps else {}))
+    cfg = replace(TRAIN_PRESETS[tp], **{**(overrides or {}), "seed": seed, **({"steps": steps} if steps else {})})
     manifest = json.loads((data / "manifest.json").read_text())
     meta = train_token_policy(data, out, cfg, progress=progress, init=init, provenance={
         "command": "vivla " + " ".join(sys.argv[1:]), "git_revision": git_revision(), "preset": preset,
-        "train_preset": tp,
+        "train_preset": tp, **({"config_overrides": overrides} if overrides else {}),
         "seed": seed, "data_manifest": manifest, "datagen_wall_s": round(t_data, 1),
         **({"segmenter": os.path.relpath(Path(segmenter).resolve(), Path(out).resolve())} if segmenter else {})})
     return meta
@@ -89,7 +92,7 @@ def main(args) -> int:
     if args.steps is not None and args.steps < 1:
         print(f"vivla train token-policy: --steps must be >= 1, got {args.steps}", file=sys.stderr)
         return 2
-    from models.tokenpolicy.config import TRAIN_PRESETS
+    from models.tokenpolicy.config import TRAIN_PRESETS, TokenTrainConfig
     from models.tokenpolicy.io import KIND, checkpoint_kind
 
     if args.train_preset is not None and args.train_preset not in TRAIN_PRESETS:
@@ -99,13 +102,20 @@ def main(args) -> int:
     if args.init is not None and checkpoint_kind(args.init) != KIND:
         print(f"vivla train token-policy: --init {args.init!r} is not a token-policy checkpoint", file=sys.stderr)
         return 2
+    try:
+        overrides = known_fields(config_overrides(args.config), (f.name for f in dataclasses.fields(TokenTrainConfig)),
+                                 "TokenTrainConfig")
+        replace(TRAIN_PRESETS[args.train_preset or ("finetune" if args.init else preset)], **overrides)
+    except (TypeError, ValueError) as exc:
+        print(f"vivla train token-policy: {exc}", file=sys.stderr)
+        return 2
     data = Path(args.data) if args.data else None
     if args.no_datagen and not ((data or Path(f"data/tokens_{preset}_s{args.seed}")) / "manifest.json").is_file():
         print("vivla train token-policy: --no-datagen needs --data with shards (a manifest.json)", file=sys.stderr)
         return 2
     meta = run(Path(args.out), preset, args.seed, args.workers, data, args.steps, not args.no_progress,
                init=Path(args.init) if args.init else None, train_preset=args.train_preset,
-               datagen=not args.no_datagen)
+               datagen=not args.no_datagen, overrides=overrides)
     print(json.dumps({k: meta[k] for k in ("episodes", "samples", "pairs", "wall_s", "datagen_wall_s", "val")},
                      indent=1))
     return 0

@@ -48,7 +48,6 @@ from vivla_ros.qos import LATCHED_QOS
 
 LATCHED = LATCHED_QOS
 STATUS_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
-DEFAULT_CHECKPOINT = C.DEFAULT_POLICY_CHECKPOINT
 LEGACY_CHECKPOINT = C.LEGACY_POLICY_CHECKPOINT
 MAX_FLOW_CHARS = 4_000_000
 MAX_INSTRUCTION_CHARS = 1000
@@ -200,7 +199,7 @@ class PolicyNode(Node):
     def _load_policy(self, checkpoint: str, device: str, segmenter: str = ""):
         from models.tokenpolicy.io import KIND as TOKEN_KIND, checkpoint_kind
 
-        path = Path(checkpoint).expanduser().resolve() if checkpoint else DEFAULT_CHECKPOINT
+        path = Path(checkpoint).expanduser().resolve() if checkpoint else C.DEFAULT_POLICY_CHECKPOINT
         if not checkpoint and not (path / "config.json").is_file():
             path = LEGACY_CHECKPOINT
         self.get_logger().info(f"loading policy checkpoint {path} on {device}")
