@@ -77,6 +77,9 @@ CATCHUP_AFTER_S = 0.02
 HOLD_TOL_RAD = 1e-9
 #: s of wall time between counts of /clock's readers (no reader: no /clock; a new one waits at most this long)
 CLOCK_READERS_CHECK_S = 0.1
+#: after a reset, commands of the old sim-time stream are told apart by stamp only when the old timeline ran at least
+#: this long (s): in-flight commands of the old stream are stamped within a few ms of where it stopped
+STALE_MIN_GAP_S = 0.1
 #: QoS of /joint_states
 STATE_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
 #: QoS of /clock (as rclpy's TimeSource subscribes: best effort)
@@ -357,10 +360,12 @@ class SimNode(Node):
                 # commands still in flight arrive after the drain; a stream stamped on this sim's clock (a
                 # controller on sim time) says which ones: stamps from the old timeline are dropped until the
                 # first command stamped on the new one (a stream on the wall clock cannot be told apart: the
-                # controller's resync restarts that one)
+                # controller's resync restarts that one). The cut lies halfway between the two timelines (at most
+                # 0.5 s into the new one), so an old stream of only a few tenths of a second is told apart too
+                gap = t_old - self.sim.time
                 if self._last_cmd_stamp is not None and abs(self._last_cmd_stamp - t_old) < 1.0 \
-                        and t_old > self.sim.time + 1.0:
-                    self._drop_after = self.sim.time + 0.5
+                        and gap > STALE_MIN_GAP_S:
+                    self._drop_after = self.sim.time + min(0.5, gap / 2)
                 self._gripper = None
                 self._next = {k: self.sim.time for k in self._next}
                 self._publish_camera_pose()

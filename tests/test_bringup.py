@@ -156,9 +156,11 @@ def test_sim_reset_with_the_controller_streaming_restarts_at_the_reset_pose_with
         assert not errors, f"the reset arm refused the controller's stream: {errors}"
 
 
-def test_a_reset_sim_drops_commands_stamped_on_the_timeline_before_the_reset():
+@pytest.mark.parametrize("before_ms", [1500, 400])
+def test_a_reset_sim_drops_commands_stamped_on_the_timeline_before_the_reset(before_ms):
     """Lockstep sim fed by this test: after /sim/reset, a late command of the old stream (stamped on the old
-    timeline, far from the reset pose) is dropped, not taken as the first of a new motion; the new stream runs."""
+    timeline, far from the reset pose) is dropped, not taken as the first of a new motion; the new stream runs.
+    ``before_ms``: how long the old stream ran (a short one, under 1 s, once reached the reset arm)."""
     import time
 
     import numpy as np
@@ -189,18 +191,18 @@ def test_a_reset_sim_drops_commands_stamped_on_the_timeline_before_the_reset():
             return st.sec + 1e-9 * st.nanosec
 
         home = np.array(C.Q_HOME)
-        for t in range(1, 1501):  # 1.5 s of a stream on the sim's clock, holding home
+        for t in range(1, before_ms + 1):  # a stream on the sim's clock, holding home
             send(home, t)
             if t % 100 == 0:
                 time.sleep(0.05)
         deadline = time.monotonic() + 30.0
-        while sim_time() < 1.45:
+        while sim_time() < before_ms * 1e-3 - 0.05:
             assert time.monotonic() < deadline, "the sim did not take the stream"
             time.sleep(0.1)
         r = stack.call(Trigger, C.SERVICE_SIM_RESET, timeout_s=20.0)
         assert r.success, r.message
         away = home + np.r_[0.3, np.zeros(6)]
-        for t in range(1501, 1506):  # late commands of the old stream, far from the reset pose
+        for t in range(before_ms + 1, before_ms + 6):  # late commands of the old stream, far from the reset pose
             send(away, t)
         time.sleep(0.5)
         for t in range(1, 301):  # the new stream, stamped on the new timeline, from the reset pose

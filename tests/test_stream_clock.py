@@ -95,11 +95,11 @@ def test_no_joint_state_pauses_the_stream_and_reports_once():
     drain(clock)
     now = 10_000 * MS + 5 * MS
     step = clock.plan(now, t_meas_s=9.5, state_lost=False)
-    assert step.lose_state and step.error.startswith("no joint state for 0.51 s")
+    assert step.lose_state and step.paused and step.error.startswith("no joint state for 0.51 s")
     assert step.sleep_s == pytest.approx(1e-3) and not clock.due()
     # still lost: paused again, no second error; the grid follows the clock so nothing piles up
     step = clock.plan(now + 30 * MS, t_meas_s=9.5, state_lost=True)
-    assert step.lose_state and not step.error
+    assert step.paused and not step.lose_state and not step.error  # already lost: nothing to (re)set
     assert clock.t_next == now + 30 * MS
     # the state is back (the node's joint-state callback cleared state_lost): the next stamp is the clock's
     step = clock.plan(now + 31 * MS, t_meas_s=(now + 31 * MS) * 1e-9, state_lost=False)
@@ -117,7 +117,7 @@ def test_a_clock_glitch_back_is_waited_out_but_a_reset_loses_the_state():
     assert not clock.plan(10_000 * MS, 12.0, False).lose_state  # still within the confirm window
     mono.t += 0.15
     step = clock.plan(10_001 * MS, 12.0, False)  # back for 0.25 s: a restarted sim
-    assert step.lose_state and step.reanchored and "clock jumped back" in step.reanchored[0]
+    assert step.lose_state and step.paused and step.reanchored and "clock jumped back" in step.reanchored[0]
     assert clock.t_next == 10_001 * MS < t_next
     assert not step.error  # the reason is the re-anchor, not a state timeout
 

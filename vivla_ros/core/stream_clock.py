@@ -81,8 +81,11 @@ class StreamStep:
     reanchored: list = dataclasses.field(default_factory=list)
     #: restart the motion from rest at the measured state, for this reason
     restart_from_rest: str = ""
-    #: the arm state is lost (clock went back, or no joint state): pause until the next joint state
+    #: the arm state became lost in this pass (clock went back, or no joint state): pause until the next joint state
+    #: (False while it stays lost: the node's joint-state callback clears it, and a pass must not undo that)
     lose_state: bool = False
+    #: the stream is paused in this pass (no arm state)
+    paused: bool = False
     #: an error to log once (the state timed out)
     error: str = ""
 
@@ -139,7 +142,8 @@ class StreamClock:
             if not state_lost:
                 step.error = (f"no joint state for {now_s - t_meas_s:.2f} s: command stream paused until the arm "
                               "state is back")
-            step.lose_state = True
+                step.lose_state = True
+            step.paused = True
             self.t_next = horizon
             step.sleep_s = cfg.dt_ns * 1e-9
             return step

@@ -303,7 +303,7 @@ class ControllerNode(LifecycleNode):
                     with self._lock:
                         if self._executor_core is not None:
                             self._executor_core.restart_from_rest(step.restart_from_rest, self._q_meas)
-                if step.lose_state:
+                if step.lose_state:  # only on the pass it became lost: the joint-state callback clears it
                     self._state_lost = True
                 if step.error:
                     self.get_logger().error(step.error)
