@@ -32,3 +32,25 @@ def test_soak_refuses_bad_arguments():
         soak.run(parser.parse_args(["--minutes", "0"]))
     with pytest.raises(ValueError, match="no_such_task"):
         soak.run(parser.parse_args(["--minutes", "1", "--tasks", "no_such_task"]))
+
+
+def test_rss_parts_split_this_process_by_kind_of_mapping():
+    import os
+
+    import numpy as np
+    import psutil
+
+    parts = soak.rss_parts_mb(os.getpid())
+    assert set(parts) == {"heap", "anon", "file", "shm", "other"}
+    assert parts["file"] > 5  # the interpreter and numpy are mapped files
+    assert abs(sum(parts.values()) - psutil.Process().memory_info().rss / 2**20) < 8  # the same RSS, split
+    block = np.ones(64 * 2**20 // 8)  # 64 MB, mmapped by glibc: anonymous
+    assert soak.rss_parts_mb(os.getpid())["anon"] > parts["anon"] + 60
+    del block
+    assert soak.rss_parts_mb(2**31) is None  # no such process
+
+
+def test_parts_range_covers_the_final_window():
+    samples = [(float(t), {"heap": 20.0 + (12.0 if t % 2 else 0.0), "anon": 80.0}) for t in range(31)]
+    assert soak.parts_range(samples, 20.0, 30.0) == {"heap": [20.0, 32.0], "anon": [80.0, 80.0]}
+    assert soak.parts_range([], 20.0, 30.0) == {}

@@ -9,6 +9,8 @@ import sys
 import threading
 from typing import Any
 
+from vivla_ros.heap import pin_mmap_threshold_from_env
+
 
 def to_parameters(params: dict[str, Any]):
     from rclpy.parameter import Parameter
@@ -70,6 +72,7 @@ def run_nodes(entries: list[tuple[Any, dict[str, Any]]], ros_args: list[str] | N
 
     from rclpy.signals import SignalHandlerOptions
 
+    pin_mmap_threshold_from_env()  # big blocks (MjData arenas, frame stacks) go back to the OS: vivla_ros.heap
     context = rclpy.Context()
     # SIGINT/SIGTERM shut this context down (rclpy installs handlers only for the default context unless asked)
     rclpy.init(args=["vivla", "--ros-args", *ros_args] if ros_args else ["vivla"], context=context,

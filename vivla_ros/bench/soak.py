@@ -140,6 +140,37 @@ def _set_param(stack, node_name: str, name: str, value, timeout_s: float = 10.0)
     return bool(res and res.results and res.results[0].successful)
 
 
+def rss_parts_mb(pid: int) -> dict[str, float] | None:
+    """Resident MB of a process by kind of mapping (``/proc/PID/smaps``): ``heap`` (glibc's main arena, ``[heap]``),
+    ``anon`` (other anonymous maps: thread arenas, mmapped blocks, Python's arenas), ``file`` (code, data files),
+    ``shm`` (``/dev/shm``: DDS shared memory), ``other`` (stacks, vdso). Where a node's swing lives: the sim's came
+    from ``[heap]`` (see ``vivla_ros.heap``). None when the process is gone."""
+    parts = {"heap": 0.0, "anon": 0.0, "file": 0.0, "shm": 0.0, "other": 0.0}
+    kind = "other"
+    try:
+        with open(f"/proc/{pid}/smaps") as fh:
+            for line in fh:
+                head = line.split(None, 6)
+                if len(head) >= 5 and "-" in head[0] and not head[0].endswith(":"):
+                    name = head[5].strip() if len(head) > 5 else ""
+                    kind = ("heap" if name == "[heap]" else "anon" if not name else
+                            "shm" if name.startswith("/dev/shm") else "file" if name.startswith("/") else "other")
+                elif head[0] == "Rss:":
+                    parts[kind] += int(head[1]) / 1024.0
+    except OSError:
+        return None
+    return {k: round(v, 2) for k, v in parts.items()}
+
+
+def parts_range(samples: list[tuple[float, dict]], window_min: float, minutes: float) -> dict[str, list[float]]:
+    """[min, max] MB of each kind of mapping over the final window (as ``growth``): which part swings."""
+    if not samples:
+        return {}
+    span = window_span(window_min, minutes)
+    inside = [p for t, p in samples if t >= samples[-1][0] - span - 1e-9]
+    return {k: [round(min(p[k] for p in inside), 2), round(max(p[k] for p in inside), 2)] for k in inside[0]}
+
+
 def _rss_mb(pid: int) -> float | None:
     import psutil
 
@@ -229,6 +260,7 @@ def run(args) -> dict:
     deadline = t_start + 60.0 * args.minutes
     rss: dict[str, list] = {n: [] for n in NODES}
     rss_start: dict[str, list] = {n: [] for n in NODES}  # (minutes, MB) at the start of each episode
+    parts_start: dict[str, list] = {n: [] for n in NODES}  # (minutes, {kind of mapping: MB}) at the same moments
     episodes: list[dict] = []
     hostile_sent = hostile_unsendable = 0
     with tempfile.TemporaryDirectory() as tmp, \
@@ -263,12 +295,16 @@ def run(args) -> dict:
             raise RuntimeError("the ingest node's /demo/video subscription did not appear within 30 s")
         next_sample = time.monotonic()
 
-        def record(into: dict[str, list]) -> None:
+        def record(into: dict[str, list], parts: dict[str, list] | None = None) -> None:
             t_min = (time.monotonic() - t_start) / 60.0
             for n in NODES:
                 mb = _rss_mb(stack.processes[n].pid)
                 if mb is not None:
                     into[n].append((round(t_min, 3), round(mb, 2)))
+                if parts is not None:
+                    pm = rss_parts_mb(stack.processes[n].pid)
+                    if pm is not None:
+                        parts[n].append((round(t_min, 3), pm))
 
         def sample() -> None:
             nonlocal next_sample
@@ -279,7 +315,7 @@ def run(args) -> dict:
 
         k = 0
         while time.monotonic() < deadline:
-            record(rss_start)  # the same phase every time: the last demo long processed, none yet sent
+            record(rss_start, parts_start)  # the same phase every time: the last demo long processed, none yet sent
             task, s = layouts[k % len(layouts)]
             mode = "hostile" if k % 2 else "clean"
             k += 1
@@ -344,8 +380,11 @@ def run(args) -> dict:
         "rss_growth_trend_mb": {n: trend_growth(v, args.window_min, args.minutes) for n, v in rss.items()},
         "rss_growth_at_episode_start_mb": {n: growth(v, args.window_min, args.minutes)
                                            for n, v in rss_start.items()},
+        "rss_parts_range_at_episode_start_mb": {n: parts_range(v, args.window_min, args.minutes)
+                                                for n, v in parts_start.items()},
         "window_min": round(window_span(args.window_min, args.minutes), 2),
-        "rss_mb": rss, "rss_at_episode_start_mb": rss_start, "episodes_detail": episodes,
+        "rss_mb": rss, "rss_at_episode_start_mb": rss_start,
+        "rss_parts_at_episode_start_mb": parts_start, "episodes_detail": episodes,
     }
 
 
