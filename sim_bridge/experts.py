@@ -13,7 +13,7 @@ step, so every task of the suite that is made of these primitives gets an expert
   close -> lift -> above the support -> down -> open -> up.
 
 Segments are straight lines with a minimum-jerk time law (zero velocity at both ends); the runners in
-``vivla_ros.core.experts`` resolve them with inverse kinematics and stream them through the controller's
+``vivla_ros.learning.experts`` resolve them with inverse kinematics and stream them through the controller's
 Ruckig core. :class:`ArmIK` is a damped-least-squares IK for any fixed-base URDF arm (used for the UR5;
 the Franka uses ``vivla_ros.core.kinematics.PandaKinematics``, the deployment kinematics).
 """

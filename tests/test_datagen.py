@@ -13,7 +13,7 @@ from sim_bridge.scene import SceneConfig
 from sim_bridge.sim import FrankaSim, SimConfig
 from sim_bridge.tasks import task_names
 from vivla_ros import datagen_cli
-from vivla_ros.core.experts import run_expert
+from vivla_ros.learning.experts import run_expert
 
 
 def _args(**kw):

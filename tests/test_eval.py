@@ -12,7 +12,7 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from vivla_ros import eval_cli  # noqa: E402
-from vivla_ros.core.rollout import RolloutConfig, make_demo, run_episode, wilson_interval  # noqa: E402
+from vivla_ros.learning.rollout import RolloutConfig, make_demo, run_episode, wilson_interval  # noqa: E402
 
 
 @pytest.fixture(scope="module")

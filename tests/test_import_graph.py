@@ -160,3 +160,18 @@ def test_the_layer_rule_flags_an_upward_import():
                              {"vivla_ros.core.token_policy", "vivla_ros.spin"}}) == [
         "sim_bridge.node (sim_bridge / models) imports vivla_ros.bringup (cli)"]
     assert layer_violations({"models.tokenpolicy.model": {"sim_bridge.sim"}})
+
+
+def test_nodes_run_without_the_learning_package():
+    """Everything a node imports (transitively) stays out of ``vivla_ros.learning``: experts, rollouts and datagen are
+    for training and eval, so a robot host runs the nodes without them."""
+    graph = import_graph(_modules())
+    starts = [m for m in graph if m.startswith("vivla_ros.nodes.") or m == "sim_bridge.node"]
+    assert len(starts) >= 4
+    seen, todo = set(), list(starts)
+    while todo:
+        m = todo.pop()
+        if m not in seen:
+            seen.add(m)
+            todo += graph.get(m, ())
+    assert not sorted(m for m in seen if m.startswith("vivla_ros.learning")), "a node imports the learning package"

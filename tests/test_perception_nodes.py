@@ -241,7 +241,7 @@ def test_token_policy_node_plans_waits_for_go_and_publishes_both_chunks(ros_cont
     from models.tokenpolicy.io import KIND
     from models.tokenpolicy.model import TokenViVLA
     from sim_bridge.node import SimNode
-    from vivla_ros.core.rollout import make_demo
+    from vivla_ros.learning.rollout import make_demo
     from vivla_ros.core.safety import SafetyConfig
     from vivla_ros.nodes.policy_node import LATCHED, STATUS_QOS, PolicyNode
 

@@ -173,7 +173,7 @@ def test_dagger_labeler_finishes_pick_and_place_from_its_own_states():
     from sim_bridge.sim import FrankaSim
     from sim_bridge.tasks import get_task, sample_scene, tasks_in
     from vivla_ros.core.bounds import BoundPrediction
-    from vivla_ros.core.rollout import RolloutConfig, run_episode
+    from vivla_ros.learning.rollout import RolloutConfig, run_episode
     from vivla_ros.learning.token_data import ExpertLabeler
 
     class Labeler:
@@ -275,7 +275,7 @@ def test_runtime_policy_clamps_and_solves_ik(tmp_path):
     from models.tokenpolicy.io import KIND
     from models.tokenpolicy.model import TokenViVLA
     from sim_bridge.sim import FrankaSim
-    from vivla_ros.core.rollout import observation
+    from vivla_ros.learning.rollout import observation
     from vivla_ros.core.safety import SafetyConfig
     from vivla_ros.core.token_policy import TokenPolicy
 

@@ -3,7 +3,7 @@
     vivla datagen --out data/sim --episodes 40 --seed 0 --embodiments panda,ur5,allegro_hand --workers 2
 
 For every SEEN task (``sim_bridge.tasks``, ``split == "seen"``) and embodiment, ``--episodes`` scripted-expert
-episodes (``vivla_ros.core.experts``: Cartesian plan from the layout, Pinocchio IK, the controller's Ruckig
+episodes (``vivla_ros.learning.experts``: Cartesian plan from the layout, Pinocchio IK, the controller's Ruckig
 ChunkExecutor at 1 kHz into ``FrankaSim`` with its libfranka limit checks). Scene-major (``plan_scenes``): the
 embodiment's scene seeds are scanned and each scene records up to ``--tasks-per-scene`` of the wanted tasks valid
 in it, so several tasks share one agent layout (only the demo tells which one is asked for). Recovery data: the
@@ -240,7 +240,7 @@ def generate_task(job: dict, progress=None) -> dict:
     from sim_bridge.scene import SceneConfig
     from sim_bridge.sim import FrankaSim, SimConfig
     from sim_bridge.tasks import get_task
-    from vivla_ros.core.experts import ExpertFailure, run_expert
+    from vivla_ros.learning.experts import ExpertFailure, run_expert
 
     task = get_task(job["task"])
     path = Path(job["out"]) / "train" / f"{task.name}.hdf5"

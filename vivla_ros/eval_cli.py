@@ -4,7 +4,7 @@
     vivla eval --tasks touch_green_then_red,push_purple_cylinder_to_blue --episodes 10 --policy checkpoint,expert,hold
 
 Cells: policy x task x condition x demo embodiment, ``--episodes`` closed-loop episodes each
-(``vivla_ros.core.rollout.run_episode``: the policy's ``predict_chunk``, the controller's validator + Ruckig
+(``vivla_ros.learning.rollout.run_episode``: the policy's ``predict_chunk``, the controller's validator + Ruckig
 executor + workspace guard at 1 kHz, ``FrankaSim``). Conditions (every one with a demo runs per demo embodiment):
 
 * ``no_instruction`` (the primary one-shot cell): an expert video of the task in ANOTHER layout, no instruction;
@@ -137,7 +137,7 @@ def evaluate(policies: dict, tasks: list[str], episodes: int, seed: int, demo_em
     from sim_bridge.experts import supported
     from sim_bridge.sim import FrankaSim
     from sim_bridge.tasks import get_task, sample_layout
-    from vivla_ros.core.rollout import RolloutConfig, make_demo, run_episode, wilson_interval
+    from vivla_ros.learning.rollout import RolloutConfig, make_demo, run_episode, wilson_interval
     from vivla_ros.core.safety import SafetyConfig
 
     def rollout_config(policy) -> RolloutConfig:  # a policy may ask for its image size and depth (token policy)
@@ -232,7 +232,7 @@ def evaluate(policies: dict, tasks: list[str], episodes: int, seed: int, demo_em
 def summarize(cells: list[dict]) -> list[dict]:
     """Cells pooled per policy, split, family ("all" = every family), condition and demo embodiment
     (Wilson intervals of the pooled episodes)."""
-    from vivla_ros.core.rollout import wilson_interval
+    from vivla_ros.learning.rollout import wilson_interval
 
     groups: dict[tuple, list[dict]] = {}
     for c in cells:

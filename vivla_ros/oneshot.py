@@ -132,7 +132,7 @@ def expert_video(cfg: OneShotConfig, image_size: int) -> tuple[list[tuple[np.nda
         if not frames:
             raise ValueError(f"--video {cfg.video!r} holds no readable frames")
         return frames, f"operator video {cfg.video}"
-    from vivla_ros.core.rollout import make_demo
+    from vivla_ros.learning.rollout import make_demo
 
     video, _ep = make_demo(cfg.task_name, cfg.seed + cfg.demo_seed_offset, embodiment=cfg.demo_embodiment,
                            image_size=image_size)

@@ -77,7 +77,7 @@ class _Poser:
     def __init__(self, sim):
         import mujoco
 
-        from vivla_ros.core.experts import make_driver
+        from vivla_ros.learning.experts import make_driver
 
         self.sim, self._mj = sim, mujoco
         self.driver = make_driver(sim)
@@ -254,7 +254,7 @@ def render_episodes(embodiment: str, seeds: list[int], size: int = 128, *, camer
     from sim_bridge.scene import SceneConfig
     from sim_bridge.sim import FrankaSim, SimConfig
     from sim_bridge.tasks import TASKS
-    from vivla_ros.core.experts import ExpertFailure, run_expert
+    from vivla_ros.learning.experts import ExpertFailure, run_expert
 
     by_template: dict[str, list[str]] = {}
     for t in TASKS.values():

@@ -77,7 +77,7 @@ def record_video(embodiment: str, task_name: str, seed: int, size: int = 128, ca
     from sim_bridge.experts import ViewJitter
     from sim_bridge.scene import SceneConfig
     from sim_bridge.sim import FrankaSim, SimConfig
-    from vivla_ros.core.experts import run_expert
+    from vivla_ros.learning.experts import run_expert
     from vivla_ros.perception_data import frame_truth
 
     sim = FrankaSim(task_name, seed, SimConfig(scene=SceneConfig(embodiment=embodiment)))
@@ -102,7 +102,7 @@ def record_video(embodiment: str, task_name: str, seed: int, size: int = 128, ca
 def bench_videos(episodes: int, seed: int, camera_jitter: float, lighting_jitter: float) -> list[dict]:
     from sim_bridge.experts import supported
     from sim_bridge.tasks import EVAL_SEED_MIN, TASKS
-    from vivla_ros.core.experts import ExpertFailure
+    from vivla_ros.learning.experts import ExpertFailure
     from vivla_ros.perception_data import EMBODIMENTS
 
     vids = []

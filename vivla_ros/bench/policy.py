@@ -146,7 +146,7 @@ def bench_token_policy(checkpoint: str | None, repeats: int, warmup: int) -> dic
     import torch
 
     from sim_bridge.sim import FrankaSim
-    from vivla_ros.core.rollout import make_demo, observation
+    from vivla_ros.learning.rollout import make_demo, observation
     from vivla_ros import constants as C
     from vivla_ros.core.token_policy import TokenPolicy
 

@@ -33,7 +33,7 @@ NDOF = len(C.ARM_JOINTS)
 
 @dataclass
 class BoundPrediction:
-    """What ``predict_chunk`` returns (the fields ``vivla_ros.core.rollout`` reads)."""
+    """What ``predict_chunk`` returns (the fields ``vivla_ros.learning.rollout`` reads)."""
 
     #: [k, 8] joint targets + finger position at (i + 1) / action_rate_hz after the observation
     chunk: np.ndarray

@@ -1,2 +1,3 @@
-"""Learning: data generation, training recipes and their commands for policy v2 (imports sim_bridge, models and
-the ROS-free cores; nothing here is imported by a node at run time)."""
+"""Learning: the scripted experts (``experts``), closed-loop episodes without DDS (``rollout``: the core of ``vivla
+eval`` and ``vivla demo``), data generation, training recipes and their commands for policy v2. It imports sim_bridge,
+models and the ROS-free cores; no node imports it at run time."""

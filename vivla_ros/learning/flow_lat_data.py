@@ -46,7 +46,7 @@ def _job(args) -> list[dict]:
     from models.lat.flow_lat import transition_arrays
     from models.perception.flow import build_flow
     from models.perception.tokens import DEFAULT_SEGMENTER, Perception
-    from vivla_ros.core.rollout import make_demo
+    from vivla_ros.learning.rollout import make_demo
 
     torch.set_num_threads(1)
     if "perception" not in _WORKER:  # one segmenter per worker process

@@ -57,7 +57,7 @@ def step_labels(task, slot_names: list[str | None]) -> tuple[np.ndarray, np.ndar
 
 def match_slots(memory: AgentMemory, sim) -> list[str | None]:
     """Sim object name of every memory slot (training labels only; at the episode's first frame)."""
-    from vivla_ros.core.rollout import slot_names
+    from vivla_ros.learning.rollout import slot_names
 
     return slot_names(memory, sim)
 
@@ -298,7 +298,7 @@ class DaggerRecorder:
 def _demo_record(task, seed: int, emb: str, perception):
     """-> (demo_tokens arrays, SemanticFlow) or None when the scripted expert found no demo."""
     from models.perception.flow import build_flow
-    from vivla_ros.core.rollout import make_demo
+    from vivla_ros.learning.rollout import make_demo
 
     try:
         frames, _ = make_demo(task, seed, emb, 128, camera_jitter=0.3, lighting_jitter=0.3, max_tries=4)
@@ -330,7 +330,7 @@ def generate_shard(index: int, n_seeds: int, seed0: int, out: Path, noise: float
     from sim_bridge.tasks import TEMPLATES, check_seeds, get_task, sample_scene, tasks_in
     from vivla_ros import constants as C
     from vivla_ros.core.bounds import ExpertPolicy
-    from vivla_ros.core.rollout import RolloutConfig, run_episode
+    from vivla_ros.learning.rollout import RolloutConfig, run_episode
 
     torch.set_num_threads(1)
     perception = Perception.load(segmenter or DEFAULT_SEGMENTER)

@@ -15,7 +15,7 @@ starts after ``replan_fraction`` of the chunk has run. Lockstep: physics waits w
 result does not depend on the host's speed (inference latency is reported separately).
 
 ``make_demo(task, seed, embodiment, ...)`` renders an expert demo video with the scripted expert
-(``vivla_ros.core.experts``), optionally with camera / lighting jitter (``sim_bridge.experts.ViewJitter``).
+(``vivla_ros.learning.experts``), optionally with camera / lighting jitter (``sim_bridge.experts.ViewJitter``).
 """
 
 from __future__ import annotations
@@ -295,7 +295,7 @@ def make_demo(task, seed: int, embodiment: str = "panda", image_size: int = 64, 
     from sim_bridge.scene import SceneConfig
     from sim_bridge.sim import FrankaSim, SimConfig
     from sim_bridge.tasks import get_task
-    from vivla_ros.core.experts import ExpertFailure, run_expert
+    from vivla_ros.learning.experts import ExpertFailure, run_expert
 
     spec = get_task(task) if isinstance(task, str) else task
     if sim is None:
