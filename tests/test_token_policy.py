@@ -172,7 +172,7 @@ def test_dagger_labeler_finishes_pick_and_place_from_its_own_states():
     a fresh label from the state it reached, including a drop in mid-carry) it solves the task in sim."""
     from sim_bridge.sim import FrankaSim
     from sim_bridge.tasks import get_task, sample_scene, tasks_in
-    from vivla_ros.core.bounds import BoundPrediction
+    from vivla_ros.learning.bounds import BoundPrediction
     from vivla_ros.learning.rollout import RolloutConfig, run_episode
     from vivla_ros.learning.token_data import ExpertLabeler
 

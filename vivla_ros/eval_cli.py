@@ -475,7 +475,7 @@ def main(args) -> int:
     except ValueError as exc:
         print(f"vivla eval: {exc}", file=sys.stderr)
         return 2
-    from vivla_ros.core.bounds import ExpertPolicy, HoldPolicy
+    from vivla_ros.learning.bounds import ExpertPolicy, HoldPolicy
 
     policies, meta = {}, {}
     for name in pols:

@@ -126,7 +126,7 @@ class ExpertLabeler:
     """
 
     def __init__(self, sim, task, over_xy: float = 0.015):
-        from vivla_ros.core.bounds import ExpertPolicy
+        from vivla_ros.learning.bounds import ExpertPolicy
 
         self.sim, self.task, self.over_xy = sim, task, over_xy
         self.exp = ExpertPolicy()
@@ -329,7 +329,7 @@ def generate_shard(index: int, n_seeds: int, seed0: int, out: Path, noise: float
     from sim_bridge.sim import FrankaSim
     from sim_bridge.tasks import TEMPLATES, check_seeds, get_task, sample_scene, tasks_in
     from vivla_ros import constants as C
-    from vivla_ros.core.bounds import ExpertPolicy
+    from vivla_ros.learning.bounds import ExpertPolicy
     from vivla_ros.learning.rollout import RolloutConfig, run_episode
 
     torch.set_num_threads(1)
