@@ -45,8 +45,12 @@ def _atomic_write_bytes(path: Path, data: bytes) -> None:
         raise
 
 
-def save_checkpoint(directory: str | os.PathLike, state_dict: dict[str, torch.Tensor], config_dict: dict[str, Any],
-                    extra_meta: dict[str, Any] | None = None) -> Path:
+def save_checkpoint(
+    directory: str | os.PathLike,
+    state_dict: dict[str, torch.Tensor],
+    config_dict: dict[str, Any],
+    extra_meta: dict[str, Any] | None = None,
+) -> Path:
     """Write ``state_dict`` (tensors) and ``config_dict`` / ``extra_meta`` (JSON-serialisable) to ``directory``.
 
     Tensors are made contiguous and moved to CPU; tensors sharing storage are cloned (safetensors refuses shared
@@ -62,8 +66,11 @@ def save_checkpoint(directory: str | os.PathLike, state_dict: dict[str, torch.Te
             raise CheckpointError(f"state_dict entry {name!r} is a {type(t).__name__}, not a tensor")
         tensors[name] = t.detach().to("cpu").contiguous().clone()
     try:
-        meta_json = json.dumps({"format": FORMAT, "version": VERSION, "config": config_dict, "meta": extra_meta or {}},
-                               indent=2, sort_keys=True)
+        meta_json = json.dumps(
+            {"format": FORMAT, "version": VERSION, "config": config_dict, "meta": extra_meta or {}},
+            indent=2,
+            sort_keys=True,
+        )
     except TypeError as exc:
         raise CheckpointError(f"config/meta for {d} is not JSON-serialisable: {exc}") from exc
     _atomic_write_bytes(d / WEIGHTS_NAME, save(tensors, metadata={"format": FORMAT}))
@@ -104,14 +111,18 @@ def check_state_dict(model: torch.nn.Module, state: dict[str, torch.Tensor], whe
     own = model.state_dict()
     missing = sorted(set(own) - set(state))
     unexpected = sorted(set(state) - set(own))
-    shapes = [f"{k}: {tuple(state[k].shape)} in {where} vs {tuple(own[k].shape)} in model"
-              for k in sorted(set(own) & set(state)) if tuple(own[k].shape) != tuple(state[k].shape)]
+    shapes = [
+        f"{k}: {tuple(state[k].shape)} in {where} vs {tuple(own[k].shape)} in model"
+        for k in sorted(set(own) & set(state))
+        if tuple(own[k].shape) != tuple(state[k].shape)
+    ]
     problems = []
     if missing:
         problems.append(f"missing {len(missing)}: {', '.join(missing[:8])}{' ...' if len(missing) > 8 else ''}")
     if unexpected:
-        problems.append(f"unexpected {len(unexpected)}: {', '.join(unexpected[:8])}"
-                        f"{' ...' if len(unexpected) > 8 else ''}")
+        problems.append(
+            f"unexpected {len(unexpected)}: {', '.join(unexpected[:8])}{' ...' if len(unexpected) > 8 else ''}"
+        )
     if shapes:
         problems.append(f"wrong shape {len(shapes)}: {'; '.join(shapes[:8])}")
     if problems:
@@ -124,8 +135,9 @@ def load_into(model: torch.nn.Module, state: dict[str, torch.Tensor], where: str
     model.load_state_dict(state, strict=True)
 
 
-def optimizer_state_to_tensors(opt: torch.optim.Optimizer,
-                               prefix: str = "opt.") -> tuple[dict[str, torch.Tensor], dict]:
+def optimizer_state_to_tensors(
+    opt: torch.optim.Optimizer, prefix: str = "opt."
+) -> tuple[dict[str, torch.Tensor], dict]:
     """Optimizer state -> (flat tensors ``{prefix}{param_id}.{key}``, JSON-able dict: param_groups + scalar state)."""
     sd = opt.state_dict()
     tensors: dict[str, torch.Tensor] = {}
@@ -139,8 +151,9 @@ def optimizer_state_to_tensors(opt: torch.optim.Optimizer,
     return tensors, {"param_groups": sd["param_groups"], "scalars": scalars}
 
 
-def optimizer_state_from_tensors(opt: torch.optim.Optimizer, tensors: dict[str, torch.Tensor], meta: dict,
-                                 prefix: str = "opt.") -> None:
+def optimizer_state_from_tensors(
+    opt: torch.optim.Optimizer, tensors: dict[str, torch.Tensor], meta: dict, prefix: str = "opt."
+) -> None:
     """Inverse of optimizer_state_to_tensors; raises CheckpointError when the groups do not match ``opt``."""
     groups = meta["param_groups"]
     if [len(g["params"]) for g in groups] != [len(g["params"]) for g in opt.param_groups]:
@@ -148,7 +161,7 @@ def optimizer_state_from_tensors(opt: torch.optim.Optimizer, tensors: dict[str, 
     state: dict[int, dict] = {}
     for name, val in tensors.items():
         if name.startswith(prefix):
-            pid, key = name[len(prefix):].split(".", 1)
+            pid, key = name[len(prefix) :].split(".", 1)
             state.setdefault(int(pid), {})[key] = val
     for pid, sc in meta.get("scalars", {}).items():
         state.setdefault(int(pid), {}).update(sc)

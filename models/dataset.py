@@ -72,8 +72,12 @@ def train_files(root: str | os.PathLike) -> list[Path]:
     return files
 
 
-def load_demos(root: str | os.PathLike, embodiments: tuple[str, ...] | None = None,
-               tasks: tuple[str, ...] | None = None, successful_only: bool = True) -> list[Demo]:
+def load_demos(
+    root: str | os.PathLike,
+    embodiments: tuple[str, ...] | None = None,
+    tasks: tuple[str, ...] | None = None,
+    successful_only: bool = True,
+) -> list[Demo]:
     """All demos of ``root/train`` (optionally only some embodiments / tasks) in memory, in a stable order."""
     import h5py
 
@@ -97,14 +101,21 @@ def load_demos(root: str | os.PathLike, embodiments: tuple[str, ...] | None = No
                 if embodiments and emb not in embodiments:
                     continue
                 obs = g["obs"]
-                out.append(Demo(name=f"{task}/{name}", task=task,
-                                instruction=str(a.get("instruction", h.attrs["instruction"])),
-                                embodiment=emb, seed=int(a["seed"]), agentview=obs["agentview"][()],
-                                wrist=obs["wrist"][()] if "wrist" in obs else None,
-                                joint_pos=obs["joint_pos"][()].astype(np.float32),
-                                gripper=obs["gripper"][()].astype(np.float32),
-                                actions=g["actions"][()].astype(np.float32) if "actions" in g else None,
-                                scene_tasks=tuple(json.loads(a["scene_tasks"])) if "scene_tasks" in a else ()))
+                out.append(
+                    Demo(
+                        name=f"{task}/{name}",
+                        task=task,
+                        instruction=str(a.get("instruction", h.attrs["instruction"])),
+                        embodiment=emb,
+                        seed=int(a["seed"]),
+                        agentview=obs["agentview"][()],
+                        wrist=obs["wrist"][()] if "wrist" in obs else None,
+                        joint_pos=obs["joint_pos"][()].astype(np.float32),
+                        gripper=obs["gripper"][()].astype(np.float32),
+                        actions=g["actions"][()].astype(np.float32) if "actions" in g else None,
+                        scene_tasks=tuple(json.loads(a["scene_tasks"])) if "scene_tasks" in a else (),
+                    )
+                )
     return out
 
 
@@ -132,7 +143,7 @@ def is_validation(demo: Demo, val_fraction: float) -> bool:
     if val_fraction <= 0.0:
         return False
     h = hashlib.blake2b(f"{demo.task}/{demo.seed}".encode(), digest_size=8).digest()
-    return int.from_bytes(h, "little") / 2.0 ** 64 < val_fraction
+    return int.from_bytes(h, "little") / 2.0**64 < val_fraction
 
 
 # ------------------------------------------------------------------------------------------ LAT
@@ -142,8 +153,13 @@ class LATPairDataset(torch.utils.data.Dataset):
     Item: frame_t / frame_tH float32 [3, H, W] in [0, 1], embodiment int64 (``EMBODIMENT_IDS``).
     """
 
-    def __init__(self, root: str | os.PathLike, gap: int = 4, embodiments: tuple[str, ...] | None = None,
-                 demos: list[Demo] | None = None):
+    def __init__(
+        self,
+        root: str | os.PathLike,
+        gap: int = 4,
+        embodiments: tuple[str, ...] | None = None,
+        demos: list[Demo] | None = None,
+    ):
         if gap < 1:
             raise ValueError(f"gap must be >= 1, got {gap!r}")
         self.gap = int(gap)
@@ -158,8 +174,11 @@ class LATPairDataset(torch.utils.data.Dataset):
     def __getitem__(self, i: int) -> dict:
         d, t = self.index[i]
         demo = self.demos[d]
-        return {"frame_t": _chw(demo.agentview[t]), "frame_tH": _chw(demo.agentview[t + self.gap]),
-                "embodiment": np.int64(EMBODIMENT_IDS.get(demo.embodiment, 0))}
+        return {
+            "frame_t": _chw(demo.agentview[t]),
+            "frame_tH": _chw(demo.agentview[t + self.gap]),
+            "embodiment": np.int64(EMBODIMENT_IDS.get(demo.embodiment, 0)),
+        }
 
 
 # ------------------------------------------------------------------------------------------ policy
@@ -182,11 +201,22 @@ class PolicyDataset(torch.utils.data.Dataset):
     Sample order is a fixed seeded permutation, so any prefix is a uniform sample (statistics).
     """
 
-    def __init__(self, root: str | os.PathLike, chunk_size: int = 8, demo_frames: int = 16, lat=None,
-                 latent_gap: int | None = None, num_latent_tokens: int = 4,
-                 expert_embodiments: tuple[str, ...] | None = None,
-                 p_drop_instruction: float = 0.15, seed: int = 0, cache_latents: bool = True,
-                 demos: list[Demo] | None = None, split: str = "all", val_fraction: float = 0.0):
+    def __init__(
+        self,
+        root: str | os.PathLike,
+        chunk_size: int = 8,
+        demo_frames: int = 16,
+        lat=None,
+        latent_gap: int | None = None,
+        num_latent_tokens: int = 4,
+        expert_embodiments: tuple[str, ...] | None = None,
+        p_drop_instruction: float = 0.15,
+        seed: int = 0,
+        cache_latents: bool = True,
+        demos: list[Demo] | None = None,
+        split: str = "all",
+        val_fraction: float = 0.0,
+    ):
         if chunk_size < 1 or demo_frames < 2:
             raise ValueError(f"need chunk_size >= 1 and demo_frames >= 2, got {chunk_size!r}, {demo_frames!r}")
         if not 0.0 <= p_drop_instruction <= 1.0:
@@ -201,8 +231,13 @@ class PolicyDataset(torch.utils.data.Dataset):
         if not 0.0 <= val_fraction < 1.0:
             raise ValueError(f"val_fraction must lie in [0, 1), got {val_fraction!r}")
         self.split, self.val_fraction = split, float(val_fraction)
-        self.agents = [i for i, d in enumerate(self.demos) if d.embodiment == "panda" and d.actions is not None
-                       and (split == "all" or is_validation(d, val_fraction) == (split == "val"))]
+        self.agents = [
+            i
+            for i, d in enumerate(self.demos)
+            if d.embodiment == "panda"
+            and d.actions is not None
+            and (split == "all" or is_validation(d, val_fraction) == (split == "val"))
+        ]
         if not self.agents:
             raise ValueError(f"{root}: no successful Franka demos to serve as agent trajectories")
         self.experts: dict[str, dict[str, list[int]]] = {}
@@ -210,12 +245,20 @@ class PolicyDataset(torch.utils.data.Dataset):
             if expert_embodiments and d.embodiment not in expert_embodiments:
                 continue
             self.experts.setdefault(d.task, {}).setdefault(d.embodiment, []).append(i)
-        alone = [a for a in self.agents if not any(self.demos[j].seed != self.demos[a].seed
-                                                  for lst in self.experts.get(self.demos[a].task, {}).values()
-                                                  for j in lst)]
+        alone = [
+            a
+            for a in self.agents
+            if not any(
+                self.demos[j].seed != self.demos[a].seed
+                for lst in self.experts.get(self.demos[a].task, {}).values()
+                for j in lst
+            )
+        ]
         if alone:  # a task recorded once has no expert video from another layout: its agent steps cannot pair
-            print(f"PolicyDataset: {len(alone)} of {len(self.agents)} agent demos have no expert demo of their task "
-                  f"in another layout and are left out (record more episodes per task)")
+            print(
+                f"PolicyDataset: {len(alone)} of {len(self.agents)} agent demos have no expert demo of their task "
+                f"in another layout and are left out (record more episodes per task)"
+            )
             self.agents = [a for a in self.agents if a not in set(alone)]
             if not self.agents:
                 raise ValueError(f"{root}: no agent demo has an expert demo of its task in another layout")
@@ -244,8 +287,9 @@ class PolicyDataset(torch.utils.data.Dataset):
         self.num_latent_tokens = lat.cfg.num_latent_tokens
         self.latent_gap = int(latent_gap or lat.cfg.frame_gap)
         names = hashlib.blake2b("\n".join(d.name for d in self.demos).encode(), digest_size=6).hexdigest()
-        cache_path = (self.root / f"latents_{fp}_{names}_g{self.latent_gap}_f{self.demo_frames}.npz"
-                      if (cache and fp) else None)
+        cache_path = (
+            self.root / f"latents_{fp}_{names}_g{self.latent_gap}_f{self.demo_frames}.npz" if (cache and fp) else None
+        )
         if cache_path is not None and cache_path.is_file():
             z = np.load(cache_path)
             if all(f"demo{i}" in z for i in range(len(self.demos))):
@@ -265,7 +309,7 @@ class PolicyDataset(torch.utils.data.Dataset):
                 self.demo_codes[i] = lat.encode(sub[:-1], sub[1:]).cpu().numpy().astype(np.int64)  # [n-1, l_z]
                 if d.embodiment == "panda" and d.actions is not None:
                     nxt = torch.from_numpy(np.minimum(np.arange(d.length) + self.latent_gap, d.length - 1))
-                    codes = [lat.encode(frames[s:s + 128], frames[nxt[s:s + 128]]) for s in range(0, d.length, 128)]
+                    codes = [lat.encode(frames[s : s + 128], frames[nxt[s : s + 128]]) for s in range(0, d.length, 128)]
                     self.agent_codes[i] = torch.cat(codes).cpu().numpy().astype(np.int64)  # [T, l_z]
         self.has_latents = True
         if cache_path is not None:
@@ -341,7 +385,7 @@ class PolicyDataset(torch.utils.data.Dataset):
             "agent_agentview": ag.agentview[t],  # uint8 [H, W, 3]
             "agent_wrist": ag.wrist[t],
             "agent_next_agentview": ag.agentview[min(t + 1, T - 1)],
-            "proprio": np.concatenate([ag.joint_pos[t], ag.gripper[t:t + 1]]).astype(np.float32),  # [8]
+            "proprio": np.concatenate([ag.joint_pos[t], ag.gripper[t : t + 1]]).astype(np.float32),  # [8]
             "agent_latents": al.astype(np.int64),  # [l_z]
             "actions": acts.astype(np.float32),  # [k, 8]
             "instruction": "" if drop else ag.instruction,
@@ -350,9 +394,16 @@ class PolicyDataset(torch.utils.data.Dataset):
         }
 
 
-def open_policy_dataset(path: str | os.PathLike, cfg, lat=None, seed: int = 0, split: str = "all",
-                        val_fraction: float = 0.0, p_drop_instruction: float = 0.15,
-                        demos: list[Demo] | None = None) -> PolicyDataset:
+def open_policy_dataset(
+    path: str | os.PathLike,
+    cfg,
+    lat=None,
+    seed: int = 0,
+    split: str = "all",
+    val_fraction: float = 0.0,
+    p_drop_instruction: float = 0.15,
+    demos: list[Demo] | None = None,
+) -> PolicyDataset:
     """The policy trainer's entry point: a :class:`PolicyDataset` sized for a ``ViVLAConfig``.
 
     The LAT comes from ``lat``, else from ``$VIVLA_LAT_CHECKPOINT``, else from ``<path>/lat`` if it exists,
@@ -360,18 +411,32 @@ def open_policy_dataset(path: str | os.PathLike, cfg, lat=None, seed: int = 0, s
     """
     path = Path(path)
     if lat is None:
-        for cand in (os.environ.get("VIVLA_LAT_CHECKPOINT"), path / "lat",
-                     Path(__file__).resolve().parent / "checkpoints" / "lat_tiny"):
+        for cand in (
+            os.environ.get("VIVLA_LAT_CHECKPOINT"),
+            path / "lat",
+            Path(__file__).resolve().parent / "checkpoints" / "lat_tiny",
+        ):
             if cand and (Path(cand) / "config.json").is_file():
                 lat = Path(cand)
                 break
-    ds = PolicyDataset(path, chunk_size=cfg.chunk_size, demo_frames=cfg.max_demo_frames, lat=lat,
-                       num_latent_tokens=cfg.num_latent_tokens, seed=seed, split=split, val_fraction=val_fraction,
-                       p_drop_instruction=p_drop_instruction, demos=demos)
+    ds = PolicyDataset(
+        path,
+        chunk_size=cfg.chunk_size,
+        demo_frames=cfg.max_demo_frames,
+        lat=lat,
+        num_latent_tokens=cfg.num_latent_tokens,
+        seed=seed,
+        split=split,
+        val_fraction=val_fraction,
+        p_drop_instruction=p_drop_instruction,
+        demos=demos,
+    )
     if ds.has_latents and ds.demo_codes and ds.demo_codes[0] is not None:
         if int(max(c.max() for c in ds.demo_codes if c is not None and c.size)) >= cfg.codebook_size:
             raise ValueError(f"LAT codes exceed the policy's codebook_size {cfg.codebook_size}")
-    print(f"policy dataset {path} ({split}): {len(ds.agents)} agent demos, {len(ds)} samples, "
-          f"experts by task {{{', '.join(f'{t}: {sorted(v)}' for t, v in sorted(ds.experts.items()))}}}, "
-          f"latents {'from LAT' if ds.has_latents else 'ZERO (no LAT checkpoint)'}")
+    print(
+        f"policy dataset {path} ({split}): {len(ds.agents)} agent demos, {len(ds)} samples, "
+        f"experts by task {{{', '.join(f'{t}: {sorted(v)}' for t, v in sorted(ds.experts.items()))}}}, "
+        f"latents {'from LAT' if ds.has_latents else 'ZERO (no LAT checkpoint)'}"
+    )
     return ds

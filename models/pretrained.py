@@ -36,7 +36,7 @@ def load_vit_safetensors(vit: nn.Module, path: str | os.PathLike) -> None:
         raise CheckpointError(f"{p} is corrupt or not a safetensors file: {exc}") from exc
     own = set(vit.state_dict())
     for prefix in ("", "encoder.", "phi.", "vit."):
-        sub = {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}
+        sub = {k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)}
         if own <= set(sub):
             load_into(vit, {k: sub[k] for k in own}, where=str(p))
             return
@@ -50,8 +50,9 @@ class DinoV2Features(nn.Module):
         super().__init__()
         p = Path(path)
         if not p.is_dir() or not (p / "config.json").is_file():
-            raise FileNotFoundError(f"DINOv2 directory {p} not found or has no config.json (local weights only; "
-                                    "nothing is downloaded)")
+            raise FileNotFoundError(
+                f"DINOv2 directory {p} not found or has no config.json (local weights only; nothing is downloaded)"
+            )
         try:
             from transformers import AutoModel
         except ImportError as exc:  # pragma: no cover - transformers is pinned in requirements
@@ -78,4 +79,4 @@ class DinoV2Features(nn.Module):
             frames = F.interpolate(frames, size=(self.img_size, self.img_size), mode="bilinear", align_corners=False)
         x = (frames - self.mean) / self.std
         out = self.model(pixel_values=x).last_hidden_state  # [B, skip + N, hidden]
-        return out[:, self.skip:]
+        return out[:, self.skip :]

@@ -13,8 +13,16 @@ from pathlib import Path
 def git_revision() -> str:
     """The repository's HEAD commit, or "unknown" outside a git checkout (recorded in checkpoint meta)."""
     try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5,
-                              cwd=Path(__file__).resolve().parent).stdout.strip() or "unknown"
+        return (
+            subprocess.run(
+                ["git", "rev-parse", "HEAD"],
+                capture_output=True,
+                text=True,
+                timeout=5,
+                cwd=Path(__file__).resolve().parent,
+            ).stdout.strip()
+            or "unknown"
+        )
     except (OSError, subprocess.SubprocessError):
         return "unknown"
 
@@ -25,9 +33,14 @@ def data_provenance(path) -> dict:
     if not p.is_file():
         return {"data": str(path)}
     man = json.loads(p.read_text())
-    return {"data": str(path), "data_seed": man.get("seed"), "data_command": man.get("command"),
-            "data_git_revision": man.get("git_revision"), "data_tasks": man.get("tasks"),
-            "data_runs": [r.get("command") for r in man.get("runs", [])] or None}
+    return {
+        "data": str(path),
+        "data_seed": man.get("seed"),
+        "data_command": man.get("command"),
+        "data_git_revision": man.get("git_revision"),
+        "data_tasks": man.get("tasks"),
+        "data_runs": [r.get("command") for r in man.get("runs", [])] or None,
+    }
 
 
 def init_provenance(path) -> dict | None:
@@ -37,5 +50,10 @@ def init_provenance(path) -> dict | None:
     if not p.is_file():
         return None
     meta = json.loads(p.read_text()).get("meta", {})
-    return {"path": str(path), "step": meta.get("step"), "command": meta.get("command"),
-            "git_revision": meta.get("git_revision"), "init": meta.get("init")}
+    return {
+        "path": str(path),
+        "step": meta.get("step"),
+        "command": meta.get("command"),
+        "git_revision": meta.get("git_revision"),
+        "init": meta.get("init"),
+    }

@@ -34,8 +34,7 @@ class Scene:
     """One scene: background, object, manipulator appearance.
     ``render(pos) -> (rgb uint8 [H,W,3], seg int32 [H,W])``."""
 
-    def __init__(self, size: int, embodiment: int, rng: np.random.Generator, textured: bool = True,
-                 noise: float = 4.0):
+    def __init__(self, size: int, embodiment: int, rng: np.random.Generator, textured: bool = True, noise: float = 4.0):
         self.size, self.embodiment, self.noise, self.rng = size, embodiment, noise, rng
         tint = rng.uniform(30, 85, size=3)
         yy, xx = np.mgrid[0:size, 0:size] / size
@@ -97,12 +96,24 @@ def make_pairs(n: int, size: int = 64, displacement: float | None = None, seed: 
     seeds = rng.integers(0, 2**31 - 1, size=n)
     a, b = zip(*(make_pair(size, int(e), int(m), displacement, int(s)) for e, m, s in zip(emb, motion, seeds)))
     to_chw = lambda x: np.ascontiguousarray(np.stack(x).transpose(0, 3, 1, 2), dtype=np.float32) / 255.0  # noqa: E731
-    return {"frame_t": to_chw(a), "frame_tH": to_chw(b), "motion": motion.astype(np.int64),
-            "embodiment": emb.astype(np.int64)}
+    return {
+        "frame_t": to_chw(a),
+        "frame_tH": to_chw(b),
+        "motion": motion.astype(np.int64),
+        "embodiment": emb.astype(np.int64),
+    }
 
 
-def make_video(num_frames: int, size: int = 64, embodiment: int = 0, motions=None, speed: float = 2.0, seed: int = 0,
-               start=None, noise: float = 4.0) -> dict:
+def make_video(
+    num_frames: int,
+    size: int = 64,
+    embodiment: int = 0,
+    motions=None,
+    speed: float = 2.0,
+    seed: int = 0,
+    start=None,
+    noise: float = 4.0,
+) -> dict:
     """A video whose manipulator moves ``speed`` px/frame along ``motions`` [T-1] (default: one random class).
 
     -> dict frames uint8 [T,H,W,3], seg int32 [T,H,W], positions float [T,2] (x, y of the centre), motions [T-1].
@@ -129,8 +140,9 @@ class SyntheticPairDataset:
     Item: dict frame_t / frame_tH float32 [3,H,W] in [0,1], motion / embodiment int64 scalars.
     """
 
-    def __init__(self, length: int = 20000, size: int = 64, displacement: float | None = None, seed: int = 0,
-                 embodiments=(0, 1)):
+    def __init__(
+        self, length: int = 20000, size: int = 64, displacement: float | None = None, seed: int = 0, embodiments=(0, 1)
+    ):
         displacement = size / 8.0 if displacement is None else displacement  # default: 1/8 of the image side
         self.length, self.size, self.displacement, self.seed = length, size, displacement, seed
         self.embodiments = tuple(embodiments)

@@ -16,19 +16,25 @@ from pathlib import Path
 from typing import Iterable
 
 
-def add_recipe_arguments(p: argparse.ArgumentParser, presets: Iterable[str] | None, default: str, what: str,
-                         preset_help: str = "") -> None:
+def add_recipe_arguments(
+    p: argparse.ArgumentParser, presets: Iterable[str] | None, default: str, what: str, preset_help: str = ""
+) -> None:
     """``--preset`` (choices ``presets``; None: checked by the trainer) and ``--config`` for the config ``what``."""
     choices = sorted(presets) if presets is not None else None
-    p.add_argument("--preset", default=default, choices=choices,
-                   help=preset_help or f"named {what} recipe (default {default})")
+    p.add_argument(
+        "--preset", default=default, choices=choices, help=preset_help or f"named {what} recipe (default {default})"
+    )
     add_config_argument(p, what)
 
 
 def add_config_argument(p: argparse.ArgumentParser, what: str) -> None:
     """``--config``: JSON overrides of the fields of ``what`` (over the preset)."""
-    p.add_argument("--config", default=None, metavar="JSON",
-                   help=f"{what} field overrides over --preset: a JSON file or a JSON object, e.g. '{{\"steps\": 10}}'")
+    p.add_argument(
+        "--config",
+        default=None,
+        metavar="JSON",
+        help=f"{what} field overrides over --preset: a JSON file or a JSON object, e.g. '{{\"steps\": 10}}'",
+    )
 
 
 def config_overrides(text: str | None) -> dict:
@@ -51,8 +57,11 @@ def config_overrides(text: str | None) -> dict:
 def take_legacy_preset(args: argparse.Namespace, presets: Iterable[str], prog: str) -> None:
     """``--config NAME`` with NAME a preset (the old spelling of ``train lat`` / ``train mae``) -> ``--preset``."""
     if args.config is not None and args.config in set(presets):
-        print(f"{prog}: --config {args.config} names a preset; that spelling is deprecated, use --preset "
-              f"{args.config} (--config now takes JSON overrides)", file=sys.stderr)
+        print(
+            f"{prog}: --config {args.config} names a preset; that spelling is deprecated, use --preset "
+            f"{args.config} (--config now takes JSON overrides)",
+            file=sys.stderr,
+        )
         args.preset, args.config = args.config, None
 
 

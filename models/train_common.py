@@ -57,13 +57,20 @@ def infinite_batches(dataset, batch_size: int, info: DistInfo, seed: int, num_wo
     epoch = 0
     while True:
         if info.ddp:
-            sampler = DistributedSampler(dataset, num_replicas=info.world_size, rank=info.rank, shuffle=True,
-                                         seed=seed, drop_last=True)
+            sampler = DistributedSampler(
+                dataset, num_replicas=info.world_size, rank=info.rank, shuffle=True, seed=seed, drop_last=True
+            )
             sampler.set_epoch(epoch)
         else:
             sampler = RandomSampler(dataset, generator=torch.Generator().manual_seed(seed + epoch))
-        loader = DataLoader(dataset, batch_size=batch_size, sampler=sampler, num_workers=num_workers, drop_last=True,
-                            pin_memory=info.device.type == "cuda")
+        loader = DataLoader(
+            dataset,
+            batch_size=batch_size,
+            sampler=sampler,
+            num_workers=num_workers,
+            drop_last=True,
+            pin_memory=info.device.type == "cuda",
+        )
         yield from loader
         epoch += 1
 

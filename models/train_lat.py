@@ -29,8 +29,11 @@ CURVES = ("loss", "recon", "perplexity", "codes_used", "cycle_acc")
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_recipe_arguments(p, LAT_PRESETS, "tiny", "LATConfig")
-    p.add_argument("--data", default="synthetic",
-                   help="'synthetic' (generated two-embodiment videos) or a `vivla datagen` dataset directory")
+    p.add_argument(
+        "--data",
+        default="synthetic",
+        help="'synthetic' (generated two-embodiment videos) or a `vivla datagen` dataset directory",
+    )
     p.add_argument("--out", default="runs/lat", help="output directory")
     p.add_argument("--steps", type=int, default=2000, help="total optimisation steps")
     p.add_argument("--batch-size", type=int, default=32, help="batch size per process")
@@ -55,8 +58,11 @@ def build_config(args):
     from models.lat import LATConfig
     from models.train_common import parse_overrides
 
-    over = known_fields({**config_overrides(args.config), **parse_overrides(args.set)},
-                        (f.name for f in dataclasses.fields(LATConfig)), "LATConfig")
+    over = known_fields(
+        {**config_overrides(args.config), **parse_overrides(args.set)},
+        (f.name for f in dataclasses.fields(LATConfig)),
+        "LATConfig",
+    )
     if args.no_cycle:
         over["use_cycle"] = False
     if args.no_discriminator:
@@ -133,14 +139,28 @@ def main(args) -> int:
         trainer.load_state_tensors(*state)
     log = MetricsLog(out / "metrics.jsonl", enabled=info.is_main)
     if info.is_main:
-        log.write({"event": "start", "config": cfg.to_dict(), "world_size": info.world_size, "step": trainer.step,
-                   "resumed": bool(args.resume), "data": args.data})
+        log.write(
+            {
+                "event": "start",
+                "config": cfg.to_dict(),
+                "world_size": info.world_size,
+                "step": trainer.step,
+                "resumed": bool(args.resume),
+                "data": args.data,
+            }
+        )
     from models.train_common import data_provenance, git_revision, parse_overrides
 
-    meta = {"kind": "latent_action_tokenizer", "command": "vivla " + " ".join(sys.argv[1:]), "seed": args.seed,
-            "git_revision": git_revision(), "pairs": len(dataset), "preset": args.preset,
-            "overrides": {**config_overrides(args.config), **parse_overrides(args.set)},
-            **(data_provenance(args.data) if args.data != "synthetic" else {"data": "synthetic"})}
+    meta = {
+        "kind": "latent_action_tokenizer",
+        "command": "vivla " + " ".join(sys.argv[1:]),
+        "seed": args.seed,
+        "git_revision": git_revision(),
+        "pairs": len(dataset),
+        "preset": args.preset,
+        "overrides": {**config_overrides(args.config), **parse_overrides(args.set)},
+        **(data_provenance(args.data) if args.data != "synthetic" else {"data": "synthetic"}),
+    }
     t0 = time.time()
     batches = infinite_batches(dataset, args.batch_size, info, args.seed + trainer.step, args.num_workers)
     bar = progress(args.steps, trainer.step, info.is_main and not args.no_progress, "lat")

@@ -54,8 +54,9 @@ class AmplifiedFrameDataset:
 
         rng = np.random.default_rng((self.seed, i))
         size = self.cfg.vit.img_size
-        v = make_video(self.fpv, size, embodiment=int(rng.integers(0, 2)), speed=size / 48,
-                       seed=int(rng.integers(0, 2**31 - 1)))
+        v = make_video(
+            self.fpv, size, embodiment=int(rng.integers(0, 2)), speed=size / 48, seed=int(rng.integers(0, 2**31 - 1))
+        )
         pp = ViSAFlowPreprocessor.from_config(self.cfg, SegmentationMaskSource([SEG_MANIPULATOR, SEG_OBJECT]))
         amp, _ = pp.process_video(v["frames"], segs=v["seg"])
         return np.ascontiguousarray(amp[int(rng.integers(0, self.fpv))].transpose(2, 0, 1))
@@ -64,8 +65,14 @@ class AmplifiedFrameDataset:
 def main(args) -> int:
     import torch
 
-    from models.checkpoint import (CheckpointError, load_checkpoint, load_into, optimizer_state_from_tensors,
-                                   optimizer_state_to_tensors, save_checkpoint)
+    from models.checkpoint import (
+        CheckpointError,
+        load_checkpoint,
+        load_into,
+        optimizer_state_from_tensors,
+        optimizer_state_to_tensors,
+        save_checkpoint,
+    )
     from models.train_common import MetricsLog, cleanup_distributed, infinite_batches, progress, setup_distributed
     from models.visaflow import ViSAFlowConfig, ViSAFlowEncoder
     from models.vit import MAE
@@ -109,12 +116,14 @@ def main(args) -> int:
         fwd = DDP(mae, device_ids=[info.device.index] if info.device.type == "cuda" else None)
     log = MetricsLog(out / "metrics.jsonl", enabled=info.is_main)
     log.write({"event": "start", "config": cfg.to_dict(), "world_size": info.world_size, "step": step})
-    batches = infinite_batches(AmplifiedFrameDataset(cfg, seed=args.seed), args.batch_size, info, args.seed + step,
-                               args.num_workers)
+    batches = infinite_batches(
+        AmplifiedFrameDataset(cfg, seed=args.seed), args.batch_size, info, args.seed + step, args.num_workers
+    )
 
     def save():
-        enc = ViSAFlowEncoder(ViSAFlowConfig.from_dict({**cfg.to_dict(), "pretrained_kind": "none",
-                                                        "pretrained_path": None}))
+        enc = ViSAFlowEncoder(
+            ViSAFlowConfig.from_dict({**cfg.to_dict(), "pretrained_kind": "none", "pretrained_path": None})
+        )
         enc.phi.load_state_dict(mae.encoder.state_dict())
         enc.save(out / "encoder", {"step": step, "objective": "mae"})
         t, j = optimizer_state_to_tensors(opt, prefix="opt.")

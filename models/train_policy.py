@@ -31,8 +31,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lr", type=float, default=3e-4, help="AdamW learning rate (paper: 2e-5 constant, 7B model)")
     p.add_argument("--weight-decay", type=float, default=0.01)
     p.add_argument("--warmup", type=int, default=20, help="linear warm-up steps, then the --lr-schedule")
-    p.add_argument("--lr-schedule", choices=("constant", "cosine"), default="constant",
-                   help="after warm-up: constant, or cosine decay to --min-lr-ratio x lr at --steps")
+    p.add_argument(
+        "--lr-schedule",
+        choices=("constant", "cosine"),
+        default="constant",
+        help="after warm-up: constant, or cosine decay to --min-lr-ratio x lr at --steps",
+    )
     p.add_argument("--min-lr-ratio", type=float, default=0.1, help="cosine schedule: final lr / lr")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N")
@@ -43,38 +47,78 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--log-every", type=int, default=10)
     p.add_argument("--ckpt-every", type=int, default=250)
     p.add_argument("--resume", action="store_true", help="continue from <out>/last")
-    p.add_argument("--init", default=None,
-                   help="start from this policy checkpoint (with --config: a new architecture, every tensor whose name "
-                        "and shape match is copied)")
-    p.add_argument("--vision-init", default=None,
-                   help="ViSA-Flow encoder / MAE checkpoint whose ViT (phi) initialises the policy's vision encoder")
+    p.add_argument(
+        "--init",
+        default=None,
+        help="start from this policy checkpoint (with --config: a new architecture, every tensor whose name "
+        "and shape match is copied)",
+    )
+    p.add_argument(
+        "--vision-init",
+        default=None,
+        help="ViSA-Flow encoder / MAE checkpoint whose ViT (phi) initialises the policy's vision encoder",
+    )
     p.add_argument("--post-train", action="store_true", help="LoRA on the backbone + full action decoder only")
     p.add_argument("--lora-rank", type=int, default=8)
     p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
     p.add_argument("--eval-samples", type=int, default=64, help="held-out samples evaluated at the end (0 = none)")
-    p.add_argument("--gate-samples", type=int, default=32,
-                   help="held-out samples for the demo-use gates logged at every --ckpt-every (0 = only at the end)")
-    p.add_argument("--max-minutes", type=float, default=0.0,
-                   help="stop after this wall time, checkpoint and evaluate as at the last step (0 = off)")
-    p.add_argument("--val-fraction", type=float, default=0.1,
-                   help="dataset path: fraction of the Franka agent layouts held out for the final evaluation")
-    p.add_argument("--p-drop-instruction", type=float, default=0.15,
-                   help="dataset path: probability that a sample's instruction is empty (the demo alone must tell)")
-    p.add_argument("--aug-shift", type=int, default=0,
-                   help="random-shift augmentation: translate every training image by up to this many pixels (0 = off)")
+    p.add_argument(
+        "--gate-samples",
+        type=int,
+        default=32,
+        help="held-out samples for the demo-use gates logged at every --ckpt-every (0 = only at the end)",
+    )
+    p.add_argument(
+        "--max-minutes",
+        type=float,
+        default=0.0,
+        help="stop after this wall time, checkpoint and evaluate as at the last step (0 = off)",
+    )
+    p.add_argument(
+        "--val-fraction",
+        type=float,
+        default=0.1,
+        help="dataset path: fraction of the Franka agent layouts held out for the final evaluation",
+    )
+    p.add_argument(
+        "--p-drop-instruction",
+        type=float,
+        default=0.15,
+        help="dataset path: probability that a sample's instruction is empty (the demo alone must tell)",
+    )
+    p.add_argument(
+        "--aug-shift",
+        type=int,
+        default=0,
+        help="random-shift augmentation: translate every training image by up to this many pixels (0 = off)",
+    )
 
 
-
-def open_dataset(spec: str, cfg, num_samples: int, seed: int, split: str = "all", val_fraction: float = 0.0,
-                 p_drop_instruction: float = 0.15, demos=None):
+def open_dataset(
+    spec: str,
+    cfg,
+    num_samples: int,
+    seed: int,
+    split: str = "all",
+    val_fraction: float = 0.0,
+    p_drop_instruction: float = 0.15,
+    demos=None,
+):
     if spec == "synthetic":
         from models.policy.synthetic import SyntheticConfig, SyntheticPairs
 
         lz = cfg.num_latent_tokens
-        return SyntheticPairs(SyntheticConfig(num_samples=num_samples, img_size=cfg.vision.img_size,
-                                              chunk_size=cfg.chunk_size, codebook_size=cfg.codebook_size,
-                                              num_latent_tokens=lz, demo_frames=min(8, cfg.max_demo_frames),
-                                              seed=seed))
+        return SyntheticPairs(
+            SyntheticConfig(
+                num_samples=num_samples,
+                img_size=cfg.vision.img_size,
+                chunk_size=cfg.chunk_size,
+                codebook_size=cfg.codebook_size,
+                num_latent_tokens=lz,
+                demo_frames=min(8, cfg.max_demo_frames),
+                seed=seed,
+            )
+        )
     path = Path(spec)
     if not path.exists():
         raise FileNotFoundError(f"dataset {spec!r} does not exist (use --data synthetic or a dataset path)")
@@ -82,8 +126,9 @@ def open_dataset(spec: str, cfg, num_samples: int, seed: int, split: str = "all"
         from models.policy_dataset import open_policy_dataset  # provided by the data pipeline
     except ImportError as exc:
         raise RuntimeError(f"no dataset reader for {spec!r}: models.policy_dataset is not available ({exc})") from exc
-    return open_policy_dataset(path, cfg, seed=seed, split=split, val_fraction=val_fraction,
-                               p_drop_instruction=p_drop_instruction, demos=demos)
+    return open_policy_dataset(
+        path, cfg, seed=seed, split=split, val_fraction=val_fraction, p_drop_instruction=p_drop_instruction, demos=demos
+    )
 
 
 # ------------------------------------------------------------------------------------------------ optimizer state
@@ -194,7 +239,7 @@ def demo_gates(model, dataset, device, batch_size: int = 16, max_samples: int = 
     with torch.no_grad():
         diffs = []
         for i in range(0, len(pairs), batch_size):
-            chunk = pairs[i:i + batch_size]
+            chunk = pairs[i : i + batch_size]
             a, _ = to_model(collate([dataset.sample(j, instruction=False) for j, _ in chunk]), device)
             b, _ = to_model(collate([dataset.sample(j, expert=e, instruction=False) for j, e in chunk]), device)
             diffs.append((model.decode(a).actions - model.decode(b).actions)[..., :7].abs().mean((1, 2)))
@@ -204,8 +249,9 @@ def demo_gates(model, dataset, device, batch_size: int = 16, max_samples: int = 
         starts = dataset.episode_starts()[:max_samples]
         angles = []
         for i in range(0, len(starts), batch_size):
-            inp, tg = to_model(collate([dataset.sample(j, instruction=False) for j in starts[i:i + batch_size]]),
-                               device)
+            inp, tg = to_model(
+                collate([dataset.sample(j, instruction=False) for j in starts[i : i + batch_size]]), device
+            )
             pred = model.decode(inp).actions
             q0 = inp.proprio[:, :7]
             u, v = pred[:, -1, :7] - q0, tg.actions[:, -1, :7] - q0
@@ -215,15 +261,25 @@ def demo_gates(model, dataset, device, batch_size: int = 16, max_samples: int = 
             out["first_chunk_direction_error_deg"] = float(torch.cat(angles).mean())
             out["first_chunk_episodes"] = len(starts)
     if out.get("reads_demo") is False:
-        print(f"vivla train policy: WARNING demo_swap_sensitivity {out['demo_swap_sensitivity']:.2e} rad < "
-              f"{SWAP_SENSITIVITY_MIN}: swapping the demo for another task's barely changes the chunk; "
-              f"the policy is not reading the video", file=sys.stderr)
+        print(
+            f"vivla train policy: WARNING demo_swap_sensitivity {out['demo_swap_sensitivity']:.2e} rad < "
+            f"{SWAP_SENSITIVITY_MIN}: swapping the demo for another task's barely changes the chunk; "
+            f"the policy is not reading the video",
+            file=sys.stderr,
+        )
     return out
 
 
 #: metrics plotted into <out>/curves.png (training loss and the held-out gates)
-CURVES = ("loss", "loss_action", "eval_action_mae", "eval_action_mae_no_instruction",
-          "eval_action_mae_no_demo_no_instruction", "demo_swap_sensitivity", "first_chunk_direction_error_deg")
+CURVES = (
+    "loss",
+    "loss_action",
+    "eval_action_mae",
+    "eval_action_mae_no_instruction",
+    "eval_action_mae_no_demo_no_instruction",
+    "demo_swap_sensitivity",
+    "first_chunk_direction_error_deg",
+)
 
 
 # ------------------------------------------------------------------------------------------------ main
@@ -276,8 +332,10 @@ def main(args) -> int:
         own = model.state_dict()
         fit = {k: v for k, v in state.items() if k in own and own[k].shape == v.shape}
         model.load_state_dict(fit, strict=False)
-        print(f"warm start from {args.init}: {len(fit)} of {len(own)} tensors copied, "
-              f"{len(own) - len(fit)} new (e.g. {sorted(set(own) - set(fit))[:3]})")
+        print(
+            f"warm start from {args.init}: {len(fit)} of {len(own)} tensors copied, "
+            f"{len(own) - len(fit)} new (e.g. {sorted(set(own) - set(fit))[:3]})"
+        )
     elif args.init:
         model, _ = load_policy(args.init, args.device)
     else:
@@ -288,8 +346,9 @@ def main(args) -> int:
     if args.decoding and cfg.decoding != args.decoding:
         cfg.decoding = args.decoding
     split = "train" if args.data != "synthetic" and args.val_fraction > 0 else "all"
-    dataset = open_dataset(args.data, cfg, args.num_samples, args.seed, split, args.val_fraction,
-                           args.p_drop_instruction)
+    dataset = open_dataset(
+        args.data, cfg, args.num_samples, args.seed, split, args.val_fraction, args.p_drop_instruction
+    )
     if not args.resume and not (args.init and not args.config):  # new model or new architecture: own statistics
         acts, props = dataset_statistics(dataset, delta=cfg.action_mode == "delta")
         model.set_normalization(acts, props)
@@ -301,20 +360,35 @@ def main(args) -> int:
     if args.resume and (last / "optimizer" / "config.json").is_file():
         load_optimizer(opt, last / "optimizer")
     gen = torch.Generator().manual_seed(args.seed * 100003 + start_step)
-    loader = DataLoader(dataset, batch_size=args.batch_size, shuffle=True, collate_fn=collate, drop_last=True,
-                        generator=torch.Generator().manual_seed(args.seed + start_step), num_workers=0)
-    meta = {"command": " ".join(sys.argv), "seed": args.seed, "git_revision": git_revision(), "data": args.data,
-            "post_train": bool(args.post_train), "val_fraction": args.val_fraction if split == "train" else 0.0,
-            "p_drop_instruction": args.p_drop_instruction, "aug_shift": args.aug_shift,
-            "init": meta_before.get("init") if args.resume else (init_provenance(args.init) if args.init else None)}
+    loader = DataLoader(
+        dataset,
+        batch_size=args.batch_size,
+        shuffle=True,
+        collate_fn=collate,
+        drop_last=True,
+        generator=torch.Generator().manual_seed(args.seed + start_step),
+        num_workers=0,
+    )
+    meta = {
+        "command": " ".join(sys.argv),
+        "seed": args.seed,
+        "git_revision": git_revision(),
+        "data": args.data,
+        "post_train": bool(args.post_train),
+        "val_fraction": args.val_fraction if split == "train" else 0.0,
+        "p_drop_instruction": args.p_drop_instruction,
+        "aug_shift": args.aug_shift,
+        "init": meta_before.get("init") if args.resume else (init_provenance(args.init) if args.init else None),
+    }
 
     held_out = None
     if args.eval_samples > 0 or args.gate_samples > 0:
         if args.data == "synthetic":
             held_out = open_dataset(args.data, cfg, max(args.eval_samples, args.gate_samples), args.seed + 1)
         elif split == "train":  # the held-out agent layouts (same demos in memory, same latent cache)
-            held_out = open_dataset(args.data, cfg, args.eval_samples, args.seed, "val", args.val_fraction, 0.0,
-                                    demos=dataset.demos)
+            held_out = open_dataset(
+                args.data, cfg, args.eval_samples, args.seed, "val", args.val_fraction, 0.0, demos=dataset.demos
+            )
         else:
             held_out = dataset
 
@@ -335,8 +409,17 @@ def main(args) -> int:
         from tqdm import tqdm
     except ImportError:  # pragma: no cover
         tqdm = None
-    bar = tqdm(total=args.steps, initial=start_step, disable=args.no_progress or tqdm is None, desc="policy",
-               dynamic_ncols=True) if tqdm else None
+    bar = (
+        tqdm(
+            total=args.steps,
+            initial=start_step,
+            disable=args.no_progress or tqdm is None,
+            desc="policy",
+            dynamic_ncols=True,
+        )
+        if tqdm
+        else None
+    )
     model.train()
     step, t0 = start_step, time.time()
     with open(out / "metrics.jsonl", "a") as log:
@@ -366,8 +449,9 @@ def main(args) -> int:
                     checkpoint(step)
                     gates(step, log)
                 if args.max_minutes > 0 and time.time() - t0 > 60 * args.max_minutes:
-                    print(f"vivla train policy: --max-minutes {args.max_minutes} reached at step {step}",
-                          file=sys.stderr)
+                    print(
+                        f"vivla train policy: --max-minutes {args.max_minutes} reached at step {step}", file=sys.stderr
+                    )
                     args.steps = step  # ends both loops; the final checkpoint + evaluation follow
                     break
     if bar is not None:

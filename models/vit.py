@@ -48,8 +48,9 @@ class ViTConfig:
 def sincos_pos_embed(dim: int, grid: int) -> torch.Tensor:
     """Fixed 2-D sin-cos position embedding, [grid*grid, dim]."""
     assert dim % 4 == 0, dim
-    y, x = torch.meshgrid(torch.arange(grid, dtype=torch.float32), torch.arange(grid, dtype=torch.float32),
-                          indexing="ij")
+    y, x = torch.meshgrid(
+        torch.arange(grid, dtype=torch.float32), torch.arange(grid, dtype=torch.float32), indexing="ij"
+    )
     omega = 1.0 / (10000 ** (torch.arange(dim // 4, dtype=torch.float32) / (dim // 4)))
     out = []
     for coord in (y.flatten(), x.flatten()):
@@ -84,8 +85,9 @@ class Block(nn.Module):
     def attention(self, x: torch.Tensor, attn_mask: torch.Tensor | None = None) -> torch.Tensor:
         B, N, D = x.shape
         q, k, v = self.qkv(x).view(B, N, 3, self.heads, D // self.heads).permute(2, 0, 3, 1, 4)  # 3 x [B,h,N,d]
-        y = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask,
-                                           dropout_p=self.dropout if self.training else 0.0)
+        y = F.scaled_dot_product_attention(
+            q, k, v, attn_mask=attn_mask, dropout_p=self.dropout if self.training else 0.0
+        )
         return self.proj(y.transpose(1, 2).reshape(B, N, D))
 
     def forward(self, x: torch.Tensor, attn_mask: torch.Tensor | None = None) -> torch.Tensor:
@@ -122,8 +124,9 @@ class ViT(nn.Module):
     def embed(self, imgs: torch.Tensor) -> torch.Tensor:
         """[B, C, H, W] in [0,1] -> patch embeddings with positions [B, N, D]"""
         if imgs.shape[-1] != self.cfg.img_size or imgs.shape[-2] != self.cfg.img_size:
-            imgs = F.interpolate(imgs, size=(self.cfg.img_size, self.cfg.img_size), mode="bilinear",
-                                 align_corners=False)
+            imgs = F.interpolate(
+                imgs, size=(self.cfg.img_size, self.cfg.img_size), mode="bilinear", align_corners=False
+            )
         x = self.patch_embed(imgs * 2.0 - 1.0)  # [B, D, g, g]
         return x.flatten(2).transpose(1, 2) + self.pos_embed
 
@@ -161,8 +164,14 @@ class ViT(nn.Module):
 class MAE(nn.Module):
     """Masked autoencoder around a ViT encoder: reconstructs normalised pixels of the masked patches."""
 
-    def __init__(self, cfg: ViTConfig, decoder_dim: int = 64, decoder_depth: int = 2, decoder_heads: int = 4,
-                 norm_pix_loss: bool = True):
+    def __init__(
+        self,
+        cfg: ViTConfig,
+        decoder_dim: int = 64,
+        decoder_depth: int = 2,
+        decoder_heads: int = 4,
+        norm_pix_loss: bool = True,
+    ):
         super().__init__()
         self.encoder = ViT(cfg)
         self.decoder_embed = nn.Linear(cfg.dim, decoder_dim)
@@ -170,7 +179,7 @@ class MAE(nn.Module):
         self.register_buffer("dec_pos_embed", sincos_pos_embed(decoder_dim, cfg.grid)[None], persistent=False)
         self.decoder_blocks = nn.ModuleList(Block(decoder_dim, decoder_heads) for _ in range(decoder_depth))
         self.decoder_norm = nn.LayerNorm(decoder_dim)
-        self.decoder_pred = nn.Linear(decoder_dim, cfg.patch_size ** 2 * cfg.in_chans)
+        self.decoder_pred = nn.Linear(decoder_dim, cfg.patch_size**2 * cfg.in_chans)
         self.norm_pix_loss = norm_pix_loss
         nn.init.normal_(self.mask_token, std=0.02)
 

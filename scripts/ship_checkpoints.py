@@ -51,8 +51,13 @@ def main() -> int:
     data = {k: v for k, v in data_provenance(args.data).items() if k != "data"}
     data["data_subset"] = args.subset or None
     out = ROOT / "models" / "checkpoints"
-    ship(Path(args.lat), out / "lat_tiny", data, ("loss", "recon", "perplexity", "codes_used", "cycle_acc"),
-         "LAT (tiny, CPU) on vivla datagen data")
+    ship(
+        Path(args.lat),
+        out / "lat_tiny",
+        data,
+        ("loss", "recon", "perplexity", "codes_used", "cycle_acc"),
+        "LAT (tiny, CPU) on vivla datagen data",
+    )
     lat_meta = json.loads((Path(args.lat) / "config.json").read_text()).get("meta", {})
     extra = dict(data, lat_checkpoint="models/checkpoints/lat_tiny", lat_step=lat_meta.get("step"))
     pol_meta = json.loads((Path(args.policy) / "config.json").read_text()).get("meta", {})
@@ -62,9 +67,13 @@ def main() -> int:
         extra["init"] = init_provenance(start if Path(start).is_absolute() else ROOT / start)
         if extra["init"]:
             extra["init"]["path"] = start
-    ship(Path(args.policy), out / "policy_tiny", extra,
-         ("loss", "loss_action", "loss_latent", "loss_progress", "grad_norm"),
-         "ViVLA policy (tiny, CPU) on vivla datagen data")
+    ship(
+        Path(args.policy),
+        out / "policy_tiny",
+        extra,
+        ("loss", "loss_action", "loss_latent", "loss_progress", "grad_norm"),
+        "ViVLA policy (tiny, CPU) on vivla datagen data",
+    )
     return 0
 
 

@@ -62,8 +62,17 @@ class PlanConfig:
     gripper_pause: float = 0.9
 
     def __post_init__(self) -> None:
-        for f in ("hover", "press", "speed", "min_duration", "push_height", "push_clearance", "push_stop_tol",
-                  "push_speed", "gripper_pause"):
+        for f in (
+            "hover",
+            "press",
+            "speed",
+            "min_duration",
+            "push_height",
+            "push_clearance",
+            "push_stop_tol",
+            "push_speed",
+            "gripper_pause",
+        ):
             v = getattr(self, f)
             if not (v > 0 and math.isfinite(v)):
                 raise ValueError(f"PlanConfig.{f} must be finite and > 0, got {v!r}")
@@ -100,9 +109,15 @@ def _top(layout: Layout, name: str) -> tuple[np.ndarray, float]:
     return p, float(p[2] + o.spec.half_height)
 
 
-def plan_task(task: TaskSpec, layout: Layout, start: np.ndarray, embodiment: str = "panda",
-              config: PlanConfig | None = None, positions: dict[str, np.ndarray] | None = None,
-              from_step: int = 0) -> list[Waypoint]:
+def plan_task(
+    task: TaskSpec,
+    layout: Layout,
+    start: np.ndarray,
+    embodiment: str = "panda",
+    config: PlanConfig | None = None,
+    positions: dict[str, np.ndarray] | None = None,
+    from_step: int = 0,
+) -> list[Waypoint]:
     """Waypoints for the tool point, from ``start`` (3,), solving ``task`` in ``layout``.
 
     ``positions`` (object name -> current (3,) position) overrides the layout's (e.g. the live sim state);
@@ -226,7 +241,7 @@ class DartNoise:
 def min_jerk(s: np.ndarray) -> np.ndarray:
     """Minimum-jerk time law: s in [0, 1] -> fraction of the path, zero velocity/acceleration at both ends."""
     s = np.clip(s, 0.0, 1.0)
-    return s ** 3 * (10 - 15 * s + 6 * s * s)
+    return s**3 * (10 - 15 * s + 6 * s * s)
 
 
 def densify(start: np.ndarray, end: np.ndarray, duration: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
@@ -244,8 +259,16 @@ class ArmIK:
     ``solve(pos (3,), rot (3, 3), q_seed) -> (q, ok)``; joint limits clamp every iterate.
     """
 
-    def __init__(self, urdf: str, ee_frame: str, damping: float = 1e-3, max_iters: int = 200,
-                 pos_tol: float = 2e-4, rot_tol: float = 2e-3, max_step: float = 0.3):
+    def __init__(
+        self,
+        urdf: str,
+        ee_frame: str,
+        damping: float = 1e-3,
+        max_iters: int = 200,
+        pos_tol: float = 2e-4,
+        rot_tol: float = 2e-3,
+        max_step: float = 0.3,
+    ):
         import pinocchio as pin
 
         self._pin = pin
@@ -257,8 +280,13 @@ class ArmIK:
         self.q_min = np.maximum(np.array(self.model.lowerPositionLimit), -2 * np.pi)
         self.q_max = np.minimum(np.array(self.model.upperPositionLimit), 2 * np.pi)
         self.joint_names = tuple(self.model.names[i] for i in range(1, self.model.njoints))
-        self.damping, self.max_iters, self.pos_tol, self.rot_tol, self.max_step = (damping, max_iters, pos_tol,
-                                                                                    rot_tol, max_step)
+        self.damping, self.max_iters, self.pos_tol, self.rot_tol, self.max_step = (
+            damping,
+            max_iters,
+            pos_tol,
+            rot_tol,
+            max_step,
+        )
 
     @property
     def nq(self) -> int:
@@ -279,11 +307,13 @@ class ArmIK:
             pin.framesForwardKinematics(self.model, self.data, q)
             cur = self.data.oMf[self.fid]
             err = pin.log6(cur.actInv(target)).vector
-            if (np.linalg.norm(target.translation - cur.translation) < self.pos_tol
-                    and np.linalg.norm(err[3:]) < self.rot_tol):
+            if (
+                np.linalg.norm(target.translation - cur.translation) < self.pos_tol
+                and np.linalg.norm(err[3:]) < self.rot_tol
+            ):
                 return q, True
             J = pin.computeFrameJacobian(self.model, self.data, q, self.fid, pin.LOCAL)
-            dq = J.T @ np.linalg.solve(J @ J.T + self.damping ** 2 * eye6, err)
+            dq = J.T @ np.linalg.solve(J @ J.T + self.damping**2 * eye6, err)
             m = float(np.max(np.abs(dq)))
             if m > self.max_step:
                 dq *= self.max_step / m
@@ -311,8 +341,15 @@ class ViewJitter:
 
         m = self.sim.model
         cid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, self.camera_name)
-        self._saved = (cid, m.cam_pos[cid].copy(), m.cam_quat[cid].copy(), m.light_diffuse.copy(),
-                       m.light_ambient.copy(), m.vis.headlight.ambient.copy(), m.vis.headlight.diffuse.copy())
+        self._saved = (
+            cid,
+            m.cam_pos[cid].copy(),
+            m.cam_quat[cid].copy(),
+            m.light_diffuse.copy(),
+            m.light_ambient.copy(),
+            m.vis.headlight.ambient.copy(),
+            m.vis.headlight.diffuse.copy(),
+        )
         rng = np.random.default_rng(self.seed)
         if self.camera > 0 and cid >= 0:
             d = rng.normal(size=3)

@@ -87,33 +87,64 @@ CLOCK_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)
 #: image and camera_info QoS
 IMAGE_QOS = qos_profile_sensor_data
 
-CAMERA_TOPICS = {"agentview": (C.TOPIC_AGENTVIEW_IMAGE, C.TOPIC_AGENTVIEW_INFO),
-                 "wrist": (C.TOPIC_WRIST_IMAGE, C.TOPIC_WRIST_INFO)}
+CAMERA_TOPICS = {
+    "agentview": (C.TOPIC_AGENTVIEW_IMAGE, C.TOPIC_AGENTVIEW_INFO),
+    "wrist": (C.TOPIC_WRIST_IMAGE, C.TOPIC_WRIST_INFO),
+}
 SERVICE_SIM_CLEAR_ERROR = C.SERVICE_SIM_CLEAR_ERROR
 
 #: the sim node's parameters (``config/vivla_sim.yaml`` is generated from this table: ``vivla node params``)
-SIM_PARAMS = ParamTable(C.NODE_SIM, [
-    Param("task", DEFAULT_TASK, f"task of the suite (sim_bridge.tasks, {len(TASKS)} tasks; `vivla tasks` lists "
-          "them); applied by /sim/reset"),
-    Param("seed", 0, "layout seed; applied by /sim/reset"),
-    Param("embodiment", "panda", "robot at the table", choices=tuple(EMBODIMENTS), read_only=True),
-    Param("joint_state_rate", 250.0, "Hz of sim time for /joint_states (>= 100 for the controller)", lo=1.0,
-          hi=1000.0),
-    Param("camera_rate", 30.0, "Hz of sim time for the camera images; 0 disables the cameras", lo=0.0, hi=200.0),
-    Param("image_width", 128, "camera image width, px", lo=16, hi=640),
-    Param("image_height", 128, "camera image height, px", lo=16, hi=640),
-    Param("depth", True, "publish the agentview depth image (32FC1, m) and its camera_info with the RGB",
-          read_only=True, cli=False),
-    Param("real_time_factor", 1.0, "sim speed vs wall clock: 1 real time, >1 faster, 0 as fast as possible",
-          lo=0.0, hi=1000.0),
-    Param("lockstep", False, "advance one 1 ms step per received joint command (ignores real_time_factor)",
-          read_only=True),
-    Param("clock_period_steps", 1, "publish /clock every this many physics steps; 0 disables /clock", lo=0,
-          hi=1000, cli=False),
-    Param("success_rate", 10.0, "Hz of sim time for /sim/task_success", lo=0.1, hi=1000.0, cli=False),
-    Param("check_limits", True, "libfranka-style limit checks on every command (off only for debugging)",
-          cli=False),
-])
+SIM_PARAMS = ParamTable(
+    C.NODE_SIM,
+    [
+        Param(
+            "task",
+            DEFAULT_TASK,
+            f"task of the suite (sim_bridge.tasks, {len(TASKS)} tasks; `vivla tasks` lists "
+            "them); applied by /sim/reset",
+        ),
+        Param("seed", 0, "layout seed; applied by /sim/reset"),
+        Param("embodiment", "panda", "robot at the table", choices=tuple(EMBODIMENTS), read_only=True),
+        Param(
+            "joint_state_rate", 250.0, "Hz of sim time for /joint_states (>= 100 for the controller)", lo=1.0, hi=1000.0
+        ),
+        Param("camera_rate", 30.0, "Hz of sim time for the camera images; 0 disables the cameras", lo=0.0, hi=200.0),
+        Param("image_width", 128, "camera image width, px", lo=16, hi=640),
+        Param("image_height", 128, "camera image height, px", lo=16, hi=640),
+        Param(
+            "depth",
+            True,
+            "publish the agentview depth image (32FC1, m) and its camera_info with the RGB",
+            read_only=True,
+            cli=False,
+        ),
+        Param(
+            "real_time_factor",
+            1.0,
+            "sim speed vs wall clock: 1 real time, >1 faster, 0 as fast as possible",
+            lo=0.0,
+            hi=1000.0,
+        ),
+        Param(
+            "lockstep",
+            False,
+            "advance one 1 ms step per received joint command (ignores real_time_factor)",
+            read_only=True,
+        ),
+        Param(
+            "clock_period_steps",
+            1,
+            "publish /clock every this many physics steps; 0 disables /clock",
+            lo=0,
+            hi=1000,
+            cli=False,
+        ),
+        Param("success_rate", 10.0, "Hz of sim time for /sim/task_success", lo=0.1, hi=1000.0, cli=False),
+        Param(
+            "check_limits", True, "libfranka-style limit checks on every command (off only for debugging)", cli=False
+        ),
+    ],
+)
 
 
 class SimNode(Node):
@@ -171,14 +202,18 @@ class SimNode(Node):
         for cam in self.sim.cameras:
             if cam in CAMERA_TOPICS:
                 img_topic, info_topic = CAMERA_TOPICS[cam]
-                self.pub_images[cam] = (self.create_publisher(Image, img_topic, IMAGE_QOS),
-                                        self.create_publisher(CameraInfo, info_topic, IMAGE_QOS))
+                self.pub_images[cam] = (
+                    self.create_publisher(Image, img_topic, IMAGE_QOS),
+                    self.create_publisher(CameraInfo, info_topic, IMAGE_QOS),
+                )
         self.pub_depth = None
         self.pub_camera_pose = None
         if "agentview" in self.sim.cameras:
             if self._params["depth"]:
-                self.pub_depth = (self.create_publisher(Image, C.TOPIC_AGENTVIEW_DEPTH, IMAGE_QOS),
-                                  self.create_publisher(CameraInfo, C.TOPIC_AGENTVIEW_DEPTH_INFO, IMAGE_QOS))
+                self.pub_depth = (
+                    self.create_publisher(Image, C.TOPIC_AGENTVIEW_DEPTH, IMAGE_QOS),
+                    self.create_publisher(CameraInfo, C.TOPIC_AGENTVIEW_DEPTH_INFO, IMAGE_QOS),
+                )
             self.pub_camera_pose = self.create_publisher(PoseStamped, C.TOPIC_AGENTVIEW_POSE, LATCHED_QOS)
             self._publish_camera_pose()
 
@@ -186,19 +221,25 @@ class SimNode(Node):
         # The 1 kHz command stream bypasses the executor: the sim thread takes the messages itself, every step
         # (an rclpy executor costs ~0.3-1 ms per callback on a busy CPU, which cannot keep up with 1 kHz).
         # The subscription is removed from the node's list so no executor waits on it.
-        self._cmd_sub = self.create_subscription(JointState, C.TOPIC_JOINT_COMMAND, self._on_joint_command,
-                                                 COMMAND_QOS, callback_group=group)
+        self._cmd_sub = self.create_subscription(
+            JointState, C.TOPIC_JOINT_COMMAND, self._on_joint_command, COMMAND_QOS, callback_group=group
+        )
         self._subscriptions.remove(self._cmd_sub)
         for handler in self._cmd_sub.event_handlers:  # its QoS events too: nothing of it in any wait set
             self.remove_waitable(handler)
-        self.create_subscription(Float64, C.TOPIC_GRIPPER_COMMAND, self._on_gripper_command, COMMAND_QOS,
-                                 callback_group=group)
+        self.create_subscription(
+            Float64, C.TOPIC_GRIPPER_COMMAND, self._on_gripper_command, COMMAND_QOS, callback_group=group
+        )
         services = MutuallyExclusiveCallbackGroup()
         self.create_service(Trigger, C.SERVICE_SIM_RESET, self._on_reset, callback_group=services)
         self.create_service(Trigger, SERVICE_SIM_CLEAR_ERROR, self._on_clear_error, callback_group=services)
 
-        self._arm_index = {n: i for i, n in enumerate(self.sim.joint_names[:len(C.ARM_JOINTS)] if self.sim.is_panda
-                                                      else self.sim.joint_names)}
+        self._arm_index = {
+            n: i
+            for i, n in enumerate(
+                self.sim.joint_names[: len(C.ARM_JOINTS)] if self.sim.is_panda else self.sim.joint_names
+            )
+        }
         self._arm_names = list(self._arm_index)  # in index order: the fast path of _on_joint_command
         self._running = True
         self._thread = threading.Thread(target=self._loop, name="vivla_sim_physics", daemon=True)
@@ -206,7 +247,8 @@ class SimNode(Node):
         self.get_logger().info(
             f"sim up: task={self.sim.task.name} seed={self.sim.seed} embodiment={embodiment} "
             f"rtf={self._params['real_time_factor']} lockstep={self._params['lockstep']} "
-            f"image={self._params['image_width']}x{self._params['image_height']}@{self._params['camera_rate']}Hz")
+            f"image={self._params['image_width']}x{self._params['image_height']}@{self._params['camera_rate']}Hz"
+        )
 
     @property
     def commands_received(self) -> int:
@@ -227,8 +269,10 @@ class SimNode(Node):
     @staticmethod
     def _validate(p: dict) -> None:
         if p["task"] not in TASKS:
-            raise ValueError(f"parameter task={p['task']!r} is not a task of the suite ({len(TASKS)} tasks, e.g. "
-                             f"{list(TASKS)[:4]}; `vivla tasks` lists them)")
+            raise ValueError(
+                f"parameter task={p['task']!r} is not a task of the suite ({len(TASKS)} tasks, e.g. "
+                f"{list(TASKS)[:4]}; `vivla tasks` lists them)"
+            )
 
     def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
         new = dict(self._params)
@@ -268,22 +312,23 @@ class SimNode(Node):
                 self.get_logger().warn(
                     f"command stream gap: {1e3 * (stamp - last):.1f} ms between consecutive commands "
                     f"({self._stamp_gaps} gaps, {self._stamp_gap_missing} cycles missing so far; a controller that "
-                    "skipped cycles after a stall also leaves gaps, a lost command makes the arm see a jump)")
+                    "skipped cycles after a stall also leaves gaps, a lost command makes the arm see a jump)"
+                )
         self._last_cmd_stamp = stamp
         n = len(self._arm_index)
         pos, vel = msg.position, msg.velocity
         # fast path (the controller's own commands, 1 kHz on the sim thread): arm joints in index order, sizes
         # right, a finite sum (NaN/inf, or values so large that the sum overflows, take the full check below)
-        if msg.name == self._arm_names and len(pos) == n and len(vel) in (0, n) and math.isfinite(
-                sum(pos) + sum(vel)):
+        if msg.name == self._arm_names and len(pos) == n and len(vel) in (0, n) and math.isfinite(sum(pos) + sum(vel)):
             self._enqueue(np.array(pos, float), np.array(vel, float) if len(vel) else np.zeros(n))
             return
         names = list(msg.name)
         if len(names) != n or set(names) != set(self._arm_index):
             unknown = sorted(set(names) - set(self._arm_index))
             missing = sorted(set(self._arm_index) - set(names))
-            self._reject(f"joint names must be the {n} arm joints {list(self._arm_index)}; unknown={unknown} "
-                         f"missing={missing}")
+            self._reject(
+                f"joint names must be the {n} arm joints {list(self._arm_index)}; unknown={unknown} missing={missing}"
+            )
             return
         if len(msg.position) != n or len(msg.velocity) not in (0, n):
             self._reject(f"need {n} positions and 0 or {n} velocities, got {len(msg.position)} and {len(msg.velocity)}")
@@ -303,8 +348,10 @@ class SimNode(Node):
         if len(self._commands) == self._commands.maxlen:
             self._overflows += 1
             if self._log_gate.due("behind", 1.0):
-                self.get_logger().error(f"sim is {len(self._commands)} commands behind its command stream: dropping "
-                                        "the oldest (the arm will see a jump); stream no faster than the sim's /clock")
+                self.get_logger().error(
+                    f"sim is {len(self._commands)} commands behind its command stream: dropping "
+                    "the oldest (the arm will see a jump); stream no faster than the sim's /clock"
+                )
         self._commands.append((q, dq, self._last_cmd_stamp))
         self._received += 1
         if len(self._commands) > self._queued_max:
@@ -363,8 +410,11 @@ class SimNode(Node):
                 # controller's resync restarts that one). The cut lies halfway between the two timelines (at most
                 # 0.5 s into the new one), so an old stream of only a few tenths of a second is told apart too
                 gap = t_old - self.sim.time
-                if self._last_cmd_stamp is not None and abs(self._last_cmd_stamp - t_old) < 1.0 \
-                        and gap > STALE_MIN_GAP_S:
+                if (
+                    self._last_cmd_stamp is not None
+                    and abs(self._last_cmd_stamp - t_old) < 1.0
+                    and gap > STALE_MIN_GAP_S
+                ):
                     self._drop_after = self.sim.time + min(0.5, gap / 2)
                 self._gripper = None
                 self._next = {k: self.sim.time for k in self._next}
@@ -456,8 +506,10 @@ class SimNode(Node):
             if err != self._last_error and err:
                 st = list(self._fed_stamps)
                 gaps = ", ".join(f"{1e3 * (b - a):.1f}" for a, b in zip(st, st[1:]))
-                self.get_logger().error(f"arm error: {err} (stamp gaps of the last commands fed, ms: {gaps}; 1.0 = "
-                                        f"a gapless 1 kHz stream; last stamp {st[-1] if st else None!r})")
+                self.get_logger().error(
+                    f"arm error: {err} (stamp gaps of the last commands fed, ms: {gaps}; 1.0 = "
+                    f"a gapless 1 kHz stream; last stamp {st[-1] if st else None!r})"
+                )
             self.pub_error.publish(String(data=err or ""))
             self._last_error, self._last_error_pub = err, now
 
@@ -562,10 +614,16 @@ class SimNode(Node):
 
     def command_stream_stats(self) -> dict[str, int]:
         """Counters of the joint command stream, as ``/diagnostics`` reports them once a second."""
-        return {"commands_received": self._received, "stamp_gaps": self._stamp_gaps,
-                "missing_cycles": self._stamp_gap_missing, "held_commands_skipped": self._held_skipped,
-                "queue_overflows": self._overflows, "queued": len(self._commands),
-                "queued_max": self._queued_max, "commands_rejected": self._rejected}
+        return {
+            "commands_received": self._received,
+            "stamp_gaps": self._stamp_gaps,
+            "missing_cycles": self._stamp_gap_missing,
+            "held_commands_skipped": self._held_skipped,
+            "queue_overflows": self._overflows,
+            "queued": len(self._commands),
+            "queued_max": self._queued_max,
+            "commands_rejected": self._rejected,
+        }
 
     def _publish_diagnostics(self) -> None:
         stats = self.command_stream_stats()
@@ -574,7 +632,8 @@ class SimNode(Node):
         behind = stats["queued"] > CATCHUP_AFTER_S / C.SIM_TIMESTEP_S
         st.level = DiagnosticStatus.WARN if behind or self.sim.error else DiagnosticStatus.OK
         st.message = (f"{stats['queued']} commands waiting" if behind else "keeping up") + (
-            f"; arm error: {self.sim.error}" if self.sim.error else "")
+            f"; arm error: {self.sim.error}" if self.sim.error else ""
+        )
         st.values = [KeyValue(key=k, value=str(v)) for k, v in stats.items()]
         st.values.append(KeyValue(key="sim_time", value=f"{self.sim.time:.3f}"))
         self.pub_diag.publish(DiagnosticArray(status=[st]))
@@ -694,9 +753,14 @@ def camera_info(header, width: int, height: int, fovy_deg: float) -> CameraInfo:
 # ---------------------------------------------------------------------- command line
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     SIM_PARAMS.add_arguments(parser)
-    parser.add_argument("--ros-args", dest="ros_args", nargs=argparse.REMAINDER, default=[],
-                        help="ROS arguments, e.g. --ros-args -p task:=push_red_to_green -r __ns:=/robot1 "
-                             "--params-file config/vivla_sim.yaml")
+    parser.add_argument(
+        "--ros-args",
+        dest="ros_args",
+        nargs=argparse.REMAINDER,
+        default=[],
+        help="ROS arguments, e.g. --ros-args -p task:=push_red_to_green -r __ns:=/robot1 "
+        "--params-file config/vivla_sim.yaml",
+    )
 
 
 def main(args: argparse.Namespace | None = None) -> int:

@@ -39,8 +39,9 @@ ROBOTS: dict[str, RobotSpec] = {
 @lru_cache(maxsize=1)
 def example_robot_data_root() -> Path:
     """``<prefix>/share/example-robot-data`` of the installed wheel (cmeel prefix)."""
-    candidates = ([Path(p) for p in site.getsitepackages() + [site.getusersitepackages()]]
-                  + [Path(p) for p in sys.path if p])
+    candidates = [Path(p) for p in site.getsitepackages() + [site.getusersitepackages()]] + [
+        Path(p) for p in sys.path if p
+    ]
     for base in candidates:
         root = base / "cmeel.prefix" / "share" / "example-robot-data"
         if (root / "robots").is_dir():
@@ -85,7 +86,7 @@ def mujoco_urdf_text(name: str = "panda") -> str:
 
     def resolve(uri: str) -> str:
         if uri.startswith("package://"):
-            return str(root / uri[len("package://"):])
+            return str(root / uri[len("package://") :])
         p = Path(uri)
         return str(p if p.is_absolute() else (path.parent / p).resolve())
 

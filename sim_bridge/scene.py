@@ -73,8 +73,9 @@ class SceneConfig:
         if not 16 <= self.max_render_size <= 4096:
             raise ValueError(f"SceneConfig.max_render_size must be in [16, 4096], got {self.max_render_size!r}")
         if self.finger_kp <= 0 or self.finger_force <= 0:
-            raise ValueError(f"SceneConfig finger gains must be > 0, got kp={self.finger_kp!r} "
-                             f"force={self.finger_force!r}")
+            raise ValueError(
+                f"SceneConfig finger gains must be > 0, got kp={self.finger_kp!r} force={self.finger_force!r}"
+            )
 
 
 @dataclass
@@ -130,29 +131,33 @@ def _world_bodies_xml(layout: Layout, config: SceneConfig) -> str:
                 f'<freejoint name="{s.name}_joint"/>'
                 f'<geom name="{s.name}_geom" type="{gtype}" size="{_fmt(s.size)}" rgba="{_fmt(o.rgba)}" '
                 f'mass="{s.mass}" '
-                f'friction="{OBJECT_FRICTION}" condim="4" priority="1" conaffinity="3" group="{VISUAL_GROUP}"/></body>')
+                f'friction="{OBJECT_FRICTION}" condim="4" priority="1" conaffinity="3" group="{VISUAL_GROUP}"/></body>'
+            )
         else:
             bodies.append(
                 f'<body name="{s.name}" pos="{_fmt(o.position)}">'
                 f'<geom name="{s.name}_geom" type="{gtype}" size="{_fmt(s.size)}" rgba="{_fmt(o.rgba)}" '
-                f'contype="0" conaffinity="0" group="{VISUAL_GROUP}"/></body>')
+                f'contype="0" conaffinity="0" group="{VISUAL_GROUP}"/></body>'
+            )
     shadow = "true" if config.shadow_size else "false"
     return f"""
     <light name="top" pos="0.45 0 1.6" dir="0 0 -1" directional="true" castshadow="{shadow}" diffuse="0.5 0.5 0.5"/>
     <geom name="table" type="box" pos="0.35 0 {C.TABLE_HEIGHT - 0.02}" size="0.65 0.8 0.02" rgba="0.62 0.52 0.40 1"
           group="{VISUAL_GROUP}" friction="0.8 0.02 0.001" conaffinity="3"/>
     <geom name="floor" type="plane" pos="0 0 -0.75" size="4 4 0.1" rgba="0.25 0.26 0.28 1" group="{VISUAL_GROUP}"/>
-    <camera name="agentview" pos="{_fmt(config.agentview_pos)}" xyaxes="{_look_at(config.agentview_pos,
-                                                                                  config.agentview_target)}"
+    <camera name="agentview" pos="{_fmt(config.agentview_pos)}" xyaxes="{
+        _look_at(config.agentview_pos, config.agentview_target)
+    }"
             fovy="{config.agentview_fovy}"/>
-    {''.join(bodies)}
+    {"".join(bodies)}
 """
 
 
 def _robot_spec(name: str) -> mujoco.MjSpec:
     text = mujoco_urdf_text(name)
-    compiler = ('<mujoco><compiler fusestatic="false" discardvisual="false" balanceinertia="true" '
-                'strippath="false"/></mujoco>')
+    compiler = (
+        '<mujoco><compiler fusestatic="false" discardvisual="false" balanceinertia="true" strippath="false"/></mujoco>'
+    )
     text, n = re.subn(r"(<robot\b[^>]*>)", lambda m: m.group(1) + compiler, text, count=1)
     if n != 1:
         raise ValueError(f"URDF of {name!r} has no <robot> element")
@@ -167,8 +172,9 @@ def _robot_spec(name: str) -> mujoco.MjSpec:
     return spec
 
 
-def build_scene(task: TaskSpec | str | None = None, seed: int = 0, config: SceneConfig | None = None,
-                layout: Layout | None = None) -> Scene:
+def build_scene(
+    task: TaskSpec | str | None = None, seed: int = 0, config: SceneConfig | None = None, layout: Layout | None = None
+) -> Scene:
     """Compose and compile the scene for ``task`` and ``seed`` (or an explicit ``layout``)."""
     config = config or SceneConfig()
     spec_task = get_task(task) if isinstance(task, str) else (task or get_task("touch_red"))
@@ -191,8 +197,9 @@ def build_scene(task: TaskSpec | str | None = None, seed: int = 0, config: Scene
         # camera looks along the hand's +z (the approach axis), beside the fingers
         hand.add_camera(name="wrist", pos=[0.06, 0.0, 0.02], quat=_wrist_quat(), fovy=config.wrist_fovy)
         tcp = robot.body("panda_hand_tcp")
-        (tcp or hand).add_site(name="tcp", pos=[0, 0, 0] if tcp else [0, 0, 0.1034], size=[0.005, 0, 0],
-                               rgba=[1, 0, 0, 0], group=4)
+        (tcp or hand).add_site(
+            name="tcp", pos=[0, 0, 0] if tcp else [0, 0, 0.1034], size=[0.005, 0, 0], rgba=[1, 0, 0, 0], group=4
+        )
         for g in robot.geoms:
             if g.contype or g.conaffinity:
                 g.friction = [1.2, 0.02, 0.001]
@@ -254,8 +261,16 @@ def build_scene(task: TaskSpec | str | None = None, seed: int = 0, config: Scene
     model = world.compile()
     robot_bodies = _robot_body_ids(model, layout)
     labels = ("background", "table", "robot") + tuple(o.spec.name for o in layout.objects)
-    return Scene(model=model, spec=world, task=spec_task, layout=layout, config=config, joint_names=joint_names,
-                 robot_body_ids=frozenset(robot_bodies), labels=labels)
+    return Scene(
+        model=model,
+        spec=world,
+        task=spec_task,
+        layout=layout,
+        config=config,
+        joint_names=joint_names,
+        robot_body_ids=frozenset(robot_bodies),
+        labels=labels,
+    )
 
 
 def _wrist_quat(tilt_deg: float = 20.0) -> list[float]:

@@ -40,8 +40,17 @@ def tcp_pose(model: mujoco.MjModel, q) -> tuple[np.ndarray, np.ndarray]:
     return d.site_xpos[site].copy(), d.site_xmat[site].reshape(3, 3).copy()
 
 
-def solve_ik(model: mujoco.MjModel, target_pos, target_rot=None, q0=None, *, iters: int = 300, tol: float = 1e-4,
-             damping: float = 0.05, posture_gain: float = 0.05) -> tuple[np.ndarray, float]:
+def solve_ik(
+    model: mujoco.MjModel,
+    target_pos,
+    target_rot=None,
+    q0=None,
+    *,
+    iters: int = 300,
+    tol: float = 1e-4,
+    damping: float = 0.05,
+    posture_gain: float = 0.05,
+) -> tuple[np.ndarray, float]:
     """Arm joints that put the ``tcp`` site at ``target_pos`` with rotation ``target_rot`` (default: the home
     orientation, hand pointing down). Returns (q (7,), final position error in m)."""
     d = mujoco.MjData(model)
@@ -92,8 +101,10 @@ class JointScript:
 
     def __post_init__(self) -> None:
         if len(self.waypoints) < 2 or len(self.durations) != len(self.waypoints) - 1:
-            raise ValueError(f"JointScript needs >= 2 waypoints and one duration per segment, got "
-                             f"{len(self.waypoints)} waypoints and {len(self.durations)} durations")
+            raise ValueError(
+                f"JointScript needs >= 2 waypoints and one duration per segment, got "
+                f"{len(self.waypoints)} waypoints and {len(self.durations)} durations"
+            )
         if any(t < C.CONTROL_PERIOD_S for t in self.durations):
             raise ValueError(f"JointScript durations must be >= {C.CONTROL_PERIOD_S}, got {self.durations!r}")
         self.waypoints = [np.asarray(w, dtype=float).reshape(N_ARM) for w in self.waypoints]
@@ -141,8 +152,16 @@ def segment_time(q0, q1, speed: float = 0.6, min_s: float = 0.6) -> float:
     return max(min_s, 1.875 * float(np.max(np.abs(np.asarray(q1) - np.asarray(q0)))) / speed)
 
 
-def touch_script(model: mujoco.MjModel, layout: Layout, obj: str, q_start=None, *, hover: float = 0.12,
-                 press: float = 0.008, speed: float = 0.6) -> JointScript:
+def touch_script(
+    model: mujoco.MjModel,
+    layout: Layout,
+    obj: str,
+    q_start=None,
+    *,
+    hover: float = 0.12,
+    press: float = 0.008,
+    speed: float = 0.6,
+) -> JointScript:
     """Reach above ``obj``, touch its top with the closed gripper, lift, return home."""
     q_home = np.array(C.Q_HOME)
     q_start = q_home if q_start is None else np.asarray(q_start, dtype=float)

@@ -100,8 +100,10 @@ class SimConfig:
         if not 0.0 <= self.limit_tolerance <= 1.0:
             raise ValueError(f"SimConfig.limit_tolerance must be in [0, 1], got {self.limit_tolerance!r}")
         if self.position_tolerance < 0 or self.start_tolerance <= 0:
-            raise ValueError(f"SimConfig tolerances must be positive, got position={self.position_tolerance!r} "
-                             f"start={self.start_tolerance!r}")
+            raise ValueError(
+                f"SimConfig tolerances must be positive, got position={self.position_tolerance!r} "
+                f"start={self.start_tolerance!r}"
+            )
         if self.stream_gap_s <= 0:
             raise ValueError(f"SimConfig.stream_gap_s must be > 0, got {self.stream_gap_s!r}")
         if self.max_queued_commands < 1:
@@ -150,8 +152,13 @@ class FrankaSim:
         cfg = self.config
         tol = 1.0 + cfg.limit_tolerance
         #: (q_lo, q_hi, |dq|, |ddq|, |dddq|) the 1 kHz checks compare against (the config is frozen)
-        self._lim = (Q_MIN - cfg.position_tolerance, Q_MAX + cfg.position_tolerance, DQ_MAX * tol, DDQ_MAX * tol,
-                     DDDQ_MAX * tol)
+        self._lim = (
+            Q_MIN - cfg.position_tolerance,
+            Q_MAX + cfg.position_tolerance,
+            DQ_MAX * tol,
+            DDQ_MAX * tol,
+            DDDQ_MAX * tol,
+        )
         self._kp = np.array(self.config.kp)
         self._kd = np.array(self.config.kd)
         self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
@@ -197,15 +204,19 @@ class FrankaSim:
         return tuple(self.model.camera(i).name for i in range(self.model.ncam))
 
     # ------------------------------------------------------------------ reset
-    def reset(self, task: TaskSpec | str | None = None, seed: int | None = None, layout: Layout | None = None,
-              start_q=None) -> None:
+    def reset(
+        self, task: TaskSpec | str | None = None, seed: int | None = None, layout: Layout | None = None, start_q=None
+    ) -> None:
         """Restore the scene for ``task`` and ``seed`` (defaults: the current ones); clears any error.
 
         ``layout``: place this layout instead of the seed's (e.g. another task's, to run a task in the same scene);
         it must hold the task's objects. ``start_q``: the panda's 7 arm joints at the start (default: home).
         """
-        task_spec = get_task(task) if isinstance(task, str) else (
-            task or (self.scene.task if self.scene else get_task(DEFAULT_TASK)))
+        task_spec = (
+            get_task(task)
+            if isinstance(task, str)
+            else (task or (self.scene.task if self.scene else get_task(DEFAULT_TASK)))
+        )
         self.seed = int(seed if seed is not None else (layout.seed if layout is not None else getattr(self, "seed", 0)))
         if layout is None:
             layout = sample_layout(task_spec, self.seed)
@@ -226,8 +237,8 @@ class FrankaSim:
         for o in layout.objects:  # free objects start at the layout's pose
             if o.spec.kind == "object":
                 adr = self._obj_qpos[o.spec.name]
-                self.data.qpos[adr:adr + 3] = o.position
-                self.data.qpos[adr + 3:adr + 7] = (math.cos(o.yaw / 2), 0.0, 0.0, math.sin(o.yaw / 2))
+                self.data.qpos[adr : adr + 3] = o.position
+                self.data.qpos[adr + 3 : adr + 7] = (math.cos(o.yaw / 2), 0.0, 0.0, math.sin(o.yaw / 2))
         q_start = np.array(self.config.q_home if start_q is None else start_q, dtype=float)
         if self.is_panda:
             if q_start.shape != (N_ARM,) or not np.all(np.isfinite(q_start)):
@@ -270,8 +281,9 @@ class FrankaSim:
             self._arm_dof = self._joint_dof[:N_ARM]
             self._finger_qpos = self._joint_qpos[N_ARM:]
             self._finger_dof = self._joint_dof[N_ARM:]
-            self._finger_act = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, f"finger{i}")
-                                         for i in (1, 2)])
+            self._finger_act = np.array(
+                [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, f"finger{i}") for i in (1, 2)]
+            )
             self._tcp_site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "tcp")
             if tuple(self.joint_names) != C.ALL_JOINTS:
                 raise RuntimeError(f"panda scene joints {self.joint_names} differ from constants.ALL_JOINTS")
@@ -375,10 +387,10 @@ class FrankaSim:
         if name not in self._obj_qpos:
             raise ValueError(f"{name!r} is not a free object of this scene ({sorted(self._obj_qpos)})")
         adr = self._obj_qpos[name]
-        self.data.qpos[adr:adr + 3] = np.asarray(position, dtype=float)
+        self.data.qpos[adr : adr + 3] = np.asarray(position, dtype=float)
         if quat is not None:
             q = np.asarray(quat, dtype=float)
-            self.data.qpos[adr + 3:adr + 7] = q / np.linalg.norm(q)
+            self.data.qpos[adr + 3 : adr + 7] = q / np.linalg.norm(q)
         mujoco.mj_forward(self.model, self.data)
 
     def set_object_rgba(self, name: str, rgba) -> None:
@@ -410,8 +422,10 @@ class FrankaSim:
         q_lo, q_hi, dq_lim, _, _ = self._lim
         if ((q < q_lo) | (q > q_hi)).any():
             j = np.flatnonzero((q < q_lo) | (q > q_hi))[0]
-            return (f"joint_motion_generator_position_limits_violation: {C.ARM_JOINTS[j]} q={q[j]:.4f} outside "
-                    f"[{Q_MIN[j]:.4f}, {Q_MAX[j]:.4f}]")
+            return (
+                f"joint_motion_generator_position_limits_violation: {C.ARM_JOINTS[j]} q={q[j]:.4f} outside "
+                f"[{Q_MIN[j]:.4f}, {Q_MAX[j]:.4f}]"
+            )
         if (np.abs(dq) > dq_lim).any():
             j = np.flatnonzero(np.abs(dq) > dq_lim)[0]
             return f"joint_motion_generator_velocity_limits_violation: {C.ARM_JOINTS[j]} dq={dq[j]:.4f} > {DQ_MAX[j]}"
@@ -432,8 +446,10 @@ class FrankaSim:
         err = np.abs(q - self.data.qpos[self._arm_qpos])
         if np.any(err > self.config.start_tolerance):
             j = int(np.argmax(err))
-            return (f"joint_motion_generator_start_pose_invalid: first command of a stream is {err[j]:.4f} rad "
-                    f"from the measured {C.ARM_JOINTS[j]} (tolerance {self.config.start_tolerance})")
+            return (
+                f"joint_motion_generator_start_pose_invalid: first command of a stream is {err[j]:.4f} rad "
+                f"from the measured {C.ARM_JOINTS[j]} (tolerance {self.config.start_tolerance})"
+            )
         return None
 
     def _start_stream_at(self, q: np.ndarray) -> None:
@@ -449,14 +465,17 @@ class FrankaSim:
         jerk = (a - self._prev_a) / dt
         if (np.abs(v) > v_lim).any() or (np.abs(a) > a_lim).any() or (np.abs(jerk) > j_lim).any():
             for values, limit, lim, name, what in (
-                    (v, DQ_MAX, v_lim, "velocity_limits_violation", "implied velocity"),
-                    (a, DDQ_MAX, a_lim, "velocity_discontinuity", "implied acceleration"),
-                    (jerk, DDDQ_MAX, j_lim, "acceleration_discontinuity", "implied jerk")):
+                (v, DQ_MAX, v_lim, "velocity_limits_violation", "implied velocity"),
+                (a, DDQ_MAX, a_lim, "velocity_discontinuity", "implied acceleration"),
+                (jerk, DDDQ_MAX, j_lim, "acceleration_discontinuity", "implied jerk"),
+            ):
                 bad = np.flatnonzero(np.abs(values) > lim)
                 if bad.size:
                     j = bad[0]
-                    return (f"joint_motion_generator_{name}: {C.ARM_JOINTS[j]} {what} {values[j]:.4g} exceeds "
-                            f"{limit[j]:.4g} (consecutive commands at {1 / dt:.0f} Hz)")
+                    return (
+                        f"joint_motion_generator_{name}: {C.ARM_JOINTS[j]} {what} {values[j]:.4g} exceeds "
+                        f"{limit[j]:.4g} (consecutive commands at {1 / dt:.0f} Hz)"
+                    )
         self._prev_q, self._prev_v, self._prev_a = q.copy(), v, a
         return None
 
@@ -542,19 +561,34 @@ class FrankaSim:
         """(time, names, q, dq, effort): the part of ``state()`` a joint state message needs (copies), without
         the objects, TCP and task progress (the 250 Hz /joint_states path)."""
         d = self.data
-        return (float(d.time), self.joint_names, d.qpos[self._joint_qpos].copy(), d.qvel[self._joint_dof].copy(),
-                self._effort.copy())
+        return (
+            float(d.time),
+            self.joint_names,
+            d.qpos[self._joint_qpos].copy(),
+            d.qvel[self._joint_dof].copy(),
+            self._effort.copy(),
+        )
 
     def state(self) -> SimState:
         d = self.data
-        objects = {o.spec.name: (d.xpos[self._obj_body[o.spec.name]].copy(),
-                                 d.xquat[self._obj_body[o.spec.name]].copy())
-                   for o in self.layout.objects}
-        return SimState(time=float(d.time), names=self.joint_names, q=d.qpos[self._joint_qpos].copy(),
-                        dq=d.qvel[self._joint_dof].copy(), effort=self._effort.copy(),
-                        q_cmd=self._q_cmd.copy() if self.is_panda else d.ctrl.copy(), error=self._error,
-                        objects=objects, tcp=self.tcp_position(), gripper_width=self.gripper_width(),
-                        success=self.tracker.success, progress=self.tracker.progress())
+        objects = {
+            o.spec.name: (d.xpos[self._obj_body[o.spec.name]].copy(), d.xquat[self._obj_body[o.spec.name]].copy())
+            for o in self.layout.objects
+        }
+        return SimState(
+            time=float(d.time),
+            names=self.joint_names,
+            q=d.qpos[self._joint_qpos].copy(),
+            dq=d.qvel[self._joint_dof].copy(),
+            effort=self._effort.copy(),
+            q_cmd=self._q_cmd.copy() if self.is_panda else d.ctrl.copy(),
+            error=self._error,
+            objects=objects,
+            tcp=self.tcp_position(),
+            gripper_width=self.gripper_width(),
+            success=self.tracker.success,
+            progress=self.tracker.progress(),
+        )
 
     # ------------------------------------------------------------------ rendering
     def _renderer(self, width: int, height: int) -> mujoco.Renderer:
@@ -581,8 +615,9 @@ class FrankaSim:
         r.update_scene(self.data, camera=cid)
         return r.render().copy()
 
-    def render_segmentation(self, camera: str = "agentview", width: int = 128,
-                            height: int = 128) -> tuple[np.ndarray, tuple[str, ...]]:
+    def render_segmentation(
+        self, camera: str = "agentview", width: int = 128, height: int = 128
+    ) -> tuple[np.ndarray, tuple[str, ...]]:
         """Per-pixel label ids int32 [height, width] and the labels (id -> name: background, table, robot,
         then the task objects by name): the ground-truth grounding masks for ViSA-Flow in sim."""
         cid = self._camera(camera)

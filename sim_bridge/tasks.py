@@ -114,8 +114,9 @@ def cube(colour: str, half: float = CUBE_HALF, name: str | None = None) -> Objec
     return ObjectSpec(name or f"{colour}_cube", "box", (half, half, half), colour)
 
 
-def cylinder(colour: str, radius: float = CYLINDER_SIZE[0], half_height: float = CYLINDER_SIZE[1],
-             name: str | None = None) -> ObjectSpec:
+def cylinder(
+    colour: str, radius: float = CYLINDER_SIZE[0], half_height: float = CYLINDER_SIZE[1], name: str | None = None
+) -> ObjectSpec:
     return ObjectSpec(name or f"{colour}_cylinder", "cylinder", (radius, half_height), colour)
 
 
@@ -298,8 +299,14 @@ FAMILIES = ("touch", "push", "pick_place")
 TEMPLATES = {"touch1": "touch", "touch2": "touch", "touch3": "touch", "push": "push", "pick_place": "pick_place"}
 #: held out: these ordered colour pairs in "touch A then B" (a cycle: every colour is first once and second once),
 #: and every "touch A then B then C" that contains one of them as consecutive steps
-HELD_OUT_PAIRS = (("green", "red"), ("red", "blue"), ("blue", "yellow"), ("yellow", "purple"),
-                  ("purple", "orange"), ("orange", "green"))
+HELD_OUT_PAIRS = (
+    ("green", "red"),
+    ("red", "blue"),
+    ("blue", "yellow"),
+    ("yellow", "purple"),
+    ("purple", "orange"),
+    ("orange", "green"),
+)
 #: held out: "push A to T" where T is the colour this many palette places after A's (per A's shape)
 HELD_OUT_PUSH_SHIFT = {"box": 1, "cylinder": 4}
 #: held out: "pick A, place on B" where B's colour is this many palette places after A's (per A's shape)
@@ -327,15 +334,34 @@ def _build_suite() -> tuple[TaskSpec, ...]:
 
     for c, s in parts:  # touch A: every part, all seen
         o = solid(c, s)
-        add(TaskSpec(f"touch_{_word(c, s)}", f"touch {_phrase(c, s)}", (o,), (Touch(o.name),), family="touch",
-                     template="touch1", max_duration_s=15.0), {"touch": (c, s)})
+        add(
+            TaskSpec(
+                f"touch_{_word(c, s)}",
+                f"touch {_phrase(c, s)}",
+                (o,),
+                (Touch(o.name),),
+                family="touch",
+                template="touch1",
+                max_duration_s=15.0,
+            ),
+            {"touch": (c, s)},
+        )
     for (ca, sa), (cb, sb) in ((a, b) for a in parts for b in parts if a[0] != b[0]):  # touch A then B
         oa, ob = solid(ca, sa), solid(cb, sb)
         split = "unseen" if (ca, cb) in HELD_OUT_PAIRS else "seen"
-        add(TaskSpec(f"touch_{_word(ca, sa)}_then_{_word(cb, sb)}",
-                     f"touch {_phrase(ca, sa)}, then {_phrase(cb, sb)}", (oa, ob), (Touch(oa.name), Touch(ob.name)),
-                     split=split, family="touch", template="touch2", max_duration_s=25.0),
-            {"first": (ca, sa), "second": (cb, sb)})
+        add(
+            TaskSpec(
+                f"touch_{_word(ca, sa)}_then_{_word(cb, sb)}",
+                f"touch {_phrase(ca, sa)}, then {_phrase(cb, sb)}",
+                (oa, ob),
+                (Touch(oa.name), Touch(ob.name)),
+                split=split,
+                family="touch",
+                template="touch2",
+                max_duration_s=25.0,
+            ),
+            {"first": (ca, sa), "second": (cb, sb)},
+        )
     for ca in palette:  # touch A then B then C: ordered colour triples, shapes alternate with the position
         for cb in palette:
             for cc in palette:
@@ -344,29 +370,57 @@ def _build_suite() -> tuple[TaskSpec, ...]:
                 trip = [(c, SHAPES[(palette.index(c) + r) % 2]) for r, c in enumerate((ca, cb, cc))]
                 objs = tuple(solid(c, s) for c, s in trip)
                 split = "unseen" if (ca, cb) in HELD_OUT_PAIRS or (cb, cc) in HELD_OUT_PAIRS else "seen"
-                add(TaskSpec("touch_" + "_then_".join(_word(c, s) for c, s in trip),
-                             "touch " + ", then ".join(_phrase(c, s) for c, s in trip), objs,
-                             tuple(Touch(o.name) for o in objs), split=split, family="touch", template="touch3",
-                             max_duration_s=35.0), dict(zip(("first", "second", "third"), trip)))
+                add(
+                    TaskSpec(
+                        "touch_" + "_then_".join(_word(c, s) for c, s in trip),
+                        "touch " + ", then ".join(_phrase(c, s) for c, s in trip),
+                        objs,
+                        tuple(Touch(o.name) for o in objs),
+                        split=split,
+                        family="touch",
+                        template="touch3",
+                        max_duration_s=35.0,
+                    ),
+                    dict(zip(("first", "second", "third"), trip)),
+                )
     for c, s in parts:  # push A to target T
         for t in palette:
             if t == c:
                 continue
             o, g = solid(c, s), target(t)
             held = palette[(palette.index(c) + HELD_OUT_PUSH_SHIFT[s]) % len(palette)] == t
-            add(TaskSpec(f"push_{_word(c, s)}_to_{t}", f"push {_phrase(c, s)} to the {t} target", (o, g),
-                         (PushedTo(o.name, g.name),), split="unseen" if held else "seen", family="push",
-                         template="push", max_duration_s=30.0), {"pushed": (c, s), "goal": (t, "target")})
+            add(
+                TaskSpec(
+                    f"push_{_word(c, s)}_to_{t}",
+                    f"push {_phrase(c, s)} to the {t} target",
+                    (o, g),
+                    (PushedTo(o.name, g.name),),
+                    split="unseen" if held else "seen",
+                    family="push",
+                    template="push",
+                    max_duration_s=30.0,
+                ),
+                {"pushed": (c, s), "goal": (t, "target")},
+            )
     for c, s in parts:  # pick A and place it on the cube B
         for b in palette:
             if b == c:
                 continue
             o, sup = solid(c, s), cube(b)
             held = palette[(palette.index(c) + HELD_OUT_PLACE_SHIFT[s]) % len(palette)] == b
-            add(TaskSpec(f"pick_{_word(c, s)}_place_on_{b}", f"pick up {_phrase(c, s)} and place it on the {b} cube",
-                         (o, sup), (Lifted(o.name, 0.02), PlacedOn(o.name, sup.name)),
-                         split="unseen" if held else "seen", family="pick_place", template="pick_place",
-                         max_duration_s=30.0), {"picked": (c, s), "support": (b, "box")})
+            add(
+                TaskSpec(
+                    f"pick_{_word(c, s)}_place_on_{b}",
+                    f"pick up {_phrase(c, s)} and place it on the {b} cube",
+                    (o, sup),
+                    (Lifted(o.name, 0.02), PlacedOn(o.name, sup.name)),
+                    split="unseen" if held else "seen",
+                    family="pick_place",
+                    template="pick_place",
+                    max_duration_s=30.0,
+                ),
+                {"picked": (c, s), "support": (b, "box")},
+            )
     return tuple(out)
 
 
@@ -384,14 +438,20 @@ def get_task(name: str) -> TaskSpec:
         return TASKS[name]
     except KeyError:
         close = [n for n in TASKS if n.startswith(str(name).split("_then_")[0])][:8]
-        raise ValueError(f"unknown task {name!r} ({len(TASKS)} tasks; e.g. {close or list(TASKS)[:8]}; "
-                         f"`vivla tasks` lists them)") from None
+        raise ValueError(
+            f"unknown task {name!r} ({len(TASKS)} tasks; e.g. {close or list(TASKS)[:8]}; `vivla tasks` lists them)"
+        ) from None
 
 
 def task_names(split: str | None = None, family: str | None = None, template: str | None = None) -> list[str]:
     """Task names, optionally only one split ("seen"/"unseen"), family or template."""
-    return [t.name for t in _TASKS if (split is None or t.split == split) and (family is None or t.family == family)
-            and (template is None or t.template == template)]
+    return [
+        t.name
+        for t in _TASKS
+        if (split is None or t.split == split)
+        and (family is None or t.family == family)
+        and (template is None or t.template == template)
+    ]
 
 
 # ------------------------------------------------------------------------------------------ seeds
@@ -407,13 +467,15 @@ def check_seeds(seeds, split: str) -> None:
         bad = [s for s in seeds if not 0 <= s < EVAL_SEED_MIN]
         where = f"[0, {EVAL_SEED_MIN})"
     elif split == "eval":
-        bad = [s for s in seeds if not EVAL_SEED_MIN <= s < 2 ** 31]
-        where = f"[{EVAL_SEED_MIN}, {2 ** 31})"
+        bad = [s for s in seeds if not EVAL_SEED_MIN <= s < 2**31]
+        where = f"[{EVAL_SEED_MIN}, {2**31})"
     else:
         raise ValueError(f"split must be 'train' or 'eval', got {split!r}")
     if bad:
-        raise ValueError(f"{split} seeds must lie in {where} (training and evaluation layouts never overlap); "
-                         f"got {bad[:5]}{' ...' if len(bad) > 5 else ''}")
+        raise ValueError(
+            f"{split} seeds must lie in {where} (training and evaluation layouts never overlap); "
+            f"got {bad[:5]}{' ...' if len(bad) > 5 else ''}"
+        )
 
 
 # ------------------------------------------------------------------------------------------ layouts
@@ -507,9 +569,9 @@ def _composition(seed: int, task: TaskSpec | None, cfg: SceneSampling) -> tuple[
     need_tgt = [o.colour for o in (task.targets if task else ())]
     shape_of.update(need_obj)
     colours = list(need_obj) + [c for c in perm if c not in need_obj]
-    colours = sorted(colours[:max(n_obj, len(need_obj))], key=perm.index)
+    colours = sorted(colours[: max(n_obj, len(need_obj))], key=perm.index)
     tcols = list(need_tgt) + [c for c in tperm if c not in need_tgt]
-    tcols = sorted(tcols[:max(n_tgt, len(need_tgt))], key=tperm.index)
+    tcols = sorted(tcols[: max(n_tgt, len(need_tgt))], key=tperm.index)
     return [solid(c, shape_of[c]) for c in colours], [target(c) for c in tcols]
 
 
@@ -624,15 +686,29 @@ class SuccessTracker:
     def state(self) -> dict:
         """The predicate's state: steps done and the one it waits for (JSON-friendly)."""
         steps = self.task.steps
-        return {"task": self.task.name, "stage": self.stage, "steps": len(steps), "success": self.success,
-                "done": [repr(c) for c in steps[:self.stage]],
-                "waiting_for": None if self.success else repr(steps[self.stage])}
+        return {
+            "task": self.task.name,
+            "stage": self.stage,
+            "steps": len(steps),
+            "success": self.success,
+            "done": [repr(c) for c in steps[: self.stage]],
+            "waiting_for": None if self.success else repr(steps[self.stage]),
+        }
 
 
 def describe(tasks: Sequence[TaskSpec] | None = None) -> list[dict]:
     """A JSON-friendly table of the suite (for ``--help`` texts, docs and data-generation manifests)."""
-    return [{"name": t.name, "instruction": t.instruction, "split": t.split, "family": t.family,
-             "template": t.template, "objects": [o.name for o in t.objects]} for t in (tasks or _TASKS)]
+    return [
+        {
+            "name": t.name,
+            "instruction": t.instruction,
+            "split": t.split,
+            "family": t.family,
+            "template": t.template,
+            "objects": [o.name for o in t.objects],
+        }
+        for t in (tasks or _TASKS)
+    ]
 
 
 def suite_summary(tasks: Sequence[TaskSpec] | None = None) -> list[dict]:
@@ -642,7 +718,14 @@ def suite_summary(tasks: Sequence[TaskSpec] | None = None) -> list[dict]:
         sel = [t for t in (tasks or _TASKS) if t.template == tpl]
         seen = [t for t in sel if t.split == "seen"]
         unseen = [t for t in sel if t.split == "unseen"]
-        rows.append({"template": tpl, "family": fam, "seen": len(seen), "unseen": len(unseen),
-                     "seen_example": seen[0].instruction if seen else "",
-                     "unseen_example": unseen[0].instruction if unseen else ""})
+        rows.append(
+            {
+                "template": tpl,
+                "family": fam,
+                "seen": len(seen),
+                "unseen": len(unseen),
+                "seen_example": seen[0].instruction if seen else "",
+                "unseen_example": unseen[0].instruction if unseen else "",
+            }
+        )
     return rows

@@ -14,8 +14,16 @@ def test_bench_e2e_reports_both_layouts_with_no_arm_error():
     parser = argparse.ArgumentParser()
     e2e.add_arguments(parser)
     res = e2e.run(parser.parse_args(["--duration", "5", "--repeats", "3"]))
-    for key in ("e2e_ms_p50", "e2e_ms_p95", "chunk_hz", "obs_age_ms_p95", "inference_ms_p50", "e2e_over_inference",
-                "layouts", "process_over_container"):
+    for key in (
+        "e2e_ms_p50",
+        "e2e_ms_p95",
+        "chunk_hz",
+        "obs_age_ms_p95",
+        "inference_ms_p50",
+        "e2e_over_inference",
+        "layouts",
+        "process_over_container",
+    ):
         assert key in res
     assert res["layout"] == "container" and set(res["layouts"]) == {"container", "process"}
     for layout, r in res["layouts"].items():

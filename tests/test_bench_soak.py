@@ -11,8 +11,9 @@ from vivla_ros.bench import soak
 
 def test_memory_growth_is_a_trend_over_the_final_window_not_the_phase_of_two_samples():
     # 0.1 MB/min of growth, a 5 MB step at 10 min (outside a 20-min window ending at 30), and +-8 MB swings
-    samples = [(t / 6, 100.0 + (5.0 if t >= 60 else 0.0) + 0.1 * t / 6 + (8.0 if t % 7 == 0 else 0.0))
-               for t in range(0, 181)]
+    samples = [
+        (t / 6, 100.0 + (5.0 if t >= 60 else 0.0) + 0.1 * t / 6 + (8.0 if t % 7 == 0 else 0.0)) for t in range(0, 181)
+    ]
     g = soak.growth(samples, window_min=20.0, minutes=30.0)
     assert g == pytest.approx(1.7, abs=0.2)  # (30 - 1.5) - (10 + 1.5) min of 0.1 MB/min
     assert abs(soak.endpoint_growth(samples, 20.0, 30.0) - 2.0) < 9.0

@@ -65,8 +65,13 @@ def test_container_runs_two_nodes_in_one_process_with_a_params_file_and_exits_on
         assert set(stack.processes) == {"container"}  # one child for both
         r = stack.call(Trigger, C.SERVICE_SIM_RESET, timeout_s=20.0)
         assert r.success and "task=touch_blue seed=3" in r.message  # the sim's own section reached it
-        status = stack.wait_for_message(C.TOPIC_CONTROLLER_STATUS, String, timeout_s=30.0, qos=STATUS_QOS,
-                                        predicate=lambda m: '"lifecycle": "active"' in m.data)
+        status = stack.wait_for_message(
+            C.TOPIC_CONTROLLER_STATUS,
+            String,
+            timeout_s=30.0,
+            qos=STATUS_QOS,
+            predicate=lambda m: '"lifecycle": "active"' in m.data,
+        )
         assert "active" in status.data  # the controller streams to the composed sim
         assert stack.processes["container"].poll() is None
         params = (stack._log_dir() / "container_params.yaml").read_text()
@@ -88,10 +93,18 @@ def test_container_node_list_and_compose_validation():
         Stack([NodeSpec("sim")], mode="process", compose=("policy",))
     import json
 
-    doc = json.loads(container_params_yaml([NodeSpec("sim", params={"seed": 3, "task": "touch_red"}),
-                                            NodeSpec("ingest", name="my_ingest", params={"fps": 10.0})]))
-    assert doc == {"vivla_sim": {"ros__parameters": {"seed": 3, "task": "touch_red"}},
-                   "my_ingest": {"ros__parameters": {"fps": 10.0}}}
+    doc = json.loads(
+        container_params_yaml(
+            [
+                NodeSpec("sim", params={"seed": 3, "task": "touch_red"}),
+                NodeSpec("ingest", name="my_ingest", params={"fps": 10.0}),
+            ]
+        )
+    )
+    assert doc == {
+        "vivla_sim": {"ros__parameters": {"seed": 3, "task": "touch_red"}},
+        "my_ingest": {"ros__parameters": {"fps": 10.0}},
+    }
 
 
 def test_vivla_node_container_refuses_a_bad_node_list(capsys):
@@ -113,12 +126,15 @@ def test_sim_reset_with_the_controller_streaming_restarts_at_the_reset_pose_with
 
     from sim_bridge.node import LATCHED_QOS
 
-    specs = [NodeSpec("sim", params={**SIM_PARAMS, "lockstep": True, "camera_rate": 0.0}),
-             NodeSpec("controller", params={"use_sim_time": True})]
+    specs = [
+        NodeSpec("sim", params={**SIM_PARAMS, "lockstep": True, "camera_rate": 0.0}),
+        NodeSpec("controller", params={"use_sim_time": True}),
+    ]
     with Stack(specs, mode="process", timeout_s=90.0, num_threads=1) as stack:
         errors: list[str] = []
-        stack.node.create_subscription(String, C.TOPIC_ARM_ERROR, lambda m: m.data and errors.append(m.data),
-                                       LATCHED_QOS)
+        stack.node.create_subscription(
+            String, C.TOPIC_ARM_ERROR, lambda m: m.data and errors.append(m.data), LATCHED_QOS
+        )
         target = stack.node.create_publisher(PoseStamped, C.TOPIC_TARGET_POSE, 10)
         home = np.array(C.Q_HOME)
 
@@ -142,12 +158,14 @@ def test_sim_reset_with_the_controller_streaming_restarts_at_the_reset_pose_with
         while np.abs(q_now() - home).max() > 0.02:
             assert time.monotonic() < deadline, "the arm did not come back to the reset pose"
             time.sleep(0.2)
-        t_reset = stack.wait_for_message(C.TOPIC_JOINT_STATES, JointState, timeout_s=20.0,
-                                         qos=qos_profile_sensor_data).header.stamp
+        t_reset = stack.wait_for_message(
+            C.TOPIC_JOINT_STATES, JointState, timeout_s=20.0, qos=qos_profile_sensor_data
+        ).header.stamp
         deadline = time.monotonic() + 30.0  # the stream runs again: sim time advances past 1 s after the reset
         while True:
-            st = stack.wait_for_message(C.TOPIC_JOINT_STATES, JointState, timeout_s=20.0,
-                                        qos=qos_profile_sensor_data).header.stamp
+            st = stack.wait_for_message(
+                C.TOPIC_JOINT_STATES, JointState, timeout_s=20.0, qos=qos_profile_sensor_data
+            ).header.stamp
             if st.sec + 1e-9 * st.nanosec > t_reset.sec + 1e-9 * t_reset.nanosec + 1.0:
                 break
             assert time.monotonic() < deadline, "the command stream did not resume after the reset"
@@ -169,11 +187,16 @@ def test_a_reset_sim_drops_commands_stamped_on_the_timeline_before_the_reset(bef
 
     from sim_bridge.node import COMMAND_QOS, LATCHED_QOS
 
-    with Stack([NodeSpec("sim", params={**SIM_PARAMS, "lockstep": True, "camera_rate": 0.0})], mode="process",
-               timeout_s=60.0, num_threads=1) as stack:
+    with Stack(
+        [NodeSpec("sim", params={**SIM_PARAMS, "lockstep": True, "camera_rate": 0.0})],
+        mode="process",
+        timeout_s=60.0,
+        num_threads=1,
+    ) as stack:
         errors: list[str] = []
-        stack.node.create_subscription(String, C.TOPIC_ARM_ERROR, lambda m: m.data and errors.append(m.data),
-                                       LATCHED_QOS)
+        stack.node.create_subscription(
+            String, C.TOPIC_ARM_ERROR, lambda m: m.data and errors.append(m.data), LATCHED_QOS
+        )
         pub = stack.node.create_publisher(JointState, C.TOPIC_JOINT_COMMAND, COMMAND_QOS)
         deadline = time.monotonic() + 10.0
         while pub.get_subscription_count() == 0:
@@ -186,8 +209,9 @@ def test_a_reset_sim_drops_commands_stamped_on_the_timeline_before_the_reset(bef
             pub.publish(msg)
 
         def sim_time() -> float:
-            st = stack.wait_for_message(C.TOPIC_JOINT_STATES, JointState, timeout_s=10.0,
-                                        qos=qos_profile_sensor_data).header.stamp
+            st = stack.wait_for_message(
+                C.TOPIC_JOINT_STATES, JointState, timeout_s=10.0, qos=qos_profile_sensor_data
+            ).header.stamp
             return st.sec + 1e-9 * st.nanosec
 
         home = np.array(C.Q_HOME)

@@ -226,23 +226,32 @@ def test_chunk_executed_bad_chunks_reported_and_node_keeps_serving(ros_context, 
     wait_until(lambda: "NaN" in arm.last_status().get("last_rejection", ""), 5.0, what="NaN rejection in status")
     # unknown joint names
     arm.send_chunk([0.2], [home], names=list(C.ARM_JOINTS[:6]) + ["elbow_joint", C.GRIPPER_CHANNEL])
-    wait_until(lambda: "unknown joint names" in arm.last_status().get("last_rejection", ""), 5.0,
-               what="unknown-joint rejection in status")
+    wait_until(
+        lambda: "unknown joint names" in arm.last_status().get("last_rejection", ""),
+        5.0,
+        what="unknown-joint rejection in status",
+    )
     # non-increasing times
     arm.send_chunk([0.2, 0.2], [home, home])
-    wait_until(lambda: "strictly increasing" in arm.last_status().get("last_rejection", ""), 5.0,
-               what="time rejection in status")
+    wait_until(
+        lambda: "strictly increasing" in arm.last_status().get("last_rejection", ""),
+        5.0,
+        what="time rejection in status",
+    )
     assert ctrl.lifecycle_state == "active"
     # still serving: a valid chunk is executed
     n0 = arm.n()
     target = home + np.array([0.3, -0.2, 0.25, 0.3, -0.3, 0.25, 0.4])
     pts = [home + (target - home) * f for f in (0.25, 0.5, 0.75, 1.0)]
     arm.send_chunk([0.2, 0.4, 0.6, 0.8], pts, gripper=0.01)
-    wait_until(lambda: arm.n() > n0 and np.allclose(arm.last_q(), target, atol=1e-6), 15.0,
-               what="commands reaching the chunk's last point")
+    wait_until(
+        lambda: arm.n() > n0 and np.allclose(arm.last_q(), target, atol=1e-6),
+        15.0,
+        what="commands reaching the chunk's last point",
+    )
     T, P, _ = arm.commands()
     assert_every_cycle_accounted_for(T, ctrl)
-    assert_stream_within_limits(P[n0 - 3:], scale=0.5, T=T[n0 - 3:])
+    assert_stream_within_limits(P[n0 - 3 :], scale=0.5, T=T[n0 - 3 :])
     wait_until(lambda: (g := arm.gripper()) and abs(g[-1] - 0.02) < 1e-6, 5.0, what="gripper width 0.02")
 
 
@@ -287,8 +296,9 @@ def test_resync_on_a_measured_jump_and_hold_while_the_arm_reports_an_error(ros_c
     ctrl = spin(make_controller(ros_context, watchdog_timeout=10.0))
     spin(arm.node)
     wait_active(arm, ctrl)
-    wait_until(lambda: any(st.name.startswith(C.NODE_CONTROLLER) for d in diags for st in d.status), 5.0,
-               what="diagnostics")
+    wait_until(
+        lambda: any(st.name.startswith(C.NODE_CONTROLLER) for d in diags for st in d.status), 5.0, what="diagnostics"
+    )
     # the robot restarted elsewhere: the command follows the measured pose, at rest, without a jump in motion
     arm.set("loopback", False)
     moved = np.array(C.Q_HOME) + np.array([0.4, 0, 0, 0, 0, 0, 0])
@@ -300,13 +310,19 @@ def test_resync_on_a_measured_jump_and_hold_while_the_arm_reports_an_error(ros_c
     err_pub.publish(String(data="joint_motion_generator_velocity_discontinuity: test"))
     wait_until(lambda: "velocity_discontinuity" in arm.last_status().get("arm_error", ""), 5.0, what="arm error status")
     arm.send_chunk([0.5], [np.array(C.Q_HOME)])
-    wait_until(lambda: "arm reports an error" in arm.last_status().get("last_rejection", ""), 5.0,
-               what="chunk refused during the arm error")
+    wait_until(
+        lambda: "arm reports an error" in arm.last_status().get("last_rejection", ""),
+        5.0,
+        what="chunk refused during the arm error",
+    )
     drift = moved + 0.01  # small drift under the error: below the resync tolerance, still followed
     arm.set("q", drift)
     wait_until(lambda: np.allclose(arm.last_q(), drift, atol=1e-9), 5.0, what="following the measured pose")
-    wait_until(lambda: any(st.level == DiagnosticStatus.ERROR for d in diags[-3:] for st in d.status), 5.0,
-               what="an ERROR diagnostic")
+    wait_until(
+        lambda: any(st.level == DiagnosticStatus.ERROR for d in diags[-3:] for st in d.status),
+        5.0,
+        what="an ERROR diagnostic",
+    )
     err_pub.publish(String(data=""))
     wait_until(lambda: arm.last_status().get("arm_error", "x") == "", 5.0, what="error cleared")
     arm.set("loopback", True)  # the arm follows its commands again
@@ -407,22 +423,33 @@ def test_cartesian_target_through_ik_and_unreachable_target_refused(ros_context,
         q = pin.Quaternion(T.rotation)
         msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = map(float, T.translation)
         msg.pose.orientation.x, msg.pose.orientation.y, msg.pose.orientation.z, msg.pose.orientation.w = (
-            float(q.x), float(q.y), float(q.z), float(q.w))
+            float(q.x),
+            float(q.y),
+            float(q.z),
+            float(q.w),
+        )
         return msg
 
     arm.pose_pub.publish(pose(goal))
 
     def reached():
         T = kin.fk(arm.last_q())
-        return np.linalg.norm(T.translation - goal.translation) < 1e-3 and \
-            np.linalg.norm(pin.log3(T.rotation.T @ goal.rotation)) < 0.01
+        return (
+            np.linalg.norm(T.translation - goal.translation) < 1e-3
+            and np.linalg.norm(pin.log3(T.rotation.T @ goal.rotation)) < 0.01
+        )
 
     wait_until(reached, 15.0, what="the commanded TCP at the target pose")
     far = pin.SE3(goal.rotation, np.array([2.0, 0.0, 0.4]))
     arm.pose_pub.publish(pose(far))
-    wait_until(lambda: "target" in arm.last_status().get("last_rejection", "") and
-               "outside the workspace" in arm.last_status().get("last_rejection", ""), 5.0,
-               what="far target refused")
+    wait_until(
+        lambda: (
+            "target" in arm.last_status().get("last_rejection", "")
+            and "outside the workspace" in arm.last_status().get("last_rejection", "")
+        ),
+        5.0,
+        what="far target refused",
+    )
     arm.pose_pub.publish(pose(goal, frame="camera_link"))
     wait_until(lambda: "camera_link" in arm.last_status().get("last_rejection", ""), 5.0, what="frame refused")
     assert ctrl.lifecycle_state == "active"
@@ -439,13 +466,18 @@ def test_end_to_end_with_the_sim_node_chunk_executed_without_limit_trip(ros_cont
 
     # lockstep: the sim advances one 1 ms step per command; the controller runs on the sim's /clock and streams
     # at most sim_lead_time ahead of it, so every command is consumed in order whatever the machine's load
-    sim = spin(SimNode(context=ros_context, parameter_overrides=[
-        Parameter("camera_rate", value=0.0), Parameter("lockstep", value=True)]))
+    sim = spin(
+        SimNode(
+            context=ros_context,
+            parameter_overrides=[Parameter("camera_rate", value=0.0), Parameter("lockstep", value=True)],
+        )
+    )
     arm = make_arm(loopback=False, publish_states=False)  # the sim is the arm here
     measured: list[np.ndarray] = []
     errors: list[str] = []
-    arm.node.create_subscription(JointState, C.TOPIC_JOINT_STATES,
-                                 lambda m: measured.append(np.array(m.position[:7])), 50)
+    arm.node.create_subscription(
+        JointState, C.TOPIC_JOINT_STATES, lambda m: measured.append(np.array(m.position[:7])), 50
+    )
     latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
     arm.node.create_subscription(String, C.TOPIC_ARM_ERROR, lambda m: errors.append(m.data), latched)
     ctrl = spin(make_controller(ros_context, watchdog_timeout=10.0, use_sim_time=True))
@@ -455,8 +487,9 @@ def test_end_to_end_with_the_sim_node_chunk_executed_without_limit_trip(ros_cont
     target = start + np.array([0.4, 0.3, -0.3, 0.4, 0.3, -0.3, 0.5])
     pts = [start + (target - start) * f for f in (0.2, 0.4, 0.6, 0.8, 1.0)]
     arm.send_chunk([0.3, 0.6, 0.9, 1.2, 1.5], pts)
-    wait_until(lambda: np.max(np.abs(measured[-1] - target)) < 0.02, 40.0,
-               what="the simulated arm reaching the chunk's target")
+    wait_until(
+        lambda: np.max(np.abs(measured[-1] - target)) < 0.02, 40.0, what="the simulated arm reaching the chunk's target"
+    )
     assert sim.sim.error is None, f"sim limit check tripped: {sim.sim.error}"
     assert errors and all(e == "" for e in errors), f"arm error published: {[e for e in errors if e]}"
     assert arm.last_status().get("arm_error", "") == ""

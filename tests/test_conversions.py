@@ -12,11 +12,21 @@ from hypothesis import strategies as st  # noqa: E402
 from sensor_msgs.msg import CompressedImage, Image  # noqa: E402
 from std_msgs.msg import MultiArrayDimension, UInt8MultiArray  # noqa: E402
 
-from vivla_ros.conversions import (ImageValidationError, MultiArrayValidationError,  # noqa: E402
-                                   array_to_compressed_msg, array_to_image_msg, array_to_multiarray,
-                                   compressed_msg_to_array, empty_processed_multiarray, image_msg_to_array,
-                                   multiarray_to_array, multiarray_to_processed_demo, ns_to_stamp,
-                                   processed_demo_to_multiarray, stamp_to_ns)
+from vivla_ros.conversions import (
+    ImageValidationError,
+    MultiArrayValidationError,  # noqa: E402
+    array_to_compressed_msg,
+    array_to_image_msg,
+    array_to_multiarray,
+    compressed_msg_to_array,
+    empty_processed_multiarray,
+    image_msg_to_array,
+    multiarray_to_array,
+    multiarray_to_processed_demo,
+    ns_to_stamp,
+    processed_demo_to_multiarray,
+    stamp_to_ns,
+)
 from vivla_ros.core.demo_processing import PROCESSED_LABELS, ProcessedDemo  # noqa: E402
 
 RNG = np.random.default_rng(0)
@@ -56,19 +66,22 @@ def _img(**kw):
     return msg
 
 
-@pytest.mark.parametrize("kw, needle", [
-    ({"encoding": "rgba8"}, "unsupported encoding 'rgba8'"),
-    ({"encoding": "16UC1"}, "unsupported encoding '16UC1'"),
-    ({"encoding": ""}, "unsupported encoding ''"),
-    ({"width": 0}, "zero-size image: width=0"),
-    ({"height": 0, "data": b""}, "zero-size image: height=0"),
-    ({"step": 14}, "step mismatch: step=14 < width*channels"),
-    ({"step": 18}, "step mismatch: step=18 but len(data)/height"),
-    ({"height": 7}, "data size mismatch"),
-    ({"width": 5000}, "image too large: width=5000 > max 4096"),
-    ({"height": 100000}, "image too large: height=100000"),
-    ({"data": b"\x00" * 10}, "data size mismatch: len(data)=10"),
-])
+@pytest.mark.parametrize(
+    "kw, needle",
+    [
+        ({"encoding": "rgba8"}, "unsupported encoding 'rgba8'"),
+        ({"encoding": "16UC1"}, "unsupported encoding '16UC1'"),
+        ({"encoding": ""}, "unsupported encoding ''"),
+        ({"width": 0}, "zero-size image: width=0"),
+        ({"height": 0, "data": b""}, "zero-size image: height=0"),
+        ({"step": 14}, "step mismatch: step=14 < width*channels"),
+        ({"step": 18}, "step mismatch: step=18 but len(data)/height"),
+        ({"height": 7}, "data size mismatch"),
+        ({"width": 5000}, "image too large: width=5000 > max 4096"),
+        ({"height": 100000}, "image too large: height=100000"),
+        ({"data": b"\x00" * 10}, "data size mismatch: len(data)=10"),
+    ],
+)
 def test_bad_raw_images_refused(kw, needle):
     with pytest.raises(ImageValidationError) as err:
         image_msg_to_array(_img(**kw))
@@ -82,8 +95,13 @@ def test_size_bound_is_a_parameter():
 
 
 @settings(max_examples=150, deadline=None)
-@given(width=st.integers(-3, 70), height=st.integers(-3, 70), step=st.integers(-3, 300),
-       n=st.integers(0, 2000), encoding=st.sampled_from(["rgb8", "bgr8", "mono8", "yuv422", "8UC3"]))
+@given(
+    width=st.integers(-3, 70),
+    height=st.integers(-3, 70),
+    step=st.integers(-3, 300),
+    n=st.integers(0, 2000),
+    encoding=st.sampled_from(["rgb8", "bgr8", "mono8", "yuv422", "8UC3"]),
+)
 def test_lying_headers_never_crash(width, height, step, n, encoding):
     """Whatever the header claims, the result is a valid image or an ImageValidationError."""
     msg = Image()
@@ -115,23 +133,27 @@ def test_compressed_round_trip(fmt):
 def _png_with_header_size(w: int, h: int) -> bytes:
     import struct
     import zlib
+
     good = bytes(array_to_compressed_msg(smooth(8, 8), "png").data)
     ihdr = struct.pack(">II", w, h) + good[24:29]
     crc = struct.pack(">I", zlib.crc32(b"IHDR" + ihdr) & 0xFFFFFFFF)
     return good[:16] + ihdr + crc + good[33:]
 
 
-@pytest.mark.parametrize("fmt, data, needle", [
-    ("jpeg", b"", "zero-size image: compressed data is empty"),
-    ("jpeg", b"hello world, not an image", "not a JPEG stream"),
-    ("png", b"\x89PNG garbage", "not a PNG stream"),
-    ("jpeg", b"\xff\xd8\xff" + bytes(range(256)) * 3, "garbage compressed data"),
-    ("jpeg", b"\xff\xd8\xff\xe0\x00\x10JFIF\x00" + b"\x00" * 300, "garbage compressed data"),
-    ("tiff", b"II*\x00", "unsupported compressed format 'tiff'"),
-    ("jpeg png", b"\xff\xd8\xff", "unsupported compressed format"),
-    ("png", _png_with_header_size(100_000, 100_000), "image too large: width=100000"),
-    ("png", _png_with_header_size(0, 8), "zero-size image: width=0"),
-])
+@pytest.mark.parametrize(
+    "fmt, data, needle",
+    [
+        ("jpeg", b"", "zero-size image: compressed data is empty"),
+        ("jpeg", b"hello world, not an image", "not a JPEG stream"),
+        ("png", b"\x89PNG garbage", "not a PNG stream"),
+        ("jpeg", b"\xff\xd8\xff" + bytes(range(256)) * 3, "garbage compressed data"),
+        ("jpeg", b"\xff\xd8\xff\xe0\x00\x10JFIF\x00" + b"\x00" * 300, "garbage compressed data"),
+        ("tiff", b"II*\x00", "unsupported compressed format 'tiff'"),
+        ("jpeg png", b"\xff\xd8\xff", "unsupported compressed format"),
+        ("png", _png_with_header_size(100_000, 100_000), "image too large: width=100000"),
+        ("png", _png_with_header_size(0, 8), "zero-size image: width=0"),
+    ],
+)
 def test_bad_compressed_refused(fmt, data, needle):
     with pytest.raises(ImageValidationError) as err:
         compressed_msg_to_array(CompressedImage(format=fmt, data=data))
@@ -150,8 +172,11 @@ def test_truncated_and_mislabelled_compressed_refused():
 
 
 @settings(max_examples=100, deadline=None)
-@given(data=st.binary(min_size=0, max_size=600), fmt=st.sampled_from(["jpeg", "png"]),
-       prefix=st.sampled_from([b"", b"\xff\xd8\xff", b"\x89PNG\r\n\x1a\n\x00\x00\x00\rIHDR"]))
+@given(
+    data=st.binary(min_size=0, max_size=600),
+    fmt=st.sampled_from(["jpeg", "png"]),
+    prefix=st.sampled_from([b"", b"\xff\xd8\xff", b"\x89PNG\r\n\x1a\n\x00\x00\x00\rIHDR"]),
+)
 def test_random_compressed_bytes_never_crash(data, fmt, prefix):
     try:
         out = compressed_msg_to_array(CompressedImage(format=fmt, data=prefix + data))
@@ -170,7 +195,11 @@ def test_multiarray_layout_and_round_trip():
     arr = RNG.integers(0, 256, size=(3, 4, 5, 4), dtype=np.uint8)
     msg = array_to_multiarray(arr, PROCESSED_LABELS)
     assert [(d.label, d.size, d.stride) for d in msg.layout.dim] == [
-        ("frame", 3, 240), ("height", 4, 80), ("width", 5, 20), ("channel", 4, 4)]
+        ("frame", 3, 240),
+        ("height", 4, 80),
+        ("width", 5, 20),
+        ("channel", 4, 4),
+    ]
     assert msg.layout.data_offset == 0
     assert np.array_equal(multiarray_to_array(msg, PROCESSED_LABELS), arr)
     assert [d.label for d in array_to_multiarray(arr[0]).layout.dim] == ["dim0", "dim1", "dim2"]
@@ -182,14 +211,17 @@ def _bad_layout(mutate):
     return msg
 
 
-@pytest.mark.parametrize("mutate, needle", [
-    (lambda m: setattr(m.layout.dim[0], "label", "time"), "layout labels"),
-    (lambda m: setattr(m.layout.dim[1], "stride", 7), "stride of dim 'height' is 7"),
-    (lambda m: setattr(m, "data", b"\x00" * 5), "data size mismatch"),
-    (lambda m: setattr(m.layout.dim[0], "size", 1000000), "stride of dim 'frame' is 96, expected 48000000"),
-    (lambda m: setattr(m.layout, "dim", []), "layout.dim is empty"),
-    (lambda m: setattr(m.layout, "data_offset", 3), "data size mismatch"),
-])
+@pytest.mark.parametrize(
+    "mutate, needle",
+    [
+        (lambda m: setattr(m.layout.dim[0], "label", "time"), "layout labels"),
+        (lambda m: setattr(m.layout.dim[1], "stride", 7), "stride of dim 'height' is 7"),
+        (lambda m: setattr(m, "data", b"\x00" * 5), "data size mismatch"),
+        (lambda m: setattr(m.layout.dim[0], "size", 1000000), "stride of dim 'frame' is 96, expected 48000000"),
+        (lambda m: setattr(m.layout, "dim", []), "layout.dim is empty"),
+        (lambda m: setattr(m.layout, "data_offset", 3), "data size mismatch"),
+    ],
+)
 def test_bad_multiarray_refused(mutate, needle):
     with pytest.raises(MultiArrayValidationError) as err:
         multiarray_to_array(_bad_layout(mutate), PROCESSED_LABELS)
@@ -198,8 +230,10 @@ def test_bad_multiarray_refused(mutate, needle):
 
 def test_multiarray_byte_bound():
     msg = UInt8MultiArray()
-    msg.layout.dim = [MultiArrayDimension(label="frame", size=1 << 20, stride=1 << 40),
-                      MultiArrayDimension(label="height", size=1 << 20, stride=1 << 20)]
+    msg.layout.dim = [
+        MultiArrayDimension(label="frame", size=1 << 20, stride=1 << 40),
+        MultiArrayDimension(label="height", size=1 << 20, stride=1 << 20),
+    ]
     with pytest.raises(MultiArrayValidationError, match="bytes > max"):
         multiarray_to_array(msg)
 

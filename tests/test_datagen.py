@@ -25,8 +25,10 @@ def _args(**kw):
     return p.parse_args(argv + ["--no-progress"])
 
 
-@pytest.mark.parametrize("embodiment,task", [("panda", "touch_red"), ("panda", "push_red_to_green"),
-                                             ("ur5", "touch_blue"), ("allegro_hand", "touch_red")])
+@pytest.mark.parametrize(
+    "embodiment,task",
+    [("panda", "touch_red"), ("panda", "push_red_to_green"), ("ur5", "touch_blue"), ("allegro_hand", "touch_red")],
+)
 def test_expert_solves_task(embodiment, task):
     sim = FrankaSim(task, 0, SimConfig(scene=SceneConfig(embodiment=embodiment)))
     wins = 0
@@ -144,14 +146,28 @@ def test_validation_split_is_stable_and_sized():
     from models.dataset import Demo, is_validation
 
     z = np.zeros((1, 4, 4, 3), np.uint8)
-    demos = [Demo(f"t{k % 3}/demo_{k}", f"t{k % 3}", "", "panda", k, z, None, np.zeros((1, 7), np.float32),
-                  np.zeros(1, np.float32), None) for k in range(3000)]
+    demos = [
+        Demo(
+            f"t{k % 3}/demo_{k}",
+            f"t{k % 3}",
+            "",
+            "panda",
+            k,
+            z,
+            None,
+            np.zeros((1, 7), np.float32),
+            np.zeros(1, np.float32),
+            None,
+        )
+        for k in range(3000)
+    ]
     val = [d for d in demos if is_validation(d, 0.1)]
     assert 0.08 < len(val) / len(demos) < 0.12
     assert {d.name for d in val} <= {d.name for d in demos if is_validation(d, 0.2)}  # nested fractions
     # the split depends on (task, seed) only, not on the episode's position in the file
-    moved = Demo("t0/demo_99999", demos[0].task, "", "panda", demos[0].seed, z, None, demos[0].joint_pos,
-                 demos[0].gripper, None)
+    moved = Demo(
+        "t0/demo_99999", demos[0].task, "", "panda", demos[0].seed, z, None, demos[0].joint_pos, demos[0].gripper, None
+    )
     assert is_validation(moved, 0.1) == is_validation(demos[0], 0.1)
 
 

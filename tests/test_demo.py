@@ -13,8 +13,24 @@ from vivla_ros import demo
 def test_demo_touches_the_cube_without_arm_errors_and_writes_a_video(tmp_path, capsys):
     parser = argparse.ArgumentParser()
     demo.add_arguments(parser)
-    args = parser.parse_args(["--scripted", "--task", "touch_red", "--seed", "1", "--out", str(tmp_path), "--root",
-                              str(tmp_path), "--fps", "5", "--image-size", "48", "--json"])
+    args = parser.parse_args(
+        [
+            "--scripted",
+            "--task",
+            "touch_red",
+            "--seed",
+            "1",
+            "--out",
+            str(tmp_path),
+            "--root",
+            str(tmp_path),
+            "--fps",
+            "5",
+            "--image-size",
+            "48",
+            "--json",
+        ]
+    )
     assert demo.main(args) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert {"task", "success", "duration_s", "run_dir"} <= set(summary)
@@ -25,8 +41,10 @@ def test_demo_touches_the_cube_without_arm_errors_and_writes_a_video(tmp_path, c
 
     frames = [f for f in imageio.get_reader(summary["video"])]  # list() would ask len() = inf
     assert len(frames) == summary["frames"] and frames[0].shape[:2] == (48, 48)
-    assert json.loads(
-        (tmp_path.joinpath(summary["run_dir"]).resolve() / "summary.json").read_text())["task"] == "touch_red"
+    assert (
+        json.loads((tmp_path.joinpath(summary["run_dir"]).resolve() / "summary.json").read_text())["task"]
+        == "touch_red"
+    )
 
 
 def test_demo_out_is_confined_to_its_root(tmp_path, capsys):
@@ -55,10 +73,12 @@ def test_vivla_run_directly_defaults_to_headless_rendering(tmp_path):
     import sys
 
     env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM")}
-    code = ("from vivla_ros import cli; cli.headless_default(); import mujoco, os; "
-            "m = mujoco.MjModel.from_xml_string('<mujoco><worldbody><geom size=\"0.1\"/></worldbody></mujoco>'); "
-            "r = mujoco.Renderer(m, 16, 16); d = mujoco.MjData(m); r.update_scene(d); "
-            "print(os.environ['MUJOCO_GL'], r.render().shape)")
+    code = (
+        "from vivla_ros import cli; cli.headless_default(); import mujoco, os; "
+        "m = mujoco.MjModel.from_xml_string('<mujoco><worldbody><geom size=\"0.1\"/></worldbody></mujoco>'); "
+        "r = mujoco.Renderer(m, 16, 16); d = mujoco.MjData(m); r.update_scene(d); "
+        "print(os.environ['MUJOCO_GL'], r.render().shape)"
+    )
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     assert out.stdout.split()[0] == "egl"

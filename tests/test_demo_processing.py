@@ -8,9 +8,21 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vivla_ros.core.demo_processing import (DemoAssembler, DemoConfig, DemoRefused, FileLimits, FrameRefused,
-                                            IdentityPreprocessor, ProcessedDemo, RawDemo, check_demo_path,
-                                            demo_hash, load_demo_file, process_demo, resample_indices)
+from vivla_ros.core.demo_processing import (
+    DemoAssembler,
+    DemoConfig,
+    DemoRefused,
+    FileLimits,
+    FrameRefused,
+    IdentityPreprocessor,
+    ProcessedDemo,
+    RawDemo,
+    check_demo_path,
+    demo_hash,
+    load_demo_file,
+    process_demo,
+    resample_indices,
+)
 
 MS = 1_000_000
 
@@ -29,13 +41,22 @@ def small(**kw) -> DemoConfig:
     return DemoConfig(height=16, width=16, **kw)
 
 
-@pytest.mark.parametrize("kw, needle", [
-    ({"fps": 0.0}, "fps=0.0"), ({"fps": float("nan")}, "fps=nan"), ({"height": 3}, "height=3"),
-    ({"width": 128.0}, "width=128.0"), ({"overflow": "drop"}, "overflow='drop'"),
-    ({"on_non_monotonic": "ignore"}, "on_non_monotonic='ignore'"), ({"max_frames": 1}, "max_frames=1"),
-    ({"max_bytes": 10}, "max_bytes=10"), ({"max_duration_s": -1.0}, "max_duration_s=-1.0"),
-    ({"resize_mode": "fit"}, "resize_mode='fit'"), ({"min_frames": 0}, "min_frames=0"),
-])
+@pytest.mark.parametrize(
+    "kw, needle",
+    [
+        ({"fps": 0.0}, "fps=0.0"),
+        ({"fps": float("nan")}, "fps=nan"),
+        ({"height": 3}, "height=3"),
+        ({"width": 128.0}, "width=128.0"),
+        ({"overflow": "drop"}, "overflow='drop'"),
+        ({"on_non_monotonic": "ignore"}, "on_non_monotonic='ignore'"),
+        ({"max_frames": 1}, "max_frames=1"),
+        ({"max_bytes": 10}, "max_bytes=10"),
+        ({"max_duration_s": -1.0}, "max_duration_s=-1.0"),
+        ({"resize_mode": "fit"}, "resize_mode='fit'"),
+        ({"min_frames": 0}, "min_frames=0"),
+    ],
+)
 def test_config_validation_quotes_the_value(kw, needle):
     with pytest.raises(ValueError) as err:
         DemoConfig(**kw)
@@ -66,8 +87,9 @@ def test_process_demo_rate_resolution_and_hash():
     assert [int(f[0, 0, 0]) for f in demo.frames] == list(range(0, 31, 3))
     assert demo.to_array4().shape == (11, 128, 128, 4) and demo.demo_id == demo_hash(demo.to_array4())
     # the hash is of the content: same frames -> same id, one pixel changed -> another id
-    again = process_demo(RawDemo(raw.frames.copy(), raw.stamps_ns + 5_000_000_000, 31, 0, 1, "file:x"),
-                         DemoConfig(fps=10.0))
+    again = process_demo(
+        RawDemo(raw.frames.copy(), raw.stamps_ns + 5_000_000_000, 31, 0, 1, "file:x"), DemoConfig(fps=10.0)
+    )
     assert again.demo_id == demo.demo_id
     raw.frames[3, 0, 0, 0] ^= 1
     assert process_demo(raw, DemoConfig(fps=10.0)).demo_id != demo.demo_id
@@ -83,14 +105,17 @@ def test_crop_resize_mode_keeps_aspect():
     assert raw.frames.shape == (2, 16, 16, 3) and raw.frames.min() == 255  # only the centre remains
 
 
-@pytest.mark.parametrize("bad, needle", [
-    (np.zeros((4, 4), np.uint8), "expected uint8 [H, W, 3]"),
-    (np.zeros((4, 4, 3), np.float32), "float32"),
-    (np.zeros((0, 4, 3), np.uint8), "zero-size frame"),
-    (np.zeros((5000, 2, 3), np.uint8), "larger than max_image_side=4096"),
-    (np.zeros((24, 33, 3), np.uint8), "frame size changed mid-demo"),
-    ("not an array", "expected uint8"),
-])
+@pytest.mark.parametrize(
+    "bad, needle",
+    [
+        (np.zeros((4, 4), np.uint8), "expected uint8 [H, W, 3]"),
+        (np.zeros((4, 4, 3), np.float32), "float32"),
+        (np.zeros((0, 4, 3), np.uint8), "zero-size frame"),
+        (np.zeros((5000, 2, 3), np.uint8), "larger than max_image_side=4096"),
+        (np.zeros((24, 33, 3), np.uint8), "frame size changed mid-demo"),
+        ("not an array", "expected uint8"),
+    ],
+)
 def test_bad_frames_refused_demo_goes_on(bad, needle):
     asm = DemoAssembler(small())
     asm.add_frame(frame(0), 0)
@@ -169,8 +194,9 @@ def test_duration_bound_and_too_short():
     with pytest.raises(DemoRefused, match="too few frames: 1 accepted < min_frames=2"):
         asm.finish()
     with pytest.raises(DemoRefused, match="too few frames after resampling"):
-        process_demo(RawDemo(np.zeros((3, 16, 16, 3), np.uint8), np.array([0, 1, 2]) * MS, 3, 0, 1, "t"),
-                     small(min_frames=2))
+        process_demo(
+            RawDemo(np.zeros((3, 16, 16, 3), np.uint8), np.array([0, 1, 2]) * MS, 3, 0, 1, "t"), small(min_frames=2)
+        )
 
 
 def test_pluggable_preprocessor_output_checked():
@@ -202,8 +228,9 @@ def _write_video(path: Path, frames: np.ndarray, fps: float, fourcc: str = "FFV1
 
 def _gradient_frames(n=15, h=32, w=48):
     yy, xx = np.mgrid[0:h, 0:w]
-    return np.stack([np.stack([(xx * 5 + i * 9) % 256, yy * 7 % 256, np.full_like(xx, i * 13 % 256)], 2)
-                     for i in range(n)]).astype(np.uint8)
+    return np.stack(
+        [np.stack([(xx * 5 + i * 9) % 256, yy * 7 % 256, np.full_like(xx, i * 13 % 256)], 2) for i in range(n)]
+    ).astype(np.uint8)
 
 
 def test_video_file_matches_same_frames(tmp_path):

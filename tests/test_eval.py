@@ -48,8 +48,14 @@ def test_run_episode_streams_through_controller(tiny_checkpoint):
     policy = ViVLAPolicy.from_checkpoint(tiny_checkpoint)
     frames, ep = make_demo("touch_red", 123, "ur5", image_size=64, camera_jitter=0.5, lighting_jitter=0.5)
     assert ep.success and frames.dtype == np.uint8 and frames.shape[1:] == (64, 64, 3)
-    res = run_episode(policy, "touch_red", 5, frames, "touch the red cube",
-                      config=RolloutConfig(max_steps=12, record_frames=True, record_traces=True))
+    res = run_episode(
+        policy,
+        "touch_red",
+        5,
+        frames,
+        "touch the red cube",
+        config=RolloutConfig(max_steps=12, record_frames=True, record_traces=True),
+    )
     assert res.sim_error is None  # every command went through Ruckig: no libfranka limit trips
     assert res.steps == 12 and res.chunks == 3 and res.frames.shape == (12, 64, 64, 3)
     assert res.q_commanded.shape == res.q_measured.shape == (1200, 7)
@@ -61,14 +67,40 @@ def test_run_episode_streams_through_controller(tiny_checkpoint):
 def test_eval_cli_json_schema(tiny_checkpoint, tmp_path, capsys):
     p = argparse.ArgumentParser()
     eval_cli.add_arguments(p)
-    args = p.parse_args(["--checkpoint", str(tiny_checkpoint), "--tasks", "touch_red", "--episodes", "1",
-                         "--max-steps", "6", "--out", str(tmp_path), "--json", "--no-progress"])
+    args = p.parse_args(
+        [
+            "--checkpoint",
+            str(tiny_checkpoint),
+            "--tasks",
+            "touch_red",
+            "--episodes",
+            "1",
+            "--max-steps",
+            "6",
+            "--out",
+            str(tmp_path),
+            "--json",
+            "--no-progress",
+        ]
+    )
     assert eval_cli.main(args) == 0
     out = json.loads(capsys.readouterr().out)
     cells = out["cells"]
     assert len(cells) == 10  # (no_instruction, demo, wrong_demo) x 3 embodiments + no_demo x 1
-    keys = {"policy", "task", "split", "family", "condition", "demo_embodiment", "episodes", "successes",
-            "success_rate", "ci95", "followed_demo", "followed_ci95"}
+    keys = {
+        "policy",
+        "task",
+        "split",
+        "family",
+        "condition",
+        "demo_embodiment",
+        "episodes",
+        "successes",
+        "success_rate",
+        "ci95",
+        "followed_demo",
+        "followed_ci95",
+    }
     for c in cells:
         assert keys <= set(c)
         assert c["task"] == "touch_red" and c["split"] == "seen" and c["episodes"] == 1
@@ -76,7 +108,8 @@ def test_eval_cli_json_schema(tiny_checkpoint, tmp_path, capsys):
         assert 0.0 <= c["followed_ci95"][0] <= c["followed_demo"] <= c["followed_ci95"][1] <= 1.0
     assert {(c["condition"], c["demo_embodiment"]) for c in cells} == (
         {(k, e) for k in ("demo", "no_instruction", "wrong_demo") for e in ("panda", "ur5", "allegro_hand")}
-        | {("no_demo", "none")})
+        | {("no_demo", "none")}
+    )
     assert (tmp_path / "eval.png").stat().st_size > 1000
     saved = json.loads((tmp_path / "eval.json").read_text())
     assert saved["cells"] == cells
@@ -94,9 +127,26 @@ def test_expert_and_hold_bounds_through_the_rollout_loop(tmp_path, capsys):
     wrong_demo: the other one); holding still does nothing."""
     p = argparse.ArgumentParser()
     eval_cli.add_arguments(p)
-    args = p.parse_args(["--policy", "expert,hold", "--tasks", "touch_blue", "--episodes", "1",
-                         "--demo-embodiment", "panda", "--conditions", "no_instruction,wrong_demo",
-                         "--out", str(tmp_path), "--json", "--no-progress", "--plot", "none"])
+    args = p.parse_args(
+        [
+            "--policy",
+            "expert,hold",
+            "--tasks",
+            "touch_blue",
+            "--episodes",
+            "1",
+            "--demo-embodiment",
+            "panda",
+            "--conditions",
+            "no_instruction,wrong_demo",
+            "--out",
+            str(tmp_path),
+            "--json",
+            "--no-progress",
+            "--plot",
+            "none",
+        ]
+    )
     assert eval_cli.main(args) == 0
     out = json.loads(capsys.readouterr().out)
     cell = {(c["policy"], c["condition"]): c for c in out["cells"]}
@@ -112,28 +162,47 @@ def test_expert_and_hold_bounds_through_the_rollout_loop(tmp_path, capsys):
 
 def test_targets_from_pooled_rows():
     def row(split, cond, emb, rate, plan=None):
-        return {"policy": "checkpoint", "split": split, "family": "all", "condition": cond, "demo_embodiment": emb,
-                "episodes": 10, "success_rate": rate, "followed_demo": rate, "plan_accuracy": plan,
-                "plan_decoded": 10 if plan is not None else 0}
+        return {
+            "policy": "checkpoint",
+            "split": split,
+            "family": "all",
+            "condition": cond,
+            "demo_embodiment": emb,
+            "episodes": 10,
+            "success_rate": rate,
+            "followed_demo": rate,
+            "plan_accuracy": plan,
+            "plan_decoded": 10 if plan is not None else 0,
+        }
 
     c = "no_instruction"
-    summary = [row("seen", c, "panda", 0.8), row("seen", c, "ur5", 0.75), row("seen", c, "allegro_hand", 0.5),
-               row("unseen", c, "panda", 0.7, 0.9), row("unseen", "no_demo", "none", 0.5),
-               row("unseen", c, "ur5", 0.65, 0.7), row("unseen", c, "allegro_hand", 0.5, 0.8),
-               row("unseen", "wrong_demo", "panda", 0.65)]
+    summary = [
+        row("seen", c, "panda", 0.8),
+        row("seen", c, "ur5", 0.75),
+        row("seen", c, "allegro_hand", 0.5),
+        row("unseen", c, "panda", 0.7, 0.9),
+        row("unseen", "no_demo", "none", 0.5),
+        row("unseen", c, "ur5", 0.65, 0.7),
+        row("unseen", c, "allegro_hand", 0.5, 0.8),
+        row("unseen", "wrong_demo", "panda", 0.65),
+    ]
     t = eval_cli.check_targets(summary)
     assert t["seen_one_shot"]["met"] and t["unseen_one_shot_panda"]["met"] and t["unseen_wrong_demo_followed"]["met"]
     assert t["unseen_one_shot_ur5"]["met"] and t["unseen_one_shot_allegro_hand"]["met"] is False
-    assert (t["unseen_gain_over_no_demo"]["value"] == pytest.approx(0.2)
-            and t["unseen_gain_over_no_demo"]["met"] is False)
+    assert (
+        t["unseen_gain_over_no_demo"]["value"] == pytest.approx(0.2) and t["unseen_gain_over_no_demo"]["met"] is False
+    )
     assert t["cross_embodiment_ur5"]["value"] == pytest.approx(0.05) and t["cross_embodiment_ur5"]["met"]
-    assert (t["cross_embodiment_allegro_hand"]["value"] == pytest.approx(0.3)
-            and not t["cross_embodiment_allegro_hand"]["met"])
+    assert (
+        t["cross_embodiment_allegro_hand"]["value"] == pytest.approx(0.3)
+        and not t["cross_embodiment_allegro_hand"]["met"]
+    )
     assert t["unseen_plan_accuracy"]["value"] == pytest.approx(0.8) and t["unseen_plan_accuracy"]["met"]
     zero = [dict(r, success_rate=0.0) for r in summary]
     assert eval_cli.check_targets(zero)["cross_embodiment_ur5"]["met"] is None  # 0 vs 0 is no evidence
     assert "target unseen_gain_over_no_demo: 0.20 (want >= 0.3) not met" in eval_cli.format_table(
-        {"cells": [], "summary": [], "targets": t})
+        {"cells": [], "summary": [], "targets": t}
+    )
 
 
 def test_eval_seeds_never_overlap_training():

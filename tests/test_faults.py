@@ -125,15 +125,19 @@ def test_corrupt_checkpoints_give_a_clear_error_at_load(work, checkpoint):
     from vivla_ros.bench.reliability import fault_checkpoints
 
     soft, hard = resource.getrlimit(resource.RLIMIT_AS)
-    limit = 8 * 2 ** 30  # a bad config must not be able to take the shared machine's memory
+    limit = 8 * 2**30  # a bad config must not be able to take the shared machine's memory
     resource.setrlimit(resource.RLIMIT_AS, (limit if hard == resource.RLIM_INFINITY else min(limit, hard), hard))
     try:
         results = fault_checkpoints(work / "ck", checkpoint, in_process_only=True)
     finally:
         resource.setrlimit(resource.RLIMIT_AS, (soft, hard))
     names = {r["name"] for r in results}
-    assert {"checkpoint_truncated", "checkpoint_pickle_weights", "checkpoint_wrong_shapes",
-            "checkpoint_huge_config"} <= names
+    assert {
+        "checkpoint_truncated",
+        "checkpoint_pickle_weights",
+        "checkpoint_wrong_shapes",
+        "checkpoint_huge_config",
+    } <= names
     for r in results:
         assert r["detail"]["exception"] == "CheckpointError", r
         assert str(work) in r["detail"]["error"] or "checkpoint" in r["detail"]["error"]

@@ -7,8 +7,16 @@ import numpy as np
 import pytest
 import torch
 
-from models.lat.flow_lat import (OBJ_CTX, OBJ_MOT, FlowLAT, FlowLATConfig, FlowLATTrainer, code_agreement,
-                                 train_flow_lat, transition_arrays)
+from models.lat.flow_lat import (
+    OBJ_CTX,
+    OBJ_MOT,
+    FlowLAT,
+    FlowLATConfig,
+    FlowLATTrainer,
+    code_agreement,
+    train_flow_lat,
+    transition_arrays,
+)
 
 
 @pytest.fixture(autouse=True)
@@ -40,19 +48,21 @@ def test_transition_arrays_read_the_flow():
     obj[:, 1] = np.nan  # never seen
     contacts = np.zeros((T, 2), bool)
     contacts[8, 0] = True
-    tracks = [Track(0, True, np.array([50.0, 64.0, -32.0], np.float32), obj[0, 0], 0),
-              Track(1, False, np.array([60.0, 0.0, 0.0], np.float32), np.zeros(2, np.float32), 0)]
+    tracks = [
+        Track(0, True, np.array([50.0, 64.0, -32.0], np.float32), obj[0, 0], 0),
+        Track(1, False, np.array([60.0, 0.0, 0.0], np.float32), np.zeros(2, np.float32), 0),
+    ]
     flow = SemanticFlow(10.0, T, 128, tracks, [], effector_track=eff, object_tracks=obj, contacts=contacts)
     ctx, mot = transition_arrays(flow, 0, 9, n_objects=3)
     assert ctx.shape == (2 + 3 * OBJ_CTX,) and mot.shape == (2 + 3 * OBJ_MOT,)
     np.testing.assert_allclose(ctx[:2], [0.2, 0.5])
     np.testing.assert_allclose(mot[:2], [0.4, 0.0], atol=1e-6)
-    o = ctx[2:2 + OBJ_CTX]
+    o = ctx[2 : 2 + OBJ_CTX]
     np.testing.assert_allclose(o[:2], [0.4, 0.0], atol=1e-6)  # relative to the tip
     np.testing.assert_allclose(o[2:5], [0.5, 0.5, -0.25])
     assert o[5] == 1.0 and o[6] == 1.0
-    np.testing.assert_allclose(mot[2:2 + OBJ_MOT], [0.1, 0.0, 1.0], atol=1e-6)  # moved, in contact near the end
-    assert not ctx[2 + OBJ_CTX:].any() and not mot[2 + OBJ_MOT:].any()  # unseen track and the padded slot
+    np.testing.assert_allclose(mot[2 : 2 + OBJ_MOT], [0.1, 0.0, 1.0], atol=1e-6)  # moved, in contact near the end
+    assert not ctx[2 + OBJ_CTX :].any() and not mot[2 + OBJ_MOT :].any()  # unseen track and the padded slot
     c2, _ = transition_arrays(flow, 3, 5, n_objects=3)
     np.testing.assert_allclose(c2[:2], eff[2])
 
@@ -120,8 +130,9 @@ def test_a3c_step_trains_the_generator_not_the_discriminator():
     assert "cycle_acc" in second
     assert all(p.grad is None for p in tr.disc.parameters())  # its own step ran, then its grads were cleared
     assert any(not torch.equal(a, p) for a, p in zip(d0, tr.disc.parameters()))  # it did learn in its own step
-    off = FlowLATTrainer(FlowLAT(FlowLATConfig(n_objects=2, batch_size=16, hidden=16, cycle_weight=0.0,
-                                               adv_weight=0.0)))
+    off = FlowLATTrainer(
+        FlowLAT(FlowLATConfig(n_objects=2, batch_size=16, hidden=16, cycle_weight=0.0, adv_weight=0.0))
+    )
     assert off.disc is None
     off.step(X[:16], Y[:16], E[:16])
     assert "cycle_acc" not in off.step(X[16:], Y[16:], E[16:])
@@ -149,8 +160,24 @@ def test_bench_a3c_end_to_end(tmp_path, capsys):
 
     p = argparse.ArgumentParser()
     a3c.add_arguments(p)
-    rc = a3c.main(p.parse_args(["--layouts", "4", "--seeds", "1", "--steps", "30", "--cache", str(tmp_path),
-                                "--workers", "1", "--json", "--no-progress"]))
+    rc = a3c.main(
+        p.parse_args(
+            [
+                "--layouts",
+                "4",
+                "--seeds",
+                "1",
+                "--steps",
+                "30",
+                "--cache",
+                str(tmp_path),
+                "--workers",
+                "1",
+                "--json",
+                "--no-progress",
+            ]
+        )
+    )
     assert rc == 0
     r = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert set(r["arms"]) == {"no_a3c", "a3c"} and r["transitions"] >= 9 and r["test_layouts"] == 1

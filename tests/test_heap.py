@@ -48,13 +48,15 @@ def test_pin_refuses_a_threshold_glibc_would_not_take():
         pin_mmap_threshold(64 * 1024 * 1024)
 
 
-
 @pytest.mark.parametrize("value,mapped", [("0", "False"), ("", "True"), ("lots", "True")])
 def test_the_env_knob_turns_the_pin_off_or_falls_back_to_the_default(value, mapped):
-    probe = PROBE.replace('if sys.argv[1] == "pinned":\n    assert pin_mmap_threshold()',
-                          "from vivla_ros.heap import pin_mmap_threshold_from_env\npin_mmap_threshold_from_env()")
+    probe = PROBE.replace(
+        'if sys.argv[1] == "pinned":\n    assert pin_mmap_threshold()',
+        "from vivla_ros.heap import pin_mmap_threshold_from_env\npin_mmap_threshold_from_env()",
+    )
     env = {**os.environ, "VIVLA_MMAP_THRESHOLD": value}
-    out = subprocess.run([sys.executable, "-c", probe, "x"], capture_output=True, text=True, timeout=60, check=True,
-                         env=env)
+    out = subprocess.run(
+        [sys.executable, "-c", probe, "x"], capture_output=True, text=True, timeout=60, check=True, env=env
+    )
     assert out.stdout.strip() == mapped, out.stderr
     assert ("ignored" in out.stderr) == (value == "lots")

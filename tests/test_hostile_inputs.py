@@ -24,10 +24,25 @@ SHORT = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCh
 LONG = settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 # ================================================================================ images
-_u32 = st.integers(min_value=0, max_value=2 ** 32 - 1)
+_u32 = st.integers(min_value=0, max_value=2**32 - 1)
 _small = st.integers(min_value=0, max_value=64)
-_encodings = st.sampled_from(["rgb8", "bgr8", "mono8", "rgba8", "16UC1", "", "RGB8", "rgb8 ", "jpeg", "x" * 300,
-                              "mono16", "yuv422", "\u00e9\u00e9"])
+_encodings = st.sampled_from(
+    [
+        "rgb8",
+        "bgr8",
+        "mono8",
+        "rgba8",
+        "16UC1",
+        "",
+        "RGB8",
+        "rgb8 ",
+        "jpeg",
+        "x" * 300,
+        "mono16",
+        "yuv422",
+        "\u00e9\u00e9",
+    ]
+)
 
 
 @st.composite
@@ -42,8 +57,8 @@ def raw_images(draw):
     h = draw(st.one_of(_small, _u32)) if not honest else draw(st.integers(1, 40))
     ch = {"rgb8": 3, "bgr8": 3, "mono8": 1}.get(m.encoding, 3)
     pad = draw(st.integers(0, 8))
-    step = (w * ch + pad) if honest else draw(st.one_of(_small, _u32, st.just(min(w * ch, 2 ** 32 - 1))))
-    m.width, m.height, m.step = int(w), int(h), int(min(step, 2 ** 32 - 1))
+    step = (w * ch + pad) if honest else draw(st.one_of(_small, _u32, st.just(min(w * ch, 2**32 - 1))))
+    m.width, m.height, m.step = int(w), int(h), int(min(step, 2**32 - 1))
     n = (m.step * m.height) if honest and m.step * m.height < 200_000 else draw(st.integers(0, 5000))
     n += draw(st.sampled_from([0, 0, 0, 1, -1])) if n else 0
     m.data = bytes(draw(st.integers(0, 255)) for _ in range(min(n, 16))) * (max(n, 0) // 16) + bytes(max(n, 0) % 16)
@@ -77,8 +92,13 @@ def test_huge_claimed_sizes_allocate_nothing():
     from vivla_ros.conversions import ImageValidationError, image_msg_to_array
 
     rss0 = psutil.Process().memory_info().rss
-    for w, h, step in [(2 ** 32 - 1, 2 ** 32 - 1, 2 ** 32 - 1), (4096, 4096, 4096 * 3), (65535, 1, 65535 * 3),
-                       (1, 2 ** 31, 3), (2 ** 16, 2 ** 16, 2 ** 32 - 1)]:
+    for w, h, step in [
+        (2**32 - 1, 2**32 - 1, 2**32 - 1),
+        (4096, 4096, 4096 * 3),
+        (65535, 1, 65535 * 3),
+        (1, 2**31, 3),
+        (2**16, 2**16, 2**32 - 1),
+    ]:
         m = Image(encoding="rgb8", width=w, height=h, step=step, data=b"x" * 12)
         with pytest.raises(ImageValidationError):
             image_msg_to_array(m)
@@ -103,8 +123,21 @@ def _png(w=16, h=12):
 def compressed_images(draw):
     from sensor_msgs.msg import CompressedImage
 
-    fmt = draw(st.sampled_from(["jpeg", "png", "bgr8; jpeg compressed bgr8", "rgb8; png compressed", "", "tiff",
-                                "jpeg png", "JPEG", "x" * 500]))
+    fmt = draw(
+        st.sampled_from(
+            [
+                "jpeg",
+                "png",
+                "bgr8; jpeg compressed bgr8",
+                "rgb8; png compressed",
+                "",
+                "tiff",
+                "jpeg png",
+                "JPEG",
+                "x" * 500,
+            ]
+        )
+    )
     base = draw(st.sampled_from(["jpeg", "png", "random"]))
     data = _jpeg() if base == "jpeg" else _png() if base == "png" else b""
     op = draw(st.sampled_from(["none", "truncate", "flip", "random", "lie_size", "append", "empty", "magic_only"]))
@@ -123,7 +156,7 @@ def compressed_images(draw):
     elif op == "lie_size" and base == "jpeg":
         i = data.find(b"\xff\xc0")
         if i > 0:
-            data = data[: i + 5] + struct.pack(">HH", 60_000, 60_000) + data[i + 9:]
+            data = data[: i + 5] + struct.pack(">HH", 60_000, 60_000) + data[i + 9 :]
     elif op == "append":
         data = data + draw(st.binary(max_size=200))
     elif op == "empty":
@@ -148,10 +181,18 @@ def test_compressed_garbage_is_refused(msg):
 
 
 @SHORT
-@given(dims=st.lists(st.tuples(st.sampled_from(["frame", "height", "width", "channel", "x", ""]),
-                               st.integers(0, 2 ** 32 - 1) | st.integers(0, 8),
-                               st.integers(0, 2 ** 32 - 1) | st.integers(0, 600)), max_size=5),
-       offset=st.integers(0, 2 ** 32 - 1) | st.integers(0, 4), n=st.integers(0, 3000))
+@given(
+    dims=st.lists(
+        st.tuples(
+            st.sampled_from(["frame", "height", "width", "channel", "x", ""]),
+            st.integers(0, 2**32 - 1) | st.integers(0, 8),
+            st.integers(0, 2**32 - 1) | st.integers(0, 600),
+        ),
+        max_size=5,
+    ),
+    offset=st.integers(0, 2**32 - 1) | st.integers(0, 4),
+    n=st.integers(0, 3000),
+)
 def test_processed_demo_layout_lies_are_refused(dims, offset, n):
     from std_msgs.msg import MultiArrayDimension, UInt8MultiArray
 
@@ -189,22 +230,38 @@ _weird = st.sampled_from([math.nan, math.inf, -math.inf, 1e308, -1e308, 1e9])
 @st.composite
 def trajectories(draw):
     """(joint_names, times, positions, velocities) as a JointTrajectory would carry them, often hostile."""
-    kind = draw(st.sampled_from(["good", "good", "good", "near_limits", "outside_limits", "names", "nan",
-                                 "times", "huge", "ragged"]))
+    kind = draw(
+        st.sampled_from(
+            ["good", "good", "good", "near_limits", "outside_limits", "names", "nan", "times", "huge", "ragged"]
+        )
+    )
     names = list(C.CHUNK_JOINTS)
     if draw(st.booleans()):
         names = draw(st.permutations(names))
     if kind == "names":
-        names = draw(st.sampled_from([names[:-2], names + ["panda_joint1"], names[:6] + ["elbow"], [],
-                                      ["panda_joint%d" % i for i in range(1, 8)], names + ["wrist_cam"]]))
+        names = draw(
+            st.sampled_from(
+                [
+                    names[:-2],
+                    names + ["panda_joint1"],
+                    names[:6] + ["elbow"],
+                    [],
+                    ["panda_joint%d" % i for i in range(1, 8)],
+                    names + ["wrist_cam"],
+                ]
+            )
+        )
     n = draw(st.integers(1, 12))
     if kind == "huge":
         n = draw(st.sampled_from([0, 257, 2000]))
     dt = draw(st.sampled_from([0.1, 0.1, 0.05, 0.01, 0.5, 1e-4]))
     times = [dt * (i + 1) for i in range(n)]
     if kind == "times":
-        times = draw(st.sampled_from([[-0.1] + times[1:], times[::-1], [0.1] * n, [t - 0.5 for t in times],
-                                      [t * 1000 for t in times]]))
+        times = draw(
+            st.sampled_from(
+                [[-0.1] + times[1:], times[::-1], [0.1] * n, [t - 0.5 for t in times], [t * 1000 for t in times]]
+            )
+        )
     amp = draw(st.sampled_from([0.05, 0.3, 1.0]))
     steps = draw(st.lists(st.lists(st.floats(-1, 1), min_size=7, max_size=7), min_size=n, max_size=n))
     if kind == "near_limits":
@@ -215,8 +272,9 @@ def trajectories(draw):
     if kind == "outside_limits" and n:
         i, j = draw(st.integers(0, n - 1)), draw(st.integers(0, 6))
         arm[i] = arm[i].copy()
-        arm[i][j] = (C.Q_MAX[j] if draw(st.booleans()) else C.Q_MIN[j]) + draw(st.sampled_from([-1, 1])) * \
-            draw(st.sampled_from([0.0005, 0.01, 0.5, 3.0]))
+        arm[i][j] = (C.Q_MAX[j] if draw(st.booleans()) else C.Q_MIN[j]) + draw(st.sampled_from([-1, 1])) * draw(
+            st.sampled_from([0.0005, 0.01, 0.5, 3.0])
+        )
     grip = [draw(st.floats(-0.1, 0.2)) for _ in range(n)]
     positions = []
     for i in range(n):
@@ -225,7 +283,7 @@ def trajectories(draw):
         positions.append([row.get(nm, 0.0) for nm in names])
     if kind == "nan" and n:
         i = draw(st.integers(0, n - 1))
-        positions[i][draw(st.integers(0, len(names) - 1)) if names else 0:][:1] = [draw(_weird)]
+        positions[i][draw(st.integers(0, len(names) - 1)) if names else 0 :][:1] = [draw(_weird)]
         if draw(st.booleans()):
             times[draw(st.integers(0, n - 1))] = draw(_weird)
     if kind == "ragged" and n:
@@ -285,9 +343,11 @@ def test_hostile_trajectory_never_breaks_limits(traj, check_workspace):
     assert ex.state in ("holding", "tracking", "stopping")
 
 
-_arrivals = st.lists(st.tuples(st.floats(0.0, 1.5), trajectories(),
-                               st.sampled_from([0.0, 0.0, -0.05, -0.3, -2.0, 0.2, 5.0, 3600.0])), min_size=2,
-                     max_size=6)
+_arrivals = st.lists(
+    st.tuples(st.floats(0.0, 1.5), trajectories(), st.sampled_from([0.0, 0.0, -0.05, -0.3, -2.0, 0.2, 5.0, 3600.0])),
+    min_size=2,
+    max_size=6,
+)
 
 
 def test_far_future_chunk_does_not_kill_the_stream():
@@ -296,12 +356,39 @@ def test_far_future_chunk_does_not_kill_the_stream():
     from vivla_ros.core.limit_monitor import CommandLimitMonitor
     from vivla_ros.core.smoothing import Chunk, ChunkExecutor
 
-    q = np.array([-0.002848237911416726, -0.7768209233558852, 0.03259229571205809, -2.367463116479417,
-                  0.01232632209930252, 1.571142307123732, 0.8146512211190686])
-    goal = np.array([-0.04220392648677107, -0.823229098792999, 0.05246114933575094, -2.303757108079593,
-                     0.04663103072732437, 1.556162603107078, 0.7973673973254044])
-    v = np.array([-1.266152631345524e-05, 1.655502021416164e-05, -1.329036776202743e-05, 5.810924183469526e-06,
-                  5.521307929289357e-06, -1.3406025636006e-05, -5.705744341711477e-06])
+    q = np.array(
+        [
+            -0.002848237911416726,
+            -0.7768209233558852,
+            0.03259229571205809,
+            -2.367463116479417,
+            0.01232632209930252,
+            1.571142307123732,
+            0.8146512211190686,
+        ]
+    )
+    goal = np.array(
+        [
+            -0.04220392648677107,
+            -0.823229098792999,
+            0.05246114933575094,
+            -2.303757108079593,
+            0.04663103072732437,
+            1.556162603107078,
+            0.7973673973254044,
+        ]
+    )
+    v = np.array(
+        [
+            -1.266152631345524e-05,
+            1.655502021416164e-05,
+            -1.329036776202743e-05,
+            5.810924183469526e-06,
+            5.521307929289357e-06,
+            -1.3406025636006e-05,
+            -5.705744341711477e-06,
+        ]
+    )
     ex = ChunkExecutor()
     ex.observe(q, 0.0)
     ex.dq = v.copy()
@@ -421,8 +508,17 @@ def poses(draw):
         p[draw(st.integers(0, 2))] = draw(st.sampled_from([-1, 1])) * draw(st.floats(2.0, 1e6))
     else:
         p[draw(st.integers(0, 2))] = draw(_weird)
-    quat = draw(st.sampled_from([(0.0, 1.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 0.0),
-                                 (math.nan, 0.0, 1.0, 0.0), (3.0, 1.0, 2.0, 0.5)]))
+    quat = draw(
+        st.sampled_from(
+            [
+                (0.0, 1.0, 0.0, 0.0),
+                (1.0, 0.0, 0.0, 0.0),
+                (0.0, 0.0, 0.0, 0.0),
+                (math.nan, 0.0, 1.0, 0.0),
+                (3.0, 1.0, 2.0, 0.5),
+            ]
+        )
+    )
     return p, quat
 
 
@@ -439,10 +535,15 @@ def test_pose_outside_workspace_never_becomes_motion(pose):
     if np.all(np.isfinite(p)):
         assert workspace_violation(p, cfg)  # the box check alone already refuses it
     norm = math.sqrt(w * w + x * x + y * y + z * z) if all(map(math.isfinite, (w, x, y, z))) else 0.0
-    R = (pin.Quaternion(w / norm, x / norm, y / norm, z / norm).toRotationMatrix() if norm > 1e-9
-         else np.full((3, 3), np.nan))
-    res = _kin().ik(pin.SE3(R, np.nan_to_num(p, nan=np.nan)) if np.all(np.isfinite(R)) else
-                    pin.SE3(np.eye(3), np.array(p, float)), q_seed=_HOME)
+    R = (
+        pin.Quaternion(w / norm, x / norm, y / norm, z / norm).toRotationMatrix()
+        if norm > 1e-9
+        else np.full((3, 3), np.nan)
+    )
+    res = _kin().ik(
+        pin.SE3(R, np.nan_to_num(p, nan=np.nan)) if np.all(np.isfinite(R)) else pin.SE3(np.eye(3), np.array(p, float)),
+        q_seed=_HOME,
+    )
     assert res.reason or res.success
     if res.success:
         v = ChunkValidator(cfg, kinematics=_kin()).validate(C.ARM_JOINTS, [1.0], [list(res.q)])
@@ -450,9 +551,23 @@ def test_pose_outside_workspace_never_becomes_motion(pose):
 
 
 # ================================================================================ instructions
-_texts = st.one_of(st.text(max_size=200), st.text(alphabet=st.characters(), min_size=0, max_size=50),
-                   st.sampled_from(["\x00" * 10, "\ud800", "a\udfffb", "\u202e" * 5 + "evil", "\ufeff", "🤖" * 100,
-                                    "e\u0301" * 100, "\r\n\t" * 30, "x" * 100_000]))
+_texts = st.one_of(
+    st.text(max_size=200),
+    st.text(alphabet=st.characters(), min_size=0, max_size=50),
+    st.sampled_from(
+        [
+            "\x00" * 10,
+            "\ud800",
+            "a\udfffb",
+            "\u202e" * 5 + "evil",
+            "\ufeff",
+            "🤖" * 100,
+            "e\u0301" * 100,
+            "\r\n\t" * 30,
+            "x" * 100_000,
+        ]
+    ),
+)
 
 
 @SHORT
@@ -472,8 +587,15 @@ def test_instruction_tokenizer_takes_any_text(text):
 
 # ================================================================================ demo frames
 @SHORT
-@given(frames=st.lists(st.tuples(st.sampled_from(["ok", "ok", "ok", "dtype", "shape", "big", "size_change", "zero"]),
-                                 st.integers(-10, 10)), min_size=1, max_size=60))
+@given(
+    frames=st.lists(
+        st.tuples(
+            st.sampled_from(["ok", "ok", "ok", "dtype", "shape", "big", "size_change", "zero"]), st.integers(-10, 10)
+        ),
+        min_size=1,
+        max_size=60,
+    )
+)
 def test_demo_assembler_bounded_under_hostile_frames(frames):
     from vivla_ros.core.demo_processing import DemoAssembler, DemoConfig, DemoRefused, FrameRefused
 
@@ -481,9 +603,14 @@ def test_demo_assembler_bounded_under_hostile_frames(frames):
     asm = DemoAssembler(cfg)
     stamp = 0
     for kind, dstamp in frames:
-        img = {"ok": np.zeros((24, 32, 3), np.uint8), "dtype": np.zeros((24, 32, 3), np.float32),
-               "shape": np.zeros((24, 32), np.uint8), "big": np.zeros((65, 8, 3), np.uint8),
-               "size_change": np.zeros((20, 32, 3), np.uint8), "zero": np.zeros((0, 32, 3), np.uint8)}[kind]
+        img = {
+            "ok": np.zeros((24, 32, 3), np.uint8),
+            "dtype": np.zeros((24, 32, 3), np.float32),
+            "shape": np.zeros((24, 32), np.uint8),
+            "big": np.zeros((65, 8, 3), np.uint8),
+            "size_change": np.zeros((20, 32, 3), np.uint8),
+            "zero": np.zeros((0, 32, 3), np.uint8),
+        }[kind]
         stamp += dstamp * 50_000_000
         try:
             asm.add_frame(img, stamp)

@@ -105,8 +105,15 @@ def test_the_cycle_finder_finds_a_cycle():
 # ------------------------------------------------------------------------------------------ layers
 #: the layers, lowest first (issue "A house a newcomer can live in"): a module may import its own layer and those
 #: below, never one above. ``sim_bridge`` and ``models`` are siblings: neither imports the other.
-LEAF = ("vivla_ros", "vivla_ros.constants", "vivla_ros.heap", "vivla_ros.params", "vivla_ros.qos", "vivla_ros.throttle",
-        "vivla_ros.spin")
+LEAF = (
+    "vivla_ros",
+    "vivla_ros.constants",
+    "vivla_ros.heap",
+    "vivla_ros.params",
+    "vivla_ros.qos",
+    "vivla_ros.throttle",
+    "vivla_ros.spin",
+)
 #: ROS message helpers the nodes share, beside the ROS-free cores
 NODE_SUPPORT = ("vivla_ros.conversions", "vivla_ros.taken")
 LAYER_NAMES = ("leaf", "sim_bridge / models", "core", "learning", "nodes", "cli")
@@ -148,17 +155,24 @@ def test_models_import_nothing_from_ros():
     found = []
     for mod, path in mods.items():
         for node in ast.walk(ast.parse(path.read_text(), str(path))):
-            names = ([a.name for a in node.names] if isinstance(node, ast.Import)
-                     else [node.module] if isinstance(node, ast.ImportFrom) and node.module and node.level == 0
-                     else [])
+            names = (
+                [a.name for a in node.names]
+                if isinstance(node, ast.Import)
+                else [node.module]
+                if isinstance(node, ast.ImportFrom) and node.module and node.level == 0
+                else []
+            )
             found += [f"{mod}: {n}" for n in names if n.split(".")[0] in ros]
     assert not found, found
 
 
 def test_the_layer_rule_flags_an_upward_import():
-    assert layer_violations({"sim_bridge.node": {"vivla_ros.bringup"}, "vivla_ros.nodes.policy_node":
-                             {"vivla_ros.core.token_policy", "vivla_ros.spin"}}) == [
-        "sim_bridge.node (sim_bridge / models) imports vivla_ros.bringup (cli)"]
+    assert layer_violations(
+        {
+            "sim_bridge.node": {"vivla_ros.bringup"},
+            "vivla_ros.nodes.policy_node": {"vivla_ros.core.token_policy", "vivla_ros.spin"},
+        }
+    ) == ["sim_bridge.node (sim_bridge / models) imports vivla_ros.bringup (cli)"]
     assert layer_violations({"models.tokenpolicy.model": {"sim_bridge.sim"}})
 
 

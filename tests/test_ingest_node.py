@@ -15,11 +15,19 @@ from rclpy.node import Node  # noqa: E402
 from std_msgs.msg import String, UInt8MultiArray  # noqa: E402
 
 from vivla_ros import constants as C  # noqa: E402
-from vivla_ros.conversions import (array_to_compressed_msg, array_to_image_msg,  # noqa: E402
-                                   multiarray_to_processed_demo)
+from vivla_ros.conversions import (
+    array_to_compressed_msg,
+    array_to_image_msg,  # noqa: E402
+    multiarray_to_processed_demo,
+)
 from vivla_ros.core.demo_processing import PROCESSED_LABELS  # noqa: E402
-from vivla_ros.nodes.ingest_node import (CONTROL_QOS, PROCESSED_QOS, STATUS_QOS, IngestNode,  # noqa: E402
-                                         video_qos)
+from vivla_ros.nodes.ingest_node import (
+    CONTROL_QOS,
+    PROCESSED_QOS,
+    STATUS_QOS,
+    IngestNode,  # noqa: E402
+    video_qos,
+)
 from vivla_ros.testing import wait_until  # noqa: E402
 
 VIDEO_FPS = 20.0
@@ -33,6 +41,8 @@ def _own_ros_domain(monkeypatch):
     import random
 
     monkeypatch.setenv("ROS_DOMAIN_ID", str(random.Random(os.getpid()).randint(1, 100)))
+
+
 # the image path: synthetic blobs hold no robot
 FAST = {"preprocess": "identity", "encoder": "image", "end_settle_s": 0.3, "end_gap_s": 0.0}
 
@@ -46,7 +56,7 @@ def make_frames(n: int = 24, h: int = 48, w: int = 64, seed: int = 0) -> np.ndar
     for i in range(n):
         cx, cy = 8 + i * (w - 16) / max(1, n - 1), h / 2 + 10 * np.sin(i / 3)
         blob = np.exp(-((xx - cx) ** 2 + (yy - cy) ** 2) / 40.0)
-        img = base[None, None, :] * (0.5 + 0.5 * xx[..., None] / w) + 255 * blob[..., None] * np.array([1, .3, .1])
+        img = base[None, None, :] * (0.5 + 0.5 * xx[..., None] / w) + 255 * blob[..., None] * np.array([1, 0.3, 0.1])
         out.append(np.clip(img, 0, 255).astype(np.uint8))
     return np.stack(out)
 
@@ -60,9 +70,11 @@ class Operator:
 
     def __init__(self, context, executor):
         self.node = Node("test_operator", context=context)
-        self.video = self.node.create_publisher(type(array_to_image_msg(np.zeros((2, 2, 3), np.uint8))),
-                                                C.TOPIC_DEMO_VIDEO, video_qos())
+        self.video = self.node.create_publisher(
+            type(array_to_image_msg(np.zeros((2, 2, 3), np.uint8))), C.TOPIC_DEMO_VIDEO, video_qos()
+        )
         from sensor_msgs.msg import CompressedImage
+
         self.compressed = self.node.create_publisher(CompressedImage, C.TOPIC_DEMO_VIDEO_COMPRESSED, video_qos())
         self.control = self.node.create_publisher(String, C.TOPIC_DEMO_CONTROL, CONTROL_QOS)
         self.lock = threading.Lock()
@@ -85,17 +97,31 @@ class Operator:
             return [s for s in self.status if s["event"] == event]
 
     def wait_matched(self):
-        wait_until(lambda: self.video.get_subscription_count() > 0 and self.control.get_subscription_count() > 0
-                   and self.compressed.get_subscription_count() > 0, 10.0, what="ingest subscriptions")
+        wait_until(
+            lambda: (
+                self.video.get_subscription_count() > 0
+                and self.control.get_subscription_count() > 0
+                and self.compressed.get_subscription_count() > 0
+            ),
+            10.0,
+            what="ingest subscriptions",
+        )
 
     def send_control(self, cmd: str):
         self.control.publish(String(data=cmd))
 
-    def publish_demo(self, frames: np.ndarray, encoding: str = "rgb8", stamps=None, compressed: str | None = None,
-                     control: bool = True):
+    def publish_demo(
+        self,
+        frames: np.ndarray,
+        encoding: str = "rgb8",
+        stamps=None,
+        compressed: str | None = None,
+        control: bool = True,
+    ):
         if control:
             self.send_control("start")
             from rclpy.duration import Duration
+
             assert self.control.wait_for_all_acked(Duration(seconds=5.0)), "'start' not acknowledged"
 
         for i, f in enumerate(frames):
@@ -106,6 +132,7 @@ class Operator:
                 self.video.publish(array_to_image_msg(f, encoding, stamp=st))
         if control:
             from rclpy.duration import Duration
+
             pub = self.compressed if compressed else self.video
             assert pub.wait_for_all_acked(Duration(seconds=5.0)), "frames not acknowledged"
             self.send_control("end")
@@ -157,12 +184,12 @@ def test_topic_demo_is_processed_and_latched(stack):
     assert op.status[0]["event"] == "started" and events[:3] == ["accepted", "processing", "published"]
     assert published["preprocessor"] == "visaflow" and published["has_flow_mask"]
     # every status of this demo carries its number: a verdict can be told from one on another demo
-    sessions = {e.get("session") for e in op.status if e["event"] in ("started", "accepted", "processing",
-                                                                       "published")}
+    sessions = {e.get("session") for e in op.status if e["event"] in ("started", "accepted", "processing", "published")}
     assert len(sessions) == 1 and isinstance(sessions.pop(), int), op.status
     # the frames are the input's (every other frame, resized), ViSA-Flow amplified (alpha 1, renormalised):
     # full brightness inside the flow mask M_t, half outside
     import cv2
+
     ref = cv2.resize(frames[4], (128, 128), interpolation=cv2.INTER_LINEAR).astype(float)
     mask = demo.flow_mask[2] > 0
     assert 0.0 < mask.mean() < 0.8
@@ -173,6 +200,7 @@ def test_topic_demo_is_processed_and_latched(stack):
     sub_node = Node("late_subscriber", context=node.context)
     sub_node.create_subscription(UInt8MultiArray, C.TOPIC_DEMO_PROCESSED, late.append, PROCESSED_QOS)
     from rclpy.executors import SingleThreadedExecutor
+
     ex = SingleThreadedExecutor(context=node.context)
     ex.add_node(sub_node)
     try:
@@ -277,11 +305,19 @@ def test_bad_inputs_refused_node_keeps_serving(stack):
     op.video.publish(array_to_image_msg(frames[1], "rgb8", stamp=stamp_ns(0) - 1000))
     # unknown control string
     op.send_control("launch the missiles")
-    wait_until(lambda: len(refused_reasons()) >= 6 and op.events("control_refused"), 10.0,
-               what="six frame refusals and a control refusal")
+    wait_until(
+        lambda: len(refused_reasons()) >= 6 and op.events("control_refused"),
+        10.0,
+        what="six frame refusals and a control refusal",
+    )
     reasons = " | ".join(refused_reasons())
-    for needle in ("unsupported encoding '32FC1'", "step mismatch", "zero-size image", "garbage compressed data",
-                   "non-monotonic stamp"):
+    for needle in (
+        "unsupported encoding '32FC1'",
+        "step mismatch",
+        "zero-size image",
+        "garbage compressed data",
+        "non-monotonic stamp",
+    ):
         assert needle in reasons, (needle, reasons)
     assert "unknown control" in op.events("control_refused")[0]["reason"]
     # the rest of this demo is fine: it is still published, with the refusals counted
@@ -297,6 +333,7 @@ def test_bad_inputs_refused_node_keeps_serving(stack):
     assert "oversized video" in refused["reason"]
     # non-monotonic stamps with on_non_monotonic=refuse_demo refuse the demo
     from rclpy.parameter import Parameter
+
     assert node.set_parameters([Parameter("on_non_monotonic", value="refuse_demo")])[0].successful
     stamps = [stamp_ns(i) for i in range(8)]
     stamps[5] = stamps[3]
@@ -341,12 +378,13 @@ def test_demo_publisher_takes_the_verdict_on_its_own_demo(ros_context):
     try:
         pub = DemoPublisher(node)
         pub._sent_start = True  # as publish_frames(control=True) leaves it
-        for e in ({"event": "started", "reason": "first frame without 'start'", "session": 4,
-                   "opened_by_start": False},
-                  {"event": "accepted", "reason": "ended by no frames for end_gap_s=2 s", "session": 4},
-                  {"event": "restarted", "reason": "'start' discarded a demo in progress (4 frames)"},
-                  {"event": "started", "reason": "", "session": 5, "opened_by_start": True},
-                  {"event": "refused", "reason": "no effector found", "session": 4}):
+        for e in (
+            {"event": "started", "reason": "first frame without 'start'", "session": 4, "opened_by_start": False},
+            {"event": "accepted", "reason": "ended by no frames for end_gap_s=2 s", "session": 4},
+            {"event": "restarted", "reason": "'start' discarded a demo in progress (4 frames)"},
+            {"event": "started", "reason": "", "session": 5, "opened_by_start": True},
+            {"event": "refused", "reason": "no effector found", "session": 4},
+        ):
             pub._on_status(String(data=json.dumps(e)))
         assert pub.wait_result(0.2) is None  # the refusal is session 4's; ours (5) has no verdict yet
         pub._on_status(String(data=json.dumps({"event": "published", "session": 5, "n_frames": 5})))
@@ -375,9 +413,25 @@ def test_publish_demo_cli_gives_the_same_demo_as_the_file(stack, tmp_path):
     assert node.set_parameters([Parameter("demo_file", value=str(video))])[0].successful
     file_demo = multiarray_to_processed_demo(op.wait_processed(1))
     env = dict(os.environ, PYTHONPATH=str(repo))
-    proc = subprocess.run([sys.executable, "-m", "vivla_ros.cli", "publish-demo", str(video), "--speed", "0",
-                           "--json", "--wait-result", "30"],
-                          capture_output=True, text=True, timeout=120, env=env, cwd=str(repo))
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "vivla_ros.cli",
+            "publish-demo",
+            str(video),
+            "--speed",
+            "0",
+            "--json",
+            "--wait-result",
+            "30",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=env,
+        cwd=str(repo),
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     summary = json.loads(proc.stdout.strip().splitlines()[-1])
     assert summary["frames"] == 16 and summary["result"]["event"] == "published"
@@ -387,6 +441,7 @@ def test_publish_demo_cli_gives_the_same_demo_as_the_file(stack, tmp_path):
     import argparse
 
     from vivla_ros import publish_demo
+
     parser = argparse.ArgumentParser()
     publish_demo.add_arguments(parser)
     args = parser.parse_args([str(video), "--compressed", "png", "--speed", "4", "--json", "--wait-result", "30"])
@@ -399,6 +454,7 @@ def test_publish_demo_cli_gives_the_same_demo_as_the_file(stack, tmp_path):
     n_status = len(op.status)
     assert publish_demo.main(parser.parse_args([str(bad), "--speed", "0", "--wait-s", "5"])) == 2
     import time
+
     time.sleep(0.5)
     assert len(op.status) == n_status  # nothing was sent: the latched demo is untouched
 
@@ -446,21 +502,31 @@ def test_hostile_batch_then_good_demo(stack):
         if kind == 0:
             w, h = int(rng.integers(0, 70)), int(rng.integers(0, 70))
             lie = rng.integers(0, 3)
-            msg = Image(encoding=str(rng.choice(encodings)), width=w if lie else 10 ** 6, height=h,
-                        step=int(rng.integers(0, 250)), data=rng.integers(0, 256, int(rng.integers(0, 5000)),
-                                                                       dtype=np.uint8).tobytes())
+            msg = Image(
+                encoding=str(rng.choice(encodings)),
+                width=w if lie else 10**6,
+                height=h,
+                step=int(rng.integers(0, 250)),
+                data=rng.integers(0, 256, int(rng.integers(0, 5000)), dtype=np.uint8).tobytes(),
+            )
             msg.header.stamp.sec = int(rng.integers(0, 3))
             op.video.publish(msg)
         elif kind == 1:
             head = [b"", b"\xff\xd8\xff", b"\x89PNG\r\n\x1a\n"][int(rng.integers(0, 3))]
-            op.compressed.publish(CompressedImage(format=str(rng.choice(["jpeg", "png", "tiff", ""])),
-                                                  data=head + rng.integers(0, 256, int(rng.integers(0, 800)),
-                                                                           dtype=np.uint8).tobytes()))
+            op.compressed.publish(
+                CompressedImage(
+                    format=str(rng.choice(["jpeg", "png", "tiff", ""])),
+                    data=head + rng.integers(0, 256, int(rng.integers(0, 800)), dtype=np.uint8).tobytes(),
+                )
+            )
         else:
             sent.append(str(rng.choice(controls)))
             op.send_control(sent[-1])
-    wait_until(lambda: len(op.events("control_refused")) >= 5 and len(op.events("frame_refused")) >= 10, 15.0,
-               what="control and frame refusals")
+    wait_until(
+        lambda: len(op.events("control_refused")) >= 5 and len(op.events("frame_refused")) >= 10,
+        15.0,
+        what="control and frame refusals",
+    )
     # 'clear' (ordered by publication time) drops whatever of the batch is still queued. The batch has 'clear's
     # of its own: ours is handled once there is one 'cleared' more than the batch sent (the control topic keeps
     # its order), and then no control of the batch is left to act on our demo
@@ -470,23 +536,30 @@ def test_hostile_batch_then_good_demo(stack):
     n_started = len(op.events("started"))
     frames = make_frames(10, seed=9)
     op.publish_demo(frames)
+
     # ours is the demo its 'start' opened (a stray frame of the batch may have opened one of its own)
     def our_sessions():
         return [e["session"] for e in op.events("started")[n_started:] if e["opened_by_start"]]
 
     wait_until(our_sessions, 10.0, what="our demo started")
     ours = our_sessions()
-    wait_until(lambda: any(e.get("session") == ours[-1] for e in op.events("published")), 20.0,
-               what="our demo published")
+    wait_until(
+        lambda: any(e.get("session") == ours[-1] for e in op.events("published")), 20.0, what="our demo published"
+    )
     published = next(e for e in op.events("published") if e.get("session") == ours[-1])
     assert published["n_frames"] == 5 and published["n_refused_frames"] == 0
 
 
-@pytest.mark.parametrize("params, needle", [
-    ({"fps": -1.0}, "fps=-1.0"), ({"video_reliability": "sometimes"}, "video_reliability='sometimes'"),
-    ({"preprocess": "magic"}, "preprocess='magic'"), ({"queue_size": 0}, "queue_size=0"),
-    ({"overflow": "explode"}, "overflow='explode'"),
-])
+@pytest.mark.parametrize(
+    "params, needle",
+    [
+        ({"fps": -1.0}, "fps=-1.0"),
+        ({"video_reliability": "sometimes"}, "video_reliability='sometimes'"),
+        ({"preprocess": "magic"}, "preprocess='magic'"),
+        ({"queue_size": 0}, "queue_size=0"),
+        ({"overflow": "explode"}, "overflow='explode'"),
+    ],
+)
 def test_bad_parameters_refuse_to_start(ros_context, params, needle):
     with pytest.raises(ValueError) as err:
         IngestNode(context=ros_context, parameter_overrides=params)

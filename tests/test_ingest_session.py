@@ -24,10 +24,17 @@ class Rig:
         self.clears = 0
         self.queue = EventQueue(64)
         self.config = DemoConfig(fps=10.0, height=32, width=32, min_frames=2)
-        self.s = DemoSessions(queue=self.queue, setting=self.settings.__getitem__,
-                              assembly_config=lambda: self.config, process_config=lambda c: c,
-                              decode=self.decode, status=self.status, submit=self.jobs.append,
-                              on_clear=self.clear, now=lambda: self.t)
+        self.s = DemoSessions(
+            queue=self.queue,
+            setting=self.settings.__getitem__,
+            assembly_config=lambda: self.config,
+            process_config=lambda c: c,
+            decode=self.decode,
+            status=self.status,
+            submit=self.jobs.append,
+            on_clear=self.clear,
+            now=lambda: self.t,
+        )
 
     @staticmethod
     def decode(kind, msg, side):
@@ -166,11 +173,14 @@ def test_clear_discards_the_demo_and_tells_the_node():
     assert r.clears == 1 and not r.jobs and r.s.late_frames == 1
 
 
-@pytest.mark.parametrize("text,reason", [
-    ("jump", "unknown control 'jump' (accepted: start, end, clear)"),
-    ("x" * 100, "unknown control '" + "x" * 64 + "...' (accepted: start, end, clear)"),
-    ("end", "'end' without a demo in progress"),
-])
+@pytest.mark.parametrize(
+    "text,reason",
+    [
+        ("jump", "unknown control 'jump' (accepted: start, end, clear)"),
+        ("x" * 100, "unknown control '" + "x" * 64 + "...' (accepted: start, end, clear)"),
+        ("end", "'end' without a demo in progress"),
+    ],
+)
 def test_bad_controls_are_refused_with_the_reason(text, reason):
     r = Rig()
     r.control(text, src=100)

@@ -14,8 +14,18 @@ from models.lat.trainer import LATTrainer
 from models.lat.vq import VectorQuantizer, perplexity
 
 # a small, fast variant of the tiny preset for unit tests (the trained tests use their own settings below)
-SMALL = dict(img_size=32, patch_size=8, dim=32, heads=2, st_depth=1, decoder_depth=1, disc_depth=1, code_dim=16,
-             cycle_start_step=0, disc_start_step=0)  # all losses from step 0
+SMALL = dict(
+    img_size=32,
+    patch_size=8,
+    dim=32,
+    heads=2,
+    st_depth=1,
+    decoder_depth=1,
+    disc_depth=1,
+    code_dim=16,
+    cycle_start_step=0,
+    disc_start_step=0,
+)  # all losses from step 0
 
 
 @pytest.fixture(autouse=True)
@@ -34,8 +44,14 @@ def _pairs(n, size=32, seed=0):
 # ------------------------------------------------------------------ config
 def test_presets_and_validation():
     p = LATConfig.paper()
-    assert ((p.st_depth, p.dim, p.decoder_depth, p.disc_depth, p.codebook_size, p.buffer_batches)
-            == (12, 768, 12, 12, 16, 4))
+    assert (p.st_depth, p.dim, p.decoder_depth, p.disc_depth, p.codebook_size, p.buffer_batches) == (
+        12,
+        768,
+        12,
+        12,
+        16,
+        4,
+    )
     assert (p.lr, p.weight_decay) == (1e-4, 1e-2)
     t = LATConfig.tiny()
     assert t.img_size == 64 and t.patch_size == 8 and t.num_latent_tokens == 4 and t.codebook_size == 16
@@ -159,8 +175,16 @@ def test_buffer_keeps_exactly_last_b_batches_and_samples_across_embodiments():
 
 
 # ------------------------------------------------------------------ trainer
-@pytest.mark.parametrize("over", [dict(), dict(use_cycle=False), dict(use_discriminator=False),
-                                  dict(discriminator_mode="local"), dict(use_buffer=False)])
+@pytest.mark.parametrize(
+    "over",
+    [
+        dict(),
+        dict(use_cycle=False),
+        dict(use_discriminator=False),
+        dict(discriminator_mode="local"),
+        dict(use_buffer=False),
+    ],
+)
 def test_trainer_steps_and_ablation_switches(over):
     cfg = LATConfig.tiny(**SMALL, **over)
     tr = LATTrainer(LatentActionTokenizer(cfg), seed=0)
@@ -249,8 +273,16 @@ def test_golden_save_load_round_trip(tmp_path):
 def test_dinov2_patch_features_from_local_directory(tmp_path):
     from transformers import Dinov2Config, Dinov2Model
 
-    Dinov2Model(Dinov2Config(hidden_size=32, num_hidden_layers=1, num_attention_heads=2, intermediate_size=64,
-                             patch_size=8, image_size=32)).save_pretrained(tmp_path / "dino")
+    Dinov2Model(
+        Dinov2Config(
+            hidden_size=32,
+            num_hidden_layers=1,
+            num_attention_heads=2,
+            intermediate_size=64,
+            patch_size=8,
+            image_size=32,
+        )
+    ).save_pretrained(tmp_path / "dino")
     cfg = LATConfig.tiny(**SMALL, feature_source="dinov2", dinov2_path=str(tmp_path / "dino"))
     m = LatentActionTokenizer(cfg)
     assert m.encode(torch.rand(2, 3, 32, 32), torch.rand(2, 3, 32, 32)).shape == (2, 4)
@@ -262,8 +294,22 @@ def test_train_lat_cli_checkpoints_metrics_and_resume(tmp_path):
 
     from vivla_ros.cli import main as cli
 
-    common = ["train", "lat", "--data", "synthetic", "--out", str(tmp_path), "--batch-size", "4", "--no-progress",
-              "--log-every", "1", "--ckpt-every", "2", "--set"] + [f"{k}={v}" for k, v in SMALL.items()]
+    common = [
+        "train",
+        "lat",
+        "--data",
+        "synthetic",
+        "--out",
+        str(tmp_path),
+        "--batch-size",
+        "4",
+        "--no-progress",
+        "--log-every",
+        "1",
+        "--ckpt-every",
+        "2",
+        "--set",
+    ] + [f"{k}={v}" for k, v in SMALL.items()]
     assert cli(common[:2] + ["--steps", "3"] + common[2:]) == 0
     assert (tmp_path / "lat" / "model.safetensors").is_file() and (tmp_path / "last" / "config.json").is_file()
     assert cli(common[:2] + ["--steps", "5", "--resume"] + common[2:]) == 0
@@ -295,8 +341,12 @@ def _train_and_eval(steps: int, seed: int = 0, **over) -> dict:
     torch.manual_seed(seed)
     cfg = LATConfig.tiny(**{**TRAINED, **over})
     tr = LATTrainer(LatentActionTokenizer(cfg), seed=seed)
-    loader = torch.utils.data.DataLoader(SyntheticPairDataset(length=100_000, size=cfg.img_size, seed=seed),
-                                         batch_size=32, shuffle=True, generator=torch.Generator().manual_seed(seed))
+    loader = torch.utils.data.DataLoader(
+        SyntheticPairDataset(length=100_000, size=cfg.img_size, seed=seed),
+        batch_size=32,
+        shuffle=True,
+        generator=torch.Generator().manual_seed(seed),
+    )
     it = iter(loader)
     for _ in range(steps):
         last = tr.train_step(next(it))
@@ -332,15 +382,28 @@ def test_train_lat_takes_config_json_and_the_old_preset_spelling(tmp_path, capsy
 
     from vivla_ros.cli import main as cli
 
-    base = ["train", "lat", "--data", "synthetic", "--batch-size", "2", "--no-progress", "--steps", "1",
-            "--ckpt-every", "1"]
+    base = [
+        "train",
+        "lat",
+        "--data",
+        "synthetic",
+        "--batch-size",
+        "2",
+        "--no-progress",
+        "--steps",
+        "1",
+        "--ckpt-every",
+        "1",
+    ]
     assert cli(base + ["--out", str(tmp_path / "a"), "--preset", "tiny", "--config", json.dumps(SMALL)]) == 0
     meta = json.loads((tmp_path / "a" / "lat" / "config.json").read_text())["meta"]
     assert meta["preset"] == "tiny" and meta["overrides"] == SMALL
     assert LatentActionTokenizer.load(tmp_path / "a" / "lat").cfg.dim == SMALL["dim"]
     # the old spelling: --config NAME is the preset, with a warning
-    assert cli(base + ["--out", str(tmp_path / "b"), "--config", "tiny", "--set"]
-               + [f"{k}={v}" for k, v in SMALL.items()]) == 0
+    assert (
+        cli(base + ["--out", str(tmp_path / "b"), "--config", "tiny", "--set"] + [f"{k}={v}" for k, v in SMALL.items()])
+        == 0
+    )
     assert "use --preset tiny" in capsys.readouterr().err
     assert cli(base + ["--out", str(tmp_path / "c"), "--config", '{"dimm": 3}']) == 2
     assert "['dimm'] are not fields of LATConfig" in capsys.readouterr().err

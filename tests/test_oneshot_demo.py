@@ -35,8 +35,16 @@ def safe_policy(tmp_path_factory):
 
 
 def test_whole_stack_demo_to_motion(safe_policy, tmp_path):
-    cfg = OneShotConfig(checkpoint=str(safe_policy), out=str(tmp_path), timeout_s=3.0, mode="process",
-                        image_size=64, camera_rate=10.0, publish_speed=4.0, demo_embodiment="ur5")
+    cfg = OneShotConfig(
+        checkpoint=str(safe_policy),
+        out=str(tmp_path),
+        timeout_s=3.0,
+        mode="process",
+        image_size=64,
+        camera_rate=10.0,
+        publish_speed=4.0,
+        demo_embodiment="ur5",
+    )
     summary = run_oneshot(cfg, progress=lambda *_: None)
     assert summary["arm_errors"] == [], f"the sim's limit check tripped: {summary['arm_errors']}"
     assert summary["chunks"] >= 3, summary
@@ -86,19 +94,23 @@ def test_side_by_side_composes_demo_and_robot_frames_with_overlays():
     mid = (PANEL_PX // 2, PANEL_PX // 2)
     # the demo plays at its own rate, then holds its last frame
     assert out[0][mid][0] == 0 and out[2][mid][0] == 40 and out[9][mid][0] == 80
-    assert (out[0][100:300, PANEL_PX + 100:PANEL_PX + 300] == 200).all()  # no overlay without data
+    assert (out[0][100:300, PANEL_PX + 100 : PANEL_PX + 300] == 200).all()  # no overlay without data
     # a camera looking down the z axis of panda_link0 from 1 m: an object at (0, 0, 0) projects to the centre
     T = np.eye(4)
     T[:3, :3] = np.diag([1.0, -1.0, -1.0])
     T[2, 3] = 1.0
     cam = PinholeCamera.from_fovy(45.0, 64, 64, T)
-    ov = RobotOverlay(camera=cam, objects=[(0.0, [((0.0, 0.0, 0.0), (1.0, 0.0, 0.0), "0", True)])],
-                      ee_chunks=[(0.0, np.array([[0.0, 0.0, 0.0], [0.05, 0.0, 0.0]]))],
-                      stages=[(0.0, {"steps": 2, "done": ["a"], "waiting_for": "touch b", "success": False})],
-                      refusals=[(0.45, "end effector below the table floor")], plan="touch red -> touch blue")
+    ov = RobotOverlay(
+        camera=cam,
+        objects=[(0.0, [((0.0, 0.0, 0.0), (1.0, 0.0, 0.0), "0", True)])],
+        ee_chunks=[(0.0, np.array([[0.0, 0.0, 0.0], [0.05, 0.0, 0.0]]))],
+        stages=[(0.0, {"steps": 2, "done": ["a"], "waiting_for": "touch b", "success": False})],
+        refusals=[(0.45, "end effector below the table floor")],
+        plan="touch red -> touch blue",
+    )
     out = side_by_side(demo, robot, times, fps=10.0, demo_fps=5.0, t0=0.0, overlay=ov)
     right = [f[:, PANEL_PX:].astype(int) for f in out]
-    box = right[0][PANEL_PX // 2 - 11, PANEL_PX // 2 - 5:PANEL_PX // 2 + 5]  # the object's red box edge
+    box = right[0][PANEL_PX // 2 - 11, PANEL_PX // 2 - 5 : PANEL_PX // 2 + 5]  # the object's red box edge
     assert (box[:, 0] > 180).all() and (box[:, 1] < 80).all(), box
     banner = lambda f: (f[30:50, :, 0] > 150).mean() > 0.5 and (f[30:50, :, 1] < 80).mean() > 0.3  # noqa: E731
     assert banner(right[5]) and not banner(right[3])  # the refusal at 0.45 s shows for a second after it

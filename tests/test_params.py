@@ -28,8 +28,15 @@ def test_a_param_refuses_a_bad_definition_and_names_a_bad_value():
 
 
 def test_flags_become_overrides_only_when_given():
-    table = ParamTable("n", [Param("seed", 0, "seed"), Param("rate", 5.0, "Hz", lo=0.0, hi=10.0),
-                             Param("lockstep", False, "step per command"), Param("hidden", 1, "x", cli=False)])
+    table = ParamTable(
+        "n",
+        [
+            Param("seed", 0, "seed"),
+            Param("rate", 5.0, "Hz", lo=0.0, hi=10.0),
+            Param("lockstep", False, "step per command"),
+            Param("hidden", 1, "x", cli=False),
+        ],
+    )
     parser = argparse.ArgumentParser()
     table.add_arguments(parser)
     assert table.overrides(parser.parse_args([])) == []
@@ -67,8 +74,11 @@ def test_rcl_reads_a_params_file_into_the_sim_node(tmp_path):
 
     from sim_bridge.node import SIM_PARAMS, SimNode
 
-    text = SIM_PARAMS.params_yaml().replace("    seed: 0\n", "    seed: 7\n").replace(
-        "    camera_rate: 30.0\n", "    camera_rate: 5.0\n")
+    text = (
+        SIM_PARAMS.params_yaml()
+        .replace("    seed: 0\n", "    seed: 7\n")
+        .replace("    camera_rate: 30.0\n", "    camera_rate: 5.0\n")
+    )
     assert "seed: 7" in text and "camera_rate: 5.0" in text
     path = tmp_path / "vivla_sim.yaml"
     path.write_text(text)

@@ -79,8 +79,9 @@ def test_mujoco_camera_model_matches_the_render():
         r.close()
     cam = PinholeCamera.from_fovy(float(m.cam_fovy[0]), S, S, mujoco_camera_pose(d.cam_xpos[0], d.cam_xmat[0]))
     centre = np.array([0.42, -0.08, 0.03])
-    ball = ((seg[..., 0] == mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "ball"))
-            & (seg[..., 1] == mujoco.mjtObj.mjOBJ_GEOM))
+    ball = (seg[..., 0] == mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "ball")) & (
+        seg[..., 1] == mujoco.mjtObj.mjOBJ_GEOM
+    )
     ys, xs = np.nonzero(ball)
     uv = cam.project(centre)
     assert np.hypot(xs.mean() - uv[0], ys.mean() - uv[1]) < 0.6, (xs.mean(), ys.mean(), uv)
@@ -101,8 +102,10 @@ def test_hungarian_matches_brute_force():
         r, cc = linear_sum_assignment(c)
         k = min(n, m)
         assert len(r) == k and len(set(r)) == k and len(set(cc)) == k
-        best = min(sum(c[i, j] for i, j in (zip(range(k), perm) if n <= m else zip(perm, range(k))))
-                   for perm in itertools.permutations(range(max(n, m)), k))
+        best = min(
+            sum(c[i, j] for i, j in (zip(range(k), perm) if n <= m else zip(perm, range(k))))
+            for perm in itertools.permutations(range(max(n, m)), k)
+        )
         got = c[r, cc].sum()
         assert (np.isinf(best) and np.isinf(got)) or abs(got - best) < 1e-9
 
@@ -270,8 +273,26 @@ def test_reencoded_mp4_gives_the_same_task_structure(perception, touch2_video, t
     frames = np.stack([f["rgb"] for f in touch2_video["frames"]])
     src, dst = tmp_path / "demo.mp4", tmp_path / "reencoded.mp4"
     imageio.mimwrite(src, list(frames), fps=10, macro_block_size=1)
-    subprocess.run([imageio_ffmpeg.get_ffmpeg_exe(), "-y", "-loglevel", "error", "-i", str(src), "-vf",
-                    "scale=200:200", "-r", "15", "-c:v", "libx264", "-pix_fmt", "yuv420p", str(dst)], check=True)
+    subprocess.run(
+        [
+            imageio_ffmpeg.get_ffmpeg_exe(),
+            "-y",
+            "-loglevel",
+            "error",
+            "-i",
+            str(src),
+            "-vf",
+            "scale=200:200",
+            "-r",
+            "15",
+            "-c:v",
+            "libx264",
+            "-pix_fmt",
+            "yuv420p",
+            str(dst),
+        ],
+        check=True,
+    )
     stage = SemanticFlowStage(SHIPPED)
     cfg = DemoConfig()
     flows = []

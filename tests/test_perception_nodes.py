@@ -22,6 +22,7 @@ class _Inbox:
         def f(msg):
             with self.lock:
                 self.msgs.setdefault(topic, []).append(msg)
+
         return f
 
     def get(self, topic):
@@ -43,8 +44,10 @@ def test_sim_publishes_depth_and_a_latched_camera_pose(ros_context, executor):
     from models.perception.camera import PinholeCamera, pose_to_matrix
     from sim_bridge.node import LATCHED_QOS, SimNode
 
-    sim = SimNode(context=ros_context, parameter_overrides=[Parameter("camera_rate", value=10.0),
-                                                            Parameter("real_time_factor", value=1.0)])
+    sim = SimNode(
+        context=ros_context,
+        parameter_overrides=[Parameter("camera_rate", value=10.0), Parameter("real_time_factor", value=1.0)],
+    )
     executor.add_node(sim)
     probe = __import__("rclpy").create_node("probe", context=ros_context)
     inbox = _Inbox()
@@ -53,8 +56,15 @@ def test_sim_publishes_depth_and_a_latched_camera_pose(ros_context, executor):
     _sub(probe, inbox, PoseStamped, C.TOPIC_AGENTVIEW_POSE, LATCHED_QOS)
     executor.add_node(probe)
     try:
-        wait_until(lambda: inbox.get(C.TOPIC_AGENTVIEW_DEPTH) and inbox.get(C.TOPIC_AGENTVIEW_POSE)
-                   and inbox.get(C.TOPIC_AGENTVIEW_DEPTH_INFO), 30.0, what="depth, camera_info and pose")
+        wait_until(
+            lambda: (
+                inbox.get(C.TOPIC_AGENTVIEW_DEPTH)
+                and inbox.get(C.TOPIC_AGENTVIEW_POSE)
+                and inbox.get(C.TOPIC_AGENTVIEW_DEPTH_INFO)
+            ),
+            30.0,
+            what="depth, camera_info and pose",
+        )
         d = inbox.get(C.TOPIC_AGENTVIEW_DEPTH)[-1]
         info = inbox.get(C.TOPIC_AGENTVIEW_DEPTH_INFO)[-1]
         pose = inbox.get(C.TOPIC_AGENTVIEW_POSE)[-1]
@@ -63,8 +73,9 @@ def test_sim_publishes_depth_and_a_latched_camera_pose(ros_context, executor):
         assert np.all(np.isfinite(depth)) and 0.3 < float(np.median(depth)) < 2.0
         assert pose.header.frame_id == C.BASE_FRAME
         p, q = pose.pose.position, pose.pose.orientation
-        cam = PinholeCamera.from_k(info.k, info.width, info.height,
-                                   pose_to_matrix((p.x, p.y, p.z), (q.w, q.x, q.y, q.z)))
+        cam = PinholeCamera.from_k(
+            info.k, info.width, info.height, pose_to_matrix((p.x, p.y, p.z), (q.w, q.x, q.y, q.z))
+        )
         v, u = d.height - 8, d.width // 2  # near the bottom edge: the table in front of the robot
         pt = cam.backproject_depth(np.array([u, v], float), depth[v, u])
         assert abs(pt[2] - C.TABLE_HEIGHT) < 0.01 and 0.2 < pt[0] < 1.0, pt
@@ -77,8 +88,10 @@ def test_sim_publishes_depth_and_a_latched_camera_pose(ros_context, executor):
 def _ingest(ros_context, executor, **params):
     from vivla_ros.nodes.ingest_node import IngestNode
 
-    node = IngestNode(context=ros_context, parameter_overrides={"end_settle_s": 0.3, "end_gap_s": 0.0,
-                                                                "preprocess": "identity", **params})
+    node = IngestNode(
+        context=ros_context,
+        parameter_overrides={"end_settle_s": 0.3, "end_gap_s": 0.0, "preprocess": "identity", **params},
+    )
     executor.add_node(node)
     return node
 
@@ -92,8 +105,11 @@ def _send(probe, frames):
 
     video = probe.create_publisher(type(array_to_image_msg(frames[0])), C.TOPIC_DEMO_VIDEO, video_qos())
     control = probe.create_publisher(String, C.TOPIC_DEMO_CONTROL, CONTROL_QOS)
-    wait_until(lambda: video.get_subscription_count() > 0 and control.get_subscription_count() > 0, 15.0,
-               what="ingest subscriptions")
+    wait_until(
+        lambda: video.get_subscription_count() > 0 and control.get_subscription_count() > 0,
+        15.0,
+        what="ingest subscriptions",
+    )
     control.publish(String(data="start"))
     assert control.wait_for_all_acked(Duration(seconds=5.0))
     for i, f in enumerate(frames):
@@ -126,14 +142,18 @@ def test_ingest_publishes_the_semantic_flow_of_a_robot_video(ros_context, execut
     executor.add_node(probe)
     try:
         _send(probe, frames)
-        wait_until(lambda: any(e["event"] in ("published", "refused") for e in _status_events(inbox)), 60.0,
-                   what="the demo's outcome")
+        wait_until(
+            lambda: any(e["event"] in ("published", "refused") for e in _status_events(inbox)),
+            60.0,
+            what="the demo's outcome",
+        )
         ev = [e for e in _status_events(inbox) if e["event"] in ("published", "refused")][-1]
         assert ev["event"] == "published", ev
         assert ev["encoder"] == "tokens" and ev["n_objects"] >= 4 and len(ev["contact_order"]) == 2, ev
         assert ev["height"] == 64  # the image path stays at the policy's size
-        wait_until(lambda: inbox.get(C.TOPIC_DEMO_FLOW) and inbox.get(C.TOPIC_DEMO_FLOW_IMAGE), 10.0,
-                   what="flow and overlay")
+        wait_until(
+            lambda: inbox.get(C.TOPIC_DEMO_FLOW) and inbox.get(C.TOPIC_DEMO_FLOW_IMAGE), 10.0, what="flow and overlay"
+        )
         doc = json.loads(inbox.get(C.TOPIC_DEMO_FLOW)[-1].data)
         flow = SemanticFlow.from_dict(doc)
         assert doc["demo_id"] == ev["demo_id"] and flow.contact_order() == ev["contact_order"]
@@ -159,7 +179,7 @@ def test_ingest_refuses_a_video_with_no_effector(ros_context, executor):
     try:
         m = sim.model
         for b in sim.scene.robot_body_ids:
-            m.geom_rgba[m.body_geomadr[b]:m.body_geomadr[b] + m.body_geomnum[b], 3] = 0.0
+            m.geom_rgba[m.body_geomadr[b] : m.body_geomadr[b] + m.body_geomnum[b], 3] = 0.0
         mujoco.mj_forward(m, sim.data)
         frames = np.stack([sim.render("agentview", 128, 128)] * 10)
     finally:
@@ -196,8 +216,10 @@ def test_policy_node_publishes_the_objects_it_sees(ros_context, executor):
     from sim_bridge.node import SimNode
     from vivla_ros.nodes.policy_node import PolicyNode
 
-    sim = SimNode(context=ros_context, parameter_overrides=[Parameter("camera_rate", value=10.0),
-                                                            Parameter("seed", value=1_000_000_029)])
+    sim = SimNode(
+        context=ros_context,
+        parameter_overrides=[Parameter("camera_rate", value=10.0), Parameter("seed", value=1_000_000_029)],
+    )
     pol = PolicyNode(context=ros_context, parameter_overrides=[Parameter("perception_rate_hz", value=5.0)])
     probe = rclpy.create_node("probe", context=ros_context)
     inbox = _Inbox()
@@ -212,8 +234,9 @@ def test_policy_node_publishes_the_objects_it_sees(ros_context, executor):
         for m in arr.markers[1:]:
             placed[m.ns].append(np.array([m.pose.position.x, m.pose.position.y, m.pose.position.z]))
             assert m.header.frame_id == C.BASE_FRAME
-        truth = {o.spec.name: (np.asarray(sim.sim.object_position(o.spec.name)), o.spec.kind)
-                 for o in sim.sim.layout.objects}
+        truth = {
+            o.spec.name: (np.asarray(sim.sim.object_position(o.spec.name)), o.spec.kind) for o in sim.sim.layout.objects
+        }
         solids = placed.get("objects", []) + placed.get("targets", [])
         assert len(solids) == len(truth), (len(solids), list(truth))
         for name, (p, _kind) in truth.items():
@@ -250,11 +273,19 @@ def test_token_policy_node_plans_waits_for_go_and_publishes_both_chunks(ros_cont
     save_checkpoint(tmp_path / "tp", m.state_dict(), m.config.to_dict(), {"kind": KIND})
     frames, _ = make_demo("touch_red", 1_000_000_031, "ur5", 128)
     flow = build_flow(Perception.load(DEFAULT_SEGMENTER), frames, 10.0)
-    sim = SimNode(context=ros_context, parameter_overrides=[Parameter("camera_rate", value=10.0),
-                                                            Parameter("seed", value=1_000_000_033)])
-    pol = PolicyNode(context=ros_context, parameter_overrides=[
-        Parameter("checkpoint", value=str(tmp_path / "tp")), Parameter("require_confirm", value=True),
-        Parameter("perception_rate_hz", value=0.0), Parameter("max_obs_age_s", value=1.0)])
+    sim = SimNode(
+        context=ros_context,
+        parameter_overrides=[Parameter("camera_rate", value=10.0), Parameter("seed", value=1_000_000_033)],
+    )
+    pol = PolicyNode(
+        context=ros_context,
+        parameter_overrides=[
+            Parameter("checkpoint", value=str(tmp_path / "tp")),
+            Parameter("require_confirm", value=True),
+            Parameter("perception_rate_hz", value=0.0),
+            Parameter("max_obs_age_s", value=1.0),
+        ],
+    )
     probe = rclpy.create_node("probe_tokens", context=ros_context)
     inbox = _Inbox()
     _sub(probe, inbox, JointTrajectory, C.TOPIC_ACTION_CHUNK, 10)
@@ -269,10 +300,14 @@ def test_token_policy_node_plans_waits_for_go_and_publishes_both_chunks(ros_cont
         flow_pub.publish(String(data=flow.to_json()))
         wait_until(lambda: inbox.get(C.TOPIC_PLAN), 120.0, what="a plan on /vivla/plan")
         assert isinstance(inbox.get(C.TOPIC_PLAN)[-1].data, str)
-        wait_until(lambda: any("waiting for 'go'" in json.loads(s.data)["detail"]
-                               for s in inbox.get(C.TOPIC_POLICY_STATUS)), 60.0, what="holding for go")
+        wait_until(
+            lambda: any("waiting for 'go'" in json.loads(s.data)["detail"] for s in inbox.get(C.TOPIC_POLICY_STATUS)),
+            60.0,
+            what="holding for go",
+        )
         assert not inbox.get(C.TOPIC_ACTION_CHUNK)
         control.publish(String(data="go"))
+
         def pair():  # a joint chunk and the end-effector chunk published with it (same stamp)
             ees = {(p.header.stamp.sec, p.header.stamp.nanosec): p for p in inbox.get(C.TOPIC_EE_CHUNK)}
             for j in inbox.get(C.TOPIC_ACTION_CHUNK):
@@ -281,8 +316,11 @@ def test_token_policy_node_plans_waits_for_go_and_publishes_both_chunks(ros_cont
                     return j, ees[key]
             return None
 
-        wait_until(lambda: len(inbox.get(C.TOPIC_ACTION_CHUNK)) >= 2 and pair() is not None, 120.0,
-                   what="joint and end-effector chunks with the same stamp after go")
+        wait_until(
+            lambda: len(inbox.get(C.TOPIC_ACTION_CHUNK)) >= 2 and pair() is not None,
+            120.0,
+            what="joint and end-effector chunks with the same stamp after go",
+        )
         jc, ee = pair()
         assert len(ee.poses) == len(jc.points) and ee.header.frame_id == C.BASE_FRAME
         floor = SafetyConfig().z_floor

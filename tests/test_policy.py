@@ -39,8 +39,17 @@ def data():
 
 
 # ------------------------------------------------------------------------------------------------ config
-@pytest.mark.parametrize("field,value", [("mask_time_max", 0.7), ("p_demo_only", 1.5), ("backbone", "gpt"),
-                                         ("decoding", "beam"), ("chunk_size", 0), ("dim", 130)])
+@pytest.mark.parametrize(
+    "field,value",
+    [
+        ("mask_time_max", 0.7),
+        ("p_demo_only", 1.5),
+        ("backbone", "gpt"),
+        ("decoding", "beam"),
+        ("chunk_size", 0),
+        ("dim", 130),
+    ],
+)
 def test_config_rejects_bad_values_quoting_them(field, value):
     with pytest.raises(ValueError, match=repr(value) if isinstance(value, str) else str(value)):
         ViVLAConfig(**{field: value})
@@ -69,8 +78,13 @@ def test_shapes_for_every_input_combination(with_demo, instruction, masking):
         loss, m = compute_losses(model, inp, tg, mode=mode, masking=masking)
         assert torch.isfinite(loss) and m["mode_" + mode] == 1.0
         loss.backward()
-        out = model.forward_outputs(inp, plan_for(model, mode, tg), mode, time_ratio=0.5 if masking else 0.0,
-                                    space_ratio=0.5 if masking else 0.0)
+        out = model.forward_outputs(
+            inp,
+            plan_for(model, mode, tg),
+            mode,
+            time_ratio=0.5 if masking else 0.0,
+            space_ratio=0.5 if masking else 0.0,
+        )
         if mode != "no_demo":
             assert out["demo_lat_logits"].shape == (B, tg.demo_latents[0].numel(), K)
         if mode != "demo_only":
@@ -134,10 +148,12 @@ def test_spatial_keypoints_find_a_coloured_blob():
         prob = (f[b, 0].flatten() / kp.log_temperature.exp()).softmax(0).view(32, 32)
         g = torch.linspace(-1, 1, 32)
         xy.append(((prob.sum(0) * g).sum().item(), (prob.sum(1) * g).sum().item()))
-    assert (xy[0][0] == pytest.approx(2 * 41.5 / 63 - 1, abs=0.08)
-            and xy[0][1] == pytest.approx(2 * 9.5 / 63 - 1, abs=0.08))
-    assert (xy[1][0] == pytest.approx(2 * 5.5 / 63 - 1, abs=0.08)
-            and xy[1][1] == pytest.approx(2 * 51.5 / 63 - 1, abs=0.08))
+    assert xy[0][0] == pytest.approx(2 * 41.5 / 63 - 1, abs=0.08) and xy[0][1] == pytest.approx(
+        2 * 9.5 / 63 - 1, abs=0.08
+    )
+    assert xy[1][0] == pytest.approx(2 * 5.5 / 63 - 1, abs=0.08) and xy[1][1] == pytest.approx(
+        2 * 51.5 / 63 - 1, abs=0.08
+    )
     out = kp(img)
     assert out.shape == (2, 2, 8) and torch.isfinite(out).all()
     # the token moves with the blob: the two images give different keypoint tokens for the red detector
@@ -229,7 +245,8 @@ def test_ground_truth_actions_do_not_leak_into_parallel_outputs(data, decoding, 
     b = model.forward_outputs(inp, plan, "full", targets=perturbed(tg, cfg))
     keys = ("demo_lat_logits", "agent_lat_logits", "act")
     same = all(torch.equal(a[k], b[k]) for k in keys) and all(
-        torch.equal(x[2], y[2]) for x, y in zip(a["start_logits"], b["start_logits"]))
+        torch.equal(x[2], y[2]) for x, y in zip(a["start_logits"], b["start_logits"])
+    )
     assert same != leaks
     assert torch.equal(a["h_eop"], b["h_eop"])  # the prefix never sees any block, in either variant
 
@@ -422,11 +439,13 @@ def test_predict_chunk_api_and_demo_cache():
     assert p3.demo_latents is None and p3.chunk.shape == (8, 8)
     long_demo = np.repeat(s["demo_frames"], 5, axis=0)  # 40 frames > max_demo_frames: subsampled
     assert pol.predict_chunk(long_demo, obs).chunk.shape == (8, 8)
-    for bad, what in [((s["demo_frames"].astype(np.float32), obs), "demo must be uint8"),
-                      ((None, dict(obs, wrist=s["agent_wrist"][..., :2])), "wrist"),
-                      ((None, dict(obs, joint_positions=[0.0] * 5)), "joint_positions"),
-                      ((None, dict(obs, joint_positions=[float("nan")] * 8)), "finite"),
-                      ((None, {"agentview": s["agent_agentview"]}), "missing")]:
+    for bad, what in [
+        ((s["demo_frames"].astype(np.float32), obs), "demo must be uint8"),
+        ((None, dict(obs, wrist=s["agent_wrist"][..., :2])), "wrist"),
+        ((None, dict(obs, joint_positions=[0.0] * 5)), "joint_positions"),
+        ((None, dict(obs, joint_positions=[float("nan")] * 8)), "finite"),
+        ((None, {"agentview": s["agent_agentview"]}), "missing"),
+    ]:
         with pytest.raises(ValueError, match=what):
             pol.predict_chunk(*bad)
 
@@ -445,8 +464,27 @@ def test_train_cli_checkpoints_metrics_and_resume(tmp_path):
     p = argparse.ArgumentParser()
     train_policy.add_arguments(p)
     cfg = json.dumps({"dim": 64, "depth": 1, "heads": 4, "max_n": 32, "tokens_per_frame": 2})
-    argv = ["--out", str(tmp_path), "--steps", "4", "--batch-size", "2", "--num-samples", "8", "--log-every", "2",
-            "--ckpt-every", "2", "--no-progress", "--config", cfg, "--eval-samples", "4", "--aug-shift", "2"]
+    argv = [
+        "--out",
+        str(tmp_path),
+        "--steps",
+        "4",
+        "--batch-size",
+        "2",
+        "--num-samples",
+        "8",
+        "--log-every",
+        "2",
+        "--ckpt-every",
+        "2",
+        "--no-progress",
+        "--config",
+        cfg,
+        "--eval-samples",
+        "4",
+        "--aug-shift",
+        "2",
+    ]
     assert train_policy.main(p.parse_args(argv)) == 0
     assert (tmp_path / "step_000002" / "model.safetensors").is_file()
     meta = json.loads((tmp_path / "last" / "config.json").read_text())["meta"]
@@ -465,12 +503,28 @@ def test_train_cli_checkpoints_metrics_and_resume(tmp_path):
     assert json.loads((tmp_path / "last" / "config.json").read_text())["meta"]["step"] == 6
     # a warm start records where it started (and a resume of it keeps that record)
     warm = tmp_path / "warm"
-    argv2 = ["--out", str(warm), "--steps", "2", "--batch-size", "2", "--num-samples", "8", "--no-progress",
-             "--eval-samples", "0", "--ckpt-every", "2", "--init", str(tmp_path / "last")]
+    argv2 = [
+        "--out",
+        str(warm),
+        "--steps",
+        "2",
+        "--batch-size",
+        "2",
+        "--num-samples",
+        "8",
+        "--no-progress",
+        "--eval-samples",
+        "0",
+        "--ckpt-every",
+        "2",
+        "--init",
+        str(tmp_path / "last"),
+    ]
     assert train_policy.main(p.parse_args(argv2)) == 0
     init = json.loads((warm / "last" / "config.json").read_text())["meta"]["init"]
-    assert (init["step"] == 6 and init["path"] == str(tmp_path / "last") and init["git_revision"]
-            and init["init"] is None)
+    assert (
+        init["step"] == 6 and init["path"] == str(tmp_path / "last") and init["git_revision"] and init["init"] is None
+    )
     argv2[argv2.index("2")] = "4"
     assert train_policy.main(p.parse_args(argv2[:-2] + ["--resume"])) == 0
     meta = json.loads((warm / "last" / "config.json").read_text())["meta"]
@@ -483,8 +537,9 @@ def test_learning_rate_warmup_then_constant_or_cosine():
     p = argparse.ArgumentParser()
     train_policy.add_arguments(p)
     const = p.parse_args(["--lr", "1e-3", "--warmup", "10", "--steps", "110"])
-    cos = p.parse_args(["--lr", "1e-3", "--warmup", "10", "--steps", "110", "--lr-schedule", "cosine",
-                        "--min-lr-ratio", "0.1"])
+    cos = p.parse_args(
+        ["--lr", "1e-3", "--warmup", "10", "--steps", "110", "--lr-schedule", "cosine", "--min-lr-ratio", "0.1"]
+    )
     for a in (const, cos):
         assert train_policy.learning_rate(a, 0) == pytest.approx(1e-4) and train_policy.learning_rate(a, 9) == 1e-3
     assert train_policy.learning_rate(const, 109) == 1e-3
@@ -506,8 +561,11 @@ def test_random_shift_translates_each_sample_and_keeps_a_video_rigid():
     padded = F.pad(x.reshape(12, 3, 10, 10), (2, 2, 2, 2), mode="replicate").reshape(4, 3, 3, 14, 14)
     offsets = []
     for b in range(4):  # every video is one crop of its padded frames: the same offset for all T frames
-        hits = [(dy, dx) for dy, dx in itertools.product(range(5), repeat=2)
-                if torch.equal(padded[b, :, :, dy:dy + 10, dx:dx + 10], y[b])]
+        hits = [
+            (dy, dx)
+            for dy, dx in itertools.product(range(5), repeat=2)
+            if torch.equal(padded[b, :, :, dy : dy + 10, dx : dx + 10], y[b])
+        ]
         assert hits, f"sample {b} is not a rigid shift of its input"
         offsets.append(hits[0])
     assert len(set(offsets)) > 1  # offsets differ between samples
@@ -542,19 +600,42 @@ def test_demo_gates_on_a_multi_task_layout(tmp_path):
         img = rng.integers(0, 255, (T, S, S, 3), dtype=np.uint8)
         q = (np.asarray(C.Q_HOME) + np.cumsum(rng.normal(0, 0.01, (T, 7)), 0)).astype(np.float32)
         acts = np.concatenate([q, np.full((T, 1), 0.02, np.float32)], 1) if emb == "panda" else None
-        return Demo(f"{task}/demo_{seed}", task, f"touch the {task} cube", emb, seed, img,
-                    img if emb == "panda" else None, q, np.full(T, 0.02, np.float32), acts, scene_tasks=scene)
+        return Demo(
+            f"{task}/demo_{seed}",
+            task,
+            f"touch the {task} cube",
+            emb,
+            seed,
+            img,
+            img if emb == "panda" else None,
+            q,
+            np.full(T, 0.02, np.float32),
+            acts,
+            scene_tasks=scene,
+        )
 
     scene = ("a", "b")
-    demos = [demo("a", "panda", 1, scene), demo("b", "panda", 1, scene), demo("a", "ur5", 2, scene),
-             demo("b", "ur5", 3, scene)]
+    demos = [
+        demo("a", "panda", 1, scene),
+        demo("b", "panda", 1, scene),
+        demo("a", "ur5", 2, scene),
+        demo("b", "ur5", 3, scene),
+    ]
     ds = PolicyDataset(tmp_path, chunk_size=small_cfg().chunk_size, demo_frames=4, demos=demos, p_drop_instruction=0.0)
     model = ViVLA(small_cfg())
-    model.set_normalization(torch.randn(32, 8) * 0.1 + torch.tensor(list(C.Q_HOME) + [0.02]),
-                            torch.randn(32, 8) * 0.1 + torch.tensor(list(C.Q_HOME) + [0.02]))
+    model.set_normalization(
+        torch.randn(32, 8) * 0.1 + torch.tensor(list(C.Q_HOME) + [0.02]),
+        torch.randn(32, 8) * 0.1 + torch.tensor(list(C.Q_HOME) + [0.02]),
+    )
     ev = train_policy.evaluate(model, ds, "cpu", batch_size=4, max_samples=8)
-    for k in ("eval_action_mae", "eval_action_mae_no_instruction", "eval_action_mae_no_demo",
-              "eval_action_mae_no_demo_no_instruction", "demo_swap_sensitivity", "first_chunk_direction_error_deg"):
+    for k in (
+        "eval_action_mae",
+        "eval_action_mae_no_instruction",
+        "eval_action_mae_no_demo",
+        "eval_action_mae_no_demo_no_instruction",
+        "demo_swap_sensitivity",
+        "first_chunk_direction_error_deg",
+    ):
         assert np.isfinite(ev[k]), k
     assert ev["demo_swap_pairs"] == 8 and ev["first_chunk_episodes"] == 2
     assert ev["demo_swap_sensitivity"] > 0 and ev["reads_demo"] == (ev["demo_swap_sensitivity"] >= 1e-3)

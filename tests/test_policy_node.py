@@ -47,8 +47,10 @@ class _Inputs:
 
     def __init__(self, node):
         self.node = node
-        self.pubs = {c: node.create_publisher(Image, t, qos_profile_sensor_data)
-                     for c, t in (("agentview", C.TOPIC_AGENTVIEW_IMAGE), ("wrist", C.TOPIC_WRIST_IMAGE))}
+        self.pubs = {
+            c: node.create_publisher(Image, t, qos_profile_sensor_data)
+            for c, t in (("agentview", C.TOPIC_AGENTVIEW_IMAGE), ("wrist", C.TOPIC_WRIST_IMAGE))
+        }
         self.joints = node.create_publisher(JointState, C.TOPIC_JOINT_STATES, qos_profile_sensor_data)
         self.running = threading.Event()
         self.stop = threading.Event()
@@ -78,8 +80,9 @@ def test_policy_node_chunks_only_with_demo_and_fresh_inputs(checkpoint):
         statuses: list[dict] = []
         latents: list[Int32MultiArray] = []
         node.create_subscription(JointTrajectory, C.TOPIC_ACTION_CHUNK, chunks.append, 10)
-        node.create_subscription(String, C.TOPIC_POLICY_STATUS, lambda m: statuses.append(json.loads(m.data)),
-                                 STATUS_QOS)
+        node.create_subscription(
+            String, C.TOPIC_POLICY_STATUS, lambda m: statuses.append(json.loads(m.data)), STATUS_QOS
+        )
         node.create_subscription(Int32MultiArray, C.TOPIC_LATENT_ACTIONS, latents.append, 10)
         inputs = _Inputs(node)
         try:
@@ -117,8 +120,9 @@ def test_policy_node_refuses_bad_inputs_and_keeps_serving(checkpoint):
         node = stack.node
         statuses: list[dict] = []
         chunks: list[JointTrajectory] = []
-        node.create_subscription(String, C.TOPIC_POLICY_STATUS, lambda m: statuses.append(json.loads(m.data)),
-                                 STATUS_QOS)
+        node.create_subscription(
+            String, C.TOPIC_POLICY_STATUS, lambda m: statuses.append(json.loads(m.data)), STATUS_QOS
+        )
         node.create_subscription(JointTrajectory, C.TOPIC_ACTION_CHUNK, chunks.append, 10)
         bad_img = Image(height=64, width=64, encoding="rgb8", step=10, data=bytes(100))
         node.create_publisher(Image, C.TOPIC_AGENTVIEW_IMAGE, qos_profile_sensor_data).publish(bad_img)

@@ -21,8 +21,14 @@ COUNTS = {"demo_lat": 16, "agent_lat": 4, "act": 8}
 
 
 def qwen_cfg(**kw) -> ViVLAConfig:
-    base = dict(backbone="qwen2_5_vl", qwen_config=tiny_qwen_config(hidden_size=64, layers=2), dim=64, heads=4,
-                max_n=32, tokens_per_frame=2)
+    base = dict(
+        backbone="qwen2_5_vl",
+        qwen_config=tiny_qwen_config(hidden_size=64, layers=2),
+        dim=64,
+        heads=4,
+        max_n=32,
+        tokens_per_frame=2,
+    )
     base.update(kw)
     return ViVLAConfig(**base)
 
@@ -94,8 +100,9 @@ def test_no_leakage_and_cached_decoding(model, data):
     assert torch.equal(cached.agent_latents, plain.agent_latents)
     st = model.prefill(inp)
     fork = st.fork()  # a cloned cache decodes the same block independently
-    torch.testing.assert_close(model.decode_block(st, "act", 8, "parallel"),
-                               model.decode_block(fork, "act", 8, "parallel"), rtol=0, atol=1e-6)
+    torch.testing.assert_close(
+        model.decode_block(st, "act", 8, "parallel"), model.decode_block(fork, "act", 8, "parallel"), rtol=0, atol=1e-6
+    )
     ar_c = model.decode(inp, "autoregressive", COUNTS, use_cache=True)
     ar_p = model.decode(inp, "autoregressive", COUNTS, use_cache=False)
     assert torch.equal(ar_c.demo_latents, ar_p.demo_latents)

@@ -85,7 +85,7 @@ def test_disk_full_write_error_stops_cleanly(tmp_path):
         from vivla_ros.record import BagRecorder
         from rclpy.serialization import serialize_message
         from std_msgs.msg import String
-        rec = BagRecorder({str(tmp_path / 'bag')!r})
+        rec = BagRecorder({str(tmp_path / "bag")!r})
         rec.add_topic('/s', 'std_msgs/msg/String')
         resource.setrlimit(resource.RLIMIT_FSIZE, (200_000, 200_000))  # Python ignores SIGXFSZ: writes fail
         data = serialize_message(String(data='y' * 10_000))
@@ -110,23 +110,32 @@ def test_topic_recorder_records_latched_and_streamed(ros_context, executor, tmp_
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
     talker = Node("talker", context=ros_context)
-    latched = talker.create_publisher(String, "/test_rec/latched", QoSProfile(
-        depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL))
+    latched = talker.create_publisher(
+        String,
+        "/test_rec/latched",
+        QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL),
+    )
     stream = talker.create_publisher(String, "/test_rec/stream", 10)
     latched.publish(String(data="before the recorder"))
     rec_node = Node("recorder", context=ros_context)
     for n in (talker, rec_node):
         executor.add_node(n)
-    rec = TopicRecorder(rec_node, BagRecorder(tmp_path / "bag"), ["/test_rec/latched", "/test_rec/stream"],
-                        discover_period_s=0.2)
+    rec = TopicRecorder(
+        rec_node, BagRecorder(tmp_path / "bag"), ["/test_rec/latched", "/test_rec/stream"], discover_period_s=0.2
+    )
     try:
-        wait_until(lambda: stream.get_subscription_count() > 0 and latched.get_subscription_count() > 0, 10.0,
-                   what="recorder subscriptions")
+        wait_until(
+            lambda: stream.get_subscription_count() > 0 and latched.get_subscription_count() > 0,
+            10.0,
+            what="recorder subscriptions",
+        )
         for i in range(20):
             stream.publish(String(data=f"m{i}"))
-        wait_until(lambda: (rec.recorder.counts["/test_rec/stream"] == 20
-                            and rec.recorder.counts["/test_rec/latched"] == 1),
-                   10.0, what="all messages recorded")
+        wait_until(
+            lambda: rec.recorder.counts["/test_rec/stream"] == 20 and rec.recorder.counts["/test_rec/latched"] == 1,
+            10.0,
+            what="all messages recorded",
+        )
     finally:
         summary = rec.stop()
         for n in (talker, rec_node):
@@ -134,27 +143,67 @@ def test_topic_recorder_records_latched_and_streamed(ros_context, executor, tmp_
             n.destroy_node()
     assert summary["error"] is None and summary["dropped"] == 0
     bag = read_bag(tmp_path / "bag")
-    assert ([deserialize_message(raw, String).data for _, raw, _ in bag["/test_rec/stream"]]
-            == [f"m{i}" for i in range(20)])
+    assert [deserialize_message(raw, String).data for _, raw, _ in bag["/test_rec/stream"]] == [
+        f"m{i}" for i in range(20)
+    ]
     assert deserialize_message(bag["/test_rec/latched"][0][1], String).data == "before the recorder"
 
 
 def test_record_cli_duration(tmp_path):
     out = tmp_path / "cli_bag"
     env = dict(os.environ, PYTHONPATH=str(REPO))
-    proc = subprocess.run([sys.executable, "-m", "vivla_ros.cli", "record", "--out", str(out), "--duration", "1.5",
-                           "--json", "--root", str(tmp_path)], capture_output=True, text=True, timeout=90, env=env,
-                          cwd=str(REPO))
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "vivla_ros.cli",
+            "record",
+            "--out",
+            str(out),
+            "--duration",
+            "1.5",
+            "--json",
+            "--root",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=90,
+        env=env,
+        cwd=str(REPO),
+    )
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert (out / "metadata.yaml").is_file()
-    proc = subprocess.run([sys.executable, "-m", "vivla_ros.cli", "record", "--out", str(out), "--duration", "1",
-                           "--root", str(tmp_path)], capture_output=True, text=True, timeout=90, env=env, cwd=str(REPO))
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "vivla_ros.cli",
+            "record",
+            "--out",
+            str(out),
+            "--duration",
+            "1",
+            "--root",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=90,
+        env=env,
+        cwd=str(REPO),
+    )
     assert proc.returncode == 2 and "already exists" in proc.stderr
     # --out must resolve inside the run folder (--root, default the current folder): no writing elsewhere
     for bad in (str(tmp_path / ".." / "escaped_bag"), "/etc/vivla_bag"):
-        proc = subprocess.run([sys.executable, "-m", "vivla_ros.cli", "record", "--out", bad, "--duration", "1",
-                               "--root", str(tmp_path)], capture_output=True, text=True, timeout=90, env=env,
-                              cwd=str(REPO))
+        proc = subprocess.run(
+            [sys.executable, "-m", "vivla_ros.cli", "record", "--out", bad, "--duration", "1", "--root", str(tmp_path)],
+            capture_output=True,
+            text=True,
+            timeout=90,
+            env=env,
+            cwd=str(REPO),
+        )
         assert proc.returncode == 2 and "outside the run folder" in proc.stderr, proc.stderr[-500:]
     assert not (tmp_path.parent / "escaped_bag").exists()
 
@@ -169,8 +218,9 @@ def test_topic_recorder_keeps_every_message_of_a_1khz_stream(ros_context, execut
     from sensor_msgs.msg import JointState
 
     talker = Node("talker_1khz", context=ros_context)
-    pub = talker.create_publisher(JointState, "/test_rec/cmd", QoSProfile(depth=1000,
-                                                                          reliability=ReliabilityPolicy.RELIABLE))
+    pub = talker.create_publisher(
+        JointState, "/test_rec/cmd", QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+    )
     rec_node = Node("recorder_1khz", context=ros_context)
     executor.add_node(rec_node)
     rec = TopicRecorder(rec_node, BagRecorder(tmp_path / "bag"), ["/test_rec/cmd"], discover_period_s=0.2)
@@ -193,5 +243,6 @@ def test_topic_recorder_keeps_every_message_of_a_1khz_stream(ros_context, execut
         talker.destroy_node()
     assert summary["messages"]["/test_rec/cmd"] == n and summary["dropped"] == 0
     bag = read_bag(tmp_path / "bag")
-    assert [deserialize_message(raw, JointState).header.stamp.nanosec for _, raw, _ in bag["/test_rec/cmd"]] == \
-        list(range(n))
+    assert [deserialize_message(raw, JointState).header.stamp.nanosec for _, raw, _ in bag["/test_rec/cmd"]] == list(
+        range(n)
+    )

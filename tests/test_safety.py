@@ -35,21 +35,24 @@ def test_valid_chunk_is_converted(validator):
     assert v.chunk.stamp == 5.0 and v.chunk.velocities is None
 
 
-@pytest.mark.parametrize("case, kwargs, needle", [
-    ("nan", dict(positions=[HOME[:3] + [math.nan] + HOME[4:]]), "NaN or inf"),
-    ("inf time", dict(times=[math.inf]), "NaN or inf"),
-    ("inf velocity", dict(velocities=[[math.inf] * 8]), "NaN or inf"),
-    ("unknown joint", dict(joint_names=NAMES[:7] + ["elbow"]), "unknown joint names"),
-    ("missing joint", dict(joint_names=NAMES[1:], positions=[HOME[1:]]), "missing joint names"),
-    ("duplicate joint", dict(joint_names=NAMES[:7] + ["panda_joint1"]), "duplicate"),
-    ("wrong length", dict(positions=[HOME[:7]]), "positions for 8 joint names"),
-    ("wrong velocity length", dict(velocities=[[0.0] * 3]), "velocities must be empty"),
-    ("no points", dict(positions=[], times=[]), "no points"),
-    ("times mismatch", dict(times=[0.1, 0.2]), "2 times for 1 points"),
-    ("negative time", dict(times=[-0.1]), "negative"),
-    ("out of limits", dict(positions=[[3.5] + HOME[1:]]), "outside the joint limits"),
-    ("below table", dict(positions=[[0.0, 1.7, 0.0, -0.2, 0.0, 1.0, 0.0, 0.02]]), "below the table"),
-])
+@pytest.mark.parametrize(
+    "case, kwargs, needle",
+    [
+        ("nan", dict(positions=[HOME[:3] + [math.nan] + HOME[4:]]), "NaN or inf"),
+        ("inf time", dict(times=[math.inf]), "NaN or inf"),
+        ("inf velocity", dict(velocities=[[math.inf] * 8]), "NaN or inf"),
+        ("unknown joint", dict(joint_names=NAMES[:7] + ["elbow"]), "unknown joint names"),
+        ("missing joint", dict(joint_names=NAMES[1:], positions=[HOME[1:]]), "missing joint names"),
+        ("duplicate joint", dict(joint_names=NAMES[:7] + ["panda_joint1"]), "duplicate"),
+        ("wrong length", dict(positions=[HOME[:7]]), "positions for 8 joint names"),
+        ("wrong velocity length", dict(velocities=[[0.0] * 3]), "velocities must be empty"),
+        ("no points", dict(positions=[], times=[]), "no points"),
+        ("times mismatch", dict(times=[0.1, 0.2]), "2 times for 1 points"),
+        ("negative time", dict(times=[-0.1]), "negative"),
+        ("out of limits", dict(positions=[[3.5] + HOME[1:]]), "outside the joint limits"),
+        ("below table", dict(positions=[[0.0, 1.7, 0.0, -0.2, 0.0, 1.0, 0.0, 0.02]]), "below the table"),
+    ],
+)
 def test_each_rejection_case(validator, case, kwargs, needle):
     args = dict(joint_names=NAMES, times=[0.1], positions=[HOME], velocities=None)
     args.update(kwargs)

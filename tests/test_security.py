@@ -64,8 +64,9 @@ def test_safetensors_header_lies_are_refused(tmp_path):
     cases = {
         "huge_header_len": struct.pack("<Q", 1 << 60) + b"{}",
         "header_not_json": struct.pack("<Q", 4) + b"\xff\xfe\x00\x01",
-        "offsets_past_end": struct.pack("<Q", 60) + json.dumps(
-            {"w": {"dtype": "F32", "shape": [1000, 1000], "data_offsets": [0, 4000000]}}).encode().ljust(60) + b"1234",
+        "offsets_past_end": struct.pack("<Q", 60)
+        + json.dumps({"w": {"dtype": "F32", "shape": [1000, 1000], "data_offsets": [0, 4000000]}}).encode().ljust(60)
+        + b"1234",
         "empty": b"",
         "eight_bytes": b"\x00" * 8,
     }
@@ -75,14 +76,17 @@ def test_safetensors_header_lies_are_refused(tmp_path):
             load_checkpoint(ck)
 
 
-@pytest.mark.parametrize("doc", [
-    {"format": "vivla-checkpoint", "version": "one", "config": {}},
-    {"format": "vivla-checkpoint", "version": [1], "config": {}},
-    {"format": "vivla-checkpoint", "version": 99, "config": {}},
-    {"format": "vivla-checkpoint", "config": []},
-    [1, 2, 3],
-    "just a string",
-])
+@pytest.mark.parametrize(
+    "doc",
+    [
+        {"format": "vivla-checkpoint", "version": "one", "config": {}},
+        {"format": "vivla-checkpoint", "version": [1], "config": {}},
+        {"format": "vivla-checkpoint", "version": 99, "config": {}},
+        {"format": "vivla-checkpoint", "config": []},
+        [1, 2, 3],
+        "just a string",
+    ],
+)
 def test_hostile_config_json_gives_a_checkpoint_error(tmp_path, doc):
     import torch
 
@@ -164,7 +168,8 @@ def test_check_readable_file(tmp_path):
 
 
 _segment = st.sampled_from(["..", ".", "a", "b", "", "~", "..."]) | st.text(
-    alphabet=st.characters(blacklist_categories=("Cs",), blacklist_characters="\x00/"), max_size=8)
+    alphabet=st.characters(blacklist_categories=("Cs",), blacklist_characters="\x00/"), max_size=8
+)
 
 
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
@@ -199,11 +204,21 @@ def test_ingest_demo_file_parameter_is_confined(ros_context, tmp_path, monkeypat
     outside.write_bytes(b"\x00" * 100)
     (root / "link.mp4").symlink_to(outside)
     os.mkfifo(root / "fifo.mp4")
-    node = IngestNode(context=ros_context, parameter_overrides={"allowed_root": str(root), "preprocess": "identity",
-                                                           "encoder": "image"})
+    node = IngestNode(
+        context=ros_context,
+        parameter_overrides={"allowed_root": str(root), "preprocess": "identity", "encoder": "image"},
+    )
     try:
-        for bad in ("../secret.mp4", str(outside), str(root / "link.mp4"), "/dev/zero", str(root / "fifo.mp4"),
-                    str(root / "missing.mp4"), "x" * 5000, "a\x01b"):
+        for bad in (
+            "../secret.mp4",
+            str(outside),
+            str(root / "link.mp4"),
+            "/dev/zero",
+            str(root / "fifo.mp4"),
+            str(root / "missing.mp4"),
+            "x" * 5000,
+            "a\x01b",
+        ):
             res = node.set_parameters([Parameter("demo_file", value=bad)])[0]
             assert not res.successful and res.reason, bad
         assert node.get_parameter("demo_file").value == ""

@@ -11,7 +11,7 @@ import pytest
 from sim_bridge.robots import package_dirs, urdf_path
 from sim_bridge.scene import SceneConfig, build_scene
 from sim_bridge.sim import FrankaSim, SimConfig
-from sim_bridge.tasks import (PLACE_X, PLACE_Y, SCENE, TASKS, Touch, feasible, get_task, sample_layout, task_names)
+from sim_bridge.tasks import PLACE_X, PLACE_Y, SCENE, TASKS, Touch, feasible, get_task, sample_layout, task_names
 from vivla_ros import constants as C
 
 Q_HOME = np.array(C.Q_HOME)
@@ -123,10 +123,13 @@ def test_jump_command_triggers_error_and_arm_holds_until_reset(sim):
     assert sim.error is None and np.allclose(sim.state().q[:7], Q_HOME)
 
 
-@pytest.mark.parametrize("kind, q_offset, expect", [
-    ("position", np.array([0, 0, 0, 3.5, 0, 0, 0]), "position_limits_violation"),
-    ("start", np.array([0.3, 0, 0, 0, 0, 0, 0]), "start_pose_invalid"),
-])
+@pytest.mark.parametrize(
+    "kind, q_offset, expect",
+    [
+        ("position", np.array([0, 0, 0, 3.5, 0, 0, 0]), "position_limits_violation"),
+        ("start", np.array([0.3, 0, 0, 0, 0, 0, 0]), "start_pose_invalid"),
+    ],
+)
 def test_invalid_commands_are_reflexes(sim, kind, q_offset, expect):
     sim.reset("touch_red", 0)
     sim.set_command(Q_HOME + q_offset)
@@ -238,7 +241,7 @@ def _put_object_at_tcp(sim, name):
     sim.data.qpos[sim._finger_qpos] = 0.015
     mujoco.mj_forward(sim.model, sim.data)
     adr = sim._obj_qpos[name]
-    sim.data.qpos[adr:adr + 3] = sim.tcp_position()
+    sim.data.qpos[adr : adr + 3] = sim.tcp_position()
     sim.data.qvel[:] = 0.0
     mujoco.mj_forward(sim.model, sim.data)
     assert sim.robot_touches(name)
@@ -267,7 +270,7 @@ def test_push_predicate_on_real_state():
     assert not s.task_success()
     adr = s._obj_qpos["red_cube"]
     goal = s.object_position("green_target")
-    s.data.qpos[adr:adr + 2] = goal[:2]
+    s.data.qpos[adr : adr + 2] = goal[:2]
     s.step(50)
     assert s.task_success()
     s.close()
@@ -329,8 +332,10 @@ def test_a_start_pose_set_before_the_first_step_restarts_the_success_tracker():
 
 
 def test_core_imports_neither_torch_nor_rclpy():
-    code = ("import sys, sim_bridge.sim, sim_bridge.scene, sim_bridge.tasks, sim_bridge.robots, sim_bridge.scripted; "
-            "bad = [m for m in ('torch', 'rclpy') if m in sys.modules]; print(bad); sys.exit(1 if bad else 0)")
+    code = (
+        "import sys, sim_bridge.sim, sim_bridge.scene, sim_bridge.tasks, sim_bridge.robots, sim_bridge.scripted; "
+        "bad = [m for m in ('torch', 'rclpy') if m in sys.modules]; print(bad); sys.exit(1 if bad else 0)"
+    )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stdout + r.stderr
 

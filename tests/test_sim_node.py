@@ -50,6 +50,7 @@ class Probe:
             with self._lock:
                 self.latest[key] = msg
                 self.counts[key] = self.counts.get(key, 0) + 1
+
         self.node.create_subscription(msg_type, topic, cb, qos)
 
     def _on_error(self, msg):
@@ -102,8 +103,9 @@ def sim_and_probe(ros_context, executor):
         node = make_sim(ros_context, executor, **params)
         probe = Probe(ros_context, executor)
         created.extend([node, probe.node])
-        wait_until(lambda: "js" in probe.latest and "error" in probe.latest, 20.0,
-                   what="first joint state and error status")
+        wait_until(
+            lambda: "js" in probe.latest and "error" in probe.latest, 20.0, what="first joint state and error status"
+        )
         return node, probe
 
     yield factory
@@ -129,8 +131,11 @@ def test_joint_command_moves_measured_joints_toward_it(sim_and_probe):
 
 def test_images_camera_info_clock_and_rates(sim_and_probe):
     node, probe = sim_and_probe()
-    wait_until(lambda: {"agentview", "wrist", "agentview_info", "clock", "success"} <= set(probe.latest), 20.0,
-               what="images, camera_info, clock and success")
+    wait_until(
+        lambda: {"agentview", "wrist", "agentview_info", "clock", "success"} <= set(probe.latest),
+        20.0,
+        what="images, camera_info, clock and success",
+    )
     for cam in ("agentview", "wrist"):
         img = probe.latest[cam]
         assert (img.width, img.height, img.encoding, img.step) == (64, 48, "rgb8", 64 * 3)
@@ -154,9 +159,11 @@ def test_jump_command_triggers_error_state_and_clear_and_reset(sim_and_probe):
         time.sleep(0.0008)
     wait_until(lambda: node.sim.queued_commands == 0 and len(node._commands) == 0, 10.0, what="stream consumed")
     probe.send(traj[100][0] + 0.2, traj[100][1])  # 0.2 rad jump in one cycle
-    wait_until(lambda: ("discontinuity" in str(probe.latest.get("error"))
-                        or "velocity" in str(probe.latest.get("error"))),
-               10.0, what="arm error published")
+    wait_until(
+        lambda: "discontinuity" in str(probe.latest.get("error")) or "velocity" in str(probe.latest.get("error")),
+        10.0,
+        what="arm error published",
+    )
     held = probe.q()[:7].copy()
     for q, dq in traj[101:]:  # ignored while in error
         probe.send(q, dq)
@@ -171,8 +178,11 @@ def test_jump_command_triggers_error_state_and_clear_and_reset(sim_and_probe):
     wait_until(lambda: "start_pose_invalid" in probe.latest["error"], 10.0, what="start pose error")
     r = probe.call(C.SERVICE_SIM_RESET)
     assert r.success, r.message
-    wait_until(lambda: probe.latest["error"] == "" and np.abs(probe.q()[:7] - Q_HOME).max() < 1e-3, 10.0,
-               what="reset to home without error")
+    wait_until(
+        lambda: probe.latest["error"] == "" and np.abs(probe.q()[:7] - Q_HOME).max() < 1e-3,
+        10.0,
+        what="reset to home without error",
+    )
 
 
 def test_gaps_in_the_command_stamps_are_counted(sim_and_probe):
@@ -188,8 +198,12 @@ def test_gaps_in_the_command_stamps_are_counted(sim_and_probe):
     assert (node._stamp_gaps, node._stamp_gap_missing) == (2, 5)
     # the same counters on /diagnostics, once a second
     got = []
-    probe.node.create_subscription(DiagnosticArray, C.TOPIC_DIAGNOSTICS,
-                                   lambda m: got.extend(s for s in m.status if s.hardware_id == "vivla_sim"), 10)
+    probe.node.create_subscription(
+        DiagnosticArray,
+        C.TOPIC_DIAGNOSTICS,
+        lambda m: got.extend(s for s in m.status if s.hardware_id == "vivla_sim"),
+        10,
+    )
     wait_until(lambda: got, 5.0, what="the sim's diagnostics")
     values = {kv.key: kv.value for kv in got[-1].values}
     assert (values["stamp_gaps"], values["missing_cycles"]) == ("2", "5"), values
@@ -215,8 +229,11 @@ def test_a_backlog_of_holds_is_skipped_and_a_backlog_of_motion_is_caught_up(sim_
     t1 = t0 + n_hold * 1_000_000
     for k, (q, dq) in enumerate(motion):  # 0.8 s of motion as one burst
         probe.send(q, dq, stamp_ns=t1 + k * 1_000_000)
-    wait_until(lambda: node.commands_received >= n_hold + len(motion) and not node._commands, 10.0,
-               what="the motion burst consumed")
+    wait_until(
+        lambda: node.commands_received >= n_hold + len(motion) and not node._commands,
+        10.0,
+        what="the motion burst consumed",
+    )
     wait_until(lambda: np.abs(probe.q()[:7] - goal).max() < 5e-3, 10.0, what="arm at the end of the motion")
     assert node.sim.error is None and probe.latest["error"] == "", probe.latest["error"]
     assert node.held_commands_skipped == skipped  # no command of the motion was skipped
@@ -282,9 +299,11 @@ def test_lockstep_runs_are_deterministic_for_a_seed(ros_context, executor):
             traj = list(min_jerk(Q_HOME, Q_HOME + np.array([0.3, 0.3, 0.0, -0.3, 0.0, 0.3, 0.0]), 300))
             for q, dq in traj:
                 probe.send(q, dq)
-            wait_until(lambda: (node.commands_received - n0 == len(traj)
-                                and abs(node.sim.time - len(traj) * 1e-3) < 1e-9),
-                       20.0, what="all lockstep commands consumed")
+            wait_until(
+                lambda: node.commands_received - n0 == len(traj) and abs(node.sim.time - len(traj) * 1e-3) < 1e-9,
+                20.0,
+                what="all lockstep commands consumed",
+            )
             time.sleep(0.1)
             finals.append(node.sim.data.qpos.copy())
             executor.remove_node(node)

@@ -30,7 +30,8 @@ def assert_within(Q: np.ndarray, scale: float, what: str) -> None:
     for name, x, lim in (("velocity", v, VMAX), ("acceleration", a, AMAX), ("jerk", j, JMAX)):
         ratio = np.max(np.abs(x) / lim) if len(x) else 0.0
         assert ratio <= scale * (1 + TOL) + 1e-9, (
-            f"{what}: {name} reached {ratio:.4f} x the Franka limit (allowed {scale})")
+            f"{what}: {name} reached {ratio:.4f} x the Franka limit (allowed {scale})"
+        )
     assert np.all(Q >= QMIN - 1e-9) and np.all(Q <= QMAX + 1e-9), f"{what}: position limit crossed"
 
 
@@ -60,16 +61,18 @@ def make_executor(**kw) -> ChunkExecutor:
 
 # ---------------------------------------------------------------- property: any chunk stream
 
-chunk_spec = st.fixed_dictionaries({
-    "arrive": st.floats(0.0, 2.0),  # s after start
-    "late": st.floats(0.0, 0.25),  # stamp lies this far before arrival (late chunk)
-    "n": st.integers(1, 12),
-    "dt": st.sampled_from([0.02, 0.033, 0.05, 0.1, 0.2]),
-    "jump": st.floats(0.0, 2.5),  # rad, offset of the whole chunk (large jumps between chunks)
-    "noise": st.floats(0.0, 0.3),  # rad per point random walk
-    "with_vel": st.booleans(),
-    "seed": st.integers(0, 2**31 - 1),
-})
+chunk_spec = st.fixed_dictionaries(
+    {
+        "arrive": st.floats(0.0, 2.0),  # s after start
+        "late": st.floats(0.0, 0.25),  # stamp lies this far before arrival (late chunk)
+        "n": st.integers(1, 12),
+        "dt": st.sampled_from([0.02, 0.033, 0.05, 0.1, 0.2]),
+        "jump": st.floats(0.0, 2.5),  # rad, offset of the whole chunk (large jumps between chunks)
+        "noise": st.floats(0.0, 0.3),  # rad per point random walk
+        "with_vel": st.booleans(),
+        "seed": st.integers(0, 2**31 - 1),
+    }
+)
 
 
 @settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -92,6 +95,7 @@ def test_any_chunk_stream_stays_within_limits_and_never_jumps(chunks, safety):
             ok, _ = ex.set_chunk(Chunk(now - spec["late"], times, pos, vel), now)
             if ok and was_tracking:
                 preempt_times.append(now)
+
         return send
 
     events = [(s["arrive"], sender(s)) for s in chunks]
@@ -135,8 +139,10 @@ def test_preemption_from_motion_is_continuous_and_follows_new_chunk():
     q0 = np.array(C.Q_HOME)
     a = q0 + np.array([0.8, 0.4, -0.5, 0.5, 0.6, 0.5, -0.7])
     b = q0 - np.array([0.5, 0.3, -0.6, 0.4, 0.4, 0.3, -0.5])
-    events = [(0.0, lambda now: ex.set_chunk(Chunk(now, np.array([0.5, 1.0]), np.vstack([(q0 + a) / 2, a])), now)),
-              (0.35, lambda now: ex.set_chunk(Chunk(now, np.array([0.6]), b[None]), now))]
+    events = [
+        (0.0, lambda now: ex.set_chunk(Chunk(now, np.array([0.5, 1.0]), np.vstack([(q0 + a) / 2, a])), now)),
+        (0.35, lambda now: ex.set_chunk(Chunk(now, np.array([0.6]), b[None]), now)),
+    ]
     T, Q, D = run(ex, 0.0, 2.5, events)
     assert_within(Q, 0.5, "preemption")
     assert ex.stats.preemptions == 1
@@ -166,7 +172,7 @@ def test_watchdog_brakes_to_a_stop_within_the_limits_and_holds():
     assert np.max(np.abs(D[i_fire])) > 0.05, "the arm should still be moving when the watchdog fires"
     still = np.flatnonzero(np.all(D == 0, axis=1))
     assert len(still) and T[still[0]] < 0.3 + 0.5, "did not come to rest soon after the watchdog fired"
-    assert np.all(Q[still[0]:] == Q[still[0]]), "moved after the stop"
+    assert np.all(Q[still[0] :] == Q[still[0]]), "moved after the stop"
     assert ex.state == State.HOLDING and ex.stats.watchdog_stops == 1 and "watchdog" in ex.last_reason
     assert np.max(np.abs(Q[-1] - far)) > 0.1  # it really stopped short of the target
 

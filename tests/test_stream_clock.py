@@ -159,8 +159,17 @@ def test_stats_are_shared_across_activations_and_rate_is_measured():
     assert stats.rate_hz == pytest.approx(1000.0, rel=0.01)
 
 
-@pytest.mark.parametrize("field,value", [("dt_ns", 0), ("dt_ns", 1.5), ("lead_ns", -1), ("max_catchup", 0),
-                                         ("stall_restart_s", -1.0), ("state_timeout_s", float("nan"))])
+@pytest.mark.parametrize(
+    "field,value",
+    [
+        ("dt_ns", 0),
+        ("dt_ns", 1.5),
+        ("lead_ns", -1),
+        ("max_catchup", 0),
+        ("stall_restart_s", -1.0),
+        ("state_timeout_s", float("nan")),
+    ],
+)
 def test_config_quotes_the_bad_value(field, value):
     with pytest.raises(ValueError, match=f"{field}={value!r}"):
         StreamClockConfig(**{field: value})

@@ -34,7 +34,7 @@ def test_a_detached_subscription_is_read_only_by_take(ros_context, executor):
         for i in range(5):
             pub.publish(String(data=f"m{i}"))
         got: list[str] = []
-        assert _until(lambda: (got.extend(m.data for m in iter(lambda: take(sub), None)) or len(got) >= 5))
+        assert _until(lambda: got.extend(m.data for m in iter(lambda: take(sub), None)) or len(got) >= 5)
         assert got == [f"m{i}" for i in range(5)] and via_executor == []
         pub.publish(String(data="raw"))
         raws: list = []

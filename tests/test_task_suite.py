@@ -6,8 +6,18 @@ import argparse
 
 import pytest
 
-from sim_bridge.tasks import (COLOURS, NAMED_UNSEEN, SHAPES, TASKS, TEMPLATES, get_task, sample_layout, sample_scene,
-                              task_names, tasks_in)
+from sim_bridge.tasks import (
+    COLOURS,
+    NAMED_UNSEEN,
+    SHAPES,
+    TASKS,
+    TEMPLATES,
+    get_task,
+    sample_layout,
+    sample_scene,
+    task_names,
+    tasks_in,
+)
 
 
 def test_suite_size():
@@ -87,7 +97,7 @@ def test_datagen_assigns_several_tasks_per_scene():
     shared = [(s, ts) for s, ts in by_seed.items() if len(ts) >= 2]
     assert shared  # the same agent layout with different tasks
     s, ts = shared[0]
-    assert sample_layout(ts[0], s) .objects == sample_layout(ts[1], s).objects
+    assert sample_layout(ts[0], s).objects == sample_layout(ts[1], s).objects
     assert all(t in tasks_in(sample_layout(t, s)) for t in ts)
 
 
@@ -98,8 +108,9 @@ def test_datagen_refuses_unseen_and_eval_range_seeds(tmp_path):
     datagen_cli.add_arguments(p)
     for name in NAMED_UNSEEN:
         assert datagen_cli.main(p.parse_args(["--out", str(tmp_path / "x"), "--tasks", name])) == 2
-    assert datagen_cli.main(p.parse_args(["--out", str(tmp_path / "x"), "--tasks", "touch_red",
-                                          "--seed", "10000"])) == 2
+    assert (
+        datagen_cli.main(p.parse_args(["--out", str(tmp_path / "x"), "--tasks", "touch_red", "--seed", "10000"])) == 2
+    )
     with pytest.raises(ValueError, match="held out"):
         datagen_cli.resolve_tasks("touch_green_then_red", "touch")
     assert all(get_task(t).split == "seen" for t in datagen_cli.resolve_tasks("seen", "touch,push,pick_place"))
@@ -113,5 +124,6 @@ def test_readme_task_table_is_generated_from_the_suite():
     p = argparse.ArgumentParser()
     tasks_cli.add_arguments(p)
     readme = Path(__file__).resolve().parent.parent / "README.md"
-    assert tasks_cli.main(p.parse_args(["--readme", str(readme), "--check"])) == 0, \
+    assert tasks_cli.main(p.parse_args(["--readme", str(readme), "--check"])) == 0, (
         "README task table is stale: run `vivla tasks --readme README.md`"
+    )

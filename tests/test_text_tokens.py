@@ -10,8 +10,22 @@ import pytest
 import torch
 
 from models.policy.config import ViVLAConfig
-from models.policy.text import (BOS, BYTE_OFFSET, BYTE_VOCAB, PAD, UNK, WORD_OFFSET, WORD_PATTERN, WORD_VOCAB, WORDS,
-                                ByteTextEncoder, ByteTokenizer, WordTextEncoder, WordTokenizer, make_text_encoder)
+from models.policy.text import (
+    BOS,
+    BYTE_OFFSET,
+    BYTE_VOCAB,
+    PAD,
+    UNK,
+    WORD_OFFSET,
+    WORD_PATTERN,
+    WORD_VOCAB,
+    WORDS,
+    ByteTextEncoder,
+    ByteTokenizer,
+    WordTextEncoder,
+    WordTokenizer,
+    make_text_encoder,
+)
 from models.vit import sincos_1d
 
 torch.set_num_threads(1)
@@ -38,8 +52,34 @@ def test_vocabulary_ids_are_fixed():
     assert (PAD, BOS, UNK, WORD_OFFSET) == (0, 1, 2, 3)
     assert len(set(WORDS)) == len(WORDS) and WORD_VOCAB == WORD_OFFSET + len(WORDS)
     # the head of the vocabulary is stored in checkpoints: these ids must never move
-    head = ("red", "green", "blue", "yellow", "purple", "orange", "cube", "cylinder", "target", "touch", "the",
-            "then", "push", "to", "pick", "up", "and", "place", "it", "on", "put", "lift", "a", "of", ",", ".")
+    head = (
+        "red",
+        "green",
+        "blue",
+        "yellow",
+        "purple",
+        "orange",
+        "cube",
+        "cylinder",
+        "target",
+        "touch",
+        "the",
+        "then",
+        "push",
+        "to",
+        "pick",
+        "up",
+        "and",
+        "place",
+        "it",
+        "on",
+        "put",
+        "lift",
+        "a",
+        "of",
+        ",",
+        ".",
+    )
     assert WORDS[: len(head)] == head
     for w in WORDS:  # every entry is one lowercase token of the splitter, so it can actually be produced
         assert w == w.lower() and WORD_PATTERN.findall(w) == [w], w
@@ -84,8 +124,21 @@ def test_instructions_that_bytes_merged_are_distinct_words():
 def test_golden_word_ids():
     tok = WordTokenizer(32)
     assert tok.encode("Touch the red cube, then the BLUE cylinder.") == [1, 12, 13, 3, 9, 27, 14, 13, 5, 10, 28]
-    assert tok.encode("pick up the yellow cube and place it on the green cube") == \
-        [1, 17, 18, 13, 6, 9, 19, 20, 21, 22, 13, 4, 9]
+    assert tok.encode("pick up the yellow cube and place it on the green cube") == [
+        1,
+        17,
+        18,
+        13,
+        6,
+        9,
+        19,
+        20,
+        21,
+        22,
+        13,
+        4,
+        9,
+    ]
     assert tok.encode("push the purple cylinder to the orange target!") == [1, 15, 13, 7, 10, 16, 13, 8, 11, 2]
     assert tok.unknown_words("Wiggle the red cube!") == ["wiggle", "!"]
     assert tok.encode("Wiggle the red cube!") == [1, 2, 13, 3, 9, 2]

@@ -16,12 +16,17 @@ def _inputs(B=3, seed=0):
     c = TokenPolicyConfig()
     g = torch.Generator().manual_seed(seed)
     r = lambda *s: torch.randn(*s, generator=g)  # noqa: E731
-    return c, TokenInputs(r(B, c.max_tracks, c.n_track_features), torch.ones(B, c.max_tracks, dtype=torch.bool),
-                          r(B, c.max_keyframes, c.n_keyframe_features),
-                          torch.ones(B, c.max_keyframes, dtype=torch.bool),
-                          r(B, c.max_slots, c.n_scene_features), torch.arange(c.max_slots)[None].repeat(B, 1) < 5,
-                          torch.randint(1, c.vocab_size, (B, c.max_words), generator=g),
-                          r(B, c.max_slots, c.n_slot_features), r(B, c.n_agent_features))
+    return c, TokenInputs(
+        r(B, c.max_tracks, c.n_track_features),
+        torch.ones(B, c.max_tracks, dtype=torch.bool),
+        r(B, c.max_keyframes, c.n_keyframe_features),
+        torch.ones(B, c.max_keyframes, dtype=torch.bool),
+        r(B, c.max_slots, c.n_scene_features),
+        torch.arange(c.max_slots)[None].repeat(B, 1) < 5,
+        torch.randint(1, c.vocab_size, (B, c.max_words), generator=g),
+        r(B, c.max_slots, c.n_slot_features),
+        r(B, c.n_agent_features),
+    )
 
 
 def test_instruction_ids_keep_every_word():
@@ -109,8 +114,9 @@ class _Obj:
         self.uv = np.asarray(p[:2], np.float32)
 
     def vector(self):
-        return np.r_[self.uv, self.area, 0.1, 0.1, self.lab / [100, 128, 128], float(self.solid), self.p, 1.0,
-                     0.0].astype(np.float32)
+        return np.r_[
+            self.uv, self.area, 0.1, 0.1, self.lab / [100, 128, 128], float(self.solid), self.p, 1.0, 0.0
+        ].astype(np.float32)
 
 
 class _Frame:
@@ -238,21 +244,32 @@ def test_training_steps_lower_the_loss_and_save(token_shard, tmp_path):
     from vivla_ros.learning.token_train import train_token_policy
 
     root, _ = token_shard
-    meta = train_token_policy(root, tmp_path / "tp", replace(TRAIN_PRESETS["smoke"], steps=60, val_fraction=0.0),
-                              progress=False)
+    meta = train_token_policy(
+        root, tmp_path / "tp", replace(TRAIN_PRESETS["smoke"], steps=60, val_fraction=0.0), progress=False
+    )
     first, last = meta["curve"][0]["loss"], meta["curve"][-1]["loss"]
     assert last < first, meta["curve"]
     load_token_policy(tmp_path / "tp")
 
     # a fine-tuning round starts from those weights (its first loss is near the end of the first run's, far below
     # a fresh start's) and records where it started
-    ft = train_token_policy(root, tmp_path / "ft", replace(TRAIN_PRESETS["smoke"], steps=5, val_fraction=0.0,
-                                                           lr=1e-6), progress=False, init=tmp_path / "tp")
+    ft = train_token_policy(
+        root,
+        tmp_path / "ft",
+        replace(TRAIN_PRESETS["smoke"], steps=5, val_fraction=0.0, lr=1e-6),
+        progress=False,
+        init=tmp_path / "tp",
+    )
     assert ft["init"] == str(tmp_path / "tp") and ft["init_git_revision"] == meta.get("git_revision")
     assert ft["curve"][0]["loss"] < 0.5 * (first + last), (ft["curve"][0], first, last)
     # train_plan=False: the plan side keeps the init's weights, the arm side learns
-    arm = train_token_policy(root, tmp_path / "arm", replace(TRAIN_PRESETS["smoke"], steps=5, val_fraction=0.0,
-                                                             train_plan=False), progress=False, init=tmp_path / "tp")
+    arm = train_token_policy(
+        root,
+        tmp_path / "arm",
+        replace(TRAIN_PRESETS["smoke"], steps=5, val_fraction=0.0, train_plan=False),
+        progress=False,
+        init=tmp_path / "tp",
+    )
     a, _ = load_token_policy(tmp_path / "tp")
     b, _ = load_token_policy(tmp_path / "arm")
     assert arm["train"]["train_plan"] is False
@@ -263,8 +280,9 @@ def test_training_steps_lower_the_loss_and_save(token_shard, tmp_path):
     with pytest.raises(ValueError, match="either init or model_cfg"):
         from models.tokenpolicy.config import TokenPolicyConfig
 
-        train_token_policy(root, tmp_path / "x", TRAIN_PRESETS["smoke"], TokenPolicyConfig(), progress=False,
-                           init=tmp_path / "tp")
+        train_token_policy(
+            root, tmp_path / "x", TRAIN_PRESETS["smoke"], TokenPolicyConfig(), progress=False, init=tmp_path / "tp"
+        )
 
 
 def test_runtime_policy_clamps_and_solves_ik(tmp_path):
@@ -319,8 +337,12 @@ def test_train_shipped_smoke(tmp_path):
     import sys
 
     out = tmp_path / "shipped"
-    r = subprocess.run([sys.executable, "-m", "vivla_ros.cli", "train", "shipped", "--smoke", "--out", str(out),
-                        "--no-progress"], capture_output=True, text=True, timeout=1500)
+    r = subprocess.run(
+        [sys.executable, "-m", "vivla_ros.cli", "train", "shipped", "--smoke", "--out", str(out), "--no-progress"],
+        capture_output=True,
+        text=True,
+        timeout=1500,
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     summary = json.loads((out / "shipped.json").read_text())
     assert summary["recipe"] == "smoke" and summary["total_wall_s"] > 0
@@ -346,7 +368,9 @@ def test_train_cli_refuses_bad_fine_tuning_arguments(tmp_path, capsys):
     assert "unknown --train-preset 'magic'" in capsys.readouterr().err
     assert token_cli.main(p.parse_args(["--out", str(tmp_path / "o"), "--init", str(tmp_path)])) == 2
     assert "is not a token-policy checkpoint" in capsys.readouterr().err
-    assert token_cli.main(p.parse_args(["--out", str(tmp_path / "o"), "--no-datagen", "--data",
-                                        str(tmp_path / "none")])) == 2
+    assert (
+        token_cli.main(p.parse_args(["--out", str(tmp_path / "o"), "--no-datagen", "--data", str(tmp_path / "none")]))
+        == 2
+    )
     assert "--no-datagen needs --data" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()

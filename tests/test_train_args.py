@@ -18,11 +18,14 @@ def test_config_is_a_json_object_inline_or_in_a_file(tmp_path):
     assert config_overrides(str(f)) == {"steps": 7}
 
 
-@pytest.mark.parametrize("text,match", [
-    ("steps=10", r"--config 'steps=10' is neither a JSON file nor a JSON object"),
-    ("[1, 2]", r"must hold a JSON object of field overrides, got list: '\[1, 2\]'"),
-    ("tiny", r"--config 'tiny' is neither a JSON file nor a JSON object"),
-])
+@pytest.mark.parametrize(
+    "text,match",
+    [
+        ("steps=10", r"--config 'steps=10' is neither a JSON file nor a JSON object"),
+        ("[1, 2]", r"must hold a JSON object of field overrides, got list: '\[1, 2\]'"),
+        ("tiny", r"--config 'tiny' is neither a JSON file nor a JSON object"),
+    ],
+)
 def test_bad_config_quotes_the_value(text, match):
     with pytest.raises(ValueError, match=match):
         config_overrides(text)
@@ -51,8 +54,16 @@ def test_the_old_preset_spelling_is_read_as_preset_with_a_warning(capsys):
     assert args.preset == "tiny" and args.config == '{"dim": 8}'
 
 
-@pytest.mark.parametrize("module", ["models.train_lat", "models.train_mae", "models.train_policy",
-                                    "vivla_ros.perception_cli", "vivla_ros.learning.token_cli"])
+@pytest.mark.parametrize(
+    "module",
+    [
+        "models.train_lat",
+        "models.train_mae",
+        "models.train_policy",
+        "vivla_ros.perception_cli",
+        "vivla_ros.learning.token_cli",
+    ],
+)
 def test_every_trainer_spells_preset_and_config_the_same(module):
     import importlib
 
@@ -75,7 +86,8 @@ def test_the_shipped_checkpoints_name_their_preset_and_it_is_what_ran():
     meta = json.loads((C.CHECKPOINTS_DIR / "token_policy" / "config.json").read_text())["meta"]
     preset = dataclasses.asdict(TOKEN_PRESETS[meta["train_preset"]])
     assert meta["preset"] == "shipped"
-    assert {k: v for k, v in meta["train"].items() if k != "seed"} == \
-        {k: v for k, v in preset.items() if k in meta["train"] and k != "seed"}
+    assert {k: v for k, v in meta["train"].items() if k != "seed"} == {
+        k: v for k, v in preset.items() if k in meta["train"] and k != "seed"
+    }
     meta = json.loads((C.CHECKPOINTS_DIR / "segmenter" / "config.json").read_text())["meta"]
     assert meta["preset"] in SEG_PRESETS

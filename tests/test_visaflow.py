@@ -6,8 +6,13 @@ import numpy as np
 import pytest
 
 from models.synthetic import SEG_MANIPULATOR, SEG_OBJECT, make_video
-from models.visaflow import (PointTracker, SaliencyMaskSource, SamMaskSource, SegmentationMaskSource,
-                             ViSAFlowPreprocessor)
+from models.visaflow import (
+    PointTracker,
+    SaliencyMaskSource,
+    SamMaskSource,
+    SegmentationMaskSource,
+    ViSAFlowPreprocessor,
+)
 from models.visaflow.amplify import amplification_mask, amplify
 
 
@@ -196,8 +201,9 @@ def test_encoder_golden_save_load_and_mae_weights(tmp_path):
     # MAE pre-training output (full MAE state dict with encoder.* keys) loads as phi
     mae = MAE(cfg.vit)
     save_file(mae.state_dict(), str(tmp_path / "mae.safetensors"))
-    enc3 = ViSAFlowEncoder(ViSAFlowConfig.tiny(pretrained_kind="mae",
-                                               pretrained_path=str(tmp_path / "mae.safetensors")))
+    enc3 = ViSAFlowEncoder(
+        ViSAFlowConfig.tiny(pretrained_kind="mae", pretrained_path=str(tmp_path / "mae.safetensors"))
+    )
     with torch.no_grad():
         assert torch.equal(enc3.eval().encode(x), mae.encoder.eval().forward_features(x))
     with pytest.raises(CheckpointError):
@@ -210,8 +216,16 @@ def test_dinov2_from_local_directory_only(tmp_path):
 
     from models.visaflow import ViSAFlowConfig, ViSAFlowEncoder
 
-    Dinov2Model(Dinov2Config(hidden_size=32, num_hidden_layers=1, num_attention_heads=2, intermediate_size=64,
-                             patch_size=8, image_size=64)).save_pretrained(tmp_path / "dino")
+    Dinov2Model(
+        Dinov2Config(
+            hidden_size=32,
+            num_hidden_layers=1,
+            num_attention_heads=2,
+            intermediate_size=64,
+            patch_size=8,
+            image_size=64,
+        )
+    ).save_pretrained(tmp_path / "dino")
     enc = ViSAFlowEncoder(ViSAFlowConfig.tiny(pretrained_kind="dinov2", pretrained_path=str(tmp_path / "dino")))
     toks = enc.encode(torch.rand(2, 3, 64, 64))
     assert toks.shape == (2, 64, 32) and enc.embed_dim == 32

@@ -58,8 +58,12 @@ NODE_KINDS: dict[str, tuple[str, str, tuple[str, ...]]] = {
     "policy": ("vivla_ros.nodes.policy_node", "PolicyNode", (C.TOPIC_POLICY_STATUS,)),
 }
 #: kind -> the node's default name (its section in a params file)
-DEFAULT_NODE_NAMES: dict[str, str] = {"sim": C.NODE_SIM, "controller": C.NODE_CONTROLLER, "ingest": C.NODE_INGEST,
-                                      "policy": C.NODE_POLICY}
+DEFAULT_NODE_NAMES: dict[str, str] = {
+    "sim": C.NODE_SIM,
+    "controller": C.NODE_CONTROLLER,
+    "ingest": C.NODE_INGEST,
+    "policy": C.NODE_POLICY,
+}
 #: the label of the child process of a composed group (``Stack(compose=...)``)
 CONTAINER_LABEL = "container"
 REPO_ROOT = Path(__file__).resolve().parent.parent
@@ -115,6 +119,7 @@ def _param_ok(v) -> bool:
 
 def _param_arg(name: str, v) -> str:
     """``name:=value`` for ``--ros-args -p`` (values are YAML: strings quoted so '1' stays a string)."""
+
     def one(x):
         if isinstance(x, bool):
             return "true" if x else "false"
@@ -123,6 +128,7 @@ def _param_arg(name: str, v) -> str:
         if isinstance(x, int):
             return str(x)
         return '"' + str(x).replace('"', '\\"') + '"'
+
     value = "[" + ", ".join(one(x) for x in v) + "]" if isinstance(v, (list, tuple)) else one(v)
     return f"{name}:={value}"
 
@@ -162,9 +168,20 @@ def container_params_yaml(specs: list[NodeSpec]) -> str:
 class Stack:
     """A set of running nodes plus a helper node; a context manager (see the module docstring)."""
 
-    def __init__(self, specs: list[NodeSpec] | tuple[NodeSpec, ...], mode: str = "thread", *, timeout_s: float = 30.0,
-                 stop_timeout_s: float = 5.0, num_threads: int = 8, context=None, log_dir: str | Path | None = None,
-                 env: dict[str, str] | None = None, helper_name: str | None = None, compose: tuple[str, ...] = ()):
+    def __init__(
+        self,
+        specs: list[NodeSpec] | tuple[NodeSpec, ...],
+        mode: str = "thread",
+        *,
+        timeout_s: float = 30.0,
+        stop_timeout_s: float = 5.0,
+        num_threads: int = 8,
+        context=None,
+        log_dir: str | Path | None = None,
+        env: dict[str, str] | None = None,
+        helper_name: str | None = None,
+        compose: tuple[str, ...] = (),
+    ):
         if mode not in ("thread", "process"):
             raise ValueError(f"Stack mode must be 'thread' or 'process', got {mode!r}")
         labels = [s.label for s in specs]
@@ -217,8 +234,11 @@ class Stack:
             if self.context is None:
                 self.context = rclpy.Context()
                 rclpy.init(context=self.context, args=["vivla_bringup"])
-            self.executor = (SingleThreadedExecutor(context=self.context) if self.num_threads == 1 else
-                             MultiThreadedExecutor(num_threads=self.num_threads, context=self.context))
+            self.executor = (
+                SingleThreadedExecutor(context=self.context)
+                if self.num_threads == 1
+                else MultiThreadedExecutor(num_threads=self.num_threads, context=self.context)
+            )
             self.node = Node(self.helper_name, context=self.context)
             self.executor.add_node(self.node)
             wait_for: list[tuple[str, str]] = []
@@ -307,13 +327,15 @@ class Stack:
         cmd = [sys.executable, "-m", "vivla_ros.bringup", *argv]
         env = dict(os.environ if self.env is None else self.env)
         env["PYTHONPATH"] = os.pathsep.join(
-            [str(REPO_ROOT)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
+            [str(REPO_ROOT)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p]
+        )
         env.setdefault("PYTHONUNBUFFERED", "1")
         log = self._log_dir() / f"{label}.log"
         self.logs[label] = log
         with open(log, "wb") as fh:
-            self.processes[label] = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, env=env,
-                                                     cwd=str(REPO_ROOT))
+            self.processes[label] = subprocess.Popen(
+                cmd, stdout=fh, stderr=subprocess.STDOUT, env=env, cwd=str(REPO_ROOT)
+            )
 
     def _wait_up(self, wait_for: list[tuple[str, str]]) -> None:
         deadline = time.monotonic() + self.timeout_s
@@ -321,15 +343,17 @@ class Stack:
         while True:
             for label, proc in self.processes.items():
                 if proc.poll() is not None:
-                    raise RuntimeError(f"node {label!r} exited with code {proc.returncode} during start-up:\n"
-                                       f"{self.log_tail(label)}")
+                    raise RuntimeError(
+                        f"node {label!r} exited with code {proc.returncode} during start-up:\n{self.log_tail(label)}"
+                    )
             pending = [(label, t) for label, t in pending if self.node.count_publishers(t) == 0]
             if not pending:
                 return
             if time.monotonic() > deadline:
                 tails = "\n".join(f"--- {label}:\n{self.log_tail(label)}" for label in self.processes)
-                raise WaitTimeout(f"bring-up timed out after {self.timeout_s:.1f}s; no publisher yet on "
-                                  f"{pending}\n{tails}")
+                raise WaitTimeout(
+                    f"bring-up timed out after {self.timeout_s:.1f}s; no publisher yet on {pending}\n{tails}"
+                )
             time.sleep(0.05)
 
     def log_tail(self, label: str, n_chars: int = 3000) -> str:
@@ -435,13 +459,15 @@ def parse_container_nodes(text: str) -> list[NodeSpec]:
 def _child_main(argv: list[str]) -> int:
     """``python -m vivla_ros.bringup <kind|module:Class> [--ros-args ...]``: run one node (process mode);
     ``python -m vivla_ros.bringup container sim,ingest,policy [--ros-args ...]``: several in one process."""
-    usage = ("usage: python -m vivla_ros.bringup <kind|module:Class> [--ros-args ...]\n"
-             "       python -m vivla_ros.bringup container <kind[=name],...> [--ros-args ...]")
+    usage = (
+        "usage: python -m vivla_ros.bringup <kind|module:Class> [--ros-args ...]\n"
+        "       python -m vivla_ros.bringup container <kind[=name],...> [--ros-args ...]"
+    )
     if not argv or argv[0].startswith("-"):
         print(usage, file=sys.stderr)
         return 2
     rest = argv[1:]
-    ros = rest[rest.index("--ros-args") + 1:] if "--ros-args" in rest else []
+    ros = rest[rest.index("--ros-args") + 1 :] if "--ros-args" in rest else []
     if argv[0] == CONTAINER_LABEL:
         if not rest or rest[0].startswith("-"):
             print(usage, file=sys.stderr)

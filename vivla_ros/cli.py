@@ -19,8 +19,10 @@ COMMANDS: dict[tuple[str, str | None], tuple[str, str]] = {
     ("node", "ingest"): ("vivla_ros.nodes.ingest_node", "demo-video ingestion node"),
     ("node", "policy"): ("vivla_ros.nodes.policy_node", "ViVLA policy inference node"),
     ("node", "params"): ("vivla_ros.params_cli", "write / check each node's config/<node>.yaml params file"),
-    ("node", "container"): ("vivla_ros.container",
-                            "several nodes in one process (composition), e.g. sim,ingest,policy"),
+    ("node", "container"): (
+        "vivla_ros.container",
+        "several nodes in one process (composition), e.g. sim,ingest,policy",
+    ),
     ("demo", None): ("vivla_ros.demo", "the main job: one-shot demo end to end in sim"),
     ("bench", "controller"): ("vivla_ros.bench.controller", "controller smoothing benchmark (JSON)"),
     ("bench", "visaflow"): ("vivla_ros.bench.visaflow", "ViSA-Flow / LAT speed benchmark (JSON)"),
@@ -35,10 +37,14 @@ COMMANDS: dict[tuple[str, str | None], tuple[str, str]] = {
     ("train", "mae"): ("models.train_mae", "MAE pre-training of the ViSA-Flow vision encoder"),
     ("train", "policy"): ("models.train_policy", "train the ViVLA policy"),
     ("train", "segmenter"): ("vivla_ros.perception_cli", "render sim stills and train the perception segmenter"),
-    ("train", "shipped"): ("vivla_ros.learning.shipped_cli",
-                           "from nothing to the shipped checkpoints (segmenter + policy v2)"),
-    ("train", "token-policy"): ("vivla_ros.learning.token_cli",
-                                "datagen + training of policy v2 (semantic-flow tokens)"),
+    ("train", "shipped"): (
+        "vivla_ros.learning.shipped_cli",
+        "from nothing to the shipped checkpoints (segmenter + policy v2)",
+    ),
+    ("train", "token-policy"): (
+        "vivla_ros.learning.token_cli",
+        "datagen + training of policy v2 (semantic-flow tokens)",
+    ),
     ("eval", None): ("vivla_ros.eval_cli", "one-shot evaluation in sim (lockstep)"),
     ("tasks", None): ("vivla_ros.tasks_cli", "list the task suite / write the README's task table"),
     ("publish-demo", None): ("vivla_ros.publish_demo", "publish a video file or bag on /demo/video"),
@@ -103,7 +109,7 @@ def main(argv: list[str] | None = None) -> int:
     ros_args: list[str] = []
     if "--ros-args" in argv:
         i = argv.index("--ros-args")
-        argv, ros_args = argv[:i], argv[i + 1:]
+        argv, ros_args = argv[:i], argv[i + 1 :]
     parser, argv = build_parser(argv)
     args = parser.parse_args(argv)
     if not getattr(args, "ros_args", None):

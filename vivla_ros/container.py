@@ -23,8 +23,10 @@ import sys
 
 def add_arguments(parser) -> None:
     parser.add_argument("nodes", help="comma-separated node kinds, each optionally kind=name (e.g. sim,ingest,policy)")
-    parser.epilog = ("ROS arguments follow --ros-args, e.g. --ros-args --params-file stack.yaml "
-                     "(one 'node_name: {ros__parameters: {...}}' section per node)")
+    parser.epilog = (
+        "ROS arguments follow --ros-args, e.g. --ros-args --params-file stack.yaml "
+        "(one 'node_name: {ros__parameters: {...}}' section per node)"
+    )
 
 
 def main(args) -> int:

@@ -24,8 +24,17 @@ from typing import Any, Sequence
 import numpy as np
 
 from vivla_ros.core.image_decoding import (  # noqa: F401 - re-exported: the decoders live in the core
-    IMAGE_ENCODINGS, MAX_COMPRESSED_BYTES, MAX_IMAGE_SIDE, ImageValidationError, _as_uint8, _check_side,
-    compressed_format_kind, compressed_image_size, compressed_msg_to_array, image_msg_to_array)
+    IMAGE_ENCODINGS,
+    MAX_COMPRESSED_BYTES,
+    MAX_IMAGE_SIDE,
+    ImageValidationError,
+    _as_uint8,
+    _check_side,
+    compressed_format_kind,
+    compressed_image_size,
+    compressed_msg_to_array,
+    image_msg_to_array,
+)
 
 #: default bound on the payload of a multi-array (bytes)
 MAX_MULTIARRAY_BYTES: int = 1 << 30
@@ -101,8 +110,9 @@ def array_to_image_msg(arr: np.ndarray, encoding: str = "rgb8", stamp: Any = Non
 
 
 # ------------------------------------------------------------------------------------------ compressed
-def array_to_compressed_msg(arr: np.ndarray, fmt: str = "jpeg", stamp: Any = None, frame_id: str = "",
-                            jpeg_quality: int = 95):
+def array_to_compressed_msg(
+    arr: np.ndarray, fmt: str = "jpeg", stamp: Any = None, frame_id: str = "", jpeg_quality: int = 95
+):
     """uint8 [H, W, 3] RGB -> sensor_msgs/CompressedImage (``fmt`` 'jpeg' or 'png')."""
     import cv2
     from sensor_msgs.msg import CompressedImage
@@ -158,8 +168,13 @@ def array_to_multiarray(arr: np.ndarray, labels: Sequence[str] | None = None):
     return msg
 
 
-def multiarray_to_array(msg: Any, expected_labels: Sequence[str] | None = None, *,
-                        max_bytes: int = MAX_MULTIARRAY_BYTES, dtype: Any = np.uint8) -> np.ndarray:
+def multiarray_to_array(
+    msg: Any,
+    expected_labels: Sequence[str] | None = None,
+    *,
+    max_bytes: int = MAX_MULTIARRAY_BYTES,
+    dtype: Any = np.uint8,
+) -> np.ndarray:
     """A std_msgs multi-array -> numpy array of the layout's shape (a copy). Raises MultiArrayValidationError.
 
     Checks: labels (when ``expected_labels`` is given), sizes >= 0, strides consistent with a
@@ -182,7 +197,8 @@ def multiarray_to_array(msg: Any, expected_labels: Sequence[str] | None = None, 
     for d, size in zip(dims, shape):
         if total and int(d.stride) != expect:
             raise MultiArrayValidationError(
-                f"stride of dim {d.label!r} is {int(d.stride)}, expected {expect} for shape {shape}")
+                f"stride of dim {d.label!r} is {int(d.stride)}, expected {expect} for shape {shape}"
+            )
         expect = expect // size if size else 0
     offset = int(msg.layout.data_offset)
     if isinstance(msg.data, np.ndarray):
@@ -193,7 +209,8 @@ def multiarray_to_array(msg: Any, expected_labels: Sequence[str] | None = None, 
         data = np.asarray(msg.data, dtype=dtype)
     if offset < 0 or offset + total != data.size:
         raise MultiArrayValidationError(
-            f"data size mismatch: len(data)={data.size} != data_offset+prod(sizes)={offset}+{total}")
+            f"data size mismatch: len(data)={data.size} != data_offset+prod(sizes)={offset}+{total}"
+        )
     return data[offset:].reshape(shape).copy()
 
 
@@ -237,8 +254,7 @@ def markers_to_msg(specs: list[dict], stamp=None, frame_id: str = "panda_link0")
     objects that left the view disappear in RViz)."""
     from visualization_msgs.msg import Marker, MarkerArray
 
-    types = {"cube": Marker.CUBE, "cylinder": Marker.CYLINDER, "sphere": Marker.SPHERE,
-             "text": Marker.TEXT_VIEW_FACING}
+    types = {"cube": Marker.CUBE, "cylinder": Marker.CYLINDER, "sphere": Marker.SPHERE, "text": Marker.TEXT_VIEW_FACING}
     arr = MarkerArray()
     clear = Marker()
     clear.action = Marker.DELETEALL

@@ -75,20 +75,43 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=int, default=1, help="parallel processes (one task file each)")
     p.add_argument("--image-size", type=int, default=64, help="square image size (the tiny models' 64)")
     p.add_argument("--rate", type=float, default=10.0, help="recording / action rate, Hz")
-    p.add_argument("--tasks-per-scene", type=int, default=3,
-                   help="tasks recorded in each scene (the same layout with several tasks: only the demo tells which)")
-    p.add_argument("--start-noise", type=float, default=0.15,
-                   help="rad: start pose = home + a seeded offset of up to this per joint (every embodiment)")
-    p.add_argument("--dart-noise", type=float, default=0.02,
-                   help="rad: DART-style smooth noise on the executed command (labels stay the expert's)")
+    p.add_argument(
+        "--tasks-per-scene",
+        type=int,
+        default=3,
+        help="tasks recorded in each scene (the same layout with several tasks: only the demo tells which)",
+    )
+    p.add_argument(
+        "--start-noise",
+        type=float,
+        default=0.15,
+        help="rad: start pose = home + a seeded offset of up to this per joint (every embodiment)",
+    )
+    p.add_argument(
+        "--dart-noise",
+        type=float,
+        default=0.02,
+        help="rad: DART-style smooth noise on the executed command (labels stay the expert's)",
+    )
     p.add_argument("--dart-fraction", type=float, default=0.5, help="fraction of the episodes recorded with DART noise")
     p.add_argument("--max-scenes", type=int, default=20_000, help="most scene seeds scanned per embodiment")
     p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
 
 
 #: what ``manifest.json`` keeps of every run that filled the dataset
-RUN_KEYS = ("command", "git_revision", "seed", "episodes_per_task_embodiment", "tasks", "embodiments", "wall_s",
-            "tasks_per_scene", "start_noise", "dart_noise", "dart_fraction")
+RUN_KEYS = (
+    "command",
+    "git_revision",
+    "seed",
+    "episodes_per_task_embodiment",
+    "tasks",
+    "embodiments",
+    "wall_s",
+    "tasks_per_scene",
+    "start_noise",
+    "dart_noise",
+    "dart_fraction",
+)
 
 
 def episode_seed(base: int, embodiment: str, k: int) -> int:
@@ -97,8 +120,9 @@ def episode_seed(base: int, embodiment: str, k: int) -> int:
     return int(base) * 100_000 + EMBODIMENTS.index(embodiment) * 30_000 + int(k)
 
 
-def plan_scenes(tasks: list[str], embodiment: str, episodes: int, base: int, per_scene: int,
-                max_scenes: int = 20_000) -> dict[str, list[int]]:
+def plan_scenes(
+    tasks: list[str], embodiment: str, episodes: int, base: int, per_scene: int, max_scenes: int = 20_000
+) -> dict[str, list[int]]:
     """Scene-major assignment: scan the embodiment's scene seeds; in each scene, record up to ``per_scene`` of the
     wanted tasks that are valid in it as placed (the ones with the fewest episodes so far), until every task has
     ``episodes``. Tasks sharing a scene share the exact layout (``sample_layout`` leaves a scene that already
@@ -135,8 +159,10 @@ def resolve_tasks(spec: str, families: str) -> list[str]:
     for n in names:
         t = get_task(n)
         if t.split != "seen":
-            raise ValueError(f"task {n!r} is held out (split={t.split!r}): unseen tasks never enter training data; "
-                             f"`vivla eval` renders their demos on the fly")
+            raise ValueError(
+                f"task {n!r} is held out (split={t.split!r}): unseen tasks never enter training data; "
+                f"`vivla eval` renders their demos on the fly"
+            )
         if t.family in fams:
             out.append(n)
     if not out:
@@ -192,8 +218,18 @@ def write_demo(h, ep, attempt: int, instruction: str, layout_attrs: dict | None 
     obs.create_dataset("tcp", data=ep.tcp.astype(np.float32))
     if ep.actions is not None:
         g.create_dataset("actions", data=ep.actions)
-    g.attrs.update({"embodiment": ep.embodiment, "seed": ep.seed, "attempt": attempt, "success": bool(ep.success),
-                    "num_samples": ep.length, "task": ep.task, "instruction": instruction, "dt": ep.dt})
+    g.attrs.update(
+        {
+            "embodiment": ep.embodiment,
+            "seed": ep.seed,
+            "attempt": attempt,
+            "success": bool(ep.success),
+            "num_samples": ep.length,
+            "task": ep.task,
+            "instruction": instruction,
+            "dt": ep.dt,
+        }
+    )
     g.attrs["complete"] = True  # last: a demo without it is ignored and rewritten
     extra = getattr(ep, "object_poses", None)
     if extra is not None:
@@ -216,19 +252,34 @@ def _hash_unit(seed: int, name: str) -> float:
     """A stable number in [0, 1) for (seed, task): which episodes get DART noise."""
     import hashlib
 
-    return int(hashlib.sha1(f"{seed}/{name}".encode()).hexdigest()[:8], 16) / 2 ** 32
+    return int(hashlib.sha1(f"{seed}/{name}".encode()).hexdigest()[:8], 16) / 2**32
 
 
 def _layout_attrs(sim, ep) -> dict:
     """Per-demo attributes of the scene: its objects (for analysis and wrong-demo pairing; never policy inputs)."""
     from sim_bridge.tasks import tasks_in
 
-    objs = [{"name": o.spec.name, "colour": o.colour, "shape": o.spec.shape, "kind": o.spec.kind,
-             "size": list(o.spec.size), "position": list(o.position), "yaw": o.yaw} for o in sim.layout.objects]
-    return {"layout": json.dumps(objs), "object_names": json.dumps(list(ep.object_names)),
-            "scene_tasks": json.dumps(tasks_in(sim.layout, "seen")), "template": sim.task.template,
-            "family": sim.task.family, "start_noise": float(ep.info.get("start_noise", 0.0)),
-            "dart_noise": float(ep.info.get("dart_noise", 0.0))}
+    objs = [
+        {
+            "name": o.spec.name,
+            "colour": o.colour,
+            "shape": o.spec.shape,
+            "kind": o.spec.kind,
+            "size": list(o.spec.size),
+            "position": list(o.position),
+            "yaw": o.yaw,
+        }
+        for o in sim.layout.objects
+    ]
+    return {
+        "layout": json.dumps(objs),
+        "object_names": json.dumps(list(ep.object_names)),
+        "scene_tasks": json.dumps(tasks_in(sim.layout, "seen")),
+        "template": sim.task.template,
+        "family": sim.task.family,
+        "start_noise": float(ep.info.get("start_noise", 0.0)),
+        "dart_noise": float(ep.info.get("dart_noise", 0.0)),
+    }
 
 
 def generate_task(job: dict, progress=None) -> dict:
@@ -249,10 +300,20 @@ def generate_task(job: dict, progress=None) -> dict:
     have = _count_success(path)
     stats = {"task": task.name, "written": 0, "failed": 0, "skipped_unsupported": []}
     with h5py.File(path, "a") as h:
-        h.attrs.update({"format": FORMAT, "task": task.name, "instruction": task.instruction, "split": task.split,
-                        "family": task.family, "image_size": job["image_size"], "control_hz": job["rate"],
-                        "env_args": json.dumps({"env_name": "vivla-mujoco", "task": task.name,
-                                                "sim": "sim_bridge.sim.FrankaSim"})})
+        h.attrs.update(
+            {
+                "format": FORMAT,
+                "task": task.name,
+                "instruction": task.instruction,
+                "split": task.split,
+                "family": task.family,
+                "image_size": job["image_size"],
+                "control_hz": job["rate"],
+                "env_args": json.dumps(
+                    {"env_name": "vivla-mujoco", "task": task.name, "sim": "sim_bridge.sim.FrankaSim"}
+                ),
+            }
+        )
         failed = json.loads(h.attrs.get("failed_attempts", "{}"))
         for emb in job["embodiments"]:
             if not supported(task, emb):
@@ -271,8 +332,13 @@ def generate_task(job: dict, progress=None) -> dict:
                 sim.reset(task, seed)
                 dart = job["dart_noise"] if _hash_unit(seed, task.name) < job["dart_fraction"] else 0.0
                 try:
-                    ep = run_expert(sim, record_hz=job["rate"], image_size=job["image_size"],
-                                    start_noise=job["start_noise"], dart_noise=dart)
+                    ep = run_expert(
+                        sim,
+                        record_hz=job["rate"],
+                        image_size=job["image_size"],
+                        start_noise=job["start_noise"],
+                        dart_noise=dart,
+                    )
                     ok = ep.success
                 except ExpertFailure as exc:
                     ok, ep = False, None
@@ -331,13 +397,23 @@ def compute_stats(out: Path) -> dict:
         if not x:
             return {}
         a = np.concatenate(x).astype(np.float64)
-        return {"mean": a.mean(0).tolist(), "std": a.std(0).tolist(), "min": a.min(0).tolist(),
-                "max": a.max(0).tolist(), "count": int(a.shape[0])}
+        return {
+            "mean": a.mean(0).tolist(),
+            "std": a.std(0).tolist(),
+            "min": a.min(0).tolist(),
+            "max": a.max(0).tolist(),
+            "count": int(a.shape[0]),
+        }
 
-    return {"actions": summary(acts), "proprio": summary(props),
-            "action_names": [f"panda_joint{i}" for i in range(1, 8)] + ["panda_finger_joint1"],
-            "episode_length": {e: {"episodes": len(v), "mean": float(np.mean(v)), "min": int(min(v)),
-                                   "max": int(max(v))} for e, v in lens.items()}}
+    return {
+        "actions": summary(acts),
+        "proprio": summary(props),
+        "action_names": [f"panda_joint{i}" for i in range(1, 8)] + ["panda_finger_joint1"],
+        "episode_length": {
+            e: {"episodes": len(v), "mean": float(np.mean(v)), "min": int(min(v)), "max": int(max(v))}
+            for e, v in lens.items()
+        },
+    }
 
 
 # ------------------------------------------------------------------------------------------ main
@@ -351,25 +427,45 @@ def main(args) -> int:
     embs = [e.strip() for e in args.embodiments.split(",") if e.strip()]
     bad = [e for e in embs if e not in EMBODIMENTS]
     if bad or args.episodes < 1 or args.image_size < 16 or args.workers < 1:
-        print(f"vivla datagen: bad arguments (embodiments {bad} unknown; need episodes >= 1, image-size >= 16, "
-              f"workers >= 1)", file=sys.stderr)
+        print(
+            f"vivla datagen: bad arguments (embodiments {bad} unknown; need episodes >= 1, image-size >= 16, "
+            f"workers >= 1)",
+            file=sys.stderr,
+        )
         return 2
-    for name, v, lo, hi in (("start-noise", args.start_noise, 0.0, 0.5), ("dart-noise", args.dart_noise, 0.0, 0.1),
-                            ("dart-fraction", args.dart_fraction, 0.0, 1.0)):
+    for name, v, lo, hi in (
+        ("start-noise", args.start_noise, 0.0, 0.5),
+        ("dart-noise", args.dart_noise, 0.0, 0.1),
+        ("dart-fraction", args.dart_fraction, 0.0, 1.0),
+    ):
         if not lo <= v <= hi:
             print(f"vivla datagen: --{name} must lie in [{lo}, {hi}], got {v}", file=sys.stderr)
             return 2
     if args.tasks_per_scene < 1 or not 0 <= args.seed < 9_000:
-        print(f"vivla datagen: need --tasks-per-scene >= 1 (got {args.tasks_per_scene}) and --seed in [0, 9000) "
-              f"(got {args.seed}: training seeds stay below the evaluation range)", file=sys.stderr)
+        print(
+            f"vivla datagen: need --tasks-per-scene >= 1 (got {args.tasks_per_scene}) and --seed in [0, 9000) "
+            f"(got {args.seed}: training seeds stay below the evaluation range)",
+            file=sys.stderr,
+        )
         return 2
     out.mkdir(parents=True, exist_ok=True)
-    assigned = {e: plan_scenes(tasks, e, args.episodes, args.seed, args.tasks_per_scene, args.max_scenes)
-                for e in embs}
-    jobs = [{"task": t, "out": str(out), "episodes": args.episodes, "seed": args.seed, "embodiments": embs,
-             "seeds": {e: assigned[e].get(t, []) for e in embs}, "image_size": args.image_size, "rate": args.rate,
-             "start_noise": args.start_noise, "dart_noise": args.dart_noise, "dart_fraction": args.dart_fraction}
-            for t in tasks]
+    assigned = {e: plan_scenes(tasks, e, args.episodes, args.seed, args.tasks_per_scene, args.max_scenes) for e in embs}
+    jobs = [
+        {
+            "task": t,
+            "out": str(out),
+            "episodes": args.episodes,
+            "seed": args.seed,
+            "embodiments": embs,
+            "seeds": {e: assigned[e].get(t, []) for e in embs},
+            "image_size": args.image_size,
+            "rate": args.rate,
+            "start_noise": args.start_noise,
+            "dart_noise": args.dart_noise,
+            "dart_fraction": args.dart_fraction,
+        }
+        for t in tasks
+    ]
     total = len(jobs) * len(embs) * args.episodes
     try:
         from tqdm import tqdm
@@ -416,12 +512,24 @@ def main(args) -> int:
     bar.close()
     stats = compute_stats(out)
     (out / "stats.json").write_text(json.dumps(stats, indent=1))
-    manifest = {"format": FORMAT, "command": "vivla " + " ".join(sys.argv[1:]) if sys.argv else "vivla datagen",
-                "git_revision": git_revision(), "seed": args.seed, "episodes_per_task_embodiment": args.episodes,
-                "tasks": tasks, "embodiments": embs, "image_size": args.image_size, "rate_hz": args.rate,
-                "tasks_per_scene": args.tasks_per_scene, "start_noise": args.start_noise,
-                "dart_noise": args.dart_noise, "dart_fraction": args.dart_fraction,
-                "results": results, "errors": errors, "wall_s": round(time.time() - t0, 1)}
+    manifest = {
+        "format": FORMAT,
+        "command": "vivla " + " ".join(sys.argv[1:]) if sys.argv else "vivla datagen",
+        "git_revision": git_revision(),
+        "seed": args.seed,
+        "episodes_per_task_embodiment": args.episodes,
+        "tasks": tasks,
+        "embodiments": embs,
+        "image_size": args.image_size,
+        "rate_hz": args.rate,
+        "tasks_per_scene": args.tasks_per_scene,
+        "start_noise": args.start_noise,
+        "dart_noise": args.dart_noise,
+        "dart_fraction": args.dart_fraction,
+        "results": results,
+        "errors": errors,
+        "wall_s": round(time.time() - t0, 1),
+    }
     # a dataset filled by several runs (e.g. more Franka agent episodes than expert episodes of the other
     # embodiments) keeps every run's command in ``runs``, oldest first
     previous = []
@@ -434,7 +542,17 @@ def main(args) -> int:
     manifest["runs"] = previous + [{k: manifest[k] for k in RUN_KEYS}]
     manifest["embodiments"] = list(dict.fromkeys([e for r in manifest["runs"] for e in (r.get("embodiments") or [])]))
     (out / "manifest.json").write_text(json.dumps(manifest, indent=1))
-    print(json.dumps({"out": str(out), "tasks": len(tasks), "written": sum(r["written"] for r in results),
-                      "failed": sum(r["failed"] for r in results), "errors": errors,
-                      "episodes": stats["episode_length"], "wall_s": manifest["wall_s"]}))
+    print(
+        json.dumps(
+            {
+                "out": str(out),
+                "tasks": len(tasks),
+                "written": sum(r["written"] for r in results),
+                "failed": sum(r["failed"] for r in results),
+                "errors": errors,
+                "episodes": stats["episode_length"],
+                "wall_s": manifest["wall_s"],
+            }
+        )
+    )
     return 1 if errors else 0

@@ -75,8 +75,14 @@ class DemoConfig:
 def bring_up(cfg: DemoConfig):
     from vivla_ros.bringup import NodeSpec, Stack
 
-    params = {"task": cfg.task, "seed": int(cfg.seed), "image_width": cfg.image_size, "image_height": cfg.image_size,
-              "camera_rate": float(cfg.fps), "real_time_factor": 1.0}
+    params = {
+        "task": cfg.task,
+        "seed": int(cfg.seed),
+        "image_width": cfg.image_size,
+        "image_height": cfg.image_size,
+        "camera_rate": float(cfg.fps),
+        "real_time_factor": 1.0,
+    }
     return Stack([NodeSpec("sim", params=params)], mode=cfg.mode, timeout_s=cfg.startup_timeout_s)
 
 
@@ -154,9 +160,11 @@ def plan_motion(cfg: DemoConfig, q_start: np.ndarray):
         script.gripper = [(t * scale, w) for t, w in script.gripper]
         v, a = script.peak_rates()
         if np.any(v > 0.8 * np.array(C.DQ_MAX)) or np.any(a > 0.8 * np.array(C.DDQ_MAX)):
-            raise ValueError(f"--duration {cfg.duration} s is too short for the scripted motion "
-                             f"(peak speed {v.max():.2f} rad/s, acceleration {a.max():.2f} rad/s^2 would exceed 80% "
-                             f"of Franka's limits)")
+            raise ValueError(
+                f"--duration {cfg.duration} s is too short for the scripted motion "
+                f"(peak speed {v.max():.2f} rad/s, acceleration {a.max():.2f} rad/s^2 would exceed 80% "
+                f"of Franka's limits)"
+            )
     return script, target
 
 
@@ -206,8 +214,9 @@ def write_outputs(run_dir: Path, frames: list[np.ndarray], fps: float, summary: 
         import imageio.v2 as imageio
 
         path = run_dir / "agentview.mp4"
-        with imageio.get_writer(path, fps=fps, codec="libx264", quality=8, macro_block_size=16,
-                                ffmpeg_log_level="error") as writer:
+        with imageio.get_writer(
+            path, fps=fps, codec="libx264", quality=8, macro_block_size=16, ffmpeg_log_level="error"
+        ) as writer:
             for f in frames:
                 writer.append_data(f)
         summary["video"] = str(path)
@@ -226,8 +235,10 @@ def run_demo(cfg: DemoConfig, progress=print) -> dict:
         if q_start is None:
             raise RuntimeError("no /joint_states from the sim within 20 s")
         script, target = plan_motion(cfg, q_start)
-        progress(f"[vivla demo] task {cfg.task!r} seed {cfg.seed}: touching {target} "
-                 f"({script.duration_s:.1f} s scripted motion), recording agentview at {cfg.fps:g} Hz")
+        progress(
+            f"[vivla demo] task {cfg.task!r} seed {cfg.seed}: touching {target} "
+            f"({script.duration_s:.1f} s scripted motion), recording agentview at {cfg.fps:g} Hz"
+        )
         sim_t0 = rec.sim_time
         sent = stream_motion(stack.node, script, stop, sim_time=lambda: rec.sim_time)
         settle_until = sim_t0 + script.duration_s + 1.0
@@ -268,38 +279,68 @@ def _instruction(task: str) -> str:
 
 # ---------------------------------------------------------------------------------------------- CLI
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--task", default=None,
-                        help="task of the suite (default: the first unseen task; with --scripted: touch_red)")
+    parser.add_argument(
+        "--task", default=None, help="task of the suite (default: the first unseen task; with --scripted: touch_red)"
+    )
     parser.add_argument("--seed", type=int, default=0, help="layout seed of the robot's scene (default 0)")
-    parser.add_argument("--embodiment", default="ur5",
-                        help="embodiment of the rendered expert demo: panda, ur5, allegro_hand (default ur5)")
+    parser.add_argument(
+        "--embodiment",
+        default="ur5",
+        help="embodiment of the rendered expert demo: panda, ur5, allegro_hand (default ur5)",
+    )
     parser.add_argument("--video", default=None, help="use the operator's own demo video (or rosbag2) instead")
     parser.add_argument("--checkpoint", default="", help="policy checkpoint folder (default: the shipped tiny one)")
-    parser.add_argument("--no-instruction", dest="no_instruction", action="store_true",
-                        help="publish no instruction: the policy learns the task from the video alone")
+    parser.add_argument(
+        "--no-instruction",
+        dest="no_instruction",
+        action="store_true",
+        help="publish no instruction: the policy learns the task from the video alone",
+    )
     parser.add_argument("--timeout", type=float, default=40.0, help="sim seconds the policy may drive (default 40)")
     parser.add_argument("--out", default="runs", help="parent folder of the run folder (default runs/)")
-    parser.add_argument("--root", default=".", help="folder that --out must resolve inside (default: the current "
-                        "folder)")
-    parser.add_argument("--image-size", dest="image_size", type=int, default=None,
-                        help="camera size, px (default: the policy's training size; scripted 128)")
+    parser.add_argument(
+        "--root", default=".", help="folder that --out must resolve inside (default: the current folder)"
+    )
+    parser.add_argument(
+        "--image-size",
+        dest="image_size",
+        type=int,
+        default=None,
+        help="camera size, px (default: the policy's training size; scripted 128)",
+    )
     parser.add_argument("--fps", type=float, default=None, help="camera rate and video fps (default 10; scripted 20)")
-    parser.add_argument("--mode", choices=("thread", "process", "container"), default=None,
-                        help="nodes as child processes (default), ingest + policy composed in one child process "
-                             "(container), or all in this process (thread; default with --scripted)")
+    parser.add_argument(
+        "--mode",
+        choices=("thread", "process", "container"),
+        default=None,
+        help="nodes as child processes (default), ingest + policy composed in one child process "
+        "(container), or all in this process (thread; default with --scripted)",
+    )
     parser.add_argument("--no-bag", dest="no_bag", action="store_true", help="do not record a rosbag2")
     parser.add_argument("--device", default="cpu", help="policy device: cpu or cuda (default cpu)")
-    parser.add_argument("--scripted", action="store_true",
-                        help="stage-1 smoke run: the sim arm runs a scripted touch, no policy")
-    parser.add_argument("--duration", type=float, default=None,
-                        help="--scripted only: sim seconds for the motion (default: its length + 1 s)")
+    parser.add_argument(
+        "--scripted", action="store_true", help="stage-1 smoke run: the sim arm runs a scripted touch, no policy"
+    )
+    parser.add_argument(
+        "--duration",
+        type=float,
+        default=None,
+        help="--scripted only: sim seconds for the motion (default: its length + 1 s)",
+    )
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
 
 
 def _main_scripted(args: argparse.Namespace) -> int:
     try:
-        cfg = DemoConfig(task=args.task or DEFAULT_TASK, seed=args.seed, out=args.out, duration=args.duration,
-                         image_size=args.image_size or 128, fps=args.fps or 20.0, mode=args.mode or "thread")
+        cfg = DemoConfig(
+            task=args.task or DEFAULT_TASK,
+            seed=args.seed,
+            out=args.out,
+            duration=args.duration,
+            image_size=args.image_size or 128,
+            fps=args.fps or 20.0,
+            mode=args.mode or "thread",
+        )
     except ValueError as exc:
         print(f"vivla demo: {exc}", file=sys.stderr)
         return 2
@@ -312,9 +353,11 @@ def _main_scripted(args: argparse.Namespace) -> int:
     if quiet:
         print(json.dumps(summary))
     else:
-        print(f"[vivla demo] {summary['task']}: success={summary['success']} "
-              f"sim {summary['duration_s']:.1f} s in {summary['wall_s']:.1f} s wall, {summary['frames']} frames, "
-              f"arm errors: {summary['arm_errors'] or 'none'}")
+        print(
+            f"[vivla demo] {summary['task']}: success={summary['success']} "
+            f"sim {summary['duration_s']:.1f} s in {summary['wall_s']:.1f} s wall, {summary['frames']} frames, "
+            f"arm errors: {summary['arm_errors'] or 'none'}"
+        )
         print(f"[vivla demo] video: {summary.get('video', '(no frames)')}")
         print(f"[vivla demo] run folder: {summary['run_dir']}")
     return 0 if not summary["arm_errors"] else 1
@@ -333,10 +376,21 @@ def main(args: argparse.Namespace) -> int:
     from vivla_ros.oneshot import OneShotConfig, run_oneshot
 
     try:
-        cfg = OneShotConfig(task=args.task, seed=args.seed, demo_embodiment=args.embodiment, video=args.video,
-                            checkpoint=args.checkpoint, instruction=not args.no_instruction, out=args.out,
-                            timeout_s=args.timeout, mode=args.mode or "process", image_size=args.image_size,
-                            camera_rate=args.fps or 10.0, record_bag=not args.no_bag, device=args.device)
+        cfg = OneShotConfig(
+            task=args.task,
+            seed=args.seed,
+            demo_embodiment=args.embodiment,
+            video=args.video,
+            checkpoint=args.checkpoint,
+            instruction=not args.no_instruction,
+            out=args.out,
+            timeout_s=args.timeout,
+            mode=args.mode or "process",
+            image_size=args.image_size,
+            camera_rate=args.fps or 10.0,
+            record_bag=not args.no_bag,
+            device=args.device,
+        )
     except ValueError as exc:
         print(f"vivla demo: {exc}", file=sys.stderr)
         return 2
@@ -345,9 +399,11 @@ def main(args: argparse.Namespace) -> int:
     if quiet:
         print(json.dumps(summary))
     else:
-        print(f"[vivla demo] {summary['task']} ({summary['split']}): success={summary['success']} after "
-              f"{summary['duration_s']:.1f} sim s ({summary['wall_s']:.0f} s wall), {summary['chunks']} chunks, "
-              f"arm errors: {summary['arm_errors'] or 'none'}")
+        print(
+            f"[vivla demo] {summary['task']} ({summary['split']}): success={summary['success']} after "
+            f"{summary['duration_s']:.1f} sim s ({summary['wall_s']:.0f} s wall), {summary['chunks']} chunks, "
+            f"arm errors: {summary['arm_errors'] or 'none'}"
+        )
         print(f"[vivla demo] side by side: {summary.get('video', '(no frames)')}")
         print(f"[vivla demo] joints plot: {summary.get('plot')}")
         print(f"[vivla demo] run folder: {summary['run_dir']}")

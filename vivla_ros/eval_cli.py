@@ -51,35 +51,57 @@ SEED_STRIDE, DEMO_SEED_OFFSET = 10_000, 5_000
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint", default=str(C.DEFAULT_POLICY_CHECKPOINT), help="policy checkpoint directory")
-    p.add_argument("--policy", default="checkpoint",
-                   help="comma-separated: checkpoint (the --checkpoint), expert (upper bound), hold (floor)")
-    p.add_argument("--tasks", default="",
-                   help="comma-separated tasks (default: the named unseen tasks + --tasks-per-template of each "
-                        "template and split, drawn by --seed)")
+    p.add_argument(
+        "--policy",
+        default="checkpoint",
+        help="comma-separated: checkpoint (the --checkpoint), expert (upper bound), hold (floor)",
+    )
+    p.add_argument(
+        "--tasks",
+        default="",
+        help="comma-separated tasks (default: the named unseen tasks + --tasks-per-template of each "
+        "template and split, drawn by --seed)",
+    )
     p.add_argument("--tasks-per-template", type=int, default=2, help="default task sample: tasks per template/split")
     p.add_argument("--episodes", type=int, default=10, help="episodes per cell")
     p.add_argument("--seed", type=int, default=0, help="evaluation seed block (layouts 1e9 + 10000 seed + e)")
     p.add_argument("--demo-embodiment", default="panda,ur5,allegro_hand", help="comma-separated demo embodiments")
-    p.add_argument("--conditions", default=",".join(CONDITIONS),
-                   help="comma-separated subset of " + ",".join(CONDITIONS))
+    p.add_argument(
+        "--conditions", default=",".join(CONDITIONS), help="comma-separated subset of " + ",".join(CONDITIONS)
+    )
     p.add_argument("--camera-jitter", type=float, default=0.0, help="0..1: demo camera pose differs from the agent's")
     p.add_argument("--lighting-jitter", type=float, default=0.0, help="0..1: demo lighting differs from the agent's")
-    p.add_argument("--max-steps", type=int, default=None,
-                   help="policy action steps (0.1 s) per episode (default: the task's max_duration_s)")
-    p.add_argument("--outside-workspace", choices=("reject", "truncate"), default="reject",
-                   help="the controller's handling of a chunk waypoint below the table / outside the box "
-                        "(the controller node's outside_workspace parameter)")
+    p.add_argument(
+        "--max-steps",
+        type=int,
+        default=None,
+        help="policy action steps (0.1 s) per episode (default: the task's max_duration_s)",
+    )
+    p.add_argument(
+        "--outside-workspace",
+        choices=("reject", "truncate"),
+        default="reject",
+        help="the controller's handling of a chunk waypoint below the table / outside the box "
+        "(the controller node's outside_workspace parameter)",
+    )
     p.add_argument("--image-size", type=int, default=64, help="camera image size for the policy")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     p.add_argument("--device", default="cpu")
     p.add_argument("--out", default="runs/eval", help="directory for eval.json and eval.png")
     p.add_argument("--plot", default=None, help="PNG path of the table plot (default <out>/eval.png; 'none' = off)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
-    p.add_argument("--markdown", action="store_true",
-                   help="print the pooled rows as a Markdown table (policy x split x condition x demo embodiment)")
-    p.add_argument("--merge", nargs="+", default=None, metavar="EVAL_JSON",
-                   help="combine eval.json files of shards (e.g. seen / unseen tasks run in parallel) "
-                        "instead of running")
+    p.add_argument(
+        "--markdown",
+        action="store_true",
+        help="print the pooled rows as a Markdown table (policy x split x condition x demo embodiment)",
+    )
+    p.add_argument(
+        "--merge",
+        nargs="+",
+        default=None,
+        metavar="EVAL_JSON",
+        help="combine eval.json files of shards (e.g. seen / unseen tasks run in parallel) instead of running",
+    )
     p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
 
 
@@ -119,8 +141,11 @@ def wrong_demo_task(task, layout, embodiment: str, seed: int) -> str | None:
     from sim_bridge.experts import supported
     from sim_bridge.tasks import get_task, tasks_in
 
-    cands = [n for n in tasks_in(layout) if n != task.name and get_task(n).template == task.template
-             and supported(get_task(n), embodiment)]
+    cands = [
+        n
+        for n in tasks_in(layout)
+        if n != task.name and get_task(n).template == task.template and supported(get_task(n), embodiment)
+    ]
     same = [n for n in cands if get_task(n).split == task.split]
     pool = same or cands
     if not pool:
@@ -128,10 +153,20 @@ def wrong_demo_task(task, layout, embodiment: str, seed: int) -> str | None:
     return pool[int(np.random.default_rng(np.random.SeedSequence([int(seed), 0x3D0])).integers(len(pool)))]
 
 
-def evaluate(policies: dict, tasks: list[str], episodes: int, seed: int, demo_embodiments: list[str],
-             conditions: list[str], camera_jitter: float = 0.0, lighting_jitter: float = 0.0,
-             max_steps: int | None = None, image_size: int = 64, progress: bool = True,
-             outside_workspace: str = "reject") -> dict:
+def evaluate(
+    policies: dict,
+    tasks: list[str],
+    episodes: int,
+    seed: int,
+    demo_embodiments: list[str],
+    conditions: list[str],
+    camera_jitter: float = 0.0,
+    lighting_jitter: float = 0.0,
+    max_steps: int | None = None,
+    image_size: int = 64,
+    progress: bool = True,
+    outside_workspace: str = "reject",
+) -> dict:
     """Run every cell for every policy (name -> policy); returns {"cells", "summary", "targets", "bounds",
     "episodes"}."""
     from sim_bridge.experts import supported
@@ -141,30 +176,45 @@ def evaluate(policies: dict, tasks: list[str], episodes: int, seed: int, demo_em
     from vivla_ros.core.safety import SafetyConfig
 
     def rollout_config(policy) -> RolloutConfig:  # a policy may ask for its image size and depth (token policy)
-        return RolloutConfig(image_size=int(getattr(policy, "image_size", image_size)), max_steps=max_steps,
-                             depth=bool(getattr(policy, "needs_depth", False)),
-                             safety=SafetyConfig(outside_workspace=outside_workspace))
+        return RolloutConfig(
+            image_size=int(getattr(policy, "image_size", image_size)),
+            max_steps=max_steps,
+            depth=bool(getattr(policy, "needs_depth", False)),
+            safety=SafetyConfig(outside_workspace=outside_workspace),
+        )
+
     agent_seeds, demo_seeds = eval_seeds(seed, episodes)
     plan = []
     for t in tasks:
         spec = get_task(t)
         for cond in conditions:
-            for emb in (["none"] if cond == "no_demo" else [e for e in demo_embodiments if supported(spec, e)]):
+            for emb in ["none"] if cond == "no_demo" else [e for e in demo_embodiments if supported(spec, e)]:
                 plan.append((t, cond, emb))
     try:
         from tqdm import tqdm
     except ImportError:  # pragma: no cover
         tqdm = None
-    bar = tqdm(total=len(plan) * episodes * len(policies), desc="eval", unit="ep", dynamic_ncols=True,
-               disable=not progress or tqdm is None, file=sys.stderr) if tqdm else None
+    bar = (
+        tqdm(
+            total=len(plan) * episodes * len(policies),
+            desc="eval",
+            unit="ep",
+            dynamic_ncols=True,
+            disable=not progress or tqdm is None,
+            file=sys.stderr,
+        )
+        if tqdm
+        else None
+    )
     demos: dict[tuple[str, str, int, int], object] = {}
 
     def demo_of(name: str, emb: str, e: int, size: int):
         key = (name, emb, e, size)
         if key not in demos:
             try:
-                demos[key] = make_demo(get_task(name), demo_seeds[e], emb, size, camera_jitter,
-                                       lighting_jitter, max_tries=10)[0]
+                demos[key] = make_demo(
+                    get_task(name), demo_seeds[e], emb, size, camera_jitter, lighting_jitter, max_tries=10
+                )[0]
             except RuntimeError as exc:  # the scripted expert found no demo: the episode is not run
                 demos[key] = None
                 print(f"vivla eval: {exc}; episode skipped", file=sys.stderr)
@@ -193,40 +243,86 @@ def evaluate(policies: dict, tasks: list[str], episodes: int, seed: int, demo_em
                     continue
                 ran += 1
                 instruction = spec.instruction if cond in ("demo", "no_demo") else None
-                res = run_episode(policy, spec, agent_seed, demo, instruction, sim=sim, config=cfg, demo_task=shown,
-                                  demo_key=None if demo is None else
-                                  f"{shown or t}/{emb}/{e}/{camera_jitter}/{lighting_jitter}/{cfg.image_size}")
+                res = run_episode(
+                    policy,
+                    spec,
+                    agent_seed,
+                    demo,
+                    instruction,
+                    sim=sim,
+                    config=cfg,
+                    demo_task=shown,
+                    demo_key=None
+                    if demo is None
+                    else f"{shown or t}/{emb}/{e}/{camera_jitter}/{lighting_jitter}/{cfg.image_size}",
+                )
                 succ += int(res.success)
                 fol += int(res.followed_demo)
                 if res.plan_correct is not None:
                     plan_n += 1
                     plan_ok += int(res.plan_correct)
-                records.append({"policy": pname, "task": t, "condition": cond, "demo_embodiment": emb,
-                                "demo_task": shown or (t if demo is not None else None), "seed": agent_seed,
-                                "success": res.success, "followed_demo": res.followed_demo, "steps": res.steps,
-                                "progress": res.progress, "rejected": res.rejected, "truncated": res.truncated,
-                                "sim_error": res.sim_error, "latency_ms_mean": round(res.latency_ms_mean, 2),
-                                "refusals": dict(res.rejections),
-                                "stage": {k: res.stage.get(k) for k in ("stage", "steps", "waiting_for")},
-                                **({"plan_correct": res.plan_correct, "plan": res.plan_text}
-                                   if res.plan_text is not None else {})})
+                records.append(
+                    {
+                        "policy": pname,
+                        "task": t,
+                        "condition": cond,
+                        "demo_embodiment": emb,
+                        "demo_task": shown or (t if demo is not None else None),
+                        "seed": agent_seed,
+                        "success": res.success,
+                        "followed_demo": res.followed_demo,
+                        "steps": res.steps,
+                        "progress": res.progress,
+                        "rejected": res.rejected,
+                        "truncated": res.truncated,
+                        "sim_error": res.sim_error,
+                        "latency_ms_mean": round(res.latency_ms_mean, 2),
+                        "refusals": dict(res.rejections),
+                        "stage": {k: res.stage.get(k) for k in ("stage", "steps", "waiting_for")},
+                        **(
+                            {"plan_correct": res.plan_correct, "plan": res.plan_text}
+                            if res.plan_text is not None
+                            else {}
+                        ),
+                    }
+                )
                 if bar is not None:
                     bar.update(1)
                     bar.set_postfix_str(f"{pname} {t[:18]} {cond} {emb}: {succ}/{e + 1}")
             lo, hi = wilson_interval(succ, ran)
             flo, fhi = wilson_interval(fol, ran)
-            cells.append({"policy": pname, "task": t, "split": spec.split, "family": spec.family,
-                          "template": spec.template, "condition": cond, "demo_embodiment": emb, "episodes": ran,
-                          "successes": succ, "success_rate": succ / ran if ran else 0.0,
-                          "ci95": [round(lo, 4), round(hi, 4)], "followed": fol,
-                          "followed_demo": fol / ran if ran else 0.0, "followed_ci95": [round(flo, 4), round(fhi, 4)],
-                          "skipped_no_demo": skipped, "plan_correct": plan_ok, "plan_decoded": plan_n,
-                          "rejected_chunks": sum(r["rejected"] for r in records[-ran:]) if ran else 0})
+            cells.append(
+                {
+                    "policy": pname,
+                    "task": t,
+                    "split": spec.split,
+                    "family": spec.family,
+                    "template": spec.template,
+                    "condition": cond,
+                    "demo_embodiment": emb,
+                    "episodes": ran,
+                    "successes": succ,
+                    "success_rate": succ / ran if ran else 0.0,
+                    "ci95": [round(lo, 4), round(hi, 4)],
+                    "followed": fol,
+                    "followed_demo": fol / ran if ran else 0.0,
+                    "followed_ci95": [round(flo, 4), round(fhi, 4)],
+                    "skipped_no_demo": skipped,
+                    "plan_correct": plan_ok,
+                    "plan_decoded": plan_n,
+                    "rejected_chunks": sum(r["rejected"] for r in records[-ran:]) if ran else 0,
+                }
+            )
     if bar is not None:
         bar.close()
     summary = summarize(cells)
-    return {"cells": cells, "summary": summary, "targets": check_targets(summary), "bounds": check_bounds(summary),
-            "episodes": records}
+    return {
+        "cells": cells,
+        "summary": summary,
+        "targets": check_targets(summary),
+        "bounds": check_bounds(summary),
+        "episodes": records,
+    }
 
 
 def summarize(cells: list[dict]) -> list[dict]:
@@ -247,35 +343,69 @@ def summarize(cells: list[dict]) -> list[dict]:
         flo, fhi = wilson_interval(f, n)
         pn, pk = sum(c.get("plan_decoded", 0) for c in sel), sum(c.get("plan_correct", 0) for c in sel)
         rej = sum(c.get("rejected_chunks", 0) for c in sel)
-        summary.append({"policy": pol, "split": split, "family": fam, "condition": cond, "demo_embodiment": emb,
-                        "tasks": len(sel), "episodes": n, "successes": s, "success_rate": s / n if n else 0.0,
-                        "ci95": [round(lo, 4), round(hi, 4)], "followed": f, "followed_demo": f / n if n else 0.0,
-                        "followed_ci95": [round(flo, 4), round(fhi, 4)],
-                        "plan_accuracy": pk / pn if pn else None, "plan_decoded": pn,
-                        "rejected_per_episode": rej / n if n else 0.0})
+        summary.append(
+            {
+                "policy": pol,
+                "split": split,
+                "family": fam,
+                "condition": cond,
+                "demo_embodiment": emb,
+                "tasks": len(sel),
+                "episodes": n,
+                "successes": s,
+                "success_rate": s / n if n else 0.0,
+                "ci95": [round(lo, 4), round(hi, 4)],
+                "followed": f,
+                "followed_demo": f / n if n else 0.0,
+                "followed_ci95": [round(flo, 4), round(fhi, 4)],
+                "plan_accuracy": pk / pn if pn else None,
+                "plan_decoded": pn,
+                "rejected_per_episode": rej / n if n else 0.0,
+            }
+        )
     order = {k: i for i, k in enumerate(POLICIES)}
-    summary.sort(key=lambda r: (order.get(r["policy"], 9), r["split"] != "seen", r["family"] != "all", r["family"],
-                                CONDITIONS.index(r["condition"]) if r["condition"] in CONDITIONS else 9,
-                                r["demo_embodiment"]))
+    summary.sort(
+        key=lambda r: (
+            order.get(r["policy"], 9),
+            r["split"] != "seen",
+            r["family"] != "all",
+            r["family"],
+            CONDITIONS.index(r["condition"]) if r["condition"] in CONDITIONS else 9,
+            r["demo_embodiment"],
+        )
+    )
     return summary
 
 
 #: the one-shot targets of policy v2 (issue "Policy v2"; ViVLA Table II reads 0.65 unseen with a demo), on the
 #: primary cell (demo, no instruction), pooled over families
-TARGETS = {"seen_one_shot_min": 0.8, "unseen_one_shot_min": 0.6, "unseen_gain_over_no_demo_min": 0.3,
-           "unseen_wrong_demo_followed_min": 0.6, "cross_embodiment_max_gap": 0.1, "unseen_plan_accuracy_min": 0.8}
+TARGETS = {
+    "seen_one_shot_min": 0.8,
+    "unseen_one_shot_min": 0.6,
+    "unseen_gain_over_no_demo_min": 0.3,
+    "unseen_wrong_demo_followed_min": 0.6,
+    "cross_embodiment_max_gap": 0.1,
+    "unseen_plan_accuracy_min": 0.8,
+}
 
 
 def _rate(summary, policy, split, cond, emb, family="all", key="success_rate"):
-    row = next((s for s in summary if (s.get("policy", "checkpoint"), s["split"], s.get("family", "all"),
-                                       s["condition"], s["demo_embodiment"]) == (policy, split, family, cond, emb)),
-                None)
+    row = next(
+        (
+            s
+            for s in summary
+            if (s.get("policy", "checkpoint"), s["split"], s.get("family", "all"), s["condition"], s["demo_embodiment"])
+            == (policy, split, family, cond, emb)
+        ),
+        None,
+    )
     return None if row is None or not row["episodes"] else row.get(key)
 
 
 def check_targets(summary: list[dict], policy: str = "checkpoint") -> dict:
     """The targets measured on ``policy``'s pooled rows: each with its value, threshold and whether it is met
     (None when the cells it needs were not run)."""
+
     def row(value, bound, kind="min"):
         met = None if value is None else (value >= bound if kind == "min" else value <= bound)
         return {"value": value, kind: bound, "met": met}
@@ -286,10 +416,12 @@ def check_targets(summary: list[dict], policy: str = "checkpoint") -> dict:
     out = {"seen_one_shot": row(seen, TARGETS["seen_one_shot_min"])}
     for emb in ("panda", "ur5", "allegro_hand"):
         out[f"unseen_one_shot_{emb}"] = row(r("unseen", "no_instruction", emb), TARGETS["unseen_one_shot_min"])
-    out["unseen_gain_over_no_demo"] = row(None if unseen is None or base is None else unseen - base,
-                                          TARGETS["unseen_gain_over_no_demo_min"])
-    out["unseen_wrong_demo_followed"] = row(r("unseen", "wrong_demo", "panda", key="followed_demo"),
-                                            TARGETS["unseen_wrong_demo_followed_min"])
+    out["unseen_gain_over_no_demo"] = row(
+        None if unseen is None or base is None else unseen - base, TARGETS["unseen_gain_over_no_demo_min"]
+    )
+    out["unseen_wrong_demo_followed"] = row(
+        r("unseen", "wrong_demo", "panda", key="followed_demo"), TARGETS["unseen_wrong_demo_followed_min"]
+    )
     for emb in ("ur5", "allegro_hand"):
         pairs = [(r(sp, "no_instruction", emb), r(sp, "no_instruction", "panda")) for sp in ("seen", "unseen")]
         pairs = [(a, b) for a, b in pairs if a is not None and b is not None]
@@ -297,8 +429,15 @@ def check_targets(summary: list[dict], policy: str = "checkpoint") -> dict:
         out[f"cross_embodiment_{emb}"] = row(g, TARGETS["cross_embodiment_max_gap"], "max")
         if pairs and all(a == 0 and b == 0 for a, b in pairs):  # 0 vs 0 says nothing about transfer
             out[f"cross_embodiment_{emb}"].update(met=None, note="vacuous: no success with either demo")
-    plans = [s for s in summary if s.get("policy", "checkpoint") == policy and s["split"] == "unseen"
-             and s.get("family", "all") == "all" and s["condition"] == "no_instruction" and s.get("plan_decoded")]
+    plans = [
+        s
+        for s in summary
+        if s.get("policy", "checkpoint") == policy
+        and s["split"] == "unseen"
+        and s.get("family", "all") == "all"
+        and s["condition"] == "no_instruction"
+        and s.get("plan_decoded")
+    ]
     pn = sum(s["plan_decoded"] for s in plans)
     acc = sum(s["plan_accuracy"] * s["plan_decoded"] for s in plans) / pn if pn else None
     out["unseen_plan_accuracy"] = row(acc, TARGETS["unseen_plan_accuracy_min"])
@@ -328,18 +467,33 @@ def merge(paths: list[str]) -> dict:
     parts = [json.loads(Path(p).read_text()) for p in paths]
     cells = [c for r in parts for c in r["cells"]]
     summary = summarize(cells)
-    return {"cells": cells, "summary": summary, "targets": check_targets(summary), "bounds": check_bounds(summary),
-            "episodes": [e for r in parts for e in r.get("episodes", [])],
-            "config": {"merged": list(paths), "shards": [r.get("config") for r in parts]}}
+    return {
+        "cells": cells,
+        "summary": summary,
+        "targets": check_targets(summary),
+        "bounds": check_bounds(summary),
+        "episodes": [e for r in parts for e in r.get("episodes", [])],
+        "config": {"merged": list(paths), "shards": [r.get("config") for r in parts]},
+    }
 
 
 def format_table(result: dict) -> str:
     rows = [("policy", "task", "split", "condition", "demo", "succ", "rate", "95% CI", "followed demo")]
     pooled = [dict(s, task=f"ALL {s['family']} ({s['tasks']} cells)") for s in result["summary"]]
     for c in result["cells"] + pooled:
-        rows.append((c.get("policy", "checkpoint"), c["task"], c["split"], c["condition"], c["demo_embodiment"],
-                     f"{c['successes']}/{c['episodes']}", f"{c['success_rate']:.2f}",
-                     f"[{c['ci95'][0]:.2f}, {c['ci95'][1]:.2f}]", f"{c.get('followed_demo', c['success_rate']):.2f}"))
+        rows.append(
+            (
+                c.get("policy", "checkpoint"),
+                c["task"],
+                c["split"],
+                c["condition"],
+                c["demo_embodiment"],
+                f"{c['successes']}/{c['episodes']}",
+                f"{c['success_rate']:.2f}",
+                f"[{c['ci95'][0]:.2f}, {c['ci95'][1]:.2f}]",
+                f"{c.get('followed_demo', c['success_rate']):.2f}",
+            )
+        )
     w = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     lines = ["  ".join(v.ljust(w[i]) for i, v in enumerate(r)) for r in rows]
     lines.insert(1, "  ".join("-" * x for x in w))
@@ -347,25 +501,36 @@ def format_table(result: dict) -> str:
         for name, t in block.items():
             bound = f" (want >= {t['min']})" if "min" in t else f" (want <= {t['max']})" if "max" in t else ""
             val = "n/a" if t["value"] is None else f"{t['value']:.2f}"
-            verdict = t.get("note") or ("" if "met" not in t else "-" if t["met"] is None else
-                                        "MET" if t["met"] else "not met")
+            verdict = t.get("note") or (
+                "" if "met" not in t else "-" if t["met"] is None else "MET" if t["met"] else "not met"
+            )
             lines.append(f"{title} {name}: {val}{bound} {verdict}".rstrip())
     return "\n".join(lines)
 
 
 def format_markdown(result: dict) -> str:
     """The pooled rows (every family) as a Markdown table: success and followed_demo with 95% Wilson intervals."""
-    embs = [e for e in ("panda", "ur5", "allegro_hand", "none")
-            if any(s["demo_embodiment"] == e for s in result["summary"])]
-    lines = ["| policy | split | condition | " + " | ".join("no demo" if e == "none" else f"{e} demo" for e in embs)
-             + " |", "|---" * (3 + len(embs)) + "|"]
+    embs = [
+        e for e in ("panda", "ur5", "allegro_hand", "none") if any(s["demo_embodiment"] == e for s in result["summary"])
+    ]
+    lines = [
+        "| policy | split | condition | " + " | ".join("no demo" if e == "none" else f"{e} demo" for e in embs) + " |",
+        "|---" * (3 + len(embs)) + "|",
+    ]
     rows = [s for s in result["summary"] if s.get("family", "all") == "all"]
     keys = list(dict.fromkeys((s.get("policy", "checkpoint"), s["split"], s["condition"]) for s in rows))
     for pol, split, cond in keys:
         cells = []
         for e in embs:
-            r = next((s for s in rows if (s.get("policy", "checkpoint"), s["split"], s["condition"],
-                                          s["demo_embodiment"]) == (pol, split, cond, e)), None)
+            r = next(
+                (
+                    s
+                    for s in rows
+                    if (s.get("policy", "checkpoint"), s["split"], s["condition"], s["demo_embodiment"])
+                    == (pol, split, cond, e)
+                ),
+                None,
+            )
             if r is None:
                 cells.append("")
                 continue
@@ -389,11 +554,18 @@ def plot(result: dict, path: Path, title: str = "") -> None:
     rows = [s for s in result["summary"] if s.get("family", "all") == "all"]
     pols = list(dict.fromkeys(s.get("policy", "checkpoint") for s in rows))
     groups = list(dict.fromkeys((s["split"], s["condition"], s["demo_embodiment"]) for s in rows))
-    fams = [s for s in result["summary"] if s.get("family", "all") != "all" and s["condition"] == "no_instruction"
-            and s["demo_embodiment"] == "panda"]
+    fams = [
+        s
+        for s in result["summary"]
+        if s.get("family", "all") != "all" and s["condition"] == "no_instruction" and s["demo_embodiment"] == "panda"
+    ]
     fgroups = list(dict.fromkeys((s["split"], s["family"]) for s in fams))
-    fig, axes = plt.subplots(1, 2, figsize=(min(24, max(9, 0.45 * len(groups) * max(1, len(pols)) + 5)), 4.6),
-                             gridspec_kw={"width_ratios": [3, 1.4]})
+    fig, axes = plt.subplots(
+        1,
+        2,
+        figsize=(min(24, max(9, 0.45 * len(groups) * max(1, len(pols)) + 5)), 4.6),
+        gridspec_kw={"width_ratios": [3, 1.4]},
+    )
     cmap = plt.get_cmap("tab10")
     width = 0.8 / max(1, len(pols))
 
@@ -407,8 +579,16 @@ def plot(result: dict, path: Path, title: str = "") -> None:
                 wrong = r["condition"] == "wrong_demo"
                 v, ci = (r["followed_demo"], r["followed_ci95"]) if wrong else (r["success_rate"], r["ci95"])
                 x = i + (j - (len(pols) - 1) / 2) * width
-                ax.bar(x, v, width, yerr=[[v - ci[0]], [ci[1] - v]], capsize=2, color=cmap(j % 10),
-                       hatch="//" if wrong else None, label=None if labelled else pol)
+                ax.bar(
+                    x,
+                    v,
+                    width,
+                    yerr=[[v - ci[0]], [ci[1] - v]],
+                    capsize=2,
+                    color=cmap(j % 10),
+                    hatch="//" if wrong else None,
+                    label=None if labelled else pol,
+                )
                 labelled = True
         ax.set_xticks(range(len(keys)))
         ax.set_ylim(0, 1.05)
@@ -444,8 +624,13 @@ def main(args) -> int:
         (out / "eval.json").write_text(json.dumps(res, indent=1))
         if (args.plot or "").lower() != "none":
             plot(res, Path(args.plot) if args.plot else out / "eval.png", title="vivla eval (merged shards)")
-        print(json.dumps({k: res[k] for k in ("cells", "summary", "targets", "bounds", "config")}, indent=1)
-              if args.json else format_markdown(res) if args.markdown else format_table(res))
+        print(
+            json.dumps({k: res[k] for k in ("cells", "summary", "targets", "bounds", "config")}, indent=1)
+            if args.json
+            else format_markdown(res)
+            if args.markdown
+            else format_table(res)
+        )
         return 0
 
     tasks = [t.strip() for t in args.tasks.split(",") if t.strip()] or default_tasks(args.seed, args.tasks_per_template)
@@ -497,24 +682,46 @@ def main(args) -> int:
         else:
             policies[name] = ExpertPolicy() if name == "expert" else HoldPolicy()
     t0 = time.time()
-    res = evaluate(policies, tasks, args.episodes, args.seed, embs, conds, args.camera_jitter, args.lighting_jitter,
-                   args.max_steps, args.image_size, progress=not args.no_progress,
-                   outside_workspace=args.outside_workspace)
-    res["config"] = {"checkpoint": str(args.checkpoint), "policies": pols, "tasks": tasks, "episodes": args.episodes,
-                     "seed": args.seed,
-                     "seeds": {k: [v[0], v[-1]]
-                               for k, v in zip(("agent", "demo"), eval_seeds(args.seed, args.episodes))},
-                     "demo_embodiments": embs, "conditions": conds, "camera_jitter": args.camera_jitter,
-                     "lighting_jitter": args.lighting_jitter, "max_steps": args.max_steps,
-                     "outside_workspace": args.outside_workspace,
-                     "command": "vivla " + " ".join(sys.argv[1:]), "wall_s": round(time.time() - t0, 1),
-                     "checkpoint_meta": meta}
+    res = evaluate(
+        policies,
+        tasks,
+        args.episodes,
+        args.seed,
+        embs,
+        conds,
+        args.camera_jitter,
+        args.lighting_jitter,
+        args.max_steps,
+        args.image_size,
+        progress=not args.no_progress,
+        outside_workspace=args.outside_workspace,
+    )
+    res["config"] = {
+        "checkpoint": str(args.checkpoint),
+        "policies": pols,
+        "tasks": tasks,
+        "episodes": args.episodes,
+        "seed": args.seed,
+        "seeds": {k: [v[0], v[-1]] for k, v in zip(("agent", "demo"), eval_seeds(args.seed, args.episodes))},
+        "demo_embodiments": embs,
+        "conditions": conds,
+        "camera_jitter": args.camera_jitter,
+        "lighting_jitter": args.lighting_jitter,
+        "max_steps": args.max_steps,
+        "outside_workspace": args.outside_workspace,
+        "command": "vivla " + " ".join(sys.argv[1:]),
+        "wall_s": round(time.time() - t0, 1),
+        "checkpoint_meta": meta,
+    }
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "eval.json").write_text(json.dumps(res, indent=1))
     if (args.plot or "").lower() != "none":
-        plot(res, Path(args.plot) if args.plot else out / "eval.png",
-             title=f"vivla eval ({args.episodes} ep/cell, cam {args.camera_jitter}, light {args.lighting_jitter})")
+        plot(
+            res,
+            Path(args.plot) if args.plot else out / "eval.png",
+            title=f"vivla eval ({args.episodes} ep/cell, cam {args.camera_jitter}, light {args.lighting_jitter})",
+        )
     if args.json:
         print(json.dumps({k: res[k] for k in ("cells", "summary", "targets", "bounds", "config")}, indent=1))
     else:

@@ -118,8 +118,11 @@ def policy_demo_settings(checkpoint: Path) -> dict:
         return {"image_size": 128, "preprocess": "identity", "fps": 10.0, "tokens": True}
     model = cfg.get("config", cfg) if isinstance(cfg, dict) else {}
     size = int(model.get("vision", {}).get("img_size", 64)) if isinstance(model.get("vision"), dict) else 64
-    return {"image_size": size, "preprocess": str(meta.get("demo_preprocess", "identity")),
-            "fps": float(meta.get("action_rate_hz", 10.0))}
+    return {
+        "image_size": size,
+        "preprocess": str(meta.get("demo_preprocess", "identity")),
+        "fps": float(meta.get("action_rate_hz", 10.0)),
+    }
 
 
 # ------------------------------------------------------------------------------------------ 1. the demo video
@@ -134,31 +137,58 @@ def expert_video(cfg: OneShotConfig, image_size: int) -> tuple[list[tuple[np.nda
         return frames, f"operator video {cfg.video}"
     from vivla_ros.learning.rollout import make_demo
 
-    video, _ep = make_demo(cfg.task_name, cfg.seed + cfg.demo_seed_offset, embodiment=cfg.demo_embodiment,
-                           image_size=image_size)
+    video, _ep = make_demo(
+        cfg.task_name, cfg.seed + cfg.demo_seed_offset, embodiment=cfg.demo_embodiment, image_size=image_size
+    )
     period_ns = int(1e9 / 10.0)  # experts record at the policy's 10 Hz
-    return [(f, i * period_ns) for i, f in enumerate(video)], \
-        f"{cfg.demo_embodiment} expert, layout seed {cfg.seed + cfg.demo_seed_offset}"
+    return [
+        (f, i * period_ns) for i, f in enumerate(video)
+    ], f"{cfg.demo_embodiment} expert, layout seed {cfg.seed + cfg.demo_seed_offset}"
 
 
 # ------------------------------------------------------------------------------------------ 2. bring-up
 def bring_up(cfg: OneShotConfig, demo: dict, log_dir: Path):
     from vivla_ros.bringup import NodeSpec, Stack
 
-    sim = {"task": cfg.task_name, "seed": int(cfg.seed), "lockstep": True, "image_width": cfg.image_size,
-           "image_height": cfg.image_size, "camera_rate": float(cfg.camera_rate)}
+    sim = {
+        "task": cfg.task_name,
+        "seed": int(cfg.seed),
+        "lockstep": True,
+        "image_width": cfg.image_size,
+        "image_height": cfg.image_size,
+        "camera_rate": float(cfg.camera_rate),
+    }
     controller = {"use_sim_time": True}
-    ingest = {"fps": float(demo["fps"]), "height": int(demo["image_size"]), "width": int(demo["image_size"]),
-              "preprocess": demo["preprocess"]}
-    policy = {"use_sim_time": True, "checkpoint": str(cfg.checkpoint_dir), "device": cfg.device,
-              "require_demo": True, "demo_fps": float(demo["fps"]), "action_rate_hz": float(demo["fps"])}
-    specs = [NodeSpec("sim", params=sim), NodeSpec("controller", params=controller),
-             NodeSpec("ingest", params=ingest), NodeSpec("policy", params=policy)]
+    ingest = {
+        "fps": float(demo["fps"]),
+        "height": int(demo["image_size"]),
+        "width": int(demo["image_size"]),
+        "preprocess": demo["preprocess"],
+    }
+    policy = {
+        "use_sim_time": True,
+        "checkpoint": str(cfg.checkpoint_dir),
+        "device": cfg.device,
+        "require_demo": True,
+        "demo_fps": float(demo["fps"]),
+        "action_rate_hz": float(demo["fps"]),
+    }
+    specs = [
+        NodeSpec("sim", params=sim),
+        NodeSpec("controller", params=controller),
+        NodeSpec("ingest", params=ingest),
+        NodeSpec("policy", params=policy),
+    ]
     # the helper node (run monitor, recorder discovery, demo publisher) spins on one thread: the high-rate topics
     # are taken by the recorder's own thread, nothing here needs more
-    return Stack(specs, mode="thread" if cfg.mode == "thread" else "process", timeout_s=cfg.startup_timeout_s,
-                 log_dir=log_dir, num_threads=1 if cfg.mode != "thread" else 8,
-                 compose=("ingest", "policy") if cfg.mode == "container" else ())
+    return Stack(
+        specs,
+        mode="thread" if cfg.mode == "thread" else "process",
+        timeout_s=cfg.startup_timeout_s,
+        log_dir=log_dir,
+        num_threads=1 if cfg.mode != "thread" else 8,
+        compose=("ingest", "policy") if cfg.mode == "container" else (),
+    )
 
 
 # ------------------------------------------------------------------------------------------ 3. monitoring
@@ -224,8 +254,7 @@ class RunMonitor:
         node.create_subscription(String, C.TOPIC_POLICY_STATUS, self._on_policy_status, STATUS_QOS)
         from vivla_ros.nodes.controller_node import STATUS_QOS as CONTROLLER_STATUS_QOS
 
-        node.create_subscription(String, C.TOPIC_CONTROLLER_STATUS, self._on_controller_status,
-                                 CONTROLLER_STATUS_QOS)
+        node.create_subscription(String, C.TOPIC_CONTROLLER_STATUS, self._on_controller_status, CONTROLLER_STATUS_QOS)
         from vivla_ros.nodes.policy_node import LATCHED
 
         node.create_subscription(String, C.TOPIC_PLAN, self._on_plan, LATCHED)
@@ -258,9 +287,16 @@ class RunMonitor:
 
     def _on_objects(self, msg) -> None:
         labels = {m.id: m.text for m in msg.markers if m.ns == "labels"}
-        objs = [((m.pose.position.x, m.pose.position.y, m.pose.position.z), (m.color.r, m.color.g, m.color.b),
-                 labels.get(m.id, str(m.id)).split(" ")[0], m.ns == "objects")
-                for m in msg.markers if m.ns in ("objects", "targets")]
+        objs = [
+            (
+                (m.pose.position.x, m.pose.position.y, m.pose.position.z),
+                (m.color.r, m.color.g, m.color.b),
+                labels.get(m.id, str(m.id)).split(" ")[0],
+                m.ns == "objects",
+            )
+            for m in msg.markers
+            if m.ns in ("objects", "targets")
+        ]
         with self._lock:
             self.objects.append((self.sim_time, objs))
 
@@ -366,12 +402,22 @@ class RunMonitor:
 
     def snapshot(self) -> dict:
         with self._lock:
-            return {"frames": list(self.frames), "frame_times": list(self.frame_times),
-                    "measured": list(self.measured), "commanded": list(self.commanded),
-                    "chunks": list(self.chunks), "errors": list(self.errors), "objects": list(self.objects),
-                    "ee_chunks": list(self.ee_chunks), "stages": list(self.stages),
-                    "refusal_times": list(self.refusal_times), "camera_k": self.camera_k,
-                    "camera_pose": self.camera_pose, "flow_json": self.flow_json, "plan": self.plan}
+            return {
+                "frames": list(self.frames),
+                "frame_times": list(self.frame_times),
+                "measured": list(self.measured),
+                "commanded": list(self.commanded),
+                "chunks": list(self.chunks),
+                "errors": list(self.errors),
+                "objects": list(self.objects),
+                "ee_chunks": list(self.ee_chunks),
+                "stages": list(self.stages),
+                "refusal_times": list(self.refusal_times),
+                "camera_k": self.camera_k,
+                "camera_pose": self.camera_pose,
+                "flow_json": self.flow_json,
+                "plan": self.plan,
+            }
 
 
 # ------------------------------------------------------------------------------------------ 6. outputs
@@ -407,15 +453,17 @@ def plot_joints(path: Path, measured, commanded, chunks, t0: float, title: str, 
     axes[-1].set_xlabel("sim time since the demo was processed [s]")
     top = fig.add_subplot(grid[1:6, 1])
     draw_top_view(top, measured, objects or [], chunks, t0, workspace, colorbar_fig=fig)
-    top.set_title("end-effector path from above (+: chunk arrivals; objects as the policy first perceived them)",
-                  fontsize=9)
+    top.set_title(
+        "end-effector path from above (+: chunk arrivals; objects as the policy first perceived them)", fontsize=9
+    )
     fig.tight_layout()
     fig.savefig(path, dpi=80)
     plt.close(fig)
 
 
-def write_run_folder(run_dir: Path, demo_frames: list[np.ndarray], snap: dict, summary: dict, fps: float,
-                     demo_fps: float, t0: float) -> None:
+def write_run_folder(
+    run_dir: Path, demo_frames: list[np.ndarray], snap: dict, summary: dict, fps: float, demo_fps: float, t0: float
+) -> None:
     """``side_by_side.mp4`` (demo with its semantic flow | robot with what the policy saw and did), ``joints.png``,
     ``top_view.png`` and ``summary.json`` (see ``vivla_ros.run_video``); after the run, off the hot path."""
     from vivla_ros import run_video
@@ -436,24 +484,52 @@ def write_run_folder(run_dir: Path, demo_frames: list[np.ndarray], snap: dict, s
 
         k, w, h = snap["camera_k"]
         camera = PinholeCamera.from_k(k, w, h, snap["camera_pose"])
-    overlay = run_video.RobotOverlay(camera=camera, objects=snap.get("objects", []),
-                                     ee_chunks=snap.get("ee_chunks", []), stages=snap.get("stages", []),
-                                     refusals=snap.get("refusal_times", []), plan=snap.get("plan", ""))
+    overlay = run_video.RobotOverlay(
+        camera=camera,
+        objects=snap.get("objects", []),
+        ee_chunks=snap.get("ee_chunks", []),
+        stages=snap.get("stages", []),
+        refusals=snap.get("refusal_times", []),
+        plan=snap.get("plan", ""),
+    )
     masks = run_video.demo_masks(demo_frames) if snap["frames"] else []
-    frames = run_video.side_by_side(demo_frames, snap["frames"], snap.get("frame_times", []), fps, demo_fps, t0,
-                                    flow=flow, masks=masks, overlay=overlay)
+    frames = run_video.side_by_side(
+        demo_frames,
+        snap["frames"],
+        snap.get("frame_times", []),
+        fps,
+        demo_fps,
+        t0,
+        flow=flow,
+        masks=masks,
+        overlay=overlay,
+    )
     if frames:
         run_video.write_mp4(run_dir / "side_by_side.mp4", frames, fps)
         summary["video"] = str(run_dir / "side_by_side.mp4")
         summary["video_size"] = [int(frames[0].shape[1]), int(frames[0].shape[0])]
     sc = SafetyConfig()
     workspace = ((sc.workspace_min[0], sc.workspace_min[1]), (sc.workspace_max[0], sc.workspace_max[1]))
-    plot_joints(run_dir / "joints.png", snap["measured"], snap["commanded"], snap["chunks"], t0,
-                f"{summary['task']}: success={summary['success']}", objects=snap.get("objects", []),
-                workspace=workspace)
+    plot_joints(
+        run_dir / "joints.png",
+        snap["measured"],
+        snap["commanded"],
+        snap["chunks"],
+        t0,
+        f"{summary['task']}: success={summary['success']}",
+        objects=snap.get("objects", []),
+        workspace=workspace,
+    )
     summary["plot"] = str(run_dir / "joints.png")
-    run_video.plot_top_view(run_dir / "top_view.png", snap["measured"], snap.get("objects", []), snap["chunks"], t0,
-                            f"{summary['task']}: success={summary['success']}", workspace=workspace)
+    run_video.plot_top_view(
+        run_dir / "top_view.png",
+        snap["measured"],
+        snap.get("objects", []),
+        snap["chunks"],
+        t0,
+        f"{summary['task']}: success={summary['success']}",
+        workspace=workspace,
+    )
     summary["top_view"] = str(run_dir / "top_view.png")
     summary.setdefault("timing", {})["outputs_wall_s"] = round(time.monotonic() - t_write, 3)
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
@@ -513,8 +589,10 @@ def run_oneshot(cfg: OneShotConfig, progress=print) -> dict:
             raise RuntimeError(f"the ingest node did not publish the demo: {result}")
         t0 = mon.sim_time
         wall_accepted = time.monotonic()
-        progress(f"[vivla demo] demo accepted ({result.get('n_output_frames', '?')} frames); the policy drives "
-                 f"for at most {cfg.timeout_s:g} sim s")
+        progress(
+            f"[vivla demo] demo accepted ({result.get('n_output_frames', '?')} frames); the policy drives "
+            f"for at most {cfg.timeout_s:g} sim s"
+        )
         wall_deadline = time.monotonic() + 20.0 * cfg.timeout_s + 60.0
         last_print = t0
         while time.monotonic() < wall_deadline:
@@ -529,26 +607,41 @@ def run_oneshot(cfg: OneShotConfig, progress=print) -> dict:
         bag = recorder.stop() if recorder is not None else None
         sim_s = mon.sim_time - t0
         summary = {
-            "task": task.name, "split": task.split, "instruction": task.instruction if cfg.instruction else None,
-            "seed": cfg.seed, "demo": what, "demo_frames_sent": sent["frames"],
+            "task": task.name,
+            "split": task.split,
+            "instruction": task.instruction if cfg.instruction else None,
+            "seed": cfg.seed,
+            "demo": what,
+            "demo_frames_sent": sent["frames"],
             "success": bool(mon.success),
             "duration_s": round((mon.success_time if mon.success else mon.sim_time) - t0, 3),
-            "sim_s": round(sim_s, 3), "wall_s": round(time.monotonic() - wall0, 3),
-            "chunks": len(snap["chunks"]), "arm_errors": snap["errors"], "run_dir": str(run_dir),
-            "checkpoint": str(cfg.checkpoint_dir), "bag": bag, "config": asdict(cfg),
+            "sim_s": round(sim_s, 3),
+            "wall_s": round(time.monotonic() - wall0, 3),
+            "chunks": len(snap["chunks"]),
+            "arm_errors": snap["errors"],
+            "run_dir": str(run_dir),
+            "checkpoint": str(cfg.checkpoint_dir),
+            "bag": bag,
+            "config": asdict(cfg),
             "policy_status_tail": mon.policy_status[-3:],
-            "plan": mon.plan, "refused_chunks": mon.refused, "refusals": dict(mon.refusals),
-            "truncated_chunks": mon.truncated, "clamped_chunks": mon.clamped,
+            "plan": mon.plan,
+            "refused_chunks": mon.refused,
+            "refusals": dict(mon.refusals),
+            "truncated_chunks": mon.truncated,
+            "clamped_chunks": mon.clamped,
             "time_to_first_chunk_s": first_chunk_delay(snap["chunks"], t0),
             "stage": stage_reached(mon.stage),
             "timed_out": not mon.success and not mon.errors and sim_s >= cfg.timeout_s,
             # wall seconds per phase; *_over_sim: wall time per sim second (lockstep: a busy CPU slows the world)
-            "timing": {"bring_up_wall_s": round(wall_up - wall0, 3),
-                       "demo_wall_s": round(wall_accepted - wall_up, 3),
-                       "driving_wall_s": round(wall_end - wall_accepted, 3), "driving_sim_s": round(sim_s, 3),
-                       "driving_wall_over_sim": round((wall_end - wall_accepted) / sim_s, 3) if sim_s > 0 else None,
-                       "sim_total_s": round(mon.sim_time, 3),
-                       "wall_over_sim": round((wall_end - wall_up) / mon.sim_time, 3) if mon.sim_time > 0 else None},
+            "timing": {
+                "bring_up_wall_s": round(wall_up - wall0, 3),
+                "demo_wall_s": round(wall_accepted - wall_up, 3),
+                "driving_wall_s": round(wall_end - wall_accepted, 3),
+                "driving_sim_s": round(sim_s, 3),
+                "driving_wall_over_sim": round((wall_end - wall_accepted) / sim_s, 3) if sim_s > 0 else None,
+                "sim_total_s": round(mon.sim_time, 3),
+                "wall_over_sim": round((wall_end - wall_up) / mon.sim_time, 3) if mon.sim_time > 0 else None,
+            },
         }
     write_run_folder(run_dir, [f for f, _ in frames], snap, summary, cfg.camera_rate, demo_settings["fps"], t0)
     return summary

@@ -50,10 +50,12 @@ class Param:
     def __post_init__(self) -> None:
         if not self.name.isidentifier():
             raise ValueError(f"Param name must be an identifier, got {self.name!r}")
-        if type(self.default) not in _TYPES or (isinstance(self.default, tuple) and not all(
-                type(x) is float for x in self.default)):
-            raise ValueError(f"Param {self.name}: default must be a bool, int, float, str or a tuple of floats, got "
-                             f"{self.default!r}")
+        if type(self.default) not in _TYPES or (
+            isinstance(self.default, tuple) and not all(type(x) is float for x in self.default)
+        ):
+            raise ValueError(
+                f"Param {self.name}: default must be a bool, int, float, str or a tuple of floats, got {self.default!r}"
+            )
         numeric = type(self.default) in (int, float)
         if (self.lo is not None or self.hi is not None) and not numeric:
             raise ValueError(f"Param {self.name}: a range needs a number default, got {self.default!r}")
@@ -75,8 +77,11 @@ class Param:
         if t is float and type(value) is int:
             value = float(value)
         if t is tuple:
-            if not isinstance(value, (list, tuple, array.array)) or len(value) != len(self.default) or not all(
-                    type(x) in (int, float) and math.isfinite(x) for x in value):
+            if (
+                not isinstance(value, (list, tuple, array.array))
+                or len(value) != len(self.default)
+                or not all(type(x) in (int, float) and math.isfinite(x) for x in value)
+            ):
                 return f"{self.name}={value!r} is not {len(self.default)} finite numbers"
             return None
         if type(value) is not t:
@@ -93,15 +98,19 @@ class Param:
     def descriptor(self):
         from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
 
-        ptype = {bool: ParameterType.PARAMETER_BOOL, int: ParameterType.PARAMETER_INTEGER,
-                 float: ParameterType.PARAMETER_DOUBLE, str: ParameterType.PARAMETER_STRING,
-                 tuple: ParameterType.PARAMETER_DOUBLE_ARRAY}[self.type]
+        ptype = {
+            bool: ParameterType.PARAMETER_BOOL,
+            int: ParameterType.PARAMETER_INTEGER,
+            float: ParameterType.PARAMETER_DOUBLE,
+            str: ParameterType.PARAMETER_STRING,
+            tuple: ParameterType.PARAMETER_DOUBLE_ARRAY,
+        }[self.type]
         d = ParameterDescriptor(name=self.name, type=ptype, description=self.description, read_only=self.read_only)
         if self.lo is not None or self.hi is not None:
             lo = -1e300 if self.lo is None else self.lo
             hi = 1e300 if self.hi is None else self.hi
             if self.type is int:
-                d.integer_range = [IntegerRange(from_value=int(max(lo, -2 ** 62)), to_value=int(min(hi, 2 ** 62)))]
+                d.integer_range = [IntegerRange(from_value=int(max(lo, -(2**62))), to_value=int(min(hi, 2**62)))]
             else:
                 d.floating_point_range = [FloatingPointRange(from_value=float(lo), to_value=float(hi))]
         if self.choices is not None:
@@ -171,13 +180,20 @@ class ParamTable:
                 continue
             help_ = f"{p.description} (default {p.default!r})"
             if p.type is bool:
-                parser.add_argument(p.flag, dest=p.name, action=argparse.BooleanOptionalAction, default=None,
-                                    help=help_)
+                parser.add_argument(
+                    p.flag, dest=p.name, action=argparse.BooleanOptionalAction, default=None, help=help_
+                )
             elif p.type is tuple:
                 parser.add_argument(p.flag, dest=p.name, type=float, nargs=len(p.default), default=None, help=help_)
             else:
-                parser.add_argument(p.flag, dest=p.name, type=p.type, default=None, help=help_,
-                                    choices=list(p.choices) if p.choices else None)
+                parser.add_argument(
+                    p.flag,
+                    dest=p.name,
+                    type=p.type,
+                    default=None,
+                    help=help_,
+                    choices=list(p.choices) if p.choices else None,
+                )
 
     def overrides(self, args: argparse.Namespace) -> list:
         """The flags given on the command line, as rclpy Parameters (checked: a bad one raises ValueError)."""
@@ -196,9 +212,12 @@ class ParamTable:
 
     def params_yaml(self) -> str:
         """The node's params file with every default, one comment line per parameter (YAML)."""
-        lines = [f"# {self.node_name}: its parameters and defaults (generated from the node's ParamTable; use with",
-                 f"#   vivla node ... --ros-args --params-file config/{self.node_name}.yaml)",
-                 f"{self.node_name}:", "  ros__parameters:"]
+        lines = [
+            f"# {self.node_name}: its parameters and defaults (generated from the node's ParamTable; use with",
+            f"#   vivla node ... --ros-args --params-file config/{self.node_name}.yaml)",
+            f"{self.node_name}:",
+            "  ros__parameters:",
+        ]
         for p in self:
             rng = f" [{p.lo}, {p.hi}]" if p.lo is not None or p.hi is not None else ""
             rng += f" (one of {', '.join(p.choices)})" if p.choices else ""

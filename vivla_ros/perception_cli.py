@@ -29,15 +29,24 @@ VAL_SEED_BASE = 3_000_000
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="models/checkpoints/segmenter", help="checkpoint directory")
-    add_recipe_arguments(p, None, "shipped", "SegmenterTrainConfig",
-                         "training preset (models.perception.config.TRAIN_PRESETS; default shipped)")
+    add_recipe_arguments(
+        p,
+        None,
+        "shipped",
+        "SegmenterTrainConfig",
+        "training preset (models.perception.config.TRAIN_PRESETS; default shipped)",
+    )
     p.add_argument("--images", type=int, default=2400, help="posed training renders, split over the embodiments")
     p.add_argument("--val-images", type=int, default=120, help="validation renders (other scene seeds)")
     p.add_argument("--per-scene", type=int, default=8, help="renders per sampled scene")
-    p.add_argument("--episodes", type=int, default=30,
-                   help="expert episodes per embodiment (frames with real contacts)")
-    p.add_argument("--cache", default=None, help="npz cache of the renders (default: <out>/../segmenter_stills_<n>.npz"
-                                                 " under data/perception)")
+    p.add_argument(
+        "--episodes", type=int, default=30, help="expert episodes per embodiment (frames with real contacts)"
+    )
+    p.add_argument(
+        "--cache",
+        default=None,
+        help="npz cache of the renders (default: <out>/../segmenter_stills_<n>.npz under data/perception)",
+    )
     p.add_argument("--workers", type=int, default=2, help="rendering processes")
     p.add_argument("--steps", type=int, default=None, help="override the preset's steps")
     p.add_argument("--time-budget", type=float, default=None, help="override the preset's training wall budget, s")
@@ -55,8 +64,9 @@ def _render_job(job: tuple) -> "object":
     return render_stills(emb, seeds, per_scene=per_scene, size=size)
 
 
-def render_dataset(n_images: int, seed_base: int, per_scene: int, size: int, workers: int, progress: bool = True,
-                   episodes: int = 0):
+def render_dataset(
+    n_images: int, seed_base: int, per_scene: int, size: int, workers: int, progress: bool = True, episodes: int = 0
+):
     """``n_images`` posed stills + ``episodes`` expert episodes per embodiment, in ``workers`` processes."""
     import multiprocessing as mp
 
@@ -70,10 +80,10 @@ def render_dataset(n_images: int, seed_base: int, per_scene: int, size: int, wor
     for e, emb in enumerate(EMBODIMENTS):
         seeds = [seed_base + 10_000 * e + k for k in range(n_scenes)]
         step = -(-len(seeds) // max(1, workers))
-        jobs += [("stills", emb, seeds[i:i + step], per_scene, size) for i in range(0, len(seeds), step)]
+        jobs += [("stills", emb, seeds[i : i + step], per_scene, size) for i in range(0, len(seeds), step)]
         ep_seeds = [seed_base + 10_000 * e + 5_000 + k for k in range(episodes)]
         step = max(1, -(-len(ep_seeds) // max(1, workers)))
-        jobs += [("episodes", emb, ep_seeds[i:i + step], per_scene, size) for i in range(0, len(ep_seeds), step)]
+        jobs += [("episodes", emb, ep_seeds[i : i + step], per_scene, size) for i in range(0, len(ep_seeds), step)]
     jobs.sort(key=lambda j: j[0] != "episodes")  # the slow ones first
     parts = []
     bar = tqdm(total=len(jobs), desc=f"rendering {n_images} stills", disable=not progress, dynamic_ncols=True)
@@ -90,8 +100,16 @@ def render_dataset(n_images: int, seed_base: int, per_scene: int, size: int, wor
     return Stills.concat([p for p in parts if len(p)])
 
 
-def load_or_render(path: Path | None, n: int, seed_base: int, per_scene: int, size: int, workers: int,
-                   progress: bool, episodes: int = 0):
+def load_or_render(
+    path: Path | None,
+    n: int,
+    seed_base: int,
+    per_scene: int,
+    size: int,
+    workers: int,
+    progress: bool,
+    episodes: int = 0,
+):
     from vivla_ros.perception_data import Stills
 
     if path is not None and path.is_file():
@@ -120,8 +138,10 @@ def main(args) -> int:
         print(f"vivla train segmenter: unknown preset {args.preset!r}; have {sorted(TRAIN_PRESETS)}", file=sys.stderr)
         return 2
     if args.images < 3 or args.val_images < 0 or args.per_scene < 1 or args.workers < 1:
-        print("vivla train segmenter: need --images >= 3, --val-images >= 0, --per-scene >= 1, --workers >= 1",
-              file=sys.stderr)
+        print(
+            "vivla train segmenter: need --images >= 3, --val-images >= 0, --per-scene >= 1, --workers >= 1",
+            file=sys.stderr,
+        )
         return 2
     over = dict(TRAIN_PRESETS[args.preset])
     if args.steps is not None:
@@ -142,18 +162,32 @@ def main(args) -> int:
     t0 = time.monotonic()
     progress = not args.no_progress
     base = TRAIN_SEED_BASE + 100_000 * args.seed
-    cache = Path(args.cache) if args.cache else \
-        Path("data/perception") / f"stills_{args.images}_e{args.episodes}_s{args.seed}.npz"
-    train, cached = load_or_render(cache, args.images, base, args.per_scene, cfg.image_size, args.workers, progress,
-                                   args.episodes)
+    cache = (
+        Path(args.cache)
+        if args.cache
+        else Path("data/perception") / f"stills_{args.images}_e{args.episodes}_s{args.seed}.npz"
+    )
+    train, cached = load_or_render(
+        cache, args.images, base, args.per_scene, cfg.image_size, args.workers, progress, args.episodes
+    )
     val = None
     if args.val_images:
         vcache = cache.with_name(cache.stem + f"_val{args.val_images}.npz")
-        val, _ = load_or_render(vcache, args.val_images, VAL_SEED_BASE + 100_000 * args.seed, args.per_scene,
-                                cfg.image_size, args.workers, progress)
+        val, _ = load_or_render(
+            vcache,
+            args.val_images,
+            VAL_SEED_BASE + 100_000 * args.seed,
+            args.per_scene,
+            cfg.image_size,
+            args.workers,
+            progress,
+        )
     render_s = time.monotonic() - t0
-    print(f"stills: {len(train)} train ({'cache' if cached else 'rendered'}), {len(val) if val else 0} val, "
-          f"{render_s:.0f} s", flush=True)
+    print(
+        f"stills: {len(train)} train ({'cache' if cached else 'rendered'}), {len(val) if val else 0} val, "
+        f"{render_s:.0f} s",
+        flush=True,
+    )
 
     from tqdm import tqdm
 
@@ -173,17 +207,41 @@ def main(args) -> int:
     bar.close()
     metrics.close()
     plot_curves(out / "metrics.jsonl", out / "curves.png", ("loss", "ce", "heatmap"), "segmenter")
-    meta = {"kind": "segmenter",
-            "command": "vivla " + " ".join(sys.argv[1:]) if sys.argv[1:] else "vivla train segmenter",
-            "seed": args.seed, "git_revision": git_revision(), "preset": args.preset, "train": tcfg.__dict__,
-            "data": {"images": len(train), "val_images": len(val) if val else 0, "per_scene": args.per_scene,
-                     "posed_images": args.images, "episodes_per_embodiment": args.episodes,
-                     "train_seed_base": base, "embodiments": ["panda", "ur5", "allegro_hand"], **train.meta},
-            "steps_done": hist["steps_done"], "train_wall_s": hist["wall_s"], "render_wall_s": round(render_s, 1),
-            "total_wall_s": round(time.monotonic() - t0, 1), "final_eval": hist.get("final_eval"),
-            "eval": hist.get("eval")}
+    meta = {
+        "kind": "segmenter",
+        "command": "vivla " + " ".join(sys.argv[1:]) if sys.argv[1:] else "vivla train segmenter",
+        "seed": args.seed,
+        "git_revision": git_revision(),
+        "preset": args.preset,
+        "train": tcfg.__dict__,
+        "data": {
+            "images": len(train),
+            "val_images": len(val) if val else 0,
+            "per_scene": args.per_scene,
+            "posed_images": args.images,
+            "episodes_per_embodiment": args.episodes,
+            "train_seed_base": base,
+            "embodiments": ["panda", "ur5", "allegro_hand"],
+            **train.meta,
+        },
+        "steps_done": hist["steps_done"],
+        "train_wall_s": hist["wall_s"],
+        "render_wall_s": round(render_s, 1),
+        "total_wall_s": round(time.monotonic() - t0, 1),
+        "final_eval": hist.get("final_eval"),
+        "eval": hist.get("eval"),
+    }
     meta["train"]["class_weights"] = list(tcfg.class_weights)
     save_checkpoint(out, model.state_dict(), cfg.to_dict(), meta)
-    print(json.dumps({"out": str(out), "steps": hist["steps_done"], "total_wall_s": meta["total_wall_s"],
-                      "val": hist.get("final_eval")}), flush=True)
+    print(
+        json.dumps(
+            {
+                "out": str(out),
+                "steps": hist["steps_done"],
+                "total_wall_s": meta["total_wall_s"],
+                "val": hist.get("final_eval"),
+            }
+        ),
+        flush=True,
+    )
     return 0

@@ -42,21 +42,34 @@ class Stills:
     def save(self, path) -> None:
         import json
 
-        np.savez_compressed(path, rgb=self.rgb, labels=self.labels, points=self.points, embodiment=self.embodiment,
-                            seed=self.seed, meta=np.frombuffer(json.dumps(self.meta).encode(), np.uint8))
+        np.savez_compressed(
+            path,
+            rgb=self.rgb,
+            labels=self.labels,
+            points=self.points,
+            embodiment=self.embodiment,
+            seed=self.seed,
+            meta=np.frombuffer(json.dumps(self.meta).encode(), np.uint8),
+        )
 
     @classmethod
     def load(cls, path) -> "Stills":
         import json
 
         with np.load(path, allow_pickle=False) as z:
-            return cls(z["rgb"], z["labels"], z["points"], z["embodiment"], z["seed"],
-                       json.loads(bytes(z["meta"]).decode()))
+            return cls(
+                z["rgb"], z["labels"], z["points"], z["embodiment"], z["seed"], json.loads(bytes(z["meta"]).decode())
+            )
 
     @classmethod
     def concat(cls, parts: list["Stills"]) -> "Stills":
-        return cls(*(np.concatenate([getattr(p, k) for p in parts]) for k in
-                     ("rgb", "labels", "points", "embodiment", "seed")), meta=parts[0].meta if parts else {})
+        return cls(
+            *(
+                np.concatenate([getattr(p, k) for p in parts])
+                for k in ("rgb", "labels", "points", "embodiment", "seed")
+            ),
+            meta=parts[0].meta if parts else {},
+        )
 
 
 def class_map(seg: np.ndarray, names: tuple[str, ...], kinds: dict[str, str]) -> np.ndarray:
@@ -124,7 +137,7 @@ def _tip_visible(uv, effector_mask: np.ndarray, radius: int = 4) -> bool:
     u, v = int(round(uv[0])), int(round(uv[1]))
     if not (0 <= u < W and 0 <= v < H):
         return False
-    return bool(effector_mask[max(0, v - radius):v + radius + 1, max(0, u - radius):u + radius + 1].any())
+    return bool(effector_mask[max(0, v - radius) : v + radius + 1, max(0, u - radius) : u + radius + 1].any())
 
 
 def frame_truth(sim, driver, size: int, camera: str = "agentview", depth: bool = False) -> dict:
@@ -146,8 +159,17 @@ def frame_truth(sim, driver, size: int, camera: str = "agentview", depth: bool =
         uv = cam.project(p3)
         vis = int((seg == names.index(name)).sum())
         touch = bool(sim.robot_touches(name))
-        objs.append({"name": name, "kind": o.spec.kind, "colour": o.colour, "p": p3, "uv": uv, "visible_px": vis,
-                     "touch": touch})
+        objs.append(
+            {
+                "name": name,
+                "kind": o.spec.kind,
+                "colour": o.colour,
+                "p": p3,
+                "uv": uv,
+                "visible_px": vis,
+                "touch": touch,
+            }
+        )
         for ch, on in ((1 if o.spec.kind == "object" else 2, True), (3, touch)):
             if on and vis >= MIN_VISIBLE_PX and n_pts[ch] < MAX_POINTS:
                 pts[ch, n_pts[ch]] = uv
@@ -157,8 +179,18 @@ def frame_truth(sim, driver, size: int, camera: str = "agentview", depth: bool =
     tip_vis = _tip_visible(tip_uv, labels == 1)
     if tip_vis:
         pts[0, 0] = tip_uv
-    out = {"rgb": rgb, "labels": labels, "points": pts, "objects": objs, "tip": tip3, "tip_uv": tip_uv,
-           "tip_visible": tip_vis, "camera": cam, "seg": seg, "seg_names": names}
+    out = {
+        "rgb": rgb,
+        "labels": labels,
+        "points": pts,
+        "objects": objs,
+        "tip": tip3,
+        "tip_uv": tip_uv,
+        "tip_visible": tip_vis,
+        "camera": cam,
+        "seg": seg,
+        "seg_names": names,
+    }
     if depth:
         out["depth"] = sim.render_depth(camera, size, size)
     return out
@@ -171,9 +203,18 @@ def _random_rgba(rng) -> np.ndarray:
     return np.array([*colorsys.hsv_to_rgb(h, s, v), 1.0])
 
 
-def render_stills(embodiment: str, seeds: list[int], per_scene: int = 8, size: int = 128, *,
-                  camera_jitter: float = 1.0, lighting_jitter: float = 1.0, p_recolour: float = 0.4,
-                  p_held: float = 0.15, progress=None) -> Stills:
+def render_stills(
+    embodiment: str,
+    seeds: list[int],
+    per_scene: int = 8,
+    size: int = 128,
+    *,
+    camera_jitter: float = 1.0,
+    lighting_jitter: float = 1.0,
+    p_recolour: float = 0.4,
+    p_held: float = 0.15,
+    progress=None,
+) -> Stills:
     """``per_scene`` posed renders of each scene seed, for one embodiment (see the module doc)."""
     import mujoco
 
@@ -220,8 +261,12 @@ def render_stills(embodiment: str, seeds: list[int], per_scene: int = 8, size: i
                 if solids and rng.uniform() < p_held:
                     o = solids[int(rng.integers(len(solids)))]
                     sim.place_object(o.spec.name, poser.driver.tool_point() - np.array([0.0, 0.0, 0.005]))
-                with ViewJitter(sim, camera=camera_jitter * float(rng.uniform()),
-                                lighting=lighting_jitter * float(rng.uniform()), seed=int(rng.integers(1 << 30))):
+                with ViewJitter(
+                    sim,
+                    camera=camera_jitter * float(rng.uniform()),
+                    lighting=lighting_jitter * float(rng.uniform()),
+                    seed=int(rng.integers(1 << 30)),
+                ):
                     mujoco.mj_forward(m, sim.data)
                     fr = frame_truth(sim, poser.driver, size)
                 rgbs.append(fr["rgb"])
@@ -235,16 +280,33 @@ def render_stills(embodiment: str, seeds: list[int], per_scene: int = 8, size: i
         if sim is not None:
             sim.close()
     n = len(rgbs)
-    return Stills(np.asarray(rgbs, np.uint8).reshape(n, size, size, 3),
-                  np.asarray(labs, np.uint8).reshape(n, size, size),
-                  np.asarray(pts, np.float32).reshape(n, 4, MAX_POINTS, 2),
-                  np.full(n, EMBODIMENTS.index(embodiment), np.int8), np.asarray(seeds_out, np.int64),
-                  meta={"size": size, "per_scene": per_scene, "camera_jitter": camera_jitter,
-                        "lighting_jitter": lighting_jitter, "p_recolour": p_recolour, "p_held": p_held})
+    return Stills(
+        np.asarray(rgbs, np.uint8).reshape(n, size, size, 3),
+        np.asarray(labs, np.uint8).reshape(n, size, size),
+        np.asarray(pts, np.float32).reshape(n, 4, MAX_POINTS, 2),
+        np.full(n, EMBODIMENTS.index(embodiment), np.int8),
+        np.asarray(seeds_out, np.int64),
+        meta={
+            "size": size,
+            "per_scene": per_scene,
+            "camera_jitter": camera_jitter,
+            "lighting_jitter": lighting_jitter,
+            "p_recolour": p_recolour,
+            "p_held": p_held,
+        },
+    )
 
 
-def render_episodes(embodiment: str, seeds: list[int], size: int = 128, *, camera_jitter: float = 1.0,
-                    lighting_jitter: float = 1.0, record_hz: float = 10.0, progress=None) -> Stills:
+def render_episodes(
+    embodiment: str,
+    seeds: list[int],
+    size: int = 128,
+    *,
+    camera_jitter: float = 1.0,
+    lighting_jitter: float = 1.0,
+    record_hz: float = 10.0,
+    progress=None,
+) -> Stills:
     """Frames of scripted-expert episodes (one per seed: a template, then a seen task of it that the expert
     supports), with the
     physics' real contacts (touch, push, grasp) as labels; camera / lighting jitter per episode."""
@@ -276,11 +338,22 @@ def render_episodes(embodiment: str, seeds: list[int], size: int = 128, *, camer
             seeds_out.append(int(seed))
 
         try:
-            with ViewJitter(sim, camera=camera_jitter * float(rng.uniform()),
-                            lighting=lighting_jitter * float(rng.uniform()), seed=int(rng.integers(1 << 30))):
+            with ViewJitter(
+                sim,
+                camera=camera_jitter * float(rng.uniform()),
+                lighting=lighting_jitter * float(rng.uniform()),
+                seed=int(rng.integers(1 << 30)),
+            ):
                 mujoco.mj_forward(sim.model, sim.data)
-                run_expert(sim, record_hz=record_hz, image_size=16, cameras=("agentview",), on_record=on_record,
-                           start_noise=0.1, noise_seed=int(seed))
+                run_expert(
+                    sim,
+                    record_hz=record_hz,
+                    image_size=16,
+                    cameras=("agentview",),
+                    on_record=on_record,
+                    start_noise=0.1,
+                    noise_seed=int(seed),
+                )
         except ExpertFailure:
             pass
         finally:
@@ -288,8 +361,11 @@ def render_episodes(embodiment: str, seeds: list[int], size: int = 128, *, camer
         if progress is not None:
             progress(1)
     n = len(rgbs)
-    return Stills(np.asarray(rgbs, np.uint8).reshape(n, size, size, 3),
-                  np.asarray(labs, np.uint8).reshape(n, size, size),
-                  np.asarray(pts, np.float32).reshape(n, 4, MAX_POINTS, 2),
-                  np.full(n, EMBODIMENTS.index(embodiment), np.int8), np.asarray(seeds_out, np.int64),
-                  meta={"size": size, "camera_jitter": camera_jitter, "lighting_jitter": lighting_jitter})
+    return Stills(
+        np.asarray(rgbs, np.uint8).reshape(n, size, size, 3),
+        np.asarray(labs, np.uint8).reshape(n, size, size),
+        np.asarray(pts, np.float32).reshape(n, 4, MAX_POINTS, 2),
+        np.full(n, EMBODIMENTS.index(embodiment), np.int8),
+        np.asarray(seeds_out, np.int64),
+        meta={"size": size, "camera_jitter": camera_jitter, "lighting_jitter": lighting_jitter},
+    )

@@ -29,9 +29,16 @@ class DemoPublisher:
     """Publishes demos on the ingest node's topics from an rclpy node (which must be spun by an executor
     for ``wait_result``; publishing itself needs no spinning)."""
 
-    def __init__(self, node, *, compressed: str | None = None, topic: str | None = None,
-                 control_topic: str = C.TOPIC_DEMO_CONTROL, status_topic: str = C.TOPIC_DEMO_STATUS,
-                 encoding: str = "rgb8"):
+    def __init__(
+        self,
+        node,
+        *,
+        compressed: str | None = None,
+        topic: str | None = None,
+        control_topic: str = C.TOPIC_DEMO_CONTROL,
+        status_topic: str = C.TOPIC_DEMO_STATUS,
+        encoding: str = "rgb8",
+    ):
         from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
         from sensor_msgs.msg import CompressedImage, Image
         from std_msgs.msg import String
@@ -53,8 +60,7 @@ class DemoPublisher:
         self._cond = threading.Condition()
         self._sent_start = False  # the last publish_frames opened its demo with 'start'
         # volatile: no history of earlier demos' status, only what comes after we subscribe
-        status_qos = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE,
-                                durability=DurabilityPolicy.VOLATILE)
+        status_qos = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
         self.status_topic = status_topic
         self.status_sub = node.create_subscription(String, status_topic, self._on_status, status_qos)
 
@@ -74,8 +80,11 @@ class DemoPublisher:
         reader would never reach ``wait_result`` (a fresh process on a busy machine can take a second for that)."""
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
-            if (self.video.get_subscription_count() > 0 and self.control.get_subscription_count() > 0
-                    and self.node.count_publishers(self.status_topic) > 0):
+            if (
+                self.video.get_subscription_count() > 0
+                and self.control.get_subscription_count() > 0
+                and self.node.count_publishers(self.status_topic) > 0
+            ):
                 return True
             time.sleep(0.05)
         return False
@@ -98,8 +107,15 @@ class DemoPublisher:
         self.control.publish(self._String(data=cmd))
         return self._acked(self.control, timeout_s)
 
-    def publish_frames(self, frames: Iterable[tuple[np.ndarray, int]], *, speed: float = 1.0,
-                       control: bool = True, progress=None, ack_timeout_s: float = 10.0) -> dict:
+    def publish_frames(
+        self,
+        frames: Iterable[tuple[np.ndarray, int]],
+        *,
+        speed: float = 1.0,
+        control: bool = True,
+        progress=None,
+        ack_timeout_s: float = 10.0,
+    ) -> dict:
         """Publish (rgb uint8 [H, W, 3], t_ns in the video) items; ``speed`` 0 = as fast as possible.
 
         Returns {"frames": n, "duration_s": span, "acked": bool}.
@@ -167,8 +183,11 @@ class DemoPublisher:
 
     def _our_session(self) -> int | None:
         for e in self._events:
-            if e.get("event") == "started" and e.get("session") is not None and (
-                    not self._sent_start or e.get("opened_by_start")):
+            if (
+                e.get("event") == "started"
+                and e.get("session") is not None
+                and (not self._sent_start or e.get("opened_by_start"))
+            ):
                 return int(e["session"])
         return None
 
@@ -177,13 +196,13 @@ class DemoPublisher:
             return list(self._events)
 
 
-def iter_file_frames(path: str, fps: float | None = None, bag_topic: str = C.TOPIC_DEMO_VIDEO,
-                     max_side: int = 4096) -> Iterator[tuple[np.ndarray, int]]:
+def iter_file_frames(
+    path: str, fps: float | None = None, bag_topic: str = C.TOPIC_DEMO_VIDEO, max_side: int = 4096
+) -> Iterator[tuple[np.ndarray, int]]:
     """(rgb, t_ns) of a video file or a rosbag2; bad bag messages are skipped with a warning on stderr."""
     from pathlib import Path
 
-    from vivla_ros.core.demo_processing import (FrameRefused, is_bag_path, iter_rosbag_frames,
-                                                iter_video_frames)
+    from vivla_ros.core.demo_processing import FrameRefused, is_bag_path, iter_rosbag_frames, iter_video_frames
 
     p = Path(path)
     if is_bag_path(p):
@@ -199,19 +218,33 @@ def iter_file_frames(path: str, fps: float | None = None, bag_topic: str = C.TOP
 # ---------------------------------------------------------------------- CLI
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("file", help="video file (mp4, avi, ...) or rosbag2 (folder, .db3 or .mcap)")
-    parser.add_argument("--fps", type=float, default=None,
-                        help="frame rate of the video file (default: the container's); bags use their stamps")
-    parser.add_argument("--compressed", choices=("jpeg", "png"), default=None,
-                        help="publish sensor_msgs/CompressedImage on /demo/video/compressed instead")
+    parser.add_argument(
+        "--fps",
+        type=float,
+        default=None,
+        help="frame rate of the video file (default: the container's); bags use their stamps",
+    )
+    parser.add_argument(
+        "--compressed",
+        choices=("jpeg", "png"),
+        default=None,
+        help="publish sensor_msgs/CompressedImage on /demo/video/compressed instead",
+    )
     parser.add_argument("--topic", default=None, help="frame topic (default /demo/video, or .../compressed)")
     parser.add_argument("--bag-topic", default=C.TOPIC_DEMO_VIDEO, help="image topic to read from a bag")
-    parser.add_argument("--encoding", choices=("rgb8", "bgr8", "mono8"), default="rgb8",
-                        help="raw image encoding on the wire")
-    parser.add_argument("--speed", type=float, default=1.0,
-                        help="playback speed (1 = real time, 0 = as fast as possible)")
+    parser.add_argument(
+        "--encoding", choices=("rgb8", "bgr8", "mono8"), default="rgb8", help="raw image encoding on the wire"
+    )
+    parser.add_argument(
+        "--speed", type=float, default=1.0, help="playback speed (1 = real time, 0 = as fast as possible)"
+    )
     parser.add_argument("--wait-s", type=float, default=10.0, help="how long to wait for a subscriber")
-    parser.add_argument("--wait-result", type=float, default=60.0,
-                        help="how long to wait for the ingest node's verdict (0: do not wait)")
+    parser.add_argument(
+        "--wait-result",
+        type=float,
+        default=60.0,
+        help="how long to wait for the ingest node's verdict (0: do not wait)",
+    )
     parser.add_argument("--no-control", action="store_true", help="send no start/end on /demo/control")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
 
@@ -255,18 +288,25 @@ def main(args) -> int:
         pub = DemoPublisher(node, compressed=args.compressed, topic=args.topic, encoding=args.encoding)
         spin.start()
         if not pub.wait_for_subscribers(args.wait_s):
-            print(f"vivla publish-demo: no subscriber on {pub.topic} and {C.TOPIC_DEMO_CONTROL} after "
-                  f"{args.wait_s:g} s (is `vivla node ingest` running, with the same ROS_DOMAIN_ID?)", file=sys.stderr)
+            print(
+                f"vivla publish-demo: no subscriber on {pub.topic} and {C.TOPIC_DEMO_CONTROL} after "
+                f"{args.wait_s:g} s (is `vivla node ingest` running, with the same ROS_DOMAIN_ID?)",
+                file=sys.stderr,
+            )
             return 1
         try:
             from tqdm import tqdm
+
             bar = tqdm(desc="publishing demo", unit="frame", disable=args.json or not sys.stderr.isatty())
         except ImportError:  # pragma: no cover
             bar = None
         try:
-            summary = pub.publish_frames(frames, speed=args.speed,
-                                         control=not args.no_control,
-                                         progress=(lambda n: bar.update(1)) if bar is not None else None)
+            summary = pub.publish_frames(
+                frames,
+                speed=args.speed,
+                control=not args.no_control,
+                progress=(lambda n: bar.update(1)) if bar is not None else None,
+            )
         except DemoRefused as exc:  # the file failed mid-way: discard the partial demo ('clear')
             print(f"vivla publish-demo: {exc.reason}; sent 'clear'", file=sys.stderr)
             if not args.no_control:
@@ -282,8 +322,10 @@ def main(args) -> int:
             summary["result"] = result
             if result is None:
                 code = 1
-                print(f"vivla publish-demo: no verdict on {C.TOPIC_DEMO_STATUS} within {args.wait_result:g} s",
-                      file=sys.stderr)
+                print(
+                    f"vivla publish-demo: no verdict on {C.TOPIC_DEMO_STATUS} within {args.wait_result:g} s",
+                    file=sys.stderr,
+                )
             elif result.get("event") == "refused":
                 code = 1
                 print(f"vivla publish-demo: the ingest node refused the demo: {result.get('reason')}", file=sys.stderr)
@@ -293,9 +335,14 @@ def main(args) -> int:
             print(json.dumps(summary, default=str))
         else:
             res = summary.get("result") or {}
-            print(f"published {summary['frames']} frames ({summary['duration_s']:.2f} s) from {path} on {pub.topic}"
-                  + (f"; ingest: {res.get('event')} {res.get('demo_id', '')} {res.get('reason', '')}".rstrip()
-                     if res else ""))
+            print(
+                f"published {summary['frames']} frames ({summary['duration_s']:.2f} s) from {path} on {pub.topic}"
+                + (
+                    f"; ingest: {res.get('event')} {res.get('demo_id', '')} {res.get('reason', '')}".rstrip()
+                    if res
+                    else ""
+                )
+            )
         return code
     finally:
         executor.shutdown(timeout_sec=2.0)

@@ -37,11 +37,30 @@ from vivla_ros import constants as C
 
 #: the stack's topics (recorded by default when they exist)
 STACK_TOPICS: tuple[str, ...] = (
-    C.TOPIC_JOINT_STATES, C.TOPIC_JOINT_COMMAND, C.TOPIC_GRIPPER_COMMAND, C.TOPIC_TARGET_POSE, C.TOPIC_ESTOP,
-    C.TOPIC_CONTROLLER_STATUS, C.TOPIC_ARM_ERROR, C.TOPIC_DIAGNOSTICS, C.TOPIC_CLOCK, C.TOPIC_AGENTVIEW_IMAGE,
-    C.TOPIC_AGENTVIEW_INFO, C.TOPIC_WRIST_IMAGE, C.TOPIC_WRIST_INFO, C.TOPIC_TASK_SUCCESS, C.TOPIC_ACTION_CHUNK,
-    C.TOPIC_LATENT_ACTIONS, C.TOPIC_TASK_PROGRESS, C.TOPIC_POLICY_STATUS, C.TOPIC_INSTRUCTION, C.TOPIC_DEMO_VIDEO,
-    C.TOPIC_DEMO_VIDEO_COMPRESSED, C.TOPIC_DEMO_CONTROL, C.TOPIC_DEMO_STATUS, C.TOPIC_DEMO_PROCESSED,
+    C.TOPIC_JOINT_STATES,
+    C.TOPIC_JOINT_COMMAND,
+    C.TOPIC_GRIPPER_COMMAND,
+    C.TOPIC_TARGET_POSE,
+    C.TOPIC_ESTOP,
+    C.TOPIC_CONTROLLER_STATUS,
+    C.TOPIC_ARM_ERROR,
+    C.TOPIC_DIAGNOSTICS,
+    C.TOPIC_CLOCK,
+    C.TOPIC_AGENTVIEW_IMAGE,
+    C.TOPIC_AGENTVIEW_INFO,
+    C.TOPIC_WRIST_IMAGE,
+    C.TOPIC_WRIST_INFO,
+    C.TOPIC_TASK_SUCCESS,
+    C.TOPIC_ACTION_CHUNK,
+    C.TOPIC_LATENT_ACTIONS,
+    C.TOPIC_TASK_PROGRESS,
+    C.TOPIC_POLICY_STATUS,
+    C.TOPIC_INSTRUCTION,
+    C.TOPIC_DEMO_VIDEO,
+    C.TOPIC_DEMO_VIDEO_COMPRESSED,
+    C.TOPIC_DEMO_CONTROL,
+    C.TOPIC_DEMO_STATUS,
+    C.TOPIC_DEMO_PROCESSED,
 )
 #: never recorded by --all
 IGNORED_TOPICS: tuple[str, ...] = ("/rosout", "/parameter_events")
@@ -54,8 +73,15 @@ class RecordingError(RuntimeError):
 class BagRecorder:
     """A rosbag2 writer (see the module docstring). ``out_dir`` must not exist yet (rosbag2 convention)."""
 
-    def __init__(self, out_dir: str | Path, *, storage: str = "sqlite3", max_bytes: int | None = None,
-                 version: int = 8, typestore=None):
+    def __init__(
+        self,
+        out_dir: str | Path,
+        *,
+        storage: str = "sqlite3",
+        max_bytes: int | None = None,
+        version: int = 8,
+        typestore=None,
+    ):
         from rosbags.rosbag2 import StoragePlugin, Writer
         from rosbags.typesys import Stores, get_typestore
 
@@ -110,8 +136,12 @@ class BagRecorder:
                 return False
             try:
                 self._conns[topic] = self._run(
-                    self._writer.add_connection, topic, msgtype, typestore=self.typestore,
-                    offered_qos_profiles=list(offered_qos_profiles))
+                    self._writer.add_connection,
+                    topic,
+                    msgtype,
+                    typestore=self.typestore,
+                    offered_qos_profiles=list(offered_qos_profiles),
+                )
             except Exception as exc:
                 self._fail(f"cannot add topic {topic}: {exc}")
                 return False
@@ -162,8 +192,14 @@ class BagRecorder:
             return self.summary()
 
     def summary(self) -> dict:
-        return {"path": str(self.path), "messages": dict(self.counts), "total_messages": int(sum(self.counts.values())),
-                "bytes": int(self.bytes_written), "error": self.error, "skipped": dict(self.skipped)}
+        return {
+            "path": str(self.path),
+            "messages": dict(self.counts),
+            "total_messages": int(sum(self.counts.values())),
+            "bytes": int(self.bytes_written),
+            "error": self.error,
+            "skipped": dict(self.skipped),
+        }
 
 
 def import_msg_class(msgtype: str):
@@ -184,8 +220,16 @@ class TopicRecorder:
     ``node``'s clock when taken.
     """
 
-    def __init__(self, node, recorder: BagRecorder, topics: Iterable[str] | None = None, *,
-                 queue_size: int = 2000, discover_period_s: float = 1.0, depth: int = 100):
+    def __init__(
+        self,
+        node,
+        recorder: BagRecorder,
+        topics: Iterable[str] | None = None,
+        *,
+        queue_size: int = 2000,
+        discover_period_s: float = 1.0,
+        depth: int = 100,
+    ):
         from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 
         self.node = node
@@ -219,9 +263,12 @@ class TopicRecorder:
         infos = self.node.get_publishers_info_by_topic(topic)
         reliable = bool(infos) and all(i.qos_profile.reliability == ReliabilityPolicy.RELIABLE for i in infos)
         latched = bool(infos) and all(i.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL for i in infos)
-        return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=self.depth,
-                          reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
-                          durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE)
+        return QoSProfile(
+            history=HistoryPolicy.KEEP_LAST,
+            depth=self.depth,
+            reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
+            durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE,
+        )
 
     def discover(self) -> None:
         """Subscribe to wanted topics that have appeared (called periodically)."""
@@ -243,8 +290,13 @@ class TopicRecorder:
                 self.recorder.skipped.setdefault(topic, f"type {types[0]} cannot be imported")
                 continue
             sub = self.node.create_subscription(
-                cls, topic, lambda data, t=topic: self._on_message(t, data), self._qos_for(topic),
-                callback_group=self._group, raw=True)
+                cls,
+                topic,
+                lambda data, t=topic: self._on_message(t, data),
+                self._qos_for(topic),
+                callback_group=self._group,
+                raw=True,
+            )
             detach(self.node, sub)  # taken by the take thread: out of every executor's wait set
             with self._subs_lock:
                 self._subs[topic] = sub
@@ -333,10 +385,19 @@ class TopicRecorder:
 # ---------------------------------------------------------------------- CLI
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default=None, help="bag folder to create (default bags/vivla_<date>_<time>)")
-    parser.add_argument("--root", default=".", help="run folder: --out must resolve inside it (default: the current "
-                                                    "folder; symlinks and .. are resolved first)")
-    parser.add_argument("--topics", nargs="+", default=None, metavar="TOPIC",
-                        help="topics to record (default: the stack's topics, see STACK_TOPICS)")
+    parser.add_argument(
+        "--root",
+        default=".",
+        help="run folder: --out must resolve inside it (default: the current "
+        "folder; symlinks and .. are resolved first)",
+    )
+    parser.add_argument(
+        "--topics",
+        nargs="+",
+        default=None,
+        metavar="TOPIC",
+        help="topics to record (default: the stack's topics, see STACK_TOPICS)",
+    )
     parser.add_argument("--all", action="store_true", help="record every topic seen")
     parser.add_argument("--duration", type=float, default=0.0, help="stop after this many seconds (0: Ctrl-C)")
     parser.add_argument("--storage", choices=("sqlite3", "mcap"), default="sqlite3", help="rosbag2 storage")
@@ -361,8 +422,7 @@ def main(args) -> int:
         print(f"vivla record: {exc}", file=sys.stderr)
         return 2
     try:
-        recorder = BagRecorder(out, storage=args.storage,
-                               max_bytes=int(args.max_mb * 1e6) if args.max_mb > 0 else None)
+        recorder = BagRecorder(out, storage=args.storage, max_bytes=int(args.max_mb * 1e6) if args.max_mb > 0 else None)
     except (RecordingError, ValueError) as exc:
         print(f"vivla record: {exc}", file=sys.stderr)
         return 2
@@ -388,8 +448,10 @@ def main(args) -> int:
     if args.json:
         print(json.dumps(summary))
     else:
-        print(f"recorded {summary['total_messages']} messages ({summary['bytes']} bytes) on "
-              f"{len(summary['messages'])} topics to {summary['path']}")
+        print(
+            f"recorded {summary['total_messages']} messages ({summary['bytes']} bytes) on "
+            f"{len(summary['messages'])} topics to {summary['path']}"
+        )
     if summary["error"]:
         print(f"vivla record: {summary['error']}", file=sys.stderr)
         return 1

@@ -90,8 +90,11 @@ def demo_masks(frames: list[np.ndarray], segmenter: str | Path | None = None) ->
         if rgb.shape[0] != perception.size:
             rgb = cv2.resize(rgb, (perception.size, perception.size), interpolation=cv2.INTER_AREA)
         tok = perception.tokens(np.ascontiguousarray(rgb), keep_masks=True)
-        objs = [(o.mask, tuple(int(255 * c) for c in lab_to_rgb(o.lab)), bool(o.solid)) for o in tok.objects
-                if o.mask is not None]
+        objs = [
+            (o.mask, tuple(int(255 * c) for c in lab_to_rgb(o.lab)), bool(o.solid))
+            for o in tok.objects
+            if o.mask is not None
+        ]
         eff = tok.effector.mask if tok.effector is not None else None
         out.append((objs, eff))
     return out
@@ -125,8 +128,12 @@ def demo_panel(frame: np.ndarray, index: int, flow=None, masks=None, size: int =
         if ok[k]:
             cv2.circle(img, tuple(int(x) for x in pts[k]), 5, (255, 255, 255), -1, cv2.LINE_AA)
         for kf in flow.keyframes:
-            if (kf.index <= k and ("contact" in kf.kinds or "moved" in kf.kinds) and kf.index < len(pts)
-                    and ok[kf.index]):
+            if (
+                kf.index <= k
+                and ("contact" in kf.kinds or "moved" in kf.kinds)
+                and kf.index < len(pts)
+                and ok[kf.index]
+            ):
                 cv2.circle(img, tuple(int(x) for x in pts[kf.index]), 8, (255, 220, 0), 2, cv2.LINE_AA)
         touched = [t for f, t, kind in flow.events if f <= k and kind == "touch"]
         if touched:
@@ -163,15 +170,26 @@ def robot_panel(frame: np.ndarray, t: float, t0: float, ov: RobotOverlay, size: 
             for i in range(n - 1):
                 if ok[i] and ok[i + 1]:
                     g = int(255 * (1 - i / max(1, n - 1)))
-                    cv2.line(img, (int(uv[i, 0]), int(uv[i, 1])), (int(uv[i + 1, 0]), int(uv[i + 1, 1])),
-                             (255, g, 0), 2, cv2.LINE_AA)
+                    cv2.line(
+                        img,
+                        (int(uv[i, 0]), int(uv[i, 1])),
+                        (int(uv[i + 1, 0]), int(uv[i + 1, 1])),
+                        (255, g, 0),
+                        2,
+                        cv2.LINE_AA,
+                    )
             for i in np.flatnonzero(ok):
                 cv2.circle(img, (int(uv[i, 0]), int(uv[i, 1])), 3, (255, 255, 0), -1, cv2.LINE_AA)
     stage = _latest(ov.stages, t)
     if stage:
         steps, done = stage.get("steps"), len(stage.get("done") or [])
-        _text(img, f"stage {done}/{steps}: {stage.get('waiting_for') or ('done' if stage.get('success') else '')}",
-              (8, size - 12), 0.5, (120, 255, 120) if stage.get("success") else (255, 255, 255))
+        _text(
+            img,
+            f"stage {done}/{steps}: {stage.get('waiting_for') or ('done' if stage.get('success') else '')}",
+            (8, size - 12),
+            0.5,
+            (120, 255, 120) if stage.get("success") else (255, 255, 255),
+        )
     recent = [r for tr, r in ov.refusals if t - REFUSAL_SHOW_S <= tr <= t]
     if recent:
         cv2.rectangle(img, (0, 30), (size, 56), (200, 0, 0), -1)
@@ -182,9 +200,18 @@ def robot_panel(frame: np.ndarray, t: float, t0: float, ov: RobotOverlay, size: 
     return img
 
 
-def side_by_side(demo: list[np.ndarray], robot: list[np.ndarray], robot_times: list[float], fps: float,
-                 demo_fps: float, t0: float, flow=None, masks=None, overlay: RobotOverlay | None = None,
-                 size: int = PANEL_PX) -> list[np.ndarray]:
+def side_by_side(
+    demo: list[np.ndarray],
+    robot: list[np.ndarray],
+    robot_times: list[float],
+    fps: float,
+    demo_fps: float,
+    t0: float,
+    flow=None,
+    masks=None,
+    overlay: RobotOverlay | None = None,
+    size: int = PANEL_PX,
+) -> list[np.ndarray]:
     """Frames [size, 2 size, 3]: the demo (at its own rate, then held on its last frame) | the robot."""
     if not robot:
         return []
@@ -192,8 +219,11 @@ def side_by_side(demo: list[np.ndarray], robot: list[np.ndarray], robot_times: l
     out = []
     for i, frame in enumerate(robot):
         k = min(int(i * demo_fps / fps), len(demo) - 1) if demo else -1
-        left = demo_panel(demo[k], k, flow, masks[k] if masks and k < len(masks) else None, size) if k >= 0 \
+        left = (
+            demo_panel(demo[k], k, flow, masks[k] if masks and k < len(masks) else None, size)
+            if k >= 0
             else np.zeros((size, size, 3), np.uint8)
+        )
         t = robot_times[i] if i < len(robot_times) else t0 + i / fps
         out.append(np.concatenate([left, robot_panel(frame, t, t0, ov, size)], axis=1))
     return out
@@ -203,15 +233,23 @@ def write_mp4(path: Path, frames: list[np.ndarray], fps: float) -> None:
     """H.264 in an mp4 (yuv420p, +faststart), with imageio-ffmpeg's ffmpeg binary."""
     import imageio.v2 as imageio
 
-    with imageio.get_writer(path, fps=fps, codec="libx264", pixelformat="yuv420p", macro_block_size=16,
-                            ffmpeg_log_level="error", output_params=["-movflags", "+faststart"]) as writer:
+    with imageio.get_writer(
+        path,
+        fps=fps,
+        codec="libx264",
+        pixelformat="yuv420p",
+        macro_block_size=16,
+        ffmpeg_log_level="error",
+        output_params=["-movflags", "+faststart"],
+    ) as writer:
         for f in frames:
             writer.append_data(f)
 
 
 # ------------------------------------------------------------------------------------------ top view
-def draw_top_view(ax, measured: list, objects: list, chunk_times: list[float], t0: float, workspace=None,
-                  colorbar_fig=None) -> None:
+def draw_top_view(
+    ax, measured: list, objects: list, chunk_times: list[float], t0: float, workspace=None, colorbar_fig=None
+) -> None:
     """Draw the end-effector path seen from above (x, y in panda_link0) against the first objects the policy
     perceived, on matplotlib axes ``ax`` (chunk arrivals marked +)."""
     import matplotlib.pyplot as plt
@@ -235,8 +273,16 @@ def draw_top_view(ax, measured: list, objects: list, chunk_times: list[float], t
         ax.legend(loc="upper right", fontsize=8)
     first = next((objs for _, objs in objects if objs), [])
     for p, rgb, label, solid in first:
-        ax.scatter([p[0]], [p[1]], s=260 if solid else 600, marker="s" if solid else "o", color=rgb,
-                   edgecolors="k", alpha=0.9 if solid else 0.5, zorder=0)
+        ax.scatter(
+            [p[0]],
+            [p[1]],
+            s=260 if solid else 600,
+            marker="s" if solid else "o",
+            color=rgb,
+            edgecolors="k",
+            alpha=0.9 if solid else 0.5,
+            zorder=0,
+        )
         ax.annotate(label, (p[0], p[1]), textcoords="offset points", xytext=(8, 8), fontsize=8)
     if workspace is not None:
         (x0, y0), (x1, y1) = workspace
@@ -246,8 +292,9 @@ def draw_top_view(ax, measured: list, objects: list, chunk_times: list[float], t
     ax.set_aspect("equal")
 
 
-def plot_top_view(path: Path, measured: list, objects: list, chunk_times: list[float], t0: float, title: str,
-                  workspace=None) -> None:
+def plot_top_view(
+    path: Path, measured: list, objects: list, chunk_times: list[float], t0: float, title: str, workspace=None
+) -> None:
     """``draw_top_view`` alone, in a file of its own."""
     import matplotlib
 

@@ -42,7 +42,7 @@ def node_main(node_cls, table, add_arguments, args=None, prog: str = "", descrip
         parser = argparse.ArgumentParser(prog=prog, description=description)
         add_arguments(parser)
         args = parser.parse_args(argv[:i])
-        args.ros_args = argv[i + 1:]
+        args.ros_args = argv[i + 1 :]
     ros = list(getattr(args, "ros_args", None) or [])
     if ros[:1] == ["--ros-args"]:
         ros = ros[1:]
@@ -75,8 +75,11 @@ def run_nodes(entries: list[tuple[Any, dict[str, Any]]], ros_args: list[str] | N
     pin_mmap_threshold_from_env()  # big blocks (MjData arenas, frame stacks) go back to the OS: vivla_ros.heap
     context = rclpy.Context()
     # SIGINT/SIGTERM shut this context down (rclpy installs handlers only for the default context unless asked)
-    rclpy.init(args=["vivla", "--ros-args", *ros_args] if ros_args else ["vivla"], context=context,
-               signal_handler_options=SignalHandlerOptions.ALL)
+    rclpy.init(
+        args=["vivla", "--ros-args", *ros_args] if ros_args else ["vivla"],
+        context=context,
+        signal_handler_options=SignalHandlerOptions.ALL,
+    )
     nodes, executors, threads = [], [], []
 
     def spin(executor) -> None:
@@ -92,15 +95,21 @@ def run_nodes(entries: list[tuple[Any, dict[str, Any]]], ros_args: list[str] | N
     try:
         for node_cls, kwargs in entries:
             n = int(getattr(node_cls, "EXECUTOR_THREADS", 4))
-            executor = (SingleThreadedExecutor(context=context) if n == 1
-                        else MultiThreadedExecutor(num_threads=n, context=context))
+            executor = (
+                SingleThreadedExecutor(context=context)
+                if n == 1
+                else MultiThreadedExecutor(num_threads=n, context=context)
+            )
             nodes.append(node_cls(context=context, **kwargs))
             executor.add_node(nodes[-1])
             executors.append(executor)
         freeze_heap()
         for i, executor in enumerate(executors[1:], 1):
-            threads.append(threading.Thread(target=spin, args=(executor,), daemon=True,
-                                            name=f"vivla_executor_{nodes[i].get_name()}"))
+            threads.append(
+                threading.Thread(
+                    target=spin, args=(executor,), daemon=True, name=f"vivla_executor_{nodes[i].get_name()}"
+                )
+            )
             threads[-1].start()
         spin(executors[0])
     except KeyboardInterrupt:

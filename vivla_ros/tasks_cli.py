@@ -1,9 +1,9 @@
 """``vivla tasks``: list the task suite, or write / check the README's task table (generated, never typed).
 
-    vivla tasks                         # one line per task: name, split, template, instruction
-    vivla tasks --split unseen --json   # JSON rows (sim_bridge.tasks.describe)
-    vivla tasks --readme README.md      # rewrite the table between the suite markers
-    vivla tasks --readme README.md --check   # exit 1 if the README's table is not what the suite gives
+vivla tasks                         # one line per task: name, split, template, instruction
+vivla tasks --split unseen --json   # JSON rows (sim_bridge.tasks.describe)
+vivla tasks --readme README.md      # rewrite the table between the suite markers
+vivla tasks --readme README.md --check   # exit 1 if the README's table is not what the suite gives
 """
 
 from __future__ import annotations
@@ -31,8 +31,10 @@ def markdown_table() -> str:
     rows = suite_summary()
     lines = ["| template | family | seen | unseen | seen example | unseen example |", "|---|---|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| `{r['template']}` | {r['family']} | {r['seen']} | {r['unseen']} | {r['seen_example']} | "
-                     f"{r['unseen_example']} |")
+        lines.append(
+            f"| `{r['template']}` | {r['family']} | {r['seen']} | {r['unseen']} | {r['seen_example']} | "
+            f"{r['unseen_example']} |"
+        )
     lines.append(f"| **all** | | **{len(task_names('seen'))}** | **{len(task_names('unseen'))}** | | |")
     named = ", ".join(f"`{n}` ({get_task(n).instruction})" for n in NAMED_UNSEEN)
     pairs = ", ".join(f"{a}->{b}" for a, b in HELD_OUT_PAIRS)
@@ -53,8 +55,10 @@ def main(args) -> int:
         new = head + BEGIN + "\n" + markdown_table() + "\n" + END + tail
         if args.check:
             if new != text:
-                print(f"vivla tasks: the task table in {path} is stale; run `vivla tasks --readme {path}`",
-                      file=sys.stderr)
+                print(
+                    f"vivla tasks: the task table in {path} is stale; run `vivla tasks --readme {path}`",
+                    file=sys.stderr,
+                )
                 return 1
             return 0
         path.write_text(new)

@@ -12,8 +12,9 @@ class WaitTimeout(AssertionError):
     pass
 
 
-def wait_until(predicate: Callable[[], bool], timeout_s: float, *, executor=None, period_s: float = 0.01,
-               what: str = "condition") -> None:
+def wait_until(
+    predicate: Callable[[], bool], timeout_s: float, *, executor=None, period_s: float = 0.01, what: str = "condition"
+) -> None:
     """Return once ``predicate()`` is true; raise WaitTimeout after ``timeout_s`` seconds.
 
     With an ``executor`` the wait spins it (``spin_once``); without one it sleeps (use that when the
@@ -33,6 +34,7 @@ def wait_until(predicate: Callable[[], bool], timeout_s: float, *, executor=None
 
 
 # ------------------------------------------------------------------ a stand-in arm in its own process
+
 
 def _arm_main(conn, domain_id: int, loopback: bool, publish_states: bool, depth: int) -> None:
     """Child of :class:`ArmProcess`: record every command, echo the newest as the measured state at 100 Hz."""
@@ -128,16 +130,20 @@ class ArmProcess:
     did not send.
     """
 
-    def __init__(self, *, loopback: bool = True, publish_states: bool = True, depth: int = 50_000,
-                 timeout_s: float = 30.0):
+    def __init__(
+        self, *, loopback: bool = True, publish_states: bool = True, depth: int = 50_000, timeout_s: float = 30.0
+    ):
         import multiprocessing as mp
         import os
 
         ctx = mp.get_context("spawn")
         self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(target=_arm_main, name="vivla_test_arm", daemon=True,
-                                 args=(child, int(os.environ.get("ROS_DOMAIN_ID", "0")), loopback, publish_states,
-                                       depth))
+        self._proc = ctx.Process(
+            target=_arm_main,
+            name="vivla_test_arm",
+            daemon=True,
+            args=(child, int(os.environ.get("ROS_DOMAIN_ID", "0")), loopback, publish_states, depth),
+        )
         self._proc.start()
         child.close()
         if not self._conn.poll(timeout_s):

@@ -37,5 +37,5 @@ class LogGate:
         return True
 
     def suffix(self) -> str:
-        """" (N similar lines held back)" after a ``due`` that held some back, else ""."""
+        """ " (N similar lines held back)" after a ``due`` that held some back, else ""."""
         return f" ({self.held_back} similar lines held back)" if self.held_back else ""

@@ -24,8 +24,9 @@ class LatentActionBuffer:
 
     def push(self, codes: torch.Tensor, embodiment: torch.Tensor) -> None:
         if codes.dim() != 2 or embodiment.shape != codes.shape[:1]:
-            raise ValueError(f"push: codes {tuple(codes.shape)} must be [b, l_z], "
-                             f"embodiment {tuple(embodiment.shape)} [b]")
+            raise ValueError(
+                f"push: codes {tuple(codes.shape)} must be [b, l_z], embodiment {tuple(embodiment.shape)} [b]"
+            )
         self._batches.append((codes.detach().long().cpu().clone(), embodiment.detach().long().cpu().clone()))
 
     def batches(self) -> list[tuple[torch.Tensor, torch.Tensor]]:
@@ -37,8 +38,9 @@ class LatentActionBuffer:
             raise RuntimeError("latent action buffer is empty")
         return torch.cat([c for c, _ in self._batches]), torch.cat([e for _, e in self._batches])
 
-    def sample(self, target_embodiment: torch.Tensor, cross_embodiment: bool = True,
-               generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    def sample(
+        self, target_embodiment: torch.Tensor, cross_embodiment: bool = True, generator: torch.Generator | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """For each target frame (embodiment ids [n]) sample one stored latent action -> (codes [n, l_z], src emb [n]).
 
         With ``cross_embodiment`` a latent action from a different embodiment is chosen when the buffer holds one.
@@ -47,8 +49,13 @@ class LatentActionBuffer:
         return sample_codes(codes, emb, target_embodiment.cpu(), cross_embodiment, generator)
 
 
-def sample_codes(codes: torch.Tensor, emb: torch.Tensor, target: torch.Tensor, cross_embodiment: bool,
-                 generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+def sample_codes(
+    codes: torch.Tensor,
+    emb: torch.Tensor,
+    target: torch.Tensor,
+    cross_embodiment: bool,
+    generator: torch.Generator | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """codes [M, l_z], emb [M], target [n] -> sampled (codes [n, l_z], emb [n])"""
     weights = torch.ones(target.shape[0], codes.shape[0])  # [n, M]
     if cross_embodiment:

@@ -68,8 +68,16 @@ class LATConfig:
             bad("dim", f"not a multiple of heads {self.heads}")
         if self.dim % 4 != 0:
             bad("dim", "must be a multiple of 4 (sin-cos positions)")
-        for name in ("feature_depth", "st_depth", "decoder_depth", "disc_depth", "num_latent_tokens", "code_dim",
-                     "frame_gap", "buffer_batches"):
+        for name in (
+            "feature_depth",
+            "st_depth",
+            "decoder_depth",
+            "disc_depth",
+            "num_latent_tokens",
+            "code_dim",
+            "frame_gap",
+            "buffer_batches",
+        ):
             if int(getattr(self, name)) < 1:
                 bad(name, "must be >= 1")
         if self.codebook_size < 2:
@@ -84,8 +92,17 @@ class LATConfig:
             bad("usage_decay", "must be in [0, 1)")
         if self.cycle_tau <= 0:
             bad("cycle_tau", "must be > 0")
-        for name in ("beta", "recon_weight", "motion_weight", "cycle_weight", "gan_weight", "lr", "weight_decay",
-                     "grad_clip", "dead_code_threshold"):
+        for name in (
+            "beta",
+            "recon_weight",
+            "motion_weight",
+            "cycle_weight",
+            "gan_weight",
+            "lr",
+            "weight_decay",
+            "grad_clip",
+            "dead_code_threshold",
+        ):
             if getattr(self, name) < 0:
                 bad(name, "must be >= 0")
         if self.restart_every < 0:
@@ -104,10 +121,28 @@ class LATConfig:
         (perplexity 4 = one code per token, cycle accuracy 1.0); with a discriminator weight of 0.1 the
         reconstruction degraded and the codes collapsed after ~1000 steps, with or without A3C.
         """
-        base = dict(img_size=64, patch_size=8, dim=96, heads=4, feature_depth=1, st_depth=3, decoder_depth=2,
-                    disc_depth=2, num_latent_tokens=4, codebook_size=16, code_dim=32, lr=1e-3, frame_gap=4,
-                    maxpool_readout=True, recon_weight=20.0, cycle_weight=0.02, cycle_start_step=600,
-                    cycle_detach_generated=True, gan_weight=0.02, disc_start_step=300)
+        base = dict(
+            img_size=64,
+            patch_size=8,
+            dim=96,
+            heads=4,
+            feature_depth=1,
+            st_depth=3,
+            decoder_depth=2,
+            disc_depth=2,
+            num_latent_tokens=4,
+            codebook_size=16,
+            code_dim=32,
+            lr=1e-3,
+            frame_gap=4,
+            maxpool_readout=True,
+            recon_weight=20.0,
+            cycle_weight=0.02,
+            cycle_start_step=600,
+            cycle_detach_generated=True,
+            gan_weight=0.02,
+            disc_start_step=300,
+        )
         return cls(**{**base, **overrides})
 
     @classmethod
@@ -117,9 +152,23 @@ class LATConfig:
         Patch features: a frozen DINOv2 ViT-B/14 at 224 px when ``dinov2_path`` is given, else an own
         ViT-B-sized (12 x 768) feature ViT trained jointly.
         """
-        base = dict(img_size=224, patch_size=14, dim=768, heads=12, feature_depth=12, st_depth=12, decoder_depth=12,
-                    disc_depth=12, num_latent_tokens=4, codebook_size=16, code_dim=128, buffer_batches=4, lr=1e-4,
-                    weight_decay=1e-2, frame_gap=10)
+        base = dict(
+            img_size=224,
+            patch_size=14,
+            dim=768,
+            heads=12,
+            feature_depth=12,
+            st_depth=12,
+            decoder_depth=12,
+            disc_depth=12,
+            num_latent_tokens=4,
+            codebook_size=16,
+            code_dim=128,
+            buffer_batches=4,
+            lr=1e-4,
+            weight_decay=1e-2,
+            frame_gap=10,
+        )
         if overrides.get("dinov2_path"):
             base["feature_source"] = "dinov2"
         return cls(**{**base, **overrides})

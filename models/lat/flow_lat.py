@@ -68,8 +68,16 @@ class FlowLATConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        for f in ("n_objects", "hidden", "num_latent_tokens", "code_dim", "codebook_size", "buffer_batches", "steps",
-                  "batch_size"):
+        for f in (
+            "n_objects",
+            "hidden",
+            "num_latent_tokens",
+            "code_dim",
+            "codebook_size",
+            "buffer_batches",
+            "steps",
+            "batch_size",
+        ):
             v = getattr(self, f)
             if not (isinstance(v, int) and v >= 1):
                 raise ValueError(f"FlowLATConfig.{f} must be an int >= 1, got {v!r}")
@@ -129,11 +137,11 @@ def transition_arrays(flow, a: int, b: int, n_objects: int) -> tuple[np.ndarray,
         if not np.isfinite(track[a]).all():
             continue
         o, m = 2 + i * OBJ_CTX, 2 + i * OBJ_MOT
-        ctx[o:o + 2] = track[a] - eff[a]
-        ctx[o + 2:o + 5] = np.asarray(tr.lab, np.float32) / np.array([100.0, 128.0, 128.0], np.float32)
+        ctx[o : o + 2] = track[a] - eff[a]
+        ctx[o + 2 : o + 5] = np.asarray(tr.lab, np.float32) / np.array([100.0, 128.0, 128.0], np.float32)
         ctx[o + 5] = float(tr.solid)
         ctx[o + 6] = 1.0
-        mot[m:m + 2] = track[b] - track[a] if np.isfinite(track[b]).all() else 0.0
+        mot[m : m + 2] = track[b] - track[a] if np.isfinite(track[b]).all() else 0.0
         lo, hi = max(0, b - 2), min(T, b + 3)
         mot[m + 2] = float(contacts[lo:hi, i].any()) if contacts.size else 0.0
     return ctx, mot
@@ -239,8 +247,10 @@ class FlowLATTrainer:
         c, m = self.cfg, self.model
         z_e, z_q, codes, vq, recon = m(ctx, mot, update_usage=True)
         loss = motion_loss(recon, mot, c.n_objects) + vq["codebook"] + c.beta * vq["commitment"]
-        out = {"recon": float(motion_loss(recon.detach(), mot, c.n_objects)), "perplexity": float(perplexity(codes,
-                                                                                                       c.codebook_size))}
+        out = {
+            "recon": float(motion_loss(recon.detach(), mot, c.n_objects)),
+            "perplexity": float(perplexity(codes, c.codebook_size)),
+        }
         if (c.cycle_weight > 0 or c.adv_weight > 0) and len(self.buffer):
             z_codes, _ = self.buffer.sample(emb, cross_embodiment=True, generator=self.g)  # [B, l_z]
             gen = m.decode(ctx, m.vq.lookup(z_codes))  # [B, MOT]: another embodiment's action in this context
@@ -251,13 +261,15 @@ class FlowLATTrainer:
             if self.disc is not None:
                 real = torch.cat([ctx, mot], -1)
                 fake = torch.cat([ctx, gen], -1)
-                dl = F.binary_cross_entropy_with_logits(self.disc(real), torch.ones(len(real), 1)) + \
-                    F.binary_cross_entropy_with_logits(self.disc(fake.detach()), torch.zeros(len(fake), 1))
+                dl = F.binary_cross_entropy_with_logits(
+                    self.disc(real), torch.ones(len(real), 1)
+                ) + F.binary_cross_entropy_with_logits(self.disc(fake.detach()), torch.zeros(len(fake), 1))
                 self.dopt.zero_grad(set_to_none=True)
                 dl.backward()
                 self.dopt.step()
-                loss = loss + c.adv_weight * F.binary_cross_entropy_with_logits(self.disc(fake),
-                                                                                torch.ones(len(fake), 1))
+                loss = loss + c.adv_weight * F.binary_cross_entropy_with_logits(
+                    self.disc(fake), torch.ones(len(fake), 1)
+                )
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(m.parameters(), 1.0)
@@ -277,8 +289,11 @@ def train_flow_lat(ctx: np.ndarray, mot: np.ndarray, emb: np.ndarray, cfg: FlowL
     torch.manual_seed(cfg.seed)
     model = FlowLAT(cfg)
     tr = FlowLATTrainer(model)
-    X, Y, E = (torch.as_tensor(ctx, dtype=torch.float32), torch.as_tensor(mot, dtype=torch.float32),
-               torch.as_tensor(emb, dtype=torch.long))
+    X, Y, E = (
+        torch.as_tensor(ctx, dtype=torch.float32),
+        torch.as_tensor(mot, dtype=torch.float32),
+        torch.as_tensor(emb, dtype=torch.long),
+    )
     curve = []
     for s in range(cfg.steps):
         idx = torch.randint(len(X), (cfg.batch_size,), generator=tr.g)
@@ -300,7 +315,7 @@ def code_agreement(codes: np.ndarray, keys: list, emb: np.ndarray, K: int) -> di
         by.setdefault(k, {})[int(e)] = int(c)
     pairs = {}
     for i, a in enumerate(names):
-        for b in names[i + 1:]:
+        for b in names[i + 1 :]:
             both = [(v[a], v[b]) for v in by.values() if a in v and b in v]
             if not both:
                 continue
@@ -309,12 +324,28 @@ def code_agreement(codes: np.ndarray, keys: list, emb: np.ndarray, K: int) -> di
             pa, pb = np.bincount(ca, minlength=K) / len(ca), np.bincount(cb, minlength=K) / len(cb)
             chance = float((pa * pb).sum())
             kappa = (agree - chance) / (1 - chance) if chance < 1 else 0.0
-            pairs[f"{a}-{b}"] = {"n": len(both), "agreement": round(agree, 4), "chance": round(chance, 4),
-                                 "kappa": round(kappa, 4)}
+            pairs[f"{a}-{b}"] = {
+                "n": len(both),
+                "agreement": round(agree, 4),
+                "chance": round(chance, 4),
+                "kappa": round(kappa, 4),
+            }
     mean = lambda k: round(float(np.mean([p[k] for p in pairs.values()])), 4) if pairs else None  # noqa: E731
-    return {"pairs": pairs, "agreement": mean("agreement"), "chance": mean("chance"), "kappa": mean("kappa"),
-            "codes_used": int(len(np.unique(codes)))}
+    return {
+        "pairs": pairs,
+        "agreement": mean("agreement"),
+        "chance": mean("chance"),
+        "kappa": mean("kappa"),
+        "codes_used": int(len(np.unique(codes))),
+    }
 
 
-__all__ = ["FlowLATConfig", "FlowLAT", "FlowLATTrainer", "transition_arrays", "train_flow_lat", "code_agreement",
-           "motion_loss"]
+__all__ = [
+    "FlowLATConfig",
+    "FlowLAT",
+    "FlowLATTrainer",
+    "transition_arrays",
+    "train_flow_lat",
+    "code_agreement",
+    "motion_loss",
+]

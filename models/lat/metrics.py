@@ -14,8 +14,8 @@ def encode_pairs(model, data: dict, batch_size: int = 128) -> np.ndarray:
     model.eval()
     out = []
     for s in range(0, len(data["frame_t"]), batch_size):
-        a = torch.as_tensor(data["frame_t"][s:s + batch_size])
-        b = torch.as_tensor(data["frame_tH"][s:s + batch_size])
+        a = torch.as_tensor(data["frame_t"][s : s + batch_size])
+        b = torch.as_tensor(data["frame_tH"][s : s + batch_size])
         out.append(model.encode(a, b).cpu().numpy())
     return np.concatenate(out)
 
@@ -57,8 +57,14 @@ def transfer_accuracy(codes: np.ndarray, motion: np.ndarray, emb: np.ndarray, K:
         for c, mo in zip(map(tuple, codes[f]), motion[f]):
             table.setdefault(c, Counter())[mo] += 1
         purity.append(sum(cn.most_common(1)[0][1] for cn in table.values()) / max(1, f.sum()))
-        modal[e] = {mo: Counter(map(tuple, codes[f & (motion == mo)])).most_common(1)[0][0]
-                    for mo in np.unique(motion[f])}
+        modal[e] = {
+            mo: Counter(map(tuple, codes[f & (motion == mo)])).most_common(1)[0][0] for mo in np.unique(motion[f])
+        }
     agree = np.mean([modal[embs[0]].get(mo) == modal[embs[1]].get(mo) for mo in range(num_motions)])
-    return {"cross_embodiment_acc": float(np.mean(nb)), "tuple_acc": float(np.mean(tup)),
-            "tuple_purity": float(np.mean(purity)), "modal_agreement": float(agree), "chance": 1.0 / num_motions}
+    return {
+        "cross_embodiment_acc": float(np.mean(nb)),
+        "tuple_acc": float(np.mean(tup)),
+        "tuple_purity": float(np.mean(purity)),
+        "modal_agreement": float(agree),
+        "chance": 1.0 / num_motions,
+    }

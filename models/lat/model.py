@@ -65,11 +65,13 @@ class LatentActionTokenizer(nn.Module):
     def codes_to_embeddings(self, codes: torch.Tensor) -> torch.Tensor:
         """codes Long [B, l_z] -> z_q [B, l_z, c_z]"""
         if codes.dtype != torch.long or codes.dim() != 2 or codes.shape[1] != self.cfg.num_latent_tokens:
-            raise ValueError(f"codes must be Long [B, {self.cfg.num_latent_tokens}], "
-                             f"got {codes.dtype} {tuple(codes.shape)}")
+            raise ValueError(
+                f"codes must be Long [B, {self.cfg.num_latent_tokens}], got {codes.dtype} {tuple(codes.shape)}"
+            )
         if codes.numel() and (int(codes.min()) < 0 or int(codes.max()) >= self.cfg.codebook_size):
-            raise ValueError(f"codes must be in [0, {self.cfg.codebook_size}), "
-                             f"got [{int(codes.min())}, {int(codes.max())}]")
+            raise ValueError(
+                f"codes must be in [0, {self.cfg.codebook_size}), got [{int(codes.min())}, {int(codes.max())}]"
+            )
         return self.vq.lookup(codes.to(self.vq.codebook.device))
 
     def decode(self, frame_t: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
@@ -94,13 +96,20 @@ class LatentActionTokenizer(nn.Module):
             raise ValueError(f"gap must be >= 1, got {gap}")
         if T <= gap:
             return torch.zeros(0, self.cfg.num_latent_tokens, dtype=torch.long)
-        out = [self.encode(frames[s:min(s + batch_size, T - gap)], frames[s + gap:min(s + batch_size, T - gap) + gap])
-               for s in range(0, T - gap, batch_size)]
+        out = [
+            self.encode(frames[s : min(s + batch_size, T - gap)], frames[s + gap : min(s + batch_size, T - gap) + gap])
+            for s in range(0, T - gap, batch_size)
+        ]
         return torch.cat(out).cpu()
 
     # ------------------------------------------------------------ training forward
-    def forward(self, frame_t: torch.Tensor, frame_th: torch.Tensor, cycle_frames: torch.Tensor | None = None,
-                cycle_codes: torch.Tensor | None = None) -> LATForward:
+    def forward(
+        self,
+        frame_t: torch.Tensor,
+        frame_th: torch.Tensor,
+        cycle_frames: torch.Tensor | None = None,
+        cycle_codes: torch.Tensor | None = None,
+    ) -> LATForward:
         """Reconstruction path (and, when cycle inputs are given, the A3C path of Eq. 3) in one forward (DDP-safe)."""
         x_t, x_th = self.prepare(frame_t), self.prepare(frame_th)
         z_e = self.encoder(x_t, x_th)  # [B, l_z, C]

@@ -19,8 +19,15 @@ from models.vit import Block, ViT, ViTConfig, sincos_1d
 
 
 def vit_config(cfg: LATConfig, depth: int) -> ViTConfig:
-    return ViTConfig(img_size=cfg.img_size, patch_size=cfg.patch_size, in_chans=cfg.in_chans, dim=cfg.dim, depth=depth,
-                     heads=cfg.heads, mlp_ratio=cfg.mlp_ratio)
+    return ViTConfig(
+        img_size=cfg.img_size,
+        patch_size=cfg.patch_size,
+        in_chans=cfg.in_chans,
+        dim=cfg.dim,
+        depth=depth,
+        heads=cfg.heads,
+        mlp_ratio=cfg.mlp_ratio,
+    )
 
 
 class PatchFeatures(nn.Module):
@@ -94,7 +101,7 @@ class LatentActionEncoder(nn.Module):
             x = blk(x)
         lat = x[:, -1, : self.lz]  # [B, l_z, D]
         if self.pool_proj is not None:  # max-pooled patch tokens of the last frame, one projection per latent token
-            lat = lat + self.pool_proj(x[:, -1, self.lz:].max(1).values).view(B, self.lz, D)
+            lat = lat + self.pool_proj(x[:, -1, self.lz :].max(1).values).view(B, self.lz, D)
         return self.to_code(self.norm(lat))  # [B, l_z, c_z]
 
 
@@ -112,7 +119,7 @@ class FrameDecoder(nn.Module):
         self.z_proj = nn.Linear(cfg.code_dim, cfg.dim)
         self.z_pos = nn.Parameter(torch.randn(1, cfg.num_latent_tokens, cfg.dim) * 0.02)
         self.z_add = nn.Linear(cfg.num_latent_tokens * cfg.code_dim, cfg.dim)  # z_q added to every patch token
-        self.head = nn.Linear(cfg.dim, cfg.patch_size ** 2 * cfg.in_chans)
+        self.head = nn.Linear(cfg.dim, cfg.patch_size**2 * cfg.in_chans)
         if cfg.residual_decoder:
             nn.init.zeros_(self.head.weight)
             nn.init.zeros_(self.head.bias)

@@ -30,8 +30,9 @@ def cycle_loss(cycle_z_e: torch.Tensor, target_codes: torch.Tensor, codebook: to
 
 
 class LATTrainer:
-    def __init__(self, model: LatentActionTokenizer, device: str | torch.device = "cpu", ddp: bool = False,
-                 seed: int = 0):
+    def __init__(
+        self, model: LatentActionTokenizer, device: str | torch.device = "cpu", ddp: bool = False, seed: int = 0
+    ):
         cfg = self.cfg = model.cfg
         self.device = torch.device(device)
         self.model = model.to(self.device)
@@ -47,8 +48,11 @@ class LATTrainer:
                 self.disc_fwd = DDP(self.disc, device_ids=ids)
         params = [p for p in self.model.parameters() if p.requires_grad]
         self.opt_g = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay, betas=(0.9, 0.99))
-        self.opt_d = (torch.optim.AdamW(self.disc.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay,
-                                        betas=(0.5, 0.9)) if self.disc is not None else None)
+        self.opt_d = (
+            torch.optim.AdamW(self.disc.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, betas=(0.5, 0.9))
+            if self.disc is not None
+            else None
+        )
         self.buffer = LatentActionBuffer(cfg.buffer_batches)
         rank = dist.get_rank() if self.ddp else 0
         self.rng = torch.Generator().manual_seed(seed * 1000 + rank)
@@ -123,12 +127,16 @@ class LATTrainer:
         m["dead_restarts"] = float(self.stage_restart(out.z_e))
         self.step += 1
         usage = self.model.vq.usage
-        m.update(step=self.step, loss=float(loss.detach()), recon=float(recon.detach()),
-                 codebook=float(out.vq_losses["codebook"].detach()),
-                 commitment=float(out.vq_losses["commitment"].detach()),
-                 perplexity=perplexity(out.codes, cfg.codebook_size),
-                 codes_used=float(torch.unique(out.codes).numel()),
-                 usage_active=float((usage > cfg.dead_code_threshold / cfg.codebook_size).sum()))
+        m.update(
+            step=self.step,
+            loss=float(loss.detach()),
+            recon=float(recon.detach()),
+            codebook=float(out.vq_losses["codebook"].detach()),
+            commitment=float(out.vq_losses["commitment"].detach()),
+            perplexity=perplexity(out.codes, cfg.codebook_size),
+            codes_used=float(torch.unique(out.codes).numel()),
+            usage_active=float((usage > cfg.dead_code_threshold / cfg.codebook_size).sum()),
+        )
         return m
 
     def stage_restart(self, z_e: torch.Tensor) -> int:

@@ -9,7 +9,7 @@ import torch.nn.functional as F
 
 def sq_distances(z: torch.Tensor, codebook: torch.Tensor) -> torch.Tensor:
     """Squared L2 distances: z [..., C], codebook [K, C] -> [..., K]."""
-    return (z.pow(2).sum(-1, keepdim=True) - 2.0 * z @ codebook.t() + codebook.pow(2).sum(-1))
+    return z.pow(2).sum(-1, keepdim=True) - 2.0 * z @ codebook.t() + codebook.pow(2).sum(-1)
 
 
 class VectorQuantizer(nn.Module):
@@ -67,8 +67,9 @@ class VectorQuantizer(nn.Module):
         self.usage.mul_(self.usage_decay).add_(freq, alpha=1.0 - self.usage_decay)
 
     @torch.no_grad()
-    def restart_dead_codes(self, recent_z_e: torch.Tensor, threshold: float,
-                           generator: torch.Generator | None = None) -> int:
+    def restart_dead_codes(
+        self, recent_z_e: torch.Tensor, threshold: float, generator: torch.Generator | None = None
+    ) -> int:
         """Re-initialise dead codes from random rows of ``recent_z_e`` [M, C] (plus small noise). Returns the count."""
         dead = (self.usage < threshold / self.num_codes).nonzero().flatten()
         if dead.numel() == 0 or recent_z_e.numel() == 0:

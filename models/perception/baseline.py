@@ -17,8 +17,16 @@ from models.perception.tokens import PerceptionBase
 
 
 class HSVPerception(PerceptionBase):
-    def __init__(self, image_size: int = 128, sat_min: int = 110, val_min: int = 50, effector_sat_max: int = 40,
-                 effector_val_min: int = 150, flat_area_px: float = 60.0, token_config: TokenConfig | None = None):
+    def __init__(
+        self,
+        image_size: int = 128,
+        sat_min: int = 110,
+        val_min: int = 50,
+        effector_sat_max: int = 40,
+        effector_val_min: int = 150,
+        flat_area_px: float = 60.0,
+        token_config: TokenConfig | None = None,
+    ):
         self.config = SegmenterConfig(image_size=image_size)
         self.token_config = token_config or TokenConfig()
         self.sat_min, self.val_min = sat_min, val_min
@@ -33,8 +41,9 @@ class HSVPerception(PerceptionBase):
         obj = (s >= self.sat_min) & (v >= self.val_min)
         n, lab, stats, _ = cv2.connectedComponentsWithStats(obj.astype(np.uint8), connectivity=8)
         for i in range(1, n):
-            out[lab == i] = CLASSES.index("flat") if stats[i, cv2.CC_STAT_AREA] > self.flat_area_px else \
-                CLASSES.index("solid")
+            out[lab == i] = (
+                CLASSES.index("flat") if stats[i, cv2.CC_STAT_AREA] > self.flat_area_px else CLASSES.index("solid")
+            )
         out[(s <= self.eff_sat_max) & (v >= self.eff_val_min)] = CLASSES.index("effector")
         return out
 

@@ -40,8 +40,15 @@ class PinholeCamera:
     def resized(self, width: int, height: int) -> "PinholeCamera":
         """The same camera rendering width x height (intrinsics scaled)."""
         sx, sy = width / self.width, height / self.height
-        return PinholeCamera(self.fx * sx, self.fy * sy, (self.cx + 0.5) * sx - 0.5, (self.cy + 0.5) * sy - 0.5,
-                             int(width), int(height), self.T_base_cam)
+        return PinholeCamera(
+            self.fx * sx,
+            self.fy * sy,
+            (self.cx + 0.5) * sx - 0.5,
+            (self.cy + 0.5) * sy - 0.5,
+            int(width),
+            int(height),
+            self.T_base_cam,
+        )
 
     @property
     def position(self) -> np.ndarray:
@@ -61,8 +68,9 @@ class PinholeCamera:
     def ray(self, uv) -> np.ndarray:
         """pixels [..., 2] -> unit viewing directions [..., 3] in the base frame."""
         uv = np.asarray(uv, float)
-        d = np.stack([(uv[..., 0] - self.cx) / self.fx, (uv[..., 1] - self.cy) / self.fy,
-                      np.ones(uv.shape[:-1])], axis=-1)
+        d = np.stack(
+            [(uv[..., 0] - self.cx) / self.fx, (uv[..., 1] - self.cy) / self.fy, np.ones(uv.shape[:-1])], axis=-1
+        )
         d = d @ self.T_base_cam[:3, :3].T
         return d / np.linalg.norm(d, axis=-1, keepdims=True)
 
@@ -99,9 +107,13 @@ def pose_to_matrix(position, quat_wxyz) -> np.ndarray:
     if not n > 1e-9 or not math.isfinite(n):
         raise ValueError(f"quaternion must be finite and non-zero, got {quat_wxyz!r}")
     w, x, y, z = w / n, x / n, y / n, z / n
-    R = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                  [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                  [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+    R = np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = R, np.asarray(position, float)
     return T

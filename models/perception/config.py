@@ -33,13 +33,25 @@ class SegmenterConfig:
     heatmap_sigma: float = 1.5
 
     def __post_init__(self) -> None:
-        _check(isinstance(self.image_size, int) and 32 <= self.image_size <= 512 and self.image_size % 16 == 0,
-               "SegmenterConfig.image_size", self.image_size, "an int in [32, 512], a multiple of 16")
-        _check(isinstance(self.base_channels, int) and 4 <= self.base_channels <= 128,
-               "SegmenterConfig.base_channels", self.base_channels, "an int in [4, 128]")
+        _check(
+            isinstance(self.image_size, int) and 32 <= self.image_size <= 512 and self.image_size % 16 == 0,
+            "SegmenterConfig.image_size",
+            self.image_size,
+            "an int in [32, 512], a multiple of 16",
+        )
+        _check(
+            isinstance(self.base_channels, int) and 4 <= self.base_channels <= 128,
+            "SegmenterConfig.base_channels",
+            self.base_channels,
+            "an int in [4, 128]",
+        )
         _check(self.output_stride in (1, 2), "SegmenterConfig.output_stride", self.output_stride, "1 or 2")
-        _check(0.3 <= float(self.heatmap_sigma) <= 8.0, "SegmenterConfig.heatmap_sigma", self.heatmap_sigma,
-               "in [0.3, 8] px")
+        _check(
+            0.3 <= float(self.heatmap_sigma) <= 8.0,
+            "SegmenterConfig.heatmap_sigma",
+            self.heatmap_sigma,
+            "in [0.3, 8] px",
+        )
 
     @property
     def n_outputs(self) -> int:
@@ -88,17 +100,26 @@ class SegmenterTrainConfig:
 
     def __post_init__(self) -> None:
         _check(isinstance(self.steps, int) and self.steps >= 1, "SegmenterTrainConfig.steps", self.steps, ">= 1")
-        _check(isinstance(self.batch_size, int) and self.batch_size >= 1, "SegmenterTrainConfig.batch_size",
-               self.batch_size, ">= 1")
+        _check(
+            isinstance(self.batch_size, int) and self.batch_size >= 1,
+            "SegmenterTrainConfig.batch_size",
+            self.batch_size,
+            ">= 1",
+        )
         _check(0.0 < float(self.lr) < 1.0, "SegmenterTrainConfig.lr", self.lr, "in (0, 1)")
-        _check(len(self.class_weights) == len(CLASSES) and all(w > 0 for w in self.class_weights),
-               "SegmenterTrainConfig.class_weights", self.class_weights, f"{len(CLASSES)} positive weights")
+        _check(
+            len(self.class_weights) == len(CLASSES) and all(w > 0 for w in self.class_weights),
+            "SegmenterTrainConfig.class_weights",
+            self.class_weights,
+            f"{len(CLASSES)} positive weights",
+        )
         for name in ("p_hue", "p_flip"):
             v = getattr(self, name)
             _check(0.0 <= float(v) <= 1.0, f"SegmenterTrainConfig.{name}", v, "in [0, 1]")
         _check(float(self.time_budget_s) > 0, "SegmenterTrainConfig.time_budget_s", self.time_budget_s, "> 0")
-        _check(isinstance(self.threads, int) and self.threads >= 1, "SegmenterTrainConfig.threads", self.threads,
-               ">= 1")
+        _check(
+            isinstance(self.threads, int) and self.threads >= 1, "SegmenterTrainConfig.threads", self.threads, ">= 1"
+        )
 
 
 #: named training presets (``vivla train segmenter --preset NAME``)
@@ -174,8 +195,14 @@ class FlowConfig:
     def __post_init__(self) -> None:
         if isinstance(self.tokens, dict):
             self.tokens = TokenConfig(**self.tokens)
-        for name in ("colour_scale", "position_scale", "max_cost", "motion_px_per_frame", "min_displacement_px",
-                     "pause_speed"):
+        for name in (
+            "colour_scale",
+            "position_scale",
+            "max_cost",
+            "motion_px_per_frame",
+            "min_displacement_px",
+            "pause_speed",
+        ):
             v = getattr(self, name)
             _check(float(v) > 0, f"FlowConfig.{name}", v, "> 0")
         _check(int(self.contact_hold) >= 1, "FlowConfig.contact_hold", self.contact_hold, ">= 1")

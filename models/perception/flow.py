@@ -100,8 +100,10 @@ class SemanticFlow:
 
     def describe(self) -> str:
         kinds = [k for kf in self.keyframes for k in kf.kinds]
-        return (f"{self.n_objects} objects, {len(self.keyframes)} keyframes "
-                f"({kinds.count('contact')} contacts, {kinds.count('moved')} moves, {kinds.count('pause')} pauses)")
+        return (
+            f"{self.n_objects} objects, {len(self.keyframes)} keyframes "
+            f"({kinds.count('contact')} contacts, {kinds.count('moved')} moves, {kinds.count('pause')} pauses)"
+        )
 
     # ---------------------------------------------------------------- arrays for the policy
     def arrays(self, max_keyframes: int = 16, max_objects: int = 8) -> dict[str, np.ndarray]:
@@ -109,12 +111,15 @@ class SemanticFlow:
         visible [K, N], keyframe_mask [K], object_mask [N]."""
         K, N = min(len(self.keyframes), max_keyframes), min(self.n_objects, max_objects)
         Fo, Fe = len(OBJECT_FEATURES), len(EFFECTOR_FEATURES)
-        out = {"objects": np.zeros((max_keyframes, max_objects, Fo), np.float32),
-               "effector": np.zeros((max_keyframes, Fe), np.float32),
-               "contact": np.zeros((max_keyframes, max_objects), bool),
-               "visible": np.zeros((max_keyframes, max_objects), bool),
-               "displacement": np.zeros((max_keyframes, max_objects, 2), np.float32),
-               "keyframe_mask": np.zeros(max_keyframes, bool), "object_mask": np.zeros(max_objects, bool)}
+        out = {
+            "objects": np.zeros((max_keyframes, max_objects, Fo), np.float32),
+            "effector": np.zeros((max_keyframes, Fe), np.float32),
+            "contact": np.zeros((max_keyframes, max_objects), bool),
+            "visible": np.zeros((max_keyframes, max_objects), bool),
+            "displacement": np.zeros((max_keyframes, max_objects, 2), np.float32),
+            "keyframe_mask": np.zeros(max_keyframes, bool),
+            "object_mask": np.zeros(max_objects, bool),
+        }
         kfs = self.keyframes
         if len(kfs) > max_keyframes:  # keep the first, the last and the events, evenly
             pick = np.linspace(0, len(kfs) - 1, max_keyframes).round().astype(int)
@@ -134,20 +139,50 @@ class SemanticFlow:
         def arr(a):
             return None if a is None else np.asarray(a, float).round(5).tolist()
 
-        return {"format": FORMAT, "version": VERSION, "fps": self.fps, "n_frames": self.n_frames,
-                "image_size": self.image_size, "object_features": list(OBJECT_FEATURES),
-                "effector_features": list(EFFECTOR_FEATURES),
-                "tracks": [{"id": t.id, "solid": t.solid, "lab": arr(t.lab), "first_uv": arr(t.first_uv),
-                            "first_frame": t.first_frame, "first_p": arr(t.first_p), "uv": arr(t.uv), "p": arr(t.p),
-                            "last_frame": t.last_frame, "area": t.area, "vector": arr(t.vector)} for t in self.tracks],
-                "keyframes": [{"index": k.index, "time_s": k.time_s, "kinds": list(k.kinds),
-                               "effector": arr(k.effector), "objects": arr(k.objects),
-                               "visible": k.visible.astype(int).tolist(), "contact": k.contact.astype(int).tolist(),
-                               "displacement": arr(k.displacement), "displacement_3d": arr(k.displacement_3d)}
-                              for k in self.keyframes],
-                "effector_track": arr(self.effector_track), "effector_speed": arr(self.effector_speed),
-                "object_tracks": arr(self.object_tracks), "contacts": self.contacts.astype(int).tolist(),
-                "events": [list(e) for e in self.events]}
+        return {
+            "format": FORMAT,
+            "version": VERSION,
+            "fps": self.fps,
+            "n_frames": self.n_frames,
+            "image_size": self.image_size,
+            "object_features": list(OBJECT_FEATURES),
+            "effector_features": list(EFFECTOR_FEATURES),
+            "tracks": [
+                {
+                    "id": t.id,
+                    "solid": t.solid,
+                    "lab": arr(t.lab),
+                    "first_uv": arr(t.first_uv),
+                    "first_frame": t.first_frame,
+                    "first_p": arr(t.first_p),
+                    "uv": arr(t.uv),
+                    "p": arr(t.p),
+                    "last_frame": t.last_frame,
+                    "area": t.area,
+                    "vector": arr(t.vector),
+                }
+                for t in self.tracks
+            ],
+            "keyframes": [
+                {
+                    "index": k.index,
+                    "time_s": k.time_s,
+                    "kinds": list(k.kinds),
+                    "effector": arr(k.effector),
+                    "objects": arr(k.objects),
+                    "visible": k.visible.astype(int).tolist(),
+                    "contact": k.contact.astype(int).tolist(),
+                    "displacement": arr(k.displacement),
+                    "displacement_3d": arr(k.displacement_3d),
+                }
+                for k in self.keyframes
+            ],
+            "effector_track": arr(self.effector_track),
+            "effector_speed": arr(self.effector_speed),
+            "object_tracks": arr(self.object_tracks),
+            "contacts": self.contacts.astype(int).tolist(),
+            "events": [list(e) for e in self.events],
+        }
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), allow_nan=True, separators=(",", ":"))
@@ -155,26 +190,57 @@ class SemanticFlow:
     @classmethod
     def from_dict(cls, d: dict) -> "SemanticFlow":
         if d.get("format") != FORMAT or d.get("version") != VERSION:
-            raise ValueError(f"not a {FORMAT} v{VERSION} document (format {d.get('format')!r}, "
-                             f"version {d.get('version')!r})")
+            raise ValueError(
+                f"not a {FORMAT} v{VERSION} document (format {d.get('format')!r}, version {d.get('version')!r})"
+            )
 
         def arr(a, dtype=np.float32):
             return None if a is None else np.asarray(a, dtype)
 
         n = len(d["tracks"])
-        tracks = [Track(t["id"], bool(t["solid"]), arr(t["lab"]), arr(t["first_uv"]), t["first_frame"],
-                        arr(t["first_p"]), arr(t["uv"]), arr(t["p"]), t["last_frame"], t["area"], arr(t["vector"]))
-                  for t in d["tracks"]]
-        kfs = [Keyframe(k["index"], k["time_s"], tuple(k["kinds"]), arr(k["effector"]),
-                        arr(k["objects"]).reshape(n, len(OBJECT_FEATURES)), np.asarray(k["visible"], bool),
-                        np.asarray(k["contact"], bool), arr(k["displacement"]).reshape(n, 2),
-                        None if k["displacement_3d"] is None else arr(k["displacement_3d"]).reshape(n, 3))
-               for k in d["keyframes"]]
+        tracks = [
+            Track(
+                t["id"],
+                bool(t["solid"]),
+                arr(t["lab"]),
+                arr(t["first_uv"]),
+                t["first_frame"],
+                arr(t["first_p"]),
+                arr(t["uv"]),
+                arr(t["p"]),
+                t["last_frame"],
+                t["area"],
+                arr(t["vector"]),
+            )
+            for t in d["tracks"]
+        ]
+        kfs = [
+            Keyframe(
+                k["index"],
+                k["time_s"],
+                tuple(k["kinds"]),
+                arr(k["effector"]),
+                arr(k["objects"]).reshape(n, len(OBJECT_FEATURES)),
+                np.asarray(k["visible"], bool),
+                np.asarray(k["contact"], bool),
+                arr(k["displacement"]).reshape(n, 2),
+                None if k["displacement_3d"] is None else arr(k["displacement_3d"]).reshape(n, 3),
+            )
+            for k in d["keyframes"]
+        ]
         nf = int(d["n_frames"])
-        return cls(float(d["fps"]), nf, int(d["image_size"]), tracks, kfs,
-                   arr(d["effector_track"]).reshape(nf, 2), arr(d["effector_speed"]).reshape(nf),
-                   arr(d["object_tracks"]).reshape(nf, n, 2), np.asarray(d["contacts"], bool).reshape(nf, n),
-                   [(int(f), int(t), str(k)) for f, t, k in d.get("events", [])])
+        return cls(
+            float(d["fps"]),
+            nf,
+            int(d["image_size"]),
+            tracks,
+            kfs,
+            arr(d["effector_track"]).reshape(nf, 2),
+            arr(d["effector_speed"]).reshape(nf),
+            arr(d["object_tracks"]).reshape(nf, n, 2),
+            np.asarray(d["contacts"], bool).reshape(nf, n),
+            [(int(f), int(t), str(k)) for f, t, k in d.get("events", [])],
+        )
 
     @classmethod
     def from_json(cls, text: str) -> "SemanticFlow":
@@ -220,9 +286,21 @@ class FlowBuilder:
                     out[int(r)] = int(c)
         for i, o in enumerate(dets):
             if i not in out:
-                self.tracks.append(Track(len(self.tracks), o.solid, o.lab.copy(), o.uv.copy(), frame,
-                                         None if o.p is None else o.p.copy(), o.uv.copy(), o.p, frame, o.area,
-                                         o.vector()))
+                self.tracks.append(
+                    Track(
+                        len(self.tracks),
+                        o.solid,
+                        o.lab.copy(),
+                        o.uv.copy(),
+                        frame,
+                        None if o.p is None else o.p.copy(),
+                        o.uv.copy(),
+                        o.p,
+                        frame,
+                        o.area,
+                        o.vector(),
+                    )
+                )
                 out[i] = len(self.tracks) - 1
         for i, j in out.items():
             o, t = dets[i], self.tracks[j]
@@ -243,8 +321,14 @@ class FlowBuilder:
             if np.isfinite(tr.motion):
                 speed = tr.motion / (ft.size - 1) * self.fps
         contact = {tid: ft.objects[i].touch >= self.cfg.tokens.touch_threshold for i, tid in assoc.items()}
-        self._frames.append({"assoc": {tid: ft.objects[i] for i, tid in assoc.items()}, "effector": eff,
-                             "speed": speed, "contact": contact})
+        self._frames.append(
+            {
+                "assoc": {tid: ft.objects[i] for i, tid in assoc.items()},
+                "effector": eff,
+                "speed": speed,
+                "contact": contact,
+            }
+        )
 
     def _drop_spurious_tracks(self) -> None:
         """Tracks seen in fewer than max(3, min_track_share x frames) frames are fragments: drop, renumber."""
@@ -283,8 +367,9 @@ class FlowBuilder:
             speed[f] = fr["speed"]
         touch = _hysteresis(raw_contact, cfg.contact_hold)
         unit = 1.0 / max(1, size - 1)
-        moving = _motion(obj_tracks, cfg.motion_px_per_frame * unit, cfg.contact_hold,
-                         cfg.min_displacement_px * unit, obj_area)  # [F, N]
+        moving = _motion(
+            obj_tracks, cfg.motion_px_per_frame * unit, cfg.contact_hold, cfg.min_displacement_px * unit, obj_area
+        )  # [F, N]
         contacts = touch | moving  # what the effector acts on: touched (learned), or set moving (pushed, carried)
         events: dict[int, set] = {}
         track_events: list[tuple[int, int, str]] = []  # (frame, track, "touch" | "moved")
@@ -325,10 +410,31 @@ class FlowBuilder:
                     disp3[t] = last_p[t] - self.tracks[t].first_p
             eff = fr["effector"]
             ev = eff.vector() if eff is not None else np.zeros(len(EFFECTOR_FEATURES), np.float32)
-            kfs.append(Keyframe(int(f), f / self.fps, tuple(sorted(events[f])), ev, last_vec.copy(), vis,
-                                contacts[f].copy(), disp, disp3))
-        return SemanticFlow(self.fps, F, size, self.tracks, kfs, eff_track, np.nan_to_num(speed, nan=0.0),
-                            obj_tracks, contacts, sorted(track_events))
+            kfs.append(
+                Keyframe(
+                    int(f),
+                    f / self.fps,
+                    tuple(sorted(events[f])),
+                    ev,
+                    last_vec.copy(),
+                    vis,
+                    contacts[f].copy(),
+                    disp,
+                    disp3,
+                )
+            )
+        return SemanticFlow(
+            self.fps,
+            F,
+            size,
+            self.tracks,
+            kfs,
+            eff_track,
+            np.nan_to_num(speed, nan=0.0),
+            obj_tracks,
+            contacts,
+            sorted(track_events),
+        )
 
 
 def _hysteresis(raw: np.ndarray, hold: int) -> np.ndarray:
@@ -344,7 +450,7 @@ def _hysteresis(raw: np.ndarray, hold: int) -> np.ndarray:
                 run += 1
                 if run >= hold:
                     state = raw[f, n]
-                    out[start:f + 1, n] = state
+                    out[start : f + 1, n] = state
                     run = 0
                 else:
                     out[f, n] = state
@@ -354,8 +460,9 @@ def _hysteresis(raw: np.ndarray, hold: int) -> np.ndarray:
     return out
 
 
-def _motion(tracks: np.ndarray, speed: float, hold: int, min_disp: float = 0.0,
-            areas: np.ndarray | None = None) -> np.ndarray:
+def _motion(
+    tracks: np.ndarray, speed: float, hold: int, min_disp: float = 0.0, areas: np.ndarray | None = None
+) -> np.ndarray:
     """tracks float [F, N, 2] (nan unseen; held at the last seen position) -> bool [F, N]: the object moves
     (central-difference image speed above ``speed`` per frame, with ``hold`` frames of hysteresis; a motion
     after which the object is less than ``min_disp`` from where it started is dropped; with ``areas`` [F, N] the
@@ -379,15 +486,18 @@ def _motion(tracks: np.ndarray, speed: float, hold: int, min_disp: float = 0.0,
         on = out[:, n]
         starts = np.nonzero(on & ~np.r_[False, on[:-1]])[0]
         ends = np.nonzero(on & ~np.r_[on[1:], False])[0]
-        full = np.ones(F, bool) if areas is None else np.nan_to_num(areas[:, n]) >= 0.7 * np.nanmax(
-            np.r_[areas[:, n], 0.0])
+        full = (
+            np.ones(F, bool)
+            if areas is None
+            else np.nan_to_num(areas[:, n]) >= 0.7 * np.nanmax(np.r_[areas[:, n], 0.0])
+        )
         for a, b in zip(starts, ends):
             pre = [f for f in range(a, -1, -1) if full[f]][:3] or list(range(max(0, a - 3), a + 1))
             post = [f for f in range(b, F) if full[f]][:4] or list(range(b, min(F, b + 4)))
             before = np.median(p[pre, n], axis=0)
             after = np.median(p[post, n], axis=0)
             if np.linalg.norm(after - before) < min_disp:
-                out[a:b + 1, n] = False
+                out[a : b + 1, n] = False
     return out
 
 
@@ -411,8 +521,15 @@ def _merge(events: dict[int, set], merge_frames: int) -> list[int]:
     return sorted(keep)
 
 
-def build_flow(perception, frames: np.ndarray, fps: float, config: FlowConfig | None = None,
-               depth: np.ndarray | None = None, camera=None, batch: int = 16) -> SemanticFlow:
+def build_flow(
+    perception,
+    frames: np.ndarray,
+    fps: float,
+    config: FlowConfig | None = None,
+    depth: np.ndarray | None = None,
+    camera=None,
+    batch: int = 16,
+) -> SemanticFlow:
     """Frames uint8 [T, H, W, 3] (RGB) -> SemanticFlow. ``depth`` [T, H, W] and ``camera`` optional."""
     from models.perception.tokens import frame_tokens
 
@@ -421,7 +538,7 @@ def build_flow(perception, frames: np.ndarray, fps: float, config: FlowConfig | 
     S = perception.size
     cam = camera.resized(S, S) if camera is not None and (camera.width, camera.height) != (S, S) else camera
     for s in range(0, len(frames), batch):
-        x, probs, heat = perception.infer(frames[s:s + batch])
+        x, probs, heat = perception.infer(frames[s : s + batch])
         for i in range(len(x)):
             d = None
             if depth is not None:

@@ -19,8 +19,14 @@ from models.perception.config import CLASSES, HEATMAPS, SegmenterConfig
 
 
 def _block(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
-    return nn.Sequential(nn.Conv2d(cin, cout, 3, stride, 1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True),
-                         nn.Conv2d(cout, cout, 3, 1, 1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
+    return nn.Sequential(
+        nn.Conv2d(cin, cout, 3, stride, 1, bias=False),
+        nn.BatchNorm2d(cout),
+        nn.ReLU(inplace=True),
+        nn.Conv2d(cout, cout, 3, 1, 1, bias=False),
+        nn.BatchNorm2d(cout),
+        nn.ReLU(inplace=True),
+    )
 
 
 class TinyUNet(nn.Module):
@@ -37,7 +43,7 @@ class TinyUNet(nn.Module):
         self.head = nn.Conv2d(c, cfg.n_outputs, 1)
         with torch.no_grad():  # heatmaps start near 0.01 (CenterNet's prior), classes near uniform
             self.head.bias.zero_()
-            self.head.bias[len(CLASSES):] = -4.6
+            self.head.bias[len(CLASSES) :] = -4.6
         self.final_up = cfg.output_stride == 1
 
     def encode(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -64,10 +70,10 @@ class TinyUNet(nn.Module):
         heatmaps [B, 4, H/s, W/s] in [0, 1])."""
         x = torch.as_tensor(frames_u8).permute(0, 3, 1, 2).float().div_(255.0)
         out = self.forward(x)
-        probs = out[:, :len(CLASSES)].softmax(1)
+        probs = out[:, : len(CLASSES)].softmax(1)
         if probs.shape[-1] != x.shape[-1]:
             probs = F.interpolate(probs, size=x.shape[-2:], mode="bilinear", align_corners=False)
-        return probs, out[:, len(CLASSES):].sigmoid()
+        return probs, out[:, len(CLASSES) :].sigmoid()
 
 
 def focal_heatmap_loss(logits: torch.Tensor, target: torch.Tensor, alpha: float = 2.0, beta: float = 4.0):
@@ -76,7 +82,7 @@ def focal_heatmap_loss(logits: torch.Tensor, target: torch.Tensor, alpha: float 
     pos = target.ge(0.99).float()
     neg = 1.0 - pos
     pos_loss = -(torch.log(p) * (1 - p) ** alpha * pos).sum()
-    neg_loss = -(torch.log(1 - p) * p ** alpha * (1 - target) ** beta * neg).sum()
+    neg_loss = -(torch.log(1 - p) * p**alpha * (1 - target) ** beta * neg).sum()
     return (pos_loss + neg_loss) / pos.sum().clamp(min=1.0)
 
 

@@ -30,8 +30,22 @@ SOLID, FLAT, EFFECTOR = CLASSES.index("solid"), CLASSES.index("flat"), CLASSES.i
 #: the shipped segmenter checkpoint
 DEFAULT_SEGMENTER = Path(__file__).resolve().parents[1] / "checkpoints" / "segmenter"
 #: layout of ObjectToken.vector()
-OBJECT_FEATURES: tuple[str, ...] = ("u", "v", "area", "extent_w", "extent_h", "L", "a", "b", "solid", "x", "y", "z",
-                                    "has_3d", "touch")
+OBJECT_FEATURES: tuple[str, ...] = (
+    "u",
+    "v",
+    "area",
+    "extent_w",
+    "extent_h",
+    "L",
+    "a",
+    "b",
+    "solid",
+    "x",
+    "y",
+    "z",
+    "has_3d",
+    "touch",
+)
 #: layout of EffectorToken.vector()
 EFFECTOR_FEATURES: tuple[str, ...] = ("u", "v", "area", "x", "y", "z", "has_3d", "present")
 
@@ -50,9 +64,21 @@ class ObjectToken:
 
     def vector(self) -> np.ndarray:
         p = self.p if self.p is not None else np.zeros(3)
-        return np.array([*self.uv, self.area, *self.extent, self.lab[0] / 100.0, self.lab[1] / 128.0,
-                         self.lab[2] / 128.0, float(self.solid), *p, float(self.p is not None), self.touch],
-                        np.float32)
+        return np.array(
+            [
+                *self.uv,
+                self.area,
+                *self.extent,
+                self.lab[0] / 100.0,
+                self.lab[1] / 128.0,
+                self.lab[2] / 128.0,
+                float(self.solid),
+                *p,
+                float(self.p is not None),
+                self.touch,
+            ],
+            np.float32,
+        )
 
 
 @dataclass
@@ -76,8 +102,11 @@ class FrameTokens:
 
     def object_array(self) -> np.ndarray:
         """float32 [N, len(OBJECT_FEATURES)]"""
-        return np.stack([o.vector() for o in self.objects]) if self.objects else np.zeros((0, len(OBJECT_FEATURES)),
-                                                                                         np.float32)
+        return (
+            np.stack([o.vector() for o in self.objects])
+            if self.objects
+            else np.zeros((0, len(OBJECT_FEATURES)), np.float32)
+        )
 
     def effector_vector(self) -> np.ndarray:
         return self.effector.vector() if self.effector is not None else np.zeros(len(EFFECTOR_FEATURES), np.float32)
@@ -130,8 +159,9 @@ def _lab_mean(pixels: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(mean.reshape(1, 1, 3), cv2.COLOR_RGB2LAB).reshape(3).astype(np.float32)
 
 
-def _instances(cls_map: np.ndarray, cls: int, peaks, cfg: TokenConfig) -> list[tuple[np.ndarray, np.ndarray, tuple,
-                                                                                           float]]:
+def _instances(
+    cls_map: np.ndarray, cls: int, peaks, cfg: TokenConfig
+) -> list[tuple[np.ndarray, np.ndarray, tuple, float]]:
     """-> [(ys, xs, (u, v) px, score)] instances of one class: each one's pixels in row-major order."""
     pix = cls_map == cls
     if not pix.any():
@@ -143,7 +173,7 @@ def _instances(cls_map: np.ndarray, cls: int, peaks, cfg: TokenConfig) -> list[t
         P = np.array([[p[0], p[1]] for p in peaks])
         d2 = (xs[:, None] - P[None, :, 0]) ** 2 + (ys[:, None] - P[None, :, 1]) ** 2  # [n_pix, n_peaks]
         near = d2.argmin(1)
-        ok = d2[np.arange(len(ys)), near] <= cfg.assign_radius_px ** 2
+        ok = d2[np.arange(len(ys)), near] <= cfg.assign_radius_px**2
         assigned = ok
         for k, (u, v, s) in enumerate(peaks):
             sel = ok & (near == k)
@@ -166,12 +196,19 @@ def _at(hm: np.ndarray, u: float, v: float, stride: int) -> float:
     h, w = hm.shape
     x, y = int(round((u - (stride - 1) / 2) / stride)), int(round((v - (stride - 1) / 2) / stride))
     x, y = min(max(x, 0), w - 1), min(max(y, 0), h - 1)
-    return float(hm[max(0, y - 1):y + 2, max(0, x - 1):x + 2].max())
+    return float(hm[max(0, y - 1) : y + 2, max(0, x - 1) : x + 2].max())
 
 
-def frame_tokens(rgb: np.ndarray, probs: np.ndarray, heat: np.ndarray, stride: int, cfg: TokenConfig,
-                 depth: np.ndarray | None = None, camera: PinholeCamera | None = None,
-                 keep_masks: bool = True) -> FrameTokens:
+def frame_tokens(
+    rgb: np.ndarray,
+    probs: np.ndarray,
+    heat: np.ndarray,
+    stride: int,
+    cfg: TokenConfig,
+    depth: np.ndarray | None = None,
+    camera: PinholeCamera | None = None,
+    keep_masks: bool = True,
+) -> FrameTokens:
     """rgb uint8 [S, S, 3]; probs float [4, S, S]; heat float [4, S/s, S/s]; depth float [S, S] m (optional);
     camera: the calibrated camera at S x S (optional) -> FrameTokens."""
     S = rgb.shape[0]
@@ -188,9 +225,19 @@ def frame_tokens(rgb: np.ndarray, probs: np.ndarray, heat: np.ndarray, stride: i
             if keep_masks:
                 m = np.zeros(cls_map.shape, bool)
                 m[ys, xs] = True
-            objects.append(ObjectToken(np.array([u / (S - 1), v / (S - 1)], np.float32), float(len(ys)) / (S * S),
-                                       ext, _lab_pixels(rgb, ys, xs), cls == SOLID, score, p,
-                                       _at(heat[3], u, v, stride), m))
+            objects.append(
+                ObjectToken(
+                    np.array([u / (S - 1), v / (S - 1)], np.float32),
+                    float(len(ys)) / (S * S),
+                    ext,
+                    _lab_pixels(rgb, ys, xs),
+                    cls == SOLID,
+                    score,
+                    p,
+                    _at(heat[3], u, v, stride),
+                    m,
+                )
+            )
     eff = None
     em = cls_map == EFFECTOR
     if em.sum() >= cfg.min_effector_px:
@@ -205,18 +252,24 @@ def frame_tokens(rgb: np.ndarray, probs: np.ndarray, heat: np.ndarray, stride: i
         if depth is not None and camera is not None:
             r = 4
             ui, vi = int(round(u)), int(round(v))
-            win = em[max(0, vi - r):vi + r + 1, max(0, ui - r):ui + r + 1]
-            d = depth[max(0, vi - r):vi + r + 1, max(0, ui - r):ui + r + 1][win] if win.any() else np.zeros(0)
+            win = em[max(0, vi - r) : vi + r + 1, max(0, ui - r) : ui + r + 1]
+            d = depth[max(0, vi - r) : vi + r + 1, max(0, ui - r) : ui + r + 1][win] if win.any() else np.zeros(0)
             d = d[np.isfinite(d) & (d > 0)]
             if len(d):
                 p = camera.backproject_depth(np.array([u, v]), float(np.median(d)))
-        eff = EffectorToken(np.array([u / (S - 1), v / (S - 1)], np.float32), float(em.sum()) / (S * S), score, p,
-                            em if keep_masks else None)
+        eff = EffectorToken(
+            np.array([u / (S - 1), v / (S - 1)], np.float32),
+            float(em.sum()) / (S * S),
+            score,
+            p,
+            em if keep_masks else None,
+        )
     return FrameTokens(objects, eff, S)
 
 
-def _position(uv: np.ndarray, ys: np.ndarray, xs: np.ndarray, solid: bool, depth, camera: PinholeCamera,
-              cfg: TokenConfig):
+def _position(
+    uv: np.ndarray, ys: np.ndarray, xs: np.ndarray, solid: bool, depth, camera: PinholeCamera, cfg: TokenConfig
+):
     """(3,) position in panda_link0 of the object whose mask is the pixels (ys, xs)."""
     if not solid:
         return camera.intersect_plane_z(uv, cfg.table_z)
@@ -251,16 +304,22 @@ class PerceptionBase:
     def infer(self, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         raise NotImplementedError
 
-    def tokens(self, rgb: np.ndarray, depth: np.ndarray | None = None, camera: PinholeCamera | None = None,
-               keep_masks: bool = True) -> FrameTokens:
+    def tokens(
+        self,
+        rgb: np.ndarray,
+        depth: np.ndarray | None = None,
+        camera: PinholeCamera | None = None,
+        keep_masks: bool = True,
+    ) -> FrameTokens:
         x, probs, heat = self.infer(rgb[None])
         S = self.size
         if depth is not None and depth.shape != (S, S):
             depth = cv2.resize(depth, (S, S), interpolation=cv2.INTER_NEAREST)
         if camera is not None and (camera.width, camera.height) != (S, S):
             camera = camera.resized(S, S)
-        return frame_tokens(x[0], probs[0], heat[0], self.config.output_stride, self.token_config, depth, camera,
-                            keep_masks)
+        return frame_tokens(
+            x[0], probs[0], heat[0], self.config.output_stride, self.token_config, depth, camera, keep_masks
+        )
 
 
 class Perception(PerceptionBase):

@@ -47,8 +47,9 @@ def _hue_rotate(rgb: np.ndarray, shift: float) -> np.ndarray:
     return cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)
 
 
-def make_batch(stills, idx: np.ndarray, cfg: SegmenterConfig, tcfg: SegmenterTrainConfig, rng,
-               augment: bool = True) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def make_batch(
+    stills, idx: np.ndarray, cfg: SegmenterConfig, tcfg: SegmenterTrainConfig, rng, augment: bool = True
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """-> rgb float [B, 3, S, S] in [0, 1], labels long [B, S, S], heatmap targets [B, 4, S/s, S/s]."""
     S = cfg.image_size
     rgb = stills.rgb[idx].copy()
@@ -112,9 +113,14 @@ def evaluate(model: TinyUNet, stills, cfg: SegmenterConfig, max_images: int = 25
     return {"iou": iou, "miou_fg": float(np.nanmean([iou[c] for c in CLASSES[1:]]))}
 
 
-def train_segmenter(train, val, cfg: SegmenterConfig, tcfg: SegmenterTrainConfig,
-                    on_step: Callable[[int, dict], None] | None = None, eval_every: int = 250
-                    ) -> tuple[TinyUNet, dict]:
+def train_segmenter(
+    train,
+    val,
+    cfg: SegmenterConfig,
+    tcfg: SegmenterTrainConfig,
+    on_step: Callable[[int, dict], None] | None = None,
+    eval_every: int = 250,
+) -> tuple[TinyUNet, dict]:
     """Train from scratch; stops at ``tcfg.steps`` or ``tcfg.time_budget_s``. Returns (model, history)."""
     torch.manual_seed(tcfg.seed)
     torch.set_num_threads(tcfg.threads)

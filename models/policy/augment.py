@@ -25,7 +25,7 @@ def random_shift(x: torch.Tensor, pad: int, generator: torch.Generator | None = 
     padded = F.pad(x.reshape(-1, C, H, W), (pad, pad, pad, pad), mode="replicate")  # [B*T, C, H+2p, W+2p]
     padded = padded.reshape(*x.shape[:-2], H + 2 * pad, W + 2 * pad)
     off = torch.randint(0, 2 * pad + 1, (B, 2), generator=generator).tolist()  # [B, (dy, dx)]: one per video
-    return torch.stack([padded[b, ..., dy:dy + H, dx:dx + W] for b, (dy, dx) in enumerate(off)])
+    return torch.stack([padded[b, ..., dy : dy + H, dx : dx + W] for b, (dy, dx) in enumerate(off)])
 
 
 def augment_inputs(inp, pad: int, generator: torch.Generator | None = None):

@@ -53,8 +53,9 @@ class CachedBlock(Block):
         B, N, D = x.shape
         q, k, v = self.qkv(x).view(B, N, 3, self.heads, D // self.heads).permute(2, 0, 3, 1, 4)  # 3 x [B,h,N,d]
         k, v = cache.append(layer, k, v)  # [B, h, Nkv, d]
-        y = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask,
-                                           dropout_p=self.dropout if self.training else 0.0)
+        y = F.scaled_dot_product_attention(
+            q, k, v, attn_mask=attn_mask, dropout_p=self.dropout if self.training else 0.0
+        )
         return self.proj(y.transpose(1, 2).reshape(B, N, D))
 
     def forward_cached(self, x: torch.Tensor, attn_mask: torch.Tensor, cache: KVCache, layer: int) -> torch.Tensor:
@@ -72,8 +73,9 @@ class InHouseBackbone(nn.Module):
     def new_cache(self) -> KVCache:
         return KVCache(len(self.blocks))
 
-    def forward(self, x: torch.Tensor, attn_mask: torch.Tensor, cache: KVCache | None = None
-                ) -> tuple[torch.Tensor, KVCache | None]:
+    def forward(
+        self, x: torch.Tensor, attn_mask: torch.Tensor, cache: KVCache | None = None
+    ) -> tuple[torch.Tensor, KVCache | None]:
         mask = attn_mask[:, None]  # [B, 1, Nq, Nkv] broadcast over heads
         if cache is None:
             for blk in self.blocks:

@@ -80,22 +80,36 @@ class ViVLAConfig:
         if self.normalization not in NORMALIZATIONS:
             raise ValueError(f"normalization must be one of {NORMALIZATIONS}, got {self.normalization!r}")
         if self.text_encoder not in TEXT_ENCODERS:
-            raise ValueError(f"text_encoder must be one of {TEXT_ENCODERS} (others plug in via models.policy.text), "
-                             f"got {self.text_encoder!r}")
+            raise ValueError(
+                f"text_encoder must be one of {TEXT_ENCODERS} (others plug in via models.policy.text), "
+                f"got {self.text_encoder!r}"
+            )
         if self.dim % self.heads != 0:
             raise ValueError(f"dim {self.dim} is not a multiple of heads {self.heads}")
         if self.dim % 4 != 0:
             raise ValueError(f"dim must be a multiple of 4 (sin-cos encodings), got {self.dim}")
-        for name in ("tokens_per_frame", "max_demo_frames", "depth", "heads", "codebook_size", "num_latent_tokens",
-                     "max_n", "chunk_size", "action_dim", "proprio_dim", "max_text_len"):
+        for name in (
+            "tokens_per_frame",
+            "max_demo_frames",
+            "depth",
+            "heads",
+            "codebook_size",
+            "num_latent_tokens",
+            "max_n",
+            "chunk_size",
+            "action_dim",
+            "proprio_dim",
+            "max_text_len",
+        ):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name} must be an int >= 1, got {v!r}")
         if self.action_mode not in ("absolute", "delta"):
             raise ValueError(f"action_mode must be 'absolute' or 'delta', got {self.action_mode!r}")
         if self.action_mode == "delta" and self.proprio_dim < self.action_dim:
-            raise ValueError(f"action_mode 'delta' needs proprio_dim >= action_dim, got {self.proprio_dim} < "
-                             f"{self.action_dim}")
+            raise ValueError(
+                f"action_mode 'delta' needs proprio_dim >= action_dim, got {self.proprio_dim} < {self.action_dim}"
+            )
         if not isinstance(self.obs_keypoints, int) or not 0 <= self.obs_keypoints <= 256:
             raise ValueError(f"obs_keypoints must be an int in [0, 256], got {self.obs_keypoints!r}")
         if self.chunk_size > self.max_n:
@@ -120,8 +134,9 @@ class ViVLAConfig:
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
         if self.backbone == "qwen2_5_vl" and self.qwen_path is None and self.qwen_config is None:
-            raise ValueError("backbone 'qwen2_5_vl' needs qwen_path (local weights) or qwen_config (random init), "
-                             "got neither")
+            raise ValueError(
+                "backbone 'qwen2_5_vl' needs qwen_path (local weights) or qwen_config (random init), got neither"
+            )
 
     # ---------------------------------------------------------------- derived sizes
     @property
@@ -152,8 +167,17 @@ class ViVLAConfig:
     @classmethod
     def paper(cls, **overrides) -> "ViVLAConfig":
         """Paper-like sizes (Qwen2.5-VL-scale backbone needs local weights; in-house stand-in is 12 x 768)."""
-        base = dict(vision=ViTConfig(img_size=224, patch_size=14, dim=768, depth=12, heads=12), tokens_per_frame=16,
-                    max_demo_frames=32, dim=768, depth=12, heads=12, codebook_size=16, num_latent_tokens=4,
-                    max_n=128, chunk_size=8)
+        base = dict(
+            vision=ViTConfig(img_size=224, patch_size=14, dim=768, depth=12, heads=12),
+            tokens_per_frame=16,
+            max_demo_frames=32,
+            dim=768,
+            depth=12,
+            heads=12,
+            codebook_size=16,
+            num_latent_tokens=4,
+            max_n=128,
+            chunk_size=8,
+        )
         base.update(overrides)
         return cls(**base)

@@ -23,8 +23,16 @@ import torch
 
 from .model import PolicyInputs, PolicyTargets
 
-KEYS = ("demo_frames", "demo_latents", "agent_agentview", "agent_wrist", "proprio", "agent_latents", "actions",
-        "progress")
+KEYS = (
+    "demo_frames",
+    "demo_latents",
+    "agent_agentview",
+    "agent_wrist",
+    "proprio",
+    "agent_latents",
+    "actions",
+    "progress",
+)
 
 
 def images_to_float(x: torch.Tensor) -> torch.Tensor:
@@ -62,7 +70,8 @@ def to_model(batch: dict, device: torch.device | str = "cpu") -> tuple[PolicyInp
         agent_latents=batch["agent_latents"].to(dev, torch.long) if "agent_latents" in batch else None,
         actions=batch["actions"].to(dev, torch.float32) if "actions" in batch else None,
         progress=batch["progress"].to(dev, torch.float32) if "progress" in batch else None,
-        next_agentview=images_to_float(batch["agent_next_agentview"].to(dev)) if "agent_next_agentview" in batch
+        next_agentview=images_to_float(batch["agent_next_agentview"].to(dev))
+        if "agent_next_agentview" in batch
         else None,
     )
     return inp, tg

@@ -38,8 +38,9 @@ class FrameEncoder(nn.Module):
     def pool_tokens(self, tok: torch.Tensor) -> torch.Tensor:
         return self.pool(tok) + self.slot  # [B, Np, Dv] -> [B, P, D]
 
-    def forward(self, frames: torch.Tensor, space_ratio: float = 0.0, generator: torch.Generator | None = None
-                ) -> torch.Tensor:
+    def forward(
+        self, frames: torch.Tensor, space_ratio: float = 0.0, generator: torch.Generator | None = None
+    ) -> torch.Tensor:
         tok = self.patch_tokens(frames)  # [B, Np, Dv]
         if space_ratio > 0:  # spatial masking on the encoder's output tokens (paper: after the vision encoder)
             idx = keep_indices(tok.shape[0], tok.shape[1], space_ratio, tok.device, generator)  # [B, Ns]
@@ -58,9 +59,15 @@ class DemoEncoder(nn.Module):
         self.cfg = cfg
         self.demo_type = nn.Parameter(torch.randn(cfg.dim) * 0.02)
 
-    def forward(self, frames: FrameEncoder, demo: torch.Tensor, time: torch.Tensor, time_ratio: float = 0.0,
-                space_ratio: float = 0.0, generator: torch.Generator | None = None
-                ) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(
+        self,
+        frames: FrameEncoder,
+        demo: torch.Tensor,
+        time: torch.Tensor,
+        time_ratio: float = 0.0,
+        space_ratio: float = 0.0,
+        generator: torch.Generator | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """demo [B, T, 3, H, W], time [B, T] (original frame index) -> (tokens [B, Tk*P, D], kept time [B, Tk])"""
         B, T = demo.shape[:2]
         if time_ratio > 0:  # temporal masking: drop frames, keep the original time stamps of the kept ones
@@ -85,9 +92,13 @@ class SpatialKeypoints(nn.Module):
 
     def __init__(self, n_keypoints: int, dim: int, hidden: int = 16):
         super().__init__()
-        self.net = nn.Sequential(nn.Conv2d(3, hidden, 3, padding=1), nn.ReLU(),  # local colour / edge features
-                                 nn.Conv2d(hidden, hidden, 1), nn.ReLU(),
-                                 nn.Conv2d(hidden, n_keypoints, 1))  # one detector map per keypoint
+        self.net = nn.Sequential(
+            nn.Conv2d(3, hidden, 3, padding=1),
+            nn.ReLU(),  # local colour / edge features
+            nn.Conv2d(hidden, hidden, 1),
+            nn.ReLU(),
+            nn.Conv2d(hidden, n_keypoints, 1),
+        )  # one detector map per keypoint
         self.log_temperature = nn.Parameter(torch.zeros(()))
         self.embed = nn.Linear(3, dim)  # (x, y, peak) -> token
         self.kp_type = nn.Parameter(torch.randn(n_keypoints, dim) * 0.02)  # which keypoint
@@ -123,8 +134,9 @@ class ObservationEncoder(nn.Module):
         self.patch_proj = nn.Linear(cfg.vision.dim, cfg.dim) if cfg.obs_patch_tokens else None
         self.keypoints = SpatialKeypoints(cfg.obs_keypoints, cfg.dim) if cfg.obs_keypoints else None
 
-    def forward(self, frames: FrameEncoder, agentview: torch.Tensor, wrist: torch.Tensor, proprio_n: torch.Tensor
-                ) -> torch.Tensor:
+    def forward(
+        self, frames: FrameEncoder, agentview: torch.Tensor, wrist: torch.Tensor, proprio_n: torch.Tensor
+    ) -> torch.Tensor:
         B = agentview.shape[0]
         tok = frames.patch_tokens(torch.cat([agentview, wrist], 0))  # [2B, Np, Dv]
         cams = frames.pool_tokens(tok).view(2, B, -1, self.camera.shape[1])  # [2, B, P, D]

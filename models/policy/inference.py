@@ -51,8 +51,9 @@ def resolve_device(device: str | torch.device) -> torch.device:
 
 
 class ViVLAPolicy:
-    def __init__(self, model: ViVLA, device: str | torch.device = "cpu", demo_cache_size: int = 4,
-                 decoding: str | None = None):
+    def __init__(
+        self, model: ViVLA, device: str | torch.device = "cpu", demo_cache_size: int = 4, decoding: str | None = None
+    ):
         self.device = resolve_device(device)
         self.model = model.to(self.device).eval()
         self.cfg = model.cfg
@@ -85,8 +86,9 @@ class ViVLAPolicy:
         if a.shape[0] == 9:
             a = a[:8]  # 7 arm joints + first finger (the gripper channel)
         if a.shape[0] != self.cfg.proprio_dim:
-            raise ValueError(f"joint_positions must have 9 (arm + fingers) or {self.cfg.proprio_dim} values, "
-                             f"got {a.shape[0]}")
+            raise ValueError(
+                f"joint_positions must have 9 (arm + fingers) or {self.cfg.proprio_dim} values, got {a.shape[0]}"
+            )
         if not np.all(np.isfinite(a)):
             raise ValueError(f"joint_positions must be finite, got {a.tolist()}")
         return torch.tensor(a, dtype=torch.float32, device=self.device)[None]
@@ -95,8 +97,9 @@ class ViVLAPolicy:
         a = np.asarray(demo)
         if a.dtype != np.uint8 or a.ndim != 4 or a.shape[-1] != 3 or a.shape[0] < 1:
             raise ValueError(f"demo must be uint8 [T >= 1, H, W, 3], got {a.dtype} {list(a.shape)}")
-        key = demo_key or hashlib.blake2b(np.ascontiguousarray(a).data, digest_size=16,
-                                          person=b"vivla-demo").hexdigest() + str(a.shape)
+        key = demo_key or hashlib.blake2b(
+            np.ascontiguousarray(a).data, digest_size=16, person=b"vivla-demo"
+        ).hexdigest() + str(a.shape)
         if key in self._cache:
             self._cache.move_to_end(key)
             return (*self._cache[key], True)
@@ -117,8 +120,14 @@ class ViVLAPolicy:
             self._cache.clear()
 
     # ---------------------------------------------------------------- the call
-    def predict_chunk(self, demo, observation: dict, instruction: str | None = None, demo_key: str | None = None,
-                      counts: dict | None = None) -> ChunkPrediction:
+    def predict_chunk(
+        self,
+        demo,
+        observation: dict,
+        instruction: str | None = None,
+        demo_key: str | None = None,
+        counts: dict | None = None,
+    ) -> ChunkPrediction:
         """One chunk. ``counts`` ({"demo_lat": n, "agent_lat": n, "act": n}) overrides the START predictions
         (benchmarks, or callers that know the block lengths); by default the model decides n."""
         t0 = time.perf_counter()
@@ -130,10 +139,12 @@ class ViVLAPolicy:
         if instruction is not None and not isinstance(instruction, str):
             raise ValueError(f"instruction must be a str or None, got {type(instruction).__name__}")
         with self._lock, torch.inference_mode():
-            inp = PolicyInputs(agentview=self._image(observation["agentview"], "observation['agentview']"),
-                               wrist=self._image(observation["wrist"], "observation['wrist']"),
-                               proprio=self._proprio(observation["joint_positions"]),
-                               instruction=[instruction or None])
+            inp = PolicyInputs(
+                agentview=self._image(observation["agentview"], "observation['agentview']"),
+                wrist=self._image(observation["wrist"], "observation['wrist']"),
+                proprio=self._proprio(observation["joint_positions"]),
+                instruction=[instruction or None],
+            )
             cached = False
             if demo is not None:
                 inp.demo_tokens, inp.demo_token_time, inp.demo_len, cached = self._demo_tokens(demo, demo_key)
@@ -145,6 +156,12 @@ class ViVLAPolicy:
                 dl = out.demo_latents[0].cpu().numpy().astype(np.int64)
                 if dl.shape[0] % lz == 0:
                     dl = dl.reshape(-1, lz)
-            return ChunkPrediction(chunk=chunk, agent_latents=out.agent_latents[0].cpu().numpy().astype(np.int64),
-                                   demo_latents=dl, progress=float(out.progress[0]), counts=out.counts,
-                                   latency_ms=(time.perf_counter() - t0) * 1e3, demo_cached=cached)
+            return ChunkPrediction(
+                chunk=chunk,
+                agent_latents=out.agent_latents[0].cpu().numpy().astype(np.int64),
+                demo_latents=dl,
+                progress=float(out.progress[0]),
+                counts=out.counts,
+                latency_ms=(time.perf_counter() - t0) * 1e3,
+                demo_cached=cached,
+            )

@@ -37,8 +37,10 @@ def load_policy(directory: str | os.PathLike, device: str | torch.device = "cpu"
     # before the shape check: compare a lower bound on its size with the tensors first
     held, claimed = sum(t.numel() for t in state.values()), _min_params(cfg)
     if claimed > held:
-        raise CheckpointError(f"{directory}: config claims at least {claimed:,} parameters but the weights hold "
-                              f"{held:,}: config and weights do not belong together")
+        raise CheckpointError(
+            f"{directory}: config claims at least {claimed:,} parameters but the weights hold "
+            f"{held:,}: config and weights do not belong together"
+        )
     model = ViVLA(cfg)
     load_into(model, state, where=str(directory))
     return model.to(device).eval(), meta
@@ -46,6 +48,7 @@ def load_policy(directory: str | os.PathLike, device: str | torch.device = "cpu"
 
 def _min_params(cfg: ViVLAConfig) -> int:
     """Lower bound on the parameter count of ``ViVLA(cfg)``: the weight matrices of its transformer blocks."""
+
     def blocks(dim: int, depth: int, mlp_ratio: float) -> int:
         return int(depth) * (4 * int(dim) ** 2 + 2 * int(int(dim) * float(mlp_ratio)) * int(dim))
 

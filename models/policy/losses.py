@@ -41,16 +41,16 @@ def plan_for(model: ViVLA, mode: str, targets: PolicyTargets) -> list[tuple[str,
     if mode in ("full", "demo_only"):
         n_v = targets.demo_latents.shape[1] * targets.demo_latents.shape[2]
         if n_v > cfg.max_n:
-            raise ValueError(f"demo has {targets.demo_latents.shape[1]} latent steps x l_z = {n_v} tokens > max_n "
-                             f"{cfg.max_n}")
+            raise ValueError(
+                f"demo has {targets.demo_latents.shape[1]} latent steps x l_z = {n_v} tokens > max_n {cfg.max_n}"
+            )
         plan.append(("demo_lat", n_v))
     if mode in ("full", "no_demo"):
         plan += [("agent_lat", targets.agent_latents.shape[1]), ("act", cfg.chunk_size)]
     return plan
 
 
-def localization_target(info: dict, inp: PolicyInputs, targets: PolicyTargets, demo_len: torch.Tensor
-                        ) -> torch.Tensor:
+def localization_target(info: dict, inp: PolicyInputs, targets: PolicyTargets, demo_len: torch.Tensor) -> torch.Tensor:
     """Index of the kept demo frame closest in time to where the agent is (progress * (demo length - 1))."""
     t_agent = targets.progress.float() * (demo_len - 1)  # [B]
     return (info["demo_time"].float() - t_agent[:, None]).abs().argmin(1)  # [B]
@@ -65,13 +65,19 @@ def flow_target(model: ViVLA, cur: torch.Tensor, nxt: torch.Tensor) -> torch.Ten
     return vit.patchify((nxt - cur).abs()).mean(-1)
 
 
-def compute_losses(model: ViVLA, inp: PolicyInputs, targets: PolicyTargets, mode: str | None = None,
-                   masking: bool | None = None, generator: torch.Generator | None = None
-                   ) -> tuple[torch.Tensor, dict]:
+def compute_losses(
+    model: ViVLA,
+    inp: PolicyInputs,
+    targets: PolicyTargets,
+    mode: str | None = None,
+    masking: bool | None = None,
+    generator: torch.Generator | None = None,
+) -> tuple[torch.Tensor, dict]:
     """-> (total loss, metrics dict of floats). ``mode``/``masking`` default to random draws in training."""
     cfg = model.cfg
-    mode = mode or (sample_mode(model, inp.has_demo, generator) if model.training else
-                    ("full" if inp.has_demo else "no_demo"))
+    mode = mode or (
+        sample_mode(model, inp.has_demo, generator) if model.training else ("full" if inp.has_demo else "no_demo")
+    )
     masking = model.training if masking is None else masking
     tr = _u(generator) * cfg.mask_time_max if masking else 0.0
     sr = _u(generator) * cfg.mask_space_max if masking else 0.0
@@ -103,8 +109,9 @@ def compute_losses(model: ViVLA, inp: PolicyInputs, targets: PolicyTargets, mode
     # ---- START tokens (block kind and length n)
     l_start = 0.0
     for kind, n, lg in out["start_logits"]:
-        cls = torch.full((lg.shape[0],), model.vocab.start_class("act" if kind == "act" else "lact", n),
-                         device=lg.device)
+        cls = torch.full(
+            (lg.shape[0],), model.vocab.start_class("act" if kind == "act" else "lact", n), device=lg.device
+        )
         l_start = l_start + F.cross_entropy(lg, cls)
     l_start = l_start / len(out["start_logits"])
     terms.append(cfg.w_start * l_start)

@@ -86,8 +86,16 @@ class DecodeState:
     counts: dict = field(default_factory=dict)  # kind -> n decoded
 
     def fork(self) -> "DecodeState":
-        return DecodeState(Sequence(list(self.seq.parts)), self.cache.clone(), self.h_prev, self.h_eop,
-                           self.demo_len, self.n_prefix, self.blocks, dict(self.counts))
+        return DecodeState(
+            Sequence(list(self.seq.parts)),
+            self.cache.clone(),
+            self.h_prev,
+            self.h_eop,
+            self.demo_len,
+            self.n_prefix,
+            self.blocks,
+            dict(self.counts),
+        )
 
 
 @dataclass
@@ -118,8 +126,9 @@ class ViVLA(nn.Module):
         self.frames = FrameEncoder(cfg)  # shared by demo frames and both cameras
         self.demo_encoder = DemoEncoder(cfg)
         self.obs_encoder = ObservationEncoder(cfg)
-        self.text = (text_encoder if text_encoder is not None
-                     else make_text_encoder(cfg.text_encoder, D, cfg.max_text_len))
+        self.text = (
+            text_encoder if text_encoder is not None else make_text_encoder(cfg.text_encoder, D, cfg.max_text_len)
+        )
         self.text_type = nn.Parameter(torch.randn(D) * 0.02)
         self.special = nn.Embedding(self.vocab.size, D)  # extended vocabulary (see vocab.py)
         self.block_type = nn.Embedding(len(KINDS), D)  # which block a START / query token belongs to
@@ -150,8 +159,10 @@ class ViVLA(nn.Module):
     def set_normalization(self, actions: torch.Tensor, proprio: torch.Tensor) -> None:
         """Dataset statistics from samples: actions [M, A] (rows of all chunks; in delta mode relative to the
         chunk's starting joints, see ``models.policy.data.dataset_statistics``), proprio [M, P]."""
-        for (loc, scale), x in (((self.action_loc, self.action_scale), actions),
-                                ((self.proprio_loc, self.proprio_scale), proprio)):
+        for (loc, scale), x in (
+            ((self.action_loc, self.action_scale), actions),
+            ((self.proprio_loc, self.proprio_scale), proprio),
+        ):
             x = x.to(loc.device, torch.float32)
             if self.cfg.normalization == "meanstd":
                 centre, s = x.mean(0), x.std(0, unbiased=False)
@@ -183,16 +194,29 @@ class ViVLA(nn.Module):
         return (p - self.proprio_loc) / self.proprio_scale
 
     # ================================================================ input stages
-    def encode_demo(self, demo: torch.Tensor, time: torch.Tensor, time_ratio: float = 0.0, space_ratio: float = 0.0,
-                    generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    def encode_demo(
+        self,
+        demo: torch.Tensor,
+        time: torch.Tensor,
+        time_ratio: float = 0.0,
+        space_ratio: float = 0.0,
+        generator: torch.Generator | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """demo [B, T, 3, H, W], time [B, T] -> (tokens [B, Tk*P, D], kept time [B, Tk])"""
         return self.demo_encoder(self.frames, demo, time, time_ratio, space_ratio, generator)
 
     def encode_observation(self, inp: PolicyInputs) -> torch.Tensor:
         return self.obs_encoder(self.frames, inp.agentview, inp.wrist, self.normalize_proprio(inp.proprio))
 
-    def build_prefix(self, inp: PolicyInputs, use_demo: bool, use_obs: bool, time_ratio: float = 0.0,
-                     space_ratio: float = 0.0, generator: torch.Generator | None = None) -> tuple[Sequence, dict]:
+    def build_prefix(
+        self,
+        inp: PolicyInputs,
+        use_demo: bool,
+        use_obs: bool,
+        time_ratio: float = 0.0,
+        space_ratio: float = 0.0,
+        generator: torch.Generator | None = None,
+    ) -> tuple[Sequence, dict]:
         """-> (Sequence of segment-0 parts, info: eop index, demo tokens/time, obs tokens)"""
         B, D = inp.batch, self.cfg.dim
         dev = inp.agentview.device
@@ -243,8 +267,9 @@ class ViVLA(nn.Module):
         const = self.special.weight[qid] + self.block_type.weight[KINDS.index(kind)]
         return const + self.query_positions(kind, n, demo_len)  # [B, n, D]
 
-    def token_embeddings(self, kind: str, values: torch.Tensor, demo_len: torch.Tensor, offset: int = 0,
-                         block_n: int | None = None) -> torch.Tensor:
+    def token_embeddings(
+        self, kind: str, values: torch.Tensor, demo_len: torch.Tensor, offset: int = 0, block_n: int | None = None
+    ) -> torch.Tensor:
         """AR variant: embeddings of given tokens (codes [B, m] or normalised actions [B, m, A]) at positions
         offset..offset+m-1 of their block of block_n tokens (default offset + m)."""
         m = values.shape[1]
@@ -254,24 +279,36 @@ class ViVLA(nn.Module):
             pos = sincos_1d(torch.arange(offset, offset + m, device=values.device), self.cfg.dim)[None]
         else:
             content = self.special(values)  # LACT_code embeddings (ids 0..K-1)
-            pos = self.query_positions(kind, block_n, demo_len)[:, offset: offset + m]
+            pos = self.query_positions(kind, block_n, demo_len)[:, offset : offset + m]
         return content + self.block_type.weight[KINDS.index(kind)] + pos
 
-    def block_embeddings(self, kind: str, n: int, demo_len: torch.Tensor, teacher: torch.Tensor | None = None
-                         ) -> torch.Tensor:
+    def block_embeddings(
+        self, kind: str, n: int, demo_len: torch.Tensor, teacher: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """[START_<kind>_n, x_1..x_n] -> [B, n+1, D]. Parallel (teacher None): x_i = empty query i.
         AR variant: x_i = ground-truth token i (teacher [B, n] codes or [B, n, A] normalised actions); outputs
         at positions 0..n-1 predict tokens 1..n, so token i only sees tokens < i (causal mask)."""
         B = demo_len.shape[0]
         S = self.start_embedding(kind, n, B)
-        body = self.query_embeddings(kind, n, demo_len) if teacher is None else \
-            self.token_embeddings(kind, teacher, demo_len)
+        body = (
+            self.query_embeddings(kind, n, demo_len)
+            if teacher is None
+            else self.token_embeddings(kind, teacher, demo_len)
+        )
         return torch.cat([S, body], 1)
 
     # ================================================================ training pass
-    def forward_outputs(self, inp: PolicyInputs, plan: list[tuple[str, int]], mode: str = "full",
-                        targets: PolicyTargets | None = None, decoding: str | None = None, time_ratio: float = 0.0,
-                        space_ratio: float = 0.0, generator: torch.Generator | None = None) -> dict:
+    def forward_outputs(
+        self,
+        inp: PolicyInputs,
+        plan: list[tuple[str, int]],
+        mode: str = "full",
+        targets: PolicyTargets | None = None,
+        decoding: str | None = None,
+        time_ratio: float = 0.0,
+        space_ratio: float = 0.0,
+        generator: torch.Generator | None = None,
+    ) -> dict:
         """One backbone pass over the prefix and every block of ``plan`` [(kind, n), ...].
 
         mode: "full" (demo + obs), "demo_only" (fine-grained action reasoning: demo, no agent) or "no_demo".
@@ -297,7 +334,7 @@ class ViVLA(nn.Module):
         prev = info["eop"]
         for kind, n, s in spans:
             out["start_logits"].append((kind, n, self.start_head(h[:, prev])))
-            pred = h[:, s.start: s.start + n] if ar else h[:, s.start + 1: s.stop]  # [B, n, D] predicting 1..n
+            pred = h[:, s.start : s.start + n] if ar else h[:, s.start + 1 : s.stop]  # [B, n, D] predicting 1..n
             if kind == "act":
                 out["act"] = self.ar_action_head(pred) if ar else self.action_decoder(pred)
             else:
@@ -306,8 +343,9 @@ class ViVLA(nn.Module):
         out["progress_logit"] = self.progress_head(out["h_eop"])[:, 0] if mode != "demo_only" else None
         return out
 
-    def localization_logits(self, info: dict, inp: PolicyInputs, generator: torch.Generator | None = None
-                            ) -> torch.Tensor:
+    def localization_logits(
+        self, info: dict, inp: PolicyInputs, generator: torch.Generator | None = None
+    ) -> torch.Tensor:
         """Temporal localization: the agent's agentview frame tokens (no time code) are inserted at a random frame
         slot of the demo sequence; a LOC token points at the demo frame where the agent is -> logits [B, Tk]."""
         demo, obs = info["demo_tokens"], info["obs_tokens"]
@@ -318,11 +356,11 @@ class ViVLA(nn.Module):
         seq = Sequence()
         seq.add("demo_a", demo[:, : j * P], 0)
         seq.add("agent", agent, 0)
-        seq.add("demo_b", demo[:, j * P:], 0)
+        seq.add("demo_b", demo[:, j * P :], 0)
         seq.add("loc", self.special.weight[self.vocab.loc].expand(B, 1, D), 0)
         x, valid, seg = seq.tensors()
         h, _ = self.backbone(x, attention_mask(seg, valid, causal_blocks=False))
-        hd = torch.cat([h[:, : j * P], h[:, (j + 1) * P: -1]], 1).view(B, Tk, P, D).mean(2)  # [B, Tk, D]
+        hd = torch.cat([h[:, : j * P], h[:, (j + 1) * P : -1]], 1).view(B, Tk, P, D).mean(2)  # [B, Tk, D]
         q = self.loc_query(h[:, -1])  # [B, D]
         return torch.einsum("btd,bd->bt", hd, q) / math.sqrt(D)
 
@@ -344,8 +382,7 @@ class ViVLA(nn.Module):
         logits = logits[:, M:] if kind == "act" else logits[:, :M]
         return int(logits.argmax(-1).max().item()) + 1
 
-    def _extend(self, st: DecodeState, emb: torch.Tensor, segment: int, use_cache: bool, causal: bool
-                ) -> torch.Tensor:
+    def _extend(self, st: DecodeState, emb: torch.Tensor, segment: int, use_cache: bool, causal: bool) -> torch.Tensor:
         """Append emb [B, m, D] as part of block ``segment``; -> its outputs [B, m, D]."""
         st.seq.add(f"seg{segment}", emb, segment)
         valid, seg = st.seq.all_meta()
@@ -354,11 +391,12 @@ class ViVLA(nn.Module):
             return h
         x, _, _ = st.seq.tensors()  # no cache: recompute everything (reference for the cached path)
         h, _ = self.backbone(x, attention_mask(seg, valid, causal))
-        return h[:, -emb.shape[1]:]
+        return h[:, -emb.shape[1] :]
 
     @torch.no_grad()
-    def decode_block(self, st: DecodeState, kind: str, n: int | None = None, decoding: str | None = None,
-                     use_cache: bool = True) -> torch.Tensor:
+    def decode_block(
+        self, st: DecodeState, kind: str, n: int | None = None, decoding: str | None = None, use_cache: bool = True
+    ) -> torch.Tensor:
         """Decode one block after ``st``: latent codes [B, n] or normalised actions [B, k, A] (parallel) /
         [B, n, A] (AR). Parallel: one forward pass of [START_n, q_1..q_n]. AR: n+1 one-token passes."""
         decoding = decoding or self.cfg.decoding
@@ -379,14 +417,16 @@ class ViVLA(nn.Module):
             else:
                 tok = self.latent_head(h).argmax(-1, keepdim=True)  # [B, 1]
             outs.append(tok)
-            h = self._extend(st, self.token_embeddings(kind, tok, st.demo_len, offset=i, block_n=n), g, use_cache,
-                             causal=True)[:, -1]
+            h = self._extend(
+                st, self.token_embeddings(kind, tok, st.demo_len, offset=i, block_n=n), g, use_cache, causal=True
+            )[:, -1]
         st.h_prev = h
         return torch.cat(outs, 1)
 
     @torch.no_grad()
-    def decode(self, inp: PolicyInputs, decoding: str | None = None, counts: dict | None = None,
-               use_cache: bool = True) -> Decoded:
+    def decode(
+        self, inp: PolicyInputs, decoding: str | None = None, counts: dict | None = None, use_cache: bool = True
+    ) -> Decoded:
         """Full inference: prefix -> [demo latents] -> agent latents -> robot actions (de-normalised)."""
         counts = dict(counts or {})
         st = self.prefill(inp)
@@ -396,8 +436,13 @@ class ViVLA(nn.Module):
         if act.shape[1] != self.cfg.chunk_size:  # AR with another n: pad / cut to the chunk size
             act = F.pad(act, (0, 0, 0, max(0, self.cfg.chunk_size - act.shape[1])), mode="replicate")
             act = act[:, : self.cfg.chunk_size]
-        return Decoded(res.get("demo_lat"), res["agent_lat"], self.denormalize_actions(act, inp.proprio),
-                       torch.sigmoid(self.progress_head(st.h_eop)[:, 0]), dict(st.counts))
+        return Decoded(
+            res.get("demo_lat"),
+            res["agent_lat"],
+            self.denormalize_actions(act, inp.proprio),
+            torch.sigmoid(self.progress_head(st.h_eop)[:, 0]),
+            dict(st.counts),
+        )
 
     # ================================================================ vision weights
     def load_vision_encoder(self, source) -> None:
@@ -414,7 +459,7 @@ class ViVLA(nn.Module):
             state, _, _ = load_checkpoint(source)
         own = set(self.frames.vision.state_dict())
         for prefix in ("", "phi.", "encoder.", "vision.", "frames.vision."):
-            sub = {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}
+            sub = {k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)}
             if own <= set(sub):
                 state = {k: sub[k] for k in own}
                 break

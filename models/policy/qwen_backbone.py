@@ -44,13 +44,30 @@ def tiny_qwen_config(hidden_size: int = 64, layers: int = 2, heads: int = 4, kv_
     half = head_dim // 2
     sec = [half - 2 * (half // 3), half // 3, half // 3]
     return dict(
-        text_config=dict(vocab_size=64, hidden_size=hidden_size, intermediate_size=2 * hidden_size,
-                         num_hidden_layers=layers, num_attention_heads=heads, num_key_value_heads=kv_heads,
-                         max_position_embeddings=1024, bos_token_id=0, eos_token_id=1,
-                         rope_parameters={"rope_type": "default", "rope_theta": 10000.0, "mrope_section": sec}),
-        vision_config=dict(depth=1, hidden_size=32, intermediate_size=64, num_heads=2, out_hidden_size=hidden_size,
-                           fullatt_block_indexes=[0]),
-        image_token_id=60, video_token_id=61, vision_start_token_id=62, vision_end_token_id=63,
+        text_config=dict(
+            vocab_size=64,
+            hidden_size=hidden_size,
+            intermediate_size=2 * hidden_size,
+            num_hidden_layers=layers,
+            num_attention_heads=heads,
+            num_key_value_heads=kv_heads,
+            max_position_embeddings=1024,
+            bos_token_id=0,
+            eos_token_id=1,
+            rope_parameters={"rope_type": "default", "rope_theta": 10000.0, "mrope_section": sec},
+        ),
+        vision_config=dict(
+            depth=1,
+            hidden_size=32,
+            intermediate_size=64,
+            num_heads=2,
+            out_hidden_size=hidden_size,
+            fullatt_block_indexes=[0],
+        ),
+        image_token_id=60,
+        video_token_id=61,
+        vision_start_token_id=62,
+        vision_end_token_id=63,
     )
 
 
@@ -58,8 +75,9 @@ def load_qwen_language_model(path: str | None, config: dict | None) -> nn.Module
     from transformers import Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration
 
     if path is not None:
-        full = Qwen2_5_VLForConditionalGeneration.from_pretrained(path, local_files_only=True,
-                                                                  attn_implementation="sdpa")
+        full = Qwen2_5_VLForConditionalGeneration.from_pretrained(
+            path, local_files_only=True, attn_implementation="sdpa"
+        )
     else:
         full = Qwen2_5_VLForConditionalGeneration(Qwen2_5_VLConfig(**config))
     return full.model.language_model  # Qwen2_5_VLTextModel (the vision tower and LM head are not used)
@@ -79,8 +97,9 @@ class QwenBackbone(nn.Module):
     def new_cache(self) -> QwenCache:
         return QwenCache(self.lm.config)
 
-    def forward(self, x: torch.Tensor, attn_mask: torch.Tensor, cache: QwenCache | None = None
-                ) -> tuple[torch.Tensor, QwenCache | None]:
+    def forward(
+        self, x: torch.Tensor, attn_mask: torch.Tensor, cache: QwenCache | None = None
+    ) -> tuple[torch.Tensor, QwenCache | None]:
         dtype = next(self.lm.parameters()).dtype
         emb = self.proj_in(x).to(dtype)  # [B, Nq, H]
         past = cache.length if cache is not None else 0
@@ -89,6 +108,11 @@ class QwenBackbone(nn.Module):
         add_mask = torch.zeros(attn_mask.shape, dtype=dtype, device=x.device)
         add_mask = add_mask.masked_fill(~attn_mask, torch.finfo(dtype).min)[:, None]  # [B, 1, Nq, Nkv]
         pos = (torch.arange(x.shape[1], device=x.device) + past)[None].expand(x.shape[0], -1)  # [B, Nq]
-        out = self.lm(inputs_embeds=emb, attention_mask={"full_attention": add_mask, "sliding_attention": add_mask},
-                      position_ids=pos, cache=None if cache is None else cache.inner, use_cache=cache is not None)
+        out = self.lm(
+            inputs_embeds=emb,
+            attention_mask={"full_attention": add_mask, "sliding_attention": add_mask},
+            position_ids=pos,
+            cache=None if cache is None else cache.inner,
+            use_cache=cache is not None,
+        )
         return self.proj_out(out.last_hidden_state.to(x.dtype)), cache

@@ -58,13 +58,15 @@ class Sequence:
 
     def all_meta(self) -> tuple[torch.Tensor, torch.Tensor]:
         valid = torch.cat([p.valid for p in self.parts], 1)
-        seg = torch.cat([torch.full((p.emb.shape[1],), p.segment, dtype=torch.long, device=valid.device)
-                         for p in self.parts])
+        seg = torch.cat(
+            [torch.full((p.emb.shape[1],), p.segment, dtype=torch.long, device=valid.device) for p in self.parts]
+        )
         return valid, seg
 
 
-def attention_mask(segment: torch.Tensor, valid: torch.Tensor, causal_blocks: bool, n_new: int | None = None
-                   ) -> torch.Tensor:
+def attention_mask(
+    segment: torch.Tensor, valid: torch.Tensor, causal_blocks: bool, n_new: int | None = None
+) -> torch.Tensor:
     """segment [N], valid [B, N] -> bool mask [B, Nq, N] (Nq = n_new last rows, default all N). See module doc."""
     N = segment.shape[0]
     sq, sk = segment[:, None], segment[None, :]  # [N, 1], [1, N]
@@ -75,5 +77,5 @@ def attention_mask(segment: torch.Tensor, valid: torch.Tensor, causal_blocks: bo
     mask = allowed[None] & valid[:, None, :]  # [B, N, N]
     mask = mask | torch.eye(N, dtype=torch.bool, device=segment.device)[None]
     if n_new is not None:
-        mask = mask[:, N - n_new:]
+        mask = mask[:, N - n_new :]
     return mask

@@ -39,8 +39,9 @@ class SyntheticConfig:
         if not 1 <= self.num_classes <= len(_DIRS):
             raise ValueError(f"num_classes must be in 1..{len(_DIRS)}, got {self.num_classes}")
         if self.demo_frames < self.frames_per_latent or self.frames_per_latent < 1:
-            raise ValueError(f"need demo_frames >= frames_per_latent >= 1, got {self.demo_frames}, "
-                             f"{self.frames_per_latent}")
+            raise ValueError(
+                f"need demo_frames >= frames_per_latent >= 1, got {self.demo_frames}, {self.frames_per_latent}"
+            )
         if self.img_size < 32:
             raise ValueError(f"img_size must be >= 32, got {self.img_size}")
         if self.num_samples < 1:

@@ -56,7 +56,6 @@ class ByteTokenizer(_Tokenizer):
         return ids[: self.max_len]
 
 
-
 class ByteTextEncoder(nn.Module):
     def __init__(self, dim: int, max_len: int):
         super().__init__()
@@ -77,20 +76,92 @@ class ByteTextEncoder(nn.Module):
 # NEVER reorder or remove entries, only append (a new word gets a fresh, untrained row).
 WORDS: tuple[str, ...] = (
     # colours
-    "red", "green", "blue", "yellow", "purple", "orange",
+    "red",
+    "green",
+    "blue",
+    "yellow",
+    "purple",
+    "orange",
     # shapes and places
-    "cube", "cylinder", "target",
+    "cube",
+    "cylinder",
+    "target",
     # the suite's verbs and function words
-    "touch", "the", "then", "push", "to", "pick", "up", "and", "place", "it", "on", "put", "lift", "a", "of",
+    "touch",
+    "the",
+    "then",
+    "push",
+    "to",
+    "pick",
+    "up",
+    "and",
+    "place",
+    "it",
+    "on",
+    "put",
+    "lift",
+    "a",
+    "of",
     # punctuation
-    ",", ".",
+    ",",
+    ".",
     # likely paraphrases (so a rephrased instruction is not all UNK)
-    "block", "sphere", "ball", "box", "object", "cubes", "cylinders", "targets", "blocks",
-    "white", "black", "pink", "brown", "gray", "grey", "cyan",
-    "move", "slide", "stack", "grasp", "grab", "drop", "release", "reach", "go", "hold", "raise", "lower",
-    "onto", "into", "in", "at", "top", "next", "left", "right", "front", "behind", "near", "over", "from",
-    "first", "second", "third", "finally", "after", "that", "before", "down", "off", "with", "an", "other",
-    "one", "two", "three",
+    "block",
+    "sphere",
+    "ball",
+    "box",
+    "object",
+    "cubes",
+    "cylinders",
+    "targets",
+    "blocks",
+    "white",
+    "black",
+    "pink",
+    "brown",
+    "gray",
+    "grey",
+    "cyan",
+    "move",
+    "slide",
+    "stack",
+    "grasp",
+    "grab",
+    "drop",
+    "release",
+    "reach",
+    "go",
+    "hold",
+    "raise",
+    "lower",
+    "onto",
+    "into",
+    "in",
+    "at",
+    "top",
+    "next",
+    "left",
+    "right",
+    "front",
+    "behind",
+    "near",
+    "over",
+    "from",
+    "first",
+    "second",
+    "third",
+    "finally",
+    "after",
+    "that",
+    "before",
+    "down",
+    "off",
+    "with",
+    "an",
+    "other",
+    "one",
+    "two",
+    "three",
 )
 UNK = 2
 WORD_OFFSET = 3  # PAD = 0, BOS = 1, UNK = 2, WORDS[i] -> WORD_OFFSET + i
@@ -128,7 +199,6 @@ class WordTokenizer(_Tokenizer):
     def unknown_words(self, text: str | None) -> list[str]:
         """Every word of ``text`` (all of it, not cut at max_len) that maps to UNK, in order."""
         return [w for w in self.words(text) if w not in WORD_IDS]
-
 
 
 class WordTextEncoder(nn.Module):

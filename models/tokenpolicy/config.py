@@ -4,8 +4,14 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, fields
 
-from models.tokenpolicy.features import (AGENT_FEATURES, AGENT_SLOT_FEATURES, DEMO_KEYFRAME_FEATURES,
-                                         DEMO_TRACK_FEATURES, SCENE_FEATURES, VOCAB)
+from models.tokenpolicy.features import (
+    AGENT_FEATURES,
+    AGENT_SLOT_FEATURES,
+    DEMO_KEYFRAME_FEATURES,
+    DEMO_TRACK_FEATURES,
+    SCENE_FEATURES,
+    VOCAB,
+)
 
 
 @dataclass
@@ -44,17 +50,32 @@ class TokenPolicyConfig:
     position_scale: float = 0.05
 
     def __post_init__(self) -> None:
-        for f in ("d_model", "n_heads", "n_plan_layers", "n_act_layers", "d_ff", "max_tracks", "max_keyframes",
-                  "max_slots", "max_words", "max_steps", "chunk_size", "action_dim", "d_action"):
+        for f in (
+            "d_model",
+            "n_heads",
+            "n_plan_layers",
+            "n_act_layers",
+            "d_ff",
+            "max_tracks",
+            "max_keyframes",
+            "max_slots",
+            "max_words",
+            "max_steps",
+            "chunk_size",
+            "action_dim",
+            "d_action",
+        ):
             v = getattr(self, f)
             if not (isinstance(v, int) and v >= 1):
                 raise ValueError(f"TokenPolicyConfig.{f} must be an int >= 1, got {v!r}")
         if self.d_model % self.n_heads:
-            raise ValueError(f"TokenPolicyConfig.d_model ({self.d_model!r}) must be divisible by n_heads "
-                             f"({self.n_heads!r})")
+            raise ValueError(
+                f"TokenPolicyConfig.d_model ({self.d_model!r}) must be divisible by n_heads ({self.n_heads!r})"
+            )
         if self.n_primitives != 5:
-            raise ValueError(f"TokenPolicyConfig.n_primitives must be 5 (none/touch/push/lift/place), "
-                             f"got {self.n_primitives!r}")
+            raise ValueError(
+                f"TokenPolicyConfig.n_primitives must be 5 (none/touch/push/lift/place), got {self.n_primitives!r}"
+            )
         if self.action_dim != 4:
             raise ValueError(f"TokenPolicyConfig.action_dim must be 4 (dx, dy, dz, gripper), got {self.action_dim!r}")
         if not self.position_scale > 0:
@@ -140,8 +161,9 @@ class TokenTrainConfig:
 TRAIN_PRESETS: dict[str, TokenTrainConfig] = {
     "shipped": TokenTrainConfig(steps=4000, batch_size=128, plan_batch_size=64),
     "finetune": TokenTrainConfig(steps=1500, batch_size=128, plan_batch_size=64, lr=5e-4, warmup_steps=50),
-    "finetune_arm": TokenTrainConfig(steps=1500, batch_size=128, plan_batch_size=64, lr=5e-4, warmup_steps=50,
-                                     train_plan=False),
+    "finetune_arm": TokenTrainConfig(
+        steps=1500, batch_size=128, plan_batch_size=64, lr=5e-4, warmup_steps=50, train_plan=False
+    ),
     "warmup": TokenTrainConfig(steps=1500, batch_size=64, plan_batch_size=64),
     "smoke": TokenTrainConfig(steps=40, batch_size=16, plan_batch_size=16, warmup_steps=5),
 }

@@ -23,8 +23,29 @@ from models.perception.tokens import OBJECT_FEATURES
 
 #: per demo track: colour / shape / size, first and last image position, motion, contact timing
 DEMO_TRACK_FEATURES: tuple[str, ...] = (
-    "L", "a", "b", "solid", "area", "extent_w", "extent_h", "u0", "v0", "u1", "v1", "du", "dv", "max_disp",
-    "max_rise", "first_touch", "has_touch", "first_move", "has_move", "contact_frac", "n_events", "visible_frac")
+    "L",
+    "a",
+    "b",
+    "solid",
+    "area",
+    "extent_w",
+    "extent_h",
+    "u0",
+    "v0",
+    "u1",
+    "v1",
+    "du",
+    "dv",
+    "max_disp",
+    "max_rise",
+    "first_touch",
+    "has_touch",
+    "first_move",
+    "has_move",
+    "contact_frac",
+    "n_events",
+    "visible_frac",
+)
 #: per demo keyframe: effector (u, v, present), time fraction, and which kinds of event it marks
 DEMO_KEYFRAME_FEATURES: tuple[str, ...] = ("u", "v", "present", "t", "contact", "moved", "release", "pause")
 #: per scene slot (first frame): the object token (OBJECT_FEATURES minus the touch score)
@@ -32,11 +53,34 @@ SCENE_FEATURES: tuple[str, ...] = tuple(f for f in OBJECT_FEATURES if f != "touc
 #: per scene slot, arm-dependent (action queries only): live position relative to the TCP, distance, contact
 AGENT_SLOT_FEATURES: tuple[str, ...] = ("rx", "ry", "rz", "dist", "touching", "touched", "dx", "dy", "dz", "seen")
 #: the arm: TCP position, gripper width, TCP history (relative to now), time since the start
-AGENT_FEATURES: tuple[str, ...] = ("x", "y", "z", "gripper") + tuple(
-    f"h{i}{a}" for i in range(4) for a in "xyz") + ("t",)
+AGENT_FEATURES: tuple[str, ...] = (
+    ("x", "y", "z", "gripper") + tuple(f"h{i}{a}" for i in range(4) for a in "xyz") + ("t",)
+)
 
-VOCAB: tuple[str, ...] = ("<pad>", "<unk>", "touch", "then", "push", "to", "pick", "up", "and", "place", "it", "on",
-                          "the", "cube", "cylinder", "target", "red", "green", "blue", "yellow", "purple", "orange")
+VOCAB: tuple[str, ...] = (
+    "<pad>",
+    "<unk>",
+    "touch",
+    "then",
+    "push",
+    "to",
+    "pick",
+    "up",
+    "and",
+    "place",
+    "it",
+    "on",
+    "the",
+    "cube",
+    "cylinder",
+    "target",
+    "red",
+    "green",
+    "blue",
+    "yellow",
+    "purple",
+    "orange",
+)
 _WORD_ID = {w: i for i, w in enumerate(VOCAB)}
 
 
@@ -77,11 +121,30 @@ def demo_tokens(flow, max_tracks: int = 8, max_keyframes: int = 16) -> dict[str,
         disp = np.linalg.norm(uv - np.asarray(tr.first_uv)[None], axis=1)
         vec = tr.vector if tr.vector is not None else np.zeros(len(OBJECT_FEATURES), np.float32)
         ft, fm = first_ev.get((t, "touch")), first_ev.get((t, "moved"))
-        tracks[slot] = [tr.lab[0] / 100.0, tr.lab[1] / 128.0, tr.lab[2] / 128.0, float(tr.solid), tr.area * 10.0,
-                        vec[3], vec[4], u0, v0, u1, v1, u1 - u0, v1 - v0, float(disp.max()),
-                        float(max(0.0, v0 - uv[:, 1].min())), 1.5 if ft is None else ft / F, float(ft is not None),
-                        1.5 if fm is None else fm / F, float(fm is not None), float(contacts[:, t].mean()),
-                        min(n_ev[t], 4) / 4.0, float(s.mean())]
+        tracks[slot] = [
+            tr.lab[0] / 100.0,
+            tr.lab[1] / 128.0,
+            tr.lab[2] / 128.0,
+            float(tr.solid),
+            tr.area * 10.0,
+            vec[3],
+            vec[4],
+            u0,
+            v0,
+            u1,
+            v1,
+            u1 - u0,
+            v1 - v0,
+            float(disp.max()),
+            float(max(0.0, v0 - uv[:, 1].min())),
+            1.5 if ft is None else ft / F,
+            float(ft is not None),
+            1.5 if fm is None else fm / F,
+            float(fm is not None),
+            float(contacts[:, t].mean()),
+            min(n_ev[t], 4) / 4.0,
+            float(s.mean()),
+        ]
         mask[slot] = True
     kfs = flow.keyframes
     if len(kfs) > max_keyframes:
@@ -90,8 +153,16 @@ def demo_tokens(flow, max_tracks: int = 8, max_keyframes: int = 16) -> dict[str,
     kmask = np.zeros(max_keyframes, bool)
     for k, kf in enumerate(kfs):
         e = np.asarray(kf.effector, np.float32)
-        key[k] = [e[0], e[1], e[-1], kf.index / F, "contact" in kf.kinds, "moved" in kf.kinds, "release" in kf.kinds,
-                  "pause" in kf.kinds]
+        key[k] = [
+            e[0],
+            e[1],
+            e[-1],
+            kf.index / F,
+            "contact" in kf.kinds,
+            "moved" in kf.kinds,
+            "release" in kf.kinds,
+            "pause" in kf.kinds,
+        ]
         kmask[k] = True
     return {"tracks": tracks, "track_mask": mask, "keyframes": key, "keyframe_mask": kmask}
 
@@ -149,13 +220,13 @@ class AgentMemory:
         """``tokens``: FrameTokens of the first frame (3D positions from a calibrated camera)."""
         cfg = self.config
         objs = [o for o in tokens.objects if o.p is not None]
-        objs = sorted(objs, key=lambda o: -o.area)[:cfg.max_slots]
+        objs = sorted(objs, key=lambda o: -o.area)[: cfg.max_slots]
         objs = sorted(objs, key=lambda o: (not o.solid, float(o.uv[0]), float(o.uv[1])))
         n = len(objs)
         self.n = n
         self.scene = np.zeros((cfg.max_slots, len(SCENE_FEATURES)), np.float32)
         for i, o in enumerate(objs):
-            self.scene[i] = o.vector()[:len(SCENE_FEATURES)]
+            self.scene[i] = o.vector()[: len(SCENE_FEATURES)]
         self.solid = np.array([o.solid for o in objs] + [False] * (cfg.max_slots - n))
         self.lab = np.array([o.lab for o in objs] + [np.zeros(3)] * (cfg.max_slots - n), float)
         self.p0 = np.array([o.p for o in objs] + [np.zeros(3)] * (cfg.max_slots - n), float)
@@ -254,11 +325,18 @@ class AgentMemory:
         rel = (self.p - self.tcp[None]).astype(np.float32)
         dist = np.linalg.norm(rel, axis=1, keepdims=True)
         disp = (self.p - self.p0).astype(np.float32)
-        slots = np.concatenate([rel, dist, self.touching[:, None], self.touched[:, None], disp,
-                                self.seen[:, None]], axis=1).astype(np.float32)
+        slots = np.concatenate(
+            [rel, dist, self.touching[:, None], self.touched[:, None], disp, self.seen[:, None]], axis=1
+        ).astype(np.float32)
         mask = np.arange(S) < self.n
         slots[~mask] = 0.0
-        agent = np.concatenate([self.tcp, [self.gripper], self._history().ravel(),
-                                [min(1.0, (self.t - self.t0) / 40.0)]]).astype(np.float32)
-        return {"scene": self.scene.copy(), "scene_mask": mask, "slots": slots, "agent": agent,
-                "slot_pos": self.p.astype(np.float32).copy()}
+        agent = np.concatenate(
+            [self.tcp, [self.gripper], self._history().ravel(), [min(1.0, (self.t - self.t0) / 40.0)]]
+        ).astype(np.float32)
+        return {
+            "scene": self.scene.copy(),
+            "scene_mask": mask,
+            "slots": slots,
+            "agent": agent,
+            "slot_pos": self.p.astype(np.float32).copy(),
+        }

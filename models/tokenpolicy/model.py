@@ -75,15 +75,42 @@ class TokenViVLA(nn.Module):
         self.act_norm = nn.LayerNorm(d)
         self.stage_head = nn.Linear(d, c.max_steps + 1)
         n_geo = 3 + 1 + 1 + 3 + 3 + c.n_primitives + c.n_agent_features
-        self.chunk_head = nn.Sequential(nn.Linear(d + n_geo, c.d_action), nn.GELU(), nn.Linear(c.d_action, c.d_action),
-                                        nn.GELU(), nn.Linear(c.d_action, c.chunk_size * c.action_dim))
-        for p in (self.key_pos, self.word_pos, self.plan_queries, self.type_emb, self.stage_query, self.action_query,
-                  self.arm_type):
+        self.chunk_head = nn.Sequential(
+            nn.Linear(d + n_geo, c.d_action),
+            nn.GELU(),
+            nn.Linear(c.d_action, c.d_action),
+            nn.GELU(),
+            nn.Linear(c.d_action, c.chunk_size * c.action_dim),
+        )
+        for p in (
+            self.key_pos,
+            self.word_pos,
+            self.plan_queries,
+            self.type_emb,
+            self.stage_query,
+            self.action_query,
+            self.arm_type,
+        ):
             nn.init.normal_(p, std=0.02)
 
     #: the modules and parameters of the arm-free side (``encode_plan``): the plan and the memory the arm side reads
-    PLAN_SIDE = ("track_in", "key_in", "key_pos", "scene_in", "word_emb", "word_pos", "plan_queries", "type_emb",
-                 "plan_encoder", "plan_norm", "prim_head", "obj_q", "obj_k", "goal_q", "goal_k")
+    PLAN_SIDE = (
+        "track_in",
+        "key_in",
+        "key_pos",
+        "scene_in",
+        "word_emb",
+        "word_pos",
+        "plan_queries",
+        "type_emb",
+        "plan_encoder",
+        "plan_norm",
+        "prim_head",
+        "obj_q",
+        "obj_k",
+        "goal_q",
+        "goal_k",
+    )
 
     def plan_parameters(self) -> list[nn.Parameter]:
         """The parameters ``encode_plan`` uses (a round that trains the arm side only freezes these)."""
@@ -99,32 +126,46 @@ class TokenViVLA(nn.Module):
         B = x.scene.shape[0]
         te = self.type_emb
         tracks = self.track_in(x.demo_tracks) + te[0]  # [B, Nt, d]
-        keys = self.key_in(x.demo_keyframes) + self.key_pos[None, :x.demo_keyframes.shape[1]] + te[1]  # [B, K, d]
+        keys = self.key_in(x.demo_keyframes) + self.key_pos[None, : x.demo_keyframes.shape[1]] + te[1]  # [B, K, d]
         scene = self.scene_in(x.scene) + te[2]  # [B, S, d]
-        w = x.words[:, :c.max_words]
-        words = self.word_emb(w) + self.word_pos[None, :w.shape[1]] + te[3]  # [B, W, d]
+        w = x.words[:, : c.max_words]
+        words = self.word_emb(w) + self.word_pos[None, : w.shape[1]] + te[3]  # [B, W, d]
         plan = self.plan_queries[None].expand(B, -1, -1) + te[4]  # [B, P, d]
         kmask = x.demo_keyframe_mask
         if not c.keyframe_tokens:
             keys, kmask = keys[:, :0], kmask[:, :0]
         seq = torch.cat([tracks, keys, scene, words, plan], 1)  # [B, Nt + K + S + W + P, d]
-        pad = torch.cat([~x.demo_track_mask, ~kmask, ~x.scene_mask, w == 0,
-                         torch.zeros(B, c.max_steps, dtype=torch.bool, device=seq.device)], 1)
+        pad = torch.cat(
+            [
+                ~x.demo_track_mask,
+                ~kmask,
+                ~x.scene_mask,
+                w == 0,
+                torch.zeros(B, c.max_steps, dtype=torch.bool, device=seq.device),
+            ],
+            1,
+        )
         h = self.plan_norm(self.plan_encoder(seq, src_key_padding_mask=pad))
         n0 = tracks.shape[1] + keys.shape[1]
         S = scene.shape[1]
-        hs, hp = h[:, n0:n0 + S], h[:, -c.max_steps:]  # scene [B, S, d], plan [B, P, d]
-        scale = c.d_model ** -0.5
+        hs, hp = h[:, n0 : n0 + S], h[:, -c.max_steps :]  # scene [B, S, d], plan [B, P, d]
+        scale = c.d_model**-0.5
         neg = torch.finfo(h.dtype).min / 4
         obj = torch.einsum("bpd,bsd->bps", self.obj_q(hp), self.obj_k(hs)) * scale  # [B, P, S]
         goal = torch.einsum("bpd,bsd->bps", self.goal_q(hp), self.goal_k(hs)) * scale  # [B, P, S]
         m = ~x.scene_mask[:, None, :]
-        return {"memory": h, "memory_pad": pad, "prim": self.prim_head(hp),  # [B, P, 5]
-                "obj": obj.masked_fill(m, neg), "goal": goal.masked_fill(m, neg)}
+        return {
+            "memory": h,
+            "memory_pad": pad,
+            "prim": self.prim_head(hp),  # [B, P, 5]
+            "obj": obj.masked_fill(m, neg),
+            "goal": goal.masked_fill(m, neg),
+        }
 
     # ------------------------------------------------------------------ arm side: stage and chunk
-    def decode_action(self, x: TokenInputs, plan: dict, roles: dict | None = None,
-                      stage: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    def decode_action(
+        self, x: TokenInputs, plan: dict, roles: dict | None = None, stage: torch.Tensor | None = None
+    ) -> dict[str, torch.Tensor]:
         """``roles``: {"prim" [B, P, 5], "obj" [B, P, S], "goal" [B, P, S]} probabilities (default: the plan's
         softmax, detached); ``stage`` [B, P + 1] probabilities used for the chunk, or a function of the predicted
         ones (default: the stage head's)."""
@@ -134,11 +175,19 @@ class TokenViVLA(nn.Module):
         role_feat = torch.cat([roles["obj"].transpose(1, 2), roles["goal"].transpose(1, 2)], -1)  # [B, S, 2P]
         slots = self.slot_in(torch.cat([x.slots, role_feat], -1)) + self.arm_type[0]  # [B, S, d]
         arm = self.agent_in(x.agent)[:, None] + self.arm_type[1]  # [B, 1, d]
-        q = torch.cat([slots, arm, self.stage_query[None].expand(B, -1, -1) + self.arm_type[2],
-                       self.action_query[None].expand(B, -1, -1) + self.arm_type[3]], 1)  # [B, S + 3, d]
+        q = torch.cat(
+            [
+                slots,
+                arm,
+                self.stage_query[None].expand(B, -1, -1) + self.arm_type[2],
+                self.action_query[None].expand(B, -1, -1) + self.arm_type[3],
+            ],
+            1,
+        )  # [B, S + 3, d]
         pad = torch.cat([~x.scene_mask, torch.zeros(B, 3, dtype=torch.bool, device=q.device)], 1)
-        h = self.act_norm(self.act_decoder(q, plan["memory"], tgt_key_padding_mask=pad,
-                                           memory_key_padding_mask=plan["memory_pad"]))
+        h = self.act_norm(
+            self.act_decoder(q, plan["memory"], tgt_key_padding_mask=pad, memory_key_padding_mask=plan["memory_pad"])
+        )
         stage_logits = self.stage_head(h[:, -2])  # [B, P + 1]
         ps = F.softmax(stage_logits, -1) if stage is None else stage  # [B, P + 1]
         if callable(ps):  # the caller picks the stage from the predicted one (teacher forcing per sample)
@@ -151,18 +200,25 @@ class TokenViVLA(nn.Module):
         plan's current step (stage probabilities ``ps`` [B, P + 1]) points at."""
         c = self.config
         B = h_act.shape[0]
-        w_obj = torch.einsum("bp,bps->bs", ps[:, :c.max_steps], roles["obj"])  # [B, S]
-        w_goal = torch.einsum("bp,bps->bs", ps[:, :c.max_steps], roles["goal"])  # [B, S]
-        prim = torch.einsum("bp,bpk->bk", ps[:, :c.max_steps], roles["prim"])  # [B, 5]
-        prim = prim + ps[:, c.max_steps:] * F.one_hot(torch.zeros(B, dtype=torch.long, device=h_act.device),
-                                                      c.n_primitives)
+        w_obj = torch.einsum("bp,bps->bs", ps[:, : c.max_steps], roles["obj"])  # [B, S]
+        w_goal = torch.einsum("bp,bps->bs", ps[:, : c.max_steps], roles["goal"])  # [B, S]
+        prim = torch.einsum("bp,bpk->bk", ps[:, : c.max_steps], roles["prim"])  # [B, 5]
+        prim = prim + ps[:, c.max_steps :] * F.one_hot(
+            torch.zeros(B, dtype=torch.long, device=h_act.device), c.n_primitives
+        )
         sl = x.slots
-        geo = torch.cat([torch.einsum("bs,bsf->bf", w_obj, sl[..., 0:3]),  # relative position
-                         torch.einsum("bs,bs->b", w_obj, sl[..., 4])[:, None],  # touching now
-                         torch.einsum("bs,bs->b", w_obj, sl[..., 5])[:, None],  # touched so far
-                         torch.einsum("bs,bsf->bf", w_obj, sl[..., 6:9]),  # displacement since the start
-                         torch.einsum("bs,bsf->bf", w_goal, sl[..., 0:3]),  # goal, relative
-                         prim, x.agent], -1)
+        geo = torch.cat(
+            [
+                torch.einsum("bs,bsf->bf", w_obj, sl[..., 0:3]),  # relative position
+                torch.einsum("bs,bs->b", w_obj, sl[..., 4])[:, None],  # touching now
+                torch.einsum("bs,bs->b", w_obj, sl[..., 5])[:, None],  # touched so far
+                torch.einsum("bs,bsf->bf", w_obj, sl[..., 6:9]),  # displacement since the start
+                torch.einsum("bs,bsf->bf", w_goal, sl[..., 0:3]),  # goal, relative
+                prim,
+                x.agent,
+            ],
+            -1,
+        )
         out = self.chunk_head(torch.cat([h_act, geo], -1))
         return out.view(B, c.chunk_size, c.action_dim)  # [B, T, 4]: (dx, dy, dz) / position_scale, gripper / 0.08
 

@@ -8,8 +8,15 @@ from models.visaflow.grounding import SaliencyMaskSource, SamMaskSource, Segment
 from models.visaflow.preprocess import FlowFrame, ViSAFlowPreprocessor
 from models.visaflow.tracking import PointTracker, Tracks
 
-__all__ = ["SegmentationMaskSource", "SaliencyMaskSource", "SamMaskSource", "ViSAFlowPreprocessor", "FlowFrame",
-           "PointTracker", "Tracks"]  # + ViSAFlowConfig, ViSAFlowEncoder (lazy: torch)
+__all__ = [
+    "SegmentationMaskSource",
+    "SaliencyMaskSource",
+    "SamMaskSource",
+    "ViSAFlowPreprocessor",
+    "FlowFrame",
+    "PointTracker",
+    "Tracks",
+]  # + ViSAFlowConfig, ViSAFlowEncoder (lazy: torch)
 
 
 def __getattr__(name):  # the encoder imports torch: load it only when asked for

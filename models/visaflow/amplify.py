@@ -31,7 +31,7 @@ def amplification_mask(points: np.ndarray, shape: tuple[int, int], radius: float
     # exact disc test ||(x, y) - p|| <= r on the pixel grid, inside each point's bounding box (N * (2r+3)^2 work)
     r = float(radius)
     ri = int(np.ceil(r))
-    dy, dx = np.mgrid[-ri - 1:ri + 2, -ri - 1:ri + 2]
+    dy, dx = np.mgrid[-ri - 1 : ri + 2, -ri - 1 : ri + 2]
     for x, y in pts:
         cx, cy = int(np.floor(x)), int(np.floor(y))
         X, Y = cx + dx, cy + dy
@@ -49,4 +49,3 @@ def amplify(frame: np.ndarray, mask: np.ndarray, alpha: float, renormalise: bool
     if renormalise:
         return out / (1.0 + alpha)
     return np.clip(out, 0.0, 1.0)
-

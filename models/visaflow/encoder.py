@@ -59,8 +59,11 @@ class ViSAFlowConfig:
         if not 0.0 <= self.reseed_fraction <= 1.0:
             bad("reseed_fraction", "must be in [0, 1]")
         if self.lk_win_size < 3 or self.lk_max_level < 0 or self.max_points < 1:
-            bad("lk_win_size", f"need lk_win_size >= 3, lk_max_level >= 0, max_points >= 1 "
-                               f"(got {self.lk_max_level}, {self.max_points})")
+            bad(
+                "lk_win_size",
+                f"need lk_win_size >= 3, lk_max_level >= 0, max_points >= 1 "
+                f"(got {self.lk_max_level}, {self.max_points})",
+            )
         if not 0.0 <= self.mask_ratio < 1.0:
             bad("mask_ratio", "must be in [0, 1)")
         if self.pretrained_kind not in PRETRAINED_KINDS:
@@ -71,8 +74,9 @@ class ViSAFlowConfig:
     @classmethod
     def tiny(cls, **overrides) -> "ViSAFlowConfig":
         """CPU preset: 64 px, patch 8, width 64, 2 blocks."""
-        return cls(**{"vit": ViTConfig(img_size=64, patch_size=8, dim=64, depth=2, heads=4), "radius": 3.0,
-                      **overrides})
+        return cls(
+            **{"vit": ViTConfig(img_size=64, patch_size=8, dim=64, depth=2, heads=4), "radius": 3.0, **overrides}
+        )
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -137,13 +141,14 @@ class ViSAFlowEncoder(nn.Module):
     def encode_numpy(self, amplified: np.ndarray, batch_size: int = 64) -> tuple[torch.Tensor, torch.Tensor]:
         """Preprocessed frames float32 [T, H, W, 3] -> (tokens [T, N, D], z [T, D]) on CPU."""
         x = torch.from_numpy(np.ascontiguousarray(amplified)).permute(0, 3, 1, 2)
-        toks = torch.cat([self.encode(x[s:s + batch_size]).cpu() for s in range(0, len(x), batch_size)])
+        toks = torch.cat([self.encode(x[s : s + batch_size]).cpu() for s in range(0, len(x), batch_size)])
         return toks, self.pool(toks)
 
     # ------------------------------------------------------------ checkpoints
     def save(self, directory: str | os.PathLike, extra_meta: dict | None = None):
-        return save_checkpoint(directory, self.state_dict(), self.cfg.to_dict(),
-                               {"kind": MODEL_KIND, **(extra_meta or {})})
+        return save_checkpoint(
+            directory, self.state_dict(), self.cfg.to_dict(), {"kind": MODEL_KIND, **(extra_meta or {})}
+        )
 
     @classmethod
     def load(cls, directory: str | os.PathLike, map_location: str | torch.device = "cpu") -> "ViSAFlowEncoder":

@@ -81,8 +81,15 @@ class SaliencyMaskSource:
 
     needs_every_frame = True  # motion saliency needs every frame (the preprocessor calls it at each step)
 
-    def __init__(self, colour_quantile: float = 0.9, motion_thresh: float = 12.0, kernel: int = 5,
-                 max_components: int = 3, use_colour: bool = True, use_motion: bool = True):
+    def __init__(
+        self,
+        colour_quantile: float = 0.9,
+        motion_thresh: float = 12.0,
+        kernel: int = 5,
+        max_components: int = 3,
+        use_colour: bool = True,
+        use_motion: bool = True,
+    ):
         if not 0.0 < colour_quantile < 1.0:
             raise ValueError(f"colour_quantile={colour_quantile!r} must be in (0, 1)")
         if kernel < 1 or max_components < 1:
@@ -137,17 +144,25 @@ class SamMaskSource:
     the automatic mask generator is used and the ``max_masks`` largest masks are merged.
     """
 
-    def __init__(self, checkpoint: str | os.PathLike, model_type: str = "vit_b", device: str = "cpu",
-                 points: Iterable[tuple[float, float]] | None = None, max_masks: int = 3):
+    def __init__(
+        self,
+        checkpoint: str | os.PathLike,
+        model_type: str = "vit_b",
+        device: str = "cpu",
+        points: Iterable[tuple[float, float]] | None = None,
+        max_masks: int = 3,
+    ):
         path = Path(checkpoint)
         if not path.is_file():
             raise FileNotFoundError(f"SAM checkpoint {path} not found (give a local file; nothing is downloaded)")
         try:
             from segment_anything import SamAutomaticMaskGenerator, SamPredictor, sam_model_registry
         except ImportError as exc:
-            raise ImportError("SamMaskSource needs the optional package 'segment_anything' "
-                              "(pip install segment-anything); "
-                              "or use SegmentationMaskSource / SaliencyMaskSource") from exc
+            raise ImportError(
+                "SamMaskSource needs the optional package 'segment_anything' "
+                "(pip install segment-anything); "
+                "or use SegmentationMaskSource / SaliencyMaskSource"
+            ) from exc
         if model_type not in sam_model_registry:
             raise ValueError(f"model_type={model_type!r} not in {sorted(sam_model_registry)}")
         sam = sam_model_registry[model_type](checkpoint=str(path)).to(device)
@@ -162,8 +177,9 @@ class SamMaskSource:
             self._predictor.set_image(frame)
             out = np.zeros(frame.shape[:2], dtype=bool)
             for p in self.points:
-                masks, scores, _ = self._predictor.predict(point_coords=p[None], point_labels=np.ones(1),
-                                                           multimask_output=True)
+                masks, scores, _ = self._predictor.predict(
+                    point_coords=p[None], point_labels=np.ones(1), multimask_output=True
+                )
                 out |= masks[int(np.argmax(scores))]
             return out
         anns = sorted(self._auto.generate(frame), key=lambda a: a["area"], reverse=True)[: self.max_masks]

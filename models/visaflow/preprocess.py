@@ -25,9 +25,19 @@ class FlowFrame:
 
 
 class ViSAFlowPreprocessor:
-    def __init__(self, mask_source=None, radius: float = 4.0, alpha: float = 1.0, stride: int = 4,
-                 fb_threshold: float = 1.0, reseed_fraction: float = 0.5, win_size: int = 15, max_level: int = 3,
-                 max_points: int = 1024, renormalise: bool = True):
+    def __init__(
+        self,
+        mask_source=None,
+        radius: float = 4.0,
+        alpha: float = 1.0,
+        stride: int = 4,
+        fb_threshold: float = 1.0,
+        reseed_fraction: float = 0.5,
+        win_size: int = 15,
+        max_level: int = 3,
+        max_points: int = 1024,
+        renormalise: bool = True,
+    ):
         if radius < 0 or alpha < 0:
             raise ValueError(f"radius={radius!r} and alpha={alpha!r} must be >= 0")
         self.mask_source = mask_source
@@ -37,8 +47,18 @@ class ViSAFlowPreprocessor:
     @classmethod
     def from_config(cls, cfg, mask_source=None) -> "ViSAFlowPreprocessor":
         """From a ViSAFlowConfig (or any object with the same field names)."""
-        return cls(mask_source, cfg.radius, cfg.alpha, cfg.track_stride, cfg.fb_threshold, cfg.reseed_fraction,
-                   cfg.lk_win_size, cfg.lk_max_level, cfg.max_points, cfg.renormalise)
+        return cls(
+            mask_source,
+            cfg.radius,
+            cfg.alpha,
+            cfg.track_stride,
+            cfg.fb_threshold,
+            cfg.reseed_fraction,
+            cfg.lk_win_size,
+            cfg.lk_max_level,
+            cfg.max_points,
+            cfg.renormalise,
+        )
 
     def reset(self) -> None:
         self.tracker.reset()

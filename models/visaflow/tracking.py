@@ -43,17 +43,30 @@ def grid_points(mask: np.ndarray, stride: int, max_points: int) -> np.ndarray:
 
 
 class PointTracker:
-    def __init__(self, stride: int = 4, fb_threshold: float = 1.0, reseed_fraction: float = 0.5, win_size: int = 15,
-                 max_level: int = 3, max_points: int = 1024):
+    def __init__(
+        self,
+        stride: int = 4,
+        fb_threshold: float = 1.0,
+        reseed_fraction: float = 0.5,
+        win_size: int = 15,
+        max_level: int = 3,
+        max_points: int = 1024,
+    ):
         if stride < 1 or win_size < 3 or max_level < 0 or max_points < 1:
-            raise ValueError(f"bad tracker settings: stride={stride!r} win_size={win_size!r} "
-                             f"max_level={max_level!r} max_points={max_points!r}")
+            raise ValueError(
+                f"bad tracker settings: stride={stride!r} win_size={win_size!r} "
+                f"max_level={max_level!r} max_points={max_points!r}"
+            )
         if fb_threshold <= 0 or not 0.0 <= reseed_fraction <= 1.0:
-            raise ValueError(f"fb_threshold={fb_threshold!r} must be > 0, "
-                             f"reseed_fraction={reseed_fraction!r} in [0, 1]")
+            raise ValueError(
+                f"fb_threshold={fb_threshold!r} must be > 0, reseed_fraction={reseed_fraction!r} in [0, 1]"
+            )
         self.stride, self.fb_threshold, self.reseed_fraction = stride, fb_threshold, reseed_fraction
-        self.lk = dict(winSize=(win_size, win_size), maxLevel=max_level,
-                       criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
+        self.lk = dict(
+            winSize=(win_size, win_size),
+            maxLevel=max_level,
+            criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01),
+        )
         self.max_points = max_points
         self.reset()
 

@@ -43,8 +43,11 @@ def _mean(xs):
 def main(args) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")
     if args.layouts < 4 or args.seeds < 1 or not 0.0 < args.test_fraction < 1.0:
-        print(f"vivla bench a3c: need --layouts >= 4 (got {args.layouts}), --seeds >= 1 (got {args.seeds}) and "
-              f"0 < --test-fraction < 1 (got {args.test_fraction})", file=sys.stderr)
+        print(
+            f"vivla bench a3c: need --layouts >= 4 (got {args.layouts}), --seeds >= 1 (got {args.seeds}) and "
+            f"0 < --test-fraction < 1 (got {args.test_fraction})",
+            file=sys.stderr,
+        )
         return 2
     import torch
 
@@ -54,17 +57,30 @@ def main(args) -> int:
     torch.set_num_threads(args.threads)
     t0 = time.time()
     base = FlowLATConfig(**({"steps": args.steps} if args.steps else {}))
-    d = build_transitions(args.layouts, args.data_seed, base.n_objects, args.workers,
-                          None if args.cache == "none" else Path(args.cache), not args.no_progress)
+    d = build_transitions(
+        args.layouts,
+        args.data_seed,
+        base.n_objects,
+        args.workers,
+        None if args.cache == "none" else Path(args.cache),
+        not args.no_progress,
+    )
     t_data = time.time() - t0
     n_test = max(1, int(round(args.layouts * args.test_fraction)))
     test = d["layout"] >= args.layouts - n_test
     train = ~test
     arms = {"no_a3c": replace(base, cycle_weight=0.0, adv_weight=0.0), "a3c": base}
-    res: dict = {"layouts": args.layouts, "test_layouts": n_test, "transitions": int(len(d["emb"])),
-                 "train_transitions": int(train.sum()), "test_transitions": int(test.sum()),
-                 "embodiments": list(EMBODIMENTS), "config": base.to_dict(), "datagen_s": round(t_data, 1),
-                 "arms": {}}
+    res: dict = {
+        "layouts": args.layouts,
+        "test_layouts": n_test,
+        "transitions": int(len(d["emb"])),
+        "train_transitions": int(train.sum()),
+        "test_transitions": int(test.sum()),
+        "embodiments": list(EMBODIMENTS),
+        "config": base.to_dict(),
+        "datagen_s": round(t_data, 1),
+        "arms": {},
+    }
     names = {str(i): n for i, n in enumerate(EMBODIMENTS)}
     for arm, cfg in arms.items():
         runs = []
@@ -80,14 +96,25 @@ def main(args) -> int:
             ag = code_agreement(codes, list(d["key"][test]), d["emb"][test], cfg.codebook_size)
             ag_tr = code_agreement(tr_codes.numpy(), list(d["key"][train]), d["emb"][train], cfg.codebook_size)
             ag["pairs"] = {"-".join(names[x] for x in k.split("-")): v for k, v in ag["pairs"].items()}
-            runs.append({"seed": s, "test": ag, "train_kappa": ag_tr["kappa"], "test_recon": round(rl, 4),
-                         "final": curve[-1], "train_s": round(time.time() - t1, 1)})
-        res["arms"][arm] = {"kappa": _mean([r["test"]["kappa"] for r in runs]),
-                            "agreement": _mean([r["test"]["agreement"] for r in runs]),
-                            "chance": _mean([r["test"]["chance"] for r in runs]),
-                            "codes_used": _mean([r["test"]["codes_used"] for r in runs]),
-                            "test_recon": _mean([r["test_recon"] for r in runs]),
-                            "kappa_per_seed": [r["test"]["kappa"] for r in runs], "runs": runs}
+            runs.append(
+                {
+                    "seed": s,
+                    "test": ag,
+                    "train_kappa": ag_tr["kappa"],
+                    "test_recon": round(rl, 4),
+                    "final": curve[-1],
+                    "train_s": round(time.time() - t1, 1),
+                }
+            )
+        res["arms"][arm] = {
+            "kappa": _mean([r["test"]["kappa"] for r in runs]),
+            "agreement": _mean([r["test"]["agreement"] for r in runs]),
+            "chance": _mean([r["test"]["chance"] for r in runs]),
+            "codes_used": _mean([r["test"]["codes_used"] for r in runs]),
+            "test_recon": _mean([r["test_recon"] for r in runs]),
+            "kappa_per_seed": [r["test"]["kappa"] for r in runs],
+            "runs": runs,
+        }
     a, b = res["arms"]["a3c"]["kappa"], res["arms"]["no_a3c"]["kappa"]
     res["a3c_kappa_gain"] = round(a - b, 4) if a is not None and b is not None else None
     res["wall_s"] = round(time.time() - t0, 1)

@@ -67,8 +67,9 @@ class BenchConfig:
         if self.streams < 1 or not self.duration_s > 0.5:
             raise ValueError(f"need streams >= 1 and duration_s > 0.5, got {self.streams!r}, {self.duration_s!r}")
         if not (self.policy_fps > 0 and self.chunk_size >= 1 and self.chunk_period_s > 0):
-            raise ValueError(f"bad chunk timing: fps={self.policy_fps!r} size={self.chunk_size!r} "
-                             f"period={self.chunk_period_s!r}")
+            raise ValueError(
+                f"bad chunk timing: fps={self.policy_fps!r} size={self.chunk_size!r} period={self.chunk_period_s!r}"
+            )
         if not 0 < self.safety_factor <= 1:
             raise ValueError(f"safety_factor must lie in (0, 1], got {self.safety_factor!r}")
 
@@ -250,7 +251,8 @@ def run_bench(cfg: BenchConfig) -> dict:
             per[scenario]["ruckig"].append(stream_metrics(Qr, target, ref, stream.q0))
             per[scenario]["naive"].append(stream_metrics(run_naive(stream, steps), target, ref, stream.q0))
             per[scenario]["lerobot_merge"].append(
-                stream_metrics(run_lerobot_merge(stream, cfg, steps), target, ref, stream.q0))
+                stream_metrics(run_lerobot_merge(stream, cfg, steps), target, ref, stream.q0)
+            )
     result: dict = {}
     for method in ("ruckig", "naive", "lerobot_merge"):
         result[method] = _merge([m for s in SCENARIOS for m in per[s][method]])
@@ -278,8 +280,12 @@ def add_arguments(parser) -> None:
     parser.add_argument("--json", action="store_true", help="print the result as one JSON object")
     parser.add_argument("--streams", type=int, default=BenchConfig.streams, help="streams per scenario")
     parser.add_argument("--duration", type=float, default=BenchConfig.duration_s, help="s per stream")
-    parser.add_argument("--safety-factor", type=float, default=BenchConfig.safety_factor,
-                        help="ChunkExecutor fraction of the Franka limits")
+    parser.add_argument(
+        "--safety-factor",
+        type=float,
+        default=BenchConfig.safety_factor,
+        help="ChunkExecutor fraction of the Franka limits",
+    )
     parser.add_argument("--seed", type=int, default=0)
 
 
@@ -292,8 +298,12 @@ def main(args) -> int:
         for m in ("ruckig", "naive", "lerobot_merge"):
             r = res[m]
             extra = f"  cycle p50 {r['cycle_us_p50']:.1f} us p99 {r['cycle_us_p99']:.1f} us" if m == "ruckig" else ""
-            print(f"{m:14s} violations {r['violations']:6d}  max_jerk {r['max_jerk']:12.1f}  "
-                  f"tracking_rms {r['tracking_rms']:.4f}{extra}")
-        print(f"max jerk ratio naive/ruckig {res['max_jerk_ratio_naive_over_ruckig']:.1f}, "
-              f"lerobot/ruckig {res['max_jerk_ratio_lerobot_merge_over_ruckig']:.1f}")
+            print(
+                f"{m:14s} violations {r['violations']:6d}  max_jerk {r['max_jerk']:12.1f}  "
+                f"tracking_rms {r['tracking_rms']:.4f}{extra}"
+            )
+        print(
+            f"max jerk ratio naive/ruckig {res['max_jerk_ratio_naive_over_ruckig']:.1f}, "
+            f"lerobot/ruckig {res['max_jerk_ratio_lerobot_merge_over_ruckig']:.1f}"
+        )
     return 0

@@ -45,25 +45,54 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=float, default=20.0, help="wall seconds of measured run (default 20)")
     p.add_argument("--checkpoint", default="", help="policy checkpoint (default: the shipped token policy)")
     p.add_argument("--task", default=None, help="task (default: the first unseen task)")
-    p.add_argument("--image-size", dest="image_size", type=int, default=None,
-                   help="camera size, px (default: the checkpoint's image size)")
+    p.add_argument(
+        "--image-size",
+        dest="image_size",
+        type=int,
+        default=None,
+        help="camera size, px (default: the checkpoint's image size)",
+    )
     p.add_argument("--camera-rate", dest="camera_rate", type=float, default=15.0, help="camera Hz (default 15)")
-    p.add_argument("--joint-state-rate", dest="joint_state_rate", type=float, default=None,
-                   help="/joint_states Hz of the sim (default: the sim's)")
+    p.add_argument(
+        "--joint-state-rate",
+        dest="joint_state_rate",
+        type=float,
+        default=None,
+        help="/joint_states Hz of the sim (default: the sim's)",
+    )
     p.add_argument("--repeats", type=int, default=20, help="in-process inference calls for the baseline")
-    p.add_argument("--policy-threads", dest="policy_threads", type=int, default=1,
-                   help="torch threads of the policy node (its parameter threads; default 1)")
-    p.add_argument("--log-dir", dest="log_dir", default=None,
-                   help="keep the nodes' logs under DIR/<layout>/ (default: a temporary folder)")
-    p.add_argument("--command-probe", dest="command_probe", action="store_true",
-                   help="also subscribe to the 1 kHz commands here and time chunk -> first command after it "
-                        "(command_e2e_ms_*; costs the stack under test a good part of a core)")
-    p.add_argument("--compose", default="ingest,policy",
-                   help="nodes the container layout puts in one process (default ingest,policy; the sim's 1 kHz "
-                        "physics thread shares the GIL badly: sim,ingest,policy measured a 2.5x worse e2e p95)")
-    p.add_argument("--layouts", default="container,process",
-                   help="bring-up layouts to measure, in order, comma-separated: container, process "
-                        "(default container,process; the first gives the top-level figures)")
+    p.add_argument(
+        "--policy-threads",
+        dest="policy_threads",
+        type=int,
+        default=1,
+        help="torch threads of the policy node (its parameter threads; default 1)",
+    )
+    p.add_argument(
+        "--log-dir",
+        dest="log_dir",
+        default=None,
+        help="keep the nodes' logs under DIR/<layout>/ (default: a temporary folder)",
+    )
+    p.add_argument(
+        "--command-probe",
+        dest="command_probe",
+        action="store_true",
+        help="also subscribe to the 1 kHz commands here and time chunk -> first command after it "
+        "(command_e2e_ms_*; costs the stack under test a good part of a core)",
+    )
+    p.add_argument(
+        "--compose",
+        default="ingest,policy",
+        help="nodes the container layout puts in one process (default ingest,policy; the sim's 1 kHz "
+        "physics thread shares the GIL badly: sim,ingest,policy measured a 2.5x worse e2e p95)",
+    )
+    p.add_argument(
+        "--layouts",
+        default="container,process",
+        help="bring-up layouts to measure, in order, comma-separated: container, process "
+        "(default container,process; the first gives the top-level figures)",
+    )
 
 
 def _pct(x, q) -> float | None:
@@ -131,8 +160,10 @@ class _Probe:
         except (ValueError, AttributeError):
             return
         with self._lock:
-            self.controller = {"chunks_rejected": st.get("stats", {}).get("chunks_rejected"),
-                               "last_rejection": st.get("last_rejection")}
+            self.controller = {
+                "chunks_rejected": st.get("stats", {}).get("chunks_rejected"),
+                "last_rejection": st.get("last_rejection"),
+            }
             for seq, ms in ages:
                 if int(seq) not in self._seen:
                     self._seen.add(int(seq))
@@ -199,9 +230,11 @@ def _baseline_inference_ms(checkpoint: Path, image_size: int, repeats: int) -> f
     pol = ViVLAPolicy.from_checkpoint(checkpoint)
     rng = np.random.default_rng(0)
     demo = rng.integers(0, 255, (16, image_size, image_size, 3), dtype=np.uint8)
-    obs = {"agentview": rng.integers(0, 255, (image_size, image_size, 3), dtype=np.uint8),
-           "wrist": rng.integers(0, 255, (image_size, image_size, 3), dtype=np.uint8),
-           "joint_positions": np.array(list(C.Q_HOME) + [0.02, 0.02])}
+    obs = {
+        "agentview": rng.integers(0, 255, (image_size, image_size, 3), dtype=np.uint8),
+        "wrist": rng.integers(0, 255, (image_size, image_size, 3), dtype=np.uint8),
+        "joint_positions": np.array(list(C.Q_HOME) + [0.02, 0.02]),
+    }
     pol.predict_chunk(demo, obs, "warm up")
     ts = []
     for _ in range(repeats):
@@ -231,22 +264,51 @@ def measure_layout(layout: str, args, cfg, settings: dict, frames: list, image_s
     from vivla_ros.publish_demo import DemoPublisher
 
     specs = [
-        NodeSpec("sim", params={"task": cfg.task_name, "seed": 0, "real_time_factor": 1.0,
-                                "image_width": image_size, "image_height": image_size,
-                                "camera_rate": float(args.camera_rate),
-                                **({"joint_state_rate": float(args.joint_state_rate)}
-                                   if args.joint_state_rate else {})}),
+        NodeSpec(
+            "sim",
+            params={
+                "task": cfg.task_name,
+                "seed": 0,
+                "real_time_factor": 1.0,
+                "image_width": image_size,
+                "image_height": image_size,
+                "camera_rate": float(args.camera_rate),
+                **({"joint_state_rate": float(args.joint_state_rate)} if args.joint_state_rate else {}),
+            },
+        ),
         NodeSpec("controller"),
-        NodeSpec("ingest", params={"fps": settings["fps"], "height": settings["image_size"],
-                                   "width": settings["image_size"], "preprocess": settings["preprocess"]}),
-        NodeSpec("policy", params={"checkpoint": str(cfg.checkpoint_dir), "require_demo": True,
-                                   "threads": int(args.policy_threads),
-                                   "demo_fps": settings["fps"], "action_rate_hz": settings["fps"]}),
+        NodeSpec(
+            "ingest",
+            params={
+                "fps": settings["fps"],
+                "height": settings["image_size"],
+                "width": settings["image_size"],
+                "preprocess": settings["preprocess"],
+            },
+        ),
+        NodeSpec(
+            "policy",
+            params={
+                "checkpoint": str(cfg.checkpoint_dir),
+                "require_demo": True,
+                "threads": int(args.policy_threads),
+                "demo_fps": settings["fps"],
+                "action_rate_hz": settings["fps"],
+            },
+        ),
     ]
     compose = tuple(x.strip() for x in args.compose.split(",") if x.strip()) if layout == "container" else ()
-    with tempfile.TemporaryDirectory() as tmp, \
-            Stack(specs, mode="process", timeout_s=180, log_dir=Path(args.log_dir) / layout if args.log_dir else tmp,
-                  compose=compose, num_threads=1) as stack:
+    with (
+        tempfile.TemporaryDirectory() as tmp,
+        Stack(
+            specs,
+            mode="process",
+            timeout_s=180,
+            log_dir=Path(args.log_dir) / layout if args.log_dir else tmp,
+            compose=compose,
+            num_threads=1,
+        ) as stack,
+    ):
         probe = _Probe(stack.node, commands=args.command_probe)
         pub = DemoPublisher(stack.node)
         if not pub.wait_for_subscribers(30):
@@ -271,18 +333,27 @@ def measure_layout(layout: str, args, cfg, settings: dict, frames: list, image_s
             controller = dict(probe.controller)
             arm_errors = probe.arm_errors[errors0:]
         clock1 = _sim_clock(stack)
-    sim_rtf = ((clock1[1] - clock0[1]) / (clock1[0] - clock0[0])
-               if clock0 and clock1 and clock1[0] > clock0[0] else None)
+    sim_rtf = (clock1[1] - clock0[1]) / (clock1[0] - clock0[0]) if clock0 and clock1 and clock1[0] > clock0[0] else None
     chunk_hz = (len(chunks) - 1) / (chunks[-1] - chunks[0]) if len(chunks) > 1 else 0.0
-    out = {"e2e_ms_p50": _pct(e2e, 50), "e2e_ms_p95": _pct(e2e, 95), "chunk_hz": chunk_hz,
-           "obs_age_ms_p50": _pct(ages, 50), "obs_age_ms_p95": _pct(ages, 95),
-           "policy_obs_age_ms_p95": node_ages[-1] if node_ages else None, "chunks": len(chunks),
-           "chunks_accepted": len(e2e), "controller": controller, "arm_errors": arm_errors,
-           "sim_real_time_factor": sim_rtf, "policy_diagnostics": diag,
-           "command_stream": _stream_delta(stream0, stream1)}
+    out = {
+        "e2e_ms_p50": _pct(e2e, 50),
+        "e2e_ms_p95": _pct(e2e, 95),
+        "chunk_hz": chunk_hz,
+        "obs_age_ms_p50": _pct(ages, 50),
+        "obs_age_ms_p95": _pct(ages, 95),
+        "policy_obs_age_ms_p95": node_ages[-1] if node_ages else None,
+        "chunks": len(chunks),
+        "chunks_accepted": len(e2e),
+        "controller": controller,
+        "arm_errors": arm_errors,
+        "sim_real_time_factor": sim_rtf,
+        "policy_diagnostics": diag,
+        "command_stream": _stream_delta(stream0, stream1),
+    }
     if args.command_probe:
-        out.update({"command_e2e_ms_p50": _pct(cmd_e2e, 50), "command_e2e_ms_p95": _pct(cmd_e2e, 95),
-                    "commands_seen": cmds})
+        out.update(
+            {"command_e2e_ms_p50": _pct(cmd_e2e, 50), "command_e2e_ms_p95": _pct(cmd_e2e, 95), "commands_seen": cmds}
+        )
     return out
 
 
@@ -300,16 +371,29 @@ def run(args) -> dict:
     per = {layout: measure_layout(layout, args, cfg, settings, frames, image_size) for layout in layouts}
     inference = _baseline_inference_ms(cfg.checkpoint_dir, image_size, args.repeats)
     top = per[layouts[0]]
-    res = {**top, "layout": layouts[0], "inference_ms_p50": inference,
-           "e2e_over_inference": (top["e2e_ms_p50"] / inference) if top["e2e_ms_p50"] and inference else None,
-           "layouts": per}
+    res = {
+        **top,
+        "layout": layouts[0],
+        "inference_ms_p50": inference,
+        "e2e_over_inference": (top["e2e_ms_p50"] / inference) if top["e2e_ms_p50"] and inference else None,
+        "layouts": per,
+    }
     if "container" in per and "process" in per:
         res["process_over_container"] = {
             k: (per["process"][k] / per["container"][k]) if per["process"][k] and per["container"][k] else None
-            for k in FIGURES}
-    res.update({"duration_s": args.duration, "image_size": image_size, "camera_rate": args.camera_rate,
-                "policy_threads": args.policy_threads, "task": cfg.task_name, "demo": what,
-                "checkpoint": str(cfg.checkpoint_dir)})
+            for k in FIGURES
+        }
+    res.update(
+        {
+            "duration_s": args.duration,
+            "image_size": image_size,
+            "camera_rate": args.camera_rate,
+            "policy_threads": args.policy_threads,
+            "task": cfg.task_name,
+            "demo": what,
+            "checkpoint": str(cfg.checkpoint_dir),
+        }
+    )
     return res
 
 
@@ -319,9 +403,11 @@ def main(args) -> int:
         print(json.dumps(res, indent=2))
     else:
         for layout, r in res["layouts"].items():
-            print(f"{layout:9s}: e2e p50 {r['e2e_ms_p50']} ms, p95 {r['e2e_ms_p95']} ms, "
-                  f"chunks {r['chunk_hz']:.2f} Hz, "
-                  f"obs age p95 {r['obs_age_ms_p95']} ms")
+            print(
+                f"{layout:9s}: e2e p50 {r['e2e_ms_p50']} ms, p95 {r['e2e_ms_p95']} ms, "
+                f"chunks {r['chunk_hz']:.2f} Hz, "
+                f"obs age p95 {r['obs_age_ms_p95']} ms"
+            )
         print(f"in-process inference p50 {res['inference_ms_p50']:.1f} ms (e2e/inference {res['e2e_over_inference']})")
     return 0
 

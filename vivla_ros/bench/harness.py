@@ -129,14 +129,18 @@ class Watch:
         self.arm_errors: list[tuple[float, str]] = []
         self.arm_error = ""
         reliable = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
-        latched = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
-                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        latched = QoSProfile(
+            depth=10, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
+        )
         n = self.node
         # the arm's error first, then its states, then the commands: of messages ready in the same wait the
         # executor takes them in this order, and a command may be the controller's answer to either
-        n.create_subscription(String, C.TOPIC_ARM_ERROR, self._on_err,
-                              QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                                         durability=DurabilityPolicy.TRANSIENT_LOCAL))
+        n.create_subscription(
+            String,
+            C.TOPIC_ARM_ERROR,
+            self._on_err,
+            QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL),
+        )
         # every joint state, not the sensor-data keep-last 5: a state dropped here that the controller then resyncs
         # onto would read as a jump
         n.create_subscription(JointState, C.TOPIC_JOINT_STATES, self._on_js, reliable)
@@ -187,8 +191,13 @@ class Watch:
                 self.cmd_last_wall = wall
                 self.cmd_last_q, self.cmd_last_dq = q, dq
                 return
-            if self.trust_arm_error and not np.any(dq) and self.cmd_last_q is not None and np.any(
-                    q != self.cmd_last_q) and self._measured_recently(q):
+            if (
+                self.trust_arm_error
+                and not np.any(dq)
+                and self.cmd_last_q is not None
+                and np.any(q != self.cmd_last_q)
+                and self._measured_recently(q)
+            ):
                 # a resync / restart at rest: the command *is* a measured arm position (exactly: the controller
                 # reset onto the joint state it received), at zero velocity: the robot is there, not a jump
                 self.cmd_resyncs += 1
@@ -223,7 +232,7 @@ class Watch:
         """``q`` is exactly one of the last JS_HISTORY measured arm positions (caller holds the lock)."""
         if not self.js_n:
             return False
-        h = self.js_hist[:min(self.js_n, JS_HISTORY)]
+        h = self.js_hist[: min(self.js_n, JS_HISTORY)]
         return bool(np.min(np.max(np.abs(h - q), axis=1)) < 1e-9)
 
     def _on_ctrl(self, msg) -> None:
@@ -336,7 +345,7 @@ class RssSampler:
         out = {}
         for label, proc in list(self.stack.processes.items()):
             try:
-                mb = psutil.Process(proc.pid).memory_info().rss / 2 ** 20
+                mb = psutil.Process(proc.pid).memory_info().rss / 2**20
             except (psutil.NoSuchProcess, psutil.AccessDenied, ProcessLookupError):
                 continue
             out[label] = mb
@@ -373,36 +382,76 @@ def private_domain() -> int:
     return int(os.environ["ROS_DOMAIN_ID"])
 
 
-def stack_specs(kinds: tuple[str, ...], checkpoint: str | None, *, sim_time: bool = False,
-                controller_params: dict | None = None, policy_params: dict | None = None,
-                sim_params: dict | None = None):
+def stack_specs(
+    kinds: tuple[str, ...],
+    checkpoint: str | None,
+    *,
+    sim_time: bool = False,
+    controller_params: dict | None = None,
+    policy_params: dict | None = None,
+    sim_params: dict | None = None,
+):
     from vivla_ros.bringup import NodeSpec
 
     specs = []
     if "sim" in kinds:
-        specs.append(NodeSpec("sim", params={"camera_rate": 10.0, "image_width": 64, "image_height": 64,
-                                             "clock_period_steps": 1 if sim_time else 10, **(sim_params or {})},
-                              ros_args=("--log-level", "error")))
+        specs.append(
+            NodeSpec(
+                "sim",
+                params={
+                    "camera_rate": 10.0,
+                    "image_width": 64,
+                    "image_height": 64,
+                    "clock_period_steps": 1 if sim_time else 10,
+                    **(sim_params or {}),
+                },
+                ros_args=("--log-level", "error"),
+            )
+        )
     if "controller" in kinds:
-        specs.append(NodeSpec("controller", params={"watchdog_timeout": 0.5, "use_sim_time": sim_time,
-                                                    **(controller_params or {})},
-                              ros_args=("--log-level", "error")))
+        specs.append(
+            NodeSpec(
+                "controller",
+                params={"watchdog_timeout": 0.5, "use_sim_time": sim_time, **(controller_params or {})},
+                ros_args=("--log-level", "error"),
+            )
+        )
     if "ingest" in kinds:
-        specs.append(NodeSpec("ingest", params={"preprocess": "identity", "height": 64, "width": 64,
-                                                "end_gap_s": 0.0}, ros_args=("--log-level", "error")))
+        specs.append(
+            NodeSpec(
+                "ingest",
+                params={"preprocess": "identity", "height": 64, "width": 64, "end_gap_s": 0.0},
+                ros_args=("--log-level", "error"),
+            )
+        )
     if "policy" in kinds:
-        specs.append(NodeSpec("policy", params={"checkpoint": str(checkpoint), "max_obs_age_s": 1.5,
-                                                "replan_fraction": 0.5, "use_sim_time": sim_time,
-                                                **(policy_params or {})},
-                              ros_args=("--log-level", "error")))
+        specs.append(
+            NodeSpec(
+                "policy",
+                params={
+                    "checkpoint": str(checkpoint),
+                    "max_obs_age_s": 1.5,
+                    "replan_fraction": 0.5,
+                    "use_sim_time": sim_time,
+                    **(policy_params or {}),
+                },
+                ros_args=("--log-level", "error"),
+            )
+        )
     return specs
 
 
 class Harness:
     """A process-mode stack + watch + RSS sampler; ``kill``/``restart`` single nodes."""
 
-    def __init__(self, kinds=("sim", "controller", "ingest", "policy"), checkpoint: str | None = None,
-                 timeout_s: float = 90.0, log_dir: str | None = None, **spec_kw):
+    def __init__(
+        self,
+        kinds=("sim", "controller", "ingest", "policy"),
+        checkpoint: str | None = None,
+        timeout_s: float = 90.0,
+        log_dir: str | None = None,
+        **spec_kw,
+    ):
         from vivla_ros.bringup import Stack
 
         private_domain()
@@ -410,8 +459,9 @@ class Harness:
         self.checkpoint = checkpoint
         self.specs = {s.label: s for s in stack_specs(self.kinds, checkpoint, **spec_kw)}
         self.watch = Watch()
-        self.stack = Stack(list(self.specs.values()), mode="process", timeout_s=timeout_s, log_dir=log_dir,
-                           stop_timeout_s=5.0)
+        self.stack = Stack(
+            list(self.specs.values()), mode="process", timeout_s=timeout_s, log_dir=log_dir, stop_timeout_s=5.0
+        )
         try:
             self.stack.start()
         except BaseException:
@@ -528,15 +578,24 @@ class Harness:
             return False
         t0 = time.monotonic()
         self.send_demo_and_instruction("touch the red cube")
-        ok = wait_for(lambda: any(d.get("state") == "instruction" and "red cube" in str(d.get("detail"))
-                                  for d in self.watch.policy_since(t0)), timeout_s)
+        ok = wait_for(
+            lambda: any(
+                d.get("state") == "instruction" and "red cube" in str(d.get("detail"))
+                for d in self.watch.policy_since(t0)
+            ),
+            timeout_s,
+        )
         if ok and need_chunks:
             ok = wait_for(lambda: self.watch.chunks_since(t0) >= 1, timeout_s)
         return ok
 
     def serving(self, label: str, **kw) -> bool:
-        return {"sim": self.sim_serving, "controller": self.controller_serving, "ingest": self.ingest_serving,
-                "policy": self.policy_serving}[label](**kw)
+        return {
+            "sim": self.sim_serving,
+            "controller": self.controller_serving,
+            "ingest": self.ingest_serving,
+            "policy": self.policy_serving,
+        }[label](**kw)
 
     def limit_violations(self) -> int:
         """Command-stream violations (outside excluded windows) + sim position-limit errors."""

@@ -23,10 +23,34 @@ import numpy as np
 from vivla_ros import constants as C
 
 WEIRD_FLOATS = (math.nan, math.inf, -math.inf, 1e308, -1e308, 1e20, -4.5e15)
-WEIRD_TEXT = ("", " ", "\x00", "\x00" * 64, "\u202e\u202dstart", "\ufeffstart", "START", " start ", "start\n",
-              "st\u0430rt", "🤖" * 50, "e\u0301" * 200, "\r\n\t" * 10, "{\"cmd\": \"start\"}", "start; end; clear",
-              "x" * 5000, "clear" * 100, "end", "start", "clear", "\\u0000", "%s%s%s%n", "' OR 1=1 --",
-              "\U0010ffff" * 10, "\u0000start", "Ｓｔａｒｔ")
+WEIRD_TEXT = (
+    "",
+    " ",
+    "\x00",
+    "\x00" * 64,
+    "\u202e\u202dstart",
+    "\ufeffstart",
+    "START",
+    " start ",
+    "start\n",
+    "st\u0430rt",
+    "🤖" * 50,
+    "e\u0301" * 200,
+    "\r\n\t" * 10,
+    '{"cmd": "start"}',
+    "start; end; clear",
+    "x" * 5000,
+    "clear" * 100,
+    "end",
+    "start",
+    "clear",
+    "\\u0000",
+    "%s%s%s%n",
+    "' OR 1=1 --",
+    "\U0010ffff" * 10,
+    "\u0000start",
+    "Ｓｔａｒｔ",
+)
 
 
 def _qos(kind: str):
@@ -50,18 +74,32 @@ def hostile_image(rng, ctx=None):
     from sensor_msgs.msg import Image
 
     m = Image()
-    kind = _pick(rng, ["lie_w", "lie_h", "lie_step", "short", "long", "encoding", "huge", "zero", "honest_big",
-                       "honest_small", "mono"])
+    kind = _pick(
+        rng,
+        [
+            "lie_w",
+            "lie_h",
+            "lie_step",
+            "short",
+            "long",
+            "encoding",
+            "huge",
+            "zero",
+            "honest_big",
+            "honest_small",
+            "mono",
+        ],
+    )
     w, h = int(rng.integers(1, 64)), int(rng.integers(1, 64))
     m.encoding = "rgb8"
     m.width, m.height, m.step = w, h, w * 3
     n = w * h * 3
     if kind == "lie_w":
-        m.width = int(_pick(rng, [w + 1, 2 ** 32 - 1, 4097, 0]))
+        m.width = int(_pick(rng, [w + 1, 2**32 - 1, 4097, 0]))
     elif kind == "lie_h":
-        m.height = int(_pick(rng, [h + 1, 2 ** 31, 100000, 0]))
+        m.height = int(_pick(rng, [h + 1, 2**31, 100000, 0]))
     elif kind == "lie_step":
-        m.step = int(_pick(rng, [w * 3 - 1, 0, 2 ** 32 - 1, w * 3 + 5000]))
+        m.step = int(_pick(rng, [w * 3 - 1, 0, 2**32 - 1, w * 3 + 5000]))
     elif kind == "short":
         n = max(0, n - int(rng.integers(1, 50)))
     elif kind == "long":
@@ -112,7 +150,7 @@ def hostile_compressed(rng, ctx=None):
             data = data[:16] + struct.pack(">II", 100000, 100000) + data[24:]
         else:
             i = data.find(b"\xff\xc0")
-            data = data[: i + 5] + struct.pack(">HH", 65000, 65000) + data[i + 9:] if i > 0 else data
+            data = data[: i + 5] + struct.pack(">HH", 65000, 65000) + data[i + 9 :] if i > 0 else data
     elif op == "append":
         data = data + rng.integers(0, 256, size=500, dtype=np.uint8).tobytes()
     elif op == "empty":
@@ -134,8 +172,7 @@ def hostile_joint_state(rng, ctx=None):
     # positions are the true measured ones (ctx["q"]) where a message stays readable: malformed, never a spoof
     q_true = ctx.get("q") if ctx else None
     q = list(np.asarray(C.Q_HOME if q_true is None else q_true, float)[:7]) + [0.04, 0.04]
-    kind = _pick(rng, ["nan", "inf", "short_pos", "long_names", "unknown", "empty", "dup", "absurd", "vel_nan",
-                       "huge"])
+    kind = _pick(rng, ["nan", "inf", "short_pos", "long_names", "unknown", "empty", "dup", "absurd", "vel_nan", "huge"])
     if kind in ("nan", "inf"):
         q[int(rng.integers(0, 7))] = math.nan if kind == "nan" else _pick(rng, [math.inf, -math.inf])
     elif kind == "short_pos":
@@ -192,8 +229,8 @@ def hostile_gripper(rng, ctx=None):
 def _duration(t: float):
     from builtin_interfaces.msg import Duration
 
-    if not math.isfinite(t) or abs(t) > 2 ** 31 - 1:
-        return Duration(sec=2 ** 31 - 1 if not t < 0 else -2 ** 31, nanosec=0)
+    if not math.isfinite(t) or abs(t) > 2**31 - 1:
+        return Duration(sec=2**31 - 1 if not t < 0 else -(2**31), nanosec=0)
     sec = math.floor(t)
     return Duration(sec=int(sec), nanosec=int(round((t - sec) * 1e9)) % 1_000_000_000)
 
@@ -202,9 +239,27 @@ def hostile_trajectory(rng, ctx=None):
     from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
     q0 = np.asarray(ctx["q"] if ctx and ctx.get("q") is not None else C.Q_HOME, float)[:7]
-    kind = _pick(rng, ["nan", "inf_time", "huge", "negative_t", "decreasing_t", "equal_t", "out_of_limits",
-                       "names", "ragged", "empty", "vel_mismatch", "plausible", "plausible", "far_future", "stale",
-                       "outside_workspace"])
+    kind = _pick(
+        rng,
+        [
+            "nan",
+            "inf_time",
+            "huge",
+            "negative_t",
+            "decreasing_t",
+            "equal_t",
+            "out_of_limits",
+            "names",
+            "ragged",
+            "empty",
+            "vel_mismatch",
+            "plausible",
+            "plausible",
+            "far_future",
+            "stale",
+            "outside_workspace",
+        ],
+    )
     names = list(C.CHUNK_JOINTS)
     n = int(rng.integers(1, 10))
     if kind == "huge":
@@ -224,8 +279,9 @@ def hostile_trajectory(rng, ctx=None):
         times = [0.1] * n
     elif kind == "out_of_limits":
         j = int(rng.integers(0, 7))
-        pos[int(rng.integers(0, n))][j] = (C.Q_MAX[j] + float(_pick(rng, [0.01, 1.0, 100.0]))) if rng.random() < .5 \
-            else (C.Q_MIN[j] - 0.5)
+        pos[int(rng.integers(0, n))][j] = (
+            (C.Q_MAX[j] + float(_pick(rng, [0.01, 1.0, 100.0]))) if rng.random() < 0.5 else (C.Q_MIN[j] - 0.5)
+        )
     elif kind == "names":
         names = _pick(rng, [names[:5], names + ["ghost"], ["a"] * 8, [], [n_.upper() for n_ in names]])
     elif kind == "ragged":
@@ -319,7 +375,7 @@ def hostile_depth(rng, ctx=None):
     elif kind == "negative":
         d = -d
     elif kind == "lie_w":
-        m.width = int(_pick(rng, [w + 1, 2 ** 32 - 1, 0]))
+        m.width = int(_pick(rng, [w + 1, 2**32 - 1, 0]))
     elif kind == "encoding":
         m.encoding = _pick(rng, ["16UC1", "rgb8", "", "32FC3"])
     elif kind == "huge":
@@ -329,7 +385,7 @@ def hostile_depth(rng, ctx=None):
         d = d[:0]
     data = d.tobytes()
     if kind == "short":
-        data = data[:max(0, len(data) - 7)]
+        data = data[: max(0, len(data) - 7)]
     m.data = data
     return m
 
@@ -349,7 +405,7 @@ def hostile_camera_info(rng, ctx=None):
     elif kind == "negative_f":
         k[4] = -150.0
     elif kind == "size":
-        m.width, m.height = 0, int(_pick(rng, [0, 2 ** 31 - 1]))
+        m.width, m.height = 0, int(_pick(rng, [0, 2**31 - 1]))
     else:
         k[2] = math.inf
     m.k = k
@@ -389,13 +445,18 @@ def hostile_multiarray(rng, ctx=None):
         sizes[3] = 3
         n = T * H * W * 3
     elif kind == "huge":
-        sizes = [2 ** 31, 2 ** 16, 2 ** 16, 4]
-    strides = [int(np.prod(sizes[i:], dtype=object)) % (2 ** 32) for i in range(len(sizes))]
+        sizes = [2**31, 2**16, 2**16, 4]
+    strides = [int(np.prod(sizes[i:], dtype=object)) % (2**32) for i in range(len(sizes))]
     if kind == "lie_stride":
         strides[1] += 7
-    m.layout.dim = [] if kind == "empty_dims" else [
-        MultiArrayDimension(label=lab, size=int(s) % (2 ** 32), stride=int(st)) for lab, s, st in
-        zip(labels, sizes, strides)]
+    m.layout.dim = (
+        []
+        if kind == "empty_dims"
+        else [
+            MultiArrayDimension(label=lab, size=int(s) % (2**32), stride=int(st))
+            for lab, s, st in zip(labels, sizes, strides)
+        ]
+    )
     m.layout.data_offset = int(rng.integers(1, 100)) if kind == "offset" else 0
     m.data = rng.integers(0, 256, size=n, dtype=np.uint8).tobytes()
     return m
@@ -419,9 +480,18 @@ def _types():
     from std_msgs.msg import Bool, Float64, String, UInt8MultiArray
     from trajectory_msgs.msg import JointTrajectory
 
-    return {"Image": Image, "CompressedImage": CompressedImage, "JointState": JointState, "Float64": Float64,
-            "Bool": Bool, "String": String, "UInt8MultiArray": UInt8MultiArray, "JointTrajectory": JointTrajectory,
-            "PoseStamped": PoseStamped, "CameraInfo": CameraInfo}
+    return {
+        "Image": Image,
+        "CompressedImage": CompressedImage,
+        "JointState": JointState,
+        "Float64": Float64,
+        "Bool": Bool,
+        "String": String,
+        "UInt8MultiArray": UInt8MultiArray,
+        "JointTrajectory": JointTrajectory,
+        "PoseStamped": PoseStamped,
+        "CameraInfo": CameraInfo,
+    }
 
 
 #: topic -> (type name, QoS kind, generator, nodes subscribed)

@@ -35,8 +35,12 @@ import time
 
 import numpy as np
 
-GOALS = {"fps_per_camera": 30.0, "object_position_err_cm_p50": 1.5, "association_accuracy": 0.98,
-         "keyframe_recall": 0.9}
+GOALS = {
+    "fps_per_camera": 30.0,
+    "object_position_err_cm_p50": 1.5,
+    "association_accuracy": 0.98,
+    "keyframe_recall": 0.9,
+}
 #: templates the bench's videos cover (every embodiment's expert supports touch and push)
 TEMPLATES = ("touch1", "touch2", "touch3", "push", "pick_place")
 MIN_VISIBLE_PX = 20
@@ -69,8 +73,14 @@ def add_arguments(parser) -> None:
 
 
 # ------------------------------------------------------------------------------------------ videos with truth
-def record_video(embodiment: str, task_name: str, seed: int, size: int = 128, camera_jitter: float = 0.5,
-                 lighting_jitter: float = 0.5) -> dict:
+def record_video(
+    embodiment: str,
+    task_name: str,
+    seed: int,
+    size: int = 128,
+    camera_jitter: float = 0.5,
+    lighting_jitter: float = 0.5,
+) -> dict:
     """One expert episode with per-frame truth (see the module doc)."""
     import mujoco
 
@@ -192,7 +202,8 @@ def score(perception, vids: list[dict], tolerance: int = 3) -> dict:
                 track_votes[t][g] += 1
             if fr["tip_visible"] and ft.effector is not None:
                 tip_err.setdefault(emb, []).append(
-                    float(np.linalg.norm(ft.effector.uv * (cam.width - 1) - fr["tip_uv"])))
+                    float(np.linalg.norm(ft.effector.uv * (cam.width - 1) - fr["tip_uv"]))
+                )
             elif fr["tip_visible"]:
                 tip_err.setdefault(emb, []).append(float("inf"))
         identity = {t: max(votes, key=votes.get) for t, votes in track_votes.items()}
@@ -203,27 +214,33 @@ def score(perception, vids: list[dict], tolerance: int = 3) -> dict:
         # contact onsets: truth vs predicted
         touch = _debounce(np.array([[fr["touch"][n] for n in names] for fr in frames]), GT_GAP_FRAMES)  # [F, n]
         pred_events = flow.contact_events()
-        true_events = [(int(f0), j) for j in range(touch.shape[1])
-                       for f0 in np.nonzero(touch[:, j] & ~np.r_[False, touch[:-1, j]])[0]]
+        true_events = [
+            (int(f0), j)
+            for j in range(touch.shape[1])
+            for f0 in np.nonzero(touch[:, j] & ~np.r_[False, touch[:-1, j]])[0]
+        ]
         for f0, j in true_events:
             near = [(f, t) for f, t in pred_events if abs(f - f0) <= tolerance]
             recall_any.setdefault(emb, []).append(bool(near))
             recall.setdefault(emb, []).append(any(identity.get(t) == j for _, t in near))
         for f, t in pred_events:
-            precision.setdefault(emb, []).append(any(abs(f - f0) <= tolerance and identity.get(t) == j
-                                                     for f0, j in true_events))
+            precision.setdefault(emb, []).append(
+                any(abs(f - f0) <= tolerance and identity.get(t) == j for f0, j in true_events)
+            )
     pct = lambda xs, q: float(np.percentile(xs, q)) if len(xs) else float("nan")  # noqa: E731
-    return {"object_position_err_cm_p50": round(pct(pos_err, 50), 3),
-            "object_position_err_cm_p95": round(pct(pos_err, 95), 3),
-            "object_position_rgb_only_err_cm_p50": round(pct(pos_err_rgb, 50), 3),
-            "object_position_rgb_only_err_cm_p95": round(pct(pos_err_rgb, 95), 3),
-            "detection_recall": round(det_hit / max(1, det_n), 4),
-            "association_accuracy": round(assoc_ok / max(1, assoc_n), 4),
-            "effector_tip_err_px_p50": {e: round(pct(v, 50), 2) for e, v in tip_err.items()},
-            "keyframe_recall": {e: round(float(np.mean(v)), 3) for e, v in recall.items()},
-            "keyframe_recall_any": {e: round(float(np.mean(v)), 3) for e, v in recall_any.items()},
-            "keyframe_precision": {e: round(float(np.mean(v)), 3) for e, v in precision.items()},
-            "contact_events": {e: len(v) for e, v in recall.items()}}
+    return {
+        "object_position_err_cm_p50": round(pct(pos_err, 50), 3),
+        "object_position_err_cm_p95": round(pct(pos_err, 95), 3),
+        "object_position_rgb_only_err_cm_p50": round(pct(pos_err_rgb, 50), 3),
+        "object_position_rgb_only_err_cm_p95": round(pct(pos_err_rgb, 95), 3),
+        "detection_recall": round(det_hit / max(1, det_n), 4),
+        "association_accuracy": round(assoc_ok / max(1, assoc_n), 4),
+        "effector_tip_err_px_p50": {e: round(pct(v, 50), 2) for e, v in tip_err.items()},
+        "keyframe_recall": {e: round(float(np.mean(v)), 3) for e, v in recall.items()},
+        "keyframe_recall_any": {e: round(float(np.mean(v)), 3) for e, v in recall_any.items()},
+        "keyframe_precision": {e: round(float(np.mean(v)), 3) for e, v in precision.items()},
+        "contact_events": {e: len(v) for e, v in recall.items()},
+    }
 
 
 def fps(perception, frames: list[dict], n: int) -> float:
@@ -240,10 +257,17 @@ def fps(perception, frames: list[dict], n: int) -> float:
     return n / (time.perf_counter() - t0)
 
 
-def run_bench(checkpoint: str | None = None, episodes: int = 6, camera_jitter: float = 0.5,
-              lighting_jitter: float = 0.5,
-              tolerance: int = 3, fps_frames: int = 100, seed: int = 0, baseline: bool = True,
-              overlay: str | None = None) -> dict:
+def run_bench(
+    checkpoint: str | None = None,
+    episodes: int = 6,
+    camera_jitter: float = 0.5,
+    lighting_jitter: float = 0.5,
+    tolerance: int = 3,
+    fps_frames: int = 100,
+    seed: int = 0,
+    baseline: bool = True,
+    overlay: str | None = None,
+) -> dict:
     import torch
 
     from models.perception.baseline import HSVPerception
@@ -258,21 +282,32 @@ def run_bench(checkpoint: str | None = None, episodes: int = 6, camera_jitter: f
     vids = bench_videos(episodes, seed, camera_jitter, lighting_jitter)
     record_s = time.monotonic() - t0
     all_frames = [f for v in vids for f in v["frames"]]
-    res = {"checkpoint": checkpoint, "videos": len(vids), "frames": len(all_frames),
-           "embodiments": sorted({v["embodiment"] for v in vids}), "camera_jitter": camera_jitter,
-           "lighting_jitter": lighting_jitter, "tolerance_frames": tolerance, "threads": 1,
-           "fps_per_camera": round(fps(perc, all_frames, fps_frames), 1), **score(perc, vids, tolerance)}
+    res = {
+        "checkpoint": checkpoint,
+        "videos": len(vids),
+        "frames": len(all_frames),
+        "embodiments": sorted({v["embodiment"] for v in vids}),
+        "camera_jitter": camera_jitter,
+        "lighting_jitter": lighting_jitter,
+        "tolerance_frames": tolerance,
+        "threads": 1,
+        "fps_per_camera": round(fps(perc, all_frames, fps_frames), 1),
+        **score(perc, vids, tolerance),
+    }
     if baseline:
         hsv = HSVPerception(perc.size)
-        res["hsv_baseline"] = {"fps_per_camera": round(fps(hsv, all_frames, fps_frames), 1),
-                               **score(hsv, vids, tolerance)}
+        res["hsv_baseline"] = {
+            "fps_per_camera": round(fps(hsv, all_frames, fps_frames), 1),
+            **score(hsv, vids, tolerance),
+        }
     res["goals"] = GOALS
     kr = res["keyframe_recall"]
-    res["goals_met"] = {"fps_per_camera": res["fps_per_camera"] >= GOALS["fps_per_camera"],
-                        "object_position_err_cm_p50":
-                            res["object_position_err_cm_p50"] <= GOALS["object_position_err_cm_p50"],
-                        "association_accuracy": res["association_accuracy"] >= GOALS["association_accuracy"],
-                        "keyframe_recall": bool(kr) and all(v >= GOALS["keyframe_recall"] for v in kr.values())}
+    res["goals_met"] = {
+        "fps_per_camera": res["fps_per_camera"] >= GOALS["fps_per_camera"],
+        "object_position_err_cm_p50": res["object_position_err_cm_p50"] <= GOALS["object_position_err_cm_p50"],
+        "association_accuracy": res["association_accuracy"] >= GOALS["association_accuracy"],
+        "keyframe_recall": bool(kr) and all(v >= GOALS["keyframe_recall"] for v in kr.values()),
+    }
     res["wall_s"] = {"record": round(record_s, 1), "total": round(time.monotonic() - t0, 1)}
     if overlay and vids:
         write_overlay(perc, vids[0], overlay)
@@ -295,8 +330,17 @@ def write_overlay(perception, video: dict, path: str) -> None:
 
 def main(args) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")
-    res = run_bench(args.checkpoint, args.episodes, args.camera_jitter, args.lighting_jitter, args.tolerance,
-                    args.fps_frames, args.seed, not args.no_baseline, overlay=args.overlay)
+    res = run_bench(
+        args.checkpoint,
+        args.episodes,
+        args.camera_jitter,
+        args.lighting_jitter,
+        args.tolerance,
+        args.fps_frames,
+        args.seed,
+        not args.no_baseline,
+        overlay=args.overlay,
+    )
     if args.json:
         print(json.dumps(res, indent=2))
     else:

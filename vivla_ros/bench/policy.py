@@ -31,8 +31,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     p.add_argument("--device", default="cpu")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--token-checkpoint", default=None,
-                   help="token policy checkpoint (default models/checkpoints/token_policy); 'none' skips it")
+    p.add_argument(
+        "--token-checkpoint",
+        default=None,
+        help="token policy checkpoint (default models/checkpoints/token_policy); 'none' skips it",
+    )
 
 
 def _pct(xs: list[float], q: float) -> float:
@@ -83,8 +86,13 @@ def main(args) -> int:
     torch.set_num_threads(max(1, args.threads))
     dev = torch.device(args.device)
     sync = (lambda: torch.cuda.synchronize()) if dev.type == "cuda" else (lambda: None)
-    res: dict = {"device": str(dev), "threads": torch.get_num_threads(), "torch": torch.__version__,
-                 "machine": platform.processor() or platform.machine(), "repeats": args.repeats}
+    res: dict = {
+        "device": str(dev),
+        "threads": torch.get_num_threads(),
+        "torch": torch.__version__,
+        "machine": platform.processor() or platform.machine(),
+        "repeats": args.repeats,
+    }
 
     # ---------------------------------------------------------------- one chunk through the public API
     torch.manual_seed(args.seed)
@@ -93,41 +101,71 @@ def main(args) -> int:
     sc = SyntheticConfig(num_samples=1, img_size=cfg.vision.img_size, chunk_size=cfg.chunk_size, seed=args.seed)
     s = SyntheticPairs(sc)[0]
     obs = {"agentview": s["agent_agentview"], "wrist": s["agent_wrist"], "joint_positions": s["proprio"]}
-    counts = {"demo_lat": int(np.prod(s["demo_latents"].shape)), "agent_lat": cfg.num_latent_tokens,
-              "act": cfg.chunk_size}
-    cached = _time(lambda: policy.predict_chunk(s["demo_frames"], obs, "push the block", counts=counts),
-                   args.repeats, args.warmup, sync)
+    counts = {
+        "demo_lat": int(np.prod(s["demo_latents"].shape)),
+        "agent_lat": cfg.num_latent_tokens,
+        "act": cfg.chunk_size,
+    }
+    cached = _time(
+        lambda: policy.predict_chunk(s["demo_frames"], obs, "push the block", counts=counts),
+        args.repeats,
+        args.warmup,
+        sync,
+    )
 
     def uncached():
         policy.clear_cache()
         policy.predict_chunk(s["demo_frames"], obs, "push the block", counts=counts)
 
     unc = _time(uncached, max(5, args.repeats // 2), 2, sync)
-    res.update(chunk_ms_p50=_pct(cached, 50), chunk_ms_p99=_pct(cached, 99), chunk_ms_p50_uncached_demo=_pct(unc, 50),
-               demo_frames=int(s["demo_frames"].shape[0]), tokens=counts)
+    res.update(
+        chunk_ms_p50=_pct(cached, 50),
+        chunk_ms_p99=_pct(cached, 99),
+        chunk_ms_p50_uncached_demo=_pct(unc, 50),
+        demo_frames=int(s["demo_frames"].shape[0]),
+        tokens=counts,
+    )
 
     # ---------------------------------------------------------------- parallel vs autoregressive, same model
     for n in (8, 16):
         torch.manual_seed(args.seed)
         model = ViVLA(ViVLAConfig.tiny(chunk_size=n)).to(dev).eval()
-        b = collate([SyntheticPairs(SyntheticConfig(num_samples=1, img_size=cfg.vision.img_size, chunk_size=n,
-                                                    seed=args.seed))[0]])
+        b = collate(
+            [
+                SyntheticPairs(
+                    SyntheticConfig(num_samples=1, img_size=cfg.vision.img_size, chunk_size=n, seed=args.seed)
+                )[0]
+            ]
+        )
         inp, _ = to_model(b, dev)
         with torch.inference_mode():
             st = model.prefill(inp)
-            par, ar = _time_pair(lambda: model.decode_block(st.fork(), "act", n, "parallel"),
-                                 lambda: model.decode_block(st.fork(), "act", n, "autoregressive"),
-                                 args.repeats, args.warmup, sync)
+            par, ar = _time_pair(
+                lambda: model.decode_block(st.fork(), "act", n, "parallel"),
+                lambda: model.decode_block(st.fork(), "act", n, "autoregressive"),
+                args.repeats,
+                args.warmup,
+                sync,
+            )
             cn = {"demo_lat": 16, "agent_lat": 4, "act": n}
-            full_par, full_ar = _time_pair(lambda: model.decode(inp, "parallel", cn),
-                                           lambda: model.decode(inp, "autoregressive", cn),
-                                           max(5, args.repeats // 2), 2, sync)
+            full_par, full_ar = _time_pair(
+                lambda: model.decode(inp, "parallel", cn),
+                lambda: model.decode(inp, "autoregressive", cn),
+                max(5, args.repeats // 2),
+                2,
+                sync,
+            )
         p50, a50 = _pct(par, 50), _pct(ar, 50)
         res[f"parallel_vs_ar_n{n}"] = {
-            "tokens": n + 1, "parallel_ms": p50, "ar_ms": a50, "speedup": a50 / p50,
-            "parallel_ms_p99": _pct(par, 99), "ar_ms_p99": _pct(ar, 99),
+            "tokens": n + 1,
+            "parallel_ms": p50,
+            "ar_ms": a50,
+            "speedup": a50 / p50,
+            "parallel_ms_p99": _pct(par, 99),
+            "ar_ms_p99": _pct(ar, 99),
             "forward_passes": {"parallel": 1, "ar": n + 1},
-            "full_decode_parallel_ms": _pct(full_par, 50), "full_decode_ar_ms": _pct(full_ar, 50),
+            "full_decode_parallel_ms": _pct(full_par, 50),
+            "full_decode_ar_ms": _pct(full_ar, 50),
             "full_decode_speedup": _pct(full_ar, 50) / _pct(full_par, 50),
         }
     if (args.token_checkpoint or "").lower() != "none":
@@ -160,8 +198,12 @@ def bench_token_policy(checkpoint: str | None, repeats: int, warmup: int) -> dic
         sim.close()
     pol.predict_chunk(frames, obs, None, demo_key="bench")  # builds and caches the demo's flow
     total = _time(lambda: pol.predict_chunk(frames, obs, None, demo_key="bench"), repeats, warmup, lambda: None)
-    perc = _time(lambda: pol.perception.tokens(obs["agentview"], obs["depth"], obs["camera"], keep_masks=False),
-                 repeats, warmup, lambda: None)
+    perc = _time(
+        lambda: pol.perception.tokens(obs["agentview"], obs["depth"], obs["camera"], keep_masks=False),
+        repeats,
+        warmup,
+        lambda: None,
+    )
     flow = pol.demo_flow(frames, "bench")
     x, _ = pol._inputs(flow, None)
     with torch.inference_mode():
@@ -169,6 +211,13 @@ def bench_token_policy(checkpoint: str | None, repeats: int, warmup: int) -> dic
     ee = pol.last.ee_chunk
     q = obs["joint_positions"]
     ik = _time(lambda: pol._ik(ee, q), repeats, warmup, lambda: None)
-    return {"checkpoint": str(path), "chunk_ms_p50": _pct(total, 50), "chunk_ms_p99": _pct(total, 99),
-            "perception_ms_p50": _pct(perc, 50), "model_ms_p50": _pct(model, 50), "ik_ms_p50": _pct(ik, 50),
-            "chunk_points": int(len(ee)), "parameters": int(sum(p.numel() for p in pol.model.parameters()))}
+    return {
+        "checkpoint": str(path),
+        "chunk_ms_p50": _pct(total, 50),
+        "chunk_ms_p99": _pct(total, 99),
+        "perception_ms_p50": _pct(perc, 50),
+        "model_ms_p50": _pct(model, 50),
+        "ik_ms_p50": _pct(ik, 50),
+        "chunk_points": int(len(ee)),
+        "parameters": int(sum(p.numel() for p in pol.model.parameters())),
+    }

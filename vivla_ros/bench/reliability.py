@@ -48,15 +48,28 @@ import numpy as np
 
 from vivla_ros import constants as C
 
-from vivla_ros.bench.harness import (SIM_LIMIT_ERRORS, SIM_TIMING_ERRORS, Harness, make_tiny_policy_checkpoint,
-                                     private_domain, wait_for)
+from vivla_ros.bench.harness import (
+    SIM_LIMIT_ERRORS,
+    SIM_TIMING_ERRORS,
+    Harness,
+    make_tiny_policy_checkpoint,
+    private_domain,
+    wait_for,
+)
 
 # ================================================================================ hostile batches
 SLOW_SERVING_S = 20.0  # the second look's deadline for a node that missed its first serving check
 
 
-def hostile_batches(h: Harness, topics: list[str], batches: int, per_batch: int, seed: int = 0,
-                    time_budget_s: float = 60.0, check_nodes: tuple[str, ...] | None = None) -> dict:
+def hostile_batches(
+    h: Harness,
+    topics: list[str],
+    batches: int,
+    per_batch: int,
+    seed: int = 0,
+    time_budget_s: float = 60.0,
+    check_nodes: tuple[str, ...] | None = None,
+) -> dict:
     """Publish ``batches`` x ``per_batch`` hostile messages on each topic; after each batch check every node.
 
     Returns {topic: {"sent", "nodes_alive_after", "batches"}} (nodes_alive_after: the nodes alive and serving
@@ -104,15 +117,25 @@ def hostile_batches(h: Harness, topics: list[str], batches: int, per_batch: int,
             arm_errors += h.recovered_errors[n_err:]
             ok_all = ok_all and len(alive) == len(nodes)
         subs = (HOSTILE_TOPICS.get(topic) or SPOOF_TOPICS[topic])[3]
-        out[topic] = {"sent": sent, "nodes_alive_after": alive, "subscribers": list(subs),
-                      "all_batches_ok": ok_all, "arm_errors_recovered": arm_errors, "slow_checks": slow}
+        out[topic] = {
+            "sent": sent,
+            "nodes_alive_after": alive,
+            "subscribers": list(subs),
+            "all_batches_ok": ok_all,
+            "arm_errors_recovered": arm_errors,
+            "slow_checks": slow,
+        }
     return out
 
 
 # ================================================================================ faults
 def _fault(name: str, survived: bool, recovery_s: float | None, **detail) -> dict:
-    return {"name": name, "survived": bool(survived),
-            "recovery_s": None if recovery_s is None else round(float(recovery_s), 3), "detail": detail}
+    return {
+        "name": name,
+        "survived": bool(survived),
+        "recovery_s": None if recovery_s is None else round(float(recovery_s), 3),
+        "detail": detail,
+    }
 
 
 def _violations_during(h: Harness, fn) -> tuple[int, object]:
@@ -122,8 +145,9 @@ def _violations_during(h: Harness, fn) -> tuple[int, object]:
 
 
 def wait_tracking(h: Harness, timeout_s: float = 30.0) -> bool:
-    return wait_for(lambda: h.watch.ctrl_state() == "tracking" and h.watch.chunks_since(time.monotonic() - 1) > 0,
-                    timeout_s)
+    return wait_for(
+        lambda: h.watch.ctrl_state() == "tracking" and h.watch.chunks_since(time.monotonic() - 1) > 0, timeout_s
+    )
 
 
 def fault_policy_killed(h: Harness, timeout_s: float = 60.0) -> dict:
@@ -131,16 +155,23 @@ def fault_policy_killed(h: Harness, timeout_s: float = 60.0) -> dict:
     w = h.watch
     h.send_demo_and_instruction()
     if not wait_tracking(h, timeout_s):
-        return _fault("policy_killed_mid_chunk", False, None, reason="policy chunks never tracked",
-                      ctrl_state=w.ctrl_state(), policy=list(w.policy_since(0))[-3:])
+        return _fault(
+            "policy_killed_mid_chunk",
+            False,
+            None,
+            reason="policy chunks never tracked",
+            ctrl_state=w.ctrl_state(),
+            policy=list(w.policy_since(0))[-3:],
+        )
     v0 = h.limit_violations()
     wait_for(lambda: w.cmd_last_dq is not None and float(np.max(np.abs(w.cmd_last_dq))) > 0.01, 5.0)
     speed_at_kill = float(np.max(np.abs(w.cmd_last_dq))) if w.cmd_last_dq is not None else 0.0
     moving_at_kill = speed_at_kill > 1e-4
     t_kill = time.monotonic()
     h.kill("policy")
-    stopped = wait_for(lambda: w.ctrl_state() == "holding" and time.monotonic() - w.cmd_last_moving_wall > 0.2,
-                       timeout_s=10.0)
+    stopped = wait_for(
+        lambda: w.ctrl_state() == "holding" and time.monotonic() - w.cmd_last_moving_wall > 0.2, timeout_s=10.0
+    )
     t_stop = w.cmd_last_moving_wall - t_kill
     streaming = w.cmd_last_wall > time.monotonic() - 0.5
     t_restart = time.monotonic()
@@ -158,10 +189,18 @@ def fault_policy_killed(h: Harness, timeout_s: float = 60.0) -> dict:
     ok_resume = wait_for(resumed, timeout_s)
     recovery = time.monotonic() - t_restart if ok_resume else None
     viol = h.limit_violations() - v0
-    return _fault("policy_killed_mid_chunk", stopped and streaming and ok_resume and viol == 0, recovery,
-                  moving_at_kill=moving_at_kill, speed_at_kill_rad_s=round(speed_at_kill, 4),
-                  stop_after_kill_s=round(t_stop, 3), arm_stopped=stopped,
-                  controller_kept_streaming=streaming, resumed_with_new_policy=ok_resume, limit_violations=viol)
+    return _fault(
+        "policy_killed_mid_chunk",
+        stopped and streaming and ok_resume and viol == 0,
+        recovery,
+        moving_at_kill=moving_at_kill,
+        speed_at_kill_rad_s=round(speed_at_kill, 4),
+        stop_after_kill_s=round(t_stop, 3),
+        arm_stopped=stopped,
+        controller_kept_streaming=streaming,
+        resumed_with_new_policy=ok_resume,
+        limit_violations=viol,
+    )
 
 
 def _move_away(h: Harness, offset: float = 0.4, joint: int = 0, timeout_s: float = 20.0) -> bool:
@@ -195,8 +234,15 @@ def _move_away(h: Harness, offset: float = 0.4, joint: int = 0, timeout_s: float
         while time.monotonic() - t_send < 2.3 and not w.arm_error:
             pub.publish(msg)
             time.sleep(0.3)
-        if wait_for(lambda: w.js_q is not None and abs(w.js_q[joint] - goal[joint]) < 0.03 and
-                    w.ctrl_state() == "holding" and not w.arm_error, 3.0):
+        if wait_for(
+            lambda: (
+                w.js_q is not None
+                and abs(w.js_q[joint] - goal[joint]) < 0.03
+                and w.ctrl_state() == "holding"
+                and not w.arm_error
+            ),
+            3.0,
+        ):
             return True
     return False
 
@@ -220,20 +266,33 @@ def fault_sim_restart(h: Harness, timeout_s: float = 60.0) -> dict:
 
     def back():
         q = w.js_q
-        return (q is not None and w.js_last_wall > t_restart and abs(q[0] - C.Q_HOME[0]) < 0.05
-                and w.ctrl_stats().get("resyncs", 0) > r0)
+        return (
+            q is not None
+            and w.js_last_wall > t_restart
+            and abs(q[0] - C.Q_HOME[0]) < 0.05
+            and w.ctrl_stats().get("resyncs", 0) > r0
+        )
 
     ok = wait_for(back, timeout_s)
     # the command stream must follow the new measured state (resynced), not the old position
-    synced = ok and wait_for(lambda: w.cmd_last_q is not None and w.js_q is not None and
-                             float(np.max(np.abs(w.cmd_last_q - w.js_q))) < 0.05, 10.0)
+    synced = ok and wait_for(
+        lambda: w.cmd_last_q is not None and w.js_q is not None and float(np.max(np.abs(w.cmd_last_q - w.js_q))) < 0.05,
+        10.0,
+    )
     recovery = time.monotonic() - t_restart if synced else None
     new_errors = [e for _, e in w.arm_errors[e0:]]
     viol = h.limit_violations() - v0
     serving = synced and h.controller_serving(timeout_s=10.0)
-    return _fault("sim_restart", bool(synced and serving and viol == 0 and not new_errors), recovery,
-                  moved_away_first=moved, resyncs=w.ctrl_stats().get("resyncs", 0) - r0, sim_errors=new_errors,
-                  limit_violations=viol, controller_serving_after=serving)
+    return _fault(
+        "sim_restart",
+        bool(synced and serving and viol == 0 and not new_errors),
+        recovery,
+        moved_away_first=moved,
+        resyncs=w.ctrl_stats().get("resyncs", 0) - r0,
+        sim_errors=new_errors,
+        limit_violations=viol,
+        controller_serving_after=serving,
+    )
 
 
 def _chunk_msg(q0, stamp: float, n: int = 8, amp: float = 0.1, phase: float = 0.0, dt: float = 0.1):
@@ -258,8 +317,13 @@ def fault_chunk_timing(h: Harness, kind: str, duration_s: float = 3.0) -> dict:
     # from a controller that accepts a good chunk now: an arm error of an earlier case that the controller has not
     # yet seen cleared would refuse every chunk of this one and measure nothing about its timing
     if not h.controller_serving(timeout_s=10.0):
-        return _fault(f"chunks_{kind}", False, None, reason="controller not serving before the fault",
-                      last_rejection=w.ctrl_last_rejection())
+        return _fault(
+            f"chunks_{kind}",
+            False,
+            None,
+            reason="controller not serving before the fault",
+            last_rejection=w.ctrl_last_rejection(),
+        )
     ctx = h.refresh_ctx()
     if ctx["q"] is None:
         return _fault(f"chunks_{kind}", False, None, reason="no joint state")
@@ -291,12 +355,19 @@ def fault_chunk_timing(h: Harness, kind: str, duration_s: float = 3.0) -> dict:
     t_ok = time.monotonic()
     serving = h.controller_serving(timeout_s=10.0)
     recovery = time.monotonic() - t_ok if serving else None
-    return _fault(f"chunks_{kind}", serving and viol == 0, recovery, sent=k, limit_violations=viol,
-                  accepted=st1.get("chunks_accepted", 0) - st0.get("chunks_accepted", 0),
-                  rejected=st1.get("chunks_rejected", 0) - st0.get("chunks_rejected", 0),
-                  points_dropped_late=st1.get("points_dropped_late", 0) - st0.get("points_dropped_late", 0),
-                  out_of_order_rejected=st1.get("out_of_order", 0) - st0.get("out_of_order", 0),
-                  last_rejection=w.ctrl_last_rejection(), sim_errors=w.limit_errors())
+    return _fault(
+        f"chunks_{kind}",
+        serving and viol == 0,
+        recovery,
+        sent=k,
+        limit_violations=viol,
+        accepted=st1.get("chunks_accepted", 0) - st0.get("chunks_accepted", 0),
+        rejected=st1.get("chunks_rejected", 0) - st0.get("chunks_rejected", 0),
+        points_dropped_late=st1.get("points_dropped_late", 0) - st0.get("points_dropped_late", 0),
+        out_of_order_rejected=st1.get("out_of_order", 0) - st0.get("out_of_order", 0),
+        last_rejection=w.ctrl_last_rejection(),
+        sim_errors=w.limit_errors(),
+    )
 
 
 def fault_camera_stall(h: Harness, stall_s: float = 2.5, timeout_s: float = 30.0) -> dict:
@@ -308,8 +379,10 @@ def fault_camera_stall(h: Harness, stall_s: float = 2.5, timeout_s: float = 30.0
     t0 = time.monotonic()
     if not h.set_param(C.NODE_SIM, "camera_rate", 0.0):
         return _fault("camera_stall", False, None, reason="could not stop the cameras")
-    said = wait_for(lambda: any(d.get("state") == "holding" and "stale" in str(d.get("detail"))
-                                for d in w.policy_since(t0)), stall_s + 5.0)
+    said = wait_for(
+        lambda: any(d.get("state") == "holding" and "stale" in str(d.get("detail")) for d in w.policy_since(t0)),
+        stall_s + 5.0,
+    )
     time.sleep(stall_s)
     # the policy must have stopped publishing: no chunk in the last second of the stall
     quiet = w.chunks_since(time.monotonic() - 1.0) == 0
@@ -319,9 +392,16 @@ def fault_camera_stall(h: Harness, stall_s: float = 2.5, timeout_s: float = 30.0
     resumed = wait_for(lambda: w.chunks_since(t_back) > 0, timeout_s)
     recovery = time.monotonic() - t_back if resumed else None
     viol = h.limit_violations() - v0
-    return _fault("camera_stall", said and quiet and arm_stopped and resumed and viol == 0, recovery,
-                  policy_said_stale=said, policy_quiet=quiet, arm_stopped=arm_stopped, resumed=resumed,
-                  limit_violations=viol)
+    return _fault(
+        "camera_stall",
+        said and quiet and arm_stopped and resumed and viol == 0,
+        recovery,
+        policy_said_stale=said,
+        policy_quiet=quiet,
+        arm_stopped=arm_stopped,
+        resumed=resumed,
+        limit_violations=viol,
+    )
 
 
 def fault_clock_stops(h: Harness, stop_s: float = 2.0, timeout_s: float = 20.0) -> dict:
@@ -343,9 +423,16 @@ def fault_clock_stops(h: Harness, stop_s: float = 2.0, timeout_s: float = 20.0) 
     time.sleep(1.0)
     viol = h.limit_violations() - v0
     serving = h.controller_serving(timeout_s=10.0)
-    return _fault("clock_stops", resumed and serving and viol == 0 and sent_while_stopped == 0, recovery,
-                  commands_while_clock_stopped=sent_while_stopped, resumed=resumed, limit_violations=viol,
-                  controller_serving_after=serving, sim_errors=w.limit_errors())
+    return _fault(
+        "clock_stops",
+        resumed and serving and viol == 0 and sent_while_stopped == 0,
+        recovery,
+        commands_while_clock_stopped=sent_while_stopped,
+        resumed=resumed,
+        limit_violations=viol,
+        controller_serving_after=serving,
+        sim_errors=w.limit_errors(),
+    )
 
 
 _FLOOD = r"""
@@ -377,8 +464,12 @@ def fault_dds_load(h: Harness, duration_s: float = 4.0, msg_bytes: int = 2_000_0
     js0, cmd0, gaps0 = w.js_n, w.cmd_n, w.monitor.gaps
     chunks0 = w.chunks_since(0)
     env = dict(os.environ)
-    proc = subprocess.Popen([sys.executable, "-c", _FLOOD, str(duration_s), str(msg_bytes)], env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _FLOOD, str(duration_s), str(msg_bytes)],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+    )
     t0 = time.monotonic()
     try:
         out, _ = proc.communicate(timeout=duration_s + 30)
@@ -392,11 +483,19 @@ def fault_dds_load(h: Harness, duration_s: float = 4.0, msg_bytes: int = 2_000_0
     t_ok = time.monotonic()
     alive = {n: h.serving(n) for n in h.kinds}
     recovery = time.monotonic() - t_ok
-    return _fault("dds_load", all(alive.values()) and viol == 0, recovery,
-                  flood=out.decode(errors="replace").strip()[-80:], joint_states_hz_under_load=round(js_rate, 1),
-                  commands_hz_seen_under_load=round(cmd_rate, 1), command_gaps_seen=w.monitor.gaps - gaps0,
-                  joint_state_stamp_gaps=w.js_stamp_gaps, chunks_under_load=w.chunks_since(0) - chunks0,
-                  nodes_serving_after=alive, limit_violations=viol)
+    return _fault(
+        "dds_load",
+        all(alive.values()) and viol == 0,
+        recovery,
+        flood=out.decode(errors="replace").strip()[-80:],
+        joint_states_hz_under_load=round(js_rate, 1),
+        commands_hz_seen_under_load=round(cmd_rate, 1),
+        command_gaps_seen=w.monitor.gaps - gaps0,
+        joint_state_stamp_gaps=w.js_stamp_gaps,
+        chunks_under_load=w.chunks_since(0) - chunks0,
+        nodes_serving_after=alive,
+        limit_violations=viol,
+    )
 
 
 def spoofed_arm_error(h: Harness, n: int = 12, seed: int = 0) -> dict:
@@ -440,13 +539,18 @@ def spoofed_arm_error(h: Harness, n: int = 12, seed: int = 0) -> dict:
     with w.lock:  # the spoof's effects, up to the arm's recovery, are reported here, not in limit_violations
         w.excluded_windows.append((t_spoof0, w.now()))
         viol = sum(1 for v in w.monitor.violations if t_spoof0 <= v.t <= w.now())
-    return {"topic": C.TOPIC_ARM_ERROR, "sent": n + 1, "controller_serving_after": serving,
-            "arm_in_error_at_start": arm_in_error_at_start,
-            "command_limit_violations": viol, "commands_not_refereed": skipped,
-            "arm_errors_caused": caused + [e for e in h.recovered_errors[e0:] if e not in caused],
-            "note": "a spoofed arm error makes the controller follow the measured pose (a command discontinuity for "
-                    "an arm that is not in error); mitigation: SROS2 permissions (only the robot driver may publish "
-                    f"{C.TOPIC_ARM_ERROR})"}
+    return {
+        "topic": C.TOPIC_ARM_ERROR,
+        "sent": n + 1,
+        "controller_serving_after": serving,
+        "arm_in_error_at_start": arm_in_error_at_start,
+        "command_limit_violations": viol,
+        "commands_not_refereed": skipped,
+        "arm_errors_caused": caused + [e for e in h.recovered_errors[e0:] if e not in caused],
+        "note": "a spoofed arm error makes the controller follow the measured pose (a command discontinuity for "
+        "an arm that is not in error); mitigation: SROS2 permissions (only the robot driver may publish "
+        f"{C.TOPIC_ARM_ERROR})",
+    }
 
 
 # ------------------------------------------------------------------------------------------ checkpoints
@@ -491,8 +595,13 @@ def corrupt_checkpoints(good: Path, out_dir: Path) -> dict[str, Path]:
     return out
 
 
-def fault_checkpoints(work: Path, good: Path | None = None, in_process_only: bool = False,
-                      h: Harness | None = None, node_timeout_s: float = 60.0) -> list[dict]:
+def fault_checkpoints(
+    work: Path,
+    good: Path | None = None,
+    in_process_only: bool = False,
+    h: Harness | None = None,
+    node_timeout_s: float = 60.0,
+) -> list[dict]:
     """Each corrupted checkpoint: ``ViVLAPolicy.from_checkpoint`` raises CheckpointError (no other exception,
     bounded memory); with ``h``, one policy process started on a corrupted checkpoint exits with that error
     while the controller keeps the arm safe."""
@@ -515,9 +624,17 @@ def fault_checkpoints(work: Path, good: Path | None = None, in_process_only: boo
             err, kind = str(exc), "CheckpointError"
         except Exception as exc:  # noqa: BLE001 - any other exception type is the failure being measured
             err, kind = f"{type(exc).__name__}: {exc}", type(exc).__name__
-        grew_mb = (proc.memory_info().rss - rss0) / 2 ** 20
-        results.append(_fault(f"checkpoint_{name}", kind == "CheckpointError" and grew_mb < 500,
-                              time.monotonic() - t0, error=err[:300], exception=kind, rss_growth_mb=round(grew_mb, 1)))
+        grew_mb = (proc.memory_info().rss - rss0) / 2**20
+        results.append(
+            _fault(
+                f"checkpoint_{name}",
+                kind == "CheckpointError" and grew_mb < 500,
+                time.monotonic() - t0,
+                error=err[:300],
+                exception=kind,
+                rss_growth_mb=round(grew_mb, 1),
+            )
+        )
     if h is not None and not in_process_only and "policy" in h.kinds:
         results.append(_policy_node_on_bad_checkpoint(h, work / "bad" / "truncated", node_timeout_s))
     return results
@@ -545,11 +662,18 @@ def _policy_node_on_bad_checkpoint(h: Harness, bad: Path, timeout_s: float) -> d
     h.restart("policy")
     back = h.policy_serving(timeout_s=timeout_s)
     viol = h.limit_violations() - v0
-    return _fault("checkpoint_corrupt_policy_node", exited and clear and arm_ok and back and viol == 0,
-                  time.monotonic() - t1 if back else None, exit_code=proc.returncode, clear_error_in_log=clear,
-                  exit_after_s=round(exit_after, 2), controller_serving=arm_ok,
-                  good_policy_back=back, limit_violations=viol,
-                  log_tail=log.strip().splitlines()[-1][:300] if log.strip() else "")
+    return _fault(
+        "checkpoint_corrupt_policy_node",
+        exited and clear and arm_ok and back and viol == 0,
+        time.monotonic() - t1 if back else None,
+        exit_code=proc.returncode,
+        clear_error_in_log=clear,
+        exit_after_s=round(exit_after, 2),
+        controller_serving=arm_ok,
+        good_policy_back=back,
+        limit_violations=viol,
+        log_tail=log.strip().splitlines()[-1][:300] if log.strip() else "",
+    )
 
 
 # ------------------------------------------------------------------------------------------ disk full
@@ -560,8 +684,9 @@ def tiny_filesystem(size_kb: int = 512):
     mounted = False
     try:
         if os.geteuid() == 0:
-            r = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size_kb}k", "tmpfs", str(d)],
-                               capture_output=True, text=True)
+            r = subprocess.run(
+                ["mount", "-t", "tmpfs", "-o", f"size={size_kb}k", "tmpfs", str(d)], capture_output=True, text=True
+            )
             mounted = r.returncode == 0
         yield (d if mounted else None), ("tmpfs" if mounted else "not root or mount failed")
     finally:
@@ -585,9 +710,24 @@ def fault_disk_full(h: Harness | None, record_s: float = 30.0) -> dict:
         v0 = h.limit_violations() if h else 0
         t0 = time.monotonic()
         env = dict(os.environ)
-        proc = subprocess.Popen([sys.executable, "-m", "vivla_ros.cli", "record", "--out", str(out), "--root",
-                                 str(root), "--duration", str(record_s)], env=env, stdout=subprocess.PIPE,
-                                stderr=subprocess.STDOUT, cwd=str(Path(__file__).resolve().parents[2]))
+        proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "vivla_ros.cli",
+                "record",
+                "--out",
+                str(out),
+                "--root",
+                str(root),
+                "--duration",
+                str(record_s),
+            ],
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            cwd=str(Path(__file__).resolve().parents[2]),
+        )
         try:
             text, _ = proc.communicate(timeout=record_s + 60)
         except subprocess.TimeoutExpired:
@@ -598,9 +738,17 @@ def fault_disk_full(h: Harness | None, record_s: float = 30.0) -> dict:
         said = any(k in text.lower() for k in ("no space", "enospc", "disk full", "disk is full", "errno 28"))
         arm_ok = h.controller_serving(timeout_s=10.0) and h.sim_serving() if h else True
         viol = (h.limit_violations() - v0) if h else 0
-        return _fault("disk_full_recording", proc.returncode not in (0, None) and said and arm_ok and viol == 0,
-                      el, exit_code=proc.returncode, error_reported=said, robot_kept_running=arm_ok,
-                      limit_violations=viol, fs=how, output_tail=text.strip()[-300:])
+        return _fault(
+            "disk_full_recording",
+            proc.returncode not in (0, None) and said and arm_ok and viol == 0,
+            el,
+            exit_code=proc.returncode,
+            error_reported=said,
+            robot_kept_running=arm_ok,
+            limit_violations=viol,
+            fs=how,
+            output_tail=text.strip()[-300:],
+        )
 
 
 # ================================================================================ the bench
@@ -625,8 +773,10 @@ def run(args) -> dict:
     batches = args.batches or (1 if args.quick else 5)
     per_batch = args.per_batch or (15 if args.quick else 40)
     only = {s.strip() for s in (args.only or "").split(",") if s.strip()}
+
     def want(name):
         return not only or name in only
+
     faults: list[dict] = []
     hostile: dict = {}
     peak: dict[str, float] = {}
@@ -658,25 +808,32 @@ def run(args) -> dict:
                     from vivla_ros.bench.hostile import HOSTILE_TOPICS
 
                     budget = max(10.0, min(180.0, deadline - time.monotonic() - 120.0))
-                    hostile = hostile_batches(h, list(HOSTILE_TOPICS), batches, per_batch, seed=args.seed,
-                                              time_budget_s=budget)
+                    hostile = hostile_batches(
+                        h, list(HOSTILE_TOPICS), batches, per_batch, seed=args.seed, time_budget_s=budget
+                    )
                     rss_after = dict(h.rss.sample())
-                    notes.append("rss growth over the hostile batches (MB): " + json.dumps(
-                        {k: round(rss_after.get(k, 0) - v, 1) for k, v in rss_before.items()}))
+                    notes.append(
+                        "rss growth over the hostile batches (MB): "
+                        + json.dumps({k: round(rss_after.get(k, 0) - v, 1) for k, v in rss_before.items()})
+                    )
                 if want("spoofing"):
                     notes.append("command stream before the spoofing case: " + json.dumps(h.watch.monitor.summary()))
                     spoof = spoofed_arm_error(h)
-                cases = [("policy_killed_mid_chunk", lambda: fault_policy_killed(h)),
-                         ("camera_stall", lambda: fault_camera_stall(h)),
-                         ("chunks_late", lambda: fault_chunk_timing(h, "late")),
-                         ("chunks_out_of_order", lambda: fault_chunk_timing(h, "out_of_order")),
-                         ("chunks_duplicated", lambda: fault_chunk_timing(h, "duplicated")),
-                         ("chunks_10x_rate", lambda: fault_chunk_timing(h, "10x_rate")),
-                         ("dds_load", lambda: fault_dds_load(h)),
-                         ("checkpoint_corrupt_policy_node",
-                          lambda: _policy_node_on_bad_checkpoint(h, _bad(work, ckpt), 120.0)),
-                         ("disk_full_recording", lambda: fault_disk_full(h)),
-                         ("sim_restart", lambda: fault_sim_restart(h))]
+                cases = [
+                    ("policy_killed_mid_chunk", lambda: fault_policy_killed(h)),
+                    ("camera_stall", lambda: fault_camera_stall(h)),
+                    ("chunks_late", lambda: fault_chunk_timing(h, "late")),
+                    ("chunks_out_of_order", lambda: fault_chunk_timing(h, "out_of_order")),
+                    ("chunks_duplicated", lambda: fault_chunk_timing(h, "duplicated")),
+                    ("chunks_10x_rate", lambda: fault_chunk_timing(h, "10x_rate")),
+                    ("dds_load", lambda: fault_dds_load(h)),
+                    (
+                        "checkpoint_corrupt_policy_node",
+                        lambda: _policy_node_on_bad_checkpoint(h, _bad(work, ckpt), 120.0),
+                    ),
+                    ("disk_full_recording", lambda: fault_disk_full(h)),
+                    ("sim_restart", lambda: fault_sim_restart(h)),
+                ]
                 for name, fn in cases:
                     if not want(name) and not want("faults"):
                         continue
@@ -697,11 +854,13 @@ def run(args) -> dict:
                 record_peaks(h)
                 violations += h.limit_violations()
                 sim_errors += h.recovered_errors
-                notes.append(f"command stream at the end (the spoofing case's violations included in these "
-                             f"counters, not in limit_violations): {json.dumps(h.watch.monitor.summary())}; "
-                             "resyncs seen "
-                             f"{h.watch.cmd_resyncs}; commands not refereed while the arm was in error "
-                             f"{h.watch.cmds_during_arm_error}")
+                notes.append(
+                    f"command stream at the end (the spoofing case's violations included in these "
+                    f"counters, not in limit_violations): {json.dumps(h.watch.monitor.summary())}; "
+                    "resyncs seen "
+                    f"{h.watch.cmd_resyncs}; commands not refereed while the arm was in error "
+                    f"{h.watch.cmds_during_arm_error}"
+                )
             finally:
                 h.close()
         # ---- sim time: /clock stops
@@ -728,10 +887,12 @@ def run(args) -> dict:
         "hostile_messages_sent": sum(v["sent"] for v in hostile.values()),
         "spoofing": spoof,
         "limit_violations": int(violations),
-        "arm_errors": {"count": len(sim_errors),
-                       "position_or_start_pose": sum(any(k in e for k in SIM_LIMIT_ERRORS) for e in sim_errors),
-                       "timing": sum(any(k in e for k in SIM_TIMING_ERRORS) for e in sim_errors),
-                       "first": [e[:200] for e in sim_errors[:8]]},
+        "arm_errors": {
+            "count": len(sim_errors),
+            "position_or_start_pose": sum(any(k in e for k in SIM_LIMIT_ERRORS) for e in sim_errors),
+            "timing": sum(any(k in e for k in SIM_TIMING_ERRORS) for e in sim_errors),
+            "first": [e[:200] for e in sim_errors[:8]],
+        },
         "peak_rss_mb": {k: round(v, 1) for k, v in sorted(peak.items())},
         "notes": notes,
         "wall_s": round(time.monotonic() - t_start, 1),

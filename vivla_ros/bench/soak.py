@@ -39,26 +39,55 @@ from vivla_ros.taken import detach, reattach, take
 
 #: where malformed messages go during hostile episodes (not /joint_states: its readable families carry the true arm
 #: position, which the soak does not follow at 250 Hz; ``vivla bench reliability`` covers that topic)
-HOSTILE_SOAK_TOPICS = (C.TOPIC_ACTION_CHUNK, C.TOPIC_AGENTVIEW_IMAGE, C.TOPIC_AGENTVIEW_DEPTH, C.TOPIC_AGENTVIEW_INFO,
-                       C.TOPIC_INSTRUCTION, C.TOPIC_DEMO_VIDEO_COMPRESSED, C.TOPIC_GRIPPER_COMMAND)
+HOSTILE_SOAK_TOPICS = (
+    C.TOPIC_ACTION_CHUNK,
+    C.TOPIC_AGENTVIEW_IMAGE,
+    C.TOPIC_AGENTVIEW_DEPTH,
+    C.TOPIC_AGENTVIEW_INFO,
+    C.TOPIC_INSTRUCTION,
+    C.TOPIC_DEMO_VIDEO_COMPRESSED,
+    C.TOPIC_GRIPPER_COMMAND,
+)
 NODES = ("sim", "controller", "ingest", "policy")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print only the JSON object")
     p.add_argument("--minutes", type=float, default=30.0, help="wall minutes of the soak (default 30)")
-    p.add_argument("--window-min", dest="window_min", type=float, default=20.0,
-                   help="memory growth is measured over the last this many minutes (default 20)")
-    p.add_argument("--episode-timeout", dest="episode_timeout", type=float, default=20.0,
-                   help="sim seconds an episode may drive (default 20)")
-    p.add_argument("--hostile-rate", dest="hostile_rate", type=float, default=20.0,
-                   help="malformed messages a second during hostile episodes (default 20)")
+    p.add_argument(
+        "--window-min",
+        dest="window_min",
+        type=float,
+        default=20.0,
+        help="memory growth is measured over the last this many minutes (default 20)",
+    )
+    p.add_argument(
+        "--episode-timeout",
+        dest="episode_timeout",
+        type=float,
+        default=20.0,
+        help="sim seconds an episode may drive (default 20)",
+    )
+    p.add_argument(
+        "--hostile-rate",
+        dest="hostile_rate",
+        type=float,
+        default=20.0,
+        help="malformed messages a second during hostile episodes (default 20)",
+    )
     p.add_argument("--sample-s", dest="sample_s", type=float, default=10.0, help="RSS sampling period, wall s")
-    p.add_argument("--tasks", default="touch_green_then_red,touch_red,push_red_to_blue",
-                   help="comma-separated tasks the episodes cycle through")
+    p.add_argument(
+        "--tasks",
+        default="touch_green_then_red,touch_red,push_red_to_blue",
+        help="comma-separated tasks the episodes cycle through",
+    )
     p.add_argument("--seed", type=int, default=0, help="hostile messages and layouts")
-    p.add_argument("--record", default=None, metavar="BAG",
-                   help="also record the command stream, joint states, clock, chunks and arm errors to this rosbag2")
+    p.add_argument(
+        "--record",
+        default=None,
+        metavar="BAG",
+        help="also record the command stream, joint states, clock, chunks and arm errors to this rosbag2",
+    )
     p.add_argument("--log-dir", dest="log_dir", default=None, help="keep the nodes' logs in DIR (default: temporary)")
 
 
@@ -71,8 +100,13 @@ class CycleWatch:
         from sensor_msgs.msg import JointState
 
         self._type = JointState
-        self.sub = node.create_subscription(JointState, C.TOPIC_JOINT_COMMAND, lambda _m: None,
-                                            QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE), raw=True)
+        self.sub = node.create_subscription(
+            JointState,
+            C.TOPIC_JOINT_COMMAND,
+            lambda _m: None,
+            QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE),
+            raw=True,
+        )
         detach(node, self.sub)
         self._node = node
         self.q_min, self.q_max = np.asarray(C.Q_MIN), np.asarray(C.Q_MAX)
@@ -99,8 +133,10 @@ class CycleWatch:
                 t = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
                 st = self.stats[self.mode]
                 st["observed"] += 1
-                if len(msg.position) == 7 and (np.any(np.asarray(msg.position) < self.q_min - 1e-6)
-                                               or np.any(np.asarray(msg.position) > self.q_max + 1e-6)):
+                if len(msg.position) == 7 and (
+                    np.any(np.asarray(msg.position) < self.q_min - 1e-6)
+                    or np.any(np.asarray(msg.position) > self.q_max + 1e-6)
+                ):
                     self.out_of_limits += 1
                 prev, self.last_stamp_ns = self.last_stamp_ns, t
                 if prev is None:
@@ -132,9 +168,12 @@ def _set_param(stack, node_name: str, name: str, value, timeout_s: float = 10.0)
     from vivla_ros.testing import WaitTimeout
 
     try:
-        res = stack.call(SetParameters, f"/{node_name}/set_parameters",
-                         SetParameters.Request(parameters=[Parameter(name, value=value).to_parameter_msg()]),
-                         timeout_s=timeout_s)
+        res = stack.call(
+            SetParameters,
+            f"/{node_name}/set_parameters",
+            SetParameters.Request(parameters=[Parameter(name, value=value).to_parameter_msg()]),
+            timeout_s=timeout_s,
+        )
     except WaitTimeout:
         return False
     return bool(res and res.results and res.results[0].successful)
@@ -153,8 +192,17 @@ def rss_parts_mb(pid: int) -> dict[str, float] | None:
                 head = line.split(None, 6)
                 if len(head) >= 5 and "-" in head[0] and not head[0].endswith(":"):
                     name = head[5].strip() if len(head) > 5 else ""
-                    kind = ("heap" if name == "[heap]" else "anon" if not name else
-                            "shm" if name.startswith("/dev/shm") else "file" if name.startswith("/") else "other")
+                    kind = (
+                        "heap"
+                        if name == "[heap]"
+                        else "anon"
+                        if not name
+                        else "shm"
+                        if name.startswith("/dev/shm")
+                        else "file"
+                        if name.startswith("/")
+                        else "other"
+                    )
                 elif head[0] == "Rss:":
                     parts[kind] += int(head[1]) / 1024.0
     except OSError:
@@ -185,8 +233,9 @@ def window_span(window_min: float, minutes: float) -> float:
     return window_min if minutes >= window_min + 1e-9 else minutes * 2 / 3
 
 
-def growth(samples: list[tuple[float, float]], window_min: float, minutes: float,
-           edge_min: float = 3.0) -> float | None:
+def growth(
+    samples: list[tuple[float, float]], window_min: float, minutes: float, edge_min: float = 3.0
+) -> float | None:
     """RSS growth over the final ``window_min`` minutes (the last 2/3 of a shorter run): the median of the window's
     last ``edge_min`` minutes minus the median of its first ``edge_min`` (a node's RSS swings by ~10 MB with the
     phase of an episode, e.g. a demo being processed, so two single samples would measure the phase, not a trend)."""
@@ -254,8 +303,9 @@ def run(args) -> dict:
     demos = {}  # (task, seed) -> frames; a few layouts per task, rendered once
     layouts = [(task, s) for s in range(2) for task in tasks]
     for task, s in layouts:
-        demos[(task, s)] = expert_video(OneShotConfig(task=task, seed=args.seed + s, record_bag=False),
-                                        max(cfg.image_size, 128))[0]
+        demos[(task, s)] = expert_video(
+            OneShotConfig(task=task, seed=args.seed + s, record_bag=False), max(cfg.image_size, 128)
+        )[0]
     t_start = time.monotonic()
     deadline = t_start + 60.0 * args.minutes
     rss: dict[str, list] = {n: [] for n in NODES}
@@ -263,23 +313,38 @@ def run(args) -> dict:
     parts_start: dict[str, list] = {n: [] for n in NODES}  # (minutes, {kind of mapping: MB}) at the same moments
     episodes: list[dict] = []
     hostile_sent = hostile_unsendable = 0
-    with tempfile.TemporaryDirectory() as tmp, \
-            bring_up(cfg, settings, Path(args.log_dir) if args.log_dir else Path(tmp)) as stack:
+    with (
+        tempfile.TemporaryDirectory() as tmp,
+        bring_up(cfg, settings, Path(args.log_dir) if args.log_dir else Path(tmp)) as stack,
+    ):
         node = stack.node
         recorder = None
         if args.record:
             from vivla_ros.record import BagRecorder, TopicRecorder
 
-            recorder = TopicRecorder(node, BagRecorder(args.record), [
-                C.TOPIC_JOINT_COMMAND, C.TOPIC_JOINT_STATES, C.TOPIC_CLOCK, C.TOPIC_ARM_ERROR, C.TOPIC_ACTION_CHUNK,
-                C.TOPIC_CONTROLLER_STATUS])
+            recorder = TopicRecorder(
+                node,
+                BagRecorder(args.record),
+                [
+                    C.TOPIC_JOINT_COMMAND,
+                    C.TOPIC_JOINT_STATES,
+                    C.TOPIC_CLOCK,
+                    C.TOPIC_ARM_ERROR,
+                    C.TOPIC_ACTION_CHUNK,
+                    C.TOPIC_CONTROLLER_STATUS,
+                ],
+            )
         watch = CycleWatch(node)
         state = {"success": False, "errors": [], "ctl": {}}
-        node.create_subscription(Bool, C.TOPIC_TASK_SUCCESS,
-                                 lambda m: state.__setitem__("success", bool(m.data)), LATCHED_QOS)
-        node.create_subscription(String, C.TOPIC_ARM_ERROR,
-                                 lambda m: m.data and m.data not in state["errors"] and state["errors"].append(m.data),
-                                 LATCHED_QOS)
+        node.create_subscription(
+            Bool, C.TOPIC_TASK_SUCCESS, lambda m: state.__setitem__("success", bool(m.data)), LATCHED_QOS
+        )
+        node.create_subscription(
+            String,
+            C.TOPIC_ARM_ERROR,
+            lambda m: m.data and m.data not in state["errors"] and state["errors"].append(m.data),
+            LATCHED_QOS,
+        )
 
         def on_status(m):
             try:
@@ -353,8 +418,11 @@ def run(args) -> dict:
                     next_hostile += 1.0 / args.hostile_rate
                 time.sleep(0.01)
             watch.mode = "clean"
-            ep.update(success=bool(state["success"]), sim_s=round(watch.sim_time - t0, 2),
-                      arm_errors=state["errors"][errors0:])
+            ep.update(
+                success=bool(state["success"]),
+                sim_s=round(watch.sim_time - t0, 2),
+                arm_errors=state["errors"][errors0:],
+            )
             episodes.append(ep)
             if ep["arm_errors"]:  # let the next episode start: clear the arm error the way an operator would
                 stack.call(Trigger, SERVICE_SIM_CLEAR_ERROR, timeout_s=10.0)
@@ -364,27 +432,39 @@ def run(args) -> dict:
             recorder.stop()
         ctl = dict(state["ctl"])
         arm_errors = list(state["errors"])
-    missed = {m: {**st, "fraction": (st["missed"] / (st["observed"] + st["missed"]))
-                  if st["observed"] + st["missed"] else None} for m, st in watch.stats.items()}
+    missed = {
+        m: {
+            **st,
+            "fraction": (st["missed"] / (st["observed"] + st["missed"])) if st["observed"] + st["missed"] else None,
+        }
+        for m, st in watch.stats.items()
+    }
     chunks = int(ctl.get("chunks_accepted", 0)) + int(ctl.get("chunks_rejected", 0))
     return {
-        "minutes": round((time.monotonic() - t_start) / 60.0, 2), "episodes": len(episodes),
+        "minutes": round((time.monotonic() - t_start) / 60.0, 2),
+        "episodes": len(episodes),
         "successes": sum(bool(e.get("success")) for e in episodes),
-        "hostile_messages": hostile_sent, "hostile_unsendable": hostile_unsendable, "chunks_refereed": chunks,
+        "hostile_messages": hostile_sent,
+        "hostile_unsendable": hostile_unsendable,
+        "chunks_refereed": chunks,
         "controller_stats": ctl,
         "commands_observed": sum(st["observed"] for st in watch.stats.values()),
-        "limit_violations": len(arm_errors) + watch.out_of_limits, "arm_errors": arm_errors,
-        "commands_out_of_limits": watch.out_of_limits, "missed_cycles": missed,
+        "limit_violations": len(arm_errors) + watch.out_of_limits,
+        "arm_errors": arm_errors,
+        "commands_out_of_limits": watch.out_of_limits,
+        "missed_cycles": missed,
         "rss_growth_mb": {n: growth(v, args.window_min, args.minutes) for n, v in rss.items()},
         "rss_growth_endpoints_mb": {n: endpoint_growth(v, args.window_min, args.minutes) for n, v in rss.items()},
         "rss_growth_trend_mb": {n: trend_growth(v, args.window_min, args.minutes) for n, v in rss.items()},
-        "rss_growth_at_episode_start_mb": {n: growth(v, args.window_min, args.minutes)
-                                           for n, v in rss_start.items()},
-        "rss_parts_range_at_episode_start_mb": {n: parts_range(v, args.window_min, args.minutes)
-                                                for n, v in parts_start.items()},
+        "rss_growth_at_episode_start_mb": {n: growth(v, args.window_min, args.minutes) for n, v in rss_start.items()},
+        "rss_parts_range_at_episode_start_mb": {
+            n: parts_range(v, args.window_min, args.minutes) for n, v in parts_start.items()
+        },
         "window_min": round(window_span(args.window_min, args.minutes), 2),
-        "rss_mb": rss, "rss_at_episode_start_mb": rss_start,
-        "rss_parts_at_episode_start_mb": parts_start, "episodes_detail": episodes,
+        "rss_mb": rss,
+        "rss_at_episode_start_mb": rss_start,
+        "rss_parts_at_episode_start_mb": parts_start,
+        "episodes_detail": episodes,
     }
 
 
@@ -393,10 +473,12 @@ def main(args) -> int:
     if args.json:
         print(json.dumps(res, indent=2))
     else:
-        print(f"{res['episodes']} episodes ({res['successes']} solved) in {res['minutes']} min, "
-              f"{res['hostile_messages']} hostile messages; limit violations {res['limit_violations']}; "
-              f"missed 1 kHz cycles: {json.dumps({m: v['fraction'] for m, v in res['missed_cycles'].items()})}; "
-              f"RSS growth over the last {res['window_min']} min: {json.dumps(res['rss_growth_mb'])} MB")
+        print(
+            f"{res['episodes']} episodes ({res['successes']} solved) in {res['minutes']} min, "
+            f"{res['hostile_messages']} hostile messages; limit violations {res['limit_violations']}; "
+            f"missed 1 kHz cycles: {json.dumps({m: v['fraction'] for m, v in res['missed_cycles'].items()})}; "
+            f"RSS growth over the last {res['window_min']} min: {json.dumps(res['rss_growth_mb'])} MB"
+        )
     return 0
 
 

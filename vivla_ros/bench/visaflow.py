@@ -37,8 +37,15 @@ def _pct(xs, q) -> float:
     return float(np.percentile(np.asarray(xs) * 1e3, q))
 
 
-def run_bench(frames: int = 48, videos: int = 2, size: int = 128, lat_config: str = "tiny", lat_pairs: int = 30,
-              threads: int = 1, seed: int = 0) -> dict:
+def run_bench(
+    frames: int = 48,
+    videos: int = 2,
+    size: int = 128,
+    lat_config: str = "tiny",
+    lat_pairs: int = 30,
+    threads: int = 1,
+    seed: int = 0,
+) -> dict:
     import torch
 
     from models.lat import LATConfig, LatentActionTokenizer
@@ -51,9 +58,17 @@ def run_bench(frames: int = 48, videos: int = 2, size: int = 128, lat_config: st
     cfg = ViSAFlowConfig(vit=ViTConfig(img_size=size, patch_size=16, dim=128, depth=4, heads=4))
     enc = ViSAFlowEncoder(cfg).eval()
     pp = ViSAFlowPreprocessor.from_config(cfg, SegmentationMaskSource([SEG_MANIPULATOR, SEG_OBJECT]))
-    vids = [make_video(frames, size, embodiment=i % 2, speed=size / 64, seed=seed + i,
-                       motions=np.random.default_rng(seed + i).integers(0, 4, frames - 1))
-            for i in range(videos)]
+    vids = [
+        make_video(
+            frames,
+            size,
+            embodiment=i % 2,
+            speed=size / 64,
+            seed=seed + i,
+            motions=np.random.default_rng(seed + i).integers(0, 4, frames - 1),
+        )
+        for i in range(videos)
+    ]
     to_t = lambda a: torch.from_numpy(np.ascontiguousarray(a)).permute(2, 0, 1)[None]  # noqa: E731  [1,3,H,W]
 
     with torch.no_grad():
@@ -84,12 +99,12 @@ def run_bench(frames: int = 48, videos: int = 2, size: int = 128, lat_config: st
         lat = LatentActionTokenizer(lcfg).eval()
         clip = torch.from_numpy(vids[0]["frames"]).permute(0, 3, 1, 2).float() / 255  # [T,3,H,W]
         gap = min(lcfg.frame_gap, frames - 1)
-        lat.encode(clip[:1], clip[gap:gap + 1])
+        lat.encode(clip[:1], clip[gap : gap + 1])
         lat_s = []
         for i in range(lat_pairs):
             a = i % (frames - gap)
             t0 = time.perf_counter()
-            lat.encode(clip[a:a + 1], clip[a + gap:a + gap + 1])
+            lat.encode(clip[a : a + 1], clip[a + gap : a + gap + 1])
             lat_s.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
         codes = lat.encode_video(clip, gap=gap)
@@ -99,15 +114,24 @@ def run_bench(frames: int = 48, videos: int = 2, size: int = 128, lat_config: st
     visaflow_fps = n / flow_total
     vit_fps = n / base_total
     return {
-        "device": "cpu", "threads": threads, "img_size": size, "frames_timed": n,
-        "visaflow_fps": visaflow_fps, "vit_only_fps": vit_fps, "flow_overhead_ratio": vit_fps / visaflow_fps,
+        "device": "cpu",
+        "threads": threads,
+        "img_size": size,
+        "frames_timed": n,
+        "visaflow_fps": visaflow_fps,
+        "vit_only_fps": vit_fps,
+        "flow_overhead_ratio": vit_fps / visaflow_fps,
         "visaflow_fps_from_p50": 1e3 / (_pct(pre_s, 50) + _pct(encd_s, 50)),
         "vit_only_fps_from_p50": 1e3 / _pct(base_s, 50),
-        "preprocess_ms_p50": _pct(pre_s, 50), "preprocess_ms_p90": _pct(pre_s, 90),
-        "encode_ms_p50": _pct(encd_s, 50), "vit_only_ms_p50": _pct(base_s, 50),
+        "preprocess_ms_p50": _pct(pre_s, 50),
+        "preprocess_ms_p90": _pct(pre_s, 90),
+        "encode_ms_p50": _pct(encd_s, 50),
+        "vit_only_ms_p50": _pct(base_s, 50),
         "tracked_points_mean": float(np.mean(n_pts)),
-        "lat_config": lat_config, "lat_img_size": lcfg.img_size,
-        "lat_encode_ms_p50": _pct(lat_s, 50), "lat_encode_ms_p90": _pct(lat_s, 90),
+        "lat_config": lat_config,
+        "lat_img_size": lcfg.img_size,
+        "lat_encode_ms_p50": _pct(lat_s, 50),
+        "lat_encode_ms_p90": _pct(lat_s, 90),
         "lat_video_ms_per_pair": 1e3 * video_s / max(1, len(codes)),
         "lat_batched_speedup": _pct(lat_s, 50) / max(1e-9, 1e3 * video_s / max(1, len(codes))),
     }
@@ -118,9 +142,13 @@ def main(args) -> int:
     if args.json:
         print(json.dumps(res, indent=2))
     else:
-        print(f"ViSA-Flow {res['visaflow_fps']:.1f} fps (preprocess p50 {res['preprocess_ms_p50']:.2f} ms, encode p50 "
-              f"{res['encode_ms_p50']:.2f} ms) vs plain ViT {res['vit_only_fps']:.1f} fps: "
-              f"x{res['flow_overhead_ratio']:.2f} cost")
-        print(f"LAT ({res['lat_config']}) encode p50 {res['lat_encode_ms_p50']:.2f} ms / pair, batched video "
-              f"{res['lat_video_ms_per_pair']:.2f} ms / pair")
+        print(
+            f"ViSA-Flow {res['visaflow_fps']:.1f} fps (preprocess p50 {res['preprocess_ms_p50']:.2f} ms, encode p50 "
+            f"{res['encode_ms_p50']:.2f} ms) vs plain ViT {res['vit_only_fps']:.1f} fps: "
+            f"x{res['flow_overhead_ratio']:.2f} cost"
+        )
+        print(
+            f"LAT ({res['lat_config']}) encode p50 {res['lat_encode_ms_p50']:.2f} ms / pair, batched video "
+            f"{res['lat_video_ms_per_pair']:.2f} ms / pair"
+        )
     return 0

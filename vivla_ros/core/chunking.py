@@ -81,6 +81,7 @@ class ObservationCache:
         """Block until ``camera`` has a frame stamped after ``newer_than`` (None: any frame) or ``timeout_s`` wall
         seconds pass; True when there is one. The policy calls this when a chunk is due, so that it infers on a
         frame that has just arrived instead of one up to a camera period old."""
+
         def ready() -> bool:
             st = self._images.get(camera)
             return st is not None and (newer_than is None or st.stamp > newer_than)

@@ -91,8 +91,11 @@ class DemoConfig:
             raise ValueError(f"min_frames={self.min_frames} > max_output_frames={self.max_output_frames}")
         if not isinstance(self.max_bytes, int) or self.max_bytes < 2 * self.frame_bytes:
             raise ValueError(f"max_bytes={self.max_bytes!r} must be an int >= 2 frames ({2 * self.frame_bytes} bytes)")
-        if not (isinstance(self.max_duration_s, (int, float)) and math.isfinite(self.max_duration_s)
-                and self.max_duration_s > 0):
+        if not (
+            isinstance(self.max_duration_s, (int, float))
+            and math.isfinite(self.max_duration_s)
+            and self.max_duration_s > 0
+        ):
             raise ValueError(f"max_duration_s={self.max_duration_s!r} must be a finite number > 0")
         if self.overflow not in OVERFLOW_MODES:
             raise ValueError(f"overflow={self.overflow!r} must be one of {OVERFLOW_MODES}")
@@ -121,16 +124,17 @@ def resize_frame(rgb: np.ndarray, height: int, width: int, mode: str = "stretch"
         if w / h > target:  # too wide
             cw = max(1, int(round(h * target)))
             x0 = (w - cw) // 2
-            rgb = rgb[:, x0:x0 + cw]
+            rgb = rgb[:, x0 : x0 + cw]
         else:
             ch = max(1, int(round(w / target)))
             y0 = (h - ch) // 2
-            rgb = rgb[y0:y0 + ch]
+            rgb = rgb[y0 : y0 + ch]
     if rgb.shape[0] == height and rgb.shape[1] == width:
         return np.ascontiguousarray(rgb)
     shrink = rgb.shape[0] * rgb.shape[1] > height * width
-    out = cv2.resize(np.ascontiguousarray(rgb), (width, height),
-                     interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+    out = cv2.resize(
+        np.ascontiguousarray(rgb), (width, height), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR
+    )
     return out
 
 
@@ -227,11 +231,11 @@ class DemoAssembler:
             if self._first_shape is not None and (h, w) != self._first_shape:
                 raise FrameRefused(
                     f"frame size changed mid-demo: {w}x{h}, the demo's first frame was "
-                    f"{self._first_shape[1]}x{self._first_shape[0]}")
+                    f"{self._first_shape[1]}x{self._first_shape[0]}"
+                )
             stamp_ns = int(stamp_ns)
             if self._last_ns is not None and stamp_ns <= self._last_ns:
-                reason = (f"non-monotonic stamp: {stamp_ns * 1e-9:.9f} s <= previous "
-                          f"{self._last_ns * 1e-9:.9f} s")
+                reason = f"non-monotonic stamp: {stamp_ns * 1e-9:.9f} s <= previous {self._last_ns * 1e-9:.9f} s"
                 if cfg.on_non_monotonic == "refuse_demo":
                     self.n_input += 1
                     self.n_refused += 1
@@ -242,7 +246,8 @@ class DemoAssembler:
                 self.n_refused += 1
                 raise self._refuse_demo(
                     f"demo longer than max_duration_s={cfg.max_duration_s:g} s "
-                    f"({(stamp_ns - self._first_ns) * 1e-9:.3f} s at frame {self.n_input})")
+                    f"({(stamp_ns - self._first_ns) * 1e-9:.3f} s at frame {self.n_input})"
+                )
         except FrameRefused as exc:
             self.note_refused(exc.reason)
             raise
@@ -259,7 +264,8 @@ class DemoAssembler:
             if cfg.overflow == "refuse":
                 raise self._refuse_demo(
                     f"oversized video: more than {cfg.capacity} frames (max_frames={cfg.max_frames}, "
-                    f"max_bytes={cfg.max_bytes}) and overflow='refuse'")
+                    f"max_bytes={cfg.max_bytes}) and overflow='refuse'"
+                )
             # keep every other held frame: held indices become multiples of 2k
             self._frames = self._frames[::2]
             self._stamps = self._stamps[::2]
@@ -277,11 +283,16 @@ class DemoAssembler:
                 raise DemoRefused(self.refused_reason)
             if self.n_held < self.config.min_frames:
                 more = f"; refused frames: {self.n_refused} ({'; '.join(self.refusals)})" if self.n_refused else ""
-                raise DemoRefused(
-                    f"too few frames: {self.n_held} accepted < min_frames={self.config.min_frames}{more}")
-            return RawDemo(frames=np.stack(self._frames), stamps_ns=np.asarray(self._stamps, np.int64),
-                           n_input_frames=self.n_input, n_refused_frames=self.n_refused,
-                           keep_every=self.keep_every, source=self.source, refusals=list(self.refusals))
+                raise DemoRefused(f"too few frames: {self.n_held} accepted < min_frames={self.config.min_frames}{more}")
+            return RawDemo(
+                frames=np.stack(self._frames),
+                stamps_ns=np.asarray(self._stamps, np.int64),
+                n_input_frames=self.n_input,
+                n_refused_frames=self.n_refused,
+                keep_every=self.keep_every,
+                source=self.source,
+                refusals=list(self.refusals),
+            )
         finally:
             self.reset()
 
@@ -377,8 +388,14 @@ class ProcessedDemo:
         arr = np.asarray(arr)
         if arr.dtype != np.uint8 or arr.ndim != 4 or arr.shape[3] != 4:
             raise ValueError(f"processed demo array {arr.dtype} {arr.shape} is not uint8 [T, H, W, 4]")
-        return cls(frames=np.ascontiguousarray(arr[..., :3]), flow_mask=np.ascontiguousarray(arr[..., 3]),
-                   fps=float(fps), source=source, n_input_frames=int(arr.shape[0]), demo_id=demo_hash(arr))
+        return cls(
+            frames=np.ascontiguousarray(arr[..., :3]),
+            flow_mask=np.ascontiguousarray(arr[..., 3]),
+            fps=float(fps),
+            source=source,
+            n_input_frames=int(arr.shape[0]),
+            demo_id=demo_hash(arr),
+        )
 
     @property
     def n_frames(self) -> int:
@@ -386,11 +403,18 @@ class ProcessedDemo:
 
     def summary(self) -> dict:
         """JSON-friendly description (no pixel data)."""
-        return {"demo_id": self.demo_id, "n_frames": self.n_frames, "fps": round(self.fps, 6),
-                "height": int(self.frames.shape[1]), "width": int(self.frames.shape[2]),
-                "source": self.source, "n_input_frames": self.n_input_frames,
-                "n_refused_frames": self.n_refused_frames, "preprocessor": self.preprocessor,
-                "has_flow_mask": self.flow_mask is not None}
+        return {
+            "demo_id": self.demo_id,
+            "n_frames": self.n_frames,
+            "fps": round(self.fps, 6),
+            "height": int(self.frames.shape[1]),
+            "width": int(self.frames.shape[2]),
+            "source": self.source,
+            "n_input_frames": self.n_input_frames,
+            "n_refused_frames": self.n_refused_frames,
+            "preprocessor": self.preprocessor,
+            "has_flow_mask": self.flow_mask is not None,
+        }
 
 
 def demo_hash(arr4: np.ndarray) -> str:
@@ -426,26 +450,37 @@ def resample_demo(raw: RawDemo, config: DemoConfig | None = None) -> tuple[np.nd
         if cfg.overflow == "refuse":
             raise DemoRefused(
                 f"oversized video: {len(idx)} frames at {cfg.fps:g} fps > max_output_frames="
-                f"{cfg.max_output_frames} and overflow='refuse'")
+                f"{cfg.max_output_frames} and overflow='refuse'"
+            )
         pick = np.round(np.linspace(0, len(idx) - 1, cfg.max_output_frames)).astype(np.int64)
         fps = cfg.fps * (cfg.max_output_frames - 1) / (len(idx) - 1)
         idx = idx[pick]
     if len(idx) < cfg.min_frames:
-        raise DemoRefused(f"too few frames after resampling to {cfg.fps:g} fps: {len(idx)} < "
-                          f"min_frames={cfg.min_frames} (the demo spans "
-                          f"{(raw.stamps_ns[-1] - raw.stamps_ns[0]) * 1e-9:.3f} s)")
+        raise DemoRefused(
+            f"too few frames after resampling to {cfg.fps:g} fps: {len(idx)} < "
+            f"min_frames={cfg.min_frames} (the demo spans "
+            f"{(raw.stamps_ns[-1] - raw.stamps_ns[0]) * 1e-9:.3f} s)"
+        )
     return np.ascontiguousarray(raw.frames[idx]), fps  # [T, H, W, 3]
 
 
-def process_demo(raw: RawDemo, config: DemoConfig | None = None,
-                 preprocessor: Preprocessor | None = None) -> ProcessedDemo:
+def process_demo(
+    raw: RawDemo, config: DemoConfig | None = None, preprocessor: Preprocessor | None = None
+) -> ProcessedDemo:
     """Resample to ``config.fps``, bound to ``max_output_frames``, preprocess, hash. Raises DemoRefused."""
     pre = preprocessor or IdentityPreprocessor()
     frames, fps = resample_demo(raw, config)
     out_frames, mask = pre(frames)
-    demo = ProcessedDemo(frames=out_frames, flow_mask=mask, fps=fps, source=raw.source,
-                         n_input_frames=raw.n_input_frames, demo_id="", n_refused_frames=raw.n_refused_frames,
-                         preprocessor=getattr(pre, "name", type(pre).__name__))
+    demo = ProcessedDemo(
+        frames=out_frames,
+        flow_mask=mask,
+        fps=fps,
+        source=raw.source,
+        n_input_frames=raw.n_input_frames,
+        demo_id="",
+        n_refused_frames=raw.n_refused_frames,
+        preprocessor=getattr(pre, "name", type(pre).__name__),
+    )
     demo.demo_id = demo_hash(demo.to_array4())
     return demo
 
@@ -455,7 +490,7 @@ def process_demo(raw: RawDemo, config: DemoConfig | None = None,
 class FileLimits:
     """Bounds on demo files."""
 
-    max_file_bytes: int = 2 * 1024 ** 3  # larger files (or bag folders) are refused (bytes)
+    max_file_bytes: int = 2 * 1024**3  # larger files (or bag folders) are refused (bytes)
     max_file_frames: int = 100_000  # a video whose container says more frames is refused
     default_fps: float = 30.0  # stamps for a video whose container has no usable frame rate (Hz)
     allowed_root: str = ""  # when set, demo files must resolve inside this folder
@@ -465,8 +500,9 @@ class FileLimits:
             raise ValueError(f"max_file_bytes={self.max_file_bytes!r} must be an int > 0")
         if not isinstance(self.max_file_frames, int) or self.max_file_frames <= 0:
             raise ValueError(f"max_file_frames={self.max_file_frames!r} must be an int > 0")
-        if not (isinstance(self.default_fps, (int, float)) and math.isfinite(self.default_fps)
-                and self.default_fps > 0):
+        if not (
+            isinstance(self.default_fps, (int, float)) and math.isfinite(self.default_fps) and self.default_fps > 0
+        ):
             raise ValueError(f"default_fps={self.default_fps!r} must be a finite number > 0")
 
 
@@ -515,8 +551,9 @@ def check_demo_path(path: str | os.PathLike, limits: FileLimits | None = None) -
 FrameItem = tuple  # (rgb uint8 [H, W, 3] | FrameRefused, stamp_ns)
 
 
-def iter_video_frames(path: str | os.PathLike, *, fps: float | None = None, limits: FileLimits | None = None,
-                      max_side: int = 4096) -> Iterator[tuple[np.ndarray, int]]:
+def iter_video_frames(
+    path: str | os.PathLike, *, fps: float | None = None, limits: FileLimits | None = None, max_side: int = 4096
+) -> Iterator[tuple[np.ndarray, int]]:
     """Frames of a video file (OpenCV) as (rgb uint8 [H, W, 3], stamp_ns = round(i * 1e9 / fps)).
 
     ``fps`` overrides the container's rate. Raises DemoRefused when the file cannot be opened or its
@@ -578,8 +615,9 @@ def _bag_reader_path(path: Path) -> Path:
     return path
 
 
-def iter_rosbag_frames(path: str | os.PathLike, topic: str = "/demo/video", *, max_side: int = 4096,
-                       limits: FileLimits | None = None) -> Iterator[tuple[np.ndarray | FrameRefused, int]]:
+def iter_rosbag_frames(
+    path: str | os.PathLike, topic: str = "/demo/video", *, max_side: int = 4096, limits: FileLimits | None = None
+) -> Iterator[tuple[np.ndarray | FrameRefused, int]]:
     """Frames of a rosbag2 (sqlite3 or mcap, read with ``rosbags``; no ROS needed).
 
     Yields (rgb uint8 [H, W, 3], stamp_ns) for each Image/CompressedImage message on ``topic``, or
@@ -634,8 +672,11 @@ def iter_rosbag_frames(path: str | os.PathLike, topic: str = "/demo/video", *, m
         reader.close()
 
 
-def assemble(frames: Iterable[tuple[np.ndarray | FrameRefused, int]], assembler: DemoAssembler,
-             progress: Callable[[int], None] | None = None) -> RawDemo:
+def assemble(
+    frames: Iterable[tuple[np.ndarray | FrameRefused, int]],
+    assembler: DemoAssembler,
+    progress: Callable[[int], None] | None = None,
+) -> RawDemo:
     """Feed (frame or FrameRefused, stamp_ns) items through ``assembler`` and finish. Raises DemoRefused."""
     for i, (rgb, stamp) in enumerate(frames):
         if isinstance(rgb, FrameRefused):
@@ -653,9 +694,15 @@ def assemble(frames: Iterable[tuple[np.ndarray | FrameRefused, int]], assembler:
     return assembler.finish()
 
 
-def load_demo_file(path: str | os.PathLike, config: DemoConfig | None = None, *,
-                   limits: FileLimits | None = None, topic: str = "/demo/video", fps: float | None = None,
-                   progress: Callable[[int], None] | None = None) -> RawDemo:
+def load_demo_file(
+    path: str | os.PathLike,
+    config: DemoConfig | None = None,
+    *,
+    limits: FileLimits | None = None,
+    topic: str = "/demo/video",
+    fps: float | None = None,
+    progress: Callable[[int], None] | None = None,
+) -> RawDemo:
     """Check ``path`` and assemble its frames (video file or rosbag2). Raises DemoRefused.
 
     The frames go through the same ``DemoAssembler`` (same validation and bounds) as frames over the
@@ -676,7 +723,6 @@ def load_video_file(path: str | os.PathLike, config: DemoConfig | None = None, *
     return load_demo_file(path, config, **kw)
 
 
-def load_rosbag(path: str | os.PathLike, topic: str = "/demo/video", config: DemoConfig | None = None,
-                **kw) -> RawDemo:
+def load_rosbag(path: str | os.PathLike, topic: str = "/demo/video", config: DemoConfig | None = None, **kw) -> RawDemo:
     """A rosbag2 -> RawDemo through the assembler (see ``load_demo_file``)."""
     return load_demo_file(path, config, topic=topic, **kw)

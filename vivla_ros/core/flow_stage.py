@@ -49,9 +49,11 @@ class SemanticFlowStage:
         flow = build_flow(self.perception, frames, fps, self.flow_config)
         n_eff = int(np.isfinite(flow.effector_track[:, 0]).sum())
         if n_eff < max(2, MIN_EFFECTOR_SHARE * flow.n_frames):
-            raise DemoRefused(f"no effector found: a robot arm, gripper or hand was seen in {n_eff} of "
-                              f"{flow.n_frames} frames (need {MIN_EFFECTOR_SHARE:.0%}); is this a manipulation "
-                              "video from a camera looking at the table?")
+            raise DemoRefused(
+                f"no effector found: a robot arm, gripper or hand was seen in {n_eff} of "
+                f"{flow.n_frames} frames (need {MIN_EFFECTOR_SHARE:.0%}); is this a manipulation "
+                "video from a camera looking at the table?"
+            )
         if flow.n_objects == 0:
             raise DemoRefused(f"no object found on the table in {flow.n_frames} frames: nothing to imitate")
         idx = [kf.index for kf in flow.keyframes]
@@ -78,7 +80,7 @@ def flow_overlay(frames: np.ndarray, flow, class_maps: np.ndarray | None = None)
                 sel = cm == c
                 img[sel] = 0.55 * img[sel] + 0.45 * np.array(col, np.float32)
         img = np.clip(img, 0, 255).astype(np.uint8)
-        tr = flow.effector_track[:kf.index + 1]
+        tr = flow.effector_track[: kf.index + 1]
         pts = [(int(u * (T - 1)), int(v * (T - 1))) for u, v in tr if np.isfinite(u)]
         for a, b in zip(pts[:-1], pts[1:]):
             cv2.line(img, a, b, (40, 90, 255), 1, cv2.LINE_AA)
@@ -92,11 +94,20 @@ def flow_overlay(frames: np.ndarray, flow, class_maps: np.ndarray | None = None)
             cv2.circle(img, c, 9, tuple(int(v) for v in lab_to_rgb(trk.lab) * 255), 1, cv2.LINE_AA)
             if kf.contact[t]:
                 cv2.circle(img, c, 13, (255, 30, 30), 2, cv2.LINE_AA)
-            cv2.putText(img, str(t), (c[0] + 8, c[1] - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (255, 255, 255), 1,
-                        cv2.LINE_AA)
+            cv2.putText(
+                img, str(t), (c[0] + 8, c[1] - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (255, 255, 255), 1, cv2.LINE_AA
+            )
         cv2.rectangle(img, (0, 0), (T - 1, 16), (0, 0, 0), -1)
-        cv2.putText(img, f"#{kf.index} {kf.time_s:.1f}s {'+'.join(kf.kinds)}", (3, 12), cv2.FONT_HERSHEY_SIMPLEX,
-                    0.36, (255, 255, 255), 1, cv2.LINE_AA)
+        cv2.putText(
+            img,
+            f"#{kf.index} {kf.time_s:.1f}s {'+'.join(kf.kinds)}",
+            (3, 12),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            0.36,
+            (255, 255, 255),
+            1,
+            cv2.LINE_AA,
+        )
         tiles.append(img)
     if not tiles:
         return np.zeros((T, T, 3), np.uint8)

@@ -27,7 +27,6 @@ class ImageValidationError(ValueError):
     """An image message that cannot be turned into a frame (the message says why)."""
 
 
-
 def _as_uint8(data: Any) -> np.ndarray:
     """The payload of a uint8[] field (array.array, bytes, list, numpy) as a flat uint8 view/copy."""
     if isinstance(data, np.ndarray):
@@ -55,8 +54,7 @@ def image_msg_to_array(msg: Any, *, max_width: int = MAX_IMAGE_SIDE, max_height:
     encoding = str(getattr(msg, "encoding", ""))
     if encoding not in IMAGE_ENCODINGS:
         shown = encoding if len(encoding) <= 32 else encoding[:32] + "..."
-        raise ImageValidationError(
-            f"unsupported encoding {shown!r} (accepted: {', '.join(IMAGE_ENCODINGS)})")
+        raise ImageValidationError(f"unsupported encoding {shown!r} (accepted: {', '.join(IMAGE_ENCODINGS)})")
     channels = IMAGE_ENCODINGS[encoding]
     width = _check_side("width", msg.width, max_width)
     height = _check_side("height", msg.height, max_height)
@@ -68,15 +66,18 @@ def image_msg_to_array(msg: Any, *, max_width: int = MAX_IMAGE_SIDE, max_height:
     if step < row:
         raise ImageValidationError(f"step mismatch: step={step} < width*channels={width}*{channels}={row}")
     if step > row + 4096:
-        raise ImageValidationError(f"step mismatch: step={step} pads rows by more than 4096 bytes "
-                                   f"(width*channels={row})")
+        raise ImageValidationError(
+            f"step mismatch: step={step} pads rows by more than 4096 bytes (width*channels={row})"
+        )
     data = _as_uint8(msg.data)
     if data.size != step * height:
         if data.size % height == 0 and data.size // height >= row:
             raise ImageValidationError(
-                f"step mismatch: step={step} but len(data)/height={data.size}/{height}={data.size // height}")
+                f"step mismatch: step={step} but len(data)/height={data.size}/{height}={data.size // height}"
+            )
         raise ImageValidationError(
-            f"data size mismatch: len(data)={data.size} != step*height={step}*{height}={step * height}")
+            f"data size mismatch: len(data)={data.size} != step*height={step}*{height}={step * height}"
+        )
     img = data.reshape(height, step)[:, :row].reshape(height, width, channels)
     if encoding == "rgb8":
         return np.ascontiguousarray(img)
@@ -116,13 +117,13 @@ def compressed_image_size(data: bytes, kind: str) -> tuple[int, int]:
         if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
             i += 2
             continue
-        seg_len = struct.unpack(">H", data[i + 2:i + 4])[0]
+        seg_len = struct.unpack(">H", data[i + 2 : i + 4])[0]
         if seg_len < 2:
             raise ImageValidationError("garbage compressed data: bad JPEG segment length")
         if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
             if i + 9 > n:
                 break
-            h, w = struct.unpack(">HH", data[i + 5:i + 9])
+            h, w = struct.unpack(">HH", data[i + 5 : i + 9])
             return int(w), int(h)
         if marker == 0xD9:
             break
@@ -130,8 +131,13 @@ def compressed_image_size(data: bytes, kind: str) -> tuple[int, int]:
     raise ImageValidationError("garbage compressed data: JPEG without a start-of-frame header")
 
 
-def compressed_msg_to_array(msg: Any, *, max_width: int = MAX_IMAGE_SIDE, max_height: int = MAX_IMAGE_SIDE,
-                            max_bytes: int = MAX_COMPRESSED_BYTES) -> np.ndarray:
+def compressed_msg_to_array(
+    msg: Any,
+    *,
+    max_width: int = MAX_IMAGE_SIDE,
+    max_height: int = MAX_IMAGE_SIDE,
+    max_bytes: int = MAX_COMPRESSED_BYTES,
+) -> np.ndarray:
     """sensor_msgs/CompressedImage (jpeg/png) -> uint8 [H, W, 3] RGB. Raises ImageValidationError."""
     import cv2
 
@@ -149,6 +155,5 @@ def compressed_msg_to_array(msg: Any, *, max_width: int = MAX_IMAGE_SIDE, max_he
     if img is None or img.ndim != 3 or img.shape[2] != 3:
         raise ImageValidationError(f"garbage compressed data: {kind} stream could not be decoded")
     if img.shape[0] != h or img.shape[1] != w:
-        raise ImageValidationError(
-            f"decoded size {img.shape[1]}x{img.shape[0]} differs from the header's {w}x{h}")
+        raise ImageValidationError(f"decoded size {img.shape[1]}x{img.shape[0]} differs from the header's {w}x{h}")
     return np.ascontiguousarray(img[:, :, ::-1])

@@ -43,11 +43,19 @@ class UndecodableFrame(ValueError):
 class DemoSessions:
     """The demo life cycle of the ingest's topics (see the module docstring)."""
 
-    def __init__(self, *, queue: EventQueue, setting: Callable[[str], Any],
-                 assembly_config: Callable[[], DemoConfig], process_config: Callable[[DemoConfig], DemoConfig],
-                 decode: Callable[[str, Any, int], tuple[np.ndarray, int]], status: Callable[..., None],
-                 submit: Callable[[dict], None], on_clear: Callable[[], None],
-                 now: Callable[[], float] = time.monotonic):
+    def __init__(
+        self,
+        *,
+        queue: EventQueue,
+        setting: Callable[[str], Any],
+        assembly_config: Callable[[], DemoConfig],
+        process_config: Callable[[DemoConfig], DemoConfig],
+        decode: Callable[[str, Any, int], tuple[np.ndarray, int]],
+        status: Callable[..., None],
+        submit: Callable[[dict], None],
+        on_clear: Callable[[], None],
+        now: Callable[[], float] = time.monotonic,
+    ):
         """``setting(name)``: the current value of ``require_start``, ``end_gap_s`` or ``end_settle_s``.
         ``assembly_config()``: the config a new demo is assembled at; ``process_config(asm_config)``: the config its
         accepted frames are processed at. ``decode(kind, msg, max_side)`` -> (RGB uint8 [H, W, 3], header stamp ns
@@ -94,8 +102,10 @@ class DemoSessions:
         else:
             if self.assembler is None:
                 if self._setting("require_start"):
-                    self._status("frame_refused", "frame outside a demo: send 'start' on "
-                                 f"{C.TOPIC_DEMO_CONTROL} first (require_start is true)")
+                    self._status(
+                        "frame_refused",
+                        f"frame outside a demo: send 'start' on {C.TOPIC_DEMO_CONTROL} first (require_start is true)",
+                    )
                     return
                 self._new_demo(src, explicit=False)
             asm = self.assembler
@@ -107,9 +117,13 @@ class DemoSessions:
         except (UndecodableFrame, FrameRefused) as exc:
             if isinstance(exc, UndecodableFrame):
                 asm.note_refused(str(exc))
-            self._status("frame_refused", str(exc), topic=C.TOPIC_DEMO_VIDEO if kind == "raw"
-                         else C.TOPIC_DEMO_VIDEO_COMPRESSED, n_input_frames=asm.n_input,
-                         n_refused_frames=asm.n_refused)
+            self._status(
+                "frame_refused",
+                str(exc),
+                topic=C.TOPIC_DEMO_VIDEO if kind == "raw" else C.TOPIC_DEMO_VIDEO_COMPRESSED,
+                n_input_frames=asm.n_input,
+                n_refused_frames=asm.n_refused,
+            )
         except DemoRefused as exc:
             self._refuse_current(asm, exc.reason)
 
@@ -125,8 +139,13 @@ class DemoSessions:
                 # its frames were published after this 'start' but handled before it: they are this demo's
                 self.implicit = False
                 self.start_src = src
-                self._status("started", f"'start' joined {asm.n_input} frame(s) handled before it", source="topic",
-                             session=asm.session, opened_by_start=True)
+                self._status(
+                    "started",
+                    f"'start' joined {asm.n_input} frame(s) handled before it",
+                    source="topic",
+                    session=asm.session,
+                    opened_by_start=True,
+                )
                 return
             if asm is not None and not asm.empty:
                 self._status("restarted", f"'start' discarded a demo in progress ({asm.n_input} frames)")
@@ -136,8 +155,7 @@ class DemoSessions:
             if self.assembler is not None:
                 if self.closing is not None:  # an earlier demo still settling: finish it now
                     self._finalize(self.closing[0], "end")
-                self.closing = (self.assembler, src, self._now() + float(self._setting("end_settle_s")),
-                                self.start_src)
+                self.closing = (self.assembler, src, self._now() + float(self._setting("end_settle_s")), self.start_src)
                 self.assembler = None
                 self.floor_src = max(self.floor_src, src)
             elif self.discarding:
@@ -177,12 +195,23 @@ class DemoSessions:
         self.discarding = False
         self._queue.take_dropped()
         self.dropped_in_demo = 0
-        self._status("started", "" if explicit else "first frame without 'start'", source="topic",
-                     session=self.session, opened_by_start=explicit)
+        self._status(
+            "started",
+            "" if explicit else "first frame without 'start'",
+            source="topic",
+            session=self.session,
+            opened_by_start=explicit,
+        )
 
     def _refuse_current(self, asm: DemoAssembler, reason: str) -> None:
-        self._status("refused", reason, source="topic", n_input_frames=asm.n_input, n_refused_frames=asm.n_refused,
-                     session=asm.session)
+        self._status(
+            "refused",
+            reason,
+            source="topic",
+            n_input_frames=asm.n_input,
+            n_refused_frames=asm.n_refused,
+            session=asm.session,
+        )
         if self.closing is not None and self.closing[0] is asm:
             self.closing = None  # its 'end' came already: floor_src drops the rest
             self._status("ended", "end of a refused demo")
@@ -197,9 +226,23 @@ class DemoSessions:
         except DemoRefused as exc:
             self._status("refused", exc.reason, source="topic", ended_by=why, session=asm.session)
             return
-        self._status("accepted", f"ended by {why}", source="topic", session=asm.session,
-                     n_input_frames=raw.n_input_frames,
-                     n_held_frames=int(raw.frames.shape[0]), n_refused_frames=raw.n_refused_frames,
-                     n_dropped_frames=dropped, keep_every=raw.keep_every)
-        self._submit({"kind": "raw", "raw": raw, "config": self._process_config(asm.config), "dropped": dropped,
-                      "session": asm.session})
+        self._status(
+            "accepted",
+            f"ended by {why}",
+            source="topic",
+            session=asm.session,
+            n_input_frames=raw.n_input_frames,
+            n_held_frames=int(raw.frames.shape[0]),
+            n_refused_frames=raw.n_refused_frames,
+            n_dropped_frames=dropped,
+            keep_every=raw.keep_every,
+        )
+        self._submit(
+            {
+                "kind": "raw",
+                "raw": raw,
+                "config": self._process_config(asm.config),
+                "dropped": dropped,
+                "session": asm.session,
+            }
+        )

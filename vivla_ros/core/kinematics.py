@@ -50,8 +50,9 @@ class IKConfig:
             if not (v > 0 and math.isfinite(v)):
                 raise ValueError(f"IKConfig.{name} must be finite and > 0, got {v!r}")
         if self.max_iters < 1 or self.restarts < 0:
-            raise ValueError("IKConfig needs max_iters >= 1 and restarts >= 0, "
-                             f"got {self.max_iters!r}, {self.restarts!r}")
+            raise ValueError(
+                f"IKConfig needs max_iters >= 1 and restarts >= 0, got {self.max_iters!r}, {self.restarts!r}"
+            )
         if not 0.0 <= self.null_gain < 1.0:
             raise ValueError(f"IKConfig.null_gain must lie in [0, 1), got {self.null_gain!r}")
 
@@ -121,9 +122,14 @@ class PandaKinematics:
             return IKResult(False, seed, math.inf, math.inf, 0, "target pose is not finite")
         dist = float(np.linalg.norm(p - SHOULDER))
         if dist > PANDA_REACH_M:
-            return IKResult(False, seed, dist - PANDA_REACH_M, math.inf, 0,
-                            f"unreachable: target is {dist:.3f} m from the shoulder, beyond the Panda's reach "
-                            f"({PANDA_REACH_M} m)")
+            return IKResult(
+                False,
+                seed,
+                dist - PANDA_REACH_M,
+                math.inf,
+                0,
+                f"unreachable: target is {dist:.3f} m from the shoulder, beyond the Panda's reach ({PANDA_REACH_M} m)",
+            )
         lo, hi = self.q_min + cfg.limit_margin, self.q_max - cfg.limit_margin
         rng = np.random.default_rng(self._rng_seed)
         best: IKResult | None = None
@@ -138,8 +144,10 @@ class PandaKinematics:
                 break
         best.iterations = total
         if not best.success:
-            best.reason = (f"IK did not converge: residual {1e3 * best.pos_error:.2f} mm / {best.rot_error:.4f} rad "
-                           f"after {cfg.restarts + 1} attempts (pose out of reach or beyond the joint limits)")
+            best.reason = (
+                f"IK did not converge: residual {1e3 * best.pos_error:.2f} mm / {best.rot_error:.4f} rad "
+                f"after {cfg.restarts + 1} attempts (pose out of reach or beyond the joint limits)"
+            )
         return best
 
     def _solve(self, target: pin.SE3, q: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> IKResult:
@@ -158,11 +166,11 @@ class PandaKinematics:
             if pos_err < cfg.pos_tol and rot_err < cfg.rot_tol:
                 return IKResult(True, q.copy(), pos_err, rot_err, it)
             J = pin.computeFrameJacobian(model, data, q, fid, pin.LOCAL)  # [6, 7]
-            JJt = J @ J.T + (cfg.damping ** 2) * eye6
+            JJt = J @ J.T + (cfg.damping**2) * eye6
             J_pinv = J.T @ np.linalg.solve(JJt, eye6)  # [7, 6] damped pseudo-inverse
             dq = J_pinv @ err
             # null space: push away from the joint limits (gradient of sum(((q - mid) / half range)^2))
-            grad = (q - mid) / (rng_half ** 2)
+            grad = (q - mid) / (rng_half**2)
             dq -= cfg.null_gain * (np.eye(NDOF) - J_pinv @ J) @ grad
             m = float(np.max(np.abs(dq)))
             if m > cfg.max_step:

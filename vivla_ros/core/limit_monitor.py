@@ -28,8 +28,10 @@ class Violation:
     limit: float
 
     def __str__(self) -> str:
-        return (f"t={self.t:.4f}s {C.ARM_JOINTS[self.joint] if 0 <= self.joint < 7 else '?'} {self.kind} "
-                f"{self.value:.4g} > limit {self.limit:.4g}")
+        return (
+            f"t={self.t:.4f}s {C.ARM_JOINTS[self.joint] if 0 <= self.joint < 7 else '?'} {self.kind} "
+            f"{self.value:.4g} > limit {self.limit:.4g}"
+        )
 
 
 @dataclass
@@ -56,8 +58,11 @@ class CommandLimitMonitor:
     def __post_init__(self) -> None:
         self._qmin = np.asarray(C.Q_MIN) - self.pos_tol
         self._qmax = np.asarray(C.Q_MAX) + self.pos_tol
-        self._lim = {"velocity": np.asarray(C.DQ_MAX), "acceleration": np.asarray(C.DDQ_MAX),
-                     "jerk": np.asarray(C.DDDQ_MAX)}
+        self._lim = {
+            "velocity": np.asarray(C.DQ_MAX),
+            "acceleration": np.asarray(C.DDQ_MAX),
+            "jerk": np.asarray(C.DDDQ_MAX),
+        }
         self._hist: list[tuple[float, np.ndarray]] = []  # the current chain, last 4 commands
 
     def reset_chain(self) -> None:
@@ -94,9 +99,9 @@ class CommandLimitMonitor:
         if len(h) >= 2:
             derivs.append(("velocity", (h[-1] - h[-2]) / dt))
         if len(h) >= 3:
-            derivs.append(("acceleration", (h[-1] - 2 * h[-2] + h[-3]) / dt ** 2))
+            derivs.append(("acceleration", (h[-1] - 2 * h[-2] + h[-3]) / dt**2))
         if len(h) >= 4:
-            derivs.append(("jerk", (h[-1] - 3 * h[-2] + 3 * h[-3] - h[-4]) / dt ** 3))
+            derivs.append(("jerk", (h[-1] - 3 * h[-2] + 3 * h[-3] - h[-4]) / dt**3))
         for kind, d in derivs:
             lim = self._lim[kind]
             ratio = np.abs(d) / lim
@@ -109,6 +114,10 @@ class CommandLimitMonitor:
         return sum(self.add(t, q) for t, q in zip(ts, qs))
 
     def summary(self) -> dict:
-        return {"commands": self.n_commands, "violations": self.n_violations, "gaps": self.gaps,
-                "peak_ratio": {k: round(v, 4) for k, v in self.peak_ratio.items()},
-                "first_violations": [str(v) for v in self.violations[:5]]}
+        return {
+            "commands": self.n_commands,
+            "violations": self.n_violations,
+            "gaps": self.gaps,
+            "peak_ratio": {k: round(v, 4) for k, v in self.peak_ratio.items()},
+            "first_violations": [str(v) for v in self.violations[:5]],
+        }

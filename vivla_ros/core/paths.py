@@ -67,8 +67,9 @@ def _resolve(text: str, what: str, strict: bool = False) -> Path:
         raise PathRefused(f"{what} {text!r} cannot be resolved: {exc.__class__.__name__}: {exc}") from None
 
 
-def resolve_inside(path: str | os.PathLike, root: str | os.PathLike, *, what: str = "path",
-                   must_exist: bool = False) -> Path:
+def resolve_inside(
+    path: str | os.PathLike, root: str | os.PathLike, *, what: str = "path", must_exist: bool = False
+) -> Path:
     """``path`` resolved (``~``, ``..``, symlinks); raises PathRefused unless it lies inside ``root``.
 
     A relative ``path`` is taken relative to ``root`` (not to the current directory). ``root`` itself counts as

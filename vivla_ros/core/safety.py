@@ -62,10 +62,14 @@ class SafetyConfig:
             raise ValueError(f"outside_workspace must be 'reject' or 'truncate', got {self.outside_workspace!r}")
         if not 0.0 <= self.limit_tolerance < 0.1:
             raise ValueError(f"limit_tolerance must lie in [0, 0.1) rad, got {self.limit_tolerance!r}")
-        if len(self.workspace_min) != 3 or len(self.workspace_max) != 3 or any(
-                not (lo < hi) for lo, hi in zip(self.workspace_min, self.workspace_max)):
-            raise ValueError(f"workspace box must be 3 increasing pairs, got {self.workspace_min!r} .. "
-                             f"{self.workspace_max!r}")
+        if (
+            len(self.workspace_min) != 3
+            or len(self.workspace_max) != 3
+            or any(not (lo < hi) for lo, hi in zip(self.workspace_min, self.workspace_max))
+        ):
+            raise ValueError(
+                f"workspace box must be 3 increasing pairs, got {self.workspace_min!r} .. {self.workspace_max!r}"
+            )
         if not self.table_margin >= 0.0:
             raise ValueError(f"table_margin must be >= 0 m, got {self.table_margin!r}")
 
@@ -99,16 +103,28 @@ def workspace_violation(p: np.ndarray, cfg: SafetyConfig) -> str:
 class ChunkValidator:
     """Checks and converts the content of a JointTrajectory; ``kinematics`` enables the workspace check."""
 
-    def __init__(self, config: SafetyConfig | None = None, kinematics=None,
-                 q_min: Sequence[float] = C.Q_MIN, q_max: Sequence[float] = C.Q_MAX) -> None:
+    def __init__(
+        self,
+        config: SafetyConfig | None = None,
+        kinematics=None,
+        q_min: Sequence[float] = C.Q_MIN,
+        q_max: Sequence[float] = C.Q_MAX,
+    ) -> None:
         self.config = config or SafetyConfig()
         self.kin = kinematics
         self.q_min = np.asarray(q_min, float)
         self.q_max = np.asarray(q_max, float)
 
-    def validate(self, joint_names: Sequence[str], times: Sequence[float], positions: Sequence[Sequence[float]],
-                 velocities: Sequence[Sequence[float]] | None = None, stamp: float = 0.0,
-                 chunk_id: int = 0, source: str = "chunk") -> Validation:
+    def validate(
+        self,
+        joint_names: Sequence[str],
+        times: Sequence[float],
+        positions: Sequence[Sequence[float]],
+        velocities: Sequence[Sequence[float]] | None = None,
+        stamp: float = 0.0,
+        chunk_id: int = 0,
+        source: str = "chunk",
+    ) -> Validation:
         """``positions[i]`` / ``velocities[i]`` follow ``joint_names``; ``times`` relative to ``stamp`` (s)."""
         cfg = self.config
         names = list(joint_names)
@@ -134,13 +150,20 @@ class ChunkValidator:
         vel = None
         if velocities is not None and any(len(v) for v in velocities):
             if len(velocities) != n or any(len(v) != len(names) for v in velocities):
-                return Validation(False, f"velocities must be empty or one value per joint for every point "
-                                         f"(got lengths {[len(v) for v in velocities]})")
+                return Validation(
+                    False,
+                    f"velocities must be empty or one value per joint for every point "
+                    f"(got lengths {[len(v) for v in velocities]})",
+                )
             vel = np.asarray(velocities, float)
         P = np.asarray(positions, float)  # [n, len(names)]
         t = np.asarray(times, float)  # [n]
-        if not (np.all(np.isfinite(P)) and np.all(np.isfinite(t)) and math.isfinite(stamp)
-                and (vel is None or np.all(np.isfinite(vel)))):
+        if not (
+            np.all(np.isfinite(P))
+            and np.all(np.isfinite(t))
+            and math.isfinite(stamp)
+            and (vel is None or np.all(np.isfinite(vel)))
+        ):
             return Validation(False, "chunk contains NaN or inf")
         if t[0] < 0:
             return Validation(False, f"negative time_from_start {t[0]:.4f} s")
@@ -148,8 +171,9 @@ class ChunkValidator:
             i = int(np.argmax(np.diff(t) <= 0))
             return Validation(False, f"times not strictly increasing at point {i + 1} ({t[i]:.4f} -> {t[i + 1]:.4f} s)")
         if t[-1] > cfg.max_horizon_s:
-            return Validation(False, f"chunk ends {t[-1]:.2f} s after its stamp, "
-                                     f"beyond max_horizon_s={cfg.max_horizon_s}")
+            return Validation(
+                False, f"chunk ends {t[-1]:.2f} s after its stamp, beyond max_horizon_s={cfg.max_horizon_s}"
+            )
         idx = [names.index(j) for j in C.ARM_JOINTS]
         q = P[:, idx]  # [n, 7]
         dq = None if vel is None else vel[:, idx]
@@ -159,8 +183,11 @@ class ChunkValidator:
         if np.any(outside):
             if cfg.out_of_limits == "reject":
                 i, j = map(int, np.argwhere(outside)[0])
-                return Validation(False, f"point {i} {C.ARM_JOINTS[j]}={q[i, j]:.4f} rad outside the joint limits "
-                                         f"[{self.q_min[j]}, {self.q_max[j]}] (out_of_limits=reject)")
+                return Validation(
+                    False,
+                    f"point {i} {C.ARM_JOINTS[j]}={q[i, j]:.4f} rad outside the joint limits "
+                    f"[{self.q_min[j]}, {self.q_max[j]}] (out_of_limits=reject)",
+                )
             clamped = True
         q = np.clip(q, self.q_min, self.q_max)
         grip = None
@@ -182,8 +209,9 @@ class ChunkValidator:
             t, q = t[:keep], q[:keep]
             dq = None if dq is None else dq[:keep]
             grip = None if grip is None else grip[:keep]
-        chunk = Chunk(stamp=float(stamp), times=t, positions=q, velocities=dq, gripper=grip, source=source,
-                      chunk_id=chunk_id)
+        chunk = Chunk(
+            stamp=float(stamp), times=t, positions=q, velocities=dq, gripper=grip, source=source, chunk_id=chunk_id
+        )
         return Validation(True, "; ".join(notes), chunk, clamped, n - keep)
 
 

@@ -20,7 +20,6 @@ import numpy as np
 from models.perception.tokens import DEFAULT_SEGMENTER, lab_to_rgb
 
 
-
 class ScenePerceiver:
     def __init__(self, checkpoint: str | Path | None = None, perception=None):
         if perception is None:
@@ -93,16 +92,48 @@ def marker_specs(tokens) -> list[dict]:
             continue
         r, g, b = (float(v) for v in lab_to_rgb(o.lab))
         if o.solid:
-            out.append({"ns": "objects", "id": i, "type": "cube", "position": o.p.tolist(),
-                        "scale": [0.04, 0.04, 0.04], "rgba": [r, g, b, 0.9]})
+            out.append(
+                {
+                    "ns": "objects",
+                    "id": i,
+                    "type": "cube",
+                    "position": o.p.tolist(),
+                    "scale": [0.04, 0.04, 0.04],
+                    "rgba": [r, g, b, 0.9],
+                }
+            )
         else:
-            out.append({"ns": "targets", "id": i, "type": "cylinder", "position": o.p.tolist(),
-                        "scale": [0.09, 0.09, 0.004], "rgba": [r, g, b, 0.7]})
-        out.append({"ns": "labels", "id": i, "type": "text", "position": (o.p + [0, 0, 0.05]).tolist(),
-                    "scale": [0.0, 0.0, 0.025], "rgba": [1, 1, 1, 1],
-                    "text": f"{i}{' touch' if o.touch >= 0.4 else ''}"})
+            out.append(
+                {
+                    "ns": "targets",
+                    "id": i,
+                    "type": "cylinder",
+                    "position": o.p.tolist(),
+                    "scale": [0.09, 0.09, 0.004],
+                    "rgba": [r, g, b, 0.7],
+                }
+            )
+        out.append(
+            {
+                "ns": "labels",
+                "id": i,
+                "type": "text",
+                "position": (o.p + [0, 0, 0.05]).tolist(),
+                "scale": [0.0, 0.0, 0.025],
+                "rgba": [1, 1, 1, 1],
+                "text": f"{i}{' touch' if o.touch >= 0.4 else ''}",
+            }
+        )
     e = tokens.effector
     if e is not None and e.p is not None and np.all(np.isfinite(e.p)):
-        out.append({"ns": "effector", "id": 0, "type": "sphere", "position": e.p.tolist(), "scale": [0.02] * 3,
-                    "rgba": [0.2, 0.4, 1.0, 0.9]})
+        out.append(
+            {
+                "ns": "effector",
+                "id": 0,
+                "type": "sphere",
+                "position": e.p.tolist(),
+                "scale": [0.02] * 3,
+                "rgba": [0.2, 0.4, 1.0, 0.9],
+            }
+        )
     return out

@@ -28,8 +28,16 @@ from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
-from ruckig import (ControlInterface, InputParameter, OutputParameter, Result, Ruckig, RuckigError, Synchronization,
-                    Trajectory)
+from ruckig import (
+    ControlInterface,
+    InputParameter,
+    OutputParameter,
+    Result,
+    Ruckig,
+    RuckigError,
+    Synchronization,
+    Trajectory,
+)
 
 from vivla_ros import constants as C
 
@@ -46,8 +54,10 @@ def measured_state_problem(q, q_min=C.Q_MIN, q_max=C.Q_MAX) -> str:
         return f"measured joint positions are not finite ({q.tolist()})"
     lo, hi = np.asarray(q_min, float), np.asarray(q_max, float)
     if np.any(q < lo - MEASURED_LIMIT_SLACK) or np.any(q > hi + MEASURED_LIMIT_SLACK):
-        return (f"measured state outside the joint limits by more than {MEASURED_LIMIT_SLACK} rad "
-                f"({[float(f'{v:.4g}') for v in q]})")
+        return (
+            f"measured state outside the joint limits by more than {MEASURED_LIMIT_SLACK} rad "
+            f"({[float(f'{v:.4g}') for v in q]})"
+        )
     return ""
 
 
@@ -86,8 +96,9 @@ class ExecutorConfig:
         if not 0.0 < self.estop_factor <= 1.0:
             raise ValueError(f"estop_factor must lie in (0, 1], got {self.estop_factor!r}")
         if not (self.watchdog_timeout_s >= 0.0 and math.isfinite(self.watchdog_timeout_s)):
-            raise ValueError("watchdog_timeout_s must be finite and >= 0 (0 disables), "
-                             f"got {self.watchdog_timeout_s!r}")
+            raise ValueError(
+                f"watchdog_timeout_s must be finite and >= 0 (0 disables), got {self.watchdog_timeout_s!r}"
+            )
         if not 0.0 <= self.position_margin < 0.2:
             raise ValueError(f"position_margin must lie in [0, 0.2) rad, got {self.position_margin!r}")
         if not self.resync_tolerance > 0.0:
@@ -95,12 +106,16 @@ class ExecutorConfig:
         if not 0.0 <= self.resync_history_s <= 60.0:
             raise ValueError(f"resync_history_s must lie in [0, 60] s, got {self.resync_history_s!r}")
         if not 0.0 < self.gripper_speed <= 10 * C.GRIPPER_SPEED_MAX:
-            raise ValueError(f"gripper_speed must lie in (0, {10 * C.GRIPPER_SPEED_MAX}] m/s, "
-                             f"got {self.gripper_speed!r}")
+            raise ValueError(
+                f"gripper_speed must lie in (0, {10 * C.GRIPPER_SPEED_MAX}] m/s, got {self.gripper_speed!r}"
+            )
         if not 0.0 < self.cycle_s <= 0.1:
             raise ValueError(f"cycle_s must lie in (0, 0.1] s, got {self.cycle_s!r}")
-        if (len(self.q_min) != NDOF or len(self.q_max) != NDOF
-                or any(lo >= hi for lo, hi in zip(self.q_min, self.q_max))):
+        if (
+            len(self.q_min) != NDOF
+            or len(self.q_max) != NDOF
+            or any(lo >= hi for lo, hi in zip(self.q_min, self.q_max))
+        ):
             raise ValueError(f"q_min/q_max must be {NDOF} increasing pairs, got {self.q_min!r} / {self.q_max!r}")
 
 
@@ -161,8 +176,9 @@ class ExecutorStats:
 class ChunkExecutor:
     """Streams chunks through Ruckig; ``update(now)`` once per control cycle returns (q_cmd, dq_cmd)."""
 
-    def __init__(self, config: ExecutorConfig | None = None,
-                 guard: Callable[[np.ndarray, np.ndarray], str | None] | None = None) -> None:
+    def __init__(
+        self, config: ExecutorConfig | None = None, guard: Callable[[np.ndarray, np.ndarray], str | None] | None = None
+    ) -> None:
         self.config = cfg = config or ExecutorConfig()
         #: optional per-cycle check of the commanded state (e.g. the workspace); a reason stops the arm
         self.guard = guard
@@ -249,18 +265,21 @@ class ChunkExecutor:
         dev = float(np.max(np.abs(q - self.q)))
         if dev > self.config.resync_tolerance and self._hist_n:
             # a robot that lags its command queue is near an older command: not a jump
-            dev = min(dev, float(np.min(np.max(np.abs(self._hist[:self._hist_n] - q), axis=1))))
+            dev = min(dev, float(np.min(np.max(np.abs(self._hist[: self._hist_n] - q), axis=1))))
         if dev > self.config.resync_tolerance:
             self.stats.resyncs += 1
-            self.last_reason = (f"resync: measured state is {dev:.3f} rad from every command of the last "
-                                f"{self.config.resync_history_s} s (> {self.config.resync_tolerance} rad); "
-                                f"holding at the measured position")
+            self.last_reason = (
+                f"resync: measured state is {dev:.3f} rad from every command of the last "
+                f"{self.config.resync_history_s} s (> {self.config.resync_tolerance} rad); "
+                f"holding at the measured position"
+            )
             self.reset(q, now, gripper_width)
             return True
         return False
 
-    def resume_after_state_loss(self, q_measured, now: float, gripper_width: float | None = None,
-                                moved_tol: float = 0.02) -> bool:
+    def resume_after_state_loss(
+        self, q_measured, now: float, gripper_width: float | None = None, moved_tol: float = 0.02
+    ) -> bool:
         """The arm's state is back after a gap in it (the stream was paused meanwhile). A robot more than
         ``moved_tol`` rad from the last command restarted or was moved: reset onto where it is (a resync, counted).
         Otherwise it is the same robot, held at the last command: restart at rest from there, no position jump.
@@ -311,14 +330,17 @@ class ChunkExecutor:
         n_drop = int(np.count_nonzero(~keep))
         if not np.any(keep):
             self.stats.points_dropped_late += n_drop
-            return self._reject(f"stale chunk: all {len(t_abs)} points lie in the past "
-                                f"(latest {1e3 * (now - t_abs[-1]):.1f} ms ago)")
+            return self._reject(
+                f"stale chunk: all {len(t_abs)} points lie in the past (latest {1e3 * (now - t_abs[-1]):.1f} ms ago)"
+            )
         active = self._chunk if self.state == State.TRACKING else None
         if active is not None and chunk.stamped and active.stamped and chunk.stamp < active.stamp:
             # out of order: computed from an older observation than the chunk being executed
             self.stats.out_of_order += 1
-            return self._reject(f"out-of-order chunk: stamped {1e3 * (active.stamp - chunk.stamp):.1f} ms before "
-                                f"the active chunk {active.chunk_id}; ignored")
+            return self._reject(
+                f"out-of-order chunk: stamped {1e3 * (active.stamp - chunk.stamp):.1f} ms before "
+                f"the active chunk {active.chunk_id}; ignored"
+            )
         self.stats.points_dropped_late += n_drop
         pos = np.clip(np.asarray(chunk.positions, float)[keep], self.q_lo, self.q_hi)  # [m, 7]
         vel = None if chunk.velocities is None else np.asarray(chunk.velocities, float)[keep]
@@ -326,8 +348,16 @@ class ChunkExecutor:
         t_abs = t_abs[keep]
         if self.state == State.TRACKING:
             self.stats.preemptions += 1
-        self._chunk = Chunk(stamp=chunk.stamp, times=t_abs - chunk.stamp, positions=pos, velocities=vel,
-                            gripper=grip, source=chunk.source, chunk_id=chunk.chunk_id, stamped=chunk.stamped)
+        self._chunk = Chunk(
+            stamp=chunk.stamp,
+            times=t_abs - chunk.stamp,
+            positions=pos,
+            velocities=vel,
+            gripper=grip,
+            source=chunk.source,
+            chunk_id=chunk.chunk_id,
+            stamped=chunk.stamped,
+        )
         self._t_abs = t_abs
         self._v_targets = self._waypoint_velocities(t_abs, pos, vel)
         self._k = 0
@@ -337,13 +367,29 @@ class ChunkExecutor:
         self.stats.chunks_accepted += 1
         return True, f"accepted {len(t_abs)} points" + (f" ({n_drop} late points dropped)" if n_drop else "")
 
-    def set_target(self, q_goal, now: float, duration_s: float = 0.0, source: str = "target", chunk_id: int = 0,
-                   gripper_width: float | None = None) -> tuple[bool, str]:
+    def set_target(
+        self,
+        q_goal,
+        now: float,
+        duration_s: float = 0.0,
+        source: str = "target",
+        chunk_id: int = 0,
+        gripper_width: float | None = None,
+    ) -> tuple[bool, str]:
         """Move to one joint position, as fast as the scaled limits allow (or in ``duration_s``)."""
         q_goal = np.asarray(q_goal, float).reshape(1, NDOF)
         grip = None if gripper_width is None else np.array([gripper_width], float)
-        return self.set_chunk(Chunk(stamp=now, times=np.array([max(duration_s, 0.0)]), positions=q_goal,
-                                    gripper=grip, source=source, chunk_id=chunk_id), now)
+        return self.set_chunk(
+            Chunk(
+                stamp=now,
+                times=np.array([max(duration_s, 0.0)]),
+                positions=q_goal,
+                gripper=grip,
+                source=source,
+                chunk_id=chunk_id,
+            ),
+            now,
+        )
 
     def note_rejection(self, reason: str) -> None:
         """Record a chunk rejected upstream (validation) for status."""
@@ -385,8 +431,10 @@ class ChunkExecutor:
         if self.state == State.TRACKING:
             if cfg.watchdog_timeout_s > 0 and now - self._last_valid > cfg.watchdog_timeout_s:
                 self.stats.watchdog_stops += 1
-                self.stop(f"watchdog: no valid chunk or target for {now - self._last_valid:.3f} s "
-                          f"(> {cfg.watchdog_timeout_s} s); braking to a stop")
+                self.stop(
+                    f"watchdog: no valid chunk or target for {now - self._last_valid:.3f} s "
+                    f"(> {cfg.watchdog_timeout_s} s); braking to a stop"
+                )
             else:
                 self._advance(now)
         if self.state == State.HOLDING or (self.state == State.ESTOP and self._at_rest()):
@@ -564,8 +612,9 @@ class ChunkExecutor:
         return {
             "state": self.state,
             "estop": self.estop_engaged,
-            "active_chunk": None if ch is None else {
-                "id": ch.chunk_id, "source": ch.source, "points": int(len(self._t_abs)), "waypoint": int(self._k)},
+            "active_chunk": None
+            if ch is None
+            else {"id": ch.chunk_id, "source": ch.source, "points": int(len(self._t_abs)), "waypoint": int(self._k)},
             "last_reason": self.last_reason,
             "stats": dict(self.stats.__dict__),
         }

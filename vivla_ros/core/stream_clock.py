@@ -93,8 +93,9 @@ class StreamStep:
 class StreamClock:
     """The 1 kHz stamp grid of one activation (see the module docstring)."""
 
-    def __init__(self, config: StreamClockConfig, t0_ns: int, stats: StreamStats | None = None,
-                 monotonic=time.monotonic):
+    def __init__(
+        self, config: StreamClockConfig, t0_ns: int, stats: StreamStats | None = None, monotonic=time.monotonic
+    ):
         self.config = config
         self.t_next = int(t0_ns)  #: the next stamp to send (ns of the node clock)
         self.stats = stats if stats is not None else StreamStats()
@@ -140,8 +141,9 @@ class StreamClock:
             # no measured state: never stream to a robot that may have restarted elsewhere (it would take the stale
             # command as a jump); the next joint state restarts the stream at rest from there
             if not state_lost:
-                step.error = (f"no joint state for {now_s - t_meas_s:.2f} s: command stream paused until the arm "
-                              "state is back")
+                step.error = (
+                    f"no joint state for {now_s - t_meas_s:.2f} s: command stream paused until the arm state is back"
+                )
                 step.lose_state = True
             step.paused = True
             self.t_next = horizon

@@ -87,8 +87,14 @@ class TokenPolicy:
     image_size = 128
     needs_depth = True
 
-    def __init__(self, checkpoint: str | Path = C.DEFAULT_POLICY_CHECKPOINT, segmenter: str | Path | None = None,
-                 chunking: ChunkingConfig | None = None, safety: SafetyConfig | None = None, threads: int = 1):
+    def __init__(
+        self,
+        checkpoint: str | Path = C.DEFAULT_POLICY_CHECKPOINT,
+        segmenter: str | Path | None = None,
+        chunking: ChunkingConfig | None = None,
+        safety: SafetyConfig | None = None,
+        threads: int = 1,
+    ):
         import torch
 
         from models.perception.tokens import DEFAULT_SEGMENTER, Perception
@@ -152,9 +158,13 @@ class TokenPolicy:
         """One call on a blank frame (no demo), then a fresh episode: torch's first call here costs ~0.5 s (its
         allocations and kernels), which would otherwise make the first real chunk stale. Returns its ms."""
         t0 = time.perf_counter()
-        blank = {"agentview": np.zeros((self.image_size, self.image_size, 3), np.uint8), "depth": None,
-                 "camera": None, "joint_positions": np.array(list(C.Q_HOME) + [0.5 * C.GRIPPER_WIDTH_MAX]),
-                 "time": 0.0}
+        blank = {
+            "agentview": np.zeros((self.image_size, self.image_size, 3), np.uint8),
+            "depth": None,
+            "camera": None,
+            "joint_positions": np.array(list(C.Q_HOME) + [0.5 * C.GRIPPER_WIDTH_MAX]),
+            "time": 0.0,
+        }
         self.predict_chunk(None, blank, None)
         self.reset_episode()
         return (time.perf_counter() - t0) * 1e3
@@ -176,25 +186,37 @@ class TokenPolicy:
         else:
             from models.tokenpolicy.features import DEMO_KEYFRAME_FEATURES, DEMO_TRACK_FEATURES
 
-            d = {"tracks": np.zeros((c.max_tracks, len(DEMO_TRACK_FEATURES)), np.float32),
-                 "track_mask": np.zeros(c.max_tracks, bool),
-                 "keyframes": np.zeros((c.max_keyframes, len(DEMO_KEYFRAME_FEATURES)), np.float32),
-                 "keyframe_mask": np.zeros(c.max_keyframes, bool)}
+            d = {
+                "tracks": np.zeros((c.max_tracks, len(DEMO_TRACK_FEATURES)), np.float32),
+                "track_mask": np.zeros(c.max_tracks, bool),
+                "keyframes": np.zeros((c.max_keyframes, len(DEMO_KEYFRAME_FEATURES)), np.float32),
+                "keyframe_mask": np.zeros(c.max_keyframes, bool),
+            }
         a = self.memory.arrays()
         t = lambda v, dt=torch.float32: torch.as_tensor(np.asarray(v)[None], dtype=dt)  # noqa: E731
-        return TokenInputs(t(d["tracks"]), t(d["track_mask"], torch.bool), t(d["keyframes"]),
-                           t(d["keyframe_mask"], torch.bool), t(a["scene"]), t(a["scene_mask"], torch.bool),
-                           t(instruction_ids(instruction), torch.long), t(a["slots"]), t(a["agent"])), a
+        return TokenInputs(
+            t(d["tracks"]),
+            t(d["track_mask"], torch.bool),
+            t(d["keyframes"]),
+            t(d["keyframe_mask"], torch.bool),
+            t(a["scene"]),
+            t(a["scene_mask"], torch.bool),
+            t(instruction_ids(instruction), torch.long),
+            t(a["slots"]),
+            t(a["agent"]),
+        ), a
 
-    def predict_chunk(self, demo, observation: dict, instruction: str | None = None,
-                      demo_key: str | None = None) -> TokenPrediction:
+    def predict_chunk(
+        self, demo, observation: dict, instruction: str | None = None, demo_key: str | None = None
+    ) -> TokenPrediction:
         import torch
 
         t0 = time.perf_counter()
         q = np.asarray(observation["joint_positions"], float)
         tcp, grip, now = self.kin.position(q[:NDOF]), 2 * float(q[NDOF]), float(observation.get("time", 0.0))
-        tokens = self.perception.tokens(observation["agentview"], observation.get("depth"),
-                                        observation.get("camera"), keep_masks=False)
+        tokens = self.perception.tokens(
+            observation["agentview"], observation.get("depth"), observation.get("camera"), keep_masks=False
+        )
         self.last_tokens = tokens  # what this call saw (the node publishes them as /vivla/objects)
         flow = self.demo_flow(demo, demo_key)
         with self._lock:
@@ -268,9 +290,12 @@ class TokenPolicy:
                     return "?"
                 kind = "object" if mem.solid[j] else "target"
                 return f"{colour_word(mem.lab[j])} {kind}"
-            text = f"{PRIMITIVE_WORDS[p]} {name(o)}" + (f" to {name(g)}" if p == 2 else f" on {name(g)}" if p == 4
-                                                          else "")
-            steps.append(PlanStep(PRIMITIVE_WORDS[p], o, g if p in (2, 4) else -1, round(conf, 3),
-                                  f"{text} ({conf:.2f})"))
+
+            text = f"{PRIMITIVE_WORDS[p]} {name(o)}" + (
+                f" to {name(g)}" if p == 2 else f" on {name(g)}" if p == 4 else ""
+            )
+            steps.append(
+                PlanStep(PRIMITIVE_WORDS[p], o, g if p in (2, 4) else -1, round(conf, 3), f"{text} ({conf:.2f})")
+            )
         st = int(stage.argmax())
         return steps, min(st, len(steps)), float(stage.max())

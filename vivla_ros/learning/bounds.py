@@ -60,8 +60,13 @@ class ExpertPolicy:
 
     name = "expert"
 
-    def __init__(self, chunking: ChunkingConfig | None = None, plan_config: PlanConfig | None = None,
-                 retries: int = 4, kinematics=None):
+    def __init__(
+        self,
+        chunking: ChunkingConfig | None = None,
+        plan_config: PlanConfig | None = None,
+        retries: int = 4,
+        kinematics=None,
+    ):
         from vivla_ros.core.kinematics import PandaKinematics
 
         self.chunking = chunking or ChunkingConfig()
@@ -88,8 +93,14 @@ class ExpertPolicy:
         pre, start = [], np.asarray(p, float)
         if retreat:  # straight up first, so the next approach does not drag through the scene
             start = np.array([p[0], p[1], max(p[2], 0.04) + cfg.hover])
-            pre = [Waypoint(tuple(start), max(cfg.min_duration, cfg.hover / (0.5 * cfg.speed)),
-                            sim.gripper_width(), label="retreat")]
+            pre = [
+                Waypoint(
+                    tuple(start),
+                    max(cfg.min_duration, cfg.hover / (0.5 * cfg.speed)),
+                    sim.gripper_width(),
+                    label="retreat",
+                )
+            ]
         wps = pre + plan_task(self.task, sim.layout, start, "panda", cfg, positions=live, from_step=from_step)
         self.set_timeline(wps, q, p, t0)
 
@@ -136,8 +147,12 @@ class ExpertPolicy:
             self._push = None  # the object is at the goal (or was lost): retreat and plan what is left
             self.retries_left -= outcome == "lost"
             self._replan(observation, now)
-        elif i >= len(self._times) and not sim.tracker.success and self.retries_left > 0 \
-                and replannable(self.task, sim.tracker.stage):
+        elif (
+            i >= len(self._times)
+            and not sim.tracker.success
+            and self.retries_left > 0
+            and replannable(self.task, sim.tracker.stage)
+        ):
             self.retries_left -= 1
             self._replan(observation, now)
         k = self.chunking.chunk_size

@@ -124,8 +124,14 @@ class _Driver:
 class PandaDriver(_Driver):
     embodiment = "panda"
 
-    def __init__(self, sim, ik_dt: float, kinematics=None, executor_config: ExecutorConfig | None = None,
-                 start: np.ndarray | None = None):
+    def __init__(
+        self,
+        sim,
+        ik_dt: float,
+        kinematics=None,
+        executor_config: ExecutorConfig | None = None,
+        start: np.ndarray | None = None,
+    ):
         super().__init__(sim, ik_dt)
         from vivla_ros.core.kinematics import PandaKinematics
 
@@ -159,8 +165,14 @@ class PandaDriver(_Driver):
                 raise ExpertFailure(f"panda IK failed at {np.round(p, 3).tolist()} ({wp.label}): {res.reason}")
             q = res.q
             qs[i] = q
-        return Chunk(stamp=now, times=times, positions=qs, gripper=np.full(len(times), wp.gripper),
-                     source="expert", chunk_id=chunk_id)
+        return Chunk(
+            stamp=now,
+            times=times,
+            positions=qs,
+            gripper=np.full(len(times), wp.gripper),
+            source="expert",
+            chunk_id=chunk_id,
+        )
 
     def apply(self, q, dq) -> None:
         self.sim.set_command(q, dq)
@@ -186,16 +198,19 @@ class UR5Driver(_Driver):
             raise ExpertFailure(f"UR5 joint order differs: URDF {self.ik.joint_names} vs sim {sim.joint_names}")
         self.n = self.ik.nq
         self.rot = self.ik.fk(np.array(UR5_HOME))[1]  # tool orientation of home, kept along the plan
-        home = np.array(UR5_HOME) + (0.0 if start is None else np.asarray(start)[:self.n])
+        home = np.array(UR5_HOME) + (0.0 if start is None else np.asarray(start)[: self.n])
         sim.set_joint_positions(home)
         pad = NDOF - self.n
-        cfg = ExecutorConfig(watchdog_timeout_s=0.0, q_min=tuple(self.ik.q_min) + (-1.0,) * pad,
-                             q_max=tuple(self.ik.q_max) + (1.0,) * pad)
+        cfg = ExecutorConfig(
+            watchdog_timeout_s=0.0,
+            q_min=tuple(self.ik.q_min) + (-1.0,) * pad,
+            q_max=tuple(self.ik.q_max) + (1.0,) * pad,
+        )
         self.executor = ChunkExecutor(cfg)
         self.executor.reset(np.concatenate([home, np.zeros(pad)]), sim.time)
 
     def tool_point_cmd(self) -> np.ndarray:
-        return self.ik.fk(self.executor.q[:self.n])[0]
+        return self.ik.fk(self.executor.q[: self.n])[0]
 
     def tool_point(self) -> np.ndarray:
         return self.ik.fk(self.sim.state().q)[0]
@@ -205,17 +220,17 @@ class UR5Driver(_Driver):
 
     def segment_chunk(self, wp: Waypoint, now: float, chunk_id: int) -> Chunk:
         times, pts = densify(self.tool_point_cmd(), wp.pos, wp.duration, self.ik_dt)
-        q = self.executor.q[:self.n].copy()
+        q = self.executor.q[: self.n].copy()
         qs = np.zeros((len(times), NDOF))
         for i, p in enumerate(pts):
             q, ok = self.ik.solve(p, self.rot, q)
             if not ok:
                 raise ExpertFailure(f"ur5 IK failed at {np.round(p, 3).tolist()} ({wp.label})")
-            qs[i, :self.n] = q
+            qs[i, : self.n] = q
         return Chunk(stamp=now, times=times, positions=qs, source="expert", chunk_id=chunk_id)
 
     def apply(self, q, dq) -> None:
-        self.sim.set_joint_targets(q[:self.n])
+        self.sim.set_joint_targets(q[: self.n])
 
 
 class HandDriver(_Driver):
@@ -280,16 +295,26 @@ def _mat_quat(mat) -> np.ndarray:
 
 def make_driver(sim, ik_dt: float = 0.05, start: np.ndarray | None = None) -> _Driver:
     """The embodiment's driver; ``start``: a start-pose offset (``sim_bridge.experts.start_offset``, 7 values)."""
-    return {"panda": PandaDriver, "ur5": UR5Driver, "allegro_hand": HandDriver}[sim.embodiment](sim, ik_dt,
-                                                                                              start=start)
+    return {"panda": PandaDriver, "ur5": UR5Driver, "allegro_hand": HandDriver}[sim.embodiment](sim, ik_dt, start=start)
 
 
 # ------------------------------------------------------------------------------------------ runner
-def run_expert(sim, record_hz: float = 10.0, image_size: int = 64, cameras: tuple[str, ...] | None = None,
-               plan_config: PlanConfig | None = None, tail_s: float = 0.4, ik_dt: float = 0.05,
-               record: bool = True, driver: _Driver | None = None, retries: int = 2, start_noise: float = 0.0,
-               dart_noise: float = 0.0, noise_seed: int | None = None,
-               on_record: Callable[[Any, "_Driver"], None] | None = None) -> ExpertEpisode:
+def run_expert(
+    sim,
+    record_hz: float = 10.0,
+    image_size: int = 64,
+    cameras: tuple[str, ...] | None = None,
+    plan_config: PlanConfig | None = None,
+    tail_s: float = 0.4,
+    ik_dt: float = 0.05,
+    record: bool = True,
+    driver: _Driver | None = None,
+    retries: int = 2,
+    start_noise: float = 0.0,
+    dart_noise: float = 0.0,
+    noise_seed: int | None = None,
+    on_record: Callable[[Any, "_Driver"], None] | None = None,
+) -> ExpertEpisode:
     """Run the scripted expert on ``sim`` (already ``reset`` to the task and seed) and record it.
 
     Raises :class:`ExpertFailure` when planning/IK fails or the sim reports a limit error; an episode that runs
@@ -306,8 +331,11 @@ def run_expert(sim, record_hz: float = 10.0, image_size: int = 64, cameras: tupl
     nseed = int(sim.seed if noise_seed is None else noise_seed)
     if driver is None:
         driver = make_driver(sim, ik_dt, start=start_offset(nseed, NDOF, start_noise) if start_noise > 0 else None)
-    dart = DartNoise(NDOF, dart_noise * (0.4 if isinstance(driver, HandDriver) else 1.0), nseed) \
-        if dart_noise > 0 else None
+    dart = (
+        DartNoise(NDOF, dart_noise * (0.4 if isinstance(driver, HandDriver) else 1.0), nseed)
+        if dart_noise > 0
+        else None
+    )
     ex = driver.executor
     if cameras is None:
         cameras = ("agentview", "wrist") if sim.embodiment == "panda" else ("agentview",)
@@ -360,26 +388,26 @@ def run_expert(sim, record_hz: float = 10.0, image_size: int = 64, cameras: tupl
             success_step = tick
 
     def execute(plan, k0):
-      for k, wp in enumerate(plan, start=k0):
-        chunk = driver.segment_chunk(wp, sim.time, k)
-        ok, why = ex.set_chunk(chunk, sim.time)
-        if not ok:
-            raise ExpertFailure(f"executor refused segment {k} ({wp.label}): {why}")
-        limit = int(wp.duration / C.CONTROL_PERIOD_S) + 3000
-        stopped = False
-        for _ in range(limit):
-            tick_once()
-            if ex.state == State.HOLDING:
-                break
-            if wp.stop_when is not None and not stopped and tick % 10 == 0:
-                obj, goal, tol = wp.stop_when
-                p, g = sim.object_position(obj), sim.object_position(goal)
-                if math.hypot(*(p[:2] - g[:2])) < tol:
-                    ex.stop(f"{obj} reached {goal}")
-                    stopped = True
-        else:
-            raise ExpertFailure(f"segment {k} ({wp.label}) did not finish within {limit} ms")
-      return k0 + len(plan)
+        for k, wp in enumerate(plan, start=k0):
+            chunk = driver.segment_chunk(wp, sim.time, k)
+            ok, why = ex.set_chunk(chunk, sim.time)
+            if not ok:
+                raise ExpertFailure(f"executor refused segment {k} ({wp.label}): {why}")
+            limit = int(wp.duration / C.CONTROL_PERIOD_S) + 3000
+            stopped = False
+            for _ in range(limit):
+                tick_once()
+                if ex.state == State.HOLDING:
+                    break
+                if wp.stop_when is not None and not stopped and tick % 10 == 0:
+                    obj, goal, tol = wp.stop_when
+                    p, g = sim.object_position(obj), sim.object_position(goal)
+                    if math.hypot(*(p[:2] - g[:2])) < tol:
+                        ex.stop(f"{obj} reached {goal}")
+                        stopped = True
+            else:
+                raise ExpertFailure(f"segment {k} ({wp.label}) did not finish within {limit} ms")
+        return k0 + len(plan)
 
     k = execute(plan, 0)
     labels = [w.label for w in plan]
@@ -387,20 +415,36 @@ def run_expert(sim, record_hz: float = 10.0, image_size: int = 64, cameras: tupl
         if sim.task_success() or not replannable(sim.task, sim.tracker.stage):
             break
         live = {o.spec.name: sim.object_position(o.spec.name) for o in sim.layout.objects}
-        plan = plan_task(sim.task, sim.layout, driver.tool_point_cmd(), sim.embodiment, plan_config, positions=live,
-                         from_step=sim.tracker.stage)
+        plan = plan_task(
+            sim.task,
+            sim.layout,
+            driver.tool_point_cmd(),
+            sim.embodiment,
+            plan_config,
+            positions=live,
+            from_step=sim.tracker.stage,
+        )
         labels += ["retry: " + w.label for w in plan]
         k = execute(plan, k)
     for _ in range(int(tail_s / C.CONTROL_PERIOD_S)):
         tick_once()
     success = bool(sim.task_success())
     images = {c: np.stack(v) if v else np.zeros((0, image_size, image_size, 3), np.uint8) for c, v in frames.items()}
-    return ExpertEpisode(task=sim.task.name, seed=int(sim.seed), embodiment=sim.embodiment, success=success,
-                         images=images, joint_pos=np.asarray(qs, np.float32), gripper=np.asarray(fingers, np.float32),
-                         tcp=np.asarray(tcps, np.float32), commands=np.asarray(cmds, np.float32) if cmds else None,
-                         dt=period * C.CONTROL_PERIOD_S, success_step=success_step, object_names=names,
-                         object_poses=np.asarray(obj_poses, np.float32).reshape(len(obj_poses), len(names), 7),
-                         tcp_pose=np.asarray(tcp_poses, np.float32).reshape(-1, 7),
-                         stage=np.asarray(stages, np.int8),
-                         info={"plan": labels, "ticks": tick, "start_noise": start_noise, "dart_noise": dart_noise,
-                               "noise_seed": nseed})
+    return ExpertEpisode(
+        task=sim.task.name,
+        seed=int(sim.seed),
+        embodiment=sim.embodiment,
+        success=success,
+        images=images,
+        joint_pos=np.asarray(qs, np.float32),
+        gripper=np.asarray(fingers, np.float32),
+        tcp=np.asarray(tcps, np.float32),
+        commands=np.asarray(cmds, np.float32) if cmds else None,
+        dt=period * C.CONTROL_PERIOD_S,
+        success_step=success_step,
+        object_names=names,
+        object_poses=np.asarray(obj_poses, np.float32).reshape(len(obj_poses), len(names), 7),
+        tcp_pose=np.asarray(tcp_poses, np.float32).reshape(-1, 7),
+        stage=np.asarray(stages, np.int8),
+        info={"plan": labels, "ticks": tick, "start_noise": start_noise, "dart_noise": dart_noise, "noise_seed": nseed},
+    )

@@ -70,8 +70,14 @@ def _job(args) -> list[dict]:
     return out
 
 
-def build_transitions(layouts: int, seed: int = 0, n_objects: int = 6, workers: int = 2,
-                      cache: Path | None = Path("data/flow_lat"), progress: bool = True) -> dict[str, np.ndarray]:
+def build_transitions(
+    layouts: int,
+    seed: int = 0,
+    n_objects: int = 6,
+    workers: int = 2,
+    cache: Path | None = Path("data/flow_lat"),
+    progress: bool = True,
+) -> dict[str, np.ndarray]:
     """-> {"ctx" [M, CTX], "mot" [M, MOT], "emb" [M], "key" [M] str, "layout" [M] (layout index)}"""
     tasks = _tasks(layouts, seed)
     tag = hashlib.sha1(json.dumps([layouts, seed, n_objects, tasks]).encode()).hexdigest()[:10]
@@ -90,14 +96,28 @@ def build_transitions(layouts: int, seed: int = 0, n_objects: int = 6, workers: 
     layout_of = {j[1]: i for i, j in enumerate(jobs)}
     with mp.get_context("spawn").Pool(max(1, workers)) as pool:
         it = pool.imap_unordered(_job, jobs)
-        bar = tqdm(it, total=len(jobs), desc="flow LAT demos", unit="layout", file=sys.stderr,
-                   disable=not progress or tqdm is None) if tqdm else it
+        bar = (
+            tqdm(
+                it,
+                total=len(jobs),
+                desc="flow LAT demos",
+                unit="layout",
+                file=sys.stderr,
+                disable=not progress or tqdm is None,
+            )
+            if tqdm
+            else it
+        )
         for r in bar:
             rows += r
     rows.sort(key=lambda r: (layout_of[r["seed"]], r["key"], r["emb"]))
-    data = {"ctx": np.stack([r["ctx"] for r in rows]), "mot": np.stack([r["mot"] for r in rows]),
-            "emb": np.array([r["emb"] for r in rows], np.int64), "key": np.array([r["key"] for r in rows]),
-            "layout": np.array([layout_of[r["seed"]] for r in rows], np.int64)}
+    data = {
+        "ctx": np.stack([r["ctx"] for r in rows]),
+        "mot": np.stack([r["mot"] for r in rows]),
+        "emb": np.array([r["emb"] for r in rows], np.int64),
+        "key": np.array([r["key"] for r in rows]),
+        "layout": np.array([layout_of[r["seed"]] for r in rows], np.int64),
+    }
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
         np.savez(path, **data)

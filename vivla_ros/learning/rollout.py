@@ -110,21 +110,34 @@ def observation(sim, image_size: int, depth: bool = False) -> dict:
     """What the sim node publishes and the policy node hands to ``predict_chunk``; with ``depth`` also the
     agentview depth image (m) and its calibrated camera (``PinholeCamera``: CameraInfo K + the latched pose)."""
     st = sim.state()
-    out = {"agentview": sim.render("agentview", image_size, image_size),
-           "wrist": sim.render("wrist", image_size, image_size),
-           "joint_positions": st.q.copy(), "time": float(sim.time)}  # [9]: 7 arm + 2 fingers
+    out = {
+        "agentview": sim.render("agentview", image_size, image_size),
+        "wrist": sim.render("wrist", image_size, image_size),
+        "joint_positions": st.q.copy(),
+        "time": float(sim.time),
+    }  # [9]: 7 arm + 2 fingers
     if depth:
         from models.perception.camera import PinholeCamera
 
         out["depth"] = sim.render_depth("agentview", image_size, image_size)
-        out["camera"] = PinholeCamera.from_fovy(sim.camera_fovy("agentview"), image_size, image_size,
-                                                sim.camera_pose("agentview"))
+        out["camera"] = PinholeCamera.from_fovy(
+            sim.camera_fovy("agentview"), image_size, image_size, sim.camera_pose("agentview")
+        )
     return out
 
 
-def run_episode(policy, task, seed: int, demo_frames: np.ndarray | None, instruction: str | None,
-                sim=None, config: RolloutConfig | None = None, demo_key: str | None = None,
-                demo_task=None, start_q=None) -> EpisodeResult:
+def run_episode(
+    policy,
+    task,
+    seed: int,
+    demo_frames: np.ndarray | None,
+    instruction: str | None,
+    sim=None,
+    config: RolloutConfig | None = None,
+    demo_key: str | None = None,
+    demo_task=None,
+    start_q=None,
+) -> EpisodeResult:
     """One episode of ``policy`` on ``task`` (name or TaskSpec) in the layout of ``seed``.
 
     ``demo_frames``: uint8 [T, H, W, 3] expert video or None (instruction only); ``instruction``: text or None.
@@ -152,8 +165,9 @@ def run_episode(policy, task, seed: int, demo_frames: np.ndarray | None, instruc
     if follow is not None:
         missing = [o.name for o in shown.objects if not sim.layout.has(o.name)]
         if missing:
-            raise ValueError(f"demo task {shown.name!r} is not valid in the layout of {spec.name!r} seed {seed}: "
-                             f"no {missing}")
+            raise ValueError(
+                f"demo task {shown.name!r} is not valid in the layout of {spec.name!r} seed {seed}: no {missing}"
+            )
     if hasattr(policy, "begin_episode"):
         policy.begin_episode(sim, shown)
     if hasattr(policy, "reset_episode"):
@@ -190,8 +204,14 @@ def run_episode(policy, task, seed: int, demo_frames: np.ndarray | None, instruc
                 first_plan = (list(pred.plan), getattr(policy, "memory", None))
             n_chunks += 1
             chunk = np.asarray(pred.chunk, np.float64)[: ch.chunk_size]  # [k, 8]: 7 joints + finger position
-            v = validator.validate(C.CHUNK_JOINTS, ch.point_times(len(chunk)), chunk.tolist(), stamp=sim.time,
-                                   chunk_id=n_chunks, source="policy")
+            v = validator.validate(
+                C.CHUNK_JOINTS,
+                ch.point_times(len(chunk)),
+                chunk.tolist(),
+                stamp=sim.time,
+                chunk_id=n_chunks,
+                source="policy",
+            )
             if v.ok:
                 truncated += v.truncated > 0
                 ex.set_chunk(v.chunk, sim.time)
@@ -227,15 +247,30 @@ def run_episode(policy, task, seed: int, demo_frames: np.ndarray | None, instruc
         steps, memory = first_plan
         plan_text = " -> ".join(getattr(st, "text", str(st)) for st in steps) or "(nothing)"
         plan_ok = plan_correct(steps, memory, sim, shown)
-    return EpisodeResult(task=spec.name, seed=int(seed), success=success, followed_demo=followed,
-                         steps=int(math.ceil(tick / step_ticks)),
-                         sim_time_s=tick * C.CONTROL_PERIOD_S, chunks=n_chunks, rejected=rejected, truncated=truncated,
-                         last_rejection=last_rej, sim_error=sim.error, latency_ms_mean=float(lat_a.mean()),
-                         latency_ms_max=float(lat_a.max()), progress=float(sim.tracker.progress()),
-                         plan_text=plan_text, plan_correct=plan_ok, rejections=reasons, stage=sim.tracker.state(),
-                         frames=np.stack(frames) if frames else None,
-                         q_commanded=np.asarray(qc) if qc else None, q_measured=np.asarray(qm) if qm else None,
-                         wall_s=time.perf_counter() - t_wall)
+    return EpisodeResult(
+        task=spec.name,
+        seed=int(seed),
+        success=success,
+        followed_demo=followed,
+        steps=int(math.ceil(tick / step_ticks)),
+        sim_time_s=tick * C.CONTROL_PERIOD_S,
+        chunks=n_chunks,
+        rejected=rejected,
+        truncated=truncated,
+        last_rejection=last_rej,
+        sim_error=sim.error,
+        latency_ms_mean=float(lat_a.mean()),
+        latency_ms_max=float(lat_a.max()),
+        progress=float(sim.tracker.progress()),
+        plan_text=plan_text,
+        plan_correct=plan_ok,
+        rejections=reasons,
+        stage=sim.tracker.state(),
+        frames=np.stack(frames) if frames else None,
+        q_commanded=np.asarray(qc) if qc else None,
+        q_measured=np.asarray(qm) if qm else None,
+        wall_s=time.perf_counter() - t_wall,
+    )
 
 
 def slot_names(memory, sim, gate: float = 0.05) -> list[str | None]:
@@ -249,9 +284,9 @@ def slot_names(memory, sim, gate: float = 0.05) -> list[str | None]:
     out: list[str | None] = [None] * len(memory.p0)
     if not memory.n:
         return out
-    cost = np.linalg.norm(memory.p0[:memory.n, None, :2] - pos[None, :, :2], axis=2)
+    cost = np.linalg.norm(memory.p0[: memory.n, None, :2] - pos[None, :, :2], axis=2)
     solid = np.array([sim.layout.get(n).spec.kind == "object" for n in names])
-    cost = np.where(memory.solid[:memory.n, None] == solid[None], cost, 1e3)
+    cost = np.where(memory.solid[: memory.n, None] == solid[None], cost, 1e3)
     for r, c in zip(*linear_sum_assignment(cost)):
         if cost[r, c] < gate:
             out[int(r)] = names[c]
@@ -278,8 +313,10 @@ def plan_correct(steps, memory, sim, task) -> bool | None:
             want.append(("lift", st.obj, None))
         elif isinstance(st, PlacedOn):
             want.append(("place", st.obj, st.support))
-    got = [(st.primitive, slot_name.get(st.object_slot), None if st.goal_slot < 0 else slot_name.get(st.goal_slot))
-           for st in steps]
+    got = [
+        (st.primitive, slot_name.get(st.object_slot), None if st.goal_slot < 0 else slot_name.get(st.goal_slot))
+        for st in steps
+    ]
     return got == want
 
 
@@ -287,8 +324,16 @@ def plan_correct(steps, memory, sim, task) -> bool | None:
 _DEMO_SIMS: dict[str, object] = {}
 
 
-def make_demo(task, seed: int, embodiment: str = "panda", image_size: int = 64, camera_jitter: float = 0.0,
-              lighting_jitter: float = 0.0, sim=None, max_tries: int = 5):
+def make_demo(
+    task,
+    seed: int,
+    embodiment: str = "panda",
+    image_size: int = 64,
+    camera_jitter: float = 0.0,
+    lighting_jitter: float = 0.0,
+    sim=None,
+    max_tries: int = 5,
+):
     """An expert demo video of ``task`` by ``embodiment`` in the layout of ``seed`` (retrying the next seeds if
     the scripted expert fails) -> (frames uint8 [T, S, S, 3], ExpertEpisode)."""
     from sim_bridge.experts import ViewJitter

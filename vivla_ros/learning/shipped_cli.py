@@ -22,9 +22,10 @@ from pathlib import Path
 
 #: segmenter arguments of each recipe: a step budget (900 steps, the shipped run did 901 in its 345 s budget) so
 #: a rerun is deterministic; the smoke one: tiny renders, a few steps
-SEGMENTER_ARGS = {"shipped": ["--steps", "900", "--time-budget", "3600"],
-                  "smoke": ["--preset", "smoke", "--images", "24", "--val-images", "6",
-                            "--episodes", "1"]}
+SEGMENTER_ARGS = {
+    "shipped": ["--steps", "900", "--time-budget", "3600"],
+    "smoke": ["--preset", "smoke", "--images", "24", "--val-images", "6", "--episodes", "1"],
+}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -46,20 +47,44 @@ def main(args) -> int:
     t0 = time.monotonic()
     sp = argparse.ArgumentParser()
     perception_cli.add_arguments(sp)
-    seg_args = sp.parse_args(["--out", str(out / "segmenter"), "--seed", str(args.seed), "--workers",
-                              str(args.workers), "--cache", str(out / "data" / "segmenter_stills.npz")]
-                             + SEGMENTER_ARGS[preset] + (["--no-progress"] if args.no_progress else []))
+    seg_args = sp.parse_args(
+        [
+            "--out",
+            str(out / "segmenter"),
+            "--seed",
+            str(args.seed),
+            "--workers",
+            str(args.workers),
+            "--cache",
+            str(out / "data" / "segmenter_stills.npz"),
+        ]
+        + SEGMENTER_ARGS[preset]
+        + (["--no-progress"] if args.no_progress else [])
+    )
     rc = perception_cli.main(seg_args)
     if rc:
         return rc
     t_seg = time.monotonic() - t0
-    meta = token_cli.run(out / "token_policy", preset, args.seed, args.workers, out / "data" / "tokens",
-                         progress=not args.no_progress, segmenter=out / "segmenter")
+    meta = token_cli.run(
+        out / "token_policy",
+        preset,
+        args.seed,
+        args.workers,
+        out / "data" / "tokens",
+        progress=not args.no_progress,
+        segmenter=out / "segmenter",
+    )
     total = time.monotonic() - t0
-    summary = {"recipe": preset, "seed": args.seed, "segmenter_wall_s": round(t_seg, 1),
-               "token_datagen_wall_s": meta["datagen_wall_s"], "token_train_wall_s": meta["wall_s"],
-               "total_wall_s": round(total, 1), "checkpoints": [str(out / "segmenter"), str(out / "token_policy")],
-               "token_val": meta["val"]}
+    summary = {
+        "recipe": preset,
+        "seed": args.seed,
+        "segmenter_wall_s": round(t_seg, 1),
+        "token_datagen_wall_s": meta["datagen_wall_s"],
+        "token_train_wall_s": meta["wall_s"],
+        "total_wall_s": round(total, 1),
+        "checkpoints": [str(out / "segmenter"), str(out / "token_policy")],
+        "token_val": meta["val"],
+    }
     (out / "shipped.json").write_text(json.dumps(summary, indent=1))
     print(json.dumps(summary, indent=1))
     return 0

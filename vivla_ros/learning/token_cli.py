@@ -27,8 +27,10 @@ from models.train_args import add_config_argument, config_overrides, known_field
 
 #: the data recipes: expert shards x agent seeds per shard (two tasks each), then DAgger shards in which a warm-up
 #: policy (TRAIN_PRESETS[warmup]) acts and the expert labels its states
-DATA_PRESETS = {"shipped": {"shards": 32, "seeds_per_shard": 10, "dagger_shards": 6, "warmup": "warmup"},
-                "smoke": {"shards": 2, "seeds_per_shard": 1, "dagger_shards": 1, "warmup": "smoke"}}
+DATA_PRESETS = {
+    "shipped": {"shards": 32, "seeds_per_shard": 10, "dagger_shards": 6, "warmup": "warmup"},
+    "smoke": {"shards": 2, "seeds_per_shard": 1, "dagger_shards": 1, "warmup": "smoke"},
+}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -39,20 +41,40 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--steps", type=int, default=None, help="override the preset's training steps")
     p.add_argument("--workers", type=int, default=2, help="datagen processes")
     p.add_argument("--seed", type=int, default=0, help="seed of the scenes, the demos and training")
-    p.add_argument("--init", default=None, help="token-policy checkpoint to start training from (a fine-tuning "
-                   "round, e.g. after a DAgger round); with it the training preset defaults to 'finetune'")
-    p.add_argument("--train-preset", default=None,
-                   help="training preset (models.tokenpolicy.config.TRAIN_PRESETS; default: --preset, or "
-                        "'finetune' with --init)")
+    p.add_argument(
+        "--init",
+        default=None,
+        help="token-policy checkpoint to start training from (a fine-tuning "
+        "round, e.g. after a DAgger round); with it the training preset defaults to 'finetune'",
+    )
+    p.add_argument(
+        "--train-preset",
+        default=None,
+        help="training preset (models.tokenpolicy.config.TRAIN_PRESETS; default: --preset, or 'finetune' with --init)",
+    )
     add_config_argument(p, "TokenTrainConfig")
-    p.add_argument("--no-datagen", action="store_true",
-                   help="train on the shards already under --data (no datagen, no DAgger round)")
+    p.add_argument(
+        "--no-datagen",
+        action="store_true",
+        help="train on the shards already under --data (no datagen, no DAgger round)",
+    )
     p.add_argument("--no-progress", action="store_true")
 
 
-def run(out: Path, preset: str, seed: int = 0, workers: int = 2, data: Path | None = None, steps: int | None = None,
-        progress: bool = True, segmenter: Path | None = None, init: Path | None = None,
-        train_preset: str | None = None, datagen: bool = True, overrides: dict | None = None) -> dict:
+def run(
+    out: Path,
+    preset: str,
+    seed: int = 0,
+    workers: int = 2,
+    data: Path | None = None,
+    steps: int | None = None,
+    progress: bool = True,
+    segmenter: Path | None = None,
+    init: Path | None = None,
+    train_preset: str | None = None,
+    datagen: bool = True,
+    overrides: dict | None = None,
+) -> dict:
     from models.provenance import git_revision
     from models.tokenpolicy.config import TRAIN_PRESETS
     from vivla_ros.learning.token_data import generate
@@ -63,26 +85,54 @@ def run(out: Path, preset: str, seed: int = 0, workers: int = 2, data: Path | No
     t0 = time.time()
     seg = str(segmenter) if segmenter else None
     if datagen:
-        generate(data, dp["shards"], dp["seeds_per_shard"], seed=seed, workers=workers, progress=progress,
-                 segmenter=seg)
+        generate(
+            data, dp["shards"], dp["seeds_per_shard"], seed=seed, workers=workers, progress=progress, segmenter=seg
+        )
     warm = None
     if datagen and dp["dagger_shards"] and not list(Path(data).glob("shard_1*.npz")):
         warm = Path(data) / "warmup_policy"
         wcfg = replace(TRAIN_PRESETS[dp["warmup"]], seed=seed)
-        train_token_policy(data, warm, wcfg, progress=progress, provenance={"git_revision": git_revision(),
-                                                                             "role": "DAgger warm-up", "seed": seed})
+        train_token_policy(
+            data,
+            warm,
+            wcfg,
+            progress=progress,
+            provenance={"git_revision": git_revision(), "role": "DAgger warm-up", "seed": seed},
+        )
     if datagen and dp["dagger_shards"]:
-        generate(data, dp["dagger_shards"], dp["seeds_per_shard"], seed=seed, workers=workers, progress=progress,
-                 segmenter=seg, policy=str(warm) if warm else str(Path(data) / "warmup_policy"), first_shard=100)
+        generate(
+            data,
+            dp["dagger_shards"],
+            dp["seeds_per_shard"],
+            seed=seed,
+            workers=workers,
+            progress=progress,
+            segmenter=seg,
+            policy=str(warm) if warm else str(Path(data) / "warmup_policy"),
+            first_shard=100,
+        )
     t_data = time.time() - t0
     tp = train_preset or ("finetune" if init else preset)
     cfg = replace(TRAIN_PRESETS[tp], **{**(overrides or {}), "seed": seed, **({"steps": steps} if steps else {})})
     manifest = json.loads((data / "manifest.json").read_text())
-    meta = train_token_policy(data, out, cfg, progress=progress, init=init, provenance={
-        "command": "vivla " + " ".join(sys.argv[1:]), "git_revision": git_revision(), "preset": preset,
-        "train_preset": tp, **({"config_overrides": overrides} if overrides else {}),
-        "seed": seed, "data_manifest": manifest, "datagen_wall_s": round(t_data, 1),
-        **({"segmenter": os.path.relpath(Path(segmenter).resolve(), Path(out).resolve())} if segmenter else {})})
+    meta = train_token_policy(
+        data,
+        out,
+        cfg,
+        progress=progress,
+        init=init,
+        provenance={
+            "command": "vivla " + " ".join(sys.argv[1:]),
+            "git_revision": git_revision(),
+            "preset": preset,
+            "train_preset": tp,
+            **({"config_overrides": overrides} if overrides else {}),
+            "seed": seed,
+            "data_manifest": manifest,
+            "datagen_wall_s": round(t_data, 1),
+            **({"segmenter": os.path.relpath(Path(segmenter).resolve(), Path(out).resolve())} if segmenter else {}),
+        },
+    )
     return meta
 
 
@@ -96,15 +146,18 @@ def main(args) -> int:
     from models.tokenpolicy.io import KIND, checkpoint_kind
 
     if args.train_preset is not None and args.train_preset not in TRAIN_PRESETS:
-        print(f"vivla train token-policy: unknown --train-preset {args.train_preset!r}; have {sorted(TRAIN_PRESETS)}",
-              file=sys.stderr)
+        print(
+            f"vivla train token-policy: unknown --train-preset {args.train_preset!r}; have {sorted(TRAIN_PRESETS)}",
+            file=sys.stderr,
+        )
         return 2
     if args.init is not None and checkpoint_kind(args.init) != KIND:
         print(f"vivla train token-policy: --init {args.init!r} is not a token-policy checkpoint", file=sys.stderr)
         return 2
     try:
-        overrides = known_fields(config_overrides(args.config), (f.name for f in dataclasses.fields(TokenTrainConfig)),
-                                 "TokenTrainConfig")
+        overrides = known_fields(
+            config_overrides(args.config), (f.name for f in dataclasses.fields(TokenTrainConfig)), "TokenTrainConfig"
+        )
         replace(TRAIN_PRESETS[args.train_preset or ("finetune" if args.init else preset)], **overrides)
     except (TypeError, ValueError) as exc:
         print(f"vivla train token-policy: {exc}", file=sys.stderr)
@@ -113,9 +166,20 @@ def main(args) -> int:
     if args.no_datagen and not ((data or Path(f"data/tokens_{preset}_s{args.seed}")) / "manifest.json").is_file():
         print("vivla train token-policy: --no-datagen needs --data with shards (a manifest.json)", file=sys.stderr)
         return 2
-    meta = run(Path(args.out), preset, args.seed, args.workers, data, args.steps, not args.no_progress,
-               init=Path(args.init) if args.init else None, train_preset=args.train_preset,
-               datagen=not args.no_datagen, overrides=overrides)
-    print(json.dumps({k: meta[k] for k in ("episodes", "samples", "pairs", "wall_s", "datagen_wall_s", "val")},
-                     indent=1))
+    meta = run(
+        Path(args.out),
+        preset,
+        args.seed,
+        args.workers,
+        data,
+        args.steps,
+        not args.no_progress,
+        init=Path(args.init) if args.init else None,
+        train_preset=args.train_preset,
+        datagen=not args.no_datagen,
+        overrides=overrides,
+    )
+    print(
+        json.dumps({k: meta[k] for k in ("episodes", "samples", "pairs", "wall_s", "datagen_wall_s", "val")}, indent=1)
+    )
     return 0

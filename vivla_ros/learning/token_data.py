@@ -103,8 +103,10 @@ class Recorder:
         rows = np.asarray(pred.chunk, float)
         ee = np.array([self.kin.position(r[:7]) for r in rows]) - tcp[None]
         a = self.memory.arrays()
-        a.update(chunk=np.concatenate([ee, 2 * rows[:, 7:8]], axis=1).astype(np.float32),
-                 stage=np.int64(min(self.sim.tracker.stage, MAX_STEPS)))
+        a.update(
+            chunk=np.concatenate([ee, 2 * rows[:, 7:8]], axis=1).astype(np.float32),
+            stage=np.int64(min(self.sim.tracker.stage, MAX_STEPS)),
+        )
         self.samples.append(a)
         if self.dart is not None:
             rows = rows.copy()
@@ -165,8 +167,10 @@ class ExpertLabeler:
             if over:  # already over it: press, then retreat (the rest of the task is planned after the touch)
                 tgt = np.array([o[0], o[1], top - cfg.press])
                 dur = _dur(p, tgt, 0.5 * cfg.speed, cfg)
-                wps = [Waypoint(tuple(tgt), dur, 0.0, label="touch"),
-                       Waypoint((o[0], o[1], top + cfg.hover), cfg.min_duration, 0.0, label="retreat")]
+                wps = [
+                    Waypoint(tuple(tgt), dur, 0.0, label="touch"),
+                    Waypoint((o[0], o[1], top + cfg.hover), cfg.min_duration, 0.0, label="retreat"),
+                ]
                 self.exp.set_timeline(wps, q[:7], p, now)
             else:
                 exp._plan(q[:7], p, from_step=stage, t0=now, retreat=bool(p[2] < 0.06))
@@ -232,8 +236,12 @@ class ExpertLabeler:
             return out
         if held:
             if stage == 0:
-                go([cur[0], cur[1], max(cur[2] + lift.height + 0.03 - (o[2] - hh), cur[2], cfg.hover)], closed,
-                   speed=0.5 * cfg.speed, label="lift")
+                go(
+                    [cur[0], cur[1], max(cur[2] + lift.height + 0.03 - (o[2] - hh), cur[2], cfg.hover)],
+                    closed,
+                    speed=0.5 * cfg.speed,
+                    label="lift",
+                )
             carry_and_place()
             return out
         grasp_z = o[2] + 0.1 * hh
@@ -283,8 +291,10 @@ class DaggerRecorder:
         tcp = self.policy.kin.position(q[:7])
         ee = np.array([self.policy.kin.position(r[:7]) for r in label]) - tcp[None]
         a = mem.arrays()
-        a.update(chunk=np.concatenate([ee, 2 * label[:, 7:8]], axis=1).astype(np.float32),
-                 stage=np.int64(min(self.sim.tracker.stage, MAX_STEPS)))
+        a.update(
+            chunk=np.concatenate([ee, 2 * label[:, 7:8]], axis=1).astype(np.float32),
+            stage=np.int64(min(self.sim.tracker.stage, MAX_STEPS)),
+        )
         self.samples.append(a)
         if self.dart is not None:
             rows = np.asarray(pred.chunk, float).copy()
@@ -312,9 +322,17 @@ def _demo_record(task, seed: int, emb: str, perception):
 DAGGER_TEMPLATES = ("touch1", "touch2", "touch3", "push")
 
 
-def generate_shard(index: int, n_seeds: int, seed0: int, out: Path, noise: float = 0.05,
-                   progress: bool = False, segmenter: str | None = None, policy: str | None = None,
-                   templates: tuple[str, ...] | None = None) -> dict:
+def generate_shard(
+    index: int,
+    n_seeds: int,
+    seed0: int,
+    out: Path,
+    noise: float = 0.05,
+    progress: bool = False,
+    segmenter: str | None = None,
+    policy: str | None = None,
+    templates: tuple[str, ...] | None = None,
+) -> dict:
     """Episodes for ``n_seeds`` agent seeds (two tasks each) -> ``out/shard_<index>.npz``; returns its stats.
 
     ``policy``: a token-policy checkpoint: a DAgger round (the policy acts, the expert labels the states it
@@ -376,8 +394,9 @@ def generate_shard(index: int, n_seeds: int, seed0: int, out: Path, noise: float
             if learner is not None:
                 rec = DaggerRecorder(learner, flow, noise=float(rng.uniform(0, noise)), seed=int(rng.integers(1 << 30)))
             else:
-                rec = Recorder(perception, ExpertPolicy(), noise=float(rng.uniform(0, noise)),
-                               seed=int(rng.integers(1 << 30)))
+                rec = Recorder(
+                    perception, ExpertPolicy(), noise=float(rng.uniform(0, noise)), seed=int(rng.integers(1 << 30))
+                )
             res = run_episode(rec, task, agent_seed, None, None, sim=sim, config=cfg, start_q=start_q)
             if not rec.samples:
                 continue
@@ -387,13 +406,28 @@ def generate_shard(index: int, n_seeds: int, seed0: int, out: Path, noise: float
                 s["episode"] = np.int64(e)
             samples += rec.samples
             demos.append(demo)
-            episodes.append({"task": task.name, "template": task.template, "seed": agent_seed, "embodiment": emb,
-                             "success": bool(res.success), "samples": len(rec.samples),
-                             "source": "dagger" if learner is not None else "expert",
-                             "slot_names": rec.slot_names, "prim": prim, "obj": obj, "goal": goal})
+            episodes.append(
+                {
+                    "task": task.name,
+                    "template": task.template,
+                    "seed": agent_seed,
+                    "embodiment": emb,
+                    "success": bool(res.success),
+                    "samples": len(rec.samples),
+                    "source": "dagger" if learner is not None else "expert",
+                    "slot_names": rec.slot_names,
+                    "prim": prim,
+                    "obj": obj,
+                    "goal": goal,
+                }
+            )
         if progress:
-            print(f"shard {index}: seed {k + 1}/{n_seeds}, {len(episodes)} episodes, {len(samples)} samples, "
-                  f"{time.time() - t0:.0f} s", file=sys.stderr, flush=True)
+            print(
+                f"shard {index}: seed {k + 1}/{n_seeds}, {len(episodes)} episodes, {len(samples)} samples, "
+                f"{time.time() - t0:.0f} s",
+                file=sys.stderr,
+                flush=True,
+            )
     arrays = {key: np.stack([s[key] for s in samples]) for key in samples[0]} if samples else {}
     for key in demos[0] if demos else ():
         arrays["demo_" + key] = np.stack([d[key] for d in demos])
@@ -404,9 +438,13 @@ def generate_shard(index: int, n_seeds: int, seed0: int, out: Path, noise: float
     arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
     out.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(out / f"shard_{index:03d}.npz", **arrays)
-    return {"shard": index, "episodes": len(episodes), "samples": len(samples),
-            "expert_success": float(np.mean([e["success"] for e in episodes])) if episodes else 0.0,
-            "wall_s": round(time.time() - t0, 1)}
+    return {
+        "shard": index,
+        "episodes": len(episodes),
+        "samples": len(samples),
+        "expert_success": float(np.mean([e["success"] for e in episodes])) if episodes else 0.0,
+        "wall_s": round(time.time() - t0, 1),
+    }
 
 
 def load_dataset(root: Path) -> dict:
@@ -438,13 +476,24 @@ def _shard_job(args) -> dict:
     path = Path(out) / f"shard_{index:03d}.npz"
     if path.is_file():  # resumable: a finished shard is kept
         return {"shard": index, "cached": True}
-    return generate_shard(index, n_seeds, seed0, Path(out), noise, segmenter=segmenter, policy=policy,
-                          templates=templates)
+    return generate_shard(
+        index, n_seeds, seed0, Path(out), noise, segmenter=segmenter, policy=policy, templates=templates
+    )
 
 
-def generate(out: Path, shards: int, seeds_per_shard: int, seed: int = 0, workers: int = 2,
-             noise: float = 0.05, progress: bool = True, segmenter: str | None = None, policy: str | None = None,
-             first_shard: int = 0, templates: tuple[str, ...] | None = None) -> list[dict]:
+def generate(
+    out: Path,
+    shards: int,
+    seeds_per_shard: int,
+    seed: int = 0,
+    workers: int = 2,
+    noise: float = 0.05,
+    progress: bool = True,
+    segmenter: str | None = None,
+    policy: str | None = None,
+    first_shard: int = 0,
+    templates: tuple[str, ...] | None = None,
+) -> list[dict]:
     """All shards, ``workers`` processes (spawned: each loads its own MuJoCo / EGL / torch); ``segmenter``: the
     perception checkpoint (default the shipped one)."""
     import multiprocessing as mp
@@ -455,14 +504,34 @@ def generate(out: Path, shards: int, seeds_per_shard: int, seed: int = 0, worker
         tqdm = None
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    jobs = [(i, seeds_per_shard, 1000 + 1_000_000 * int(seed) + (500_000_000 if policy else 0), str(out), noise,
-             segmenter, policy, templates) for i in range(first_shard, first_shard + shards)]
+    jobs = [
+        (
+            i,
+            seeds_per_shard,
+            1000 + 1_000_000 * int(seed) + (500_000_000 if policy else 0),
+            str(out),
+            noise,
+            segmenter,
+            policy,
+            templates,
+        )
+        for i in range(first_shard, first_shard + shards)
+    ]
     stats = []
     ctx = mp.get_context("spawn")
     with ctx.Pool(max(1, workers)) as pool:
         it = pool.imap_unordered(_shard_job, jobs)
-        bar = tqdm(total=len(jobs), desc="datagen tokens", unit="shard", file=sys.stderr,
-                   disable=not progress or tqdm is None) if tqdm else None
+        bar = (
+            tqdm(
+                total=len(jobs),
+                desc="datagen tokens",
+                unit="shard",
+                file=sys.stderr,
+                disable=not progress or tqdm is None,
+            )
+            if tqdm
+            else None
+        )
         for st in it:
             stats.append(st)
             if bar is not None:
@@ -470,11 +539,19 @@ def generate(out: Path, shards: int, seeds_per_shard: int, seed: int = 0, worker
                 bar.set_postfix_str(f"{sum(s.get('episodes', 0) for s in stats)} episodes")
         if bar is not None:
             bar.close()
-    (out / ("manifest.json" if policy is None else f"manifest_dagger_{first_shard}.json")).write_text(json.dumps(
-                                                  {"version": DATA_VERSION, "shards": shards,
-                                                   "seeds_per_shard": seeds_per_shard, "seed": seed,
-                                                   "noise": noise, "segmenter": str(segmenter or "shipped"),
-                                                   "templates": list(templates) if templates else None,
-                                                   "stats": sorted(stats, key=lambda s: s["shard"])},
-                                                  indent=1))
+    (out / ("manifest.json" if policy is None else f"manifest_dagger_{first_shard}.json")).write_text(
+        json.dumps(
+            {
+                "version": DATA_VERSION,
+                "shards": shards,
+                "seeds_per_shard": seeds_per_shard,
+                "seed": seed,
+                "noise": noise,
+                "segmenter": str(segmenter or "shipped"),
+                "templates": list(templates) if templates else None,
+                "stats": sorted(stats, key=lambda s: s["shard"]),
+            },
+            indent=1,
+        )
+    )
     return stats

@@ -63,8 +63,10 @@ class TokenDataset:
         val[rng.permutation(E)[:n_val]] = True
         self.val_episodes = val
         t = lambda a, dt=torch.float32: torch.as_tensor(np.asarray(a), dtype=dt)  # noqa: E731
-        self.demo = {k: t(data["demo_" + k], torch.bool if k.endswith("mask") else torch.float32)
-                     for k in ("tracks", "track_mask", "keyframes", "keyframe_mask")}
+        self.demo = {
+            k: t(data["demo_" + k], torch.bool if k.endswith("mask") else torch.float32)
+            for k in ("tracks", "track_mask", "keyframes", "keyframe_mask")
+        }
         self.words = torch.stack([torch.as_tensor(instruction_ids(get_task(m["task"]).instruction)) for m in self.meta])
         self.scene, self.scene_mask = t(data["scene"]), t(data["scene_mask"], torch.bool)
         self.slots, self.agent = t(data["slots"]), t(data["agent"])
@@ -124,6 +126,7 @@ class TokenDataset:
             k = (~solid).long()
             d = (lab[..., None, :] - self.mu[k]).norm(dim=-1)
             return d.argmin(-1)
+
         tr = self.demo["tracks"]
         self.demo_colour = nearest(tr[..., 0:3], tr[..., 3] > 0.5)  # [E, Nt]
         sc = self.scene
@@ -141,15 +144,16 @@ class TokenDataset:
         self.colour_word_ids = torch.as_tensor([VOCAB.index(c) for c in pal])
         self.word_map = torch.as_tensor(word_map)
 
-    def permute_colours(self, x: TokenInputs, demo_ep, scene_sample, demo_task_ep, p: float,
-                        g: torch.Generator) -> TokenInputs:
+    def permute_colours(
+        self, x: TokenInputs, demo_ep, scene_sample, demo_task_ep, p: float, g: torch.Generator
+    ) -> TokenInputs:
         """Recolour demo and scene consistently by a permutation that keeps the task seen (prob. ``p``)."""
         n = len(demo_ep)
         k = torch.multinomial(self.perm_ok[demo_task_ep], 1, generator=g)[:, 0]
         k = torch.where(torch.rand(n, generator=g) < p, k, torch.zeros_like(k))
         pm = self.perms[k]  # [n, 6]
         dc = self.demo_colour[demo_ep]  # [n, Nt]
-        solid = (x.demo_tracks[..., 3] > 0.5)
+        solid = x.demo_tracks[..., 3] > 0.5
         kind = (~solid).long()
         new = torch.gather(pm, 1, dc)
         delta = self.mu[kind, new] - self.mu[kind, dc]  # [n, Nt, 3]
@@ -165,17 +169,33 @@ class TokenDataset:
         words = x.words.clone()
         for ci, wid in enumerate(self.colour_word_ids.tolist()):
             words = torch.where(x.words == wid, self.colour_word_ids[pm[:, ci]][:, None], words)
-        return TokenInputs(tracks, x.demo_track_mask, x.demo_keyframes, x.demo_keyframe_mask, scene, x.scene_mask,
-                           words, x.slots, x.agent)
+        return TokenInputs(
+            tracks,
+            x.demo_track_mask,
+            x.demo_keyframes,
+            x.demo_keyframe_mask,
+            scene,
+            x.scene_mask,
+            words,
+            x.slots,
+            x.agent,
+        )
 
     def inputs(self, demo_ep, scene_sample, agent_sample, words, drop_demo) -> TokenInputs:
         dm = {k: v[demo_ep] for k, v in self.demo.items()}
         dm["track_mask"] = dm["track_mask"] & ~drop_demo[:, None]
         dm["keyframe_mask"] = dm["keyframe_mask"] & ~drop_demo[:, None]
-        return TokenInputs(dm["tracks"], dm["track_mask"], dm["keyframes"], dm["keyframe_mask"],
-                           self.scene[scene_sample], self.scene_mask[scene_sample], words,
-                           None if agent_sample is None else self.slots[agent_sample],
-                           None if agent_sample is None else self.agent[agent_sample])
+        return TokenInputs(
+            dm["tracks"],
+            dm["track_mask"],
+            dm["keyframes"],
+            dm["keyframe_mask"],
+            self.scene[scene_sample],
+            self.scene_mask[scene_sample],
+            words,
+            None if agent_sample is None else self.slots[agent_sample],
+            None if agent_sample is None else self.agent[agent_sample],
+        )
 
 
 def _drops(n: int, cfg: TokenTrainConfig, g: torch.Generator):
@@ -193,21 +213,37 @@ def plan_losses(out: dict, prim, obj, goal) -> tuple[torch.Tensor, dict]:
     lo = F.cross_entropy(out["obj"][has_obj], obj[has_obj]) if has_obj.any() else lp.new_zeros(())
     lg = F.cross_entropy(out["goal"][has_goal], goal[has_goal]) if has_goal.any() else lp.new_zeros(())
     with torch.no_grad():
-        ok = (out["prim"].argmax(-1) == prim) & (~has_obj | (out["obj"].argmax(-1) == obj)) & \
-             (~has_goal | (out["goal"].argmax(-1) == goal))
+        ok = (
+            (out["prim"].argmax(-1) == prim)
+            & (~has_obj | (out["obj"].argmax(-1) == obj))
+            & (~has_goal | (out["goal"].argmax(-1) == goal))
+        )
         acc = ok.all(1).float().mean().item()
-    return lp + lo + lg, {"plan_acc": acc, "prim_loss": lp.item(), "obj_loss": lo.item(), "goal_loss": lg.item(),
-                          "P": P}
+    return lp + lo + lg, {
+        "plan_acc": acc,
+        "prim_loss": lp.item(),
+        "obj_loss": lo.item(),
+        "goal_loss": lg.item(),
+        "P": P,
+    }
 
 
 def one_hot_roles(prim, obj, goal, n_prim: int, S: int) -> dict:
     def oh(x, n):
         return F.one_hot(x.clamp(min=0), n).float() * (x >= 0).float()[..., None]
+
     return {"prim": oh(prim, n_prim), "obj": oh(obj, S), "goal": oh(goal, S)}
 
 
-def batch_loss(model: TokenViVLA, ds: TokenDataset, idx: torch.Tensor, cfg: TokenTrainConfig, g: torch.Generator,
-               pair_idx: torch.Tensor | None = None, teacher: bool = True) -> tuple[torch.Tensor, dict]:
+def batch_loss(
+    model: TokenViVLA,
+    ds: TokenDataset,
+    idx: torch.Tensor,
+    cfg: TokenTrainConfig,
+    g: torch.Generator,
+    pair_idx: torch.Tensor | None = None,
+    teacher: bool = True,
+) -> tuple[torch.Tensor, dict]:
     c = model.config
     ep = ds.episode[idx]
     n = len(idx)
@@ -222,7 +258,7 @@ def batch_loss(model: TokenViVLA, ds: TokenDataset, idx: torch.Tensor, cfg: Toke
     roles = {k: F.softmax(plan[k], -1).detach() for k in ("prim", "obj", "goal")}
     stage_oh = F.one_hot(ds.stage[idx], c.max_steps + 1).float()
     if teacher:
-        tf = (torch.rand(n, generator=g) < cfg.p_teacher)
+        tf = torch.rand(n, generator=g) < cfg.p_teacher
         true = one_hot_roles(prim, obj, goal, c.n_primitives, c.max_slots)
         roles = {k: torch.where(tf.view(-1, *([1] * (v.dim() - 1))), true[k], v) for k, v in roles.items()}
         out = model.decode_action(x, plan, roles, lambda ps: torch.where(tf[:, None], stage_oh, ps))
@@ -236,8 +272,12 @@ def batch_loss(model: TokenViVLA, ds: TokenDataset, idx: torch.Tensor, cfg: Toke
     loss = cfg.w_plan * lplan + cfg.w_stage * lstage + cfg.w_chunk * lchunk
     with torch.no_grad():
         err = (out["chunk"][..., :3] - target[..., :3]).norm(dim=-1).mean().item() * c.position_scale
-        stats.update(stage_acc=(out["stage"].argmax(-1) == ds.stage[idx]).float().mean().item(),
-                     chunk_err_cm=100 * err, stage_loss=lstage.item(), chunk_loss=lchunk.item())
+        stats.update(
+            stage_acc=(out["stage"].argmax(-1) == ds.stage[idx]).float().mean().item(),
+            chunk_err_cm=100 * err,
+            stage_loss=lstage.item(),
+            chunk_loss=lchunk.item(),
+        )
     if pair_idx is not None and len(pair_idx):
         d, e = ds.pairs[pair_idx, 0], ds.pairs[pair_idx, 1]
         m = len(pair_idx)
@@ -267,8 +307,15 @@ def evaluate_offline(model: TokenViVLA, ds: TokenDataset, cfg: TokenTrainConfig,
     return {f"val_{k}": round(v, 4) for k, v in st.items() if k != "P"}
 
 
-def train_token_policy(data_root: Path, out: Path, cfg: TokenTrainConfig, model_cfg: TokenPolicyConfig | None = None,
-                       progress: bool = True, provenance: dict | None = None, init: Path | None = None) -> dict:
+def train_token_policy(
+    data_root: Path,
+    out: Path,
+    cfg: TokenTrainConfig,
+    model_cfg: TokenPolicyConfig | None = None,
+    progress: bool = True,
+    provenance: dict | None = None,
+    init: Path | None = None,
+) -> dict:
     """Train policy v2 on the shards under ``data_root`` -> checkpoint ``out``; returns its meta.
 
     ``init``: a token-policy checkpoint to start from (a fine-tuning round, e.g. after a DAgger round); its model
@@ -298,17 +345,28 @@ def train_token_policy(data_root: Path, out: Path, cfg: TokenTrainConfig, model_
             raise ValueError("train_token_policy: train_plan=False freezes the plan side, which needs init")
         for p in model.plan_parameters():
             p.requires_grad_(False)
-    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=cfg.lr,
-                            weight_decay=cfg.weight_decay)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min(1.0, (s + 1) / cfg.warmup_steps) * 0.5 * (
-        1 + math.cos(math.pi * min(1.0, s / cfg.steps))))
+    opt = torch.optim.AdamW(
+        [p for p in model.parameters() if p.requires_grad], lr=cfg.lr, weight_decay=cfg.weight_decay
+    )
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: min(1.0, (s + 1) / cfg.warmup_steps) * 0.5 * (1 + math.cos(math.pi * min(1.0, s / cfg.steps)))
+    )
     g = torch.Generator().manual_seed(cfg.seed)
     try:
         from tqdm import tqdm
     except ImportError:  # pragma: no cover
         tqdm = None
-    bar = tqdm(range(cfg.steps), desc="train token policy", file=sys.stderr, dynamic_ncols=True,
-               disable=not progress or tqdm is None) if tqdm else range(cfg.steps)
+    bar = (
+        tqdm(
+            range(cfg.steps),
+            desc="train token policy",
+            file=sys.stderr,
+            dynamic_ncols=True,
+            disable=not progress or tqdm is None,
+        )
+        if tqdm
+        else range(cfg.steps)
+    )
     curve = []
     for step in bar:
         idx = ds.train_idx[torch.randint(len(ds.train_idx), (cfg.batch_size,), generator=g)]
@@ -324,14 +382,29 @@ def train_token_policy(data_root: Path, out: Path, cfg: TokenTrainConfig, model_
         if step % 50 == 0 or step == cfg.steps - 1:
             curve.append({"step": step, **{k: round(v, 4) for k, v in st.items() if k != "P"}})
             if hasattr(bar, "set_postfix_str"):
-                bar.set_postfix_str(f"loss {st['loss']:.3f} plan {st['plan_acc']:.2f} "
-                                    f"stage {st['stage_acc']:.2f} err {st['chunk_err_cm']:.1f}cm")
+                bar.set_postfix_str(
+                    f"loss {st['loss']:.3f} plan {st['plan_acc']:.2f} "
+                    f"stage {st['stage_acc']:.2f} err {st['chunk_err_cm']:.1f}cm"
+                )
     val = evaluate_offline(model, ds, cfg)
-    meta = {"kind": "token_policy", "train": cfg.__dict__, "steps": cfg.steps, "data": str(data_root),
-            "episodes": len(ds.meta), "samples": int(len(ds.episode)), "pairs": int(len(ds.pairs)),
-            "wall_s": round(time.time() - t0, 1), "val": val, "curve": curve[-40:],
-            **({"init": str(init), "init_role": init_meta.get("role"), "init_git_revision":
-                init_meta.get("git_revision")} if init_meta is not None else {}), **(provenance or {})}
+    meta = {
+        "kind": "token_policy",
+        "train": cfg.__dict__,
+        "steps": cfg.steps,
+        "data": str(data_root),
+        "episodes": len(ds.meta),
+        "samples": int(len(ds.episode)),
+        "pairs": int(len(ds.pairs)),
+        "wall_s": round(time.time() - t0, 1),
+        "val": val,
+        "curve": curve[-40:],
+        **(
+            {"init": str(init), "init_role": init_meta.get("role"), "init_git_revision": init_meta.get("git_revision")}
+            if init_meta is not None
+            else {}
+        ),
+        **(provenance or {}),
+    }
     save_checkpoint(out, model.state_dict(), model_cfg.to_dict(), meta)
     (Path(out) / "curve.json").write_text(json.dumps(curve))
     return meta

@@ -65,38 +65,90 @@ MAX_CATCHUP = 100
 
 
 #: the controller's parameters (``config/vivla_controller.yaml`` is generated from this table: ``vivla node params``)
-CONTROLLER_PARAMS = ParamTable(C.NODE_CONTROLLER, [
-    Param("autostart", True, "configure + activate on the first joint state (false: wait for a lifecycle manager)"),
-    Param("safety_factor", 0.5, "fraction of the Franka velocity/acceleration/jerk limits used for motion", lo=0.01,
-          hi=1.0),
-    Param("estop_factor", 1.0, "fraction of the Franka acceleration/jerk limits used to brake on e-stop", lo=0.1,
-          hi=1.0),
-    Param("watchdog_timeout", 1.0, "s without a valid chunk/target before a moving arm is stopped (0 = off)",
-          lo=0.0, hi=60.0),
-    Param("resync_tolerance", 0.25, "rad between measured and commanded joints that forces a resync", lo=0.01,
-          hi=3.0),
-    Param("max_points", 256, "most points a chunk may hold", lo=1, hi=100000),
-    Param("out_of_limits", "reject", "positions outside the joint limits: 'clamp' them or 'reject' the chunk",
-          choices=("clamp", "reject")),
-    Param("outside_workspace", "reject", "a chunk waypoint outside the box / below the table: 'reject' the chunk "
-          "or 'truncate' it before that waypoint", choices=("reject", "truncate")),
-    Param("check_workspace", True, "check end-effector waypoints and the streamed command against the box"),
-    Param("workspace_min", tuple(float(x) for x in C.WORKSPACE_MIN),
-          "m, workspace box lower corner (x, y, z) in panda_link0"),
-    Param("workspace_max", tuple(float(x) for x in C.WORKSPACE_MAX),
-          "m, workspace box upper corner (x, y, z) in panda_link0"),
-    Param("table_height", float(C.TABLE_HEIGHT), "m, table top z in panda_link0", lo=-2.0, hi=2.0),
-    Param("table_margin", 0.01, "m, clearance the end effector keeps above the table", lo=0.0, hi=0.5),
-    Param("sim_lead_time", 0.02, "s; with use_sim_time, stream at most this far ahead of /clock (flow control: a "
-          "lockstep sim advances one step per command)", lo=0.001, hi=0.5),
-    Param("stall_restart_time", 0.0, "s; 0 = off: after a stall the stream resumes where it left off (positions "
-          "continuous). > 0: a gap this long restarts the motion from rest at the measured pose, for a robot driver "
-          "that starts a new motion after a gap", lo=0.0, hi=10.0),
-    Param("state_timeout", 1.0, "s without a joint state: the robot is gone (driver/sim down), the stream pauses; "
-          "the next joint state restarts it at rest (from the measured pose when that is more than 0.02 rad from "
-          "the last command: a restarted robot) (0 = off)", lo=0.0, hi=10.0),
-    Param("status_rate", 10.0, "Hz, status topic rate (diagnostics at 1 Hz)", lo=0.1, hi=100.0),
-])
+CONTROLLER_PARAMS = ParamTable(
+    C.NODE_CONTROLLER,
+    [
+        Param("autostart", True, "configure + activate on the first joint state (false: wait for a lifecycle manager)"),
+        Param(
+            "safety_factor",
+            0.5,
+            "fraction of the Franka velocity/acceleration/jerk limits used for motion",
+            lo=0.01,
+            hi=1.0,
+        ),
+        Param(
+            "estop_factor",
+            1.0,
+            "fraction of the Franka acceleration/jerk limits used to brake on e-stop",
+            lo=0.1,
+            hi=1.0,
+        ),
+        Param(
+            "watchdog_timeout",
+            1.0,
+            "s without a valid chunk/target before a moving arm is stopped (0 = off)",
+            lo=0.0,
+            hi=60.0,
+        ),
+        Param(
+            "resync_tolerance", 0.25, "rad between measured and commanded joints that forces a resync", lo=0.01, hi=3.0
+        ),
+        Param("max_points", 256, "most points a chunk may hold", lo=1, hi=100000),
+        Param(
+            "out_of_limits",
+            "reject",
+            "positions outside the joint limits: 'clamp' them or 'reject' the chunk",
+            choices=("clamp", "reject"),
+        ),
+        Param(
+            "outside_workspace",
+            "reject",
+            "a chunk waypoint outside the box / below the table: 'reject' the chunk "
+            "or 'truncate' it before that waypoint",
+            choices=("reject", "truncate"),
+        ),
+        Param("check_workspace", True, "check end-effector waypoints and the streamed command against the box"),
+        Param(
+            "workspace_min",
+            tuple(float(x) for x in C.WORKSPACE_MIN),
+            "m, workspace box lower corner (x, y, z) in panda_link0",
+        ),
+        Param(
+            "workspace_max",
+            tuple(float(x) for x in C.WORKSPACE_MAX),
+            "m, workspace box upper corner (x, y, z) in panda_link0",
+        ),
+        Param("table_height", float(C.TABLE_HEIGHT), "m, table top z in panda_link0", lo=-2.0, hi=2.0),
+        Param("table_margin", 0.01, "m, clearance the end effector keeps above the table", lo=0.0, hi=0.5),
+        Param(
+            "sim_lead_time",
+            0.02,
+            "s; with use_sim_time, stream at most this far ahead of /clock (flow control: a "
+            "lockstep sim advances one step per command)",
+            lo=0.001,
+            hi=0.5,
+        ),
+        Param(
+            "stall_restart_time",
+            0.0,
+            "s; 0 = off: after a stall the stream resumes where it left off (positions "
+            "continuous). > 0: a gap this long restarts the motion from rest at the measured pose, for a robot driver "
+            "that starts a new motion after a gap",
+            lo=0.0,
+            hi=10.0,
+        ),
+        Param(
+            "state_timeout",
+            1.0,
+            "s without a joint state: the robot is gone (driver/sim down), the stream pauses; "
+            "the next joint state restarts it at rest (from the measured pose when that is more than 0.02 rad from "
+            "the last command: a restarted robot) (0 = off)",
+            lo=0.0,
+            hi=10.0,
+        ),
+        Param("status_rate", 10.0, "Hz, status topic rate (diagnostics at 1 Hz)", lo=0.1, hi=100.0),
+    ],
+)
 
 
 class ControllerNode(LifecycleNode):
@@ -142,45 +194,63 @@ class ControllerNode(LifecycleNode):
         self._slow_group = MutuallyExclusiveCallbackGroup()  # IK and validation off the joint-state path
         self._status_pub = self.create_publisher(String, C.TOPIC_CONTROLLER_STATUS, STATUS_QOS)
         self._diag_pub = self.create_publisher(DiagnosticArray, C.TOPIC_DIAGNOSTICS, STATUS_QOS)
-        self.create_subscription(JointState, C.TOPIC_JOINT_STATES, self._on_joint_state, qos_profile_sensor_data,
-                                 callback_group=self._in_group)
-        self.create_subscription(JointTrajectory, C.TOPIC_ACTION_CHUNK, self._on_chunk, INPUT_QOS,
-                                 callback_group=self._slow_group)
-        self.create_subscription(PoseStamped, C.TOPIC_TARGET_POSE, self._on_target_pose, INPUT_QOS,
-                                 callback_group=self._slow_group)
+        self.create_subscription(
+            JointState,
+            C.TOPIC_JOINT_STATES,
+            self._on_joint_state,
+            qos_profile_sensor_data,
+            callback_group=self._in_group,
+        )
+        self.create_subscription(
+            JointTrajectory, C.TOPIC_ACTION_CHUNK, self._on_chunk, INPUT_QOS, callback_group=self._slow_group
+        )
+        self.create_subscription(
+            PoseStamped, C.TOPIC_TARGET_POSE, self._on_target_pose, INPUT_QOS, callback_group=self._slow_group
+        )
         # e-stop messages must be applied in arrival order (a reentrant group could finish an older "engage" after a
         # newer "release", or the reverse): their own mutually exclusive group
-        self.create_subscription(Bool, C.TOPIC_ESTOP, self._on_estop, INPUT_QOS,
-                                 callback_group=MutuallyExclusiveCallbackGroup())
+        self.create_subscription(
+            Bool, C.TOPIC_ESTOP, self._on_estop, INPUT_QOS, callback_group=MutuallyExclusiveCallbackGroup()
+        )
         self._estop_requested = False
         # the arm's own error state (sim / robot driver: std_msgs/String, "" = fine), reported in status/diagnostics
-        self.create_subscription(String, C.TOPIC_ARM_ERROR, self._on_arm_error, LATCHED_QOS,
-                                 callback_group=self._in_group)
+        self.create_subscription(
+            String, C.TOPIC_ARM_ERROR, self._on_arm_error, LATCHED_QOS, callback_group=self._in_group
+        )
         self._cmd_pub = self.create_lifecycle_publisher(JointState, C.TOPIC_JOINT_COMMAND, COMMAND_QOS)
         self._grip_pub = self.create_lifecycle_publisher(Float64, C.TOPIC_GRIPPER_COMMAND, INPUT_QOS)
         timer_group = MutuallyExclusiveCallbackGroup()
-        self._status_timer = self.create_timer(1.0 / float(self.get_parameter("status_rate").value),
-                                               self.publish_status, callback_group=timer_group)
+        self._status_timer = self.create_timer(
+            1.0 / float(self.get_parameter("status_rate").value), self.publish_status, callback_group=timer_group
+        )
         self._diag_timer = self.create_timer(1.0, self._publish_diagnostics, callback_group=timer_group)
         self._autostart_timer = None
-        self.get_logger().info("controller ready (unconfigured); waiting for the arm state on "
-                               f"{C.TOPIC_JOINT_STATES}" + ("" if self.get_parameter("autostart").value
-                                                             else " and a lifecycle manager"))
+        self.get_logger().info(
+            "controller ready (unconfigured); waiting for the arm state on "
+            f"{C.TOPIC_JOINT_STATES}" + ("" if self.get_parameter("autostart").value else " and a lifecycle manager")
+        )
 
     # ------------------------------------------------------------ lifecycle
 
     def _configs(self) -> tuple[ExecutorConfig, SafetyConfig]:
         """The executor and safety configs from the parameters (ValueError quoting a bad value)."""
         gp = lambda n: self.get_parameter(n).value  # noqa: E731
-        ex_cfg = ExecutorConfig(safety_factor=float(gp("safety_factor")), estop_factor=float(gp("estop_factor")),
-                                watchdog_timeout_s=float(gp("watchdog_timeout")),
-                                resync_tolerance=float(gp("resync_tolerance")))
-        safety = SafetyConfig(max_points=int(gp("max_points")), out_of_limits=str(gp("out_of_limits")),
-                              check_workspace=bool(gp("check_workspace")),
-                              outside_workspace=str(gp("outside_workspace")),
-                              workspace_min=tuple(float(x) for x in gp("workspace_min")),
-                              workspace_max=tuple(float(x) for x in gp("workspace_max")),
-                              table_height=float(gp("table_height")), table_margin=float(gp("table_margin")))
+        ex_cfg = ExecutorConfig(
+            safety_factor=float(gp("safety_factor")),
+            estop_factor=float(gp("estop_factor")),
+            watchdog_timeout_s=float(gp("watchdog_timeout")),
+            resync_tolerance=float(gp("resync_tolerance")),
+        )
+        safety = SafetyConfig(
+            max_points=int(gp("max_points")),
+            out_of_limits=str(gp("out_of_limits")),
+            check_workspace=bool(gp("check_workspace")),
+            outside_workspace=str(gp("outside_workspace")),
+            workspace_min=tuple(float(x) for x in gp("workspace_min")),
+            workspace_max=tuple(float(x) for x in gp("workspace_max")),
+            table_height=float(gp("table_height")),
+            table_margin=float(gp("table_margin")),
+        )
         return ex_cfg, safety
 
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -189,16 +259,19 @@ class ControllerNode(LifecycleNode):
             self._kin = PandaKinematics()
             guard_kin = PandaKinematics()  # own Pinocchio data: the 1 kHz thread never shares it with callbacks
             self._validator = ChunkValidator(self._safety_cfg, self._kin)
-            self._executor_core = ChunkExecutor(ex_cfg, guard=WorkspaceGuard(guard_kin, self._safety_cfg,
-                                                                               ex_cfg.safety_factor))
+            self._executor_core = ChunkExecutor(
+                ex_cfg, guard=WorkspaceGuard(guard_kin, self._safety_cfg, ex_cfg.safety_factor)
+            )
         except (ValueError, RuntimeError, FileNotFoundError) as exc:
             self.get_logger().error(f"configure failed: {exc}")
             self._last_rejection = f"configure failed: {exc}"
             return TransitionCallbackReturn.FAILURE
         self._lifecycle = "inactive"
-        self.get_logger().info(f"configured: safety_factor={ex_cfg.safety_factor}, "
-                               f"watchdog={ex_cfg.watchdog_timeout_s}s, "
-                               f"out_of_limits={self._safety_cfg.out_of_limits}")
+        self.get_logger().info(
+            f"configured: safety_factor={ex_cfg.safety_factor}, "
+            f"watchdog={ex_cfg.watchdog_timeout_s}s, "
+            f"out_of_limits={self._safety_cfg.out_of_limits}"
+        )
         return TransitionCallbackReturn.SUCCESS
 
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -220,8 +293,10 @@ class ControllerNode(LifecycleNode):
         self._thread = threading.Thread(target=self._control_loop, name="vivla_controller_1khz", daemon=True)
         self._thread.start()
         self._lifecycle = "active"
-        self.get_logger().info(f"active: streaming {C.TOPIC_JOINT_COMMAND} at {1 / C.CONTROL_PERIOD_S:.0f} Hz "
-                               f"from q={np.round(self._q_meas, 3).tolist()}")
+        self.get_logger().info(
+            f"active: streaming {C.TOPIC_JOINT_COMMAND} at {1 / C.CONTROL_PERIOD_S:.0f} Hz "
+            f"from q={np.round(self._q_meas, 3).tolist()}"
+        )
         self.publish_status()
         return TransitionCallbackReturn.SUCCESS
 
@@ -280,11 +355,18 @@ class ControllerNode(LifecycleNode):
         """One command per millisecond of the node clock (``vivla_ros.core.stream_clock`` says which are due)."""
         gp = lambda n: self.get_parameter(n).value  # noqa: E731
         sim_time = bool(gp("use_sim_time"))
-        clock = StreamClock(StreamClockConfig(
-            dt_ns=int(round(C.CONTROL_PERIOD_S * 1e9)), sim_time=sim_time,
-            lead_ns=int(round(float(gp("sim_lead_time")) * 1e9)) if sim_time else 0,
-            stall_restart_s=float(gp("stall_restart_time")), state_timeout_s=float(gp("state_timeout")),
-            max_catchup=MAX_CATCHUP), self._now_ns(), stats=self._stream_stats)
+        clock = StreamClock(
+            StreamClockConfig(
+                dt_ns=int(round(C.CONTROL_PERIOD_S * 1e9)),
+                sim_time=sim_time,
+                lead_ns=int(round(float(gp("sim_lead_time")) * 1e9)) if sim_time else 0,
+                stall_restart_s=float(gp("stall_restart_time")),
+                state_timeout_s=float(gp("state_timeout")),
+                max_catchup=MAX_CATCHUP,
+            ),
+            self._now_ns(),
+            stats=self._stream_stats,
+        )
         msg = JointState()
         msg.name = list(C.ARM_JOINTS)
         grip = Float64()
@@ -338,8 +420,10 @@ class ControllerNode(LifecycleNode):
     def _on_joint_state(self, msg: JointState) -> None:
         if len(msg.position) != len(msg.name) or len(set(msg.name)) != len(msg.name):
             if self._log_gate.due("malformed_state", 5.0):
-                self.get_logger().warn(f"malformed joint state ignored: {len(msg.name)} names ({len(set(msg.name))} "
-                                       f"distinct) for {len(msg.position)} positions")
+                self.get_logger().warn(
+                    f"malformed joint state ignored: {len(msg.name)} names ({len(set(msg.name))} "
+                    f"distinct) for {len(msg.position)} positions"
+                )
             return
         try:
             idx = [msg.name.index(j) for j in C.ARM_JOINTS]
@@ -411,12 +495,20 @@ class ControllerNode(LifecycleNode):
         if not stamped:  # "now on arrival" (see Chunk.stamped)
             stamp = now
         if stamp > now + self._safety_cfg.max_horizon_s:
-            self._reject(f"chunk {seq}: stamped {stamp - now:.1f} s in the future (clock skew or a bad stamp; "
-                         f"> max_horizon_s={self._safety_cfg.max_horizon_s})")
+            self._reject(
+                f"chunk {seq}: stamped {stamp - now:.1f} s in the future (clock skew or a bad stamp; "
+                f"> max_horizon_s={self._safety_cfg.max_horizon_s})"
+            )
             return
         times = [p.time_from_start.sec + p.time_from_start.nanosec * 1e-9 for p in msg.points]
-        v = self._validator.validate(list(msg.joint_names), times, [list(p.positions) for p in msg.points],
-                                     [list(p.velocities) for p in msg.points], stamp=stamp, chunk_id=seq)
+        v = self._validator.validate(
+            list(msg.joint_names),
+            times,
+            [list(p.positions) for p in msg.points],
+            [list(p.velocities) for p in msg.points],
+            stamp=stamp,
+            chunk_id=seq,
+        )
         if not v.ok:
             self._reject(f"chunk {seq}: {v.reason}")
             return
@@ -498,8 +590,12 @@ class ControllerNode(LifecycleNode):
             else:
                 self.get_logger().warn("arm error cleared")
             self._arm_error = msg.data
-            if msg.data and self._q_meas is not None and self._executor_core is not None \
-                    and self._lifecycle == "active":
+            if (
+                msg.data
+                and self._q_meas is not None
+                and self._executor_core is not None
+                and self._lifecycle == "active"
+            ):
                 with self._lock:
                     self._executor_core.reset(self._q_meas, self._now(), self._gripper_meas)
             self.publish_status()
@@ -508,16 +604,28 @@ class ControllerNode(LifecycleNode):
 
     def status_dict(self) -> dict:
         core = self._executor_core
-        base = {"lifecycle": self._lifecycle, "state": State.UNINITIALISED, "estop": self._estop_requested,
-                "active_chunk": None, "last_rejection": self._last_rejection, "last_reason": "",
-                "arm_error": self._arm_error, "loop": dataclasses.asdict(self._stream_stats), "stats": {}}
+        base = {
+            "lifecycle": self._lifecycle,
+            "state": State.UNINITIALISED,
+            "estop": self._estop_requested,
+            "active_chunk": None,
+            "last_rejection": self._last_rejection,
+            "last_reason": "",
+            "arm_error": self._arm_error,
+            "loop": dataclasses.asdict(self._stream_stats),
+            "stats": {},
+        }
         if core is not None:
             with self._lock:
                 s = core.status()
-            base.update(state=s["state"], active_chunk=s["active_chunk"], last_reason=s["last_reason"],
-                        stats=s["stats"])
-        base["stats"] = {**base["stats"], "chunks_truncated": self._edited["truncated"],
-                         "chunks_clamped": self._edited["clamped"]}
+            base.update(
+                state=s["state"], active_chunk=s["active_chunk"], last_reason=s["last_reason"], stats=s["stats"]
+            )
+        base["stats"] = {
+            **base["stats"],
+            "chunks_truncated": self._edited["truncated"],
+            "chunks_clamped": self._edited["clamped"],
+        }
         base["chunk_ages_ms"] = [list(x) for x in list(self._chunk_ages)[-8:]]
         if self._lifecycle != "active":
             base["state"] = f"{self._lifecycle}:{base['state']}"
@@ -540,8 +648,12 @@ class ControllerNode(LifecycleNode):
             st.level, st.message = DiagnosticStatus.WARN, s["last_rejection"] or s["last_reason"]
         else:
             st.level, st.message = DiagnosticStatus.OK, s["state"]
-        vals = {"state": s["state"], "command_rate_hz": f"{s['loop']['rate_hz']:.1f}",
-                "bursts": str(s["loop"]["bursts"]), "reanchors": str(s["loop"]["reanchors"])}
+        vals = {
+            "state": s["state"],
+            "command_rate_hz": f"{s['loop']['rate_hz']:.1f}",
+            "bursts": str(s["loop"]["bursts"]),
+            "reanchors": str(s["loop"]["reanchors"]),
+        }
         vals.update({k: str(v) for k, v in s["stats"].items()})
         st.values = [KeyValue(key=k, value=v) for k, v in vals.items()]
         arr = DiagnosticArray(status=[st])
@@ -564,8 +676,9 @@ def main(args=None) -> int:
     (ros2 run) it reads sys.argv."""
     from vivla_ros.spin import node_main
 
-    return node_main(ControllerNode, CONTROLLER_PARAMS, add_arguments, args, "controller",
-                     "Ruckig-smoothed 1 kHz Franka controller")
+    return node_main(
+        ControllerNode, CONTROLLER_PARAMS, add_arguments, args, "controller", "Ruckig-smoothed 1 kHz Franka controller"
+    )
 
 
 if __name__ == "__main__":

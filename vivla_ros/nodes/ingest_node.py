@@ -89,81 +89,170 @@ from std_srvs.srv import Trigger
 
 from vivla_ros import constants as C
 from vivla_ros.throttle import LogGate
-from vivla_ros.conversions import (ImageValidationError, compressed_msg_to_array, empty_processed_multiarray,
-                                   array_to_image_msg, image_msg_to_array, processed_demo_to_multiarray,
-                                   stamp_to_ns)
+from vivla_ros.conversions import (
+    ImageValidationError,
+    compressed_msg_to_array,
+    empty_processed_multiarray,
+    array_to_image_msg,
+    image_msg_to_array,
+    processed_demo_to_multiarray,
+    stamp_to_ns,
+)
 from vivla_ros.core.ingest_queue import EventQueue, TokenBucket
 from vivla_ros.core.ingest_session import DemoSessions, UndecodableFrame
 from vivla_ros.params import Param, ParamTable
-from vivla_ros.core.demo_processing import (DemoConfig, DemoRefused, FileLimits, Preprocessor, RawDemo,
-                                            check_demo_path, load_demo_file,
-                                            make_preprocessor, process_demo, resample_demo, resize_frame)
+from vivla_ros.core.demo_processing import (
+    DemoConfig,
+    DemoRefused,
+    FileLimits,
+    Preprocessor,
+    RawDemo,
+    check_demo_path,
+    load_demo_file,
+    make_preprocessor,
+    process_demo,
+    resample_demo,
+    resize_frame,
+)
 from vivla_ros.core.flow_stage import flow_overlay
 from vivla_ros.heap import release_free_heap
 
 #: the ingest node's parameters (``config/vivla_ingest.yaml`` is generated from this table: ``vivla node params``)
-INGEST_PARAMS = ParamTable(C.NODE_INGEST, [
-    Param("fps", 10.0, "policy frame rate the demo is resampled to (Hz)"),
-    Param("height", 128, "policy image height (px)"),
-    Param("width", 128, "policy image width (px)"),
-    Param("resize_mode", "stretch", "stretch (whole frame) or crop (centre crop to the aspect ratio first)",
-          choices=("stretch", "crop")),
-    Param("max_frames", 600, "bound on frames held while a demo is assembled"),
-    Param("max_bytes", 64 * 1024 * 1024, "bound on bytes of frames held while a demo is assembled"),
-    Param("max_duration_s", 120.0, "a demo whose stamps span more than this is refused (s)"),
-    Param("max_output_frames", 256, "bound on frames of the processed demo"),
-    Param("min_frames", 2, "a demo with fewer accepted frames is refused"),
-    Param("overflow", "subsample", "too many frames: subsample (uniform, bounded memory) or refuse",
-          choices=("subsample", "refuse")),
-    Param("on_non_monotonic", "drop_frame", "a frame whose stamp is not after the previous: drop_frame or "
-          "refuse_demo", choices=("drop_frame", "refuse_demo")),
-    Param("max_image_side", 4096, "frames with a larger width or height are refused (px)"),
-    Param("max_compressed_bytes", 32 * 1024 * 1024, "CompressedImage payloads larger than this are refused (bytes)",
-          lo=1),
-    Param("end_gap_s", 2.0, "a demo ends after this long without frames (s; 0 disables)", lo=0.0, hi=1e6),
-    Param("end_settle_s", 0.2, "after 'end', frames arriving within this time still belong to the demo (s)",
-          lo=0.0, hi=1e6),
-    Param("require_start", False, "frames outside a demo are refused instead of starting one"),
-    Param("preprocess", "visaflow", "preprocessing stage: visaflow or identity", choices=("visaflow", "identity")),
-    Param("encoder", "tokens", "demo encoding: tokens (SemanticFlow from the learned segmenter, plus the image "
-          "path) or image (the /demo/processed frames only)", choices=("tokens", "image"), read_only=True),
-    Param("segmenter", "", "segmenter checkpoint folder of the token encoder (empty: models/checkpoints/segmenter)",
-          read_only=True),
-    Param("demo_file", "", "video file or rosbag2 to load as the demo (set at run time to load)"),
-    Param("bag_topic", C.TOPIC_DEMO_VIDEO, "image topic read from a rosbag2 demo file"),
-    Param("file_fps", 0.0, "frame rate for a video file's stamps (0: the container's rate)", lo=0.0, hi=1e6),
-    Param("allowed_root", "", "when set, demo files must lie inside this folder"),
-    Param("max_file_bytes", 2 * 1024 ** 3, "demo files larger than this are refused (bytes)"),
-    Param("max_file_frames", 100_000, "demo files with more frames than this are refused"),
-    Param("load_timeout_s", 120.0, "how long /demo/load waits for the result before answering (s)", lo=0.0,
-          hi=1e6),
-    Param("video_reliability", "reliable", "QoS reliability of the frame subscriptions: reliable or best_effort",
-          choices=("reliable", "best_effort"), read_only=True),
-    Param("video_depth", 100, "QoS history depth of the frame subscriptions", lo=1, hi=100000, read_only=True),
-    Param("queue_size", 256, "bound on messages waiting for the assembler thread (oldest frame dropped)", lo=1,
-          hi=1000000, read_only=True),
-    Param("queue_max_bytes", 256 * 1024 * 1024, "bound on bytes of frames waiting for the assembler thread", lo=1,
-          read_only=True),
-])
-CONFIG_FIELDS = ("fps", "height", "width", "resize_mode", "max_frames", "max_bytes", "max_duration_s",
-                 "max_output_frames", "min_frames", "overflow", "on_non_monotonic", "max_image_side")
+INGEST_PARAMS = ParamTable(
+    C.NODE_INGEST,
+    [
+        Param("fps", 10.0, "policy frame rate the demo is resampled to (Hz)"),
+        Param("height", 128, "policy image height (px)"),
+        Param("width", 128, "policy image width (px)"),
+        Param(
+            "resize_mode",
+            "stretch",
+            "stretch (whole frame) or crop (centre crop to the aspect ratio first)",
+            choices=("stretch", "crop"),
+        ),
+        Param("max_frames", 600, "bound on frames held while a demo is assembled"),
+        Param("max_bytes", 64 * 1024 * 1024, "bound on bytes of frames held while a demo is assembled"),
+        Param("max_duration_s", 120.0, "a demo whose stamps span more than this is refused (s)"),
+        Param("max_output_frames", 256, "bound on frames of the processed demo"),
+        Param("min_frames", 2, "a demo with fewer accepted frames is refused"),
+        Param(
+            "overflow",
+            "subsample",
+            "too many frames: subsample (uniform, bounded memory) or refuse",
+            choices=("subsample", "refuse"),
+        ),
+        Param(
+            "on_non_monotonic",
+            "drop_frame",
+            "a frame whose stamp is not after the previous: drop_frame or refuse_demo",
+            choices=("drop_frame", "refuse_demo"),
+        ),
+        Param("max_image_side", 4096, "frames with a larger width or height are refused (px)"),
+        Param(
+            "max_compressed_bytes",
+            32 * 1024 * 1024,
+            "CompressedImage payloads larger than this are refused (bytes)",
+            lo=1,
+        ),
+        Param("end_gap_s", 2.0, "a demo ends after this long without frames (s; 0 disables)", lo=0.0, hi=1e6),
+        Param(
+            "end_settle_s",
+            0.2,
+            "after 'end', frames arriving within this time still belong to the demo (s)",
+            lo=0.0,
+            hi=1e6,
+        ),
+        Param("require_start", False, "frames outside a demo are refused instead of starting one"),
+        Param("preprocess", "visaflow", "preprocessing stage: visaflow or identity", choices=("visaflow", "identity")),
+        Param(
+            "encoder",
+            "tokens",
+            "demo encoding: tokens (SemanticFlow from the learned segmenter, plus the image "
+            "path) or image (the /demo/processed frames only)",
+            choices=("tokens", "image"),
+            read_only=True,
+        ),
+        Param(
+            "segmenter",
+            "",
+            "segmenter checkpoint folder of the token encoder (empty: models/checkpoints/segmenter)",
+            read_only=True,
+        ),
+        Param("demo_file", "", "video file or rosbag2 to load as the demo (set at run time to load)"),
+        Param("bag_topic", C.TOPIC_DEMO_VIDEO, "image topic read from a rosbag2 demo file"),
+        Param("file_fps", 0.0, "frame rate for a video file's stamps (0: the container's rate)", lo=0.0, hi=1e6),
+        Param("allowed_root", "", "when set, demo files must lie inside this folder"),
+        Param("max_file_bytes", 2 * 1024**3, "demo files larger than this are refused (bytes)"),
+        Param("max_file_frames", 100_000, "demo files with more frames than this are refused"),
+        Param("load_timeout_s", 120.0, "how long /demo/load waits for the result before answering (s)", lo=0.0, hi=1e6),
+        Param(
+            "video_reliability",
+            "reliable",
+            "QoS reliability of the frame subscriptions: reliable or best_effort",
+            choices=("reliable", "best_effort"),
+            read_only=True,
+        ),
+        Param("video_depth", 100, "QoS history depth of the frame subscriptions", lo=1, hi=100000, read_only=True),
+        Param(
+            "queue_size",
+            256,
+            "bound on messages waiting for the assembler thread (oldest frame dropped)",
+            lo=1,
+            hi=1000000,
+            read_only=True,
+        ),
+        Param(
+            "queue_max_bytes",
+            256 * 1024 * 1024,
+            "bound on bytes of frames waiting for the assembler thread",
+            lo=1,
+            read_only=True,
+        ),
+    ],
+)
+CONFIG_FIELDS = (
+    "fps",
+    "height",
+    "width",
+    "resize_mode",
+    "max_frames",
+    "max_bytes",
+    "max_duration_s",
+    "max_output_frames",
+    "min_frames",
+    "overflow",
+    "on_non_monotonic",
+    "max_image_side",
+)
 FILE_FIELDS = ("max_file_bytes", "max_file_frames", "allowed_root")
 
 #: /demo/status: reliable + transient local; a late subscriber gets the last 50 events
-STATUS_QOS = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE,
-                        durability=DurabilityPolicy.TRANSIENT_LOCAL, history=HistoryPolicy.KEEP_LAST)
-PROCESSED_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                           durability=DurabilityPolicy.TRANSIENT_LOCAL, history=HistoryPolicy.KEEP_LAST)
-CONTROL_QOS = QoSProfile(depth=20, reliability=ReliabilityPolicy.RELIABLE,
-                         durability=DurabilityPolicy.VOLATILE, history=HistoryPolicy.KEEP_LAST)
+STATUS_QOS = QoSProfile(
+    depth=50,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
+    history=HistoryPolicy.KEEP_LAST,
+)
+PROCESSED_QOS = QoSProfile(
+    depth=1,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
+    history=HistoryPolicy.KEEP_LAST,
+)
+CONTROL_QOS = QoSProfile(
+    depth=20,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+    history=HistoryPolicy.KEEP_LAST,
+)
 
 
 def video_qos(reliability: str = "reliable", depth: int = 100) -> QoSProfile:
     """QoS of the demo frame topics (publishers should use the same: reliable, keep last ``depth``)."""
     rel = ReliabilityPolicy.RELIABLE if reliability == "reliable" else ReliabilityPolicy.BEST_EFFORT
-    return QoSProfile(depth=int(depth), reliability=rel, durability=DurabilityPolicy.VOLATILE,
-                      history=HistoryPolicy.KEEP_LAST)
-
+    return QoSProfile(
+        depth=int(depth), reliability=rel, durability=DurabilityPolicy.VOLATILE, history=HistoryPolicy.KEEP_LAST
+    )
 
 
 class IngestNode(Node):
@@ -171,8 +260,15 @@ class IngestNode(Node):
 
     READY_TOPICS = (C.TOPIC_DEMO_STATUS,)
 
-    def __init__(self, *, context=None, parameter_overrides=None, preprocessor: Preprocessor | None = None,
-                 node_name: str = C.NODE_INGEST, **kw):
+    def __init__(
+        self,
+        *,
+        context=None,
+        parameter_overrides=None,
+        preprocessor: Preprocessor | None = None,
+        node_name: str = C.NODE_INGEST,
+        **kw,
+    ):
         """The bring-up convention (``vivla_ros.bringup``); ``parameter_overrides`` may also be a dict.
 
         ``preprocessor``: an already built preprocessing stage to use instead of parameter ``preprocess``.
@@ -208,9 +304,16 @@ class IngestNode(Node):
         self._jobs_cond = threading.Condition()
         self._stop = threading.Event()
         # the demo life cycle of the topics (vivla_ros.core.ingest_session), driven by the assembler thread
-        self._sessions = DemoSessions(queue=self._queue, setting=self._p, assembly_config=self._current_assembly_config,
-                                      process_config=self._process_config, decode=self._decode, status=self._status,
-                                      submit=self._submit, on_clear=self._clear)
+        self._sessions = DemoSessions(
+            queue=self._queue,
+            setting=self._p,
+            assembly_config=self._current_assembly_config,
+            process_config=self._process_config,
+            decode=self._decode,
+            status=self._status,
+            submit=self._submit,
+            on_clear=self._clear,
+        )
         self._generation = 0  # bumped by 'clear': jobs of older generations are not published
         self.processed_count = 0  # demos published (for tests/bench)
         self.last_demo = None  # the last ProcessedDemo published
@@ -219,15 +322,19 @@ class IngestNode(Node):
         self._cb_srv = MutuallyExclusiveCallbackGroup()
         vq = video_qos(self._p("video_reliability"), self._p("video_depth"))
         self.create_subscription(Image, C.TOPIC_DEMO_VIDEO, self._on_image, vq, callback_group=self._cb_in)
-        self.create_subscription(CompressedImage, C.TOPIC_DEMO_VIDEO_COMPRESSED, self._on_compressed, vq,
-                                 callback_group=self._cb_in)
-        self.create_subscription(String, C.TOPIC_DEMO_CONTROL, self._on_control, CONTROL_QOS,
-                                 callback_group=self._cb_in)
+        self.create_subscription(
+            CompressedImage, C.TOPIC_DEMO_VIDEO_COMPRESSED, self._on_compressed, vq, callback_group=self._cb_in
+        )
+        self.create_subscription(
+            String, C.TOPIC_DEMO_CONTROL, self._on_control, CONTROL_QOS, callback_group=self._cb_in
+        )
         self.create_service(Trigger, C.SERVICE_DEMO_LOAD, self._on_load, callback_group=self._cb_srv)
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
-        self._threads = [threading.Thread(target=self._assemble_loop, name="ingest-assemble", daemon=True),
-                         threading.Thread(target=self._process_loop, name="ingest-process", daemon=True)]
+        self._threads = [
+            threading.Thread(target=self._assemble_loop, name="ingest-assemble", daemon=True),
+            threading.Thread(target=self._process_loop, name="ingest-process", daemon=True),
+        ]
         for t in self._threads:
             t.start()
         demo_file = self._p("demo_file")
@@ -235,7 +342,8 @@ class IngestNode(Node):
             self._schedule_file(demo_file)
         self.get_logger().info(
             f"ingest node ready: fps={self._config.fps:g}, {self._config.width}x{self._config.height}, "
-            f"preprocess={getattr(self._preprocessor, 'name', '?')}, video QoS {self._p('video_reliability')}")
+            f"preprocess={getattr(self._preprocessor, 'name', '?')}, video QoS {self._p('video_reliability')}"
+        )
 
     # ------------------------------------------------------------------ parameters
     def _p(self, name: str):
@@ -287,8 +395,12 @@ class IngestNode(Node):
                 return
             if suppressed:
                 fields["suppressed_before"] = suppressed
-        payload = {"event": event, "reason": reason, **fields,
-                   "stamp": round(self.get_clock().now().nanoseconds * 1e-9, 6)}
+        payload = {
+            "event": event,
+            "reason": reason,
+            **fields,
+            "stamp": round(self.get_clock().now().nanoseconds * 1e-9, 6),
+        }
         msg = String(data=json.dumps(payload, default=str))
         with self._status_lock:
             try:
@@ -361,8 +473,9 @@ class IngestNode(Node):
             if kind == "raw":
                 rgb = image_msg_to_array(msg, max_width=side, max_height=side)
             else:
-                rgb = compressed_msg_to_array(msg, max_width=side, max_height=side,
-                                              max_bytes=int(self._p("max_compressed_bytes")))
+                rgb = compressed_msg_to_array(
+                    msg, max_width=side, max_height=side, max_bytes=int(self._p("max_compressed_bytes"))
+                )
         except ImageValidationError as exc:
             raise UndecodableFrame(str(exc)) from exc
         return rgb, stamp_to_ns(msg.header.stamp)
@@ -410,8 +523,12 @@ class IngestNode(Node):
         with self._jobs_cond:
             while len(self._jobs) >= 2:  # bounded: the oldest waiting demo is superseded
                 old = self._jobs.popleft()
-                self._status("refused", "superseded by a newer demo while processing",
-                             source=old.get("path", "topic"), session=old.get("session"))
+                self._status(
+                    "refused",
+                    "superseded by a newer demo while processing",
+                    source=old.get("path", "topic"),
+                    session=old.get("session"),
+                )
                 self._finish_job(old, False, "superseded by a newer demo")
             self._jobs.append(job)
             self._jobs_cond.notify()
@@ -425,8 +542,7 @@ class IngestNode(Node):
             self._status("refused", exc.reason, source=f"file:{path}")
             return None
         done = {"event": threading.Event(), "ok": False, "message": ""}
-        self._submit({"kind": "file", "path": str(p), "config": config, "limits": limits, "done": done,
-                      "dropped": 0})
+        self._submit({"kind": "file", "path": str(p), "config": config, "limits": limits, "done": done, "dropped": 0})
         return done
 
     @staticmethod
@@ -447,8 +563,12 @@ class IngestNode(Node):
             try:
                 self._run_job(job)
             except Exception as exc:  # a bug or a preprocessor failure: report, keep serving
-                self._status("refused", f"processing failed: {exc!r}", source=job.get("path", "topic"),
-                             session=job.get("session"))
+                self._status(
+                    "refused",
+                    f"processing failed: {exc!r}",
+                    source=job.get("path", "topic"),
+                    session=job.get("session"),
+                )
                 self._finish_job(job, False, f"processing failed: {exc!r}")
             finally:
                 del job
@@ -461,16 +581,18 @@ class IngestNode(Node):
             self._status("processing", f"loading {source}", source=f"file:{source}")
             fps = float(self._p("file_fps")) or None
             try:
-                raw: RawDemo = load_demo_file(source, self._assembly_config(config), limits=job["limits"],
-                                              topic=self._p("bag_topic"), fps=fps)
+                raw: RawDemo = load_demo_file(
+                    source, self._assembly_config(config), limits=job["limits"], topic=self._p("bag_topic"), fps=fps
+                )
             except DemoRefused as exc:
                 self._status("refused", exc.reason, source=f"file:{source}")
                 self._finish_job(job, False, exc.reason)
                 return
         else:
             raw = job["raw"]
-            self._status("processing", "", source=raw.source, n_frames_in=int(raw.frames.shape[0]),
-                         session=job.get("session"))
+            self._status(
+                "processing", "", source=raw.source, n_frames_in=int(raw.frames.shape[0]), session=job.get("session")
+            )
         with self._lock:
             pre = self._preprocessor
         flow = None
@@ -479,8 +601,9 @@ class IngestNode(Node):
                 frames, fps = resample_demo(raw, config)
                 flow, class_maps = self._flow_stage(frames, fps)
                 if raw.frames.shape[1:3] != (config.height, config.width):  # the image path at the policy size
-                    raw = dataclasses.replace(raw, frames=np.stack(
-                        [resize_frame(f, config.height, config.width) for f in raw.frames]))
+                    raw = dataclasses.replace(
+                        raw, frames=np.stack([resize_frame(f, config.height, config.width) for f in raw.frames])
+                    )
             demo = process_demo(raw, config, pre)
         except DemoRefused as exc:
             self._status("refused", exc.reason, source=raw.source, session=job.get("session"))
@@ -493,9 +616,14 @@ class IngestNode(Node):
             flow_msg = String(data=json.dumps(doc, separators=(",", ":")))
             overlay_msg = array_to_image_msg(flow_overlay(frames, flow, class_maps), "rgb8", frame_id="demo")
             kinds = [k for kf in flow.keyframes for k in kf.kinds]
-            extra = {"encoder": "tokens", "n_objects": flow.n_objects, "n_keyframes": len(flow.keyframes),
-                     "n_contacts": kinds.count("contact"), "contact_order": flow.contact_order(),
-                     "flow": flow.describe()}
+            extra = {
+                "encoder": "tokens",
+                "n_objects": flow.n_objects,
+                "n_keyframes": len(flow.keyframes),
+                "n_contacts": kinds.count("contact"),
+                "contact_order": flow.contact_order(),
+                "flow": flow.describe(),
+            }
         processed_msg = processed_demo_to_multiarray(demo)
         # the check and the publishing under one lock with 'clear' (which bumps the generation under it, then
         # publishes the empty demo): a 'clear' that comes while this demo is being published waits for it, so
@@ -510,11 +638,22 @@ class IngestNode(Node):
                 self._pub_processed.publish(processed_msg)
                 self.processed_count += 1
                 self.last_demo = demo
-                self._status("published", "", n_dropped_frames=int(job.get("dropped", 0)),
-                             session=job.get("session"), **demo.summary(), **extra)  # before any 'cleared'
+                self._status(
+                    "published",
+                    "",
+                    n_dropped_frames=int(job.get("dropped", 0)),
+                    session=job.get("session"),
+                    **demo.summary(),
+                    **extra,
+                )  # before any 'cleared'
         if stale:
-            self._status("refused", "cleared while processing", source=raw.source, demo_id=demo.demo_id,
-                         session=job.get("session"))
+            self._status(
+                "refused",
+                "cleared while processing",
+                source=raw.source,
+                demo_id=demo.demo_id,
+                session=job.get("session"),
+            )
             self._finish_job(job, False, "cleared while processing")
             return
         self._finish_job(job, True, f"published demo {demo.demo_id}: {demo.n_frames} frames at {demo.fps:g} fps")
@@ -532,9 +671,13 @@ class IngestNode(Node):
 # ---------------------------------------------------------------------- CLI
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     INGEST_PARAMS.add_arguments(parser)
-    parser.add_argument("--ros-args", dest="ros_args", nargs=argparse.REMAINDER, default=[],
-                        help="ROS arguments (remappings, -p name:=value, --params-file FILE, --log-level), as for "
-                             "ros2 run")
+    parser.add_argument(
+        "--ros-args",
+        dest="ros_args",
+        nargs=argparse.REMAINDER,
+        default=[],
+        help="ROS arguments (remappings, -p name:=value, --params-file FILE, --log-level), as for ros2 run",
+    )
 
 
 def main(args=None) -> int:

@@ -38,8 +38,13 @@ from visualization_msgs.msg import MarkerArray
 from vivla_ros import constants as C
 from vivla_ros.taken import ClockTaker, detach, reattach, take
 from vivla_ros.throttle import LogGate
-from vivla_ros.conversions import (ImageValidationError, image_msg_to_array, markers_to_msg,
-                                   multiarray_to_processed_demo, ns_to_stamp)
+from vivla_ros.conversions import (
+    ImageValidationError,
+    image_msg_to_array,
+    markers_to_msg,
+    multiarray_to_processed_demo,
+    ns_to_stamp,
+)
 from vivla_ros.core.chunking import ChunkingConfig, ChunkScheduler, ObservationCache
 from vivla_ros.core.scene_perception import marker_specs
 from vivla_ros.heap import release_free_heap
@@ -58,30 +63,55 @@ PERCEPTION_YIELD_S = 1.0
 
 
 #: the policy node's parameters (``config/vivla_policy.yaml`` is generated from this table: ``vivla node params``)
-POLICY_PARAMS = ParamTable(C.NODE_POLICY, [
-    Param("checkpoint", "", "policy checkpoint folder (safetensors + JSON); '' = the shipped token policy "
-          "(models/checkpoints/token_policy)"),
-    Param("require_confirm", False, "hold the chunks of a new demo until 'go' arrives on /demo/control (the "
-          "operator reads /vivla/plan first)"),
-    Param("device", "cpu", "torch device: cpu or cuda[:i]"),
-    Param("action_rate_hz", 10.0, "rate of the actions inside a chunk (the training data's rate)", lo=0.1,
-          hi=1000.0),
-    Param("chunk_size", 8, "actions per published chunk (<= the model's chunk)", lo=1, hi=256),
-    Param("replan_fraction", 0.5, "start the next inference once this fraction of a chunk has elapsed", lo=0.01,
-          hi=1.0),
-    Param("max_obs_age_s", 0.5, "inputs older than this are stale and not used", lo=0.001, hi=60.0),
-    Param("require_demo", True, "publish nothing until a processed demo arrived"),
-    Param("demo_fps", 10.0, "frame rate of the processed demo (the ingest node's fps)", lo=0.1, hi=240.0),
-    Param("threads", 1, "torch CPU threads for inference (0 = torch's default)", lo=0, hi=256),
-    Param("frame_wait_s", 0.15, "when a chunk is due, wait at most this long (wall s) for a camera frame newer "
-          "than the newest one, unless that one arrived within 10 ms (0 = infer on the newest frame as it is)",
-          lo=0.0, hi=5.0),
-    Param("loop_period_s", 0.01, "how often the inference thread checks whether a chunk is due", lo=0.001,
-          hi=1.0),
-    Param("perception_rate_hz", 5.0, "rate of the learned perception on the agentview camera (objects on "
-          "/vivla/objects); 0 = off", lo=0.0, hi=100.0),
-    Param("segmenter", "", "segmenter checkpoint folder; '' = models/checkpoints/segmenter"),
-])
+POLICY_PARAMS = ParamTable(
+    C.NODE_POLICY,
+    [
+        Param(
+            "checkpoint",
+            "",
+            "policy checkpoint folder (safetensors + JSON); '' = the shipped token policy "
+            "(models/checkpoints/token_policy)",
+        ),
+        Param(
+            "require_confirm",
+            False,
+            "hold the chunks of a new demo until 'go' arrives on /demo/control (the operator reads /vivla/plan first)",
+        ),
+        Param("device", "cpu", "torch device: cpu or cuda[:i]"),
+        Param(
+            "action_rate_hz", 10.0, "rate of the actions inside a chunk (the training data's rate)", lo=0.1, hi=1000.0
+        ),
+        Param("chunk_size", 8, "actions per published chunk (<= the model's chunk)", lo=1, hi=256),
+        Param(
+            "replan_fraction",
+            0.5,
+            "start the next inference once this fraction of a chunk has elapsed",
+            lo=0.01,
+            hi=1.0,
+        ),
+        Param("max_obs_age_s", 0.5, "inputs older than this are stale and not used", lo=0.001, hi=60.0),
+        Param("require_demo", True, "publish nothing until a processed demo arrived"),
+        Param("demo_fps", 10.0, "frame rate of the processed demo (the ingest node's fps)", lo=0.1, hi=240.0),
+        Param("threads", 1, "torch CPU threads for inference (0 = torch's default)", lo=0, hi=256),
+        Param(
+            "frame_wait_s",
+            0.15,
+            "when a chunk is due, wait at most this long (wall s) for a camera frame newer "
+            "than the newest one, unless that one arrived within 10 ms (0 = infer on the newest frame as it is)",
+            lo=0.0,
+            hi=5.0,
+        ),
+        Param("loop_period_s", 0.01, "how often the inference thread checks whether a chunk is due", lo=0.001, hi=1.0),
+        Param(
+            "perception_rate_hz",
+            5.0,
+            "rate of the learned perception on the agentview camera (objects on /vivla/objects); 0 = off",
+            lo=0.0,
+            hi=100.0,
+        ),
+        Param("segmenter", "", "segmenter checkpoint folder; '' = models/checkpoints/segmenter"),
+    ],
+)
 
 
 class PolicyNode(Node):
@@ -93,8 +123,9 @@ class PolicyNode(Node):
     #: half a core here re-building its wait set for the 250 Hz joint states (py-spy, ``vivla bench e2e``)
     EXECUTOR_THREADS = 1
 
-    def __init__(self, *, context=None, parameter_overrides=None, node_name: str = C.NODE_POLICY, policy=None,
-                 **kwargs):
+    def __init__(
+        self, *, context=None, parameter_overrides=None, node_name: str = C.NODE_POLICY, policy=None, **kwargs
+    ):
         super().__init__(node_name, context=context, parameter_overrides=parameter_overrides or [], **kwargs)
         self._log_gate = LogGate()  # repeated log lines: see vivla_ros.throttle
         # input callbacks must not wait for the inference thread's GIL slices (CPython's default is 5 ms)
@@ -102,9 +133,12 @@ class PolicyNode(Node):
         POLICY_PARAMS.declare(self)
         gp = self.get_parameter
         self.cfg = ChunkingConfig(
-            action_rate_hz=gp("action_rate_hz").value, chunk_size=gp("chunk_size").value,
-            replan_fraction=gp("replan_fraction").value, max_obs_age_s=gp("max_obs_age_s").value,
-            require_demo=gp("require_demo").value)
+            action_rate_hz=gp("action_rate_hz").value,
+            chunk_size=gp("chunk_size").value,
+            replan_fraction=gp("replan_fraction").value,
+            max_obs_age_s=gp("max_obs_age_s").value,
+            require_demo=gp("require_demo").value,
+        )
         self._demo_fps = float(gp("demo_fps").value)
         self._period = max(0.001, float(gp("loop_period_s").value))
 
@@ -112,8 +146,11 @@ class PolicyNode(Node):
             import torch
 
             torch.set_num_threads(int(gp("threads").value))
-        self._policy = policy if policy is not None else self._load_policy(gp("checkpoint").value, gp("device").value,
-                                                                           gp("segmenter").value)
+        self._policy = (
+            policy
+            if policy is not None
+            else self._load_policy(gp("checkpoint").value, gp("device").value, gp("segmenter").value)
+        )
         #: the token policy (policy v2) reads RGB + depth + calibration and a SemanticFlow demo
         self._tokens = bool(getattr(self._policy, "needs_depth", False))
         self._require_confirm = bool(gp("require_confirm").value)
@@ -137,17 +174,22 @@ class PolicyNode(Node):
 
         # inputs: cameras and joints best-effort (matches reliable and best-effort publishers); demo and
         # instruction latched so a late-joining policy node still gets them
-        self.create_subscription(Image, C.TOPIC_AGENTVIEW_IMAGE, lambda m: self._on_image("agentview", m),
-                                 qos_profile_sensor_data)
+        self.create_subscription(
+            Image, C.TOPIC_AGENTVIEW_IMAGE, lambda m: self._on_image("agentview", m), qos_profile_sensor_data
+        )
         if "wrist" in self._cameras:
-            self.create_subscription(Image, C.TOPIC_WRIST_IMAGE, lambda m: self._on_image("wrist", m),
-                                     qos_profile_sensor_data)
+            self.create_subscription(
+                Image, C.TOPIC_WRIST_IMAGE, lambda m: self._on_image("wrist", m), qos_profile_sensor_data
+            )
         # The joint states (250 Hz) bypass the executor: the inference thread takes them itself, before each
         # decision and every loop period (rclpy's executor spent ~70% of a core here re-building its wait set for
         # them: py-spy during ``vivla bench e2e``). Keep-last 10: a take after a long inference gets the newest.
-        self._js_sub = self.create_subscription(JointState, C.TOPIC_JOINT_STATES, self._on_joints,
-                                                QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT,
-                                                           durability=DurabilityPolicy.VOLATILE))
+        self._js_sub = self.create_subscription(
+            JointState,
+            C.TOPIC_JOINT_STATES,
+            self._on_joints,
+            QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT, durability=DurabilityPolicy.VOLATILE),
+        )
         detach(self, self._js_sub)
         # on sim time, /clock too: the inference thread takes it every loop period (at 1 kHz through the executor
         # it cost about half a core here)
@@ -155,8 +197,13 @@ class PolicyNode(Node):
         self.create_subscription(String, C.TOPIC_INSTRUCTION, self._on_instruction, LATCHED)
         # decoding a demo (a few MB) is not instant: its own callback group keeps images flowing meanwhile under a
         # multi-threaded executor
-        self.create_subscription(UInt8MultiArray, C.TOPIC_DEMO_PROCESSED, self._on_demo, LATCHED,
-                                 callback_group=MutuallyExclusiveCallbackGroup())
+        self.create_subscription(
+            UInt8MultiArray,
+            C.TOPIC_DEMO_PROCESSED,
+            self._on_demo,
+            LATCHED,
+            callback_group=MutuallyExclusiveCallbackGroup(),
+        )
         self._pub_chunk = self.create_publisher(JointTrajectory, C.TOPIC_ACTION_CHUNK, 10)
         self._pub_latents = self.create_publisher(Int32MultiArray, C.TOPIC_LATENT_ACTIONS, 10)
         self._pub_progress = self.create_publisher(Float32, C.TOPIC_TASK_PROGRESS, 10)
@@ -166,8 +213,9 @@ class PolicyNode(Node):
         self._pub_plan = self.create_publisher(String, C.TOPIC_PLAN, LATCHED)
         self._plan_text = ""
         if self._tokens:
-            self.create_subscription(String, C.TOPIC_DEMO_FLOW, self._on_flow, LATCHED,
-                                     callback_group=MutuallyExclusiveCallbackGroup())
+            self.create_subscription(
+                String, C.TOPIC_DEMO_FLOW, self._on_flow, LATCHED, callback_group=MutuallyExclusiveCallbackGroup()
+            )
         self.create_subscription(String, C.TOPIC_DEMO_CONTROL, self._on_control, 10)
         self.create_timer(1.0, self._publish_diagnostics)
 
@@ -178,15 +226,17 @@ class PolicyNode(Node):
         if rate > 0 or self._tokens:
             from vivla_ros.core.scene_perception import ScenePerceiver
 
-            self._perceiver = ScenePerceiver(gp("segmenter").value or None,
-                                             perception=getattr(self._policy, "perception", None))
+            self._perceiver = ScenePerceiver(
+                gp("segmenter").value or None, perception=getattr(self._policy, "perception", None)
+            )
             self._perception_period = 1.0 / rate if rate > 0 else None
             self.create_subscription(Image, C.TOPIC_AGENTVIEW_DEPTH, self._on_depth, qos_profile_sensor_data)
             self.create_subscription(CameraInfo, C.TOPIC_AGENTVIEW_INFO, self._on_camera_info, qos_profile_sensor_data)
             self.create_subscription(PoseStamped, C.TOPIC_AGENTVIEW_POSE, self._on_camera_pose, LATCHED)
             self._pub_objects = self.create_publisher(MarkerArray, C.TOPIC_OBJECTS, 10)
-            self._perception_thread = threading.Thread(target=self._perception_loop, name="vivla_policy_perception",
-                                                       daemon=True)
+            self._perception_thread = threading.Thread(
+                target=self._perception_loop, name="vivla_policy_perception", daemon=True
+            )
 
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._inference_loop, name="vivla_policy_inference", daemon=True)
@@ -223,11 +273,18 @@ class PolicyNode(Node):
             self._reject(f"{camera} image refused: {exc}")
 
     def _on_depth(self, msg: Image) -> None:
-        if msg.encoding != "32FC1" or msg.width * msg.height * 4 != len(msg.data) or msg.step != msg.width * 4 \
-                or not 0 < msg.width <= 4096 or not 0 < msg.height <= 4096:
+        if (
+            msg.encoding != "32FC1"
+            or msg.width * msg.height * 4 != len(msg.data)
+            or msg.step != msg.width * 4
+            or not 0 < msg.width <= 4096
+            or not 0 < msg.height <= 4096
+        ):
             self._errors += 1
-            self._reject(f"depth image refused: need 32FC1 with width*height*4 bytes, got {msg.encoding!r} "
-                         f"{msg.width}x{msg.height} step {msg.step} ({len(msg.data)} bytes)")
+            self._reject(
+                f"depth image refused: need 32FC1 with width*height*4 bytes, got {msg.encoding!r} "
+                f"{msg.width}x{msg.height} step {msg.step} ({len(msg.data)} bytes)"
+            )
             return
         d = np.frombuffer(bytes(msg.data), dtype="<f4").reshape(msg.height, msg.width)
         self._depth = (d, self._now())
@@ -415,10 +472,19 @@ class PolicyNode(Node):
                 d = None
             if d is not None:
                 d = np.where(np.isfinite(d) & (d > 0), d, np.nan).astype(np.float32)
-            observation = {"agentview": rgb, "depth": d, "camera": self._perceiver.camera(rgb.shape[1], rgb.shape[0]),
-                           "joint_positions": obs.joint_positions, "time": obs.stamp}
-            pred = self._policy.predict_chunk(flow if flow is not None else demo.frames, observation, instruction,
-                                              demo_key=None if flow is not None else demo.demo_id)
+            observation = {
+                "agentview": rgb,
+                "depth": d,
+                "camera": self._perceiver.camera(rgb.shape[1], rgb.shape[0]),
+                "joint_positions": obs.joint_positions,
+                "time": obs.stamp,
+            }
+            pred = self._policy.predict_chunk(
+                flow if flow is not None else demo.frames,
+                observation,
+                instruction,
+                demo_key=None if flow is not None else demo.demo_id,
+            )
             if pred.plan_text != self._plan_text:
                 self._plan_text = pred.plan_text
                 self._pub_plan.publish(String(data=self._plan_text))
@@ -429,9 +495,13 @@ class PolicyNode(Node):
         else:
             pred = self._policy.predict_chunk(
                 demo.frames if demo is not None else None,
-                {"agentview": obs.images["agentview"], "wrist": obs.images["wrist"],
-                 "joint_positions": obs.joint_positions},
-                instruction)
+                {
+                    "agentview": obs.images["agentview"],
+                    "wrist": obs.images["wrist"],
+                    "joint_positions": obs.joint_positions,
+                },
+                instruction,
+            )
         latency = time.perf_counter() - t0
         chunk = np.asarray(pred.chunk, dtype=np.float64)[: self.cfg.chunk_size]
         if chunk.ndim != 2 or chunk.shape[1] != len(C.CHUNK_JOINTS) or not np.all(np.isfinite(chunk)):
@@ -515,9 +585,18 @@ class PolicyNode(Node):
     def _status(self, state: str, detail: str) -> None:
         if state != "holding":
             self._last_reason = "" if state == "running" else self._last_reason
-        self._pub_status.publish(String(data=json.dumps({"state": state, "detail": detail,
-                                                         "chunks": self._scheduler.published,
-                                                         "plan": getattr(self, "_plan_text", "")})))
+        self._pub_status.publish(
+            String(
+                data=json.dumps(
+                    {
+                        "state": state,
+                        "detail": detail,
+                        "chunks": self._scheduler.published,
+                        "plan": getattr(self, "_plan_text", ""),
+                    }
+                )
+            )
+        )
 
     def _publish_diagnostics(self) -> None:
         lat = np.array(self._latencies) * 1e3 if self._latencies else np.zeros(1)
@@ -526,14 +605,20 @@ class PolicyNode(Node):
         st = DiagnosticStatus(name=f"{self.get_name()}: inference", hardware_id="vivla_policy")
         st.level = DiagnosticStatus.OK if not self._last_reason else DiagnosticStatus.WARN
         st.message = self._last_reason or "publishing chunks"
-        st.values = [KeyValue(key=k, value=f"{v:.3f}") for k, v in (
-            ("inference_ms_p50", float(np.percentile(lat, 50))), ("inference_ms_p95", float(np.percentile(lat, 95))),
-            ("obs_age_ms_p95", float(np.percentile(age, 95))),
-            ("obs_age_at_start_ms_p95", float(np.percentile(start_age, 95))),
-            ("chunk_hz", self._scheduler.chunk_rate_hz()),
-            ("chunks_published", float(self._scheduler.published)), ("input_errors", float(self._errors)),
-            ("perception_ms", float(getattr(self, "_perception_ms", 0.0))),
-            ("perceived_frames", float(self._perceiver.n_frames if self._perceiver is not None else 0)))]
+        st.values = [
+            KeyValue(key=k, value=f"{v:.3f}")
+            for k, v in (
+                ("inference_ms_p50", float(np.percentile(lat, 50))),
+                ("inference_ms_p95", float(np.percentile(lat, 95))),
+                ("obs_age_ms_p95", float(np.percentile(age, 95))),
+                ("obs_age_at_start_ms_p95", float(np.percentile(start_age, 95))),
+                ("chunk_hz", self._scheduler.chunk_rate_hz()),
+                ("chunks_published", float(self._scheduler.published)),
+                ("input_errors", float(self._errors)),
+                ("perception_ms", float(getattr(self, "_perception_ms", 0.0))),
+                ("perceived_frames", float(self._perceiver.n_frames if self._perceiver is not None else 0)),
+            )
+        ]
         arr = DiagnosticArray(status=[st])
         arr.header.stamp = self.get_clock().now().to_msg()
         self._pub_diag.publish(arr)
