@@ -467,11 +467,9 @@ def main(args) -> int:
         for t in tasks
     ]
     total = len(jobs) * len(embs) * args.episodes
-    try:
-        from tqdm import tqdm
-    except ImportError:  # pragma: no cover
-        tqdm = None
-    bar = tqdm(total=total, desc="datagen", unit="ep", disable=args.no_progress or tqdm is None, dynamic_ncols=True)
+    from tqdm import tqdm
+
+    bar = tqdm(total=total, desc="datagen", unit="ep", disable=args.no_progress, dynamic_ncols=True)
     t0 = time.time()
     results, errors = [], []
     if args.workers == 1:

@@ -190,17 +190,15 @@ def evaluate(
         for cond in conditions:
             for emb in ["none"] if cond == "no_demo" else [e for e in demo_embodiments if supported(spec, e)]:
                 plan.append((t, cond, emb))
-    try:
-        from tqdm import tqdm
-    except ImportError:  # pragma: no cover
-        tqdm = None
+    from tqdm import tqdm
+
     bar = (
         tqdm(
             total=len(plan) * episodes * len(policies),
             desc="eval",
             unit="ep",
             dynamic_ncols=True,
-            disable=not progress or tqdm is None,
+            disable=not progress,
             file=sys.stderr,
         )
         if tqdm

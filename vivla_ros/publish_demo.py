@@ -294,18 +294,15 @@ def main(args) -> int:
                 file=sys.stderr,
             )
             return 1
-        try:
-            from tqdm import tqdm
+        from tqdm import tqdm
 
-            bar = tqdm(desc="publishing demo", unit="frame", disable=args.json or not sys.stderr.isatty())
-        except ImportError:  # pragma: no cover
-            bar = None
+        bar = tqdm(desc="publishing demo", unit="frame", disable=args.json or not sys.stderr.isatty())
         try:
             summary = pub.publish_frames(
                 frames,
                 speed=args.speed,
                 control=not args.no_control,
-                progress=(lambda n: bar.update(1)) if bar is not None else None,
+                progress=lambda n: bar.update(1),
             )
         except DemoRefused as exc:  # the file failed mid-way: discard the partial demo ('clear')
             print(f"vivla publish-demo: {exc.reason}; sent 'clear'", file=sys.stderr)
@@ -313,8 +310,7 @@ def main(args) -> int:
                 pub.send_control("clear")
             return 2
         finally:
-            if bar is not None:
-                bar.close()
+            bar.close()
         summary["file"] = str(path)
         summary["topic"] = pub.topic
         if args.wait_result > 0 and not args.no_control:

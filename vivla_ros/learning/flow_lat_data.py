@@ -87,10 +87,8 @@ def build_transitions(
             return {k: z[k] for k in z.files}
     import multiprocessing as mp
 
-    try:
-        from tqdm import tqdm
-    except ImportError:  # pragma: no cover
-        tqdm = None
+    from tqdm import tqdm
+
     jobs = [(t, SEED0 + 1000 * seed + i, n_objects) for i, t in enumerate(tasks)]
     rows: list[dict] = []
     layout_of = {j[1]: i for i, j in enumerate(jobs)}
@@ -103,7 +101,7 @@ def build_transitions(
                 desc="flow LAT demos",
                 unit="layout",
                 file=sys.stderr,
-                disable=not progress or tqdm is None,
+                disable=not progress,
             )
             if tqdm
             else it

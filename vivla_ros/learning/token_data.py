@@ -498,10 +498,8 @@ def generate(
     perception checkpoint (default the shipped one)."""
     import multiprocessing as mp
 
-    try:
-        from tqdm import tqdm
-    except ImportError:  # pragma: no cover
-        tqdm = None
+    from tqdm import tqdm
+
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     jobs = [
@@ -527,7 +525,7 @@ def generate(
                 desc="datagen tokens",
                 unit="shard",
                 file=sys.stderr,
-                disable=not progress or tqdm is None,
+                disable=not progress,
             )
             if tqdm
             else None

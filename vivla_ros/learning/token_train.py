@@ -352,17 +352,15 @@ def train_token_policy(
         opt, lambda s: min(1.0, (s + 1) / cfg.warmup_steps) * 0.5 * (1 + math.cos(math.pi * min(1.0, s / cfg.steps)))
     )
     g = torch.Generator().manual_seed(cfg.seed)
-    try:
-        from tqdm import tqdm
-    except ImportError:  # pragma: no cover
-        tqdm = None
+    from tqdm import tqdm
+
     bar = (
         tqdm(
             range(cfg.steps),
             desc="train token policy",
             file=sys.stderr,
             dynamic_ncols=True,
-            disable=not progress or tqdm is None,
+            disable=not progress,
         )
         if tqdm
         else range(cfg.steps)
