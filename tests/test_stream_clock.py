@@ -73,7 +73,7 @@ def test_a_long_stall_skips_ahead_and_restarts_from_rest_past_stall_restart():
     step = clock.plan(now, now * 1e-9, False)
     sent = drain(clock)
     assert step.restart_from_rest.startswith("command stream stalled for 399 ms; restarting")
-    assert step.reanchored == [step.restart_from_rest] and clock.stats.reanchors == 1
+    assert step.reanchored == step.restart_from_rest and clock.stats.reanchors == 1
     assert len(sent) == 101  # the stamps of the last max_catchup periods, both ends in, ending at now
     assert sent[-1] == now and clock.stats.skipped == 299
 
@@ -85,7 +85,7 @@ def test_a_stall_below_stall_restart_resumes_where_it_left_off():
     now = 10_000 * MS + 200 * MS
     step = clock.plan(now, now * 1e-9, False)
     assert not step.restart_from_rest
-    assert step.reanchored and "resuming where it left off" in step.reanchored[0]  # skipped 99 > 50
+    assert step.reanchored and "resuming where it left off" in step.reanchored  # skipped 99 > 50
     assert len(drain(clock)) == 101
 
 
@@ -117,7 +117,7 @@ def test_a_clock_glitch_back_is_waited_out_but_a_reset_loses_the_state():
     assert not clock.plan(10_000 * MS, 12.0, False).lose_state  # still within the confirm window
     mono.t += 0.15
     step = clock.plan(10_001 * MS, 12.0, False)  # back for 0.25 s: a restarted sim
-    assert step.lose_state and step.paused and step.reanchored and "clock jumped back" in step.reanchored[0]
+    assert step.lose_state and step.paused and step.reanchored and "clock jumped back" in step.reanchored
     assert clock.t_next == 10_001 * MS < t_next
     assert not step.error  # the reason is the re-anchor, not a state timeout
 

@@ -58,17 +58,13 @@ def pin_mmap_threshold_from_env() -> bool:
     """``pin_mmap_threshold`` at ``$VIVLA_MMAP_THRESHOLD`` bytes (default ``MMAP_THRESHOLD``; 0: leave glibc's dynamic
     threshold, e.g. to compare); a bad value is reported on stderr and the default used."""
     raw = os.environ.get("VIVLA_MMAP_THRESHOLD", "").strip()
-    nbytes = MMAP_THRESHOLD
-    if raw:
-        try:
-            nbytes = int(raw)
-            if nbytes == 0:
-                return False
-            pin_mmap_threshold(nbytes)
-            return True
-        except ValueError as exc:
-            import sys
+    if not raw:
+        return pin_mmap_threshold(MMAP_THRESHOLD)
+    try:
+        nbytes = int(raw)
+        return nbytes != 0 and pin_mmap_threshold(nbytes)
+    except ValueError as exc:
+        import sys
 
-            print(f"VIVLA_MMAP_THRESHOLD={raw!r} ignored ({exc}); using {MMAP_THRESHOLD}", file=sys.stderr)
-            nbytes = MMAP_THRESHOLD
-    return pin_mmap_threshold(nbytes)
+        print(f"VIVLA_MMAP_THRESHOLD={raw!r} ignored ({exc}); using {MMAP_THRESHOLD}", file=sys.stderr)
+        return pin_mmap_threshold(MMAP_THRESHOLD)

@@ -27,6 +27,7 @@ import numpy as np
 
 from vivla_ros import constants as C
 from vivla_ros.core.limit_monitor import CommandLimitMonitor
+from vivla_ros.qos import LATCHED_QOS
 
 #: sim (libfranka-style) errors that only an out-of-limit command causes, whatever the timing
 SIM_LIMIT_ERRORS = ("position_limits_violation",)
@@ -139,7 +140,7 @@ class Watch:
             String,
             C.TOPIC_ARM_ERROR,
             self._on_err,
-            QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL),
+            LATCHED_QOS,
         )
         # every joint state, not the sensor-data keep-last 5: a state dropped here that the controller then resyncs
         # onto would read as a jump

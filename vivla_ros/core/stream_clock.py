@@ -77,8 +77,8 @@ class StreamStep:
 
     #: wait this long before the next pass (s); 0: send the due stamps now (``StreamClock.due`` / ``take``)
     sleep_s: float = 0.0
-    #: why the stream re-anchored in this pass (for a rate-limited warning; the stats count it already)
-    reanchored: list = dataclasses.field(default_factory=list)
+    #: why the stream re-anchored in this pass ("" if it did not; for a rate-limited warning, the stats count it)
+    reanchored: str = ""
     #: restart the motion from rest at the measured state, for this reason
     restart_from_rest: str = ""
     #: the arm state became lost in this pass (clock went back, or no joint state): pause until the next joint state
@@ -179,4 +179,4 @@ class StreamClock:
     def _reanchor(self, step: StreamStep, why: str) -> None:
         self.stats.reanchors += 1
         self.stats.last_reanchor = why
-        step.reanchored.append(why)
+        step.reanchored = why  # at most one a pass: a clock that went back leaves nothing to skip

@@ -378,9 +378,8 @@ class ControllerNode(LifecycleNode):
                     taker.update()
                 now = self._now_ns()
                 step = clock.plan(now, self._t_meas, self._state_lost)
-                for why in step.reanchored:
-                    if self._log_gate.due("reanchor", 1.0):
-                        self.get_logger().warn(f"1 kHz stream re-anchored: {why}")
+                if step.reanchored and self._log_gate.due("reanchor", 1.0):
+                    self.get_logger().warn(f"1 kHz stream re-anchored: {step.reanchored}")
                 if step.restart_from_rest:
                     with self._lock:
                         if self._executor_core is not None:

@@ -101,6 +101,7 @@ from vivla_ros.conversions import (
 from vivla_ros.core.ingest_queue import EventQueue, TokenBucket
 from vivla_ros.core.ingest_session import DemoSessions, UndecodableFrame
 from vivla_ros.params import Param, ParamTable
+from vivla_ros.qos import LATCHED_QOS
 from vivla_ros.core.demo_processing import (
     DemoConfig,
     DemoRefused,
@@ -233,12 +234,8 @@ STATUS_QOS = QoSProfile(
     durability=DurabilityPolicy.TRANSIENT_LOCAL,
     history=HistoryPolicy.KEEP_LAST,
 )
-PROCESSED_QOS = QoSProfile(
-    depth=1,
-    reliability=ReliabilityPolicy.RELIABLE,
-    durability=DurabilityPolicy.TRANSIENT_LOCAL,
-    history=HistoryPolicy.KEEP_LAST,
-)
+#: /demo/processed, /demo/semantic_flow, /demo/flow_image: latched (the stack's LATCHED_QOS)
+PROCESSED_QOS = LATCHED_QOS
 CONTROL_QOS = QoSProfile(
     depth=20,
     reliability=ReliabilityPolicy.RELIABLE,
