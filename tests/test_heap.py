@@ -60,3 +60,37 @@ def test_the_env_knob_turns_the_pin_off_or_falls_back_to_the_default(value, mapp
     )
     assert out.stdout.strip() == mapped, out.stderr
     assert ("ignored" in out.stderr) == (value == "lots")
+
+
+STATS_PROBE = r"""
+import ctypes, json, threading
+from vivla_ros.heap import malloc_arenas_mb, malloc_stats_mb
+libc = ctypes.CDLL("libc.so.6")
+libc.malloc.restype = ctypes.c_void_p
+libc.malloc.argtypes = [ctypes.c_size_t]
+libc.free.argtypes = [ctypes.c_void_p]
+base = malloc_stats_mb()
+held = [libc.malloc(64 * 1024) for _ in range(160)]  # 10 MB in the main arena (under the mmap threshold)
+grown = malloc_stats_mb()
+for p in held[::2]:
+    libc.free(p)  # every other block: 5 MB free inside the arena, none of it at the top
+holey = malloc_stats_mb()
+main_arena = malloc_arenas_mb()[0]
+in_thread = []
+t = threading.Thread(target=lambda: in_thread.append(libc.malloc(64 * 1024)))
+t.start(); t.join()
+print(json.dumps({"base": base, "grown": grown, "holey": holey, "main": main_arena,
+                  "arenas": len(malloc_arenas_mb())}))
+"""
+
+
+def test_malloc_stats_and_arenas_show_live_and_free_memory():
+    import json
+
+    out = subprocess.run([sys.executable, "-c", STATS_PROBE], capture_output=True, text=True, timeout=60, check=True)
+    r = json.loads(out.stdout)
+    assert r["grown"]["in_use"] - r["base"]["in_use"] >= 9.5
+    assert r["grown"]["in_use"] - r["holey"]["in_use"] >= 4.5  # freed blocks leave in_use ...
+    assert r["holey"]["free"] - r["base"]["free"] >= 4.5  # ... and stay free inside the arena
+    assert r["main"]["current"] >= 9.5 and r["main"]["free"] >= 4.5
+    assert r["arenas"] >= 2  # the thread's malloc got an arena of its own

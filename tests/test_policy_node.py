@@ -11,6 +11,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from rclpy.qos import qos_profile_sensor_data  # noqa: E402
 from sensor_msgs.msg import Image, JointState  # noqa: E402
 from std_msgs.msg import Int32MultiArray, String  # noqa: E402
@@ -84,6 +85,15 @@ def test_policy_node_chunks_only_with_demo_and_fresh_inputs(checkpoint):
             String, C.TOPIC_POLICY_STATUS, lambda m: statuses.append(json.loads(m.data)), STATUS_QOS
         )
         node.create_subscription(Int32MultiArray, C.TOPIC_LATENT_ACTIONS, latents.append, 10)
+        diags: list[dict] = []
+        node.create_subscription(
+            DiagnosticArray,
+            C.TOPIC_DIAGNOSTICS,
+            lambda m: diags.extend(
+                {kv.key: float(kv.value) for kv in s.values} for s in m.status if "inference" in s.name
+            ),
+            10,
+        )
         inputs = _Inputs(node)
         try:
             inputs.running.set()
@@ -103,6 +113,11 @@ def test_policy_node_chunks_only_with_demo_and_fresh_inputs(checkpoint):
             assert abs(stamp - time.time()) < 30, "chunk stamp is not the observation time on the node clock"
             wait_until(lambda: len(latents) >= 1, 10, what="latent actions")
             assert all(0 <= v < 64 for v in latents[0].data)
+            # its /diagnostics say how fast it infers and what glibc holds for it (live, free-but-kept, mapped)
+            wait_until(lambda: any(d.get("chunks_published", 0) > 0 for d in diags), 10, what="policy diagnostics")
+            d = diags[-1]
+            assert d["inference_ms_p50"] > 0 and d["malloc_in_use_mb"] > 1.0, d
+            assert d["malloc_free_mb"] >= 0 and d["malloc_mmapped_mb"] >= 0, d
 
             # camera and joints stall -> the node stops publishing and says why
             inputs.running.clear()

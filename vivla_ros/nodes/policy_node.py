@@ -47,7 +47,7 @@ from vivla_ros.conversions import (
 )
 from vivla_ros.core.chunking import ChunkingConfig, ChunkScheduler, ObservationCache
 from vivla_ros.core.scene_perception import marker_specs
-from vivla_ros.heap import release_free_heap
+from vivla_ros.heap import malloc_stats_mb, release_free_heap
 from vivla_ros.params import Param, ParamTable
 from vivla_ros.qos import LATCHED_QOS
 
@@ -619,6 +619,9 @@ class PolicyNode(Node):
                 ("perceived_frames", float(self._perceiver.n_frames if self._perceiver is not None else 0)),
             )
         ]
+        heap = malloc_stats_mb()  # glibc's view: live, free-but-kept and mapped MB (vivla_ros.heap; None elsewhere)
+        if heap is not None:
+            st.values += [KeyValue(key=f"malloc_{k}_mb", value=f"{heap[k]:.2f}") for k in ("in_use", "free", "mmapped")]
         arr = DiagnosticArray(status=[st])
         arr.header.stamp = self.get_clock().now().to_msg()
         self._pub_diag.publish(arr)
