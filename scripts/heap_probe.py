@@ -20,18 +20,11 @@ import json
 import time
 
 import numpy as np
+import psutil
 
 from vivla_ros.heap import malloc_stats_mb, pin_mmap_threshold, release_free_heap
 
 TASKS = ("touch_green_then_red", "touch_red", "push_red_to_blue")
-
-
-def rss_mb() -> float:
-    with open("/proc/self/status") as fh:
-        for line in fh:
-            if line.startswith("VmRSS"):
-                return int(line.split()[1]) / 1024
-    return float("nan")
 
 
 def episodes(args) -> None:
@@ -50,7 +43,16 @@ def episodes(args) -> None:
         task, s = list(flows)[k % len(flows)]
         gc.collect()
         release_free_heap()
-        print(json.dumps({"episode": k, "rss_mb": round(rss_mb(), 1), **(malloc_stats_mb() or {})}), flush=True)
+        print(
+            json.dumps(
+                {
+                    "episode": k,
+                    "rss_mb": round(psutil.Process().memory_info().rss / 2**20, 1),
+                    **(malloc_stats_mb() or {}),
+                }
+            ),
+            flush=True,
+        )
         policy.reset_episode()
         sim = sim or FrankaSim(get_task(task), 1000 + s)
         run_episode(policy, task, 1000 + s, flows[(task, s)], None, sim=sim, config=cfg)

@@ -42,6 +42,14 @@ def _libc():
             _LIBC = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
             _LIBC.malloc_trim.argtypes = [ctypes.c_size_t]
             _LIBC.mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
+            _LIBC.open_memstream.restype = ctypes.c_void_p
+            _LIBC.open_memstream.argtypes = [ctypes.POINTER(ctypes.c_char_p), ctypes.POINTER(ctypes.c_size_t)]
+            _LIBC.fclose.argtypes = [ctypes.c_void_p]
+            _LIBC.free.argtypes = [ctypes.c_void_p]
+            if hasattr(_LIBC, "malloc_info"):
+                _LIBC.malloc_info.argtypes = [ctypes.c_int, ctypes.c_void_p]
+            if hasattr(_LIBC, "mallinfo2"):  # glibc >= 2.33
+                _LIBC.mallinfo2.restype = _MallInfo2
         except (OSError, AttributeError):
             _LIBC = False
     return _LIBC
@@ -102,11 +110,9 @@ def malloc_stats_mb() -> dict[str, float] | None:
     ``mmapped`` (blocks mapped on their own) and ``top`` (the free top of the main heap, what a trim gives back);
     None without glibc >= 2.33."""
     libc = _libc()
-    fn = getattr(libc, "mallinfo2", None) if libc else None
-    if fn is None:
+    if not libc or not hasattr(libc, "mallinfo2"):
         return None
-    fn.restype = _MallInfo2
-    m = fn()
+    m = libc.mallinfo2()
     mb = 1.0 / (1024 * 1024)
     return {
         "arena": round(m.arena * mb, 2),
@@ -126,11 +132,6 @@ def malloc_arenas_mb() -> list[dict[str, float]] | None:
     if not libc or not hasattr(libc, "malloc_info"):
         return None
     buf, size = ctypes.c_char_p(), ctypes.c_size_t()
-    libc.open_memstream.restype = ctypes.c_void_p
-    libc.open_memstream.argtypes = [ctypes.POINTER(ctypes.c_char_p), ctypes.POINTER(ctypes.c_size_t)]
-    libc.malloc_info.argtypes = [ctypes.c_int, ctypes.c_void_p]
-    libc.fclose.argtypes = [ctypes.c_void_p]
-    libc.free.argtypes = [ctypes.c_void_p]
     fp = libc.open_memstream(ctypes.byref(buf), ctypes.byref(size))
     if not fp:
         return None
@@ -146,12 +147,6 @@ def malloc_arenas_mb() -> list[dict[str, float]] | None:
     out = []
     for heap in re.findall(r"<heap nr=\"\d+\">(.*?)</heap>", xml, re.S):
         cur = re.search(r'<system type="current" size="(\d+)"/>', heap)
-        fast = re.search(r'<total type="fast" count="\d+" size="(\d+)"/>', heap)
-        rest = re.search(r'<total type="rest" count="\d+" size="(\d+)"/>', heap)
-        out.append(
-            {
-                "current": round(int(cur.group(1)) * mb, 2) if cur else 0.0,
-                "free": round((int(fast.group(1)) if fast else 0) * mb + (int(rest.group(1)) if rest else 0) * mb, 2),
-            }
-        )
+        free = sum(int(n) for n in re.findall(r'<total type="(?:fast|rest)" count="\d+" size="(\d+)"/>', heap))
+        out.append({"current": round(int(cur.group(1)) * mb, 2) if cur else 0.0, "free": round(free * mb, 2)})
     return out
