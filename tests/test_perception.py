@@ -351,3 +351,89 @@ def _robot_without_objects() -> np.ndarray:
     finally:
         sim.close()
     return np.stack(frames)
+
+
+# ------------------------------------------------------------------------------------------ contact timing
+def _synthetic_video(path: list[tuple[float, float]], obj_uv=(32, 32), touch_from: int | None = None, size: int = 64):
+    """Tokens + images of a textured square effector (its tip at the centre) along ``path`` (top-left corners, px)
+    over one solid object
+    at ``obj_uv``: the object is detected only while the effector does not cover its centre; its learned touch
+    score is 0.9 from frame ``touch_from`` on (never, by default: a tool that hides what it touches)."""
+    from models.perception.tokens import EffectorToken, FrameTokens, ObjectToken
+
+    rng = np.random.default_rng(0)
+    tex = rng.integers(0, 255, (12, 12), np.uint8)
+    out = []
+    for f, (x, y) in enumerate(path):
+        img = np.full((size, size, 3), 128, np.uint8)
+        xi, yi = int(round(x)), int(round(y))
+        img[yi : yi + 12, xi : xi + 12] = tex[..., None]
+        mask = np.zeros((size, size), bool)
+        mask[yi : yi + 12, xi : xi + 12] = True
+        eff = EffectorToken(np.array([x + 6, y + 6]) / (size - 1), 144 / size**2, 0.9, None, mask)
+        objs = []
+        if not mask[obj_uv[1], obj_uv[0]]:
+            touch = 0.9 if touch_from is not None and f >= touch_from else 0.0
+            objs.append(
+                ObjectToken(
+                    np.array(obj_uv, float) / (size - 1),
+                    30 / size**2,
+                    np.array([0.1, 0.1]),
+                    np.array([50.0, 60.0, 40.0]),
+                    True,
+                    0.9,
+                    touch=touch,
+                )
+            )
+        out.append((FrameTokens(objs, eff, size), img))
+    return out
+
+
+def _flow(video, **cfg):
+    from models.perception.config import FlowConfig
+    from models.perception.flow import FlowBuilder
+
+    b = FlowBuilder(10.0, FlowConfig(**cfg))
+    for ft, img in video:
+        b.add(ft, img)
+    return b.finish()
+
+
+def _glide(a, b, n):
+    return [(a[0] + (b[0] - a[0]) * k / n, a[1] + (b[1] - a[1]) * k / n) for k in range(n)]
+
+
+def test_an_object_hidden_under_a_resting_effector_is_touched():
+    """The effector comes down on the object, rests on it for 10 frames (hiding it, with no learned touch score)
+    and leaves: a touch event on that object inside the rest. Off (``occlusion_gap=0``), nothing is found."""
+    path = _glide((4, 4), (26, 26), 8) + [(26, 26)] * 10 + _glide((26, 26), (4, 48), 8)
+    video = _synthetic_video(path)
+    flow = _flow(video)
+    touches = [(f, t) for f, t, k in flow.events if k == "touch"]
+    assert len(touches) == 1 and touches[0][1] == 0 and 8 <= touches[0][0] <= 17, flow.events
+    assert not [e for e in _flow(video, occlusion_gap=0).events if e[2] == "touch"]
+
+
+def test_an_effector_passing_over_an_object_does_not_touch_it():
+    """The same object hidden for a few frames by an effector gliding over it without stopping: no touch."""
+    video = _synthetic_video(_glide((4, 26), (50, 26), 24))
+    flow = _flow(video)
+    assert not [e for e in flow.events if e[2] == "touch"], flow.events
+
+
+def test_a_grasp_onset_falls_inside_the_stop_not_where_the_touch_score_rises():
+    """Open fingers reach around an object (the learned touch score rises at frame 6) and stop over it for
+    frames 10-19 before they close: the touch event is the middle of the stop (``onset_to_pause``); off, it is
+    the score's onset."""
+    from models.perception.flow import _settle
+
+    path = _glide((4, 40), (40, 40), 10) + [(40, 40)] * 10 + _glide((40, 40), (40, 4), 8)
+    video = _synthetic_video(path, obj_uv=(20, 20), touch_from=6)
+    on = [f for f, t, k in _flow(video).events if k == "touch"]
+    assert len(on) == 1 and 12 <= on[0] <= 16, on
+    assert [f for f, t, k in _flow(video, onset_to_pause=0).events if k == "touch"] == [6]
+    speed = np.r_[np.ones(4), np.zeros(5), np.ones(3)]
+    held = np.ones(12, bool)
+    assert _settle(2, held, speed, 0.5, 10) == 6  # still frames 4-8: their middle
+    assert _settle(2, held, speed, 0.5, 1) == 2  # no stop within reach: the onset stays
+    assert _settle(2, np.r_[np.ones(3, bool), np.zeros(9, bool)], speed, 0.5, 10) == 2  # the touch ended first

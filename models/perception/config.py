@@ -191,6 +191,19 @@ class FlowConfig:
     merge_frames: int = 2
     #: LK effector tracker: forward-backward threshold, px
     fb_threshold: float = 1.0
+    #: an object not seen for at most this many frames whose last centre lies under the effector's mask counts as
+    #: touched (a tool that covers what it touches from above, like the UR5's flange, hides the learned touch
+    #: score); 0 turns this off
+    occlusion_gap: int = 4
+    #: ... only while the effector is slower than this (normalised units per second): passing over is no touch
+    occlusion_max_speed: float = 0.05
+    #: ... and only within this distance of the effector's tip (normalised units): the arm behind the tool hides
+    #: objects it does not touch
+    occlusion_tip_radius: float = 0.05
+    #: a touch onset moves to the middle of the first still spell (effector slower than ``pause_speed``) that
+    #: begins within this many frames while the touch lasts: open fingers straddle an object, stop, close on it
+    #: and lift, so the contact falls inside the stop; 0 turns this off
+    onset_to_pause: int = 10
 
     def __post_init__(self) -> None:
         if isinstance(self.tokens, dict):
@@ -207,3 +220,9 @@ class FlowConfig:
             _check(float(v) > 0, f"FlowConfig.{name}", v, "> 0")
         _check(int(self.contact_hold) >= 1, "FlowConfig.contact_hold", self.contact_hold, ">= 1")
         _check(int(self.merge_frames) >= 0, "FlowConfig.merge_frames", self.merge_frames, ">= 0")
+        for name in ("occlusion_gap", "onset_to_pause"):
+            v = getattr(self, name)
+            _check(isinstance(v, int) and v >= 0, f"FlowConfig.{name}", v, "an int >= 0")
+        for name in ("occlusion_max_speed", "occlusion_tip_radius"):
+            v = getattr(self, name)
+            _check(float(v) > 0, f"FlowConfig.{name}", v, "> 0")

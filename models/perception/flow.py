@@ -6,9 +6,11 @@ Per frame, ``Perception.tokens`` gives object and effector tokens. Over the vide
   lives through occlusion (an object under the gripper keeps its identity);
 - the effector is tracked with the pyramidal LK tracker and its forward-backward check
   (``models.visaflow.tracking.PointTracker``) on its mask; the median flow is its image speed;
-- a contact holds while the segmenter's learned touch score of an object exceeds ``tokens.touch_threshold``, or
-  while the object moves (its image speed above ``motion_px_per_frame``: pushed, carried); both with
-  ``contact_hold`` frames of hysteresis;
+- a contact holds while the segmenter's learned touch score of an object exceeds ``tokens.touch_threshold``, while
+  the object is hidden under a slow effector's tip (``occlusion_*``: a tool that covers what it touches), or
+  while the object moves (its image speed above ``motion_px_per_frame``: pushed, carried); all with
+  ``contact_hold`` frames of hysteresis; a touch onset followed by a stop is dated to the middle of the stop
+  (``onset_to_pause``: fingers close on an object after they reach around it);
 - keyframes: the first and last frame, contact onsets, motion onsets and effector speed minima (pauses), merged
   when closer than ``merge_frames`` (events win over pauses).
 
@@ -327,8 +329,28 @@ class FlowBuilder:
                 "effector": eff,
                 "speed": speed,
                 "contact": contact,
+                "occluded": self._occluded(eff, set(assoc.values()), frame),
             }
         )
+
+    def _occluded(self, eff, seen: set, frame: int) -> set:
+        """Track ids not seen in this frame whose last seen centre (at most ``occlusion_gap`` frames ago) lies
+        inside the effector's mask: hidden under the effector."""
+        gap = self.cfg.occlusion_gap
+        if not gap or eff is None or eff.mask is None:
+            return set()
+        m = eff.mask
+        H, W = m.shape
+        out = set()
+        for t in self.tracks:
+            if t.id in seen or frame - t.last_frame > gap:
+                continue
+            if np.linalg.norm(t.uv - eff.uv) > self.cfg.occlusion_tip_radius:
+                continue
+            u, v = int(round(t.uv[0] * (W - 1))), int(round(t.uv[1] * (H - 1)))
+            if m[max(0, v - 1) : v + 2, max(0, u - 1) : u + 2].any():
+                out.add(t.id)
+        return out
 
     def _drop_spurious_tracks(self) -> None:
         """Tracks seen in fewer than max(3, min_track_share x frames) frames are fragments: drop, renumber."""
@@ -345,6 +367,7 @@ class FlowBuilder:
         for fr in self._frames:
             fr["assoc"] = {new_id[t]: o for t, o in fr["assoc"].items() if t in new_id}
             fr["contact"] = {new_id[t]: c for t, c in fr["contact"].items() if t in new_id}
+            fr["occluded"] = {new_id[t] for t in fr["occluded"] if t in new_id}
 
     def finish(self) -> SemanticFlow:
         cfg = self.cfg
@@ -365,6 +388,8 @@ class FlowBuilder:
             for tid, c in fr["contact"].items():
                 raw_contact[f, tid] = c
             speed[f] = fr["speed"]
+            if fr["occluded"] and not fr["speed"] > cfg.occlusion_max_speed:  # slow, or not measured
+                raw_contact[f, list(fr["occluded"])] = True
         touch = _hysteresis(raw_contact, cfg.contact_hold)
         unit = 1.0 / max(1, size - 1)
         moving = _motion(
@@ -376,15 +401,17 @@ class FlowBuilder:
         if F:
             events.setdefault(0, set()).add("start")
             events.setdefault(F - 1, set()).add("end")
+        sp = _smooth(np.nan_to_num(speed, nan=np.nanmax(speed) if np.isfinite(speed).any() else 0.0))
         for t in range(N):
             for kind, on in (("touch", touch[:, t]), ("moved", moving[:, t])):
                 for f in np.nonzero(on & ~np.r_[False, on[:-1]])[0]:
+                    if kind == "touch" and cfg.onset_to_pause:
+                        f = _settle(f, on, sp, cfg.pause_speed, cfg.onset_to_pause)
                     events.setdefault(int(f), set()).add("contact" if kind == "touch" else "moved")
                     track_events.append((int(f), t, kind))
             on = contacts[:, t]
             for f in np.nonzero(~on & np.r_[False, on[:-1]])[0]:
                 events.setdefault(int(f), set()).add("release")
-        sp = _smooth(np.nan_to_num(speed, nan=np.nanmax(speed) if np.isfinite(speed).any() else 0.0))
         for f in range(1, F - 1):
             if sp[f] < cfg.pause_speed and sp[f] <= sp[f - 1] and sp[f] < sp[f + 1]:
                 events.setdefault(f, set()).add("pause")
@@ -435,6 +462,22 @@ class FlowBuilder:
             contacts,
             sorted(track_events),
         )
+
+
+def _settle(f: int, on: np.ndarray, speed: np.ndarray, slow: float, within: int) -> int:
+    """The middle of the first still spell (``speed < slow`` while ``on`` holds) that begins in [f, f + within]; f
+    when there is none. Open fingers reach around an object, stop, close on it and lift: the contact falls
+    inside the stop, not at its start."""
+    F = len(on)
+    for g in range(f, min(F, f + within + 1)):
+        if not on[g]:
+            break
+        if speed[g] < slow:
+            h = g
+            while h + 1 < F and on[h + 1] and speed[h + 1] < slow:
+                h += 1
+            return (g + h) // 2
+    return f
 
 
 def _hysteresis(raw: np.ndarray, hold: int) -> np.ndarray:
