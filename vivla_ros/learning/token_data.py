@@ -497,8 +497,11 @@ def generate(
     """All shards, ``workers`` processes (spawned: each loads its own MuJoCo / EGL / torch); ``segmenter``: the
     perception checkpoint (default the shipped one)."""
     import multiprocessing as mp
+    from dataclasses import asdict
 
     from tqdm import tqdm
+
+    from models.perception.config import FlowConfig
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -546,6 +549,7 @@ def generate(
                 "seed": seed,
                 "noise": noise,
                 "segmenter": str(segmenter or "shipped"),
+                "flow_config": asdict(FlowConfig()),  # the settings that turned every demo into its flow
                 "templates": list(templates) if templates else None,
                 "stats": sorted(stats, key=lambda s: s["shard"]),
             },
