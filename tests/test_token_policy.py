@@ -220,6 +220,18 @@ def token_shard(tmp_path_factory):
     return root, load_dataset(root)
 
 
+def test_shipped_dagger_round_covers_every_family_the_labeler_labels():
+    """The shipped data recipe's DAgger round draws touch, push and pick-and-place tasks, every template a known
+    one (a round of touches and pushes only left the recipe's policy placing 9/30 against 22/30)."""
+    from sim_bridge.tasks import TASKS
+    from vivla_ros.learning.token_cli import DATA_PRESETS
+
+    tpls = DATA_PRESETS["shipped"]["dagger_templates"]
+    known = {t.template for t in TASKS.values()}
+    assert set(tpls) <= known, set(tpls) - known
+    assert {"pick_place", "push"} <= set(tpls) and {"touch2", "touch3"} & set(tpls)
+
+
 def test_datagen_labels_are_consistent(token_shard):
     """Every episode's plan labels point at slots whose sim names are the task's objects; chunk targets are
     relative displacements of a few cm per 0.1 s; the stage never runs past the task's steps."""

@@ -26,10 +26,19 @@ from pathlib import Path
 from models.train_args import add_config_argument, config_overrides, known_fields
 
 #: the data recipes: expert shards x agent seeds per shard (two tasks each), then DAgger shards in which a warm-up
-#: policy (TRAIN_PRESETS[warmup]) acts and the expert labels its states
+#: policy (TRAIN_PRESETS[warmup]) acts and the expert labels its states, the two tasks of a scene drawn from
+#: ``dagger_templates`` (with multiplicities; the DAgger round behind the shipped checkpoint drew these, with the
+#: previous checkpoint acting; a rerun of the recipe without them on 21 Dec, its DAgger round touch and push only,
+#: placed 9/30 in closed loop against the shipped checkpoint's 22/30)
 DATA_PRESETS = {
-    "shipped": {"shards": 32, "seeds_per_shard": 10, "dagger_shards": 6, "warmup": "warmup"},
-    "smoke": {"shards": 2, "seeds_per_shard": 1, "dagger_shards": 1, "warmup": "smoke"},
+    "shipped": {
+        "shards": 32,
+        "seeds_per_shard": 10,
+        "dagger_shards": 6,
+        "warmup": "warmup",
+        "dagger_templates": ("push", "push", "pick_place", "pick_place", "touch2", "touch3"),
+    },
+    "smoke": {"shards": 2, "seeds_per_shard": 1, "dagger_shards": 1, "warmup": "smoke", "dagger_templates": None},
 }
 
 
@@ -110,6 +119,7 @@ def run(
             segmenter=seg,
             policy=str(warm) if warm else str(Path(data) / "warmup_policy"),
             first_shard=100,
+            templates=dp["dagger_templates"],
         )
     t_data = time.time() - t0
     tp = train_preset or ("finetune" if init else preset)
