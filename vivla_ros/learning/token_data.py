@@ -336,9 +336,9 @@ def generate_shard(
     """Episodes for ``n_seeds`` agent seeds (two tasks each) -> ``out/shard_<index>.npz``; returns its stats.
 
     ``policy``: a token-policy checkpoint: a DAgger round (the policy acts, the expert labels the states it
-    reaches: ``DaggerRecorder``: touch, push and pick-and-place), else the expert acts (``Recorder``). ``templates``: the
-    templates to draw the two tasks per scene from (default every template, or ``DAGGER_TEMPLATES`` in a DAgger
-    round); a template listed twice is drawn twice as often."""
+    reaches: ``DaggerRecorder``: touch, push and pick-and-place), else the expert acts (``Recorder``).
+    ``templates``: the templates to draw the two tasks per scene from (default every template, or
+    ``DAGGER_TEMPLATES`` in a DAgger round); a template listed twice is drawn twice as often."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     import torch
 
