@@ -215,6 +215,8 @@ class FlowConfig:
             "motion_px_per_frame",
             "min_displacement_px",
             "pause_speed",
+            "occlusion_max_speed",
+            "occlusion_tip_radius",
         ):
             v = getattr(self, name)
             _check(float(v) > 0, f"FlowConfig.{name}", v, "> 0")
@@ -223,6 +225,3 @@ class FlowConfig:
         for name in ("occlusion_gap", "onset_to_pause"):
             v = getattr(self, name)
             _check(isinstance(v, int) and v >= 0, f"FlowConfig.{name}", v, "an int >= 0")
-        for name in ("occlusion_max_speed", "occlusion_tip_radius"):
-            v = getattr(self, name)
-            _check(float(v) > 0, f"FlowConfig.{name}", v, "> 0")

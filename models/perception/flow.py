@@ -335,7 +335,7 @@ class FlowBuilder:
 
     def _occluded(self, eff, seen: set, frame: int) -> set:
         """Track ids not seen in this frame whose last seen centre (at most ``occlusion_gap`` frames ago) lies
-        inside the effector's mask: hidden under the effector."""
+        inside the effector's mask and within ``occlusion_tip_radius`` of its tip: hidden under the tool."""
         gap = self.cfg.occlusion_gap
         if not gap or eff is None or eff.mask is None:
             return set()
