@@ -96,6 +96,26 @@ def test_checkpoint_golden_round_trip(tmp_path):
     assert not list(tmp_path.glob("tp/*.pt")) and not list(tmp_path.glob("tp/*.pkl"))
 
 
+def test_push_frame_on_known_geometry_and_old_checkpoints_load_without_it():
+    """The push frame of an object 10 cm ahead of the TCP in +x and a goal 20 cm further in +y: the unit vector
+    (0, 1), distance 0.2, the TCP 10 cm off the line (across) and level with the object (along 0). A config saved
+    before the field existed reads as push_frame=False, and the shipped checkpoint loads."""
+    from models.tokenpolicy.config import TokenPolicyConfig
+    from models.tokenpolicy.io import load_token_policy
+    from models.tokenpolicy.model import push_frame
+    from vivla_ros import constants as C
+
+    obj = torch.tensor([[0.1, 0.0, 0.0], [0.0, 0.1, 0.0]])
+    goal = torch.tensor([[0.1, 0.2, 0.0], [0.0, 0.3, 0.0]])
+    f = push_frame(obj, goal)  # [2, 5]
+    torch.testing.assert_close(f[0], torch.tensor([0.0, 1.0, 0.2, 0.0, 0.1]))
+    torch.testing.assert_close(f[1], torch.tensor([0.0, 1.0, 0.2, -0.1, 0.0]))  # the TCP 10 cm behind the object
+    old = {k: v for k, v in TokenPolicyConfig().to_dict().items() if k != "push_frame"}
+    assert TokenPolicyConfig.from_dict(old).push_frame is False and TokenPolicyConfig().push_frame is True
+    m, _ = load_token_policy(C.DEFAULT_POLICY_CHECKPOINT)
+    assert isinstance(m.config.push_frame, bool)
+
+
 def test_configs_refuse_bad_values():
     from models.tokenpolicy.config import TokenPolicyConfig, TokenTrainConfig
     from models.tokenpolicy.features import MemoryConfig

@@ -48,6 +48,10 @@ class TokenPolicyConfig:
     d_action: int = 256
     #: chunk positions are regressed in these units (m per unit)
     position_scale: float = 0.05
+    #: also give the chunk head the push frame of the pointed-at object and goal: the unit vector from the object
+    #: to the goal (xy), their distance, and the TCP's offset from the object along and across that line
+    #: (checkpoints from before this field have none: ``from_dict`` reads a missing field as False)
+    push_frame: bool = True
 
     def __post_init__(self) -> None:
         for f in (
@@ -98,7 +102,7 @@ class TokenPolicyConfig:
         bad = sorted(set(d) - names)
         if bad:
             raise ValueError(f"TokenPolicyConfig: unknown fields {bad}")
-        return cls(**d)
+        return cls(**{"push_frame": False, **d})
 
 
 @dataclass

@@ -40,6 +40,24 @@ class TokenInputs:
     agent: torch.Tensor | None = None  # [B, n_agent_features] (arm side)
 
 
+#: push-frame features (``push_frame``): unit object -> goal (2), their distance (1), TCP along / across (2)
+N_PUSH_FRAME = 5
+
+
+def push_frame(obj_rel: torch.Tensor, goal_rel: torch.Tensor, eps: float = 1e-3) -> torch.Tensor:
+    """The push frame [B, 5] from the object's and the goal's positions relative to the TCP ([B, 3] each, m):
+    the unit vector from the object to the goal in xy, their xy distance, and the TCP's offset from the object
+    along that line (negative = behind it, where a push starts) and across it. Geometry of the slots the plan
+    points at, nothing decided here."""
+    d = goal_rel[:, :2] - obj_rel[:, :2]  # [B, 2]: object -> goal
+    dist = d.norm(dim=-1, keepdim=True)  # [B, 1]
+    u = d / dist.clamp_min(eps)  # [B, 2]
+    tcp = -obj_rel[:, :2]  # [B, 2]: the TCP relative to the object
+    along = (tcp * u).sum(-1, keepdim=True)  # [B, 1]
+    across = tcp[:, 1:2] * u[:, 0:1] - tcp[:, 0:1] * u[:, 1:2]  # [B, 1]
+    return torch.cat([u, dist, along, across], -1)
+
+
 def _mlp(i: int, h: int, o: int) -> nn.Sequential:
     return nn.Sequential(nn.Linear(i, h), nn.GELU(), nn.Linear(h, o))
 
@@ -74,7 +92,7 @@ class TokenViVLA(nn.Module):
         self.act_decoder = nn.TransformerDecoder(dec, c.n_act_layers)
         self.act_norm = nn.LayerNorm(d)
         self.stage_head = nn.Linear(d, c.max_steps + 1)
-        n_geo = 3 + 1 + 1 + 3 + 3 + c.n_primitives + c.n_agent_features
+        n_geo = 3 + 1 + 1 + 3 + 3 + c.n_primitives + c.n_agent_features + (N_PUSH_FRAME if c.push_frame else 0)
         self.chunk_head = nn.Sequential(
             nn.Linear(d + n_geo, c.d_action),
             nn.GELU(),
@@ -207,18 +225,20 @@ class TokenViVLA(nn.Module):
             torch.zeros(B, dtype=torch.long, device=h_act.device), c.n_primitives
         )
         sl = x.slots
-        geo = torch.cat(
-            [
-                torch.einsum("bs,bsf->bf", w_obj, sl[..., 0:3]),  # relative position
-                torch.einsum("bs,bs->b", w_obj, sl[..., 4])[:, None],  # touching now
-                torch.einsum("bs,bs->b", w_obj, sl[..., 5])[:, None],  # touched so far
-                torch.einsum("bs,bsf->bf", w_obj, sl[..., 6:9]),  # displacement since the start
-                torch.einsum("bs,bsf->bf", w_goal, sl[..., 0:3]),  # goal, relative
-                prim,
-                x.agent,
-            ],
-            -1,
-        )
+        obj_rel = torch.einsum("bs,bsf->bf", w_obj, sl[..., 0:3])  # [B, 3]: the object relative to the TCP
+        goal_rel = torch.einsum("bs,bsf->bf", w_goal, sl[..., 0:3])  # [B, 3]: the goal relative to the TCP
+        parts = [
+            obj_rel,
+            torch.einsum("bs,bs->b", w_obj, sl[..., 4])[:, None],  # touching now
+            torch.einsum("bs,bs->b", w_obj, sl[..., 5])[:, None],  # touched so far
+            torch.einsum("bs,bsf->bf", w_obj, sl[..., 6:9]),  # displacement since the start
+            goal_rel,
+            prim,
+            x.agent,
+        ]
+        if c.push_frame:
+            parts.append(push_frame(obj_rel, goal_rel))  # [B, 5] (a step without a goal: read beside prim)
+        geo = torch.cat(parts, -1)
         out = self.chunk_head(torch.cat([h_act, geo], -1))
         return out.view(B, c.chunk_size, c.action_dim)  # [B, T, 4]: (dx, dy, dz) / position_scale, gripper / 0.08
 
