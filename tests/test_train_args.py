@@ -86,8 +86,9 @@ def test_the_shipped_checkpoints_name_their_preset_and_it_is_what_ran():
     meta = json.loads((C.CHECKPOINTS_DIR / "token_policy" / "config.json").read_text())["meta"]
     preset = dataclasses.asdict(TOKEN_PRESETS[meta["train_preset"]])
     assert meta["preset"] == "shipped"
-    assert {k: v for k, v in meta["train"].items() if k != "seed"} == {
-        k: v for k, v in preset.items() if k in meta["train"] and k != "seed"
+    run_only = ("seed", "threads")  # how it ran (torch CPU threads), not what the recipe trains
+    assert {k: v for k, v in meta["train"].items() if k not in run_only} == {
+        k: v for k, v in preset.items() if k in meta["train"] and k not in run_only
     }
     meta = json.loads((C.CHECKPOINTS_DIR / "segmenter" / "config.json").read_text())["meta"]
     assert meta["preset"] in SEG_PRESETS
