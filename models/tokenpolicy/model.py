@@ -11,7 +11,8 @@ Two token groups, in the spirit of ViVLA's masked sequence:
   forcing), an arm token (TCP, gripper, history), a STAGE query and an ACTION query; transformer decoder layers
   cross-attend to the arm-free outputs. Heads: the stage [B, P + 1] (the step being done, or done), and the chunk
   [B, T, 4] (TCP displacement relative to now in panda_link0, gripper width), from the ACTION query and the live
-  geometry of the slots the plan and stage point at.
+  geometry of the slots the plan and stage point at (with ``push_frame``, also the object -> goal line and the TCP's
+  place along and across it).
 """
 
 from __future__ import annotations
