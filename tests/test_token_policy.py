@@ -116,6 +116,34 @@ def test_push_frame_on_known_geometry_and_old_checkpoints_load_without_it():
     assert isinstance(m.config.push_frame, bool)
 
 
+def test_flow_settings_drift_names_each_changed_field_and_the_shipped_policy_has_none():
+    """A checkpoint whose training flows were built with other FlowConfig settings is named field by field (nested
+    ones with their path); the shipped policy matches today's FlowConfig (change the flow: retrain, or see it)."""
+    import json
+    from dataclasses import asdict
+
+    from models.perception.config import FlowConfig
+    from models.tokenpolicy.io import flow_settings_drift
+    from vivla_ros import constants as C
+
+    now = asdict(FlowConfig())
+    trained = json.loads(json.dumps(now))
+    trained["max_jump"] = now["max_jump"] + 0.05
+    trained["tokens"]["tip_threshold"] = 0.5
+    del trained["onset_to_pause"]
+    drift = flow_settings_drift({"data_manifest": {"flow_config": trained}}, now)
+    assert drift == [
+        f"max_jump: trained {now['max_jump'] + 0.05!r}, now {now['max_jump']!r}",
+        f"onset_to_pause: trained '<absent>', now {now['onset_to_pause']!r}",
+        f"tokens.tip_threshold: trained 0.5, now {now['tokens']['tip_threshold']!r}",
+    ]
+    assert (
+        flow_settings_drift({}, now) == [] and flow_settings_drift({"data_manifest": {"flow_config": now}}, now) == []
+    )
+    shipped = json.loads((C.DEFAULT_POLICY_CHECKPOINT / "config.json").read_text())["meta"]
+    assert flow_settings_drift(shipped, now) == []
+
+
 def test_configs_refuse_bad_values():
     from models.tokenpolicy.config import TokenPolicyConfig, TokenTrainConfig
     from models.tokenpolicy.features import MemoryConfig

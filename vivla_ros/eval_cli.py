@@ -677,6 +677,12 @@ def main(args) -> int:
 
                 policies[name] = ViVLAPolicy.from_checkpoint(args.checkpoint, device=args.device)
             meta = {k: policies[name].meta.get(k) for k in ("step", "git_revision", "command", "data")}
+            drift = getattr(policies[name], "flow_drift", None)
+            if drift:
+                meta["flow_drift"] = drift
+                print(
+                    f"vivla eval: warning: the checkpoint's training flows had other settings: {drift}", file=sys.stderr
+                )
         else:
             policies[name] = ExpertPolicy() if name == "expert" else HoldPolicy()
     t0 = time.time()

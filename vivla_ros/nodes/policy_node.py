@@ -256,7 +256,13 @@ class PolicyNode(Node):
         if checkpoint_kind(path) == TOKEN_KIND:
             from vivla_ros.core.token_policy import TokenPolicy
 
-            return TokenPolicy(path, segmenter or None, chunking=self.cfg)
+            policy = TokenPolicy(path, segmenter or None, chunking=self.cfg)
+            if policy.flow_drift:
+                self.get_logger().warning(
+                    "the policy was trained on flows of other settings (it runs, on inputs it never saw): "
+                    + "; ".join(policy.flow_drift)
+                )
+            return policy
         from models.policy.inference import ViVLAPolicy
 
         return ViVLAPolicy.from_checkpoint(path, device=device)
