@@ -268,13 +268,15 @@ def token_shard(tmp_path_factory):
     return root, load_dataset(root)
 
 
-def test_shipped_dagger_round_covers_every_family_the_labeler_labels():
-    """The shipped data recipe's DAgger round draws touch, push and pick-and-place tasks, every template a known
-    one (a round of touches and pushes only left the recipe's policy placing 9/30 against 22/30)."""
+@pytest.mark.parametrize("preset", ["shipped", "smoke"])
+def test_dagger_rounds_cover_every_family_the_labeler_labels(preset):
+    """Every data recipe's DAgger round draws touch, push and pick-and-place tasks, every template a known one (a
+    round of touches and pushes only left the recipe's policy placing 9/30 against 22/30); the smoke recipe draws
+    as the shipped one does, so a smoke run goes through the same labelling paths."""
     from sim_bridge.tasks import TASKS
     from vivla_ros.learning.token_cli import DATA_PRESETS
 
-    tpls = DATA_PRESETS["shipped"]["dagger_templates"]
+    tpls = DATA_PRESETS[preset]["dagger_templates"]
     known = {t.template for t in TASKS.values()}
     assert set(tpls) <= known, set(tpls) - known
     assert {"pick_place", "push"} <= set(tpls) and {"touch2", "touch3"} & set(tpls)
@@ -294,6 +296,24 @@ def test_datagen_labels_are_consistent(token_shard):
         assert (d["stage"][d["episode"] == e] <= len(task.steps)).all()
     step = np.linalg.norm(np.diff(d["chunk"][..., :3], axis=1), axis=-1)
     assert step.max() < 0.08 and d["demo_track_mask"].any(1).all()
+
+
+def test_dataset_without_plan_pairs_builds(token_shard):
+    """A dataset in which no scene holds every object of any demo's task (a smoke run on a barely trained
+    segmenter) has no plan-only pairs: it builds with none (empty labels) instead of failing to stack them."""
+    import copy
+
+    from vivla_ros.learning.token_data import MAX_STEPS
+    from vivla_ros.learning.token_train import TokenDataset
+
+    _, d = token_shard
+    d = {**d, "meta": copy.deepcopy(d["meta"])}
+    for m in d["meta"]:
+        m["slot_names"] = [None] * len(m["slot_names"])
+    ds = TokenDataset(d, 0.0, 0)
+    assert len(ds.pairs) == 0 and ds.train_pairs is None
+    assert all(lab.shape == (0, MAX_STEPS) for lab in ds.pair_labels)
+    assert len(ds.train_idx) == len(d["episode"])
 
 
 def test_training_steps_lower_the_loss_and_save(token_shard, tmp_path):

@@ -38,7 +38,14 @@ DATA_PRESETS = {
         "warmup": "warmup",
         "dagger_templates": ("push", "push", "pick_place", "pick_place", "touch2", "touch3"),
     },
-    "smoke": {"shards": 2, "seeds_per_shard": 1, "dagger_shards": 1, "warmup": "smoke", "dagger_templates": None},
+    # the shipped recipe scaled down: its DAgger draw too, so that a smoke run labels every family it labels
+    "smoke": {
+        "shards": 2,
+        "seeds_per_shard": 1,
+        "dagger_shards": 1,
+        "warmup": "smoke",
+        "dagger_templates": ("push", "push", "pick_place", "pick_place", "touch2", "touch3"),
+    },
 }
 
 

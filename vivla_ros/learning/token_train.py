@@ -53,7 +53,7 @@ class TokenDataset:
 
     def __init__(self, data: dict, val_fraction: float, seed: int):
         from sim_bridge.tasks import get_task
-        from vivla_ros.learning.token_data import step_labels
+        from vivla_ros.learning.token_data import MAX_STEPS, step_labels
 
         self.meta = data["meta"]
         E = len(self.meta)
@@ -89,7 +89,11 @@ class TokenDataset:
                 pairs.append((d, e))
                 labels.append(step_labels(task, me["slot_names"]))
         self.pairs = torch.as_tensor(np.array(pairs, np.int64).reshape(-1, 2))
-        self.pair_labels = tuple(torch.as_tensor(np.stack([lab[i] for lab in labels])) for i in range(3))
+        # none when no scene holds every object of any demo's task (a tiny or badly perceived dataset)
+        self.pair_labels = tuple(
+            torch.as_tensor(np.stack([lab[i] for lab in labels]) if labels else np.zeros((0, MAX_STEPS), np.int64))
+            for i in range(3)
+        )
         self._colour_tables(data, seed)
         self.train_idx = torch.as_tensor(np.nonzero(~val[data["episode"]])[0])
         self.val_idx = torch.as_tensor(np.nonzero(val[data["episode"]])[0])
