@@ -53,6 +53,7 @@ DQ_MAX = np.array(C.DQ_MAX)
 DDQ_MAX = np.array(C.DDQ_MAX)
 DDDQ_MAX = np.array(C.DDDQ_MAX)
 TAU_MAX = np.array(C.TAU_MAX)
+NEG_TAU_MAX = -TAU_MAX
 N_ARM = len(C.ARM_JOINTS)
 
 
@@ -494,14 +495,15 @@ class FrankaSim:
     def step(self, n: int = 1) -> None:
         """Advance ``n`` physics steps of 1 ms; each consumes at most one queued command."""
         m, d = self.model, self.data
+        panda = self.is_panda
         for _ in range(int(n)):
             mujoco.mj_step1(m, d)
-            if self.is_panda:
+            if panda:
                 self._consume_command()
                 q = d.qpos[self._arm_qpos]
                 dq = d.qvel[self._arm_dof]
                 tau = self._kp * (self._q_cmd - q) + self._kd * (self._dq_cmd - dq) + d.qfrc_bias[self._arm_dof]
-                tau = np.minimum(np.maximum(tau, -TAU_MAX), TAU_MAX)
+                tau = np.minimum(np.maximum(tau, NEG_TAU_MAX), TAU_MAX)
                 d.qfrc_applied[self._arm_dof] = tau
                 d.qfrc_applied[self._finger_dof] = d.qfrc_bias[self._finger_dof]
                 step = C.GRIPPER_SPEED_MAX * m.opt.timestep
@@ -509,7 +511,7 @@ class FrankaSim:
                 d.ctrl[self._finger_act] = self._gripper_ctrl / 2
                 self._effort[:N_ARM] = tau
             mujoco.mj_step2(m, d)
-            if self.is_panda:
+            if panda:
                 self._effort[N_ARM:] = d.actuator_force[self._finger_act]
             else:
                 self._effort[:] = d.qfrc_actuator[self._joint_dof]

@@ -42,6 +42,23 @@ def test_wilson_interval():
     assert lo < 0.5 < hi and abs((0.5 - lo) - (hi - 0.5)) < 1e-9
 
 
+def test_a_policy_that_reads_no_wrist_view_gets_none_and_the_same_agentview():
+    """``observation(..., wrist=False)`` renders no wrist image and the same agentview, depth and joints (rendering
+    does not touch the sim state); the token policy says it reads no wrist view (`needs_wrist`, which eval reads)."""
+    from sim_bridge.sim import FrankaSim
+    from vivla_ros.core.token_policy import TokenPolicy
+    from vivla_ros.learning.rollout import observation
+
+    sim = FrankaSim("touch_red", 0)
+    sim.step(50)
+    a = observation(sim, 32, depth=True)
+    b = observation(sim, 32, depth=True, wrist=False)
+    assert a["wrist"].shape == (32, 32, 3) and "wrist" not in b
+    for k in ("agentview", "depth", "joint_positions"):
+        assert np.array_equal(a[k], b[k]), k
+    assert TokenPolicy.needs_wrist is False and RolloutConfig().wrist is True
+
+
 def test_run_episode_streams_through_controller(tiny_checkpoint):
     from models.policy.inference import ViVLAPolicy
 

@@ -180,6 +180,7 @@ def evaluate(
             image_size=int(getattr(policy, "image_size", image_size)),
             max_steps=max_steps,
             depth=bool(getattr(policy, "needs_depth", False)),
+            wrist=bool(getattr(policy, "needs_wrist", True)),
             safety=SafetyConfig(outside_workspace=outside_workspace),
         )
 

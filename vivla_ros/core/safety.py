@@ -223,12 +223,13 @@ class WorkspaceGuard:
         self.config = config or SafetyConfig()
         self.a = np.asarray(C.DDQ_MAX) * safety_factor
         self.j = np.asarray(C.DDDQ_MAX) * safety_factor
+        self._two_a, self._a_over_j = 2 * self.a, self.a / self.j  # per-cycle constants (this runs at 1 kHz)
 
     def __call__(self, q: np.ndarray, dq: np.ndarray) -> str | None:
         """A reason when the end effector, one braking distance ahead, leaves the box (or moves further out)."""
         if not self.config.check_workspace:
             return None
-        horizon = np.abs(dq) / (2 * self.a) + self.a / self.j  # s, ~ half the braking time + jerk ramp
+        horizon = np.abs(dq) / self._two_a + self._a_over_j  # s, ~ half the braking time + jerk ramp
         p_ahead = self.kin.position(q + dq * horizon)
         d_ahead = outside_distance(p_ahead, self.config)
         if d_ahead <= 0.0:
@@ -241,6 +242,10 @@ class WorkspaceGuard:
 
 def outside_distance(p: np.ndarray, cfg: SafetyConfig) -> float:
     """m by which ``p`` [3] lies outside the workspace box / above-table region (0 inside)."""
+    x, y, z = float(p[0]), float(p[1]), float(p[2])
+    (x0, y0, _), (x1, y1, z1) = cfg.workspace_min, cfg.workspace_max
+    if x0 <= x <= x1 and y0 <= y <= y1 and cfg.z_floor <= z <= z1:  # inside (the 1 kHz guard's usual case)
+        return 0.0
     lo = np.array([cfg.workspace_min[0], cfg.workspace_min[1], cfg.z_floor])
     hi = np.asarray(cfg.workspace_max, float)
     return float(np.linalg.norm(np.maximum(lo - p, 0.0) + np.maximum(p - hi, 0.0)))

@@ -513,7 +513,7 @@ class ChunkExecutor:
 
     def _step_gripper(self) -> None:
         step = self.config.gripper_speed * self.config.cycle_s
-        self.gripper_width += float(np.clip(self.gripper_target - self.gripper_width, -step, step))
+        self.gripper_width += min(max(self.gripper_target - self.gripper_width, -step), step)  # scalar: no numpy
 
     def _brake_distance(self, v: np.ndarray) -> np.ndarray:
         """Conservative distance to brake from |v| with zero initial acceleration (scaled limits)."""
@@ -553,7 +553,7 @@ class ChunkExecutor:
             self._position_target(now)
             self._need_target = False
         if self._chunk is not None and self._chunk.gripper is not None:
-            self.gripper_target = float(np.clip(self._chunk.gripper[self._k], 0.0, C.GRIPPER_WIDTH_MAX))
+            self.gripper_target = min(max(float(self._chunk.gripper[self._k]), 0.0), C.GRIPPER_WIDTH_MAX)
 
     def _position_target(self, now: float) -> None:
         k = self._k

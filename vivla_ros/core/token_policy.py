@@ -89,6 +89,8 @@ class TokenPolicy:
 
     image_size = 128
     needs_depth = True
+    #: the wrist camera is not an input (rollouts need not render it)
+    needs_wrist = False
 
     def __init__(
         self,

@@ -46,6 +46,8 @@ class RolloutConfig:
     stop_on_success: bool = True
     #: also give the policy the agentview depth image and the calibrated camera (the token policy's 3D)
     depth: bool = False
+    #: render the wrist camera too (the image policy's second view; the token policy reads the agentview only)
+    wrist: bool = True
     #: keep the agentview frames (at the action rate) for a video
     record_frames: bool = False
     #: keep the 1 kHz commanded / measured joint traces
@@ -106,16 +108,18 @@ class EpisodeResult:
     wall_s: float = 0.0
 
 
-def observation(sim, image_size: int, depth: bool = False) -> dict:
+def observation(sim, image_size: int, depth: bool = False, wrist: bool = True) -> dict:
     """What the sim node publishes and the policy node hands to ``predict_chunk``; with ``depth`` also the
-    agentview depth image (m) and its calibrated camera (``PinholeCamera``: CameraInfo K + the latched pose)."""
+    agentview depth image (m) and its calibrated camera (``PinholeCamera``: CameraInfo K + the latched pose);
+    without ``wrist`` no wrist image (a policy that reads only the agentview; rendering does not touch the state)."""
     st = sim.state()
     out = {
         "agentview": sim.render("agentview", image_size, image_size),
-        "wrist": sim.render("wrist", image_size, image_size),
         "joint_positions": st.q.copy(),
         "time": float(sim.time),
     }  # [9]: 7 arm + 2 fingers
+    if wrist:
+        out["wrist"] = sim.render("wrist", image_size, image_size)
     if depth:
         from models.perception.camera import PinholeCamera
 
@@ -195,7 +199,7 @@ def run_episode(
         if observe is not None and tick % step_ticks == 0:
             observe(sim.state().q, float(sim.time))
         if tick % replan_ticks == 0:
-            obs = observation(sim, cfg.image_size, cfg.depth)
+            obs = observation(sim, cfg.image_size, cfg.depth, cfg.wrist)
             if cfg.record_frames:
                 frames.append(obs["agentview"])
             pred = policy.predict_chunk(demo_frames, obs, instruction, demo_key=demo_key)

@@ -356,13 +356,13 @@ def generate_shard(
     from vivla_ros.core.chunking import ChunkingConfig
 
     # an inference (a recorded sample) every 0.2 s: twice the eval rate, the same chunks
-    cfg = RolloutConfig(image_size=128, depth=True, chunking=ChunkingConfig(replan_fraction=0.25))
+    cfg = RolloutConfig(image_size=128, depth=True, wrist=False, chunking=ChunkingConfig(replan_fraction=0.25))
     learner = None
     if policy is not None:
         from vivla_ros.core.token_policy import TokenPolicy
 
         learner = TokenPolicy(policy, segmenter)
-        cfg = RolloutConfig(image_size=128, depth=True, max_steps=150)
+        cfg = RolloutConfig(image_size=128, depth=True, wrist=False, max_steps=150)
     sim = None
     samples, episodes, demos = [], [], []
     t0 = time.time()
