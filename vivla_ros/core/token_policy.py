@@ -15,7 +15,6 @@ does comes from the network; perception and IK only measure and convert.
 from __future__ import annotations
 
 import functools
-import logging
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,8 +24,6 @@ import numpy as np
 from vivla_ros import constants as C
 from vivla_ros.core.chunking import ChunkingConfig
 from vivla_ros.core.safety import SafetyConfig
-
-log = logging.getLogger(__name__)
 
 NDOF = len(C.ARM_JOINTS)
 PRIMITIVE_WORDS = ("-", "touch", "push", "lift", "place")
@@ -119,12 +116,9 @@ class TokenPolicy:
         from models.perception.config import FlowConfig
         from models.tokenpolicy.io import flow_settings_drift
 
-        #: the flow settings that differ from those of the policy's training flows (empty: none, or not recorded)
+        #: the flow settings that differ from those of the policy's training flows (empty: none, or not recorded);
+        #: the caller reports them (the node's log, eval's stderr and JSON)
         self.flow_drift = flow_settings_drift(self.meta, asdict(FlowConfig()))
-        if self.flow_drift:
-            log.warning(
-                "token policy %s was trained on flows of other settings: %s", checkpoint, "; ".join(self.flow_drift)
-            )
         self.chunking = chunking or ChunkingConfig()
         self.safety = safety or SafetyConfig()
         self.kin = PandaKinematics()
