@@ -25,6 +25,9 @@ from pathlib import Path
 
 from models.train_args import add_config_argument, config_overrides, known_fields
 
+#: the shipped recipe's DAgger draw (a template listed twice is drawn twice as often)
+SHIPPED_DAGGER_TEMPLATES = ("push", "push", "pick_place", "pick_place", "touch2", "touch3")
+
 #: the data recipes: expert shards x agent seeds per shard (two tasks each), then DAgger shards in which a warm-up
 #: policy (TRAIN_PRESETS[warmup]) acts and the expert labels its states, the two tasks of a scene drawn from
 #: ``dagger_templates`` (with multiplicities; the DAgger round behind the shipped checkpoint drew these, with the
@@ -36,7 +39,7 @@ DATA_PRESETS = {
         "seeds_per_shard": 10,
         "dagger_shards": 6,
         "warmup": "warmup",
-        "dagger_templates": ("push", "push", "pick_place", "pick_place", "touch2", "touch3"),
+        "dagger_templates": SHIPPED_DAGGER_TEMPLATES,
     },
     # the shipped recipe scaled down: its DAgger draw too, so that a smoke run labels every family it labels
     "smoke": {
@@ -44,7 +47,7 @@ DATA_PRESETS = {
         "seeds_per_shard": 1,
         "dagger_shards": 1,
         "warmup": "smoke",
-        "dagger_templates": ("push", "push", "pick_place", "pick_place", "touch2", "touch3"),
+        "dagger_templates": SHIPPED_DAGGER_TEMPLATES,
     },
 }
 
