@@ -411,19 +411,24 @@ def test_runtime_policy_clamps_and_solves_ik(tmp_path):
 @pytest.mark.slow
 def test_train_shipped_smoke(tmp_path):
     """`vivla train shipped --smoke`: segmenter, token datagen with it, token policy; every checkpoint loads and
-    records its provenance."""
+    records its provenance, and a second run with the same seed writes the same weights and shards bit for bit."""
     import json
     import subprocess
     import sys
 
-    out = tmp_path / "shipped"
-    r = subprocess.run(
-        [sys.executable, "-m", "vivla_ros.cli", "train", "shipped", "--smoke", "--out", str(out), "--no-progress"],
-        capture_output=True,
-        text=True,
-        timeout=1500,
-    )
-    assert r.returncode == 0, r.stderr[-3000:]
+    from safetensors.numpy import load_file
+
+    def train(out):
+        r = subprocess.run(
+            [sys.executable, "-m", "vivla_ros.cli", "train", "shipped", "--smoke", "--out", str(out), "--no-progress"],
+            capture_output=True,
+            text=True,
+            timeout=1500,
+        )
+        assert r.returncode == 0, r.stderr[-3000:]
+
+    out, again = tmp_path / "shipped", tmp_path / "again"
+    train(out)
     summary = json.loads((out / "shipped.json").read_text())
     assert summary["recipe"] == "smoke" and summary["total_wall_s"] > 0
     from models.tokenpolicy.io import load_token_policy
@@ -433,6 +438,17 @@ def test_train_shipped_smoke(tmp_path):
     assert meta["git_revision"] and meta["command"].startswith("vivla") and meta["segmenter"] == "../segmenter"
     pol = TokenPolicy(out / "token_policy")
     assert pol.perception.meta["preset"] == "smoke"
+
+    train(again)
+    weights = ["segmenter/model.safetensors", "token_policy/model.safetensors"]
+    for rel in weights + ["data/tokens/warmup_policy/model.safetensors"]:
+        a, b = load_file(out / rel), load_file(again / rel)
+        assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a), f"{rel} differs between runs"
+    shards = sorted(p.name for p in (out / "data" / "tokens").glob("shard_*.npz"))
+    assert shards and shards == sorted(p.name for p in (again / "data" / "tokens").glob("shard_*.npz"))
+    for name in shards:
+        a, b = np.load(out / "data" / "tokens" / name), np.load(again / "data" / "tokens" / name)
+        assert a.files == b.files and all(np.array_equal(a[k], b[k]) for k in a.files), f"{name} differs between runs"
 
 
 def test_train_cli_refuses_bad_fine_tuning_arguments(tmp_path, capsys):
