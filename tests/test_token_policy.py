@@ -440,8 +440,8 @@ def test_train_shipped_smoke(tmp_path):
     assert pol.perception.meta["preset"] == "smoke"
 
     train(again)
-    weights = ["segmenter/model.safetensors", "token_policy/model.safetensors"]
-    for rel in weights + ["data/tokens/warmup_policy/model.safetensors"]:
+    for folder in ("segmenter", "data/tokens/warmup_policy", "token_policy"):
+        rel = f"{folder}/model.safetensors"
         a, b = load_file(out / rel), load_file(again / rel)
         assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a), f"{rel} differs between runs"
     shards = sorted(p.name for p in (out / "data" / "tokens").glob("shard_*.npz"))
