@@ -9,11 +9,11 @@ import pytest
 import torch
 
 
-def _inputs(B=3, seed=0):
+def _inputs(B=3, seed=0, **config):
     from models.tokenpolicy.config import TokenPolicyConfig
     from models.tokenpolicy.model import TokenInputs
 
-    c = TokenPolicyConfig()
+    c = TokenPolicyConfig(**config)
     g = torch.Generator().manual_seed(seed)
     r = lambda *s: torch.randn(*s, generator=g)  # noqa: E731
     return c, TokenInputs(
@@ -40,12 +40,14 @@ def test_instruction_ids_keep_every_word():
     assert instruction_ids("touch the magenta cube")[2] == 1  # out of vocabulary
 
 
-def test_plan_cannot_see_the_arm():
-    """The copycat guard: the plan heads' outputs do not change when the arm's state and history change; the
-    stage and the chunk do."""
+@pytest.mark.parametrize("latents", [False, True])
+def test_plan_cannot_see_the_arm(latents):
+    """The copycat guard: the plan heads' outputs (and with latent actions the demo's latent-action sequence) do
+    not change when the arm's state and history change; the stage and the chunk (and the agent's next latent
+    action) do."""
     from models.tokenpolicy.model import TokenViVLA
 
-    c, x = _inputs()
+    c, x = _inputs(latent_actions=latents)
     torch.manual_seed(0)
     m = TokenViVLA(c).eval()
     with torch.no_grad():
@@ -53,9 +55,14 @@ def test_plan_cannot_see_the_arm():
         x.slots = x.slots + torch.randn_like(x.slots)
         x.agent = x.agent + torch.randn_like(x.agent)
         b = m(x)
-    for k in ("prim", "obj", "goal"):
+    arm_free = ("prim", "obj", "goal") + (("demo_latents",) if latents else ())
+    assert set(arm_free) <= set(a) and (("agent_latent" in a) == latents)
+    for k in arm_free:
         torch.testing.assert_close(a[k], b[k])
     assert not torch.allclose(a["chunk"], b["chunk"]) and not torch.allclose(a["stage"], b["stage"])
+    if latents:
+        assert a["demo_latents"].shape == (3, c.demo_latent_windows, c.latent_codebook)
+        assert not torch.allclose(a["agent_latent"], b["agent_latent"])
     # the pointers never point at a padded slot
     assert (a["obj"].softmax(-1)[..., 5:] < 1e-6).all()
 
@@ -78,12 +85,13 @@ def test_plan_parameters_are_exactly_what_the_plan_uses():
     assert len(ids) < len(list(m.parameters()))
 
 
-def test_checkpoint_golden_round_trip(tmp_path):
+@pytest.mark.parametrize("latents", [False, True])
+def test_checkpoint_golden_round_trip(tmp_path, latents):
     from models.checkpoint import save_checkpoint
     from models.tokenpolicy.io import KIND, checkpoint_kind, load_token_policy
     from models.tokenpolicy.model import TokenViVLA
 
-    c, x = _inputs()
+    c, x = _inputs(latent_actions=latents)
     torch.manual_seed(1)
     m = TokenViVLA(c).eval()
     save_checkpoint(tmp_path / "tp", m.state_dict(), c.to_dict(), {"kind": KIND})
@@ -470,3 +478,130 @@ def test_train_cli_refuses_bad_fine_tuning_arguments(tmp_path, capsys):
     )
     assert "--no-datagen needs --data" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
+
+
+# ---------------------------------------------------------------------------------------------------- latent actions
+
+
+def _flow(T=25, n=2):
+    """A flow whose tip moves +0.01 in u per frame, object 0 is pushed +0.02 in v per frame from frame 13 on (in
+    contact from frame 13), object 1 stays put."""
+    from types import SimpleNamespace
+
+    t = np.arange(T, dtype=np.float32)
+    eff = np.stack([0.2 + 0.01 * t, np.full(T, 0.5, np.float32)], 1)
+    obj = np.zeros((T, n, 2), np.float32)
+    obj[:, 0] = [0.4, 0.5]
+    obj[13:, 0, 1] += 0.02 * (t[13:] - 13)
+    obj[:, 1] = [0.7, 0.3]
+    contacts = np.zeros((T, n), bool)
+    contacts[13:, 0] = True
+    tracks = [SimpleNamespace(lab=np.array([50.0, 60.0, 40.0]), solid=True) for _ in range(n)]
+    return SimpleNamespace(n_frames=T, effector_track=eff, object_tracks=obj, contacts=contacts, tracks=tracks)
+
+
+def _displacements(mot):
+    """The tip's and every slot's displacement of LAT motions [..., MOT] (without the contact flags)."""
+    from models.lat.flow_lat import OBJ_MOT
+
+    keep = [0, 1] + [2 + i * OBJ_MOT + j for i in range((mot.shape[-1] - 2) // OBJ_MOT) for j in (0, 1)]
+    return mot[..., keep]
+
+
+def test_latent_transitions_of_a_known_flow():
+    """The demo's windows (ViVLA's floor(T / H) latent actions) cover the video, the last one clipped; the agent's
+    next transition at every frame runs to its given end; motions are the tracks' displacements."""
+    from models.lat.flow_lat import OBJ_MOT, forward_transitions, window_transitions
+
+    f = _flow()
+    ctx, mot, mask = window_transitions(f, 10, 5, 6)
+    assert mask.tolist() == [True, True, True, False, False] and ctx.shape == (5, 44) and mot.shape == (5, 20)
+    np.testing.assert_allclose(mot[:3, 0], [0.1, 0.1, 0.04], atol=1e-6)  # tip du over (0,10), (10,20), (20,24)
+    np.testing.assert_allclose(mot[:3, 2 + 1], [0.0, 0.14, 0.08], atol=1e-6)  # object 0's dv
+    assert mot[0, 2 + 2] == 0.0 and mot[1, 2 + 2] == 1.0  # contact around the window's end (+-2 frames)
+    assert (mot[:3, 2 + OBJ_MOT : 2 + OBJ_MOT + 2] == 0).all()  # object 1 never moves
+    assert not mot[3:].any() and window_transitions(_flow(T=1), 10, 5, 6)[2].sum() == 0
+    ends = np.minimum(np.arange(25) + 5, 24)
+    c2, m2 = forward_transitions(f, ends, 6)
+    np.testing.assert_allclose(m2[:, 0], 0.01 * (ends - np.arange(25)), atol=1e-6)
+    assert not _displacements(m2[-1]).any() and m2[-1, 2 + 2] == 1.0  # nothing moves after the end; in contact
+    with pytest.raises(ValueError, match="ends must be"):
+        forward_transitions(f, np.arange(25) - 1, 6)
+
+
+@pytest.fixture(scope="module")
+def latent_shard(tmp_path_factory):
+    """The token_shard's seed again, recorded with latent-action transitions."""
+    from vivla_ros.learning.token_data import generate_shard, load_dataset
+
+    root = tmp_path_factory.mktemp("tokens_lat")
+    generate_shard(0, 1, 424242, root, latents=True)
+    return root, load_dataset(root)
+
+
+def test_latent_datagen_adds_transitions_and_changes_nothing_else(token_shard, latent_shard):
+    """``latents=True`` adds the demo windows and the agent's transitions; every other array is the same bit for
+    bit (the shipped recipe's shards do not move); the agent's last sample has nothing after it."""
+    from vivla_ros.learning.token_data import LAT_DEMO_WINDOWS
+
+    (_, d), (_, dl) = token_shard, latent_shard
+    added = {"demo_lat_ctx", "demo_lat_mot", "demo_lat_mask", "lat_ctx", "lat_mot"}
+    assert set(dl) - set(d) == added
+    for k in d:
+        if k != "meta":
+            assert np.array_equal(d[k], dl[k]), k
+    assert d["meta"] == dl["meta"]
+    E, N = len(d["meta"]), len(d["episode"])
+    assert dl["demo_lat_mask"].shape == (E, LAT_DEMO_WINDOWS) and dl["demo_lat_mask"][:, 0].all()
+    assert dl["lat_ctx"].shape == (N, 44) and dl["lat_mot"].shape == (N, 20)
+    last = np.r_[d["episode"][1:] != d["episode"][:-1], True]
+    assert not _displacements(dl["lat_mot"][last]).any() and dl["lat_mot"][~last, :2].any()
+
+
+def test_latent_stage_trains_lat_and_policy_decodes_its_codes(latent_shard, tmp_path):
+    """The LAT trains on the demo windows + agent transitions and saves safetensors + JSON; a policy with latent
+    actions learns its codes beside plan, stage and chunk; without the LAT it is refused; at run time its
+    prediction carries the agent's next latent action and the demo's sequence."""
+    from dataclasses import replace
+
+    from models.lat.flow_lat import FlowLATConfig
+    from models.tokenpolicy.config import TRAIN_PRESETS, TokenPolicyConfig
+    from vivla_ros.learning.token_lat import AGENT_ID, lat_transitions, latent_targets, load_lat, train_lat
+    from vivla_ros.learning.token_train import train_token_policy
+
+    root, d = latent_shard
+    ctx, mot, emb = lat_transitions(d)
+    assert len(ctx) == d["demo_lat_mask"].sum() + len(d["episode"]) and (emb == AGENT_ID).sum() == len(d["episode"])
+    lat_meta = train_lat(d, tmp_path / "lat", FlowLATConfig(steps=30, batch_size=32))
+    assert lat_meta["kind"] == "flow_lat" and lat_meta["codes_used"] >= 1
+    assert not list(tmp_path.glob("lat/*.pt")) and not list(tmp_path.glob("lat/*.pkl"))
+    lat, _ = load_lat(tmp_path / "lat")
+    demo, agent = latent_targets(lat, d)
+    assert ((demo >= 0) == d["demo_lat_mask"]).all() and agent.shape == (len(d["episode"]),)
+    assert ((agent >= 0) & (agent < 16)).all()
+
+    cfg = replace(TRAIN_PRESETS["smoke"], steps=30, val_fraction=0.0)
+    mcfg = TokenPolicyConfig(latent_actions=True)
+    with pytest.raises(ValueError, match="needs lat"):
+        train_token_policy(root, tmp_path / "x", cfg, mcfg, progress=False)
+    meta = train_token_policy(root, tmp_path / "tp", cfg, mcfg, progress=False, lat=tmp_path / "lat")
+    assert meta["lat"] == str(tmp_path / "lat")
+    first, last = meta["curve"][0], meta["curve"][-1]
+    assert last["latent_loss"] < first["latent_loss"], meta["curve"]
+
+    from sim_bridge.sim import FrankaSim
+    from vivla_ros.core.token_policy import TokenPolicy
+    from vivla_ros.learning.rollout import observation
+
+    from models.perception.flow import build_flow
+
+    pol = TokenPolicy(tmp_path / "tp")
+    sim = FrankaSim("touch_red_then_blue", 1_000_000_123)
+    try:
+        demo = build_flow(pol.perception, np.stack([sim.render() for _ in range(3)]), 10.0)
+        pred = pol.predict_chunk(demo, observation(sim, 128, depth=True), None)
+        blind = pol.predict_chunk(None, observation(sim, 128, depth=True), "touch the red cube, then the blue cube")
+    finally:
+        sim.close()
+    assert pred.agent_latents.shape == (1,) and 0 <= int(pred.agent_latents[0]) < 16
+    assert pred.demo_latents.shape == (mcfg.demo_latent_windows,) and blind.demo_latents is None

@@ -147,6 +147,39 @@ def transition_arrays(flow, a: int, b: int, n_objects: int) -> tuple[np.ndarray,
     return ctx, mot
 
 
+def window_transitions(
+    flow, window: int, max_windows: int, n_objects: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A demo's latent-action sequence (ViVLA's N_v = floor(T / H) windows): transitions (kH, (k + 1)H) for
+    k < max_windows, the last one clipped at the final frame -> ctx [max_windows, CTX], mot [max_windows, MOT],
+    mask [max_windows] (True = a window of the video; the rest is padding)."""
+    if window < 1 or max_windows < 1:
+        raise ValueError(f"window and max_windows must be >= 1, got {window!r} and {max_windows!r}")
+    ctx = np.zeros((max_windows, 2 + n_objects * OBJ_CTX), np.float32)
+    mot = np.zeros((max_windows, 2 + n_objects * OBJ_MOT), np.float32)
+    mask = np.zeros(max_windows, bool)
+    T = int(flow.n_frames)
+    n = -(-(T - 1) // window) if T > 1 else 0  # ceil((T - 1) / H) windows cover the video
+    for k in range(min(max_windows, n)):
+        ctx[k], mot[k] = transition_arrays(flow, k * window, min((k + 1) * window, T - 1), n_objects)
+        mask[k] = True
+    return ctx, mot, mask
+
+
+def forward_transitions(flow, ends, n_objects: int) -> tuple[np.ndarray, np.ndarray]:
+    """The agent's next latent action at every frame t: the transition (t, ends[t]) (e.g. the frame one window
+    later, clipped at the last; at the last frame a zero motion) -> ctx [T, CTX], mot [T, MOT]."""
+    T = int(flow.n_frames)
+    ends = np.asarray(ends, int)
+    if ends.shape != (T,) or (T and ((ends < np.arange(T)).any() or ends.max() > T - 1)):
+        raise ValueError(f"ends must be {T} frame indices with t <= ends[t] <= {T - 1}, got {ends.tolist()!r}")
+    ctx = np.zeros((T, 2 + n_objects * OBJ_CTX), np.float32)
+    mot = np.zeros((T, 2 + n_objects * OBJ_MOT), np.float32)
+    for t in range(T):
+        ctx[t], mot[t] = transition_arrays(flow, t, int(ends[t]), n_objects)
+    return ctx, mot
+
+
 # ---------------------------------------------------------------------------------------------------- model
 
 
@@ -345,6 +378,8 @@ __all__ = [
     "FlowLAT",
     "FlowLATTrainer",
     "transition_arrays",
+    "window_transitions",
+    "forward_transitions",
     "train_flow_lat",
     "code_agreement",
     "motion_loss",

@@ -52,9 +52,18 @@ class TokenPolicyConfig:
     #: to the goal (xy), their distance, and the TCP's offset from the object along and across that line
     #: (checkpoints from before this field have none: ``from_dict`` reads a missing field as False)
     push_frame: bool = True
+    #: ViVLA's latent-action queries, decoded in the same pass: the demo's latent-action sequence (one query per
+    #: demo window, on the arm-free side) and the agent's next latent action (one query on the arm side), as codes
+    #: of the flow LAT (``vivla_ros.learning.token_lat``); off in checkpoints from before this field
+    latent_actions: bool = False
+    #: the LAT's codebook size K and the demo windows decoded (``token_data.LAT_DEMO_WINDOWS``)
+    latent_codebook: int = 16
+    demo_latent_windows: int = 12
 
     def __post_init__(self) -> None:
         for f in (
+            "latent_codebook",
+            "demo_latent_windows",
             "d_model",
             "n_heads",
             "n_plan_layers",
@@ -128,10 +137,12 @@ class TokenTrainConfig:
     p_recolour: float = 0.8
     #: probability that the action side sees the true plan and stage instead of the predicted (detached) ones
     p_teacher: float = 0.5
-    #: loss weights
+    #: loss weights (``w_latent``: the latent-action cross-entropies, demo and agent, of a model with
+    #: ``latent_actions``)
     w_plan: float = 1.0
     w_stage: float = 1.0
     w_chunk: float = 1.0
+    w_latent: float = 0.5
     #: train the plan side (``TokenViVLA.PLAN_SIDE``); False freezes it: a round that teaches the arm side from new
     #: (DAgger) states and keeps the plan it started from (``--init``), which a few hundred demos would over-fit
     train_plan: bool = True
@@ -153,7 +164,7 @@ class TokenTrainConfig:
                 raise ValueError(f"TokenTrainConfig.{f} must lie in [0, 1], got {v!r}")
         if not self.lr > 0:
             raise ValueError(f"TokenTrainConfig.lr must be > 0, got {self.lr!r}")
-        for f in ("w_plan", "w_stage", "w_chunk", "weight_decay"):
+        for f in ("w_plan", "w_stage", "w_chunk", "w_latent", "weight_decay"):
             if getattr(self, f) < 0:
                 raise ValueError(f"TokenTrainConfig.{f} must be >= 0, got {getattr(self, f)!r}")
 
@@ -171,3 +182,6 @@ TRAIN_PRESETS: dict[str, TokenTrainConfig] = {
     "warmup": TokenTrainConfig(steps=1500, batch_size=64, plan_batch_size=64),
     "smoke": TokenTrainConfig(steps=40, batch_size=16, plan_batch_size=16, warmup_steps=5),
 }
+#: the data recipes with latent actions (``token_cli.DATA_PRESETS``) train as the ones they extend
+TRAIN_PRESETS["latent"] = TRAIN_PRESETS["shipped"]
+TRAIN_PRESETS["smoke_latent"] = TRAIN_PRESETS["smoke"]

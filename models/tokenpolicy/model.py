@@ -13,6 +13,9 @@ Two token groups, in the spirit of ViVLA's masked sequence:
   [B, T, 4] (TCP displacement relative to now in panda_link0, gripper width), from the ACTION query and the live
   geometry of the slots the plan and stage point at (with ``push_frame``, also the object -> goal line and the TCP's
   place along and across it).
+* with ``latent_actions``, ViVLA's latent-action queries in the same pass: W demo LACT queries on the arm-free side
+  (the demo's latent-action sequence [B, W, K], from the demo, scene and instruction only) and one agent LACT query
+  on the arm side (the agent's next latent action [B, K]); K codes of the flow LAT.
 """
 
 from __future__ import annotations
@@ -111,6 +114,13 @@ class TokenViVLA(nn.Module):
             self.arm_type,
         ):
             nn.init.normal_(p, std=0.02)
+        if c.latent_actions:  # (created last: every other weight starts as in a model without them)
+            self.demo_lat_queries = nn.Parameter(torch.zeros(c.demo_latent_windows, d))  # demo LACT queries
+            self.demo_lat_head = nn.Linear(d, c.latent_codebook)
+            self.agent_lat_query = nn.Parameter(torch.zeros(1, d))  # agent LACT query (arm side)
+            self.agent_lat_head = nn.Linear(d, c.latent_codebook)
+            nn.init.normal_(self.demo_lat_queries, std=0.02)
+            nn.init.normal_(self.agent_lat_query, std=0.02)
 
     #: the modules and parameters of the arm-free side (``encode_plan``): the plan and the memory the arm side reads
     PLAN_SIDE = (
@@ -129,14 +139,17 @@ class TokenViVLA(nn.Module):
         "obj_k",
         "goal_q",
         "goal_k",
+        "demo_lat_queries",
+        "demo_lat_head",
     )
 
     def plan_parameters(self) -> list[nn.Parameter]:
         """The parameters ``encode_plan`` uses (a round that trains the arm side only freezes these)."""
         out = []
         for name in self.PLAN_SIDE:
-            m = getattr(self, name)
-            out += [m] if isinstance(m, nn.Parameter) else list(m.parameters())
+            m = getattr(self, name, None)  # (the latent-action parts exist with ``latent_actions`` only)
+            if m is not None:
+                out += [m] if isinstance(m, nn.Parameter) else list(m.parameters())
         return out
 
     # ------------------------------------------------------------------ arm-free: the plan
@@ -153,33 +166,41 @@ class TokenViVLA(nn.Module):
         kmask = x.demo_keyframe_mask
         if not c.keyframe_tokens:
             keys, kmask = keys[:, :0], kmask[:, :0]
-        seq = torch.cat([tracks, keys, scene, words, plan], 1)  # [B, Nt + K + S + W + P, d]
+        parts = [tracks, keys, scene, words, plan]
+        Wl = c.demo_latent_windows if c.latent_actions else 0
+        if Wl:
+            parts.append(self.demo_lat_queries[None].expand(B, -1, -1))  # [B, Wl, d]
+        seq = torch.cat(parts, 1)  # [B, Nt + K + S + W + P (+ Wl), d]
         pad = torch.cat(
             [
                 ~x.demo_track_mask,
                 ~kmask,
                 ~x.scene_mask,
                 w == 0,
-                torch.zeros(B, c.max_steps, dtype=torch.bool, device=seq.device),
+                torch.zeros(B, c.max_steps + Wl, dtype=torch.bool, device=seq.device),
             ],
             1,
         )
         h = self.plan_norm(self.plan_encoder(seq, src_key_padding_mask=pad))
         n0 = tracks.shape[1] + keys.shape[1]
         S = scene.shape[1]
-        hs, hp = h[:, n0 : n0 + S], h[:, -c.max_steps :]  # scene [B, S, d], plan [B, P, d]
+        n_plan = h.shape[1] - Wl - c.max_steps
+        hs, hp = h[:, n0 : n0 + S], h[:, n_plan : n_plan + c.max_steps]  # scene [B, S, d], plan [B, P, d]
         scale = c.d_model**-0.5
         neg = torch.finfo(h.dtype).min / 4
         obj = torch.einsum("bpd,bsd->bps", self.obj_q(hp), self.obj_k(hs)) * scale  # [B, P, S]
         goal = torch.einsum("bpd,bsd->bps", self.goal_q(hp), self.goal_k(hs)) * scale  # [B, P, S]
         m = ~x.scene_mask[:, None, :]
-        return {
+        out = {
             "memory": h,
             "memory_pad": pad,
             "prim": self.prim_head(hp),  # [B, P, 5]
             "obj": obj.masked_fill(m, neg),
             "goal": goal.masked_fill(m, neg),
         }
+        if Wl:
+            out["demo_latents"] = self.demo_lat_head(h[:, -Wl:])  # [B, Wl, K]
+        return out
 
     # ------------------------------------------------------------------ arm side: stage and chunk
     def decode_action(
@@ -194,16 +215,18 @@ class TokenViVLA(nn.Module):
         role_feat = torch.cat([roles["obj"].transpose(1, 2), roles["goal"].transpose(1, 2)], -1)  # [B, S, 2P]
         slots = self.slot_in(torch.cat([x.slots, role_feat], -1)) + self.arm_type[0]  # [B, S, d]
         arm = self.agent_in(x.agent)[:, None] + self.arm_type[1]  # [B, 1, d]
+        lat = [self.agent_lat_query[None].expand(B, -1, -1)] if self.config.latent_actions else []
         q = torch.cat(
             [
                 slots,
                 arm,
+                *lat,
                 self.stage_query[None].expand(B, -1, -1) + self.arm_type[2],
                 self.action_query[None].expand(B, -1, -1) + self.arm_type[3],
             ],
             1,
-        )  # [B, S + 3, d]
-        pad = torch.cat([~x.scene_mask, torch.zeros(B, 3, dtype=torch.bool, device=q.device)], 1)
+        )  # [B, S + 3 (+ 1), d]: ..., (agent LACT,) STAGE, ACTION
+        pad = torch.cat([~x.scene_mask, torch.zeros(B, q.shape[1] - S, dtype=torch.bool, device=q.device)], 1)
         h = self.act_norm(
             self.act_decoder(q, plan["memory"], tgt_key_padding_mask=pad, memory_key_padding_mask=plan["memory_pad"])
         )
@@ -211,8 +234,10 @@ class TokenViVLA(nn.Module):
         ps = F.softmax(stage_logits, -1) if stage is None else stage  # [B, P + 1]
         if callable(ps):  # the caller picks the stage from the predicted one (teacher forcing per sample)
             ps = ps(F.softmax(stage_logits, -1).detach())
-        out = self.chunk_from(x, h[:, -1], roles, ps)
-        return {"stage": stage_logits, "chunk": out}
+        out = {"stage": stage_logits, "chunk": self.chunk_from(x, h[:, -1], roles, ps)}
+        if self.config.latent_actions:
+            out["agent_latent"] = self.agent_lat_head(h[:, -3])  # [B, K]
+        return out
 
     def chunk_from(self, x: TokenInputs, h_act: torch.Tensor, roles: dict, ps: torch.Tensor) -> torch.Tensor:
         """The chunk [B, T, 4] from the ACTION query's output [B, d] and the live geometry of the slots that the
@@ -246,4 +271,4 @@ class TokenViVLA(nn.Module):
     def forward(self, x: TokenInputs, roles: dict | None = None, stage: torch.Tensor | None = None) -> dict:
         plan = self.encode_plan(x)
         out = self.decode_action(x, plan, roles, stage)
-        return {**{k: plan[k] for k in ("prim", "obj", "goal")}, **out}
+        return {**{k: plan[k] for k in ("prim", "obj", "goal", "demo_latents") if k in plan}, **out}

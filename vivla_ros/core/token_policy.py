@@ -54,6 +54,10 @@ class TokenPrediction:
     #: targets the clamp moved (m, the largest correction)
     clamped_m: float = 0.0
     ik_failures: int = 0
+    #: a model with latent actions: the agent's next latent action [1] and the demo's latent-action sequence
+    #: [W] (None without a demo), codes of the flow LAT the model was trained on; None otherwise
+    agent_latents: np.ndarray | None = None
+    demo_latents: np.ndarray | None = None
 
     @property
     def plan_text(self) -> str:
@@ -247,7 +251,7 @@ class TokenPolicy:
                     if self.memory is memory:  # not an episode that was reset meanwhile
                         self._plan_cache = (flow, instruction, memory, plan)
             act = self.model.decode_action(x, plan)
-            out = {**{k: plan[k] for k in ("prim", "obj", "goal")}, **act}
+            out = {**{k: plan[k] for k in ("prim", "obj", "goal", "demo_latents") if k in plan}, **act}
         c = self.config
         raw = out["chunk"][0].numpy().astype(float)  # [T, 4]
         k = min(self.chunking.chunk_size, len(raw))
@@ -262,6 +266,10 @@ class TokenPolicy:
         rows, fails = self._ik(ee, q)
         plan, stage, sconf = self._decode(out)
         pred = TokenPrediction(rows, ee, (time.perf_counter() - t0) * 1e3, plan, stage, sconf, moved, fails)
+        if "agent_latent" in out:
+            pred.agent_latents = out["agent_latent"][0].argmax(-1, keepdim=True).numpy().astype(np.int64)
+            if flow is not None:
+                pred.demo_latents = out["demo_latents"][0].argmax(-1).numpy().astype(np.int64)
         self.last = pred
         return pred
 

@@ -50,6 +50,11 @@ DATA_PRESETS = {
         "dagger_templates": SHIPPED_DAGGER_TEMPLATES,
     },
 }
+#: the same recipes with ViVLA's latent actions (``latents``): the shards also record latent-action transitions,
+#: a flow LAT (``token_lat``) is trained on the expert shards, and the policies decode its codes (demo sequence +
+#: the agent's next one) beside plan, stage and chunk. Not the shipped recipe: not yet measured in closed loop.
+DATA_PRESETS["latent"] = {**DATA_PRESETS["shipped"], "latents": True, "lat_steps": 1500}
+DATA_PRESETS["smoke_latent"] = {**DATA_PRESETS["smoke"], "latents": True, "lat_steps": 40}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -100,13 +105,28 @@ def run(
     from vivla_ros.learning.token_train import train_token_policy
 
     dp = DATA_PRESETS[preset]
+    latents = bool(dp.get("latents", False))
     data = Path(data or f"data/tokens_{preset}_s{seed}")
     t0 = time.time()
     seg = str(segmenter) if segmenter else None
     if datagen:
         generate(
-            data, dp["shards"], dp["seeds_per_shard"], seed=seed, workers=workers, progress=progress, segmenter=seg
+            data,
+            dp["shards"],
+            dp["seeds_per_shard"],
+            seed=seed,
+            workers=workers,
+            progress=progress,
+            segmenter=seg,
+            latents=latents,
         )
+    lat = model_cfg = None
+    if latents:
+        from models.tokenpolicy.config import TokenPolicyConfig
+
+        lat, model_cfg = Path(data) / "flow_lat", (None if init else TokenPolicyConfig(latent_actions=True))
+        if not (lat / "config.json").is_file():  # the LAT on the expert shards (resumable like the shards)
+            train_lat_stage(data, lat, seed, dp["lat_steps"])
     warm = None
     if datagen and dp["dagger_shards"] and not list(Path(data).glob("shard_1*.npz")):
         warm = Path(data) / "warmup_policy"
@@ -115,8 +135,10 @@ def run(
             data,
             warm,
             wcfg,
+            model_cfg,
             progress=progress,
             provenance={"git_revision": git_revision(), "role": "DAgger warm-up", "seed": seed},
+            lat=lat,
         )
     if datagen and dp["dagger_shards"]:
         generate(
@@ -130,6 +152,7 @@ def run(
             policy=str(warm) if warm else str(Path(data) / "warmup_policy"),
             first_shard=100,
             templates=dp["dagger_templates"],
+            latents=latents,
         )
     t_data = time.time() - t0
     tp = train_preset or ("finetune" if init else preset)
@@ -139,8 +162,10 @@ def run(
         data,
         out,
         cfg,
+        model_cfg,
         progress=progress,
         init=init,
+        lat=lat,
         provenance={
             "command": "vivla " + " ".join(sys.argv[1:]),
             "git_revision": git_revision(),
@@ -154,6 +179,25 @@ def run(
         },
     )
     return meta
+
+
+def train_lat_stage(data: Path, out: Path, seed: int, steps: int) -> dict:
+    """The flow LAT (``FlowLATConfig()``: A3C, seeded; ``steps``) on the expert shards' latent-action transitions
+    -> ``out``."""
+    from dataclasses import replace as _replace
+
+    from models.lat.flow_lat import FlowLATConfig
+    from models.provenance import git_revision
+    from vivla_ros.learning.token_data import load_dataset
+    from vivla_ros.learning.token_lat import train_lat
+
+    d = load_dataset(Path(data), pattern="shard_0*.npz")
+    return train_lat(
+        d,
+        out,
+        _replace(FlowLATConfig(), seed=seed, steps=steps),
+        provenance={"git_revision": git_revision(), "role": "latent actions", "seed": seed, "data": str(data)},
+    )
 
 
 def main(args) -> int:

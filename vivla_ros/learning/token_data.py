@@ -30,6 +30,44 @@ from models.tokenpolicy.features import AgentMemory, MemoryConfig, demo_tokens
 PRIMITIVES: tuple[str, ...] = ("none", "touch", "push", "lift", "place")
 MAX_STEPS = 3
 DATA_VERSION = 1
+#: latent-action transitions (``models.lat.flow_lat``), recorded with ``latents=True``: a demo's windows of
+#: LAT_DEMO_WINDOW frames (1 s at the demo's 10 fps), at most LAT_DEMO_WINDOWS of them; the agent's next latent
+#: action at every sample: its own flow from this sample to the first one LAT_AGENT_WINDOW_S later; object slots
+LAT_DEMO_WINDOW, LAT_DEMO_WINDOWS, LAT_AGENT_WINDOW_S, LAT_OBJECTS = 10, 12, 1.0, 6
+
+
+class AgentFlow:
+    """The agent's own semantic flow over its recorded samples (the agentview tokens the memory read, no effector
+    masks: tips, object tracks and touches) -> per sample the LAT transition to one window later."""
+
+    def __init__(self):
+        from models.perception.flow import FlowBuilder
+
+        self.builder = FlowBuilder(10.0)
+        self.times: list[float] = []
+
+    def add(self, tokens, t: float) -> None:
+        self.builder.add(tokens, None)
+        self.times.append(float(t))
+
+    def transitions(self) -> tuple[np.ndarray, np.ndarray]:
+        """-> ctx [N, CTX], mot [N, MOT], one per added sample"""
+        from models.lat.flow_lat import forward_transitions
+
+        flow = self.builder.finish()
+        t = np.asarray(self.times)
+        ends = np.minimum(np.searchsorted(t, t + LAT_AGENT_WINDOW_S - 1e-6, side="left"), len(t) - 1)
+        return forward_transitions(flow, np.maximum(ends, np.arange(len(t))), LAT_OBJECTS)
+
+    def label(self, samples: list[dict]) -> None:
+        """Add ``lat_ctx`` / ``lat_mot`` to this episode's samples (one per ``add``, in order)."""
+        if len(samples) != len(self.times):
+            raise ValueError(f"{len(samples)} samples for {len(self.times)} agent frames")
+        if not samples:
+            return
+        ctx, mot = self.transitions()
+        for s, c, m in zip(samples, ctx, mot):
+            s["lat_ctx"], s["lat_mot"] = c, m
 
 
 def step_labels(task, slot_names: list[str | None]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -65,13 +103,24 @@ def match_slots(memory: AgentMemory, sim) -> list[str | None]:
 class Recorder:
     """Wraps the expert: records (inputs, labels) at every inference and executes the chunk with DART noise."""
 
-    def __init__(self, perception, expert, noise: float, seed: int, memory_config: MemoryConfig | None = None):
+    def __init__(
+        self,
+        perception,
+        expert,
+        noise: float,
+        seed: int,
+        memory_config: MemoryConfig | None = None,
+        latents: bool = False,
+    ):
         from vivla_ros.core.kinematics import PandaKinematics
 
         self.perception, self.expert, self.noise, self.seed = perception, expert, noise, seed
         self.memory_config = memory_config or MemoryConfig()
         self.kin = PandaKinematics()
         self.samples: list[dict] = []
+        #: with ``latents``, the agent's own flow (``AgentFlow``): its next latent action at every sample
+        self.latents = latents
+        self.agent_flow = None
 
     def begin_episode(self, sim, task) -> None:
         from sim_bridge.experts import DartNoise
@@ -81,6 +130,7 @@ class Recorder:
         self.memory = AgentMemory(self.memory_config)
         self.dart = DartNoise(7, self.noise, self.seed) if self.noise > 0 else None
         self.slot_names = None
+        self.agent_flow = AgentFlow() if self.latents else None
 
     def _tcp(self, q) -> np.ndarray:
         return self.kin.position(np.asarray(q, float)[:7])
@@ -93,6 +143,8 @@ class Recorder:
         q = np.asarray(obs["joint_positions"], float)
         tcp, grip, t = self._tcp(q), 2 * float(q[7]), float(obs["time"])
         tokens = self.perception.tokens(obs["agentview"], obs["depth"], obs["camera"], keep_masks=False)
+        if self.agent_flow is not None:
+            self.agent_flow.add(tokens, t)
         if not self.memory.started:
             self.memory.start(tokens, tcp, grip, t)
             self.slot_names = match_slots(self.memory, self.sim)
@@ -265,9 +317,11 @@ class ExpertLabeler:
 class DaggerRecorder:
     """Runs the learned token policy and records its inputs with the expert's label for the same state."""
 
-    def __init__(self, policy, flow, noise: float, seed: int):
+    def __init__(self, policy, flow, noise: float, seed: int, latents: bool = False):
         self.policy, self.flow, self.noise, self.seed = policy, flow, noise, seed
         self.samples: list[dict] = []
+        self.latents = latents
+        self.agent_flow = None
 
     def begin_episode(self, sim, task) -> None:
         from sim_bridge.experts import DartNoise
@@ -277,12 +331,15 @@ class DaggerRecorder:
         self.policy.reset_episode()
         self.dart = DartNoise(7, self.noise, self.seed) if self.noise > 0 else None
         self.slot_names = None
+        self.agent_flow = AgentFlow() if self.latents else None
 
     def observe(self, q, t: float) -> None:
         self.policy.observe(q, t)
 
     def predict_chunk(self, demo, obs: dict, instruction=None, demo_key=None):
         pred = self.policy.predict_chunk(self.flow, obs, None)
+        if self.agent_flow is not None:
+            self.agent_flow.add(self.policy.last_tokens, float(obs["time"]))
         mem = self.policy.memory
         if self.slot_names is None:
             self.slot_names = match_slots(mem, self.sim)
@@ -305,8 +362,9 @@ class DaggerRecorder:
         return pred
 
 
-def _demo_record(task, seed: int, emb: str, perception):
-    """-> (demo_tokens arrays, SemanticFlow) or None when the scripted expert found no demo."""
+def _demo_record(task, seed: int, emb: str, perception, latents: bool = False):
+    """-> (demo_tokens arrays, SemanticFlow) or None when the scripted expert found no demo. With ``latents`` the
+    arrays also hold the demo's latent-action windows (``lat_ctx``, ``lat_mot``, ``lat_mask``)."""
     from models.perception.flow import build_flow
     from vivla_ros.learning.rollout import make_demo
 
@@ -315,7 +373,13 @@ def _demo_record(task, seed: int, emb: str, perception):
     except RuntimeError:
         return None
     flow = build_flow(perception, frames, 10.0)
-    return demo_tokens(flow), flow
+    arrays = demo_tokens(flow)
+    if latents:
+        from models.lat.flow_lat import window_transitions
+
+        c, m, k = window_transitions(flow, LAT_DEMO_WINDOW, LAT_DEMO_WINDOWS, LAT_OBJECTS)
+        arrays.update(lat_ctx=c, lat_mot=m, lat_mask=k)
+    return arrays, flow
 
 
 #: templates of the DAgger rounds by default (the shipped round 1; the labeler also relabels pick-place states)
@@ -332,13 +396,15 @@ def generate_shard(
     segmenter: str | None = None,
     policy: str | None = None,
     templates: tuple[str, ...] | None = None,
+    latents: bool = False,
 ) -> dict:
     """Episodes for ``n_seeds`` agent seeds (two tasks each) -> ``out/shard_<index>.npz``; returns its stats.
 
     ``policy``: a token-policy checkpoint: a DAgger round (the policy acts, the expert labels the states it
     reaches: ``DaggerRecorder``: touch, push and pick-and-place), else the expert acts (``Recorder``).
     ``templates``: the templates to draw the two tasks per scene from (default every template, or
-    ``DAGGER_TEMPLATES`` in a DAgger round); a template listed twice is drawn twice as often."""
+    ``DAGGER_TEMPLATES`` in a DAgger round); a template listed twice is drawn twice as often. ``latents``: also
+    record the latent-action transitions of every demo and sample (``AgentFlow``, ``LAT_*``)."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     import torch
 
@@ -384,7 +450,7 @@ def generate_shard(
             task = get_task(by_tpl[tpl][int(rng.integers(len(by_tpl[tpl])))])
             embs = [e for e in ("panda", "ur5", "allegro_hand") if supported(task, e)]
             emb = embs[int(rng.integers(len(embs)))]
-            rec_demo = _demo_record(task, int(rng.integers(0, 900_000_000)), emb, perception)
+            rec_demo = _demo_record(task, int(rng.integers(0, 900_000_000)), emb, perception, latents)
             if rec_demo is None:
                 continue
             demo, flow = rec_demo
@@ -392,14 +458,22 @@ def generate_shard(
                 sim = FrankaSim(task, agent_seed)
             start_q = np.asarray(C.Q_HOME) + start_offset(agent_seed * 7 + len(episodes), 7, 0.2)
             if learner is not None:
-                rec = DaggerRecorder(learner, flow, noise=float(rng.uniform(0, noise)), seed=int(rng.integers(1 << 30)))
+                rec = DaggerRecorder(
+                    learner, flow, noise=float(rng.uniform(0, noise)), seed=int(rng.integers(1 << 30)), latents=latents
+                )
             else:
                 rec = Recorder(
-                    perception, ExpertPolicy(), noise=float(rng.uniform(0, noise)), seed=int(rng.integers(1 << 30))
+                    perception,
+                    ExpertPolicy(),
+                    noise=float(rng.uniform(0, noise)),
+                    seed=int(rng.integers(1 << 30)),
+                    latents=latents,
                 )
             res = run_episode(rec, task, agent_seed, None, None, sim=sim, config=cfg, start_q=start_q)
             if not rec.samples:
                 continue
+            if rec.agent_flow is not None:
+                rec.agent_flow.label(rec.samples)
             prim, obj, goal = step_labels(task, rec.slot_names)
             e = len(episodes)
             for s in rec.samples:
@@ -447,9 +521,10 @@ def generate_shard(
     }
 
 
-def load_dataset(root: Path) -> dict:
-    """Concatenate the shards under ``root``: episode indices are made global."""
-    parts = sorted(Path(root).glob("shard_*.npz"))
+def load_dataset(root: Path, pattern: str = "shard_*.npz") -> dict:
+    """Concatenate the shards under ``root`` (``pattern``: e.g. ``shard_0*.npz``, the expert shards only):
+    episode indices are made global."""
+    parts = sorted(Path(root).glob(pattern))
     if not parts:
         raise FileNotFoundError(f"no shard_*.npz under {root}")
     out: dict[str, list] = {}
@@ -472,12 +547,20 @@ def load_dataset(root: Path) -> dict:
 
 
 def _shard_job(args) -> dict:
-    index, n_seeds, seed0, out, noise, segmenter, policy, templates = args
+    index, n_seeds, seed0, out, noise, segmenter, policy, templates, latents = args
     path = Path(out) / f"shard_{index:03d}.npz"
     if path.is_file():  # resumable: a finished shard is kept
         return {"shard": index, "cached": True}
     return generate_shard(
-        index, n_seeds, seed0, Path(out), noise, segmenter=segmenter, policy=policy, templates=templates
+        index,
+        n_seeds,
+        seed0,
+        Path(out),
+        noise,
+        segmenter=segmenter,
+        policy=policy,
+        templates=templates,
+        latents=latents,
     )
 
 
@@ -493,9 +576,10 @@ def generate(
     policy: str | None = None,
     first_shard: int = 0,
     templates: tuple[str, ...] | None = None,
+    latents: bool = False,
 ) -> list[dict]:
     """All shards, ``workers`` processes (spawned: each loads its own MuJoCo / EGL / torch); ``segmenter``: the
-    perception checkpoint (default the shipped one)."""
+    perception checkpoint (default the shipped one); ``latents``: record latent-action transitions too."""
     import multiprocessing as mp
     from dataclasses import asdict
 
@@ -515,6 +599,7 @@ def generate(
             segmenter,
             policy,
             templates,
+            latents,
         )
         for i in range(first_shard, first_shard + shards)
     ]
@@ -551,6 +636,18 @@ def generate(
                 "segmenter": str(segmenter or "shipped"),
                 "flow_config": asdict(FlowConfig()),  # the settings that turned every demo into its flow
                 "templates": list(templates) if templates else None,
+                **(
+                    {
+                        "latents": {
+                            "demo_window": LAT_DEMO_WINDOW,
+                            "demo_windows": LAT_DEMO_WINDOWS,
+                            "agent_window_s": LAT_AGENT_WINDOW_S,
+                            "objects": LAT_OBJECTS,
+                        }
+                    }
+                    if latents
+                    else {}
+                ),
                 "stats": sorted(stats, key=lambda s: s["shard"]),
             },
             indent=1,

@@ -5,7 +5,9 @@ embodiment in another layout), for the plan, stage and chunk losses; plus ``plan
 pairs for the plan head alone: any demo with the first-frame scene of any episode whose slots hold the demo task's
 objects (the same scene with many tasks, the same task in many scenes). Instructions are dropped with
 ``p_drop_instruction``; demos with ``p_drop_demo`` (the instruction then stays). The action side sees the true plan
-and stage with ``p_teacher`` (else the predicted ones, detached).
+and stage with ``p_teacher`` (else the predicted ones, detached). A model with ``latent_actions`` also learns the
+flow LAT's codes (``token_lat.latent_targets``): the demo's latent-action sequence (samples with their demo) and
+the agent's next latent action (every sample), cross-entropy weighted by ``w_latent``.
 """
 
 from __future__ import annotations
@@ -98,6 +100,17 @@ class TokenDataset:
         self.train_idx = torch.as_tensor(np.nonzero(~val[data["episode"]])[0])
         self.val_idx = torch.as_tensor(np.nonzero(val[data["episode"]])[0])
         self.train_pairs = torch.as_tensor(np.nonzero(~val[self.pairs[:, 0].numpy()])[0]) if len(pairs) else None
+        self.demo_codes = self.agent_codes = None
+
+    def set_latent_targets(self, demo_codes: np.ndarray, agent_codes: np.ndarray) -> None:
+        """The LAT's codes: per episode its demo's windows [E, W] (-1 = none), per sample its next one [N]."""
+        if demo_codes.shape[0] != len(self.meta) or agent_codes.shape != (len(self.episode),):
+            raise ValueError(
+                f"latent targets {demo_codes.shape} / {agent_codes.shape} do not fit {len(self.meta)} episodes and "
+                f"{len(self.episode)} samples"
+            )
+        self.demo_codes = torch.as_tensor(demo_codes, dtype=torch.long)
+        self.agent_codes = torch.as_tensor(agent_codes, dtype=torch.long)
 
     def _colour_tables(self, data: dict, seed: int, n_perms: int = 400) -> None:
         """Colour-permutation augmentation: the perceived mean L*a*b* of every palette colour (solid / flat, from
@@ -232,6 +245,20 @@ def plan_losses(out: dict, prim, obj, goal) -> tuple[torch.Tensor, dict]:
     }
 
 
+def latent_losses(demo_logits, agent_logits, demo_codes, agent_codes, drop_demo) -> tuple[torch.Tensor, dict]:
+    """demo_logits [B, W, K] vs demo_codes [B, W'] (-1 = no window; the demo's windows only where it was shown),
+    agent_logits [B, K] vs agent_codes [B] -> (the two cross-entropies summed, accuracies)."""
+    W = min(demo_logits.shape[1], demo_codes.shape[1])
+    dl, dc = demo_logits[:, :W], demo_codes[:, :W]
+    has = (dc >= 0) & ~drop_demo[:, None]
+    ld = F.cross_entropy(dl[has], dc[has]) if has.any() else dl.new_zeros(())
+    la = F.cross_entropy(agent_logits, agent_codes)
+    with torch.no_grad():
+        acc_d = (dl.argmax(-1) == dc)[has].float().mean().item() if has.any() else float("nan")
+        acc_a = (agent_logits.argmax(-1) == agent_codes).float().mean().item()
+    return ld + la, {"demo_latent_acc": acc_d, "agent_latent_acc": acc_a, "latent_loss": (ld + la).item()}
+
+
 def one_hot_roles(prim, obj, goal, n_prim: int, S: int) -> dict:
     def oh(x, n):
         return F.one_hot(x.clamp(min=0), n).float() * (x >= 0).float()[..., None]
@@ -274,6 +301,14 @@ def batch_loss(
     target[..., 3] /= GRIPPER_SCALE
     lchunk = F.smooth_l1_loss(out["chunk"], target, beta=0.05)
     loss = cfg.w_plan * lplan + cfg.w_stage * lstage + cfg.w_chunk * lchunk
+    if c.latent_actions:
+        if ds.demo_codes is None:
+            raise ValueError("a model with latent_actions needs the dataset's latent targets (set_latent_targets)")
+        llat, lst = latent_losses(
+            plan["demo_latents"], out["agent_latent"], ds.demo_codes[ep], ds.agent_codes[idx], drop_demo
+        )
+        loss = loss + cfg.w_latent * llat
+        stats.update(lst)
     with torch.no_grad():
         err = (out["chunk"][..., :3] - target[..., :3]).norm(dim=-1).mean().item() * c.position_scale
         stats.update(
@@ -319,11 +354,13 @@ def train_token_policy(
     progress: bool = True,
     provenance: dict | None = None,
     init: Path | None = None,
+    lat: Path | None = None,
 ) -> dict:
     """Train policy v2 on the shards under ``data_root`` -> checkpoint ``out``; returns its meta.
 
     ``init``: a token-policy checkpoint to start from (a fine-tuning round, e.g. after a DAgger round); its model
-    config is used (``model_cfg`` must then be None) and its path and meta's role are recorded in the new meta."""
+    config is used (``model_cfg`` must then be None) and its path and meta's role are recorded in the new meta.
+    ``lat``: the flow LAT checkpoint whose codes are the latent-action targets (a model with ``latent_actions``)."""
     from models.checkpoint import save_checkpoint
     from vivla_ros.learning.token_data import load_dataset
 
@@ -344,6 +381,21 @@ def train_token_policy(
     else:
         model_cfg = model_cfg or TokenPolicyConfig()
         model = TokenViVLA(model_cfg)
+    if model_cfg.latent_actions:
+        from vivla_ros.learning.token_lat import has_latents, latent_targets, load_lat
+
+        if lat is None or not has_latents(data):
+            raise ValueError(
+                "train_token_policy: a model with latent_actions needs lat (a flow LAT checkpoint) and shards "
+                f"recorded with latents=True (lat={lat!r}, latent transitions present: {has_latents(data)})"
+            )
+        lat_model, _ = load_lat(lat)
+        if lat_model.cfg.codebook_size != model_cfg.latent_codebook:
+            raise ValueError(
+                f"train_token_policy: the LAT has {lat_model.cfg.codebook_size} codes, the model "
+                f"latent_codebook={model_cfg.latent_codebook}"
+            )
+        ds.set_latent_targets(*latent_targets(lat_model, data))
     if not cfg.train_plan:
         if init is None:
             raise ValueError("train_token_policy: train_plan=False freezes the plan side, which needs init")
@@ -405,6 +457,7 @@ def train_token_policy(
             if init_meta is not None
             else {}
         ),
+        **({"lat": str(lat)} if model_cfg.latent_actions else {}),
         **(provenance or {}),
     }
     save_checkpoint(out, model.state_dict(), model_cfg.to_dict(), meta)
