@@ -6,7 +6,8 @@ transition from the frame where the step begins to the frame where the success t
 stage and the layout seed are labels of the measurement (which transitions show the same step), never model inputs:
 the model sees the flow only.
 
-Cached as one npz per (layouts, first seed, tasks) under ``cache``, so the bench's A3C / no-A3C runs reuse it.
+Cached as one npz per (layouts, first seed, tasks, flow settings, segmenter weights) under ``cache``, so the
+bench's A3C / no-A3C runs reuse it and a changed flow or segmenter builds it again.
 """
 
 from __future__ import annotations
@@ -79,8 +80,16 @@ def build_transitions(
     progress: bool = True,
 ) -> dict[str, np.ndarray]:
     """-> {"ctx" [M, CTX], "mot" [M, MOT], "emb" [M], "key" [M] str, "layout" [M] (layout index)}"""
+    from dataclasses import asdict
+
+    from models.perception.config import FlowConfig
+    from models.perception.tokens import DEFAULT_SEGMENTER
+
     tasks = _tasks(layouts, seed)
-    tag = hashlib.sha1(json.dumps([layouts, seed, n_objects, tasks]).encode()).hexdigest()[:10]
+    # the cache is keyed by what made the transitions too: the flow settings and the segmenter's weights
+    seg = hashlib.sha1((Path(DEFAULT_SEGMENTER) / "model.safetensors").read_bytes()).hexdigest()[:10]
+    key = [layouts, seed, n_objects, tasks, asdict(FlowConfig()), seg]
+    tag = hashlib.sha1(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:10]
     path = Path(cache) / f"transitions_{tag}.npz" if cache is not None else None
     if path is not None and path.is_file():
         with np.load(path) as z:
