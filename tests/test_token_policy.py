@@ -1,6 +1,7 @@
 """Policy v2 (models.tokenpolicy, vivla_ros.core.token_policy): demo / instruction / agent-memory features, the
 copycat guard (the plan cannot see the arm), a checkpoint golden round trip, a few training steps on real sim data,
-and the run-time policy on a real sim frame (clamped end-effector chunk, IK to joints)."""
+the run-time policy on a real sim frame (clamped end-effector chunk, IK to joints), and the latent actions (LAT
+transitions of a known flow, datagen with latents, the LAT stage and the latent heads)."""
 
 from __future__ import annotations
 
