@@ -47,6 +47,11 @@ def train_lat(data: dict, out: Path, cfg=None, provenance: dict | None = None) -
     cfg = cfg or FlowLATConfig()
     t0 = time.time()
     ctx, mot, emb = lat_transitions(data)
+    if ctx.shape[1] != cfg.ctx_dim or mot.shape[1] != cfg.mot_dim:
+        raise ValueError(
+            f"train_lat: transitions of {ctx.shape[1]} / {mot.shape[1]} features, the LAT config wants "
+            f"{cfg.ctx_dim} / {cfg.mot_dim} (FlowLATConfig.n_objects={cfg.n_objects}; token_data.LAT_OBJECTS)"
+        )
     model, curve = train_flow_lat(ctx, mot, emb, cfg)
     codes = encode(model, ctx, mot)
     use = np.bincount(codes, minlength=cfg.codebook_size)

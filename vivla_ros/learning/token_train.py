@@ -254,9 +254,10 @@ def latent_losses(demo_logits, agent_logits, demo_codes, agent_codes, drop_demo)
     ld = F.cross_entropy(dl[has], dc[has]) if has.any() else dl.new_zeros(())
     la = F.cross_entropy(agent_logits, agent_codes)
     with torch.no_grad():
-        acc_d = (dl.argmax(-1) == dc)[has].float().mean().item() if has.any() else float("nan")
-        acc_a = (agent_logits.argmax(-1) == agent_codes).float().mean().item()
-    return ld + la, {"demo_latent_acc": acc_d, "agent_latent_acc": acc_a, "latent_loss": (ld + la).item()}
+        st = {"agent_latent_acc": (agent_logits.argmax(-1) == agent_codes).float().mean().item()}
+        if has.any():  # (a batch whose demos were all dropped has no demo windows to score)
+            st["demo_latent_acc"] = (dl.argmax(-1) == dc)[has].float().mean().item()
+    return ld + la, {**st, "latent_loss": (ld + la).item()}
 
 
 def one_hot_roles(prim, obj, goal, n_prim: int, S: int) -> dict:
