@@ -52,7 +52,8 @@ DATA_PRESETS = {
 }
 #: the same recipes with ViVLA's latent actions (``latents``): the shards also record latent-action transitions,
 #: a flow LAT (``token_lat``) is trained on the expert shards, and the policies decode its codes (demo sequence +
-#: the agent's next one) beside plan, stage and chunk. Not the shipped recipe: not yet measured in closed loop.
+#: the agent's next one) beside plan, stage and chunk. Not the shipped recipe: from nothing it placed 208/300 in
+#: closed loop against the shipped 235 on the same episodes (docs/policy_v2.md, "Latent actions in policy v2").
 DATA_PRESETS["latent"] = {**DATA_PRESETS["shipped"], "latents": True, "lat_steps": 1500}
 DATA_PRESETS["smoke_latent"] = {**DATA_PRESETS["smoke"], "latents": True, "lat_steps": 40}
 
@@ -184,8 +185,6 @@ def run(
 def train_lat_stage(data: Path, out: Path, seed: int, steps: int) -> dict:
     """The flow LAT (``FlowLATConfig()``: A3C, seeded; ``steps``) on the expert shards' latent-action transitions
     -> ``out``."""
-    from dataclasses import replace as _replace
-
     from models.lat.flow_lat import FlowLATConfig
     from models.provenance import git_revision
     from vivla_ros.learning.token_data import load_dataset
@@ -195,7 +194,7 @@ def train_lat_stage(data: Path, out: Path, seed: int, steps: int) -> dict:
     return train_lat(
         d,
         out,
-        _replace(FlowLATConfig(), seed=seed, steps=steps),
+        replace(FlowLATConfig(), seed=seed, steps=steps),
         provenance={"git_revision": git_revision(), "role": "latent actions", "seed": seed, "data": str(data)},
     )
 
