@@ -150,9 +150,10 @@ def transition_arrays(flow, a: int, b: int, n_objects: int) -> tuple[np.ndarray,
 def window_transitions(
     flow, window: int, max_windows: int, n_objects: int
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """A demo's latent-action sequence (ViVLA's N_v = floor(T / H) windows): transitions (kH, (k + 1)H) for
-    k < max_windows, the last one clipped at the final frame -> ctx [max_windows, CTX], mot [max_windows, MOT],
-    mask [max_windows] (True = a window of the video; the rest is padding)."""
+    """A demo's latent-action sequence: ViVLA's windows of H = ``window`` frames, ceil((T - 1) / H) of them so that
+    the video's end is covered, the last one clipped at the final frame: transitions (kH, (k + 1)H) for
+    k < max_windows -> ctx [max_windows, CTX], mot [max_windows, MOT], mask [max_windows] (True = a window of the
+    video; the rest is padding)."""
     if window < 1 or max_windows < 1:
         raise ValueError(f"window and max_windows must be >= 1, got {window!r} and {max_windows!r}")
     ctx = np.zeros((max_windows, 2 + n_objects * OBJ_CTX), np.float32)
