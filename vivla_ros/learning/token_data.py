@@ -100,7 +100,42 @@ def match_slots(memory: AgentMemory, sim) -> list[str | None]:
     return slot_names(memory, sim)
 
 
-class Recorder:
+class _EpisodeRecorder:
+    """What both recorders share: the episode's recorded samples, its DART noise on the executed chunk and, with
+    ``latents``, the agent's own flow (``AgentFlow``: its next latent action at every sample)."""
+
+    def __init__(self, noise: float, seed: int, latents: bool):
+        self.noise, self.seed, self.latents = noise, seed, latents
+        self.samples: list[dict] = []
+        self.agent_flow = None
+
+    def _begin(self, sim, task) -> None:
+        from sim_bridge.experts import DartNoise
+
+        self.sim, self.task = sim, task
+        self.dart = DartNoise(7, self.noise, self.seed) if self.noise > 0 else None
+        self.slot_names = None
+        self.agent_flow = AgentFlow() if self.latents else None
+
+    def _record(self, arrays: dict, kin, tcp: np.ndarray, rows: np.ndarray) -> None:
+        """One sample: the memory's ``arrays`` + the label chunk ``rows`` [T, 8 joints] as end-effector targets
+        relative to ``tcp`` (and the gripper width), at the tracker's stage."""
+        ee = np.array([kin.position(r[:7]) for r in rows]) - tcp[None]
+        arrays.update(
+            chunk=np.concatenate([ee, 2 * rows[:, 7:8]], axis=1).astype(np.float32),
+            stage=np.int64(min(self.sim.tracker.stage, MAX_STEPS)),
+        )
+        self.samples.append(arrays)
+
+    def _perturbed(self, rows, t: float) -> np.ndarray:
+        """The executed chunk ``rows`` [T, 8] with the DART noise at its times (one row per 0.1 s after ``t``)."""
+        rows = np.asarray(rows, float).copy()
+        for i in range(len(rows)):
+            rows[i, :7] += self.dart(t + (i + 1) * 0.1)
+        return rows
+
+
+class Recorder(_EpisodeRecorder):
     """Wraps the expert: records (inputs, labels) at every inference and executes the chunk with DART noise."""
 
     def __init__(
@@ -114,23 +149,15 @@ class Recorder:
     ):
         from vivla_ros.core.kinematics import PandaKinematics
 
-        self.perception, self.expert, self.noise, self.seed = perception, expert, noise, seed
+        super().__init__(noise, seed, latents)
+        self.perception, self.expert = perception, expert
         self.memory_config = memory_config or MemoryConfig()
         self.kin = PandaKinematics()
-        self.samples: list[dict] = []
-        #: with ``latents``, the agent's own flow (``AgentFlow``): its next latent action at every sample
-        self.latents = latents
-        self.agent_flow = None
 
     def begin_episode(self, sim, task) -> None:
-        from sim_bridge.experts import DartNoise
-
-        self.sim, self.task = sim, task
+        self._begin(sim, task)
         self.expert.begin_episode(sim, task)
         self.memory = AgentMemory(self.memory_config)
-        self.dart = DartNoise(7, self.noise, self.seed) if self.noise > 0 else None
-        self.slot_names = None
-        self.agent_flow = AgentFlow() if self.latents else None
 
     def _tcp(self, q) -> np.ndarray:
         return self.kin.position(np.asarray(q, float)[:7])
@@ -153,19 +180,8 @@ class Recorder:
             self.memory.observe_tcp(tcp, grip, t)
         pred = self.expert.predict_chunk(demo, obs, instruction, demo_key)
         rows = np.asarray(pred.chunk, float)
-        ee = np.array([self.kin.position(r[:7]) for r in rows]) - tcp[None]
-        a = self.memory.arrays()
-        a.update(
-            chunk=np.concatenate([ee, 2 * rows[:, 7:8]], axis=1).astype(np.float32),
-            stage=np.int64(min(self.sim.tracker.stage, MAX_STEPS)),
-        )
-        self.samples.append(a)
-        if self.dart is not None:
-            rows = rows.copy()
-            dt = 1.0 / 10.0
-            for i in range(len(rows)):
-                rows[i, :7] += self.dart(t + (i + 1) * dt)
-        pred.chunk = rows
+        self._record(self.memory.arrays(), self.kin, tcp, rows)
+        pred.chunk = self._perturbed(rows, t) if self.dart is not None else rows
         return pred
 
 
@@ -314,51 +330,32 @@ class ExpertLabeler:
         return out
 
 
-class DaggerRecorder:
+class DaggerRecorder(_EpisodeRecorder):
     """Runs the learned token policy and records its inputs with the expert's label for the same state."""
 
     def __init__(self, policy, flow, noise: float, seed: int, latents: bool = False):
-        self.policy, self.flow, self.noise, self.seed = policy, flow, noise, seed
-        self.samples: list[dict] = []
-        self.latents = latents
-        self.agent_flow = None
+        super().__init__(noise, seed, latents)
+        self.policy, self.flow = policy, flow
 
     def begin_episode(self, sim, task) -> None:
-        from sim_bridge.experts import DartNoise
-
-        self.sim, self.task = sim, task
+        self._begin(sim, task)
         self.labeler = ExpertLabeler(sim, task)
         self.policy.reset_episode()
-        self.dart = DartNoise(7, self.noise, self.seed) if self.noise > 0 else None
-        self.slot_names = None
-        self.agent_flow = AgentFlow() if self.latents else None
 
     def observe(self, q, t: float) -> None:
         self.policy.observe(q, t)
 
     def predict_chunk(self, demo, obs: dict, instruction=None, demo_key=None):
         pred = self.policy.predict_chunk(self.flow, obs, None)
+        t = float(obs["time"])
         if self.agent_flow is not None:
-            self.agent_flow.add(self.policy.last_tokens, float(obs["time"]))
-        mem = self.policy.memory
+            self.agent_flow.add(self.policy.last_tokens, t)
         if self.slot_names is None:
-            self.slot_names = match_slots(mem, self.sim)
-        label = self.labeler(obs)
+            self.slot_names = match_slots(self.policy.memory, self.sim)
         q = np.asarray(obs["joint_positions"], float)
-        tcp = self.policy.kin.position(q[:7])
-        ee = np.array([self.policy.kin.position(r[:7]) for r in label]) - tcp[None]
-        a = mem.arrays()
-        a.update(
-            chunk=np.concatenate([ee, 2 * label[:, 7:8]], axis=1).astype(np.float32),
-            stage=np.int64(min(self.sim.tracker.stage, MAX_STEPS)),
-        )
-        self.samples.append(a)
+        self._record(self.policy.memory.arrays(), self.policy.kin, self.policy.kin.position(q[:7]), self.labeler(obs))
         if self.dart is not None:
-            rows = np.asarray(pred.chunk, float).copy()
-            t = float(obs["time"])
-            for i in range(len(rows)):
-                rows[i, :7] += self.dart(t + (i + 1) * 0.1)
-            pred.chunk = rows
+            pred.chunk = self._perturbed(pred.chunk, t)
         return pred
 
 
