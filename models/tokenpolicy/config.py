@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 
 from models.tokenpolicy.features import (
     AGENT_FEATURES,
@@ -183,5 +183,6 @@ TRAIN_PRESETS: dict[str, TokenTrainConfig] = {
     "smoke": TokenTrainConfig(steps=40, batch_size=16, plan_batch_size=16, warmup_steps=5),
 }
 #: the data recipes with latent actions (``token_cli.DATA_PRESETS``) train as the ones they extend
-TRAIN_PRESETS["latent"] = TRAIN_PRESETS["shipped"]
+TRAIN_PRESETS["latent"] = replace(TRAIN_PRESETS["shipped"], w_latent=0.05)
+TRAIN_PRESETS["warmup_latent"] = replace(TRAIN_PRESETS["warmup"], w_latent=0.05)
 TRAIN_PRESETS["smoke_latent"] = TRAIN_PRESETS["smoke"]

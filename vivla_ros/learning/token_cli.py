@@ -54,7 +54,7 @@ DATA_PRESETS = {
 #: a flow LAT (``token_lat``) is trained on the expert shards, and the policies decode its codes (demo sequence +
 #: the agent's next one) beside plan, stage and chunk. Not the shipped recipe: from nothing it placed 208/300 in
 #: closed loop against the shipped 235 on the same episodes (docs/policy_v2.md, "Latent actions in policy v2").
-DATA_PRESETS["latent"] = {**DATA_PRESETS["shipped"], "latents": True, "lat_steps": 1500}
+DATA_PRESETS["latent"] = {**DATA_PRESETS["shipped"], "latents": True, "lat_steps": 1500, "warmup": "warmup_latent"}
 DATA_PRESETS["smoke_latent"] = {**DATA_PRESETS["smoke"], "latents": True, "lat_steps": 40}
 
 
