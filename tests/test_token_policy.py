@@ -418,9 +418,11 @@ def test_runtime_policy_clamps_and_solves_ik(tmp_path):
 
 
 @pytest.mark.slow
-def test_train_shipped_smoke(tmp_path):
-    """`vivla train shipped --smoke`: segmenter, token datagen with it, token policy; every checkpoint loads and
-    records its provenance, and a second run with the same seed writes the same weights and shards bit for bit."""
+@pytest.mark.parametrize("latent", [False, True])
+def test_train_shipped_smoke(tmp_path, latent):
+    """`vivla train shipped --smoke` (and ``--latent``: the flow LAT too): segmenter, token datagen with it, token
+    policy; every checkpoint loads and records its provenance, and a second run with the same seed writes the same
+    weights and shards bit for bit."""
     import json
     import subprocess
     import sys
@@ -429,7 +431,8 @@ def test_train_shipped_smoke(tmp_path):
 
     def train(out):
         r = subprocess.run(
-            [sys.executable, "-m", "vivla_ros.cli", "train", "shipped", "--smoke", "--out", str(out), "--no-progress"],
+            [sys.executable, "-m", "vivla_ros.cli", "train", "shipped", "--smoke", "--out", str(out), "--no-progress"]
+            + (["--latent"] if latent else []),
             capture_output=True,
             text=True,
             timeout=1500,
@@ -439,17 +442,19 @@ def test_train_shipped_smoke(tmp_path):
     out, again = tmp_path / "shipped", tmp_path / "again"
     train(out)
     summary = json.loads((out / "shipped.json").read_text())
-    assert summary["recipe"] == "smoke" and summary["total_wall_s"] > 0
+    assert summary["recipe"] == ("smoke_latent" if latent else "smoke") and summary["total_wall_s"] > 0
     from models.tokenpolicy.io import load_token_policy
     from vivla_ros.core.token_policy import TokenPolicy
 
-    _, meta = load_token_policy(out / "token_policy")
+    model, meta = load_token_policy(out / "token_policy")
+    assert model.config.latent_actions == latent
+    assert (out / "data" / "tokens" / "flow_lat" / "model.safetensors").is_file() == latent
     assert meta["git_revision"] and meta["command"].startswith("vivla") and meta["segmenter"] == "../segmenter"
     pol = TokenPolicy(out / "token_policy")
     assert pol.perception.meta["preset"] == "smoke"
 
     train(again)
-    for folder in ("segmenter", "data/tokens/warmup_policy", "token_policy"):
+    for folder in ("segmenter", "data/tokens/warmup_policy", "token_policy") + (("data/tokens/flow_lat",) * latent):
         rel = f"{folder}/model.safetensors"
         a, b = load_file(out / rel), load_file(again / rel)
         assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a), f"{rel} differs between runs"

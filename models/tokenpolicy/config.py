@@ -182,7 +182,9 @@ TRAIN_PRESETS: dict[str, TokenTrainConfig] = {
     "warmup": TokenTrainConfig(steps=1500, batch_size=64, plan_batch_size=64),
     "smoke": TokenTrainConfig(steps=40, batch_size=16, plan_batch_size=16, warmup_steps=5),
 }
-#: the data recipes with latent actions (``token_cli.DATA_PRESETS``) train as the ones they extend
+#: the data recipes with latent actions (``token_cli.DATA_PRESETS``) train as the ones they extend, with the
+#: latent cross-entropies at 0.05 (at the default 0.5 they outweighed the chunk loss about 10x and cost pushes and
+#: pick-and-place in closed loop)
 TRAIN_PRESETS["latent"] = replace(TRAIN_PRESETS["shipped"], w_latent=0.05)
 TRAIN_PRESETS["warmup_latent"] = replace(TRAIN_PRESETS["warmup"], w_latent=0.05)
 TRAIN_PRESETS["smoke_latent"] = TRAIN_PRESETS["smoke"]

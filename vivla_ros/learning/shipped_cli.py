@@ -2,14 +2,17 @@
 
     vivla train shipped --out runs/shipped            # the shipped recipe (budget: 60 min on 2 cores)
     vivla train shipped --smoke --out /tmp/shipped    # a few minutes (tests: -m slow)
+    vivla train shipped --latent --out runs/latent    # the same + ViVLA's latent actions (not the shipped one)
 
 1. ``<out>/segmenter``: ``vivla train segmenter`` (posed stills + expert episodes of three embodiments, the U-Net);
 2. ``<out>/token_policy``: ``vivla train token-policy`` with that segmenter: demo flows and expert episodes in sim
    (``<out>/data``, resumable shards), then the fixed-step training.
 
 Every stage is seeded (``--seed``), and every checkpoint records its command, git revision, data and wall time;
-``<out>/shipped.json`` sums up the stages. The latent action tokenizer of the image path is not part of the token
-recipe (policy v2 regresses end-effector chunks directly; see the README).
+``<out>/shipped.json`` sums up the stages. With ``--latent`` the token stage is ``token_cli``'s ``latent`` recipe
+(``smoke_latent`` with ``--smoke``): its shards also record latent-action transitions, a flow LAT
+(``<out>/data/tokens/flow_lat``) trains on them, and the policy decodes its codes beside plan, stage and chunk. It is
+not the shipped recipe (docs/policy_v2.md, "Latent actions in policy v2").
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ SEGMENTER_ARGS = {
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="runs/shipped", help="folder of the checkpoints (segmenter/, token_policy/)")
     p.add_argument("--smoke", action="store_true", help="the few-minute recipe")
+    p.add_argument("--latent", action="store_true", help="the token stage with latent actions (a flow LAT too)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=2, help="rendering / datagen processes")
     p.add_argument("--no-progress", action="store_true")
@@ -41,7 +45,8 @@ def main(args) -> int:
     from vivla_ros import perception_cli
     from vivla_ros.learning import token_cli
 
-    preset = "smoke" if args.smoke else "shipped"
+    preset = "smoke" if args.smoke else "shipped"  # the segmenter's recipe
+    token_preset = preset if not args.latent else ("smoke_latent" if args.smoke else "latent")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
@@ -67,7 +72,7 @@ def main(args) -> int:
     t_seg = time.monotonic() - t0
     meta = token_cli.run(
         out / "token_policy",
-        preset,
+        token_preset,
         args.seed,
         args.workers,
         out / "data" / "tokens",
@@ -76,13 +81,15 @@ def main(args) -> int:
     )
     total = time.monotonic() - t0
     summary = {
-        "recipe": preset,
+        "recipe": token_preset,
         "seed": args.seed,
         "segmenter_wall_s": round(t_seg, 1),
         "token_datagen_wall_s": meta["datagen_wall_s"],
         "token_train_wall_s": meta["wall_s"],
         "total_wall_s": round(total, 1),
-        "checkpoints": [str(out / "segmenter"), str(out / "token_policy")],
+        "checkpoints": [str(out / "segmenter")]
+        + ([str(out / "data" / "tokens" / "flow_lat")] if args.latent else [])
+        + [str(out / "token_policy")],
         "token_val": meta["val"],
     }
     (out / "shipped.json").write_text(json.dumps(summary, indent=1))

@@ -52,8 +52,9 @@ DATA_PRESETS = {
 }
 #: the same recipes with ViVLA's latent actions (``latents``): the shards also record latent-action transitions,
 #: a flow LAT (``token_lat``) is trained on the expert shards, and the policies decode its codes (demo sequence +
-#: the agent's next one) beside plan, stage and chunk. Not the shipped recipe: from nothing it placed 208/300 in
-#: closed loop against the shipped 235 on the same episodes (docs/policy_v2.md, "Latent actions in policy v2").
+#: the agent's next one) beside plan, stage and chunk, at ``w_latent`` 0.05 in the warm-up and the final stage
+#: (TRAIN_PRESETS "warmup_latent", "latent"; at 0.5 the recipe placed 208/300 in closed loop, at 0.05 240/300,
+#: against the shipped 235 on the same episodes: docs/policy_v2.md, "Latent actions in policy v2").
 DATA_PRESETS["latent"] = {**DATA_PRESETS["shipped"], "latents": True, "lat_steps": 1500, "warmup": "warmup_latent"}
 DATA_PRESETS["smoke_latent"] = {**DATA_PRESETS["smoke"], "latents": True, "lat_steps": 40}
 
