@@ -420,9 +420,9 @@ def test_runtime_policy_clamps_and_solves_ik(tmp_path):
 @pytest.mark.slow
 @pytest.mark.parametrize("latent", [False, True])
 def test_train_shipped_smoke(tmp_path, latent):
-    """`vivla train shipped --smoke` (and ``--latent``: the flow LAT too): segmenter, token datagen with it, token
-    policy; every checkpoint loads and records its provenance, and a second run with the same seed writes the same
-    weights and shards bit for bit."""
+    """`vivla train shipped --smoke` (with the flow LAT; ``--no-latent``: round 5's recipe, without): segmenter,
+    token datagen with it, token policy; every checkpoint loads and records its provenance, and a second run with
+    the same seed writes the same weights and shards bit for bit."""
     import json
     import subprocess
     import sys
@@ -432,7 +432,7 @@ def test_train_shipped_smoke(tmp_path, latent):
     def train(out):
         r = subprocess.run(
             [sys.executable, "-m", "vivla_ros.cli", "train", "shipped", "--smoke", "--out", str(out), "--no-progress"]
-            + (["--latent"] if latent else []),
+            + ([] if latent else ["--no-latent"]),
             capture_output=True,
             text=True,
             timeout=1500,
@@ -442,7 +442,7 @@ def test_train_shipped_smoke(tmp_path, latent):
     out, again = tmp_path / "shipped", tmp_path / "again"
     train(out)
     summary = json.loads((out / "shipped.json").read_text())
-    assert summary["recipe"] == ("smoke_latent" if latent else "smoke") and summary["total_wall_s"] > 0
+    assert summary["recipe"] == ("smoke" if latent else "smoke_round5") and summary["total_wall_s"] > 0
     from models.tokenpolicy.io import load_token_policy
     from vivla_ros.core.token_policy import TokenPolicy
 

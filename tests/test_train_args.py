@@ -90,5 +90,17 @@ def test_the_shipped_checkpoints_name_their_preset_and_it_is_what_ran():
     assert {k: v for k, v in meta["train"].items() if k not in run_only} == {
         k: v for k, v in preset.items() if k in meta["train"] and k not in run_only
     }
+    # the data recipe's latent actions: the policy decodes them, and the LAT it learned them from is shipped beside it
+    from models.tokenpolicy.config import TokenPolicyConfig
+    from vivla_ros.learning.token_cli import DATA_PRESETS
+    from vivla_ros.learning.token_lat import load_lat
+
+    cfg = json.loads((C.CHECKPOINTS_DIR / "token_policy" / "config.json").read_text())["config"]
+    latents = DATA_PRESETS[meta["preset"]].get("latents", False)
+    assert TokenPolicyConfig.from_dict(cfg).latent_actions == latents
+    if latents:
+        lat = (C.CHECKPOINTS_DIR / "token_policy" / meta["lat"]).resolve()
+        assert lat == (C.CHECKPOINTS_DIR / "flow_lat").resolve()
+        assert load_lat(lat)[0].cfg.codebook_size == TokenPolicyConfig.from_dict(cfg).latent_codebook
     meta = json.loads((C.CHECKPOINTS_DIR / "segmenter" / "config.json").read_text())["meta"]
     assert meta["preset"] in SEG_PRESETS

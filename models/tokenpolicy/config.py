@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, fields
 
 from models.tokenpolicy.features import (
     AGENT_FEATURES,
@@ -138,11 +138,12 @@ class TokenTrainConfig:
     #: probability that the action side sees the true plan and stage instead of the predicted (detached) ones
     p_teacher: float = 0.5
     #: loss weights (``w_latent``: the latent-action cross-entropies, demo and agent, of a model with
-    #: ``latent_actions``)
+    #: ``latent_actions``; at 0.5 they outweighed the chunk loss about 10x and the recipe placed 208/300 in closed
+    #: loop, at 0.05 240/300: docs/policy_v2.md, "Latent actions in policy v2")
     w_plan: float = 1.0
     w_stage: float = 1.0
     w_chunk: float = 1.0
-    w_latent: float = 0.5
+    w_latent: float = 0.05
     #: train the plan side (``TokenViVLA.PLAN_SIDE``); False freezes it: a round that teaches the arm side from new
     #: (DAgger) states and keeps the plan it started from (``--init``), which a few hundred demos would over-fit
     train_plan: bool = True
@@ -169,7 +170,7 @@ class TokenTrainConfig:
                 raise ValueError(f"TokenTrainConfig.{f} must be >= 0, got {getattr(self, f)!r}")
 
 
-#: named recipes: "shipped" (the checkpoint in models/checkpoints/token_policy: 4000 x 128, about 15 min on the
+#: named recipes: "shipped" (the checkpoint in models/checkpoints/token_policy: 4000 x 128, about 12-15 min on the
 #: 2 cores), "warmup" (the policy whose own states the DAgger round relabels), "finetune" (a round started from a
 #: checkpoint, ``vivla train token-policy --init``: fewer steps, a lower peak rate; "finetune_arm": the same with the
 #: plan side frozen), "smoke" (a minute, for tests)
@@ -182,9 +183,7 @@ TRAIN_PRESETS: dict[str, TokenTrainConfig] = {
     "warmup": TokenTrainConfig(steps=1500, batch_size=64, plan_batch_size=64),
     "smoke": TokenTrainConfig(steps=40, batch_size=16, plan_batch_size=16, warmup_steps=5),
 }
-#: the data recipes with latent actions (``token_cli.DATA_PRESETS``) train as the ones they extend, with the
-#: latent cross-entropies at 0.05 (at the default 0.5 they outweighed the chunk loss about 10x and cost pushes and
-#: pick-and-place in closed loop)
-TRAIN_PRESETS["latent"] = replace(TRAIN_PRESETS["shipped"], w_latent=0.05)
-TRAIN_PRESETS["warmup_latent"] = replace(TRAIN_PRESETS["warmup"], w_latent=0.05)
-TRAIN_PRESETS["smoke_latent"] = TRAIN_PRESETS["smoke"]
+#: the data recipes' other names (``token_cli.DATA_PRESETS``) train as the ones they stand for: "round5" (the recipe
+#: without latent actions) as "shipped", "latent" (session 19's name of the shipped recipe) as "shipped"
+TRAIN_PRESETS["round5"] = TRAIN_PRESETS["latent"] = TRAIN_PRESETS["shipped"]
+TRAIN_PRESETS["smoke_round5"] = TRAIN_PRESETS["smoke_latent"] = TRAIN_PRESETS["smoke"]

@@ -2,17 +2,17 @@
 
     vivla train shipped --out runs/shipped            # the shipped recipe (budget: 60 min on 2 cores)
     vivla train shipped --smoke --out /tmp/shipped    # a few minutes (tests: -m slow)
-    vivla train shipped --latent --out runs/latent    # the same + ViVLA's latent actions (not the shipped one)
+    vivla train shipped --no-latent --out runs/r5     # round 5's recipe: no latent actions (no LAT)
 
 1. ``<out>/segmenter``: ``vivla train segmenter`` (posed stills + expert episodes of three embodiments, the U-Net);
 2. ``<out>/token_policy``: ``vivla train token-policy`` with that segmenter: demo flows and expert episodes in sim
-   (``<out>/data``, resumable shards), then the fixed-step training.
+   (``<out>/data``, resumable shards), the flow LAT on them, then the fixed-step training.
 
 Every stage is seeded (``--seed``), and every checkpoint records its command, git revision, data and wall time;
-``<out>/shipped.json`` sums up the stages. With ``--latent`` the token stage is ``token_cli``'s ``latent`` recipe
-(``smoke_latent`` with ``--smoke``): its shards also record latent-action transitions, a flow LAT
-(``<out>/data/tokens/flow_lat``) trains on them, and the policy decodes its codes beside plan, stage and chunk. It is
-not the shipped recipe (docs/policy_v2.md, "Latent actions in policy v2").
+``<out>/shipped.json`` sums up the stages. The token stage is ``token_cli``'s ``shipped`` recipe (``smoke`` with
+``--smoke``): its shards also record latent-action transitions, a flow LAT (``<out>/data/tokens/flow_lat``) trains
+on them, and the policy decodes its codes beside plan, stage and chunk. ``--no-latent`` runs round 5's recipe
+(``round5`` / ``smoke_round5``), without them.
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ SEGMENTER_ARGS = {
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="runs/shipped", help="folder of the checkpoints (segmenter/, token_policy/)")
     p.add_argument("--smoke", action="store_true", help="the few-minute recipe")
-    p.add_argument("--latent", action="store_true", help="the token stage with latent actions (a flow LAT too)")
+    p.add_argument("--no-latent", action="store_true", help="round 5's token stage: no latent actions (no flow LAT)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=2, help="rendering / datagen processes")
     p.add_argument("--no-progress", action="store_true")
@@ -46,7 +46,7 @@ def main(args) -> int:
     from vivla_ros.learning import token_cli
 
     preset = "smoke" if args.smoke else "shipped"  # the segmenter's recipe
-    token_preset = preset if not args.latent else ("smoke_latent" if args.smoke else "latent")
+    token_preset = {"shipped": "round5", "smoke": "smoke_round5"}[preset] if args.no_latent else preset
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
@@ -88,7 +88,7 @@ def main(args) -> int:
         "token_train_wall_s": meta["wall_s"],
         "total_wall_s": round(total, 1),
         "checkpoints": [str(out / "segmenter")]
-        + ([str(out / "data" / "tokens" / "flow_lat")] if args.latent else [])
+        + ([] if args.no_latent else [str(out / "data" / "tokens" / "flow_lat")])
         + [str(out / "token_policy")],
         "token_val": meta["val"],
     }

@@ -34,29 +34,36 @@ SHIPPED_DAGGER_TEMPLATES = ("push", "push", "pick_place", "pick_place", "touch2"
 #: previous checkpoint acting; a rerun of the recipe without them on 21 Dec, its DAgger round touch and push only,
 #: placed 9/30 in closed loop against the shipped checkpoint's 22/30)
 DATA_PRESETS = {
+    # the shipped checkpoint's recipe (round 6): with ViVLA's latent actions (``latents``): the shards also record
+    # latent-action transitions, a flow LAT (``token_lat``, ``lat_steps``) trains on the expert shards, and the
+    # policies decode its codes (the demo's sequence + the agent's next one) beside plan, stage and chunk
     "shipped": {
         "shards": 32,
         "seeds_per_shard": 10,
         "dagger_shards": 6,
         "warmup": "warmup",
         "dagger_templates": SHIPPED_DAGGER_TEMPLATES,
+        "latents": True,
+        "lat_steps": 1500,
     },
-    # the shipped recipe scaled down: its DAgger draw too, so that a smoke run labels every family it labels
+    # the shipped recipe scaled down: its DAgger draw and its latents too, so that a smoke run goes through every
+    # path it goes through
     "smoke": {
         "shards": 2,
         "seeds_per_shard": 1,
         "dagger_shards": 1,
         "warmup": "smoke",
         "dagger_templates": SHIPPED_DAGGER_TEMPLATES,
+        "latents": True,
+        "lat_steps": 40,
     },
 }
-#: the same recipes with ViVLA's latent actions (``latents``): the shards also record latent-action transitions,
-#: a flow LAT (``token_lat``) is trained on the expert shards, and the policies decode its codes (demo sequence +
-#: the agent's next one) beside plan, stage and chunk, at ``w_latent`` 0.05 in the warm-up and the final stage
-#: (TRAIN_PRESETS "warmup_latent", "latent"; at 0.5 the recipe placed 208/300 in closed loop, at 0.05 240/300,
-#: against the shipped 235 on the same episodes: docs/policy_v2.md, "Latent actions in policy v2").
-DATA_PRESETS["latent"] = {**DATA_PRESETS["shipped"], "latents": True, "lat_steps": 1500, "warmup": "warmup_latent"}
-DATA_PRESETS["smoke_latent"] = {**DATA_PRESETS["smoke"], "latents": True, "lat_steps": 40}
+#: round 5's recipe (shipped until 22 Dec): the same without latent actions (no LAT, no latent heads). On the same
+#: 300 + 220 closed-loop episodes it placed 399 against round 6's 400 (docs/policy_v2.md, "Latent actions in policy
+#: v2"); "latent" is session 19's name of the shipped recipe
+DATA_PRESETS["round5"] = {k: v for k, v in DATA_PRESETS["shipped"].items() if k not in ("latents", "lat_steps")}
+DATA_PRESETS["smoke_round5"] = {k: v for k, v in DATA_PRESETS["smoke"].items() if k not in ("latents", "lat_steps")}
+DATA_PRESETS["latent"], DATA_PRESETS["smoke_latent"] = DATA_PRESETS["shipped"], DATA_PRESETS["smoke"]
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
