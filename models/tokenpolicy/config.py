@@ -139,7 +139,7 @@ class TokenTrainConfig:
     p_teacher: float = 0.5
     #: loss weights (``w_latent``: the latent-action cross-entropies, demo and agent, of a model with
     #: ``latent_actions``; at 0.5 they outweighed the chunk loss about 10x and the recipe placed 208/300 in closed
-    #: loop, at 0.05 240/300: docs/policy_v2.md, "Latent actions in policy v2")
+    #: loop, at 0.05 240/300: docs/policy_v2.md, "Latent actions in policy v2" and "Round 6")
     w_plan: float = 1.0
     w_stage: float = 1.0
     w_chunk: float = 1.0

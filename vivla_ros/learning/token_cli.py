@@ -30,9 +30,8 @@ SHIPPED_DAGGER_TEMPLATES = ("push", "push", "pick_place", "pick_place", "touch2"
 
 #: the data recipes: expert shards x agent seeds per shard (two tasks each), then DAgger shards in which a warm-up
 #: policy (TRAIN_PRESETS[warmup]) acts and the expert labels its states, the two tasks of a scene drawn from
-#: ``dagger_templates`` (with multiplicities; the DAgger round behind the shipped checkpoint drew these, with the
-#: previous checkpoint acting; a rerun of the recipe without them on 21 Dec, its DAgger round touch and push only,
-#: placed 9/30 in closed loop against the shipped checkpoint's 22/30)
+#: ``dagger_templates`` (with multiplicities; a rerun of the recipe without them on 21 Dec, its DAgger round touch
+#: and push only, placed 9/30 pick-and-place in closed loop against the then shipped checkpoint's 22/30)
 DATA_PRESETS = {
     # the shipped checkpoint's recipe (round 6): with ViVLA's latent actions (``latents``): the shards also record
     # latent-action transitions, a flow LAT (``token_lat``, ``lat_steps``) trains on the expert shards, and the
@@ -59,8 +58,8 @@ DATA_PRESETS = {
     },
 }
 #: round 5's recipe (shipped until 22 Dec): the same without latent actions (no LAT, no latent heads). On the same
-#: 300 + 220 closed-loop episodes it placed 399 against round 6's 400 (docs/policy_v2.md, "Latent actions in policy
-#: v2"); "latent" is session 19's name of the shipped recipe
+#: 300 + 220 closed-loop episodes it placed 399 against round 6's 400 (docs/policy_v2.md, "Round 6"); "latent" is
+#: session 19's name of the shipped recipe
 DATA_PRESETS["round5"] = {k: v for k, v in DATA_PRESETS["shipped"].items() if k not in ("latents", "lat_steps")}
 DATA_PRESETS["smoke_round5"] = {k: v for k, v in DATA_PRESETS["smoke"].items() if k not in ("latents", "lat_steps")}
 DATA_PRESETS["latent"], DATA_PRESETS["smoke_latent"] = DATA_PRESETS["shipped"], DATA_PRESETS["smoke"]
