@@ -217,6 +217,22 @@ def test_targets_from_pooled_rows():
     assert t["unseen_plan_accuracy"]["value"] == pytest.approx(0.8) and t["unseen_plan_accuracy"]["met"]
     zero = [dict(r, success_rate=0.0) for r in summary]
     assert eval_cli.check_targets(zero)["cross_embodiment_ur5"]["met"] is None  # 0 vs 0 is no evidence
+    # per family: the panda's unseen pick-and-place (which the UR5 cannot demo) is left out of the shared-family gap
+    fam = lambda sp, f, e, rate, n=10: dict(row(sp, c, e, rate), family=f, episodes=n)  # noqa: E731
+    by_family = summary + [
+        fam("unseen", "touch", "panda", 0.9),
+        fam("unseen", "pick_place", "panda", 0.1),
+        fam("unseen", "touch", "ur5", 0.8),
+        fam("seen", "touch", "panda", 0.7, 30),
+        fam("seen", "push", "panda", 1.0, 10),
+        fam("seen", "touch", "ur5", 0.7, 30),
+        fam("seen", "push", "ur5", 0.8, 10),
+    ]
+    t = eval_cli.check_targets(by_family)
+    shared = t["cross_embodiment_ur5_shared_families"]
+    assert shared["value"] == pytest.approx(0.1) and shared["met"] is None and shared["max"] == 0.1
+    assert t["cross_embodiment_ur5"]["value"] == pytest.approx(0.05)  # the target itself still compares whole cells
+    assert t["cross_embodiment_allegro_hand_shared_families"]["value"] is None  # no family rows for the hand
     assert "target unseen_gain_over_no_demo: 0.20 (want >= 0.3) not met" in eval_cli.format_table(
         {"cells": [], "summary": [], "targets": t}
     )

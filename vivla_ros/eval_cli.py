@@ -401,6 +401,33 @@ def _rate(summary, policy, split, cond, emb, family="all", key="success_rate"):
     return None if row is None or not row["episodes"] else row.get(key)
 
 
+def _shared_family_gap(summary: list[dict], policy: str, emb: str) -> float | None:
+    """max over splits of |rate(emb) - rate(panda)|, each rate pooled (episode-weighted) over only the families
+    that both ``emb`` and the panda demo ran, ``no_instruction``; None where there is no such family."""
+    gaps = []
+    for split in ("seen", "unseen"):
+        rows = {
+            (s["family"], s["demo_embodiment"]): s
+            for s in summary
+            if s.get("policy", "checkpoint") == policy
+            and s["split"] == split
+            and s["condition"] == "no_instruction"
+            and s.get("family", "all") != "all"
+            and s["episodes"]
+        }
+        fams = sorted({f for f, e in rows if e == emb} & {f for f, e in rows if e == "panda"})
+        if not fams:
+            continue
+
+        def rate(e):
+            return sum(rows[f, e]["success_rate"] * rows[f, e]["episodes"] for f in fams) / sum(
+                rows[f, e]["episodes"] for f in fams
+            )
+
+        gaps.append(abs(rate(emb) - rate("panda")))
+    return max(gaps) if gaps else None
+
+
 def check_targets(summary: list[dict], policy: str = "checkpoint") -> dict:
     """The targets measured on ``policy``'s pooled rows: each with its value, threshold and whether it is met
     (None when the cells it needs were not run)."""
@@ -428,6 +455,14 @@ def check_targets(summary: list[dict], policy: str = "checkpoint") -> dict:
         out[f"cross_embodiment_{emb}"] = row(g, TARGETS["cross_embodiment_max_gap"], "max")
         if pairs and all(a == 0 and b == 0 for a, b in pairs):  # 0 vs 0 says nothing about transfer
             out[f"cross_embodiment_{emb}"].update(met=None, note="vacuous: no success with either demo")
+        # the same gap on the families both demos cover (the panda's cells also hold pick-and-place, which only the
+        # Franka can demo): informational, beside the target
+        out[f"cross_embodiment_{emb}_shared_families"] = {
+            "value": _shared_family_gap(summary, policy, emb),
+            "max": TARGETS["cross_embodiment_max_gap"],
+            "met": None,
+            "note": "informational: the families both demos cover",
+        }
     plans = [
         s
         for s in summary
