@@ -402,29 +402,19 @@ def _rate(summary, policy, split, cond, emb, family="all", key="success_rate"):
 
 
 def _shared_family_gap(summary: list[dict], policy: str, emb: str) -> float | None:
-    """max over splits of |rate(emb) - rate(panda)|, each rate pooled (episode-weighted) over only the families
-    that both ``emb`` and the panda demo ran, ``no_instruction``; None where there is no such family."""
+    """max over splits of |rate(emb) - rate(panda)|, each rate pooled (episode-weighted, ``_rate``'s rows) over only
+    the families that both ``emb`` and the panda demo ran, ``no_instruction``; None where there is no such family."""
+    fams = sorted({s.get("family", "all") for s in summary} - {"all"})
     gaps = []
     for split in ("seen", "unseen"):
-        rows = {
-            (s["family"], s["demo_embodiment"]): s
-            for s in summary
-            if s.get("policy", "checkpoint") == policy
-            and s["split"] == split
-            and s["condition"] == "no_instruction"
-            and s.get("family", "all") != "all"
-            and s["episodes"]
-        }
-        fams = sorted({f for f, e in rows if e == emb} & {f for f, e in rows if e == "panda"})
-        if not fams:
-            continue
-
-        def rate(e):
-            return sum(rows[f, e]["success_rate"] * rows[f, e]["episodes"] for f in fams) / sum(
-                rows[f, e]["episodes"] for f in fams
-            )
-
-        gaps.append(abs(rate(emb) - rate("panda")))
+        cell = lambda e, f, key="success_rate": _rate(summary, policy, split, "no_instruction", e, f, key)  # noqa: E731
+        both = [f for f in fams if cell(emb, f) is not None and cell("panda", f) is not None]
+        if both:
+            rate = {
+                e: sum(cell(e, f) * cell(e, f, "episodes") for f in both) / sum(cell(e, f, "episodes") for f in both)
+                for e in (emb, "panda")
+            }
+            gaps.append(abs(rate[emb] - rate["panda"]))
     return max(gaps) if gaps else None
 
 
