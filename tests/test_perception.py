@@ -354,10 +354,13 @@ def _robot_without_objects() -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------------------ contact timing
-def _synthetic_video(path: list[tuple[float, float]], obj_uv=(32, 32), touch_from: int | None = None, size: int = 64):
+def _synthetic_video(
+    path: list[tuple[float, float]], obj_uv=(32, 32), touch_from: int | None = None, size: int = 64, obj_path=None
+):
     """Tokens + images of a textured square effector (its tip at the centre) along ``path`` (top-left corners, px)
     over one solid object
-    at ``obj_uv``: the object is detected only while the effector does not cover its centre; its learned touch
+    at ``obj_uv`` (or at ``obj_path[f]`` in frame f): the object is detected only while the effector does not cover
+    its centre; its learned touch
     score is 0.9 from frame ``touch_from`` on (never, by default: a tool that hides what it touches)."""
     from models.perception.tokens import EffectorToken, FrameTokens, ObjectToken
 
@@ -372,6 +375,8 @@ def _synthetic_video(path: list[tuple[float, float]], obj_uv=(32, 32), touch_fro
         mask[yi : yi + 12, xi : xi + 12] = True
         eff = EffectorToken(np.array([x + 6, y + 6]) / (size - 1), 144 / size**2, 0.9, None, mask)
         objs = []
+        if obj_path is not None:
+            obj_uv = tuple(int(round(c)) for c in obj_path[f])
         if not mask[obj_uv[1], obj_uv[0]]:
             touch = 0.9 if touch_from is not None and f >= touch_from else 0.0
             objs.append(
@@ -422,18 +427,47 @@ def test_an_effector_passing_over_an_object_does_not_touch_it():
 
 
 def test_a_grasp_onset_falls_inside_the_stop_not_where_the_touch_score_rises():
-    """Open fingers reach around an object (the learned touch score rises at frame 6) and stop over it for
-    frames 10-19 before they close: the touch event is the middle of the stop (``onset_to_pause``); off, it is
-    the score's onset."""
+    """Open fingers reach around an object (the learned touch score rises at frame 6), stop over it for frames
+    10-19, close and lift it (it moves with them from frame 20): the touch event is the middle of the stop
+    (``onset_to_pause``); off, it is the score's onset. A plain touch (same motion, the object stays where it is)
+    keeps the score's onset (``onset_to_pause_carried_only``)."""
     from models.perception.flow import _settle
 
     path = _glide((4, 40), (40, 40), 10) + [(40, 40)] * 10 + _glide((40, 40), (40, 4), 8)
-    video = _synthetic_video(path, obj_uv=(20, 20), touch_from=6)
+    carried = [(20, 20)] * 20 + [(20, 20 - (40 - y)) for _, y in path[20:]]
+    video = _synthetic_video(path, obj_uv=(20, 20), touch_from=6, obj_path=carried)
+    assert any(k == "moved" for _, _, k in _flow(video).events)  # the lift is seen
     on = [f for f, t, k in _flow(video).events if k == "touch"]
     assert len(on) == 1 and 12 <= on[0] <= 16, on
     assert [f for f, t, k in _flow(video, onset_to_pause=0).events if k == "touch"] == [6]
+    touched = _synthetic_video(path, obj_uv=(20, 20), touch_from=6)
+    assert [f for f, t, k in _flow(touched).events if k == "touch"] == [6]
+    on = [f for f, t, k in _flow(touched, onset_to_pause_carried_only=False).events if k == "touch"]
+    assert len(on) == 1 and 12 <= on[0] <= 16, on
     speed = np.r_[np.ones(4), np.zeros(5), np.ones(3)]
     held = np.ones(12, bool)
     assert _settle(2, held, speed, 0.5, 10) == 6  # still frames 4-8: their middle
     assert _settle(2, held, speed, 0.5, 1) == 2  # no stop within reach: the onset stays
     assert _settle(2, np.r_[np.ones(3, bool), np.zeros(9, bool)], speed, 0.5, 10) == 2  # the touch ended first
+
+
+def test_an_object_that_moves_the_moment_a_resting_tool_does_was_touched_from_the_rest():
+    """A tool comes to rest beside an object at frame 9 and pushes it from frame 15: the object moves with it from
+    the first frame (it was resting against it), so the contact began at the rest (``rest_before_motion``);
+    off, it is the motion onset. An object that starts moving only after the tool has moved for a while (it
+    closed a gap first) keeps its motion onset."""
+    from models.perception.flow import _rest_start
+
+    path = _glide((4, 30), (20, 30), 8) + [(20, 30)] * 6 + _glide((20, 30), (44, 30), 12)
+    pushed = [(33, 36)] * 14 + [(33 + x - 20, 36) for x, _ in path[14:]]
+    video = _synthetic_video(path, obj_uv=(33, 36), obj_path=pushed)
+    moved = [f for f, t, k in _flow(video).events if k == "moved"]
+    assert moved and 8 <= moved[0] <= 10, moved  # the tool stops at frame 9
+    off = [f for f, t, k in _flow(video, rest_before_motion=0).events if k == "moved"]
+    assert off and off[0] >= 13, off
+    speed = np.r_[np.ones(3), np.zeros(4), np.ones(5)]  # still at frames 3-6
+    near, far = np.full(12, 0.05), np.full(12, 0.5)
+    assert _rest_start(7, speed, near, 0.5, 8, 0.12) == 3  # moves as the rest ends: from the rest
+    assert _rest_start(9, speed, near, 0.5, 8, 0.12) == 9  # the tool moved for two frames first: a gap closed
+    assert _rest_start(7, speed, far, 0.5, 8, 0.12) == 7  # the tool rested far from it
+    assert _rest_start(7, speed, near, 0.5, 2, 0.12) == 7  # the rest began too long before

@@ -204,6 +204,16 @@ class FlowConfig:
     #: begins within this many frames while the touch lasts: open fingers straddle an object, stop, close on it
     #: and lift, so the contact falls inside the stop; 0 turns this off
     onset_to_pause: int = 10
+    #: ... only for an object that then moves while the touch lasts (a grasp carries it); a plain touch stops at
+    #: its contact, so its onset stays where the touch score rose
+    onset_to_pause_carried_only: bool = True
+    #: an object that starts moving while the effector is still (slower than ``pause_speed`` at that frame or the
+    #: one before) was already in contact: its motion onset moves back to the start of that still spell when it
+    #: began at most this many frames earlier with the tip within ``rest_tip_radius`` all along (a tool that
+    #: rests against what it then pushes); 0 turns this off
+    rest_before_motion: int = 8
+    #: ... the tip's distance to the object's centre during that spell (normalised units)
+    rest_tip_radius: float = 0.12
 
     def __post_init__(self) -> None:
         if isinstance(self.tokens, dict):
@@ -217,11 +227,18 @@ class FlowConfig:
             "pause_speed",
             "occlusion_max_speed",
             "occlusion_tip_radius",
+            "rest_tip_radius",
         ):
             v = getattr(self, name)
             _check(float(v) > 0, f"FlowConfig.{name}", v, "> 0")
         _check(int(self.contact_hold) >= 1, "FlowConfig.contact_hold", self.contact_hold, ">= 1")
         _check(int(self.merge_frames) >= 0, "FlowConfig.merge_frames", self.merge_frames, ">= 0")
-        for name in ("occlusion_gap", "onset_to_pause"):
+        _check(
+            isinstance(self.onset_to_pause_carried_only, bool),
+            "FlowConfig.onset_to_pause_carried_only",
+            self.onset_to_pause_carried_only,
+            "a bool",
+        )
+        for name in ("occlusion_gap", "onset_to_pause", "rest_before_motion"):
             v = getattr(self, name)
             _check(isinstance(v, int) and v >= 0, f"FlowConfig.{name}", v, "an int >= 0")

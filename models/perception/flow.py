@@ -402,11 +402,17 @@ class FlowBuilder:
             events.setdefault(0, set()).add("start")
             events.setdefault(F - 1, set()).add("end")
         sp = _smooth(np.nan_to_num(speed, nan=np.nanmax(speed) if np.isfinite(speed).any() else 0.0))
+        tip_dist = np.linalg.norm(_hold_last(obj_tracks) - eff_track[:, None], axis=-1)  # [F, N] (nan unknown)
         for t in range(N):
             for kind, on in (("touch", touch[:, t]), ("moved", moving[:, t])):
                 for f in np.nonzero(on & ~np.r_[False, on[:-1]])[0]:
-                    if kind == "touch" and cfg.onset_to_pause:
+                    grasp = not cfg.onset_to_pause_carried_only or _carried(f, on, moving[:, t], cfg.contact_hold)
+                    if kind == "touch" and cfg.onset_to_pause and grasp:
                         f = _settle(f, on, sp, cfg.pause_speed, cfg.onset_to_pause)
+                    elif kind == "moved" and cfg.rest_before_motion:
+                        f = _rest_start(
+                            f, sp, tip_dist[:, t], cfg.pause_speed, cfg.rest_before_motion, cfg.rest_tip_radius
+                        )
                     events.setdefault(int(f), set()).add("contact" if kind == "touch" else "moved")
                     track_events.append((int(f), t, kind))
             on = contacts[:, t]
@@ -478,6 +484,39 @@ def _settle(f: int, on: np.ndarray, speed: np.ndarray, slow: float, within: int)
                 h += 1
             return (g + h) // 2
     return f
+
+
+def _carried(f: int, on: np.ndarray, moving: np.ndarray, hold: int) -> bool:
+    """The object moves while the touch that begins at ``f`` lasts (or within ``hold`` frames after it ends)."""
+    e = f
+    while e + 1 < len(on) and on[e + 1]:
+        e += 1
+    return bool(moving[f : e + hold + 1].any())
+
+
+def _rest_start(f: int, speed: np.ndarray, tip_dist: np.ndarray, slow: float, within: int, radius: float) -> int:
+    """For a motion onset at ``f`` while the effector is still (``speed < slow`` at f or f - 1): the start of that
+    still spell, when it began at most ``within`` frames before f with the tip within ``radius`` of the object
+    all along; else f. An object that moves the moment a resting tool does was touching it already."""
+    h = f if speed[f] < slow else f - 1 if f > 0 and speed[f - 1] < slow else None
+    if h is None:
+        return f
+    g0 = h
+    while g0 > 0 and speed[g0 - 1] < slow:
+        g0 -= 1
+    d = tip_dist[g0 : h + 1]
+    if f - g0 > within or not np.isfinite(d).any() or np.nanmax(d) > radius:
+        return f
+    return int(g0)
+
+
+def _hold_last(tracks: np.ndarray) -> np.ndarray:
+    """float [F, N, 2] (nan unseen) -> the same, each unseen entry held at the track's last seen position."""
+    p = tracks.copy()
+    for f in range(1, len(p)):
+        miss = ~np.isfinite(p[f, :, 0])
+        p[f, miss] = p[f - 1, miss]
+    return p
 
 
 def _hysteresis(raw: np.ndarray, hold: int) -> np.ndarray:
