@@ -236,6 +236,33 @@ def touch2_video():
     return v
 
 
+def test_bench_keyframe_recall_counts_what_the_camera_sees_and_all_onsets_beside(perception, touch2_video):
+    """The bench scores both contact onsets of a touch-red-then-blue video. Marked as unseen in the truth around
+    its onset (as when an arm hides what it pushes), the red onset leaves ``keyframe_recall`` and is counted in
+    ``contact_events_hidden``; ``keyframe_recall_all`` still holds it. ``--seed`` parses blocks and ranges."""
+    import argparse
+    import copy
+
+    from vivla_ros.bench.perception import _seed_blocks, score
+
+    res = score(perception, [touch2_video])
+    assert res["contact_events"] == {"panda": 2} and res["contact_events_hidden"] == {"panda": 0}
+    assert res["keyframe_recall"] == res["keyframe_recall_all"] == {"panda": 1.0}
+    hid = copy.deepcopy(touch2_video)
+    frames = hid["frames"]
+    red = next(j for j, o in enumerate(frames[0]["objects"]) if o["name"].startswith("red"))
+    f0 = next(f for f, fr in enumerate(frames) if fr["touch"][frames[0]["objects"][red]["name"]])
+    for fr in frames[max(0, f0 - 3) : f0 + 4]:
+        fr["objects"][red]["visible_px"] = 0
+    res = score(perception, [hid])
+    assert res["contact_events"] == {"panda": 2} and res["contact_events_hidden"] == {"panda": 1}
+    assert res["keyframe_recall"] == {"panda": 1.0} and res["keyframe_recall_all"] == {"panda": 1.0}
+    assert _seed_blocks("0") == (0,) and _seed_blocks("0,2") == (0, 2) and _seed_blocks("1-3") == (1, 2, 3)
+    for bad in ("x", "1,1", "-1", ""):
+        with pytest.raises(argparse.ArgumentTypeError, match="--seed"):
+            _seed_blocks(bad)
+
+
 def _contact_colours(flow) -> list[np.ndarray]:
     return [flow.tracks[t].lab for t in flow.contact_order()]
 

@@ -553,10 +553,7 @@ def _motion(
     F, N, _ = tracks.shape
     if F < 3 or N == 0:
         return np.zeros((F, N), bool)
-    p = tracks.copy()
-    for f in range(1, F):  # forward fill, then back fill the start
-        miss = ~np.isfinite(p[f, :, 0])
-        p[f, miss] = p[f - 1, miss]
+    p = _hold_last(tracks)  # forward fill, then back fill the start
     for f in range(F - 2, -1, -1):
         miss = ~np.isfinite(p[f, :, 0])
         p[f, miss] = p[f + 1, miss]

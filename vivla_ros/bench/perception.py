@@ -17,14 +17,20 @@ Keys:
   matched detections whose track is that object;
 - ``effector_tip_err_px_p50`` per embodiment (frames where the true tip is visible);
 - ``keyframe_recall`` per embodiment: true contact onsets (robot starts touching an object; contacts less than
-  ``GT_GAP_FRAMES`` apart are one event) that have a
-  predicted contact keyframe with the same object within +-``--tolerance`` frames; ``keyframe_recall_any``:
-  any predicted contact keyframe that close (object not checked);
+  ``GT_GAP_FRAMES`` apart are one event) that the camera can see (the object shows at least ``MIN_VISIBLE_PX``
+  pixels in some frame within +-``--tolerance`` frames of the onset) and that have a
+  predicted contact keyframe with the same object within +-``--tolerance`` frames; ``keyframe_recall_all``: the
+  same over every true onset, seen or not (an arm that hides what it pushes for the whole push, an object the
+  jittered camera never sees); ``contact_events_hidden``: how many onsets the camera could not see;
+  ``keyframe_recall_any``: any predicted contact keyframe that close (object not checked, seen onsets);
 - ``keyframe_precision`` per embodiment: predicted touch / motion onsets that match a true contact onset of the
   same object within the tolerance (the rest are spurious events);
 - ``hsv_baseline``: the same keys for ``models.perception.baseline.HSVPerception``;
 - ``goals`` / ``goals_met``: fps >= 30, position p50 <= 1.5 cm, association >= 0.98, keyframe recall >= 0.9 for
   every embodiment.
+
+``--seed`` takes one block of held-out scenes or several (``0,1,2,3`` or ``0-3``), pooled: one block of 10
+videos per embodiment holds 16-19 contact onsets each, so one miss moves recall by 0.06.
 """
 
 from __future__ import annotations
@@ -59,6 +65,22 @@ def _debounce(on: np.ndarray, gap: int) -> np.ndarray:
     return out
 
 
+def _seed_blocks(text: str) -> tuple[int, ...]:
+    """'0' / '0,2,5' / '0-3' -> (0,) / (0, 2, 5) / (0, 1, 2, 3)."""
+    import argparse
+
+    out: list[int] = []
+    try:
+        for part in str(text).split(","):
+            a, _, b = part.strip().partition("-")
+            out += list(range(int(a), int(b) + 1)) if b else [int(a)]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--seed: expected blocks like 0, 0,1,2,3 or 0-3, got {text!r}") from None
+    if not out or min(out) < 0 or len(set(out)) != len(out):
+        raise argparse.ArgumentTypeError(f"--seed: expected distinct blocks >= 0, got {text!r}")
+    return tuple(out)
+
+
 def add_arguments(parser) -> None:
     parser.add_argument("--json", action="store_true", help="print the result as one JSON object")
     parser.add_argument("--checkpoint", default=None, help="segmenter checkpoint (default: the shipped one)")
@@ -68,7 +90,12 @@ def add_arguments(parser) -> None:
     parser.add_argument("--lighting-jitter", type=float, default=0.5, help="ViewJitter lighting level in [0, 1]")
     parser.add_argument("--tolerance", type=int, default=3, help="keyframe match tolerance, frames")
     parser.add_argument("--fps-frames", type=int, default=100, help="frames timed for fps_per_camera")
-    parser.add_argument("--seed", type=int, default=0, help="offset of the held-out scene seeds")
+    parser.add_argument(
+        "--seed",
+        type=_seed_blocks,
+        default=(0,),
+        help="block(s) of held-out scene seeds, pooled: 0, 0,1,2,3 or 0-3",
+    )
     parser.add_argument("--no-baseline", action="store_true", help="skip the HSV baseline")
 
 
@@ -157,7 +184,7 @@ def score(perception, vids: list[dict], tolerance: int = 3) -> dict:
     pos_err, pos_err_rgb, tip_err = [], [], {}
     det_hit = det_n = 0
     assoc_ok = assoc_n = 0
-    recall, recall_any, precision = {}, {}, {}
+    recall, recall_all, recall_any, precision, hidden = {}, {}, {}, {}, {}
     for v in vids:
         emb = v["embodiment"]
         frames = v["frames"]
@@ -219,10 +246,17 @@ def score(perception, vids: list[dict], tolerance: int = 3) -> dict:
             for j in range(touch.shape[1])
             for f0 in np.nonzero(touch[:, j] & ~np.r_[False, touch[:-1, j]])[0]
         ]
+        seen = np.array([[o["visible_px"] >= MIN_VISIBLE_PX for o in fr["objects"]] for fr in frames])  # [F, n]
+        hidden.setdefault(emb, 0)
         for f0, j in true_events:
             near = [(f, t) for f, t in pred_events if abs(f - f0) <= tolerance]
+            found = any(identity.get(t) == j for _, t in near)
+            recall_all.setdefault(emb, []).append(found)
+            if not seen[max(0, f0 - tolerance) : f0 + tolerance + 1, j].any():
+                hidden[emb] += 1  # no camera sees this one: it counts in keyframe_recall_all only
+                continue
             recall_any.setdefault(emb, []).append(bool(near))
-            recall.setdefault(emb, []).append(any(identity.get(t) == j for _, t in near))
+            recall.setdefault(emb, []).append(found)
         for f, t in pred_events:
             precision.setdefault(emb, []).append(
                 any(abs(f - f0) <= tolerance and identity.get(t) == j for f0, j in true_events)
@@ -237,9 +271,11 @@ def score(perception, vids: list[dict], tolerance: int = 3) -> dict:
         "association_accuracy": round(assoc_ok / max(1, assoc_n), 4),
         "effector_tip_err_px_p50": {e: round(pct(v, 50), 2) for e, v in tip_err.items()},
         "keyframe_recall": {e: round(float(np.mean(v)), 3) for e, v in recall.items()},
+        "keyframe_recall_all": {e: round(float(np.mean(v)), 3) for e, v in recall_all.items()},
         "keyframe_recall_any": {e: round(float(np.mean(v)), 3) for e, v in recall_any.items()},
         "keyframe_precision": {e: round(float(np.mean(v)), 3) for e, v in precision.items()},
-        "contact_events": {e: len(v) for e, v in recall.items()},
+        "contact_events": {e: len(v) for e, v in recall_all.items()},
+        "contact_events_hidden": hidden,
     }
 
 
@@ -264,7 +300,7 @@ def run_bench(
     lighting_jitter: float = 0.5,
     tolerance: int = 3,
     fps_frames: int = 100,
-    seed: int = 0,
+    seed: int | tuple[int, ...] = 0,
     baseline: bool = True,
     overlay: str | None = None,
 ) -> dict:
@@ -279,11 +315,13 @@ def run_bench(
     t0 = time.monotonic()
     checkpoint = str(checkpoint or DEFAULT_SEGMENTER)
     perc = Perception.load(checkpoint)
-    vids = bench_videos(episodes, seed, camera_jitter, lighting_jitter)
+    seeds = (seed,) if isinstance(seed, int) else tuple(seed)
+    vids = [v for s in seeds for v in bench_videos(episodes, s, camera_jitter, lighting_jitter)]
     record_s = time.monotonic() - t0
     all_frames = [f for v in vids for f in v["frames"]]
     res = {
         "checkpoint": checkpoint,
+        "seed_blocks": list(seeds),
         "videos": len(vids),
         "frames": len(all_frames),
         "embodiments": sorted({v["embodiment"] for v in vids}),
