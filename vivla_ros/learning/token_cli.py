@@ -33,7 +33,7 @@ SHIPPED_DAGGER_TEMPLATES = ("push", "push", "pick_place", "pick_place", "touch2"
 #: ``dagger_templates`` (with multiplicities; a rerun of the recipe without them on 21 Dec, its DAgger round touch
 #: and push only, placed 9/30 pick-and-place in closed loop against the then shipped checkpoint's 22/30)
 DATA_PRESETS = {
-    # the shipped checkpoint's recipe (round 6): with ViVLA's latent actions (``latents``): the shards also record
+    # the shipped recipe (rounds 6 and 7): with ViVLA's latent actions (``latents``): the shards also record
     # latent-action transitions, a flow LAT (``token_lat``, ``lat_steps``) trains on the expert shards, and the
     # policies decode its codes (the demo's sequence + the agent's next one) beside plan, stage and chunk
     "shipped": {
