@@ -9,8 +9,10 @@ Per frame, ``Perception.tokens`` gives object and effector tokens. Over the vide
 - a contact holds while the segmenter's learned touch score of an object exceeds ``tokens.touch_threshold``, while
   the object is hidden under a slow effector's tip (``occlusion_*``: a tool that covers what it touches), or
   while the object moves (its image speed above ``motion_px_per_frame``: pushed, carried); all with
-  ``contact_hold`` frames of hysteresis; a touch onset followed by a stop is dated to the middle of the stop
-  (``onset_to_pause``: fingers close on an object after they reach around it);
+  ``contact_hold`` frames of hysteresis; a touch onset followed by a stop is dated to the middle of the stop when
+  the object is then carried (``onset_to_pause``: fingers close on an object after they reach around it); a motion
+  that starts while a resting tool starts moving is dated to the start of the rest (``rest_before_motion``: the
+  tool rested against what it pushes);
 - keyframes: the first and last frame, contact onsets, motion onsets and effector speed minima (pauses), merged
   when closer than ``merge_frames`` (events win over pauses).
 
