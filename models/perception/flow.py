@@ -404,12 +404,17 @@ class FlowBuilder:
             events.setdefault(0, set()).add("start")
             events.setdefault(F - 1, set()).add("end")
         sp = _smooth(np.nan_to_num(speed, nan=np.nanmax(speed) if np.isfinite(speed).any() else 0.0))
-        tip_dist = np.linalg.norm(_hold_last(obj_tracks) - eff_track[:, None], axis=-1)  # [F, N] (nan unknown)
+        tip_dist = (  # [F, N] (nan unknown): only the rest rule reads it
+            np.linalg.norm(_hold_last(obj_tracks) - eff_track[:, None], axis=-1) if cfg.rest_before_motion else None
+        )
         for t in range(N):
             for kind, on in (("touch", touch[:, t]), ("moved", moving[:, t])):
                 for f in np.nonzero(on & ~np.r_[False, on[:-1]])[0]:
-                    grasp = not cfg.onset_to_pause_carried_only or _carried(f, on, moving[:, t], cfg.contact_hold)
-                    if kind == "touch" and cfg.onset_to_pause and grasp:
+                    if (
+                        kind == "touch"
+                        and cfg.onset_to_pause
+                        and (not cfg.onset_to_pause_carried_only or _carried(f, on, moving[:, t], cfg.contact_hold))
+                    ):
                         f = _settle(f, on, sp, cfg.pause_speed, cfg.onset_to_pause)
                     elif kind == "moved" and cfg.rest_before_motion:
                         f = _rest_start(

@@ -202,9 +202,11 @@ def score(perception, vids: list[dict], tolerance: int = 3) -> dict:
         flow = builder.finish()
         track_votes: dict[int, dict[int, int]] = {}
         frame_match: list[dict[int, int]] = []
+        visible = []  # per frame: bool [n], objects with at least MIN_VISIBLE_PX pixels
         for f, fr in enumerate(frames):
             true3 = np.array([o["p"] for o in fr["objects"]])
             vis = np.array([o["visible_px"] >= MIN_VISIBLE_PX for o in fr["objects"]])
+            visible.append(vis)
             ft = fts[f]
             ft_rgb = frame_tokens(x[f], probs[f], heat[f], stride, cfg.tokens, None, cam, keep_masks=False)
             idx = np.nonzero(vis)[0]
@@ -246,13 +248,13 @@ def score(perception, vids: list[dict], tolerance: int = 3) -> dict:
             for j in range(touch.shape[1])
             for f0 in np.nonzero(touch[:, j] & ~np.r_[False, touch[:-1, j]])[0]
         ]
-        seen = np.array([[o["visible_px"] >= MIN_VISIBLE_PX for o in fr["objects"]] for fr in frames])  # [F, n]
+        visible = np.stack(visible)  # [F, n]
         hidden.setdefault(emb, 0)
         for f0, j in true_events:
             near = [(f, t) for f, t in pred_events if abs(f - f0) <= tolerance]
             found = any(identity.get(t) == j for _, t in near)
             recall_all.setdefault(emb, []).append(found)
-            if not seen[max(0, f0 - tolerance) : f0 + tolerance + 1, j].any():
+            if not visible[max(0, f0 - tolerance) : f0 + tolerance + 1, j].any():
                 hidden[emb] += 1  # no camera sees this one: it counts in keyframe_recall_all only
                 continue
             recall_any.setdefault(emb, []).append(bool(near))
