@@ -276,3 +276,70 @@ def test_every_entry_point_defaults_to_the_shipped_policy():
         assert not any(n.startswith("DEFAULT_") and n.endswith("CHECKPOINT") for n in vars(mod))
     assert checkpoint_kind(C.DEFAULT_POLICY_CHECKPOINT) == KIND
     assert (C.LEGACY_POLICY_CHECKPOINT / "config.json").is_file()
+
+
+def _eval_args(argv):
+    p = argparse.ArgumentParser()
+    eval_cli.add_arguments(p)
+    return p.parse_args(argv)
+
+
+def test_readme_results_block_is_generated_from_the_committed_eval_json(monkeypatch):
+    """The README's eval-table block is what its own command gives on the committed JSON (rerun with --check)."""
+    import shlex
+
+    from vivla_ros.readme_block import block_command
+
+    root = Path(__file__).resolve().parent.parent
+    command = block_command(root / "README.md", eval_cli.README_BLOCK)
+    assert command and command.startswith("vivla eval --merge "), command
+    argv = shlex.split(command)[2:]
+    files = argv[argv.index("--merge") + 1 : argv.index("--readme")]
+    assert len(files) >= 2 and all((root / f).is_file() for f in files), files
+    monkeypatch.chdir(root)
+    assert eval_cli.main(_eval_args(argv + ["--check"])) == 0, f"README results block is stale: run `{command}`"
+
+
+def test_readme_block_write_check_and_refusals(tmp_path, capsys):
+    """--readme writes the targets and pooled rows between the markers; --check says stale (1) once the JSON changes
+    and leaves the file alone; a file without markers (2) and --readme without --merge (2) are refused."""
+    from vivla_ros.readme_block import begin_marker, end_marker
+
+    cells = [
+        {"policy": "checkpoint", "task": "touch_green_then_red", "split": "unseen", "family": "touch",
+         "condition": "no_instruction", "demo_embodiment": e, "episodes": 10, "successes": k, "followed": k,
+         "ci95": [0.0, 1.0]}
+        for e, k in (("panda", 7), ("ur5", 9), ("allegro_hand", 6))
+    ]  # fmt: skip
+    for c in cells:
+        c["success_rate"] = c["followed_demo"] = c["successes"] / c["episodes"]
+    shard = tmp_path / "a.json"
+    shard.write_text(json.dumps({"cells": cells}))
+    md = tmp_path / "R.md"
+    md.write_text(f"intro\n{begin_marker('eval-table', 'old')}\ntyped by hand\n{end_marker('eval-table')}\ntail\n")
+    out = tmp_path / "m"
+    assert (
+        eval_cli.main(_eval_args(["--merge", str(shard), "--readme", str(md), "--out", str(out), "--plot", "none"]))
+        == 0
+    )
+    text = md.read_text()
+    assert text.startswith("intro\n") and text.endswith("\ntail\n") and "typed by hand" not in text
+    assert f"--merge {shard} --readme R.md" in text
+    assert "| unseen one-shot, UR5 demo (`unseen_one_shot_ur5`) | 0.90 | >= 0.6 | met |" in text
+    # hand 0.6 vs panda 0.7 is within 0.1; ur5 0.9 vs panda 0.7 is not: bold and "not met"
+    assert "(`cross_embodiment_ur5`) | **0.20** | <= 0.1 | **not met** |" in text
+    assert "7/10 = 0.70" in text and "30 checkpoint episodes" in text
+    check = ["--merge", str(shard), "--readme", str(md), "--check"]
+    assert eval_cli.main(_eval_args(check)) == 0
+    cells[0]["successes"] = cells[0]["followed"] = 8
+    cells[0]["success_rate"] = cells[0]["followed_demo"] = 0.8
+    shard.write_text(json.dumps({"cells": cells}))
+    capsys.readouterr()
+    assert eval_cli.main(_eval_args(check)) == 1
+    assert "stale" in capsys.readouterr().err and md.read_text() == text
+    bare = tmp_path / "bare.md"
+    bare.write_text("no markers\n")
+    assert eval_cli.main(_eval_args(["--merge", str(shard), "--readme", str(bare), "--check"])) == 2
+    assert "no eval-table markers" in capsys.readouterr().err
+    assert eval_cli.main(_eval_args(["--readme", str(md)])) == 2
+    assert "need --merge" in capsys.readouterr().err

@@ -26,6 +26,8 @@ Seeds: training layouts (``vivla datagen``) use seeds below ``sim_bridge.tasks.E
 layouts lie at or above it: episode e of ``--seed s`` uses the agent layout ``EVAL_SEED_MIN + 10000 s + e`` and
 the demo layout ``... + 5000 + e`` (paired across conditions, embodiments and policies). ``vivla eval`` refuses a
 seed range outside [1e9, 2^31), so it can never overlap training.
+``vivla eval --merge A.json B.json --readme README.md`` writes the README's results block (``eval-table``: the
+targets, then the pooled rows) from the merged files, and ``--check`` only says whether it is current (a test does).
 Prints a table; ``--json`` prints JSON (``cells``, ``summary`` pooled per policy, split, family, condition and demo
 embodiment, ``targets``, ``bounds``); a PNG of the table is written (default ``<out>/eval.png``).
 """
@@ -101,6 +103,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=None,
         metavar="EVAL_JSON",
         help="combine eval.json files of shards (e.g. seen / unseen tasks run in parallel) instead of running",
+    )
+    p.add_argument(
+        "--readme",
+        default=None,
+        metavar="MARKDOWN",
+        help="with --merge: rewrite the file's eval-table block (targets + pooled rows) from the merged JSON",
+    )
+    p.add_argument(
+        "--check",
+        action="store_true",
+        help="with --readme: only check that the block is what the JSON gives (exit 1 if stale); writes nothing",
     )
     p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
 
@@ -566,6 +579,50 @@ def format_markdown(result: dict) -> str:
     return "\n".join(lines)
 
 
+#: what each target measures, for the README block
+TARGET_TEXT = {
+    "seen_one_shot": "seen one-shot, Franka demo, no instruction",
+    "unseen_one_shot_panda": "unseen one-shot, Franka demo",
+    "unseen_one_shot_ur5": "unseen one-shot, UR5 demo",
+    "unseen_one_shot_allegro_hand": "unseen one-shot, Allegro hand demo",
+    "unseen_gain_over_no_demo": "unseen one-shot (Franka demo) minus `no_demo` (instruction only)",
+    "unseen_wrong_demo_followed": "`wrong_demo`: `followed_demo` (Franka demo)",
+    "cross_embodiment_ur5": "embodiment gap UR5 vs Franka (max over splits)",
+    "cross_embodiment_ur5_shared_families": "the same, on the families both demos cover",
+    "cross_embodiment_allegro_hand": "embodiment gap hand vs Franka (max over splits)",
+    "cross_embodiment_allegro_hand_shared_families": "the same, on the families both demos cover",
+    "unseen_plan_accuracy": "decoded plan accuracy, unseen, from the demo alone",
+}
+
+README_BLOCK = "eval-table"
+
+
+def format_readme_block(result: dict, files: list[str]) -> str:
+    """The README's results block: one row per target (value, bound, verdict; bold where not met), the pooled rows
+    (``format_markdown``) and the files they come from. Written by ``--readme``, never typed."""
+    n = sum(c["episodes"] for c in result["cells"] if c.get("policy", "checkpoint") == "checkpoint")
+    lines = ["| target | measured | bound | verdict |", "|---|---|---|---|"]
+    for name, t in (result.get("targets") or {}).items():
+        val = "n/a" if t["value"] is None else f"{t['value']:+.2f}" if "gain" in name else f"{t['value']:.2f}"
+        bound = f">= {t['min']}" if "min" in t else f"<= {t['max']}" if "max" in t else ""
+        verdict = (
+            "informational"
+            if t.get("note", "").startswith("informational")
+            else (t.get("note") or ("not run" if t["met"] is None else "met" if t["met"] else "**not met**"))
+        )
+        if t.get("met") is False:
+            val = f"**{val}**"
+        lines.append(f"| {TARGET_TEXT.get(name, name)} (`{name}`) | {val} | {bound} | {verdict} |")
+    return (
+        "\n".join(lines)
+        + "\n\nPooled rows (successes / episodes = rate [95% Wilson interval]):\n\n"
+        + format_markdown(result)
+        + f"\n\n{n} checkpoint episodes from "
+        + ", ".join(f"`{f}`" for f in files)
+        + "."
+    )
+
+
 def plot(result: dict, path: Path, title: str = "") -> None:
     """Two panels: pooled success (and, for wrong_demo, followed_demo) per split / condition / demo embodiment,
     one bar per policy (so the expert bound and the hold floor stand beside the checkpoint); and the primary
@@ -637,12 +694,31 @@ def main(args) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")
     from sim_bridge.tasks import get_task
 
+    if (args.readme or args.check) and not args.merge:
+        print(
+            "vivla eval: --readme and --check need --merge (the block is written from merged eval JSON)",
+            file=sys.stderr,
+        )
+        return 2
     if args.merge:
         try:
             res = merge(args.merge)
         except (OSError, ValueError, KeyError) as exc:
             print(f"vivla eval --merge: {exc}", file=sys.stderr)
             return 2
+        if args.readme:
+            from vivla_ros.readme_block import write_block
+
+            command = "vivla eval --merge " + " ".join(args.merge) + f" --readme {Path(args.readme).name}"
+            if args.plot and args.plot.lower() != "none":
+                command += f" --plot {args.plot}"  # the block's command rewrites the plot with it
+            code, msg = write_block(
+                Path(args.readme), README_BLOCK, command, format_readme_block(res, args.merge), args.check
+            )
+            if code:
+                print(f"vivla eval: {msg}", file=sys.stderr)
+            if code or args.check:
+                return code
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
         (out / "eval.json").write_text(json.dumps(res, indent=1))

@@ -13,7 +13,8 @@ import json
 import sys
 from pathlib import Path
 
-BEGIN, END = "<!-- suite-table:begin (vivla tasks --readme README.md) -->", "<!-- suite-table:end -->"
+#: the README block this command writes (``vivla_ros.readme_block``)
+BLOCK = "suite-table"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -45,24 +46,14 @@ def main(args) -> int:
     from sim_bridge.tasks import describe, get_task, task_names
 
     if args.readme:
-        path = Path(args.readme)
-        text = path.read_text()
-        if BEGIN not in text or END not in text:
-            print(f"vivla tasks: {path} has no suite-table markers ({BEGIN} ... {END})", file=sys.stderr)
-            return 2
-        head, rest = text.split(BEGIN, 1)
-        _, tail = rest.split(END, 1)
-        new = head + BEGIN + "\n" + markdown_table() + "\n" + END + tail
-        if args.check:
-            if new != text:
-                print(
-                    f"vivla tasks: the task table in {path} is stale; run `vivla tasks --readme {path}`",
-                    file=sys.stderr,
-                )
-                return 1
-            return 0
-        path.write_text(new)
-        return 0
+        from vivla_ros.readme_block import write_block
+
+        code, msg = write_block(
+            Path(args.readme), BLOCK, f"vivla tasks --readme {Path(args.readme).name}", markdown_table(), args.check
+        )
+        if code:
+            print(f"vivla tasks: {msg}", file=sys.stderr)
+        return code
     names = task_names(args.split, template=args.template)
     if args.json:
         print(json.dumps(describe([get_task(n) for n in names]), indent=1))
