@@ -103,7 +103,7 @@ def test_eval_cli_json_schema(tiny_checkpoint, tmp_path, capsys):
     assert eval_cli.main(args) == 0
     out = json.loads(capsys.readouterr().out)
     cells = out["cells"]
-    assert len(cells) == 10  # (no_instruction, demo, wrong_demo) x 3 embodiments + no_demo x 1
+    assert len(cells) == 11  # (no_instruction, demo, wrong_demo) x 3 embodiments + no_demo, neither x 1
     keys = {
         "policy",
         "task",
@@ -125,8 +125,11 @@ def test_eval_cli_json_schema(tiny_checkpoint, tmp_path, capsys):
         assert 0.0 <= c["followed_ci95"][0] <= c["followed_demo"] <= c["followed_ci95"][1] <= 1.0
     assert {(c["condition"], c["demo_embodiment"]) for c in cells} == (
         {(k, e) for k in ("demo", "no_instruction", "wrong_demo") for e in ("panda", "ur5", "allegro_hand")}
-        | {("no_demo", "none")}
+        | {("no_demo", "none"), ("no_demo_no_instruction", "none")}
     )
+    neither = [e for e in json.loads((tmp_path / "eval.json").read_text())["episodes"]
+               if e["condition"] == "no_demo_no_instruction"]  # fmt: skip
+    assert neither and all(e.get("demo_task") is None for e in neither)
     assert (tmp_path / "eval.png").stat().st_size > 1000
     saved = json.loads((tmp_path / "eval.json").read_text())
     assert saved["cells"] == cells
@@ -209,6 +212,11 @@ def test_targets_from_pooled_rows():
     assert (
         t["unseen_gain_over_no_demo"]["value"] == pytest.approx(0.2) and t["unseen_gain_over_no_demo"]["met"] is False
     )
+    assert t["unseen_gain_over_no_input"]["value"] is None  # the layout-alone cell was not run
+    t_floor = eval_cli.check_targets(summary + [row("unseen", "no_demo_no_instruction", "none", 0.25)])
+    floor = t_floor["unseen_gain_over_no_input"]
+    assert floor["value"] == pytest.approx(0.45) and floor["met"] is None and "informational" in floor["note"]
+    assert t_floor["unseen_gain_over_no_demo"]["value"] == pytest.approx(0.2)  # the target itself is unchanged
     assert t["cross_embodiment_ur5"]["value"] == pytest.approx(0.05) and t["cross_embodiment_ur5"]["met"]
     assert (
         t["cross_embodiment_allegro_hand"]["value"] == pytest.approx(0.3)

@@ -10,6 +10,8 @@ executor + workspace guard at 1 kHz, ``FrankaSim``). Conditions (every one with 
 * ``no_instruction`` (the primary one-shot cell): an expert video of the task in ANOTHER layout, no instruction;
 * ``demo``: the same video + the instruction;
 * ``no_demo``: the instruction only (its ``demo_embodiment`` is ``"none"``);
+* ``no_demo_no_instruction``: neither, the layout alone (``"none"`` too): what a policy that reads no input can
+  reach by guessing among the layout's valid tasks, the floor the demo's gain is read against;
 * ``wrong_demo``: the video of ANOTHER task of the same template that is valid in the same agent layout, no
   instruction. ``success`` is still measured against the layout's task; ``followed_demo`` against the demo's:
   a policy that reads the video follows it, one that ignores it cannot tell the two apart.
@@ -43,7 +45,9 @@ from pathlib import Path
 
 from vivla_ros import constants as C
 
-CONDITIONS = ("no_instruction", "demo", "no_demo", "wrong_demo")
+CONDITIONS = ("no_instruction", "demo", "no_demo", "wrong_demo", "no_demo_no_instruction")
+#: the conditions without a demo (one cell each, demo embodiment "none")
+NO_DEMO = ("no_demo", "no_demo_no_instruction")
 POLICIES = ("checkpoint", "expert", "hold")
 #: the expert (upper bound) must reach this on every family and demo embodiment, else the harness is broken
 EXPERT_MIN = 0.95
@@ -202,7 +206,7 @@ def evaluate(
     for t in tasks:
         spec = get_task(t)
         for cond in conditions:
-            for emb in ["none"] if cond == "no_demo" else [e for e in demo_embodiments if supported(spec, e)]:
+            for emb in ["none"] if cond in NO_DEMO else [e for e in demo_embodiments if supported(spec, e)]:
                 plan.append((t, cond, emb))
     from tqdm import tqdm
 
@@ -246,9 +250,9 @@ def evaluate(
                 demo, shown = None, None
                 if cond == "wrong_demo":
                     shown = wrong_demo_task(spec, sample_layout(spec, agent_seed), emb, agent_seed)
-                if cond != "no_demo" and (cond != "wrong_demo" or shown is not None):
+                if cond not in NO_DEMO and (cond != "wrong_demo" or shown is not None):
                     demo = demo_of(shown or t, emb, e, cfg.image_size)
-                if (cond != "no_demo" and demo is None) or (cond == "wrong_demo" and shown is None):
+                if (cond not in NO_DEMO and demo is None) or (cond == "wrong_demo" and shown is None):
                     skipped += 1
                     if bar is not None:
                         bar.update(1)
@@ -448,6 +452,13 @@ def check_targets(summary: list[dict], policy: str = "checkpoint") -> dict:
     out["unseen_gain_over_no_demo"] = row(
         None if unseen is None or base is None else unseen - base, TARGETS["unseen_gain_over_no_demo_min"]
     )
+    floor = r("unseen", "no_demo_no_instruction", "none")
+    out["unseen_gain_over_no_input"] = {  # informational, beside the target: the demo against no input at all
+        "value": None if unseen is None or floor is None else unseen - floor,
+        "min": TARGETS["unseen_gain_over_no_demo_min"],
+        "met": None,
+        "note": "informational: the demo against neither demo nor instruction (the layout alone)",
+    }
     out["unseen_wrong_demo_followed"] = row(
         r("unseen", "wrong_demo", "panda", key="followed_demo"), TARGETS["unseen_wrong_demo_followed_min"]
     )
@@ -586,6 +597,7 @@ TARGET_TEXT = {
     "unseen_one_shot_ur5": "unseen one-shot, UR5 demo",
     "unseen_one_shot_allegro_hand": "unseen one-shot, Allegro hand demo",
     "unseen_gain_over_no_demo": "unseen one-shot (Franka demo) minus `no_demo` (instruction only)",
+    "unseen_gain_over_no_input": "the same minus `no_demo_no_instruction` (the layout alone)",
     "unseen_wrong_demo_followed": "`wrong_demo`: `followed_demo` (Franka demo)",
     "cross_embodiment_ur5": "embodiment gap UR5 vs Franka (max over splits)",
     "cross_embodiment_ur5_shared_families": "the same, on the families both demos cover",
