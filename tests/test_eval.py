@@ -223,6 +223,11 @@ def test_targets_from_pooled_rows():
         and not t["cross_embodiment_allegro_hand"]["met"]
     )
     assert t["unseen_plan_accuracy"]["value"] == pytest.approx(0.8) and t["unseen_plan_accuracy"]["met"]
+    # a gap of exactly the bound meets it: 80/100 - 98/140 is 0.10000000000000009 in floats
+    edge = [dict(r, success_rate=98 / 140) if r["demo_embodiment"] == "panda" else r for r in summary]
+    edge = [dict(r, success_rate=80 / 100) if r["demo_embodiment"] == "ur5" else r for r in edge]
+    t_edge = eval_cli.check_targets(edge)["cross_embodiment_ur5"]
+    assert t_edge["value"] > 0.1 and t_edge["value"] == pytest.approx(0.1) and t_edge["met"] is True
     zero = [dict(r, success_rate=0.0) for r in summary]
     assert eval_cli.check_targets(zero)["cross_embodiment_ur5"]["met"] is None  # 0 vs 0 is no evidence
     # per family: the panda's unseen pick-and-place (which the UR5 cannot demo) is left out of the shared-family gap

@@ -46,6 +46,8 @@ from pathlib import Path
 from vivla_ros import constants as C
 
 CONDITIONS = ("no_instruction", "demo", "no_demo", "wrong_demo", "no_demo_no_instruction")
+#: tolerance of the target comparisons (rates are ratios of episode counts, so float noise only)
+TOL = 1e-9
 #: the conditions without a demo (one cell each, demo embodiment "none")
 NO_DEMO = ("no_demo", "no_demo_no_instruction")
 POLICIES = ("checkpoint", "expert", "hold")
@@ -440,7 +442,9 @@ def check_targets(summary: list[dict], policy: str = "checkpoint") -> dict:
     (None when the cells it needs were not run)."""
 
     def row(value, bound, kind="min"):
-        met = None if value is None else (value >= bound if kind == "min" else value <= bound)
+        # rates are ratios of counts: 0.8 - 0.7 is 0.10000000000000009 in floats, and a gap of exactly the bound
+        # meets it, so compare with a tolerance far below one episode in any cell
+        met = None if value is None else (value >= bound - TOL if kind == "min" else value <= bound + TOL)
         return {"value": value, kind: bound, "met": met}
 
     r = lambda *a, **k: _rate(summary, policy, *a, **k)  # noqa: E731
