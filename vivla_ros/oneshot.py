@@ -229,6 +229,8 @@ class RunMonitor:
         #: chunks the controller refused, and why (reason -> count), from /franka/controller_status
         self.refused = 0
         self.refusals: dict[str, int] = {}
+        #: chunks the policy computed too late to publish (all points past; /vivla/policy_status "late")
+        self.late = 0
         #: the plan the policy decoded from the demo (/vivla/plan)
         self.plan = ""
         #: chunks the controller accepted after cutting waypoints off / clamping them (controller status stats)
@@ -399,6 +401,8 @@ class RunMonitor:
             return
         with self._lock:
             self.policy_status = (self.policy_status + [event])[-50:]
+            if isinstance(event, dict) and event.get("state") == "late":
+                self.late += 1
 
     def snapshot(self) -> dict:
         with self._lock:
@@ -627,6 +631,7 @@ def run_oneshot(cfg: OneShotConfig, progress=print) -> dict:
             "plan": mon.plan,
             "refused_chunks": mon.refused,
             "refusals": dict(mon.refusals),
+            "late_chunks_not_published": mon.late,
             "truncated_chunks": mon.truncated,
             "clamped_chunks": mon.clamped,
             "time_to_first_chunk_s": first_chunk_delay(snap["chunks"], t0),

@@ -45,6 +45,12 @@ class ChunkingConfig:
         n = self.chunk_size if n is None else n
         return (np.arange(n) + 1.0) / self.action_rate_hz
 
+    def expired(self, stamp: float, now: float, n: int | None = None) -> bool:
+        """True when every point of an ``n``-point chunk stamped ``stamp`` lies before ``now``: the controller's
+        executor would refuse it as stale, so the policy does not publish it (a chunk whose first points only are
+        past is published: the executor drops those and runs the rest)."""
+        return bool(now > stamp + self.point_times(n)[-1])
+
 
 @dataclass
 class Observation:
@@ -127,6 +133,8 @@ class ChunkScheduler:
     cfg: ChunkingConfig
     last_chunk_stamp: float | None = None
     published: int = 0
+    #: chunks computed too late to publish (``ChunkingConfig.expired`` when they came out), over the node's life
+    late: int = 0
     history: list[float] = field(default_factory=list)
 
     def due(self, now: float) -> bool:
@@ -139,6 +147,10 @@ class ChunkScheduler:
         self.published += 1
         self.history.append(stamp)
         del self.history[:-100]
+
+    def mark_late(self) -> None:
+        """A chunk came out too late and was not published: the next inference is still due (on a newer frame)."""
+        self.late += 1
 
     def reset(self) -> None:
         self.last_chunk_stamp = None

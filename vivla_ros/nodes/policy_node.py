@@ -513,6 +513,18 @@ class PolicyNode(Node):
         if chunk.ndim != 2 or chunk.shape[1] != len(C.CHUNK_JOINTS) or not np.all(np.isfinite(chunk)):
             self._hold(f"policy output of shape {chunk.shape} is not a finite [n, {len(C.CHUNK_JOINTS)}] chunk")
             return
+        done = self._now()
+        if self.cfg.expired(obs.stamp, done, len(chunk)):  # the executor would refuse it: compute a fresh one
+            self._scheduler.mark_late()
+            reason = (
+                f"chunk not published: it took {1e3 * latency:.0f} ms and all its points lie in the past "
+                f"(observation {1e3 * (done - obs.stamp):.0f} ms old, chunk horizon "
+                f"{1e3 * self.cfg.point_times(len(chunk))[-1]:.0f} ms); recomputing on a newer observation"
+            )
+            if self._log_gate.due("late", 1.0):
+                self.get_logger().warn(reason)
+            self._status("late", reason)
+            return
         self._publish_chunk(chunk, obs.stamp)
         ee = getattr(pred, "ee_chunk", None)
         if ee is not None:
@@ -620,6 +632,7 @@ class PolicyNode(Node):
                 ("obs_age_at_start_ms_p95", float(np.percentile(start_age, 95))),
                 ("chunk_hz", self._scheduler.chunk_rate_hz()),
                 ("chunks_published", float(self._scheduler.published)),
+                ("chunks_late", float(self._scheduler.late)),
                 ("input_errors", float(self._errors)),
                 ("perception_ms", float(getattr(self, "_perception_ms", 0.0))),
                 ("perceived_frames", float(self._perceiver.n_frames if self._perceiver is not None else 0)),
