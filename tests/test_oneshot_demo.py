@@ -57,6 +57,9 @@ def test_whole_stack_demo_to_motion(safe_policy, tmp_path):
     assert summary["refused_chunks"] == sum(summary["refusals"].values())
     assert summary["truncated_chunks"] >= 0 and summary["clamped_chunks"] >= 0
     assert summary["time_to_first_chunk_s"] is not None and 0.0 <= summary["time_to_first_chunk_s"] < 3.0
+    # the drive starts when the ingest published the flow: no chunk before it, none late, a duration >= 0
+    assert summary["timing"]["chunks_before_drive"] == 0 and summary["duration_s"] >= 0.0, summary["timing"]
+    assert summary["late_chunks_not_published"] >= 0
     st = summary["stage"]
     assert st["steps"] >= 1 and 0 <= st["stage"] <= st["steps"] and len(st["done"]) == st["stage"], st
     assert st["success"] == summary["success"] and (st["waiting_for"] is None) == st["success"], st

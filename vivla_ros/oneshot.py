@@ -231,6 +231,8 @@ class RunMonitor:
         self.refusals: dict[str, int] = {}
         #: chunks the policy computed too late to publish (all points past; /vivla/policy_status "late")
         self.late = 0
+        #: sim time at which the ingest's "published" status arrived, per demo session (the drive starts there)
+        self.published_at: dict = {}
         #: the plan the policy decoded from the demo (/vivla/plan)
         self.plan = ""
         #: chunks the controller accepted after cutting waypoints off / clamping them (controller status stats)
@@ -273,6 +275,10 @@ class RunMonitor:
         node.create_subscription(MarkerArray, C.TOPIC_OBJECTS, self._on_objects, 10)
         node.create_subscription(PathMsg, C.TOPIC_EE_CHUNK, self._on_ee_chunk, 10)
         node.create_subscription(String, C.TOPIC_DEMO_FLOW, self._on_flow, PROCESSED_QOS)
+        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+
+        status_qos = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+        node.create_subscription(String, C.TOPIC_DEMO_STATUS, self._on_demo_status, status_qos)
 
     def _on_camera_info(self, msg) -> None:
         if self.camera_k is None and msg.width > 0 and msg.height > 0:
@@ -306,6 +312,20 @@ class RunMonitor:
         pts = np.array([[ps.pose.position.x, ps.pose.position.y, ps.pose.position.z] for ps in msg.poses])
         with self._lock:
             self.ee_chunks.append((self.sim_time, pts))
+
+    def _on_demo_status(self, msg) -> None:
+        try:
+            event = json.loads(msg.data)
+        except ValueError:
+            return
+        if isinstance(event, dict) and event.get("event") == "published":
+            with self._lock:  # the sim time the ingest's verdict came at, per demo session
+                self.published_at.setdefault(event.get("session"), self.sim_time)
+
+    def published_time(self, session) -> float:
+        """The sim time the ingest's "published" status of ``session`` arrived at (now, if it has not yet)."""
+        with self._lock:
+            return self.published_at.get(session, self.sim_time)
 
     def _on_flow(self, msg) -> None:
         with self._lock:
@@ -591,7 +611,9 @@ def run_oneshot(cfg: OneShotConfig, progress=print) -> dict:
         result = pub.wait_result(120.0)
         if result is None or result.get("event") != "published":
             raise RuntimeError(f"the ingest node did not publish the demo: {result}")
-        t0 = mon.sim_time
+        # the drive starts when the ingest published the flow (the policy acts on it from then on), not when this
+        # thread woke up to the verdict: on a fast host the lockstep world runs seconds of sim time meanwhile
+        t0 = mon.published_time(result.get("session"))
         wall_accepted = time.monotonic()
         progress(
             f"[vivla demo] demo accepted ({result.get('n_output_frames', '?')} frames); the policy drives "
@@ -646,6 +668,8 @@ def run_oneshot(cfg: OneShotConfig, progress=print) -> dict:
                 "driving_wall_over_sim": round((wall_end - wall_accepted) / sim_s, 3) if sim_s > 0 else None,
                 "sim_total_s": round(mon.sim_time, 3),
                 "wall_over_sim": round((wall_end - wall_up) / mon.sim_time, 3) if mon.sim_time > 0 else None,
+                # chunks that arrived before the drive's start (0: the policy acts only on the published flow)
+                "chunks_before_drive": sum(1 for t in snap["chunks"] if t < t0),
             },
         }
     write_run_folder(run_dir, [f for f, _ in frames], snap, summary, cfg.camera_rate, demo_settings["fps"], t0)
