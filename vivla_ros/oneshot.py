@@ -231,7 +231,7 @@ class RunMonitor:
         self.refusals: dict[str, int] = {}
         #: chunks the policy computed too late to publish (all points past; /vivla/policy_status "late")
         self.late = 0
-        #: sim time at which the ingest's "published" status arrived, per demo session (the drive starts there)
+        #: (sim, wall) time at which the ingest's "published" status arrived, per demo session (the drive starts there)
         self.published_at: dict = {}
         #: the plan the policy decoded from the demo (/vivla/plan)
         self.plan = ""
@@ -320,12 +320,13 @@ class RunMonitor:
             return
         if isinstance(event, dict) and event.get("event") == "published":
             with self._lock:  # the sim time the ingest's verdict came at, per demo session
-                self.published_at.setdefault(event.get("session"), self.sim_time)
+                self.published_at.setdefault(event.get("session"), (self.sim_time, time.monotonic()))
 
-    def published_time(self, session) -> float:
-        """The sim time the ingest's "published" status of ``session`` arrived at (now, if it has not yet)."""
+    def published_time(self, session) -> tuple[float, float]:
+        """(sim time, wall ``time.monotonic()``) at which the ingest's "published" status of ``session`` arrived
+        (now, if it has not yet)."""
         with self._lock:
-            return self.published_at.get(session, self.sim_time)
+            return self.published_at.get(session, (self.sim_time, time.monotonic()))
 
     def _on_flow(self, msg) -> None:
         with self._lock:
@@ -613,8 +614,7 @@ def run_oneshot(cfg: OneShotConfig, progress=print) -> dict:
             raise RuntimeError(f"the ingest node did not publish the demo: {result}")
         # the drive starts when the ingest published the flow (the policy acts on it from then on), not when this
         # thread woke up to the verdict: on a fast host the lockstep world runs seconds of sim time meanwhile
-        t0 = mon.published_time(result.get("session"))
-        wall_accepted = time.monotonic()
+        t0, wall_accepted = mon.published_time(result.get("session"))
         progress(
             f"[vivla demo] demo accepted ({result.get('n_output_frames', '?')} frames); the policy drives "
             f"for at most {cfg.timeout_s:g} sim s"
