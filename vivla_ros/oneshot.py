@@ -275,10 +275,9 @@ class RunMonitor:
         node.create_subscription(MarkerArray, C.TOPIC_OBJECTS, self._on_objects, 10)
         node.create_subscription(PathMsg, C.TOPIC_EE_CHUNK, self._on_ee_chunk, 10)
         node.create_subscription(String, C.TOPIC_DEMO_FLOW, self._on_flow, PROCESSED_QOS)
-        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+        from vivla_ros.publish_demo import status_reader_qos
 
-        status_qos = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
-        node.create_subscription(String, C.TOPIC_DEMO_STATUS, self._on_demo_status, status_qos)
+        node.create_subscription(String, C.TOPIC_DEMO_STATUS, self._on_demo_status, status_reader_qos())
 
     def _on_camera_info(self, msg) -> None:
         if self.camera_k is None and msg.width > 0 and msg.height > 0:

@@ -25,6 +25,14 @@ import numpy as np
 from vivla_ros import constants as C
 
 
+def status_reader_qos():
+    """QoS of a reader of the ingest node's ``/demo/status``: reliable, volatile (no history of earlier demos'
+    statuses, only what comes after it subscribes), 50 deep."""
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+
+    return QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+
+
 class DemoPublisher:
     """Publishes demos on the ingest node's topics from an rclpy node (which must be spun by an executor
     for ``wait_result``; publishing itself needs no spinning)."""
@@ -39,7 +47,6 @@ class DemoPublisher:
         status_topic: str = C.TOPIC_DEMO_STATUS,
         encoding: str = "rgb8",
     ):
-        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
         from sensor_msgs.msg import CompressedImage, Image
         from std_msgs.msg import String
 
@@ -59,10 +66,8 @@ class DemoPublisher:
         self._events: list[dict] = []
         self._cond = threading.Condition()
         self._sent_start = False  # the last publish_frames opened its demo with 'start'
-        # volatile: no history of earlier demos' status, only what comes after we subscribe
-        status_qos = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
         self.status_topic = status_topic
-        self.status_sub = node.create_subscription(String, status_topic, self._on_status, status_qos)
+        self.status_sub = node.create_subscription(String, status_topic, self._on_status, status_reader_qos())
 
     def _on_status(self, msg) -> None:
         try:
