@@ -239,13 +239,14 @@ def touch2_video():
 def test_bench_keyframe_recall_counts_what_the_camera_sees_and_all_onsets_beside(perception, touch2_video):
     """The bench scores both contact onsets of a touch-red-then-blue video. Marked as unseen in the truth around
     its onset (as when an arm hides what it pushes), the red onset leaves ``keyframe_recall`` and is counted in
-    ``contact_events_hidden``; ``keyframe_recall_all`` still holds it. ``--seed`` parses blocks and ranges."""
+    ``contact_events_hidden``; ``keyframe_recall_all`` still holds it. Both videos streamed as one run pool their
+    onsets. ``--seed`` parses blocks and ranges."""
     import argparse
     import copy
 
     from vivla_ros.bench.perception import _seed_blocks, score
 
-    res = score(perception, [touch2_video])
+    res = one = score(perception, [touch2_video])
     assert res["contact_events"] == {"panda": 2} and res["contact_events_hidden"] == {"panda": 0}
     assert res["keyframe_recall"] == res["keyframe_recall_all"] == {"panda": 1.0}
     hid = copy.deepcopy(touch2_video)
@@ -257,10 +258,37 @@ def test_bench_keyframe_recall_counts_what_the_camera_sees_and_all_onsets_beside
     res = score(perception, [hid])
     assert res["contact_events"] == {"panda": 2} and res["contact_events_hidden"] == {"panda": 1}
     assert res["keyframe_recall"] == {"panda": 1.0} and res["keyframe_recall_all"] == {"panda": 1.0}
+    # the bench streams: a generator of videos is scored one at a time, pooled, with nothing carried between them
+    pooled = score(perception, (v for v in (touch2_video, hid)))
+    assert pooled["contact_events"] == {"panda": 4} and pooled["contact_events_hidden"] == {"panda": 1}
+    lo, hi = sorted((one["association_accuracy"], res["association_accuracy"]))  # pooled: between the two
+    assert pooled["keyframe_recall_all"] == {"panda": 1.0}
+    assert lo - 1e-4 <= pooled["association_accuracy"] <= hi + 1e-4
     assert _seed_blocks("0") == (0,) and _seed_blocks("0,2") == (0, 2) and _seed_blocks("1-3") == (1, 2, 3)
     for bad in ("x", "1,1", "-1", ""):
         with pytest.raises(argparse.ArgumentTypeError, match="--seed"):
             _seed_blocks(bad)
+
+
+def test_bench_perception_streams_its_videos_and_prints_every_key(tmp_path, capsys):
+    """``vivla bench perception --json`` end to end on one video per embodiment: the issue's keys, the HSV
+    baseline in the same run, the goals, and the overlay PNG; videos are scored as they are recorded."""
+    import argparse
+    import json
+
+    from vivla_ros.bench import perception as bench
+
+    p = argparse.ArgumentParser()
+    bench.add_arguments(p)
+    args = p.parse_args(["--json", "--episodes", "1", "--fps-frames", "5", "--overlay", str(tmp_path / "o.png")])
+    assert bench.main(args) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["videos"] == 3 and res["frames"] > 30 and res["embodiments"] == ["allegro_hand", "panda", "ur5"]
+    for key in ("fps_per_camera", "object_position_err_cm_p50", "association_accuracy", "keyframe_recall"):
+        assert key in res and key in res["goals_met"] and key in res["hsv_baseline"]
+    assert set(res["effector_tip_err_px_p50"]) == {"allegro_hand", "panda", "ur5"}
+    assert res["fps_per_camera"] > 0 and 0 < res["wall_s"]["record"] < res["wall_s"]["total"]
+    assert (tmp_path / "o.png").stat().st_size > 1000
 
 
 def _contact_colours(flow) -> list[np.ndarray]:

@@ -97,6 +97,7 @@ def add_arguments(parser) -> None:
         help="block(s) of held-out scene seeds, pooled: 0, 0,1,2,3 or 0-3",
     )
     parser.add_argument("--no-baseline", action="store_true", help="skip the HSV baseline")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
 
 
 # ------------------------------------------------------------------------------------------ videos with truth
@@ -136,13 +137,15 @@ def record_video(
     return {"embodiment": embodiment, "task": task_name, "seed": seed, "success": ep.success, "frames": frames}
 
 
-def bench_videos(episodes: int, seed: int, camera_jitter: float, lighting_jitter: float) -> list[dict]:
+def iter_bench_videos(episodes: int, seed: int, camera_jitter: float, lighting_jitter: float):
+    """The videos of one seed block, recorded one at a time (``episodes`` per embodiment; an expert that fails its
+    task is skipped and the next scene of the block is tried)."""
     from sim_bridge.experts import supported
     from sim_bridge.tasks import EVAL_SEED_MIN, TASKS
     from vivla_ros.learning.experts import ExpertFailure
     from vivla_ros.perception_data import EMBODIMENTS
 
-    vids = []
+    counts = dict.fromkeys(EMBODIMENTS, 0)
     for e, emb in enumerate(EMBODIMENTS):
         by_template: dict[str, list[str]] = {}
         for t in TASKS.values():
@@ -151,16 +154,22 @@ def bench_videos(episodes: int, seed: int, camera_jitter: float, lighting_jitter
         templates = sorted(by_template)
         rng = np.random.default_rng([seed, e, 5])
         k = 0
-        while sum(v["embodiment"] == emb for v in vids) < episodes and k < 4 * episodes:
+        while counts[emb] < episodes and k < 4 * episodes:
             names = by_template[templates[k % len(templates)]]  # the templates in turn, a task of each at random
             name = names[int(rng.integers(len(names)))]
             s = int(EVAL_SEED_MIN + 7_000_000 + 100_000 * seed + 1000 * e + k)
             k += 1
             try:
-                vids.append(record_video(emb, name, s, camera_jitter=camera_jitter, lighting_jitter=lighting_jitter))
+                v = record_video(emb, name, s, camera_jitter=camera_jitter, lighting_jitter=lighting_jitter)
             except ExpertFailure:
                 continue
-    return vids
+            counts[emb] += 1
+            yield v
+
+
+def bench_videos(episodes: int, seed: int, camera_jitter: float, lighting_jitter: float) -> list[dict]:
+    """``iter_bench_videos`` as a list (every frame in memory: about 80 MB a video)."""
+    return list(iter_bench_videos(episodes, seed, camera_jitter, lighting_jitter))
 
 
 # ------------------------------------------------------------------------------------------ scoring
@@ -174,18 +183,35 @@ def _match(pred: np.ndarray, true: np.ndarray, gate: float) -> list[tuple[int, i
     return [(int(i), int(j), float(d[i, j])) for i, j in zip(r, c) if d[i, j] <= gate]
 
 
-def score(perception, vids: list[dict], tolerance: int = 3) -> dict:
-    from models.perception.camera import PinholeCamera
-    from models.perception.config import FlowConfig
-    from models.perception.flow import FlowBuilder
-    from models.perception.tokens import frame_tokens
+class Scorer:
+    """The bench's scores, accumulated one video at a time: ``add`` scores a video and keeps only numbers, so a run
+    holds one video's frames at a time however many seed blocks it pools. ``result`` gives the keys of the module
+    doc."""
 
-    cfg = FlowConfig()
-    pos_err, pos_err_rgb, tip_err = [], [], {}
-    det_hit = det_n = 0
-    assoc_ok = assoc_n = 0
-    recall, recall_all, recall_any, precision, hidden = {}, {}, {}, {}, {}
-    for v in vids:
+    def __init__(self, perception, tolerance: int = 3):
+        from models.perception.config import FlowConfig
+
+        self.perception, self.tolerance, self.cfg = perception, tolerance, FlowConfig()
+        self.videos = self.frames = 0
+        self.pos_err: list[float] = []
+        self.pos_err_rgb: list[float] = []
+        self.tip_err: dict[str, list[float]] = {}
+        self.det_hit = self.det_n = 0
+        self.assoc_ok = self.assoc_n = 0
+        self.recall: dict[str, list[bool]] = {}
+        self.recall_all: dict[str, list[bool]] = {}
+        self.recall_any: dict[str, list[bool]] = {}
+        self.precision: dict[str, list[bool]] = {}
+        self.hidden: dict[str, int] = {}
+
+    def add(self, v: dict) -> None:
+        """Score one video (``record_video``'s dict)."""
+        from models.perception.camera import PinholeCamera
+        from models.perception.flow import FlowBuilder
+        from models.perception.tokens import frame_tokens
+
+        self.videos += 1
+        self.frames += len(v["frames"])
         emb = v["embodiment"]
         frames = v["frames"]
         rgb = np.stack([f["rgb"] for f in frames])
@@ -193,10 +219,12 @@ def score(perception, vids: list[dict], tolerance: int = 3) -> dict:
         cam: PinholeCamera = frames[0]["camera"]
         names = [o["name"] for o in frames[0]["objects"]]
         # one inference per frame: its tokens (depth path) feed the flow and the per-frame scores below
-        x, probs, heat = perception.infer(rgb)
-        stride = perception.config.output_stride
-        fts = [frame_tokens(x[f], probs[f], heat[f], stride, cfg.tokens, depth[f], cam) for f in range(len(frames))]
-        builder = FlowBuilder(10.0, cfg)
+        x, probs, heat = self.perception.infer(rgb)
+        stride = self.perception.config.output_stride
+        fts = [
+            frame_tokens(x[f], probs[f], heat[f], stride, self.cfg.tokens, depth[f], cam) for f in range(len(frames))
+        ]
+        builder = FlowBuilder(10.0, self.cfg)
         for f, ft in enumerate(fts):
             builder.add(ft, x[f])
         flow = builder.finish()
@@ -208,15 +236,15 @@ def score(perception, vids: list[dict], tolerance: int = 3) -> dict:
             vis = np.array([o["visible_px"] >= MIN_VISIBLE_PX for o in fr["objects"]])
             visible.append(vis)
             ft = fts[f]
-            ft_rgb = frame_tokens(x[f], probs[f], heat[f], stride, cfg.tokens, None, cam, keep_masks=False)
+            ft_rgb = frame_tokens(x[f], probs[f], heat[f], stride, self.cfg.tokens, None, cam, keep_masks=False)
             idx = np.nonzero(vis)[0]
-            for toks, sink in ((ft, pos_err), (ft_rgb, pos_err_rgb)):
+            for toks, sink in ((ft, self.pos_err), (ft_rgb, self.pos_err_rgb)):
                 pred = np.array([o.p for o in toks.objects]) if toks.objects else np.zeros((0, 3))
                 m = _match(pred, true3[idx], 0.05)
                 sink += [d * 100 for _, _, d in m]
                 if toks is ft:
-                    det_n += len(idx)
-                    det_hit += sum(d <= 0.015 for _, _, d in m)
+                    self.det_n += len(idx)
+                    self.det_hit += sum(d <= 0.015 for _, _, d in m)
             # association truth: tracks' image positions this frame vs the true projected centres
             tuv = flow.object_tracks[f] * (cam.width - 1)  # [n_tracks, 2] px (nan unseen)
             seen = np.nonzero(np.isfinite(tuv[:, 0]))[0]
@@ -230,16 +258,16 @@ def score(perception, vids: list[dict], tolerance: int = 3) -> dict:
                 track_votes.setdefault(t, {}).setdefault(g, 0)
                 track_votes[t][g] += 1
             if fr["tip_visible"] and ft.effector is not None:
-                tip_err.setdefault(emb, []).append(
+                self.tip_err.setdefault(emb, []).append(
                     float(np.linalg.norm(ft.effector.uv * (cam.width - 1) - fr["tip_uv"]))
                 )
             elif fr["tip_visible"]:
-                tip_err.setdefault(emb, []).append(float("inf"))
+                self.tip_err.setdefault(emb, []).append(float("inf"))
         identity = {t: max(votes, key=votes.get) for t, votes in track_votes.items()}
         for mm in frame_match:
             for t, g in mm.items():
-                assoc_n += 1
-                assoc_ok += identity[t] == g
+                self.assoc_n += 1
+                self.assoc_ok += identity[t] == g
         # contact onsets: truth vs predicted
         touch = _debounce(np.array([[fr["touch"][n] for n in names] for fr in frames]), GT_GAP_FRAMES)  # [F, n]
         pred_events = flow.contact_events()
@@ -249,36 +277,46 @@ def score(perception, vids: list[dict], tolerance: int = 3) -> dict:
             for f0 in np.nonzero(touch[:, j] & ~np.r_[False, touch[:-1, j]])[0]
         ]
         visible = np.stack(visible)  # [F, n]
-        hidden.setdefault(emb, 0)
+        self.hidden.setdefault(emb, 0)
         for f0, j in true_events:
-            near = [(f, t) for f, t in pred_events if abs(f - f0) <= tolerance]
+            near = [(f, t) for f, t in pred_events if abs(f - f0) <= self.tolerance]
             found = any(identity.get(t) == j for _, t in near)
-            recall_all.setdefault(emb, []).append(found)
-            if not visible[max(0, f0 - tolerance) : f0 + tolerance + 1, j].any():
-                hidden[emb] += 1  # no camera sees this one: it counts in keyframe_recall_all only
+            self.recall_all.setdefault(emb, []).append(found)
+            if not visible[max(0, f0 - self.tolerance) : f0 + self.tolerance + 1, j].any():
+                self.hidden[emb] += 1  # no camera sees this one: it counts in keyframe_recall_all only
                 continue
-            recall_any.setdefault(emb, []).append(bool(near))
-            recall.setdefault(emb, []).append(found)
+            self.recall_any.setdefault(emb, []).append(bool(near))
+            self.recall.setdefault(emb, []).append(found)
         for f, t in pred_events:
-            precision.setdefault(emb, []).append(
-                any(abs(f - f0) <= tolerance and identity.get(t) == j for f0, j in true_events)
+            self.precision.setdefault(emb, []).append(
+                any(abs(f - f0) <= self.tolerance and identity.get(t) == j for f0, j in true_events)
             )
-    pct = lambda xs, q: float(np.percentile(xs, q)) if len(xs) else float("nan")  # noqa: E731
-    return {
-        "object_position_err_cm_p50": round(pct(pos_err, 50), 3),
-        "object_position_err_cm_p95": round(pct(pos_err, 95), 3),
-        "object_position_rgb_only_err_cm_p50": round(pct(pos_err_rgb, 50), 3),
-        "object_position_rgb_only_err_cm_p95": round(pct(pos_err_rgb, 95), 3),
-        "detection_recall": round(det_hit / max(1, det_n), 4),
-        "association_accuracy": round(assoc_ok / max(1, assoc_n), 4),
-        "effector_tip_err_px_p50": {e: round(pct(v, 50), 2) for e, v in tip_err.items()},
-        "keyframe_recall": {e: round(float(np.mean(v)), 3) for e, v in recall.items()},
-        "keyframe_recall_all": {e: round(float(np.mean(v)), 3) for e, v in recall_all.items()},
-        "keyframe_recall_any": {e: round(float(np.mean(v)), 3) for e, v in recall_any.items()},
-        "keyframe_precision": {e: round(float(np.mean(v)), 3) for e, v in precision.items()},
-        "contact_events": {e: len(v) for e, v in recall_all.items()},
-        "contact_events_hidden": hidden,
-    }
+
+    def result(self) -> dict:
+        pct = lambda xs, q: float(np.percentile(xs, q)) if len(xs) else float("nan")  # noqa: E731
+        return {
+            "object_position_err_cm_p50": round(pct(self.pos_err, 50), 3),
+            "object_position_err_cm_p95": round(pct(self.pos_err, 95), 3),
+            "object_position_rgb_only_err_cm_p50": round(pct(self.pos_err_rgb, 50), 3),
+            "object_position_rgb_only_err_cm_p95": round(pct(self.pos_err_rgb, 95), 3),
+            "detection_recall": round(self.det_hit / max(1, self.det_n), 4),
+            "association_accuracy": round(self.assoc_ok / max(1, self.assoc_n), 4),
+            "effector_tip_err_px_p50": {e: round(pct(v, 50), 2) for e, v in self.tip_err.items()},
+            "keyframe_recall": {e: round(float(np.mean(v)), 3) for e, v in self.recall.items()},
+            "keyframe_recall_all": {e: round(float(np.mean(v)), 3) for e, v in self.recall_all.items()},
+            "keyframe_recall_any": {e: round(float(np.mean(v)), 3) for e, v in self.recall_any.items()},
+            "keyframe_precision": {e: round(float(np.mean(v)), 3) for e, v in self.precision.items()},
+            "contact_events": {e: len(v) for e, v in self.recall_all.items()},
+            "contact_events_hidden": self.hidden,
+        }
+
+
+def score(perception, vids, tolerance: int = 3) -> dict:
+    """The bench's scores over ``vids`` (an iterable of ``record_video`` dicts, consumed one at a time)."""
+    scorer = Scorer(perception, tolerance)
+    for v in vids:
+        scorer.add(v)
+    return scorer.result()
 
 
 def fps(perception, frames: list[dict], n: int) -> float:
@@ -305,40 +343,59 @@ def run_bench(
     seed: int | tuple[int, ...] = 0,
     baseline: bool = True,
     overlay: str | None = None,
+    progress: bool = False,
 ) -> dict:
     import torch
+    from tqdm import tqdm
 
     from models.perception.baseline import HSVPerception
-    from models.perception.tokens import Perception
-
-    from models.perception.tokens import DEFAULT_SEGMENTER
+    from models.perception.tokens import DEFAULT_SEGMENTER, Perception
+    from vivla_ros.perception_data import EMBODIMENTS
 
     torch.set_num_threads(1)
     t0 = time.monotonic()
     checkpoint = str(checkpoint or DEFAULT_SEGMENTER)
     perc = Perception.load(checkpoint)
+    hsv = HSVPerception(perc.size) if baseline else None
     seeds = (seed,) if isinstance(seed, int) else tuple(seed)
-    vids = [v for s in seeds for v in bench_videos(episodes, s, camera_jitter, lighting_jitter)]
-    record_s = time.monotonic() - t0
-    all_frames = [f for v in vids for f in v["frames"]]
+    scorers = [Scorer(perc, tolerance)] + ([Scorer(hsv, tolerance)] if hsv else [])
+    timed: list[dict] = []  # the pooled run's first frames: what fps_per_camera times
+    first = None  # the first video, for --overlay
+    embodiments: set[str] = set()
+    record_s = 0.0
+    bar = tqdm(total=episodes * len(EMBODIMENTS) * len(seeds), desc="bench videos", disable=not progress)
+    for s in seeds:
+        videos = iter_bench_videos(episodes, s, camera_jitter, lighting_jitter)
+        while True:
+            t_rec = time.monotonic()
+            v = next(videos, None)
+            record_s += time.monotonic() - t_rec
+            if v is None:
+                break
+            for sc in scorers:
+                sc.add(v)  # the video's frames are dropped after this, but for the few kept below
+            embodiments.add(v["embodiment"])
+            timed += v["frames"][: max(fps_frames, 3) - len(timed)]
+            first = first or (v if overlay else None)
+            bar.update()
+    bar.close()
     res = {
         "checkpoint": checkpoint,
         "seed_blocks": list(seeds),
-        "videos": len(vids),
-        "frames": len(all_frames),
-        "embodiments": sorted({v["embodiment"] for v in vids}),
+        "videos": scorers[0].videos,
+        "frames": scorers[0].frames,
+        "embodiments": sorted(embodiments),
         "camera_jitter": camera_jitter,
         "lighting_jitter": lighting_jitter,
         "tolerance_frames": tolerance,
         "threads": 1,
-        "fps_per_camera": round(fps(perc, all_frames, fps_frames), 1),
-        **score(perc, vids, tolerance),
+        "fps_per_camera": round(fps(perc, timed, fps_frames), 1),
+        **scorers[0].result(),
     }
-    if baseline:
-        hsv = HSVPerception(perc.size)
+    if hsv:
         res["hsv_baseline"] = {
-            "fps_per_camera": round(fps(hsv, all_frames, fps_frames), 1),
-            **score(hsv, vids, tolerance),
+            "fps_per_camera": round(fps(hsv, timed, fps_frames), 1),
+            **scorers[1].result(),
         }
     res["goals"] = GOALS
     kr = res["keyframe_recall"]
@@ -349,8 +406,8 @@ def run_bench(
         "keyframe_recall": bool(kr) and all(v >= GOALS["keyframe_recall"] for v in kr.values()),
     }
     res["wall_s"] = {"record": round(record_s, 1), "total": round(time.monotonic() - t0, 1)}
-    if overlay and vids:
-        write_overlay(perc, vids[0], overlay)
+    if first is not None:
+        write_overlay(perc, first, overlay)
         res["overlay"] = overlay
     return res
 
@@ -380,6 +437,7 @@ def main(args) -> int:
         args.seed,
         not args.no_baseline,
         overlay=args.overlay,
+        progress=not args.no_progress,
     )
     if args.json:
         print(json.dumps(res, indent=2))
