@@ -526,3 +526,31 @@ def test_an_object_that_moves_the_moment_a_resting_tool_does_was_touched_from_th
     assert _rest_start(9, speed, near, 0.5, 8, 0.12) == 9  # the tool moved for two frames first: a gap closed
     assert _rest_start(7, speed, far, 0.5, 8, 0.12) == 7  # the tool rested far from it
     assert _rest_start(7, speed, near, 0.5, 2, 0.12) == 7  # the rest began too long before
+
+
+def test_a_push_the_effector_hides_is_one_track_and_dated_where_the_tip_met_it():
+    """The effector comes over an object (hiding it from frame 5), pushes it 20 px while covering it and lifts
+    away: the object shows again farther than ``max_jump`` from where it was last seen. It stays one track
+    (``reacquire_jump``), whose motion onset is dated inside the hidden spell, where the tip came closest to the
+    object's last-seen spot (``hidden_motion_onset``). Off, the track kept is the
+    object as it shows again, and no push is found."""
+    from models.perception.flow import _hidden_onset
+
+    path = _glide((2, 24), (14, 24), 6) + _glide((14, 24), (34, 24), 10) + _glide((34, 24), (34, 2), 8) + [(34, 2)] * 6
+    pushed = [(20, 30)] * 6 + [(max(20, round(x) + 6), 30) for x, _ in path[6:16]] + [(40, 30)] * 14
+    video = _synthetic_video(path, obj_uv=(20, 30), obj_path=pushed)
+    hidden = [f for f, (ft, _) in enumerate(video) if not ft.objects]
+    assert hidden and hidden[0] >= 3 and len(hidden) >= 8, hidden  # the push happens out of view
+    flow = _flow(video)
+    assert len(flow.tracks) == 1, flow.tracks
+    moved = [f for f, t, k in flow.events if k == "moved"]
+    assert moved and hidden[0] <= moved[0] <= hidden[0] + 3, (moved, hidden)
+    off = _flow(video, reacquire_jump=0.0, hidden_motion_onset=0)
+    assert not [e for e in off.events if e[2] == "moved"], off.events
+    assert all(t.first_frame > hidden[0] for t in off.tracks)  # only the object as it shows again is kept
+    track = np.array([[0.1, 0.1]] * 3 + [[np.nan, np.nan]] * 5 + [[0.4, 0.1]] * 2)
+    tip = np.array([[0.0, 0.1]] * 3 + [[0.05, 0.1], [0.1, 0.1], [0.2, 0.1], [0.3, 0.1], [0.4, 0.1]] + [[0.4, 0.3]] * 2)
+    assert _hidden_onset(8, track, tip, 4) == 4  # closest to the last-seen spot (0.1, 0.1) at frame 4
+    assert _hidden_onset(8, track, tip, 6) is None  # unseen for 5 frames only
+    assert _hidden_onset(8, track, tip, 0) is None  # off
+    assert _hidden_onset(5, track, tip, 4) is None  # the onset does not follow the spell

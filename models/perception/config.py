@@ -214,6 +214,16 @@ class FlowConfig:
     rest_before_motion: int = 8
     #: ... the tip's distance to the object's centre during that spell (normalised units)
     rest_tip_radius: float = 0.12
+    #: a track unseen since an earlier frame may take a detection of its class farther than ``max_jump`` (up to
+    #: this, normalised image units) that no track took, when its colour is within ``reacquire_colour_distance``:
+    #: an arm that hides what it pushes shows it again where the push left it; 0 turns this off
+    reacquire_jump: float = 0.4
+    #: ... the colour gate of that reacquisition (L*a*b*)
+    reacquire_colour_distance: float = 50.0
+    #: a motion onset where a track shows again after at least this many unseen frames is dated to the frame of
+    #: that spell where the effector's tip came closest to where the object was last seen (the push began out of
+    #: view); 0 turns this off
+    hidden_motion_onset: int = 4
 
     def __post_init__(self) -> None:
         if isinstance(self.tokens, dict):
@@ -228,6 +238,7 @@ class FlowConfig:
             "occlusion_max_speed",
             "occlusion_tip_radius",
             "rest_tip_radius",
+            "reacquire_colour_distance",
         ):
             v = getattr(self, name)
             _check(float(v) > 0, f"FlowConfig.{name}", v, "> 0")
@@ -239,6 +250,7 @@ class FlowConfig:
             self.onset_to_pause_carried_only,
             "a bool",
         )
-        for name in ("occlusion_gap", "onset_to_pause", "rest_before_motion"):
+        _check(float(self.reacquire_jump) >= 0, "FlowConfig.reacquire_jump", self.reacquire_jump, ">= 0")
+        for name in ("occlusion_gap", "onset_to_pause", "rest_before_motion", "hidden_motion_onset"):
             v = getattr(self, name)
             _check(isinstance(v, int) and v >= 0, f"FlowConfig.{name}", v, "an int >= 0")

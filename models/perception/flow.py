@@ -288,6 +288,8 @@ class FlowBuilder:
             for r, c in zip(rows, cols):
                 if cost[r, c] <= cfg.max_cost:
                     out[int(r)] = int(c)
+        if cfg.reacquire_jump > 0:
+            self._reacquire(dets, out, frame)
         for i, o in enumerate(dets):
             if i not in out:
                 self.tracks.append(
@@ -313,6 +315,27 @@ class FlowBuilder:
             t.area = max(t.area, o.area)
             t.uv, t.p, t.last_frame, t.vector = o.uv.copy(), None if o.p is None else o.p.copy(), frame, o.vector()
         return out
+
+    def _reacquire(self, dets: list, out: dict[int, int], frame: int) -> None:
+        """Detections no track took join tracks unseen since an earlier frame (same class, colour within
+        ``reacquire_colour_distance``, image jump within ``reacquire_jump``), the closest colours first; ``out``
+        ({detection index: track id}) grows."""
+        cfg = self.cfg
+        taken = set(out.values())
+        pairs = []  # (colour distance, detection, track)
+        for i, o in enumerate(dets):
+            if i in out:
+                continue
+            for t in self.tracks:
+                if t.id in taken or t.last_frame >= frame - 1 or t.solid != o.solid:
+                    continue
+                dc = float(np.linalg.norm(o.lab - t.lab))
+                if dc <= cfg.reacquire_colour_distance and float(np.linalg.norm(o.uv - t.uv)) <= cfg.reacquire_jump:
+                    pairs.append((dc, i, t.id))
+        for _, i, tid in sorted(pairs):
+            if i not in out and tid not in taken:
+                out[i] = tid
+                taken.add(tid)
 
     def add(self, ft: FrameTokens, rgb: np.ndarray) -> None:
         frame = len(self._frames)
@@ -416,6 +439,11 @@ class FlowBuilder:
                         and (not cfg.onset_to_pause_carried_only or _carried(f, on, moving[:, t], cfg.contact_hold))
                     ):
                         f = _settle(f, on, sp, cfg.pause_speed, cfg.onset_to_pause)
+                    elif (
+                        kind == "moved"
+                        and (g := _hidden_onset(f, obj_tracks[:, t], eff_track, cfg.hidden_motion_onset)) is not None
+                    ):
+                        f = g
                     elif kind == "moved" and cfg.rest_before_motion:
                         f = _rest_start(
                             f, sp, tip_dist[:, t], cfg.pause_speed, cfg.rest_before_motion, cfg.rest_tip_radius
@@ -515,6 +543,29 @@ def _rest_start(f: int, speed: np.ndarray, tip_dist: np.ndarray, slow: float, wi
     if f - g0 > within or not np.isfinite(d).any() or np.nanmax(d) > radius:
         return f
     return int(g0)
+
+
+def _hidden_onset(f: int, track: np.ndarray, tip: np.ndarray, min_frames: int) -> int | None:
+    """For a motion onset at ``f`` of a track (float [F, 2], nan unseen) that shows again at f or f + 1 after at
+    least ``min_frames`` unseen frames (it moved out of view): the frame of that unseen spell where the tip (float
+    [F, 2], nan unseen) came closest to where the track was last seen. None when the onset follows no such spell,
+    the tip was never seen in it, or ``min_frames`` is 0 (off)."""
+    if not min_frames:
+        return None
+    seen = np.isfinite(track[:, 0])
+    shows = [r for r in (f, f + 1) if 0 < r < len(track) and seen[r] and not seen[r - 1]]
+    if not shows:
+        return None
+    b = shows[0]  # seen again here, after an unseen spell that ends at b - 1
+    a = b - 1
+    while a >= 0 and not seen[a]:
+        a -= 1
+    if a < 0 or b - a - 1 < min_frames:
+        return None
+    d = np.linalg.norm(tip[a + 1 : b] - track[a], axis=-1)  # [b - a - 1]
+    if not np.isfinite(d).any():
+        return None
+    return int(a + 1 + np.nanargmin(d))
 
 
 def _hold_last(tracks: np.ndarray) -> np.ndarray:
