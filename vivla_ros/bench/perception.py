@@ -167,11 +167,6 @@ def iter_bench_videos(episodes: int, seed: int, camera_jitter: float, lighting_j
             yield v
 
 
-def bench_videos(episodes: int, seed: int, camera_jitter: float, lighting_jitter: float) -> list[dict]:
-    """``iter_bench_videos`` as a list (every frame in memory: about 80 MB a video)."""
-    return list(iter_bench_videos(episodes, seed, camera_jitter, lighting_jitter))
-
-
 # ------------------------------------------------------------------------------------------ scoring
 def _match(pred: np.ndarray, true: np.ndarray, gate: float) -> list[tuple[int, int, float]]:
     from models.perception.hungarian import linear_sum_assignment
