@@ -93,3 +93,37 @@ def test_demo_config_rejects_bad_values():
         demo.DemoConfig(task="nope")
     with pytest.raises(ValueError, match="fps"):
         demo.DemoConfig(fps=0)
+
+
+def test_demo_runs_a_seed_range_one_after_another_and_tallies_it(tmp_path, capsys):
+    """`--seed 1..2`: two runs, each in its own run folder with its own summary.json, and one tally line."""
+    parser = argparse.ArgumentParser()
+    demo.add_arguments(parser)
+    args = parser.parse_args(
+        ["--scripted", "--task", "touch_red", "--seed", "1..2", "--out", str(tmp_path), "--root", str(tmp_path)]
+        + ["--fps", "5", "--image-size", "48", "--json"]
+    )
+    assert demo.main(args) == 0
+    tally = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert tally["seeds"] == [1, 2] and tally["runs"] == 2 and tally["task"] == "touch_red"
+    assert tally["successes"] == sum(r["success"] for r in tally["per_seed"]) == 2
+    dirs = [r["run_dir"] for r in tally["per_seed"]]
+    assert len(set(dirs)) == 2
+    for seed, d in zip((1, 2), dirs):
+        assert json.loads((tmp_path.joinpath(d).resolve() / "summary.json").read_text())["seed"] == seed
+
+
+def test_seed_lists_parse_and_bad_ones_are_refused_before_anything_runs(tmp_path, capsys):
+    from vivla_ros.seeds import parse_seeds
+
+    assert parse_seeds("3") == (3,) and parse_seeds("0..4") == parse_seeds("0-4") == (0, 1, 2, 3, 4)
+    assert parse_seeds("5, 2,7-8") == (5, 2, 7, 8)
+    for bad in ("", "x", "-1", "4..2", "1,1", "0..2,2", "1.5"):
+        with pytest.raises(argparse.ArgumentTypeError, match=r"--seed: .*" + repr(bad).replace(".", r"\.")):
+            parse_seeds(bad)
+    parser = argparse.ArgumentParser()
+    demo.add_arguments(parser)
+    with pytest.raises(SystemExit) as exc:  # argparse: usage error, exit status 2, nothing run or written
+        parser.parse_args(["--scripted", "--seed", "4..2", "--out", str(tmp_path), "--root", str(tmp_path)])
+    assert exc.value.code == 2 and "4..2" in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())

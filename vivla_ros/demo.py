@@ -28,6 +28,7 @@ import numpy as np
 
 from vivla_ros import constants as C
 from vivla_ros.core.paths import make_run_dir  # noqa: F401 - where the run folders are made
+from vivla_ros.seeds import parse_seeds
 
 DEFAULT_TASK = "touch_red"
 
@@ -282,7 +283,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--task", default=None, help="task of the suite (default: the first unseen task; with --scripted: touch_red)"
     )
-    parser.add_argument("--seed", type=int, default=0, help="layout seed of the robot's scene (default 0)")
+    parser.add_argument(
+        "--seed",
+        type=parse_seeds,
+        default=(0,),
+        help="layout seed of the robot's scene, or several (0..4, 0-4, 0,2,4): one run after another, each in its "
+        "own run folder, then a tally of successes and refused chunks (default 0)",
+    )
     parser.add_argument(
         "--embodiment",
         default="ur5",
@@ -330,37 +337,83 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
 
 
-def _main_scripted(args: argparse.Namespace) -> int:
-    try:
-        cfg = DemoConfig(
-            task=args.task or DEFAULT_TASK,
-            seed=args.seed,
-            out=args.out,
-            duration=args.duration,
-            image_size=args.image_size or 128,
-            fps=args.fps or 20.0,
-            mode=args.mode or "thread",
-        )
-    except ValueError as exc:
-        print(f"vivla demo: {exc}", file=sys.stderr)
-        return 2
-    quiet = getattr(args, "json", False)
-    try:
-        summary = run_demo(cfg, progress=(lambda *_: None) if quiet else print)
-    except ValueError as exc:  # e.g. a --duration too short for the scripted motion
-        print(f"vivla demo: {exc}", file=sys.stderr)
-        return 2
-    if quiet:
-        print(json.dumps(summary))
-    else:
+def _scripted_config(args: argparse.Namespace, seed: int) -> DemoConfig:
+    return DemoConfig(
+        task=args.task or DEFAULT_TASK,
+        seed=seed,
+        out=args.out,
+        duration=args.duration,
+        image_size=args.image_size or 128,
+        fps=args.fps or 20.0,
+        mode=args.mode or "thread",
+    )
+
+
+def _oneshot_config(args: argparse.Namespace, seed: int):
+    from vivla_ros.oneshot import OneShotConfig
+
+    return OneShotConfig(
+        task=args.task,
+        seed=seed,
+        demo_embodiment=args.embodiment,
+        video=args.video,
+        checkpoint=args.checkpoint,
+        instruction=not args.no_instruction,
+        out=args.out,
+        timeout_s=args.timeout,
+        mode=args.mode or "process",
+        image_size=args.image_size,
+        camera_rate=args.fps or 10.0,
+        record_bag=not args.no_bag,
+        device=args.device,
+    )
+
+
+def _print_run(summary: dict, scripted: bool) -> None:
+    if scripted:
         print(
             f"[vivla demo] {summary['task']}: success={summary['success']} "
             f"sim {summary['duration_s']:.1f} s in {summary['wall_s']:.1f} s wall, {summary['frames']} frames, "
             f"arm errors: {summary['arm_errors'] or 'none'}"
         )
         print(f"[vivla demo] video: {summary.get('video', '(no frames)')}")
-        print(f"[vivla demo] run folder: {summary['run_dir']}")
-    return 0 if not summary["arm_errors"] else 1
+    else:
+        print(
+            f"[vivla demo] {summary['task']} ({summary['split']}): success={summary['success']} after "
+            f"{summary['duration_s']:.1f} sim s ({summary['wall_s']:.0f} s wall), {summary['chunks']} chunks, "
+            f"arm errors: {summary['arm_errors'] or 'none'}"
+        )
+        print(f"[vivla demo] side by side: {summary.get('video', '(no frames)')}")
+        print(f"[vivla demo] joints plot: {summary.get('plot')}")
+    print(f"[vivla demo] run folder: {summary['run_dir']}")
+
+
+def seed_tally(summaries: list[dict]) -> dict:
+    """The runs of ``--seed A..B`` in one dict: per seed its success, refused and late chunks and run folder, the
+    totals, and every run's summary (each is also in its run folder's ``summary.json``)."""
+    rows = [
+        {
+            "seed": s["seed"],
+            "success": bool(s["success"]),
+            "refused_chunks": int(s.get("refused_chunks", 0)),
+            "late_chunks_not_published": int(s.get("late_chunks_not_published", 0)),
+            "arm_errors": len(s["arm_errors"]),
+            "plan": s.get("plan"),
+            "run_dir": s["run_dir"],
+        }
+        for s in summaries
+    ]
+    return {
+        "task": summaries[0]["task"],
+        "seeds": [r["seed"] for r in rows],
+        "runs": len(rows),
+        "successes": sum(r["success"] for r in rows),
+        "refused_chunks": sum(r["refused_chunks"] for r in rows),
+        "late_chunks_not_published": sum(r["late_chunks_not_published"] for r in rows),
+        "arm_errors": sum(r["arm_errors"] for r in rows),
+        "per_seed": rows,
+        "summaries": summaries,
+    }
 
 
 def main(args: argparse.Namespace) -> int:
@@ -371,43 +424,43 @@ def main(args: argparse.Namespace) -> int:
     except PathRefused as exc:
         print(f"vivla demo: {exc}", file=sys.stderr)
         return 2
-    if args.scripted:
-        return _main_scripted(args)
-    from vivla_ros.oneshot import OneShotConfig, run_oneshot
-
-    try:
-        cfg = OneShotConfig(
-            task=args.task,
-            seed=args.seed,
-            demo_embodiment=args.embodiment,
-            video=args.video,
-            checkpoint=args.checkpoint,
-            instruction=not args.no_instruction,
-            out=args.out,
-            timeout_s=args.timeout,
-            mode=args.mode or "process",
-            image_size=args.image_size,
-            camera_rate=args.fps or 10.0,
-            record_bag=not args.no_bag,
-            device=args.device,
-        )
+    seeds = args.seed if isinstance(args.seed, tuple) else (int(args.seed),)
+    try:  # every run's config is checked before the first one starts
+        cfgs = [(_scripted_config if args.scripted else _oneshot_config)(args, s) for s in seeds]
     except ValueError as exc:
         print(f"vivla demo: {exc}", file=sys.stderr)
         return 2
     quiet = getattr(args, "json", False)
-    summary = run_oneshot(cfg, progress=(lambda *_: None) if quiet else print)
-    if quiet:
-        print(json.dumps(summary))
+    progress = (lambda *_: None) if quiet else print
+    summaries = []
+    for cfg in cfgs:
+        if args.scripted:
+            try:
+                summary = run_demo(cfg, progress=progress)
+            except ValueError as exc:  # e.g. a --duration too short for the scripted motion
+                print(f"vivla demo: {exc}", file=sys.stderr)
+                return 2
+        else:
+            from vivla_ros.oneshot import run_oneshot
+
+            summary = run_oneshot(cfg, progress=progress)
+        summaries.append(summary)
+        if not quiet:
+            _print_run(summary, args.scripted)
+    if len(summaries) == 1:
+        if quiet:
+            print(json.dumps(summaries[0]))
     else:
-        print(
-            f"[vivla demo] {summary['task']} ({summary['split']}): success={summary['success']} after "
-            f"{summary['duration_s']:.1f} sim s ({summary['wall_s']:.0f} s wall), {summary['chunks']} chunks, "
-            f"arm errors: {summary['arm_errors'] or 'none'}"
-        )
-        print(f"[vivla demo] side by side: {summary.get('video', '(no frames)')}")
-        print(f"[vivla demo] joints plot: {summary.get('plot')}")
-        print(f"[vivla demo] run folder: {summary['run_dir']}")
-    return 0 if not summary["arm_errors"] else 1
+        tally = seed_tally(summaries)
+        if quiet:
+            print(json.dumps(tally))
+        else:
+            print(
+                f"[vivla demo] {tally['task']}, seeds {','.join(map(str, tally['seeds']))}: "
+                f"{tally['successes']}/{tally['runs']} succeeded, {tally['refused_chunks']} refused and "
+                f"{tally['late_chunks_not_published']} late chunks, {tally['arm_errors']} arm errors"
+            )
+    return 0 if not any(s["arm_errors"] for s in summaries) else 1
 
 
 if __name__ == "__main__":

@@ -66,19 +66,10 @@ def _debounce(on: np.ndarray, gap: int) -> np.ndarray:
 
 
 def _seed_blocks(text: str) -> tuple[int, ...]:
-    """'0' / '0,2,5' / '0-3' -> (0,) / (0, 2, 5) / (0, 1, 2, 3)."""
-    import argparse
+    """'0' / '0,2,5' / '0-3' (or '0..3') -> (0,) / (0, 2, 5) / (0, 1, 2, 3): ``vivla_ros.seeds.parse_seeds``."""
+    from vivla_ros.seeds import parse_seeds
 
-    out: list[int] = []
-    try:
-        for part in str(text).split(","):
-            a, _, b = part.strip().partition("-")
-            out += list(range(int(a), int(b) + 1)) if b else [int(a)]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--seed: expected blocks like 0, 0,1,2,3 or 0-3, got {text!r}") from None
-    if not out or min(out) < 0 or len(set(out)) != len(out):
-        raise argparse.ArgumentTypeError(f"--seed: expected distinct blocks >= 0, got {text!r}")
-    return tuple(out)
+    return parse_seeds(text, "--seed")
 
 
 def add_arguments(parser) -> None:
