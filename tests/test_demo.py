@@ -111,6 +111,8 @@ def test_demo_runs_a_seed_range_one_after_another_and_tallies_it(tmp_path, capsy
     assert len(set(dirs)) == 2
     for seed, d in zip((1, 2), dirs):
         assert json.loads((tmp_path.joinpath(d).resolve() / "summary.json").read_text())["seed"] == seed
+    kept = json.loads(open(tally["tally_file"]).read())  # the tally on disk, beside the run folders
+    assert kept["per_seed"] == tally["per_seed"] and "summaries" not in kept
 
 
 def test_seed_lists_parse_and_bad_ones_are_refused_before_anything_runs(tmp_path, capsys):

@@ -452,6 +452,10 @@ def main(args: argparse.Namespace) -> int:
             print(json.dumps(summaries[0]))
     else:
         tally = seed_tally(summaries)
+        # kept beside the run folders (each holds its own summary.json): <out>/<first run folder>_seeds.json
+        path = Path(args.out) / f"{Path(summaries[0]['run_dir']).name}_seeds.json"
+        path.write_text(json.dumps({k: v for k, v in tally.items() if k != "summaries"}, indent=1))
+        tally["tally_file"] = str(path)
         if quiet:
             print(json.dumps(tally))
         else:
@@ -460,6 +464,7 @@ def main(args: argparse.Namespace) -> int:
                 f"{tally['successes']}/{tally['runs']} succeeded, {tally['refused_chunks']} refused and "
                 f"{tally['late_chunks_not_published']} late chunks, {tally['arm_errors']} arm errors"
             )
+            print(f"[vivla demo] tally: {path}")
     return 0 if not any(s["arm_errors"] for s in summaries) else 1
 
 
