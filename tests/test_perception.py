@@ -244,7 +244,8 @@ def test_bench_keyframe_recall_counts_what_the_camera_sees_and_all_onsets_beside
     import argparse
     import copy
 
-    from vivla_ros.bench.perception import _seed_blocks, score
+    from vivla_ros.bench.perception import score
+    from vivla_ros.seeds import parse_seeds
 
     res = one = score(perception, [touch2_video])
     assert res["contact_events"] == {"panda": 2} and res["contact_events_hidden"] == {"panda": 0}
@@ -264,10 +265,10 @@ def test_bench_keyframe_recall_counts_what_the_camera_sees_and_all_onsets_beside
     lo, hi = sorted((one["association_accuracy"], res["association_accuracy"]))  # pooled: between the two
     assert pooled["keyframe_recall_all"] == {"panda": 1.0}
     assert lo - 1e-4 <= pooled["association_accuracy"] <= hi + 1e-4
-    assert _seed_blocks("0") == (0,) and _seed_blocks("0,2") == (0, 2) and _seed_blocks("1-3") == (1, 2, 3)
+    assert parse_seeds("0") == (0,) and parse_seeds("0,2") == (0, 2) and parse_seeds("1-3") == (1, 2, 3)
     for bad in ("x", "1,1", "-1", ""):
         with pytest.raises(argparse.ArgumentTypeError, match="--seed"):
-            _seed_blocks(bad)
+            parse_seeds(bad)
 
 
 def test_bench_perception_streams_its_videos_and_prints_every_key(tmp_path, capsys):

@@ -432,6 +432,8 @@ def main(args: argparse.Namespace) -> int:
         return 2
     quiet = getattr(args, "json", False)
     progress = (lambda *_: None) if quiet else print
+    if not args.scripted:
+        from vivla_ros.oneshot import run_oneshot
     summaries = []
     for cfg in cfgs:
         if args.scripted:
@@ -441,8 +443,6 @@ def main(args: argparse.Namespace) -> int:
                 print(f"vivla demo: {exc}", file=sys.stderr)
                 return 2
         else:
-            from vivla_ros.oneshot import run_oneshot
-
             summary = run_oneshot(cfg, progress=progress)
         summaries.append(summary)
         if not quiet:

@@ -41,6 +41,8 @@ import time
 
 import numpy as np
 
+from vivla_ros.seeds import parse_seeds
+
 GOALS = {
     "fps_per_camera": 30.0,
     "object_position_err_cm_p50": 1.5,
@@ -65,13 +67,6 @@ def _debounce(on: np.ndarray, gap: int) -> np.ndarray:
     return out
 
 
-def _seed_blocks(text: str) -> tuple[int, ...]:
-    """'0' / '0,2,5' / '0-3' (or '0..3') -> (0,) / (0, 2, 5) / (0, 1, 2, 3): ``vivla_ros.seeds.parse_seeds``."""
-    from vivla_ros.seeds import parse_seeds
-
-    return parse_seeds(text, "--seed")
-
-
 def add_arguments(parser) -> None:
     parser.add_argument("--json", action="store_true", help="print the result as one JSON object")
     parser.add_argument("--checkpoint", default=None, help="segmenter checkpoint (default: the shipped one)")
@@ -83,7 +78,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--fps-frames", type=int, default=100, help="frames timed for fps_per_camera")
     parser.add_argument(
         "--seed",
-        type=_seed_blocks,
+        type=parse_seeds,
         default=(0,),
         help="block(s) of held-out scene seeds, pooled: 0, 0,1,2,3 or 0-3",
     )
