@@ -6,6 +6,8 @@ vivla_policy:
     checkpoint: ""
     # hold the chunks of a new demo until 'go' arrives on /demo/control (the operator reads /vivla/plan first)
     require_confirm: false
+    # token policy: how the action side reads the plan's object / goal pointers: hard = each step's argmax slot (as in training under teacher forcing), soft = the softmax mixture of the slots (one of hard, soft)
+    pointer_decoding: "hard"
     # torch device: cpu or cuda[:i]
     device: "cpu"
     # rate of the actions inside a chunk (the training data's rate) [0.1, 1000.0]

@@ -105,6 +105,50 @@ def test_checkpoint_golden_round_trip(tmp_path, latents):
     assert not list(tmp_path.glob("tp/*.pt")) and not list(tmp_path.glob("tp/*.pkl"))
 
 
+def test_hard_roles_are_the_plans_argmax_as_teacher_forcing_shows_it():
+    """``hard_roles`` turns the plan heads' logits into the one-hot roles of its argmax plan (a touch step has no
+    goal, a 'none' step neither object nor goal), exactly what ``one_hot_roles`` gives for those ids under teacher
+    forcing. Read that way, the chunk's goal geometry is the argmax slot's own position; the softmax roles blend in
+    a second slot. A bad ``pointers`` value is refused before anything loads."""
+    from models.tokenpolicy.model import TokenViVLA, hard_roles, one_hot_roles
+    from vivla_ros.core.token_policy import TokenPolicy
+
+    c, x = _inputs(B=1)
+    S, P = c.max_slots, c.max_steps
+    torch.manual_seed(0)
+    m = TokenViVLA(c).eval()
+    with torch.no_grad():
+        plan = m.encode_plan(x)
+    prim = torch.full((1, P, c.n_primitives), -9.0)
+    prim[0, 0, 1] = prim[0, 1, 4] = 9.0  # touch, then place, then none
+    prim[0, 2:, 0] = 9.0
+    obj = torch.full((1, P, S), -9.0)
+    obj[0, :, 3] = 9.0
+    goal = torch.full((1, P, S), -9.0)
+    goal[0, :, 1], goal[0, :, 4] = 2.0, 0.0  # softmax ~0.88 on slot 1, ~0.12 on slot 4
+    plan.update(prim=prim, obj=obj, goal=goal)
+    hard = hard_roles(plan)
+    ids = torch.tensor([[3, 3] + [-1] * (P - 2)]), torch.tensor([[-1, 1] + [-1] * (P - 2)])
+    true = one_hot_roles(prim.argmax(-1), ids[0], ids[1], c.n_primitives, S)
+    for k in ("prim", "obj", "goal"):
+        torch.testing.assert_close(hard[k], true[k])
+    assert hard["goal"][0, 0].sum() == 0 and hard["obj"][0, 2].sum() == 0 and hard["goal"][0, 1, 1] == 1
+
+    seen = []
+    hook = m.chunk_head.register_forward_pre_hook(lambda mod, inp: seen.append(inp[0].detach().clone()))
+    stage = torch.zeros(1, P + 1)
+    stage[0, 1] = 1.0  # doing the place step
+    with torch.no_grad():
+        m.decode_action(x, plan, hard, stage)
+        m.decode_action(x, plan, None, stage)
+    hook.remove()
+    goal_rel = lambda inp: inp[0, c.d_model + 8 : c.d_model + 11]  # noqa: E731  (after obj_rel, contacts, disp)
+    torch.testing.assert_close(goal_rel(seen[0]), x.slots[0, 1, 0:3])
+    assert not torch.allclose(goal_rel(seen[1]), x.slots[0, 1, 0:3], atol=1e-3)
+    with pytest.raises(ValueError, match="'argmax'"):
+        TokenPolicy("no/such/checkpoint", pointers="argmax")
+
+
 def test_push_frame_on_known_geometry_and_old_checkpoints_load_without_it():
     """The push frame of an object 10 cm ahead of the TCP in +x and a goal 20 cm further in +y: the unit vector
     (0, 1), distance 0.2, the TCP 10 cm off the line (across) and level with the object (along 0). A config saved

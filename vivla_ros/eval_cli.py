@@ -92,6 +92,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="the controller's handling of a chunk waypoint below the table / outside the box "
         "(the controller node's outside_workspace parameter)",
     )
+    p.add_argument(
+        "--pointers",
+        choices=("hard", "soft"),
+        default="hard",
+        help="token policy: how its action side reads the plan's object / goal pointers: hard = each step's argmax "
+        "slot (as in training under teacher forcing), soft = the softmax mixture (the decoding before session 28)",
+    )
     p.add_argument("--image-size", type=int, default=64, help="camera image size for the policy")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     p.add_argument("--device", default="cpu")
@@ -789,12 +796,14 @@ def main(args) -> int:
             if checkpoint_kind(args.checkpoint) == TOKEN_KIND:
                 from vivla_ros.core.token_policy import TokenPolicy
 
-                policies[name] = TokenPolicy(args.checkpoint, threads=args.threads)
+                policies[name] = TokenPolicy(args.checkpoint, threads=args.threads, pointers=args.pointers)
             else:
                 from models.policy.inference import ViVLAPolicy
 
                 policies[name] = ViVLAPolicy.from_checkpoint(args.checkpoint, device=args.device)
             meta = {k: policies[name].meta.get(k) for k in ("step", "git_revision", "command", "data")}
+            if hasattr(policies[name], "pointers"):
+                meta["pointers"] = policies[name].pointers
             drift = getattr(policies[name], "flow_drift", None)
             if drift:
                 meta["flow_drift"] = drift

@@ -62,6 +62,37 @@ def push_frame(obj_rel: torch.Tensor, goal_rel: torch.Tensor, eps: float = 1e-3)
     return torch.cat([u, dist, along, across], -1)
 
 
+#: primitive ids (the plan head's classes; ``vivla_ros.core.token_policy.PRIMITIVE_WORDS``): 0 none, 1 touch,
+#: 2 push, 3 lift, 4 place. The steps whose goal pointer means something:
+GOAL_PRIMITIVES = (2, 4)
+
+
+def one_hot_roles(prim: torch.Tensor, obj: torch.Tensor, goal: torch.Tensor, n_prim: int, n_slots: int) -> dict:
+    """Roles from ids [B, P] (-1 = none / not in the scene), as the action side reads them: the one-hot primitive
+    [B, P, n_prim] and the object and goal pointers [B, P, n_slots] (all zero where the id is -1). Teacher forcing
+    gives the true plan this way."""
+
+    def oh(ids: torch.Tensor, n: int) -> torch.Tensor:
+        return F.one_hot(ids.clamp(min=0), n).float() * (ids >= 0).float()[..., None]
+
+    return {"prim": oh(prim, n_prim), "obj": oh(obj, n_slots), "goal": oh(goal, n_slots)}
+
+
+def hard_roles(plan: dict) -> dict:
+    """The plan's own decisions as one-hot roles, the form teacher forcing shows the action side in training: per
+    step the argmax primitive, its argmax object (none for a 'none' step) and its argmax goal (only for a push or a
+    place). The softmax roles instead blend the slots' geometry: a goal pointer of 0.86 on one slot and 0.12 on a
+    slot 47 cm away puts a place target 5 cm off the first. Nothing is decided here that the heads did not."""
+    prim = plan["prim"].argmax(-1)  # [B, P]
+    none = torch.full_like(prim, -1)
+    obj = torch.where(prim != 0, plan["obj"].argmax(-1), none)  # [B, P]
+    has_goal = torch.zeros_like(prim, dtype=torch.bool)
+    for k in GOAL_PRIMITIVES:
+        has_goal |= prim == k
+    goal = torch.where(has_goal, plan["goal"].argmax(-1), none)  # [B, P]
+    return one_hot_roles(prim, obj, goal, plan["prim"].shape[-1], plan["obj"].shape[-1])
+
+
 def _mlp(i: int, h: int, o: int) -> nn.Sequential:
     return nn.Sequential(nn.Linear(i, h), nn.GELU(), nn.Linear(h, o))
 

@@ -6,7 +6,8 @@ is built here and cached by ``demo_key``) or None. ``observation``: "agentview" 
 (``PinholeCamera``: CameraInfo + the camera pose), "joint_positions" [9], "time" (s).
 
 Per call: the learned segmenter's tokens of the agentview frame update the ``AgentMemory`` (its first frame fixes
-the scene's object slots), the network decodes plan, stage and an end-effector chunk in one pass, the targets are
+the scene's object slots), the network decodes plan, stage and an end-effector chunk in one pass (the chunk reads
+the geometry of the slots the plan's argmax pointers name: ``pointers="hard"``), the targets are
 clamped into the controller's workspace box with a margin, and the controller's own ``PandaKinematics`` IK (seeded
 from the measured joints, fingers down) turns them into the joint chunk [k, 8] the controller takes. What the robot
 does comes from the network; perception and IK only measure and convert.
@@ -27,6 +28,8 @@ from vivla_ros.core.safety import SafetyConfig
 
 NDOF = len(C.ARM_JOINTS)
 PRIMITIVE_WORDS = ("-", "touch", "push", "lift", "place")
+#: how the action side reads the plan's object / goal pointers (``TokenPolicy(pointers=...)``)
+POINTER_DECODING = ("hard", "soft")
 #: m kept inside the controller's workspace box (and above its table floor) by the clamp before IK
 CLAMP_MARGIN = 0.008
 
@@ -100,13 +103,20 @@ class TokenPolicy:
         chunking: ChunkingConfig | None = None,
         safety: SafetyConfig | None = None,
         threads: int = 1,
+        pointers: str = "hard",
     ):
+        """``pointers``: how the action side reads the plan's pointers (POINTER_DECODING): "hard", each step's
+        argmax object / goal slot, as in training under teacher forcing (the default); "soft", the softmax
+        mixture of the slots (the decoding before session 28)."""
         import torch
 
         from models.perception.tokens import DEFAULT_SEGMENTER, Perception
         from models.tokenpolicy.io import load_token_policy
         from vivla_ros.core.kinematics import PandaKinematics
 
+        if pointers not in POINTER_DECODING:
+            raise ValueError(f"pointers={pointers!r} is not one of {list(POINTER_DECODING)}")
+        self.pointers = pointers
         torch.set_num_threads(max(1, threads))
         self.model, self.meta = load_token_policy(checkpoint)
         self.config = self.model.config
@@ -225,6 +235,8 @@ class TokenPolicy:
     ) -> TokenPrediction:
         import torch
 
+        from models.tokenpolicy.model import hard_roles
+
         t0 = time.perf_counter()
         q = np.asarray(observation["joint_positions"], float)
         tcp, grip, now = self.kin.position(q[:NDOF]), 2 * float(q[NDOF]), float(observation.get("time", 0.0))
@@ -250,7 +262,7 @@ class TokenPolicy:
                 with self._lock:
                     if self.memory is memory:  # not an episode that was reset meanwhile
                         self._plan_cache = (flow, instruction, memory, plan)
-            act = self.model.decode_action(x, plan)
+            act = self.model.decode_action(x, plan, hard_roles(plan) if self.pointers == "hard" else None)
             out = {**{k: plan[k] for k in ("prim", "obj", "goal", "demo_latents") if k in plan}, **act}
         c = self.config
         raw = out["chunk"][0].numpy().astype(float)  # [T, 4]

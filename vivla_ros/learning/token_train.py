@@ -24,7 +24,7 @@ import torch.nn.functional as F
 
 from models.tokenpolicy.config import TokenPolicyConfig, TokenTrainConfig
 from models.tokenpolicy.features import instruction_ids
-from models.tokenpolicy.model import TokenInputs, TokenViVLA
+from models.tokenpolicy.model import TokenInputs, TokenViVLA, one_hot_roles
 
 GRIPPER_SCALE = 0.08
 
@@ -258,13 +258,6 @@ def latent_losses(demo_logits, agent_logits, demo_codes, agent_codes, drop_demo)
         if has.any():  # (a batch whose demos were all dropped has no demo windows to score)
             st["demo_latent_acc"] = (dl.argmax(-1) == dc)[has].float().mean().item()
     return ld + la, {**st, "latent_loss": (ld + la).item()}
-
-
-def one_hot_roles(prim, obj, goal, n_prim: int, S: int) -> dict:
-    def oh(x, n):
-        return F.one_hot(x.clamp(min=0), n).float() * (x >= 0).float()[..., None]
-
-    return {"prim": oh(prim, n_prim), "obj": oh(obj, S), "goal": oh(goal, S)}
 
 
 def batch_loss(

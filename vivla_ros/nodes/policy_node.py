@@ -77,6 +77,13 @@ POLICY_PARAMS = ParamTable(
             False,
             "hold the chunks of a new demo until 'go' arrives on /demo/control (the operator reads /vivla/plan first)",
         ),
+        Param(
+            "pointer_decoding",
+            "hard",
+            "token policy: how the action side reads the plan's object / goal pointers: hard = each step's argmax "
+            "slot (as in training under teacher forcing), soft = the softmax mixture of the slots",
+            choices=("hard", "soft"),
+        ),
         Param("device", "cpu", "torch device: cpu or cuda[:i]"),
         Param(
             "action_rate_hz", 10.0, "rate of the actions inside a chunk (the training data's rate)", lo=0.1, hi=1000.0
@@ -149,7 +156,9 @@ class PolicyNode(Node):
         self._policy = (
             policy
             if policy is not None
-            else self._load_policy(gp("checkpoint").value, gp("device").value, gp("segmenter").value)
+            else self._load_policy(
+                gp("checkpoint").value, gp("device").value, gp("segmenter").value, gp("pointer_decoding").value
+            )
         )
         #: the token policy (policy v2) reads RGB + depth + calibration and a SemanticFlow demo
         self._tokens = bool(getattr(self._policy, "needs_depth", False))
@@ -246,7 +255,7 @@ class PolicyNode(Node):
         self._status("ready", "waiting for inputs")
 
     # ------------------------------------------------------------------ setup
-    def _load_policy(self, checkpoint: str, device: str, segmenter: str = ""):
+    def _load_policy(self, checkpoint: str, device: str, segmenter: str = "", pointers: str = "hard"):
         from models.tokenpolicy.io import KIND as TOKEN_KIND, checkpoint_kind
 
         path = Path(checkpoint).expanduser().resolve() if checkpoint else C.DEFAULT_POLICY_CHECKPOINT
@@ -256,7 +265,7 @@ class PolicyNode(Node):
         if checkpoint_kind(path) == TOKEN_KIND:
             from vivla_ros.core.token_policy import TokenPolicy
 
-            policy = TokenPolicy(path, segmenter or None, chunking=self.cfg)
+            policy = TokenPolicy(path, segmenter or None, chunking=self.cfg, pointers=pointers)
             if policy.flow_drift:
                 self.get_logger().warning(
                     "the policy was trained on flows of other settings (it runs, on inputs it never saw): "
