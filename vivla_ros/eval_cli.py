@@ -92,9 +92,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="the controller's handling of a chunk waypoint below the table / outside the box "
         "(the controller node's outside_workspace parameter)",
     )
+    from vivla_ros.core.token_policy import POINTER_DECODING
+
     p.add_argument(
         "--pointers",
-        choices=("hard", "soft"),
+        choices=POINTER_DECODING,
         default="hard",
         help="token policy: how its action side reads the plan's object / goal pointers: hard = each step's argmax "
         "slot (as in training under teacher forcing), soft = the softmax mixture (the decoding before session 28)",

@@ -86,9 +86,7 @@ def hard_roles(plan: dict) -> dict:
     prim = plan["prim"].argmax(-1)  # [B, P]
     none = torch.full_like(prim, -1)
     obj = torch.where(prim != 0, plan["obj"].argmax(-1), none)  # [B, P]
-    has_goal = torch.zeros_like(prim, dtype=torch.bool)
-    for k in GOAL_PRIMITIVES:
-        has_goal |= prim == k
+    has_goal = torch.isin(prim, torch.tensor(GOAL_PRIMITIVES, device=prim.device))  # [B, P]
     goal = torch.where(has_goal, plan["goal"].argmax(-1), none)  # [B, P]
     return one_hot_roles(prim, obj, goal, plan["prim"].shape[-1], plan["obj"].shape[-1])
 

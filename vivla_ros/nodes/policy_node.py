@@ -47,6 +47,7 @@ from vivla_ros.conversions import (
 )
 from vivla_ros.core.chunking import ChunkingConfig, ChunkScheduler, ObservationCache
 from vivla_ros.core.scene_perception import marker_specs
+from vivla_ros.core.token_policy import POINTER_DECODING
 from vivla_ros.heap import malloc_stats_mb, release_free_heap
 from vivla_ros.params import Param, ParamTable
 from vivla_ros.qos import LATCHED_QOS
@@ -82,7 +83,7 @@ POLICY_PARAMS = ParamTable(
             "hard",
             "token policy: how the action side reads the plan's object / goal pointers: hard = each step's argmax "
             "slot (as in training under teacher forcing), soft = the softmax mixture of the slots",
-            choices=("hard", "soft"),
+            choices=POINTER_DECODING,
         ),
         Param("device", "cpu", "torch device: cpu or cuda[:i]"),
         Param(
