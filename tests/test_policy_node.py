@@ -152,3 +152,80 @@ def test_policy_node_refuses_bad_inputs_and_keeps_serving(checkpoint):
             wait_until(lambda: len(chunks) >= 1, 60, what="a chunk after bad inputs (no demo required)")
         finally:
             inputs.close()
+
+
+class _SlowPolicy:
+    """The real tiny policy on a slow host: each chunk takes ``delay_s`` longer than the model needs."""
+
+    def __init__(self, inner, delay_s: float):
+        self.inner, self.delay_s = inner, delay_s
+
+    def predict_chunk(self, *args, **kwargs):
+        time.sleep(self.delay_s)
+        return self.inner.predict_chunk(*args, **kwargs)
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+
+def test_on_sim_time_a_chunk_slower_than_its_horizon_is_not_published(checkpoint, ros_context, executor):
+    """/clock moves while the policy thinks: a chunk whose 8 points (0.8 s) all lie behind the clock once it is
+    done is held back with a 'late' status, and a fast one is published with its points ahead of the clock."""
+    import rclpy
+    from rclpy.parameter import Parameter
+    from rosgraph_msgs.msg import Clock
+
+    from models.policy.inference import ViVLAPolicy
+    from vivla_ros.conversions import ns_to_stamp
+    from vivla_ros.nodes.policy_node import PolicyNode
+
+    slow = _SlowPolicy(ViVLAPolicy.from_checkpoint(checkpoint), delay_s=1.2)
+    params = {"use_sim_time": True, "require_demo": False, "chunk_size": 8, "action_rate_hz": 10.0}
+    pol = PolicyNode(
+        context=ros_context, parameter_overrides=[Parameter(k, value=v) for k, v in params.items()], policy=slow
+    )
+    probe = rclpy.create_node("probe_late", context=ros_context)
+    received: list[tuple[float, float]] = []  # (chunk stamp + its last point's time, sim clock at reception)
+    statuses: list[dict] = []
+    t_sim0 = time.monotonic()
+
+    def sim_now() -> float:  # the sim runs at wall speed from 100 s on
+        return 100.0 + time.monotonic() - t_sim0
+
+    def on_chunk(m: JointTrajectory):
+        last = m.points[-1].time_from_start
+        received.append(
+            (m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec + last.sec + 1e-9 * last.nanosec, sim_now())
+        )
+
+    probe.create_subscription(JointTrajectory, C.TOPIC_ACTION_CHUNK, on_chunk, 10)
+    probe.create_subscription(String, C.TOPIC_POLICY_STATUS, lambda m: statuses.append(json.loads(m.data)), STATUS_QOS)
+    clock = probe.create_publisher(Clock, "/clock", 10)
+    inputs = _Inputs(probe)
+    stop = threading.Event()
+
+    def tick():
+        while not stop.wait(0.002):
+            clock.publish(Clock(clock=ns_to_stamp(int(sim_now() * 1e9))))
+
+    ticker = threading.Thread(target=tick, daemon=True)
+    for n in (pol, probe):
+        executor.add_node(n)
+    ticker.start()
+    try:
+        inputs.running.set()
+        wait_until(
+            lambda: sum("chunk not published" in s["detail"] for s in statuses) >= 2, 60, what="two 'late' statuses"
+        )
+        assert not received, f"{len(received)} chunk(s) published although each took 1.2 s of a 0.8 s horizon"
+        slow.delay_s = 0.0
+        wait_until(lambda: len(received) >= 3, 60, what="three chunks once inference is fast")
+        assert all(end > at for end, at in received), received
+    finally:
+        stop.set()
+        ticker.join(timeout=2)
+        inputs.close()
+        for n in (probe, pol):
+            executor.remove_node(n)
+        pol.destroy_node()
+        probe.destroy_node()

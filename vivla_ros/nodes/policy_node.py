@@ -465,6 +465,14 @@ class PolicyNode(Node):
         if demo is None and flow is None and self.cfg.require_demo:
             self._hold("no demo yet (require_demo is true)")
             return
+        if self._tokens and flow is None and demo is not None:
+            # the policy builds the demo's flow itself (no ingest flow yet): before the observation is taken, so
+            # that the chunk's latency, counted from that observation, holds the chunk's inference only
+            self._policy.demo_flow(demo.frames, demo.demo_id)
+            with self._lock:
+                flow = self._flow  # the ingest's, when it came meanwhile
+            self._take_joint_states()
+            now = self._now()
         if self._frame_wait_s > 0:  # infer on a frame that has just arrived, not on one a camera period old
             newest = self._cache.latest(self._cameras[0])
             if newest is None or now - newest[1] > FRESH_FRAME_S:
@@ -523,6 +531,7 @@ class PolicyNode(Node):
         if chunk.ndim != 2 or chunk.shape[1] != len(C.CHUNK_JOINTS) or not np.all(np.isfinite(chunk)):
             self._hold(f"policy output of shape {chunk.shape} is not a finite [n, {len(C.CHUNK_JOINTS)}] chunk")
             return
+        self._clock_taker.update()  # on sim time the clock moves only when taken: not the one from before inference
         done = self._now()
         if self.cfg.expired(obs.stamp, done, len(chunk)):  # the executor would refuse it: compute a fresh one
             self._scheduler.mark_late()
