@@ -170,7 +170,8 @@ class _SlowPolicy:
 
 def test_on_sim_time_a_chunk_slower_than_its_horizon_is_not_published(checkpoint, ros_context, executor):
     """/clock moves while the policy thinks: a chunk whose 8 points (0.8 s) all lie behind the clock once it is
-    done is held back with a 'late' status, and a fast one is published with its points ahead of the clock."""
+    done is held back with a 'late' status, images that arrive meanwhile carry the clock of their arrival, and a
+    fast chunk is published with its points ahead of the clock."""
     import rclpy
     from rclpy.parameter import Parameter
     from rosgraph_msgs.msg import Clock
@@ -218,6 +219,12 @@ def test_on_sim_time_a_chunk_slower_than_its_horizon_is_not_published(checkpoint
             lambda: sum("chunk not published" in s["detail"] for s in statuses) >= 2, 60, what="two 'late' statuses"
         )
         assert not received, f"{len(received)} chunk(s) published although each took 1.2 s of a 0.8 s horizon"
+        lags = []  # an image that arrives while the policy thinks is stamped with the clock of its arrival
+        for _ in range(20):
+            time.sleep(0.1)
+            newest = pol._cache.latest("agentview")
+            lags.append(sim_now() - newest[1])
+        assert max(lags) < 0.3, f"images stamped up to {max(lags):.2f} s behind the sim clock"
         slow.delay_s = 0.0
         wait_until(lambda: len(received) >= 3, 60, what="three chunks once inference is fast")
         assert all(end > at for end, at in received), received

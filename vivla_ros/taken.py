@@ -19,6 +19,8 @@ node's clock, its timers and its time jumps behave as before.
 
 from __future__ import annotations
 
+import threading
+
 
 def detach(node, sub) -> None:
     """Take ``sub`` (and its QoS event handlers) out of the node's lists, so that no executor waits on it."""
@@ -51,10 +53,13 @@ class ClockTaker:
     """The ``/clock`` of a sim-time node, taken by the thread that needs the time (see the module docstring).
 
     ``update()`` takes every clock message waiting and applies the newest; it is a no-op for a node on the wall
-    clock. Call ``restore()`` before the node is destroyed."""
+    clock. Any thread may call it (the worker before each decision, a callback before it stamps what it received):
+    one at a time, so that messages are applied in the order DDS gave them (a thread that took an older one cannot
+    apply it after another thread applied a newer one). Call ``restore()`` before the node is destroyed."""
 
     def __init__(self, node):
         self._node = node
+        self._lock = threading.Lock()
         ts = getattr(node, "_time_source", None)
         self._ts = ts
         self._sub = getattr(ts, "_clock_sub", None) if ts is not None else None
@@ -69,16 +74,17 @@ class ClockTaker:
         """Apply the newest waiting clock message; True when there was one."""
         if self._sub is None:
             return False
-        last = None
-        for _ in range(1000):
-            msg = take(self._sub)
-            if msg is None:
-                break
-            last = msg
-        if last is None:
-            return False
-        self._ts.clock_callback(last)
-        return True
+        with self._lock:
+            last = None
+            for _ in range(1000):
+                msg = take(self._sub)
+                if msg is None:
+                    break
+                last = msg
+            if last is None:
+                return False
+            self._ts.clock_callback(last)
+            return True
 
     def restore(self) -> None:
         if self._sub is not None:

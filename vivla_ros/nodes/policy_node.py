@@ -282,6 +282,7 @@ class PolicyNode(Node):
 
     # ------------------------------------------------------------------ callbacks (short: store only)
     def _on_image(self, camera: str, msg: Image) -> None:
+        self._clock_taker.update()  # on sim time: stamped with the clock of now, not of the last inference
         try:
             self._cache.put_image(camera, image_msg_to_array(msg), self._now())
         except ImageValidationError as exc:
@@ -303,6 +304,7 @@ class PolicyNode(Node):
             )
             return
         d = np.frombuffer(bytes(msg.data), dtype="<f4").reshape(msg.height, msg.width)
+        self._clock_taker.update()
         self._depth = (d, self._now())
 
     def _on_camera_info(self, msg: CameraInfo) -> None:
