@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import threading
+import time
 
 import numpy as np
 from rclpy.parameter import Parameter
@@ -326,6 +327,84 @@ def test_token_policy_node_plans_waits_for_go_and_publishes_both_chunks(ros_cont
         floor = SafetyConfig().z_floor
         assert all(ps.pose.position.z > floor for ps in ee.poses)
         assert list(jc.joint_names) == list(C.CHUNK_JOINTS)
+    finally:
+        for n in (probe, pol, sim):
+            executor.remove_node(n)
+            n.destroy_node()
+
+
+def test_token_policy_node_takes_the_ingest_flow_and_builds_one_only_when_none_comes(ros_context, executor, tmp_path):
+    """A processed demo alone (no node on /demo/semantic_flow): the token policy builds the flow from its frames and
+    plans. A second demo while a flow publisher exists: the policy waits for that flow (status 'waiting for the
+    semantic flow') and plans from it, without building a second one."""
+    import rclpy
+    import torch
+    from std_msgs.msg import String, UInt8MultiArray
+
+    from models.checkpoint import save_checkpoint
+    from models.perception.flow import build_flow
+    from models.perception.tokens import DEFAULT_SEGMENTER, Perception
+    from models.tokenpolicy.config import TokenPolicyConfig
+    from models.tokenpolicy.io import KIND
+    from models.tokenpolicy.model import TokenViVLA
+    from sim_bridge.node import SimNode
+    from vivla_ros.conversions import processed_demo_to_multiarray
+    from vivla_ros.core.demo_processing import ProcessedDemo
+    from vivla_ros.learning.rollout import make_demo
+    from vivla_ros.nodes.policy_node import LATCHED, STATUS_QOS, PolicyNode
+
+    torch.manual_seed(0)
+    m = TokenViVLA(TokenPolicyConfig())
+    save_checkpoint(tmp_path / "tp", m.state_dict(), m.config.to_dict(), {"kind": KIND})
+
+    def processed(frames):
+        arr = np.concatenate([frames, np.full(frames.shape[:3] + (1,), 255, np.uint8)], axis=3)
+        return processed_demo_to_multiarray(ProcessedDemo.from_array4(arr))
+
+    frames_a, _ = make_demo("touch_red", 1_000_000_031, "ur5", 128)
+    frames_b, _ = make_demo("touch_red", 1_000_000_035, "panda", 128)
+    sim = SimNode(
+        context=ros_context,
+        parameter_overrides=[Parameter("camera_rate", value=10.0), Parameter("seed", value=1_000_000_033)],
+    )
+    pol = PolicyNode(
+        context=ros_context,
+        parameter_overrides=[
+            Parameter("checkpoint", value=str(tmp_path / "tp")),
+            Parameter("perception_rate_hz", value=0.0),
+            Parameter("max_obs_age_s", value=1.0),
+        ],
+    )
+    probe = rclpy.create_node("probe_flow_wait", context=ros_context)
+    inbox = _Inbox()
+    _sub(probe, inbox, String, C.TOPIC_PLAN, LATCHED)
+    _sub(probe, inbox, String, C.TOPIC_POLICY_STATUS, STATUS_QOS)
+    demo_pub = probe.create_publisher(UInt8MultiArray, C.TOPIC_DEMO_PROCESSED, LATCHED)
+
+    def details():
+        return [json.loads(s.data)["detail"] for s in inbox.get(C.TOPIC_POLICY_STATUS)]
+
+    for n in (sim, pol, probe):
+        executor.add_node(n)
+    try:
+        demo_pub.publish(processed(frames_a))
+        wait_until(lambda: inbox.get(C.TOPIC_PLAN), 120.0, what="a plan from the demo's frames")
+        assert len(pol._policy._flows) == 1, "no flow publisher: the policy builds the flow itself"
+        assert not any("waiting for the semantic flow" in d for d in details())
+
+        flow_pub = probe.create_publisher(String, C.TOPIC_DEMO_FLOW, LATCHED)
+        wait_until(lambda: pol.count_publishers(C.TOPIC_DEMO_FLOW) > 0, 10.0, what="the flow publisher")
+        n_plans = len(inbox.get(C.TOPIC_PLAN))
+        demo_pub.publish(processed(frames_b))
+        wait_until(
+            lambda: any("waiting for the semantic flow" in d for d in details()), 30.0, what="waiting for the flow"
+        )
+        time.sleep(1.0)
+        assert len(pol._policy._flows) == 1, "a second flow was built while the ingest's was on its way"
+        flow_pub.publish(String(data=build_flow(Perception.load(DEFAULT_SEGMENTER), frames_b, 10.0).to_json()))
+        wait_until(lambda: any("semantic flow with" in d for d in details()), 30.0, what="the flow taken")
+        wait_until(lambda: len(inbox.get(C.TOPIC_PLAN)) > n_plans, 60.0, what="a plan from the ingest's flow")
+        assert len(pol._policy._flows) == 1
     finally:
         for n in (probe, pol, sim):
             executor.remove_node(n)

@@ -100,6 +100,14 @@ POLICY_PARAMS = ParamTable(
         Param("max_obs_age_s", 0.5, "inputs older than this are stale and not used", lo=0.001, hi=60.0),
         Param("require_demo", True, "publish nothing until a processed demo arrived"),
         Param("demo_fps", 10.0, "frame rate of the processed demo (the ingest node's fps)", lo=0.1, hi=240.0),
+        Param(
+            "flow_wait_s",
+            3.0,
+            "token policy: while a node publishes /demo/semantic_flow, a processed demo waits at most this long "
+            "(wall s) for its flow before the policy builds the flow from the demo's frames itself",
+            lo=0.0,
+            hi=60.0,
+        ),
         Param("threads", 1, "torch CPU threads for inference (0 = torch's default)", lo=0, hi=256),
         Param(
             "frame_wait_s",
@@ -148,6 +156,8 @@ class PolicyNode(Node):
             require_demo=gp("require_demo").value,
         )
         self._demo_fps = float(gp("demo_fps").value)
+        self._flow_wait_s = float(gp("flow_wait_s").value)
+        self._demo_at = 0.0  # monotonic time the current processed demo arrived
         self._period = max(0.001, float(gp("loop_period_s").value))
 
         if int(gp("threads").value) > 0:
@@ -430,6 +440,7 @@ class PolicyNode(Node):
             return
         with self._lock:
             self._demo = demo
+            self._demo_at = time.monotonic()
         self._scheduler.reset()
         if demo is None:
             self._status("demo", "demo cleared")
@@ -468,8 +479,13 @@ class PolicyNode(Node):
             self._hold("no demo yet (require_demo is true)")
             return
         if self._tokens and flow is None and demo is not None:
-            # the policy builds the demo's flow itself (no ingest flow yet): before the observation is taken, so
-            # that the chunk's latency, counted from that observation, holds the chunk's inference only
+            waited = time.monotonic() - self._demo_at
+            if waited < self._flow_wait_s and self.count_publishers(C.TOPIC_DEMO_FLOW) > 0:
+                # the ingest node publishes a demo's flow with it: use that one, not a second one built here
+                self._hold(f"waiting for the semantic flow of demo {demo.demo_id[:12]} (at most {self._flow_wait_s} s)")
+                return
+            # no flow came: the policy builds it from the demo's frames, before the observation is taken, so that
+            # the chunk's latency, counted from that observation, holds the chunk's inference only
             self._policy.demo_flow(demo.frames, demo.demo_id)
             with self._lock:
                 flow = self._flow  # the ingest's, when it came meanwhile
