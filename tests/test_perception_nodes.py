@@ -409,3 +409,68 @@ def test_token_policy_node_takes_the_ingest_flow_and_builds_one_only_when_none_c
         for n in (probe, pol, sim):
             executor.remove_node(n)
             n.destroy_node()
+
+
+def test_token_policy_node_stops_when_the_ingest_clears_the_demo(ros_context, executor, tmp_path):
+    """The ingest's 'clear' publishes an empty processed demo and an empty flow: the token policy forgets the flow
+    (status 'semantic flow cleared', no error) and publishes no chunk after it."""
+    import rclpy
+    import torch
+    from std_msgs.msg import String, UInt8MultiArray
+    from trajectory_msgs.msg import JointTrajectory
+
+    from models.checkpoint import save_checkpoint
+    from models.perception.flow import build_flow
+    from models.perception.tokens import DEFAULT_SEGMENTER, Perception
+    from models.tokenpolicy.config import TokenPolicyConfig
+    from models.tokenpolicy.io import KIND
+    from models.tokenpolicy.model import TokenViVLA
+    from sim_bridge.node import SimNode
+    from vivla_ros.conversions import empty_processed_multiarray
+    from vivla_ros.learning.rollout import make_demo
+    from vivla_ros.nodes.policy_node import LATCHED, STATUS_QOS, PolicyNode
+
+    torch.manual_seed(0)
+    m = TokenViVLA(TokenPolicyConfig())
+    save_checkpoint(tmp_path / "tp", m.state_dict(), m.config.to_dict(), {"kind": KIND})
+    frames, _ = make_demo("touch_red", 1_000_000_031, "ur5", 128)
+    flow = build_flow(Perception.load(DEFAULT_SEGMENTER), frames, 10.0)
+    sim = SimNode(
+        context=ros_context,
+        parameter_overrides=[Parameter("camera_rate", value=10.0), Parameter("seed", value=1_000_000_033)],
+    )
+    pol = PolicyNode(
+        context=ros_context,
+        parameter_overrides=[
+            Parameter("checkpoint", value=str(tmp_path / "tp")),
+            Parameter("perception_rate_hz", value=0.0),
+            Parameter("max_obs_age_s", value=1.0),
+        ],
+    )
+    probe = rclpy.create_node("probe_clear", context=ros_context)
+    inbox = _Inbox()
+    _sub(probe, inbox, JointTrajectory, C.TOPIC_ACTION_CHUNK, 10)
+    _sub(probe, inbox, String, C.TOPIC_POLICY_STATUS, STATUS_QOS)
+    flow_pub = probe.create_publisher(String, C.TOPIC_DEMO_FLOW, LATCHED)
+    demo_pub = probe.create_publisher(UInt8MultiArray, C.TOPIC_DEMO_PROCESSED, LATCHED)
+
+    def statuses():
+        return [json.loads(s.data) for s in inbox.get(C.TOPIC_POLICY_STATUS)]
+
+    for n in (sim, pol, probe):
+        executor.add_node(n)
+    try:
+        flow_pub.publish(String(data=flow.to_json()))
+        wait_until(lambda: len(inbox.get(C.TOPIC_ACTION_CHUNK)) >= 2, 120.0, what="chunks from the flow")
+        demo_pub.publish(empty_processed_multiarray(128, 128))
+        flow_pub.publish(String(data=""))
+        wait_until(lambda: any("semantic flow cleared" in s["detail"] for s in statuses()), 30.0, what="cleared")
+        wait_until(lambda: any("no demo yet" in s["detail"] for s in statuses()), 30.0, what="holding: no demo")
+        n = len(inbox.get(C.TOPIC_ACTION_CHUNK))
+        time.sleep(2.0)
+        assert len(inbox.get(C.TOPIC_ACTION_CHUNK)) == n, "chunks kept coming after the demo was cleared"
+        assert not any("semantic flow refused" in s["detail"] for s in statuses())
+    finally:
+        for n in (probe, pol, sim):
+            executor.remove_node(n)
+            n.destroy_node()

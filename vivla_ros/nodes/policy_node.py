@@ -394,6 +394,12 @@ class PolicyNode(Node):
     def _on_flow(self, msg: String) -> None:
         from models.perception.flow import SemanticFlow
 
+        if not msg.data:  # the ingest's 'clear' (an empty flow beside the empty processed demo): no demo
+            with self._lock:
+                self._flow, self._flow_id = None, None
+            self._scheduler.reset()
+            self._status("demo", "semantic flow cleared")
+            return
         try:
             if len(msg.data) > MAX_FLOW_CHARS:
                 raise ValueError(f"{len(msg.data)} characters (most {MAX_FLOW_CHARS})")
