@@ -335,8 +335,9 @@ def test_token_policy_node_plans_waits_for_go_and_publishes_both_chunks(ros_cont
 
 def test_token_policy_node_takes_the_ingest_flow_and_builds_one_only_when_none_comes(ros_context, executor, tmp_path):
     """A processed demo alone (no node on /demo/semantic_flow): the token policy builds the flow from its frames and
-    plans. A second demo while a flow publisher exists: the policy waits for that flow (status 'waiting for the
-    semantic flow') and plans from it, without building a second one."""
+    plans. With a flow publisher (the ingest), a flow named for the demo that follows it is kept; a new demo whose
+    flow has not come yet waits for it (status 'waiting for the semantic flow') instead of acting on the last
+    demo's flow or building a second one."""
     import rclpy
     import torch
     from std_msgs.msg import String, UInt8MultiArray
@@ -356,13 +357,22 @@ def test_token_policy_node_takes_the_ingest_flow_and_builds_one_only_when_none_c
     torch.manual_seed(0)
     m = TokenViVLA(TokenPolicyConfig())
     save_checkpoint(tmp_path / "tp", m.state_dict(), m.config.to_dict(), {"kind": KIND})
+    perception = Perception.load(DEFAULT_SEGMENTER)
 
     def processed(frames):
         arr = np.concatenate([frames, np.full(frames.shape[:3] + (1,), 255, np.uint8)], axis=3)
-        return processed_demo_to_multiarray(ProcessedDemo.from_array4(arr))
+        demo = ProcessedDemo.from_array4(arr)
+        return processed_demo_to_multiarray(demo), demo.demo_id
+
+    def flow_msg(frames, demo_id):  # as the ingest sends it: the flow, named for its processed demo
+        doc = build_flow(perception, frames, 10.0).to_dict()
+        doc["demo_id"] = demo_id
+        return String(data=json.dumps(doc))
 
     frames_a, _ = make_demo("touch_red", 1_000_000_031, "ur5", 128)
     frames_b, _ = make_demo("touch_red", 1_000_000_035, "panda", 128)
+    (msg_a, id_a), (msg_b, id_b) = processed(frames_a), processed(frames_b)
+    assert id_a != id_b
     sim = SimNode(
         context=ros_context,
         parameter_overrides=[Parameter("camera_rate", value=10.0), Parameter("seed", value=1_000_000_033)],
@@ -384,25 +394,35 @@ def test_token_policy_node_takes_the_ingest_flow_and_builds_one_only_when_none_c
     def details():
         return [json.loads(s.data)["detail"] for s in inbox.get(C.TOPIC_POLICY_STATUS)]
 
+    def waiting():
+        return sum("waiting for the semantic flow" in d for d in details())
+
     for n in (sim, pol, probe):
         executor.add_node(n)
     try:
-        demo_pub.publish(processed(frames_a))
+        demo_pub.publish(msg_a)
         wait_until(lambda: inbox.get(C.TOPIC_PLAN), 120.0, what="a plan from the demo's frames")
         assert len(pol._policy._flows) == 1, "no flow publisher: the policy builds the flow itself"
-        assert not any("waiting for the semantic flow" in d for d in details())
+        assert not waiting()
 
+        # the ingest's order: the flow (named for its demo), then the processed demo; the flow is kept
         flow_pub = probe.create_publisher(String, C.TOPIC_DEMO_FLOW, LATCHED)
         wait_until(lambda: pol.count_publishers(C.TOPIC_DEMO_FLOW) > 0, 10.0, what="the flow publisher")
+        flow_pub.publish(flow_msg(frames_b, id_b))
+        wait_until(lambda: any("semantic flow with" in d for d in details()), 30.0, what="flow B taken")
+        demo_pub.publish(msg_b)
+        wait_until(lambda: pol._demo is not None and pol._demo.demo_id == id_b, 30.0, what="demo B taken")
+        time.sleep(1.0)
+        assert not waiting() and pol._flow is not None, "the flow of the demo that came was dropped"
+
+        # a new demo before its flow: the last demo's flow is not used; the policy waits, builds nothing
         n_plans = len(inbox.get(C.TOPIC_PLAN))
-        demo_pub.publish(processed(frames_b))
-        wait_until(
-            lambda: any("waiting for the semantic flow" in d for d in details()), 30.0, what="waiting for the flow"
-        )
+        demo_pub.publish(msg_a)
+        wait_until(waiting, 30.0, what="waiting for the flow of demo A")
+        assert pol._flow is None, "the policy kept the last demo's flow for a new demo"
         time.sleep(1.0)
         assert len(pol._policy._flows) == 1, "a second flow was built while the ingest's was on its way"
-        flow_pub.publish(String(data=build_flow(Perception.load(DEFAULT_SEGMENTER), frames_b, 10.0).to_json()))
-        wait_until(lambda: any("semantic flow with" in d for d in details()), 30.0, what="the flow taken")
+        flow_pub.publish(flow_msg(frames_a, id_a))
         wait_until(lambda: len(inbox.get(C.TOPIC_PLAN)) > n_plans, 60.0, what="a plan from the ingest's flow")
         assert len(pol._policy._flows) == 1
     finally:

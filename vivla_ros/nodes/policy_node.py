@@ -177,6 +177,7 @@ class PolicyNode(Node):
         self._confirmed = not self._require_confirm
         self._flow = None  # SemanticFlow of the current demo (token policy)
         self._flow_id = None
+        self._flow_demo: str | None = None  # demo_id of the processed demo the flow belongs to (from the ingest)
         # the token policy reads the agentview camera only: the wrist camera is not subscribed to, not waited for
         self._cameras = ("agentview",) if self._tokens else C.CAMERAS
         self._cache = ObservationCache(self._cameras)
@@ -396,21 +397,24 @@ class PolicyNode(Node):
 
         if not msg.data:  # the ingest's 'clear' (an empty flow beside the empty processed demo): no demo
             with self._lock:
-                self._flow, self._flow_id = None, None
+                self._flow, self._flow_id, self._flow_demo = None, None, None
             self._scheduler.reset()
             self._status("demo", "semantic flow cleared")
             return
         try:
             if len(msg.data) > MAX_FLOW_CHARS:
                 raise ValueError(f"{len(msg.data)} characters (most {MAX_FLOW_CHARS})")
-            flow = SemanticFlow.from_json(msg.data)
-        except (ValueError, KeyError, TypeError) as exc:
+            doc = json.loads(msg.data)
+            flow = SemanticFlow.from_dict(doc)
+            of_demo = doc.get("demo_id") if isinstance(doc.get("demo_id"), str) else None
+        except (ValueError, KeyError, TypeError, AttributeError) as exc:
             self._errors += 1
             self._reject(f"semantic flow refused: {exc}")
             return
         with self._lock:
             self._flow = flow
             self._flow_id = hash(msg.data)
+            self._flow_demo = of_demo  # the processed demo it came with (the ingest names it), or None
         self._new_episode(f"semantic flow with {flow.n_objects} objects, {len(flow.keyframes)} keyframes")
 
     def _new_episode(self, what: str) -> None:
@@ -447,6 +451,9 @@ class PolicyNode(Node):
         with self._lock:
             self._demo = demo
             self._demo_at = time.monotonic()
+            stale_flow = self._flow is not None and self._flow_demo is not None and demo is not None
+            if stale_flow and self._flow_demo != demo.demo_id:  # the last demo's flow: wait for this one's
+                self._flow, self._flow_id, self._flow_demo = None, None, None
         self._scheduler.reset()
         if demo is None:
             self._status("demo", "demo cleared")
