@@ -102,9 +102,10 @@ POLICY_PARAMS = ParamTable(
         Param("demo_fps", 10.0, "frame rate of the processed demo (the ingest node's fps)", lo=0.1, hi=240.0),
         Param(
             "flow_wait_s",
-            3.0,
+            5.0,
             "token policy: while a node publishes /demo/semantic_flow, a processed demo waits at most this long "
-            "(wall s) for its flow before the policy builds the flow from the demo's frames itself",
+            "(wall s) for its flow before the policy builds the flow from the demo's frames itself (a lost DDS "
+            "sample of the flow is resent after ~3 s)",
             lo=0.0,
             hi=60.0,
         ),
