@@ -253,40 +253,19 @@ def test_token_policy_node_plans_waits_for_go_and_publishes_both_chunks(ros_cont
     decoded plan on /vivla/plan (latched) and holds; after 'go' on /demo/control it publishes joint chunks and the
     end-effector chunk (nav_msgs/Path, same stamp and length, inside the workspace above the table floor)."""
     import rclpy
-    import torch
     from nav_msgs.msg import Path as PathMsg
     from std_msgs.msg import String
     from trajectory_msgs.msg import JointTrajectory
 
-    from models.checkpoint import save_checkpoint
     from models.perception.flow import build_flow
     from models.perception.tokens import DEFAULT_SEGMENTER, Perception
-    from models.tokenpolicy.config import TokenPolicyConfig
-    from models.tokenpolicy.io import KIND
-    from models.tokenpolicy.model import TokenViVLA
-    from sim_bridge.node import SimNode
     from vivla_ros.learning.rollout import make_demo
     from vivla_ros.core.safety import SafetyConfig
-    from vivla_ros.nodes.policy_node import LATCHED, STATUS_QOS, PolicyNode
+    from vivla_ros.nodes.policy_node import LATCHED, STATUS_QOS
 
-    torch.manual_seed(0)
-    m = TokenViVLA(TokenPolicyConfig())
-    save_checkpoint(tmp_path / "tp", m.state_dict(), m.config.to_dict(), {"kind": KIND})
     frames, _ = make_demo("touch_red", 1_000_000_031, "ur5", 128)
     flow = build_flow(Perception.load(DEFAULT_SEGMENTER), frames, 10.0)
-    sim = SimNode(
-        context=ros_context,
-        parameter_overrides=[Parameter("camera_rate", value=10.0), Parameter("seed", value=1_000_000_033)],
-    )
-    pol = PolicyNode(
-        context=ros_context,
-        parameter_overrides=[
-            Parameter("checkpoint", value=str(tmp_path / "tp")),
-            Parameter("require_confirm", value=True),
-            Parameter("perception_rate_hz", value=0.0),
-            Parameter("max_obs_age_s", value=1.0),
-        ],
-    )
+    sim, pol = _token_sim_and_policy(ros_context, tmp_path, require_confirm=True)
     probe = rclpy.create_node("probe_tokens", context=ros_context)
     inbox = _Inbox()
     _sub(probe, inbox, JointTrajectory, C.TOPIC_ACTION_CHUNK, 10)
@@ -333,30 +312,52 @@ def test_token_policy_node_plans_waits_for_go_and_publishes_both_chunks(ros_cont
             n.destroy_node()
 
 
+def _token_sim_and_policy(ros_context, tmp_path, **params):
+    """A sim and a token policy node on an untrained TokenViVLA checkpoint (perception loop off; ``params``: more
+    policy parameters)."""
+    import torch
+
+    from models.checkpoint import save_checkpoint
+    from models.tokenpolicy.config import TokenPolicyConfig
+    from models.tokenpolicy.io import KIND
+    from models.tokenpolicy.model import TokenViVLA
+    from sim_bridge.node import SimNode
+    from vivla_ros.nodes.policy_node import PolicyNode
+
+    torch.manual_seed(0)
+    m = TokenViVLA(TokenPolicyConfig())
+    save_checkpoint(tmp_path / "tp", m.state_dict(), m.config.to_dict(), {"kind": KIND})
+    sim = SimNode(
+        context=ros_context,
+        parameter_overrides=[Parameter("camera_rate", value=10.0), Parameter("seed", value=1_000_000_033)],
+    )
+    pol = PolicyNode(
+        context=ros_context,
+        parameter_overrides=[
+            Parameter("checkpoint", value=str(tmp_path / "tp")),
+            Parameter("perception_rate_hz", value=0.0),
+            Parameter("max_obs_age_s", value=1.0),
+            *(Parameter(k, value=v) for k, v in params.items()),
+        ],
+    )
+    return sim, pol
+
+
 def test_token_policy_node_takes_the_ingest_flow_and_builds_one_only_when_none_comes(ros_context, executor, tmp_path):
     """A processed demo alone (no node on /demo/semantic_flow): the token policy builds the flow from its frames and
     plans. With a flow publisher (the ingest), a flow named for the demo that follows it is kept; a new demo whose
     flow has not come yet waits for it (status 'waiting for the semantic flow') instead of acting on the last
     demo's flow or building a second one."""
     import rclpy
-    import torch
     from std_msgs.msg import String, UInt8MultiArray
 
-    from models.checkpoint import save_checkpoint
     from models.perception.flow import build_flow
     from models.perception.tokens import DEFAULT_SEGMENTER, Perception
-    from models.tokenpolicy.config import TokenPolicyConfig
-    from models.tokenpolicy.io import KIND
-    from models.tokenpolicy.model import TokenViVLA
-    from sim_bridge.node import SimNode
     from vivla_ros.conversions import processed_demo_to_multiarray
     from vivla_ros.core.demo_processing import ProcessedDemo
     from vivla_ros.learning.rollout import make_demo
-    from vivla_ros.nodes.policy_node import LATCHED, STATUS_QOS, PolicyNode
+    from vivla_ros.nodes.policy_node import LATCHED, STATUS_QOS
 
-    torch.manual_seed(0)
-    m = TokenViVLA(TokenPolicyConfig())
-    save_checkpoint(tmp_path / "tp", m.state_dict(), m.config.to_dict(), {"kind": KIND})
     perception = Perception.load(DEFAULT_SEGMENTER)
 
     def processed(frames):
@@ -371,20 +372,10 @@ def test_token_policy_node_takes_the_ingest_flow_and_builds_one_only_when_none_c
 
     frames_a, _ = make_demo("touch_red", 1_000_000_031, "ur5", 128)
     frames_b, _ = make_demo("touch_red", 1_000_000_035, "panda", 128)
-    (msg_a, id_a), (msg_b, id_b) = processed(frames_a), processed(frames_b)
-    assert id_a != id_b
-    sim = SimNode(
-        context=ros_context,
-        parameter_overrides=[Parameter("camera_rate", value=10.0), Parameter("seed", value=1_000_000_033)],
-    )
-    pol = PolicyNode(
-        context=ros_context,
-        parameter_overrides=[
-            Parameter("checkpoint", value=str(tmp_path / "tp")),
-            Parameter("perception_rate_hz", value=0.0),
-            Parameter("max_obs_age_s", value=1.0),
-        ],
-    )
+    frames_c, _ = make_demo("touch_red", 1_000_000_037, "allegro_hand", 128)
+    (msg_a, id_a), (msg_b, id_b), (msg_c, id_c) = processed(frames_a), processed(frames_b), processed(frames_c)
+    assert len({id_a, id_b, id_c}) == 3
+    sim, pol = _token_sim_and_policy(ros_context, tmp_path)
     probe = rclpy.create_node("probe_flow_wait", context=ros_context)
     inbox = _Inbox()
     _sub(probe, inbox, String, C.TOPIC_PLAN, LATCHED)
@@ -417,12 +408,12 @@ def test_token_policy_node_takes_the_ingest_flow_and_builds_one_only_when_none_c
 
         # a new demo before its flow: the last demo's flow is not used; the policy waits, builds nothing
         n_plans = len(inbox.get(C.TOPIC_PLAN))
-        demo_pub.publish(msg_a)
-        wait_until(waiting, 30.0, what="waiting for the flow of demo A")
+        demo_pub.publish(msg_c)
+        wait_until(waiting, 30.0, what="waiting for the flow of demo C")
         assert pol._flow is None, "the policy kept the last demo's flow for a new demo"
         time.sleep(1.0)
         assert len(pol._policy._flows) == 1, "a second flow was built while the ingest's was on its way"
-        flow_pub.publish(flow_msg(frames_a, id_a))
+        flow_pub.publish(flow_msg(frames_c, id_c))
         wait_until(lambda: len(inbox.get(C.TOPIC_PLAN)) > n_plans, 60.0, what="a plan from the ingest's flow")
         assert len(pol._policy._flows) == 1
     finally:
@@ -435,38 +426,18 @@ def test_token_policy_node_stops_when_the_ingest_clears_the_demo(ros_context, ex
     """The ingest's 'clear' publishes an empty processed demo and an empty flow: the token policy forgets the flow
     (status 'semantic flow cleared', no error) and publishes no chunk after it."""
     import rclpy
-    import torch
     from std_msgs.msg import String, UInt8MultiArray
     from trajectory_msgs.msg import JointTrajectory
 
-    from models.checkpoint import save_checkpoint
     from models.perception.flow import build_flow
     from models.perception.tokens import DEFAULT_SEGMENTER, Perception
-    from models.tokenpolicy.config import TokenPolicyConfig
-    from models.tokenpolicy.io import KIND
-    from models.tokenpolicy.model import TokenViVLA
-    from sim_bridge.node import SimNode
     from vivla_ros.conversions import empty_processed_multiarray
     from vivla_ros.learning.rollout import make_demo
-    from vivla_ros.nodes.policy_node import LATCHED, STATUS_QOS, PolicyNode
+    from vivla_ros.nodes.policy_node import LATCHED, STATUS_QOS
 
-    torch.manual_seed(0)
-    m = TokenViVLA(TokenPolicyConfig())
-    save_checkpoint(tmp_path / "tp", m.state_dict(), m.config.to_dict(), {"kind": KIND})
     frames, _ = make_demo("touch_red", 1_000_000_031, "ur5", 128)
     flow = build_flow(Perception.load(DEFAULT_SEGMENTER), frames, 10.0)
-    sim = SimNode(
-        context=ros_context,
-        parameter_overrides=[Parameter("camera_rate", value=10.0), Parameter("seed", value=1_000_000_033)],
-    )
-    pol = PolicyNode(
-        context=ros_context,
-        parameter_overrides=[
-            Parameter("checkpoint", value=str(tmp_path / "tp")),
-            Parameter("perception_rate_hz", value=0.0),
-            Parameter("max_obs_age_s", value=1.0),
-        ],
-    )
+    sim, pol = _token_sim_and_policy(ros_context, tmp_path)
     probe = rclpy.create_node("probe_clear", context=ros_context)
     inbox = _Inbox()
     _sub(probe, inbox, JointTrajectory, C.TOPIC_ACTION_CHUNK, 10)

@@ -163,6 +163,10 @@ class TokenPolicy:
             if self.memory.started:
                 self.memory.observe_tcp(self.kin.position(q[:NDOF]), 2 * float(q[NDOF]), t)
 
+    def has_demo_flow(self, demo_key: str) -> bool:
+        """Whether the flow of the video cached as ``demo_key`` was built already (``demo_flow``)."""
+        return demo_key in self._flows
+
     def demo_flow(self, demo, demo_key: str | None = None):
         """A SemanticFlow from a flow, a video (cached by key) or None."""
         from models.perception.flow import SemanticFlow, build_flow

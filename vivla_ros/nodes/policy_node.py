@@ -494,7 +494,8 @@ class PolicyNode(Node):
             return
         if self._tokens and flow is None and demo is not None:
             waited = time.monotonic() - self._demo_at
-            if waited < self._flow_wait_s and self.count_publishers(C.TOPIC_DEMO_FLOW) > 0:
+            built = self._policy.has_demo_flow(demo.demo_id)
+            if not built and waited < self._flow_wait_s and self.count_publishers(C.TOPIC_DEMO_FLOW) > 0:
                 # the ingest node publishes a demo's flow with it: use that one, not a second one built here
                 self._hold(f"waiting for the semantic flow of demo {demo.demo_id[:12]} (at most {self._flow_wait_s} s)")
                 return
