@@ -123,6 +123,11 @@ def _status_events(inbox):
     return [json.loads(m.data) for m in inbox.get(C.TOPIC_DEMO_STATUS)]
 
 
+def _policy_details(inbox):
+    """The ``detail`` of every /vivla/policy_status the inbox holds, in order."""
+    return [json.loads(m.data)["detail"] for m in inbox.get(C.TOPIC_POLICY_STATUS)]
+
+
 def test_ingest_publishes_the_semantic_flow_of_a_robot_video(ros_context, executor):
     import rclpy
     from sensor_msgs.msg import Image
@@ -281,7 +286,7 @@ def test_token_policy_node_plans_waits_for_go_and_publishes_both_chunks(ros_cont
         wait_until(lambda: inbox.get(C.TOPIC_PLAN), 120.0, what="a plan on /vivla/plan")
         assert isinstance(inbox.get(C.TOPIC_PLAN)[-1].data, str)
         wait_until(
-            lambda: any("waiting for 'go'" in json.loads(s.data)["detail"] for s in inbox.get(C.TOPIC_POLICY_STATUS)),
+            lambda: any("waiting for 'go'" in d for d in _policy_details(inbox)),
             60.0,
             what="holding for go",
         )
@@ -382,11 +387,8 @@ def test_token_policy_node_takes_the_ingest_flow_and_builds_one_only_when_none_c
     _sub(probe, inbox, String, C.TOPIC_POLICY_STATUS, STATUS_QOS)
     demo_pub = probe.create_publisher(UInt8MultiArray, C.TOPIC_DEMO_PROCESSED, LATCHED)
 
-    def details():
-        return [json.loads(s.data)["detail"] for s in inbox.get(C.TOPIC_POLICY_STATUS)]
-
     def waiting():
-        return sum("waiting for the semantic flow" in d for d in details())
+        return sum("waiting for the semantic flow" in d for d in _policy_details(inbox))
 
     for n in (sim, pol, probe):
         executor.add_node(n)
@@ -400,7 +402,7 @@ def test_token_policy_node_takes_the_ingest_flow_and_builds_one_only_when_none_c
         flow_pub = probe.create_publisher(String, C.TOPIC_DEMO_FLOW, LATCHED)
         wait_until(lambda: pol.count_publishers(C.TOPIC_DEMO_FLOW) > 0, 10.0, what="the flow publisher")
         flow_pub.publish(flow_msg(frames_b, id_b))
-        wait_until(lambda: any("semantic flow with" in d for d in details()), 30.0, what="flow B taken")
+        wait_until(lambda: any("semantic flow with" in d for d in _policy_details(inbox)), 30.0, what="flow B taken")
         demo_pub.publish(msg_b)
         wait_until(lambda: pol._demo is not None and pol._demo.demo_id == id_b, 30.0, what="demo B taken")
         time.sleep(1.0)
@@ -445,9 +447,6 @@ def test_token_policy_node_stops_when_the_ingest_clears_the_demo(ros_context, ex
     flow_pub = probe.create_publisher(String, C.TOPIC_DEMO_FLOW, LATCHED)
     demo_pub = probe.create_publisher(UInt8MultiArray, C.TOPIC_DEMO_PROCESSED, LATCHED)
 
-    def statuses():
-        return [json.loads(s.data) for s in inbox.get(C.TOPIC_POLICY_STATUS)]
-
     for n in (sim, pol, probe):
         executor.add_node(n)
     try:
@@ -455,12 +454,12 @@ def test_token_policy_node_stops_when_the_ingest_clears_the_demo(ros_context, ex
         wait_until(lambda: len(inbox.get(C.TOPIC_ACTION_CHUNK)) >= 2, 120.0, what="chunks from the flow")
         demo_pub.publish(empty_processed_multiarray(128, 128))
         flow_pub.publish(String(data=""))
-        wait_until(lambda: any("semantic flow cleared" in s["detail"] for s in statuses()), 30.0, what="cleared")
-        wait_until(lambda: any("no demo yet" in s["detail"] for s in statuses()), 30.0, what="holding: no demo")
+        wait_until(lambda: any("semantic flow cleared" in d for d in _policy_details(inbox)), 30.0, what="cleared")
+        wait_until(lambda: any("no demo yet" in d for d in _policy_details(inbox)), 30.0, what="holding: no demo")
         n = len(inbox.get(C.TOPIC_ACTION_CHUNK))
         time.sleep(2.0)
         assert len(inbox.get(C.TOPIC_ACTION_CHUNK)) == n, "chunks kept coming after the demo was cleared"
-        assert not any("semantic flow refused" in s["detail"] for s in statuses())
+        assert not any("semantic flow refused" in d for d in _policy_details(inbox))
     finally:
         for n in (probe, pol, sim):
             executor.remove_node(n)

@@ -177,7 +177,6 @@ class PolicyNode(Node):
         self._require_confirm = bool(gp("require_confirm").value)
         self._confirmed = not self._require_confirm
         self._flow = None  # SemanticFlow of the current demo (token policy)
-        self._flow_id = None
         self._flow_demo: str | None = None  # demo_id of the processed demo the flow belongs to (from the ingest)
         # the token policy reads the agentview camera only: the wrist camera is not subscribed to, not waited for
         self._cameras = ("agentview",) if self._tokens else C.CAMERAS
@@ -398,7 +397,7 @@ class PolicyNode(Node):
 
         if not msg.data:  # the ingest's 'clear' (an empty flow beside the empty processed demo): no demo
             with self._lock:
-                self._flow, self._flow_id, self._flow_demo = None, None, None
+                self._flow, self._flow_demo = None, None
             self._scheduler.reset()
             self._status("demo", "semantic flow cleared")
             return
@@ -414,7 +413,6 @@ class PolicyNode(Node):
             return
         with self._lock:
             self._flow = flow
-            self._flow_id = hash(msg.data)
             self._flow_demo = of_demo  # the processed demo it came with (the ingest names it), or None
         self._new_episode(f"semantic flow with {flow.n_objects} objects, {len(flow.keyframes)} keyframes")
 
@@ -454,7 +452,7 @@ class PolicyNode(Node):
             self._demo_at = time.monotonic()
             stale_flow = self._flow is not None and self._flow_demo is not None and demo is not None
             if stale_flow and self._flow_demo != demo.demo_id:  # the last demo's flow: wait for this one's
-                self._flow, self._flow_id, self._flow_demo = None, None, None
+                self._flow, self._flow_demo = None, None
         self._scheduler.reset()
         if demo is None:
             self._status("demo", "demo cleared")
