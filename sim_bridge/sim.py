@@ -55,6 +55,17 @@ DDDQ_MAX = np.array(C.DDDQ_MAX)
 TAU_MAX = np.array(C.TAU_MAX)
 NEG_TAU_MAX = -TAU_MAX
 N_ARM = len(C.ARM_JOINTS)
+#: the zero velocity command of a zero-order hold (read-only: it is shared)
+_ZERO_ARM = np.zeros(N_ARM)
+_ZERO_ARM.setflags(write=False)
+
+
+def _as_slice(index: np.ndarray) -> slice | np.ndarray:
+    """``index`` as a slice when it is contiguous and increasing (indexing gives a view), else unchanged."""
+    index = np.asarray(index)
+    if index.size and np.array_equal(index, np.arange(index[0], index[0] + index.size)):
+        return slice(int(index[0]), int(index[0]) + index.size)
+    return index
 
 
 @dataclass(frozen=True)
@@ -160,6 +171,12 @@ class FrankaSim:
             DDQ_MAX * tol,
             DDDQ_MAX * tol,
         )
+        q_lo, q_hi, dq_lim, ddq_lim, dddq_lim = self._lim
+        #: the same limits as one (lo, hi) pair over [q, dq, v, a, jerk] (``_within_limits``)
+        self._bounds = (
+            np.concatenate((q_lo, -dq_lim, -dq_lim, -ddq_lim, -dddq_lim)),
+            np.concatenate((q_hi, dq_lim, dq_lim, ddq_lim, dddq_lim)),
+        )
         self._kp = np.array(self.config.kp)
         self._kd = np.array(self.config.kd)
         self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
@@ -253,6 +270,7 @@ class FrankaSim:
         else:
             self.data.ctrl[:] = self.data.qpos[self._joint_qpos]
         mujoco.mj_forward(m, self.data)
+        self._bind_views()
         self._error: str | None = None
         self._queue.clear()
         self._q_cmd = q_start.copy() if self.is_panda else np.array(self.config.q_home, dtype=float)
@@ -288,6 +306,32 @@ class FrankaSim:
             self._tcp_site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "tcp")
             if tuple(self.joint_names) != C.ALL_JOINTS:
                 raise RuntimeError(f"panda scene joints {self.joint_names} differ from constants.ALL_JOINTS")
+
+    def _bind_views(self) -> None:
+        """Views into this MjData's arrays that ``step`` reads and writes at 1 kHz (a contiguous index is a slice:
+        a view, not a fancy-indexed copy per cycle); rebound at every reset, which builds a new MjData."""
+        d = self.data
+        if self.is_panda:
+            arm_q, arm_v, fing_v, fing_a = (
+                _as_slice(i) for i in (self._arm_qpos, self._arm_dof, self._finger_dof, self._finger_act)
+            )
+            if not all(isinstance(i, slice) for i in (arm_q, arm_v, fing_v, fing_a)):
+                raise RuntimeError("the panda scene's arm and finger joints and actuators must be contiguous")
+            self._view = (
+                d.qpos[arm_q],
+                d.qvel[arm_v],
+                d.qfrc_bias[arm_v],
+                d.qfrc_applied[arm_v],
+                d.qfrc_bias[fing_v],
+                d.qfrc_applied[fing_v],
+                d.ctrl[fing_a],
+                d.actuator_force[fing_a],
+            )
+        else:
+            dof = _as_slice(self._joint_dof)
+            if not isinstance(dof, slice):
+                raise RuntimeError(f"the {self.embodiment} scene's joints must be contiguous, got dofs {dof.tolist()}")
+            self._view = (d.qfrc_actuator[dof],)
 
     def _apply_layout_to_model(self, layout: Layout) -> None:
         m = self.model
@@ -406,7 +450,7 @@ class FrankaSim:
         if self._error is not None:
             return
         if not self._queue:  # zero-order hold of the position, no velocity feedforward
-            self._dq_cmd = np.zeros(N_ARM)
+            self._dq_cmd = _ZERO_ARM
             return
         q, dq = self._queue.popleft()
         t = self.data.time
@@ -420,6 +464,8 @@ class FrankaSim:
         self._q_cmd, self._dq_cmd = q, dq
 
     def _check(self, q: np.ndarray, dq: np.ndarray, paused: bool = False) -> str | None:
+        if not self._stream_fresh and self._within_limits(q, dq):
+            return None
         q_lo, q_hi, dq_lim, _, _ = self._lim
         if ((q < q_lo) | (q > q_hi)).any():
             j = np.flatnonzero((q < q_lo) | (q > q_hi))[0]
@@ -456,6 +502,21 @@ class FrankaSim:
     def _start_stream_at(self, q: np.ndarray) -> None:
         self._stream_fresh = False
         self._prev_q, self._prev_v, self._prev_a = q.copy(), np.zeros(N_ARM), np.zeros(N_ARM)
+
+    def _within_limits(self, q: np.ndarray, dq: np.ndarray) -> bool:
+        """The 1 kHz fast path of ``_check`` on a running stream: every check at once (position, velocity, and
+        the implied velocity, acceleration and jerk, each as ``lo <= x <= hi``, which for a finite x is
+        ``|x| <= lim``); when they all pass, the stream advances as ``_continuation_reason`` advances it. False:
+        ``_check`` runs the checks one by one, for the reason (the stream has not moved)."""
+        v = (q - self._prev_q) / C.CONTROL_PERIOD_S
+        a = (v - self._prev_v) / C.CONTROL_PERIOD_S
+        jerk = (a - self._prev_a) / C.CONTROL_PERIOD_S
+        x = np.concatenate((q, dq, v, a, jerk))
+        lo, hi = self._bounds
+        if ((x < lo) | (x > hi)).any():
+            return False
+        self._prev_q, self._prev_v, self._prev_a = q.copy(), v, a
+        return True
 
     def _continuation_reason(self, q: np.ndarray) -> str | None:
         """Velocity / acceleration / jerk implied by this command after the previous one (one 1 ms cycle)."""
@@ -495,28 +556,38 @@ class FrankaSim:
     def step(self, n: int = 1) -> None:
         """Advance ``n`` physics steps of 1 ms; each consumes at most one queued command."""
         m, d = self.model, self.data
-        panda = self.is_panda
+        period = self.config.success_period_steps
+        step1, step2 = mujoco.mj_step1, mujoco.mj_step2
+        if not self.is_panda:
+            (force,) = self._view
+            for _ in range(int(n)):
+                step1(m, d)
+                step2(m, d)
+                self._effort[:] = force
+                self._steps += 1
+                if self._steps % period == 0:
+                    self.tracker.update(self)
+            return
+        q, dq, bias, applied, finger_bias, finger_applied, finger_ctrl, finger_force = self._view
+        kp, kd, effort = self._kp, self._kd, self._effort
+        grip_step = C.GRIPPER_SPEED_MAX * m.opt.timestep
         for _ in range(int(n)):
-            mujoco.mj_step1(m, d)
-            if panda:
+            step1(m, d)
+            if self._queue:  # (an empty queue holds: _consume_command only sets the zero velocity)
                 self._consume_command()
-                q = d.qpos[self._arm_qpos]
-                dq = d.qvel[self._arm_dof]
-                tau = self._kp * (self._q_cmd - q) + self._kd * (self._dq_cmd - dq) + d.qfrc_bias[self._arm_dof]
-                tau = np.minimum(np.maximum(tau, NEG_TAU_MAX), TAU_MAX)
-                d.qfrc_applied[self._arm_dof] = tau
-                d.qfrc_applied[self._finger_dof] = d.qfrc_bias[self._finger_dof]
-                step = C.GRIPPER_SPEED_MAX * m.opt.timestep
-                self._gripper_ctrl += min(max(self._gripper_target - self._gripper_ctrl, -step), step)
-                d.ctrl[self._finger_act] = self._gripper_ctrl / 2
-                self._effort[:N_ARM] = tau
-            mujoco.mj_step2(m, d)
-            if panda:
-                self._effort[N_ARM:] = d.actuator_force[self._finger_act]
             else:
-                self._effort[:] = d.qfrc_actuator[self._joint_dof]
+                self._dq_cmd = _ZERO_ARM
+            tau = kp * (self._q_cmd - q) + kd * (self._dq_cmd - dq) + bias
+            tau = np.minimum(np.maximum(tau, NEG_TAU_MAX), TAU_MAX)
+            applied[:] = tau
+            finger_applied[:] = finger_bias
+            self._gripper_ctrl += min(max(self._gripper_target - self._gripper_ctrl, -grip_step), grip_step)
+            finger_ctrl[:] = self._gripper_ctrl / 2
+            effort[:N_ARM] = tau
+            step2(m, d)
+            effort[N_ARM:] = finger_force
             self._steps += 1
-            if self._steps % self.config.success_period_steps == 0:
+            if self._steps % period == 0:
                 self.tracker.update(self)
 
     # ------------------------------------------------------------------ WorldView (for task predicates)

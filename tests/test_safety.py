@@ -9,7 +9,7 @@ import pytest
 
 from vivla_ros import constants as C
 from vivla_ros.core.kinematics import PandaKinematics
-from vivla_ros.core.safety import ChunkValidator, SafetyConfig, WorkspaceGuard, workspace_violation
+from vivla_ros.core.safety import ChunkValidator, SafetyConfig, WorkspaceGuard, outside_distance, workspace_violation
 from vivla_ros.core.smoothing import Chunk, ChunkExecutor, ExecutorConfig, State
 
 NAMES = list(C.CHUNK_JOINTS)
@@ -124,3 +124,18 @@ def test_workspace_guard_stops_a_stream_heading_out_of_the_box(kin):
         Z.append(kin.position(q)[2])
     assert ex.stats.guard_stops == 1 and "workspace guard" in ex.last_reason and ex.state == State.HOLDING
     assert min(Z) >= cfg.z_floor, f"TCP went down to z={min(Z):.4f} m"
+
+
+def test_outside_distance_is_the_norm_of_the_excess_inside_and_out():
+    """The 1 kHz shortcut (0 inside the box) gives what the norm gives, on the faces, inside and outside."""
+    cfg = SafetyConfig()
+    lo = np.array([cfg.workspace_min[0], cfg.workspace_min[1], cfg.z_floor])
+    hi = np.asarray(cfg.workspace_max, float)
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(lo - 0.2, hi + 0.2, (2000, 3))
+    pts = np.concatenate([pts, lo[None], hi[None], np.array([[lo[0], hi[1], lo[2]], [np.nan, 0.0, 0.3]])])
+    for p in pts:
+        want = float(np.linalg.norm(np.maximum(lo - p, 0.0) + np.maximum(p - hi, 0.0)))
+        got = outside_distance(p, cfg)
+        assert got == want or (np.isnan(got) and np.isnan(want)), (p, got, want)
+    assert outside_distance((lo + hi) / 2, cfg) == 0.0 and outside_distance(hi + [0.0, 0.0, 0.1], cfg) > 0.09

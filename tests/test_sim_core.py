@@ -187,6 +187,44 @@ def test_determinism_for_a_seed():
     assert not np.array_equal(a, c)
 
 
+@pytest.mark.parametrize("trip", ["none", "position", "velocity", "jerk"])
+def test_the_1khz_fast_check_matches_the_checks_one_by_one(trip):
+    """``step``'s fast path (every limit at once, on views) and the one-by-one checks it stands in for give the
+    same arm, the same error and the same stream state, bit for bit, on a stream that trips each check."""
+    rng = np.random.default_rng(3)
+    traj = list(min_jerk(Q_HOME, Q_HOME + np.array([0.3, -0.2, 0.1, -0.3, 0.2, 0.3, -0.1]), 1200))
+    bad = {
+        "none": None,
+        "position": (np.array([0, 0, 0, 3.5, 0, 0, 0]), np.zeros(7)),
+        "velocity": (np.zeros(7), np.array([0, 3.0, 0, 0, 0, 0, 0])),
+        "jerk": (np.array([0, 0, 0, 0, 2e-4, 0, 0]), np.zeros(7)),
+    }[trip]
+
+    def run(fast: bool):
+        s = FrankaSim("touch_red", seed=0)
+        if not fast:
+            s._within_limits = lambda q, dq: False  # the reference: each check in turn, as before the fast path
+        for k, (q, dq) in enumerate(traj):
+            if bad is not None and k == 600:
+                q, dq = q + bad[0], dq + bad[1]
+            s.set_command(q, dq)
+            s.step(int(rng.integers(0, 4)))  # irregular: the queue fills and drains, and holds in between
+        s.set_gripper(0.01)
+        s.step(300 + s.queued_commands)
+        out = (s.data.qpos.copy(), s.data.qvel.copy(), s.state().effort.copy(), s.error, s._prev_q.copy())
+        s.close()
+        return out
+
+    state = rng.bit_generator.state
+    fast = run(True)
+    rng.bit_generator.state = state
+    slow = run(False)
+    for a, b in zip(fast[:3] + fast[4:], slow[:3] + slow[4:]):
+        assert np.array_equal(a, b)
+    assert fast[3] == slow[3]
+    assert (fast[3] is None) == (trip == "none"), fast[3]
+
+
 # ------------------------------------------------------------------------------ tasks and layouts
 def test_suite_shape():
     assert len(TASKS) >= 10

@@ -242,6 +242,10 @@ class WorkspaceGuard:
 
 def outside_distance(p: np.ndarray, cfg: SafetyConfig) -> float:
     """m by which ``p`` [3] lies outside the workspace box / above-table region (0 inside)."""
+    x, y, z = float(p[0]), float(p[1]), float(p[2])
+    (x0, y0, _), (x1, y1, z1) = cfg.workspace_min, cfg.workspace_max
+    if x0 <= x <= x1 and y0 <= y <= y1 and cfg.z_floor <= z <= z1:  # inside: the norm below is exactly 0 (1 kHz)
+        return 0.0
     lo = np.array([cfg.workspace_min[0], cfg.workspace_min[1], cfg.z_floor])
     hi = np.asarray(cfg.workspace_max, float)
     return float(np.linalg.norm(np.maximum(lo - p, 0.0) + np.maximum(p - hi, 0.0)))
