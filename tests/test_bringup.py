@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+
 import pytest
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
 from vivla_ros import constants as C
-from vivla_ros.bringup import NodeSpec, Stack, _param_arg
+from vivla_ros.bringup import REPO_ROOT, NodeSpec, Stack, _param_arg
 
 SIM_PARAMS = {"camera_rate": 5.0, "image_width": 32, "image_height": 32, "task": "touch_blue", "seed": 3}
 
@@ -238,3 +242,41 @@ def test_a_reset_sim_drops_commands_stamped_on_the_timeline_before_the_reset(bef
         time.sleep(0.3)
         assert not errors, errors
         assert "dropped 5 commands of the stream before the reset" in stack.log_tail("sim")
+
+
+# ------------------------------------------------------------------------------------------ DDS profile
+_LATCHED_WRITER = (
+    "import rclpy; from std_msgs.msg import String; from vivla_ros.qos import LATCHED_QOS; rclpy.init(); "
+    "n = rclpy.create_node('vivla_profile_probe'); p = n.create_publisher(String, '/vivla_probe', LATCHED_QOS); "
+    "p.publish(String(data='x')); n.destroy_node(); rclpy.shutdown(); print('ok')"
+)
+
+
+def _probe(profile: str) -> subprocess.CompletedProcess:
+    env = {**os.environ, "FASTRTPS_DEFAULT_PROFILES_FILE": profile}
+    return subprocess.run(
+        [sys.executable, "-c", _LATCHED_WRITER],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,  # Fast DDS logs to stdout
+        text=True,
+        timeout=60,
+        cwd=REPO_ROOT,
+    )
+
+
+def test_the_shipped_dds_profile_loads_cleanly_and_a_broken_one_is_reported(tmp_path):
+    """Fast DDS parses the stack's profile without a word (a profile it cannot parse makes it log XMLPARSER errors,
+    which the same probe sees), and ``use_profiles`` keeps a profile the caller chose."""
+    from vivla_ros.dds import PROFILES_ENV, PROFILES_FILE, use_profiles
+
+    good = _probe(str(PROFILES_FILE))
+    assert good.returncode == 0 and good.stdout.strip() == "ok", good.stdout
+    broken = tmp_path / "broken.xml"
+    broken.write_text(PROFILES_FILE.read_text().replace("<nanosec>", "<nanosecs>", 1))
+    bad = _probe(str(broken))
+    assert "XMLPARSER" in bad.stdout and "Error" in bad.stdout, bad.stdout
+    env = {}
+    assert use_profiles(env) == str(PROFILES_FILE) == env[PROFILES_ENV]
+    mine = {PROFILES_ENV: str(broken)}
+    assert use_profiles(mine) == str(broken)

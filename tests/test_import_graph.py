@@ -108,6 +108,7 @@ def test_the_cycle_finder_finds_a_cycle():
 LEAF = (
     "vivla_ros",
     "vivla_ros.constants",
+    "vivla_ros.dds",
     "vivla_ros.heap",
     "vivla_ros.params",
     "vivla_ros.qos",

@@ -47,6 +47,7 @@ from pathlib import Path
 from typing import Any
 
 from vivla_ros import constants as C
+from vivla_ros.dds import use_profiles
 from vivla_ros.spin import freeze_heap, run_node, run_nodes, to_parameters  # noqa: F401 - re-exported
 from vivla_ros.testing import WaitTimeout
 
@@ -232,6 +233,7 @@ class Stack:
         self._started = True
         try:
             if self.context is None:
+                use_profiles()  # this process's first participant reads it (a no-op once DDS is up)
                 self.context = rclpy.Context()
                 rclpy.init(context=self.context, args=["vivla_bringup"])
             self.executor = (
@@ -326,6 +328,7 @@ class Stack:
     def _popen(self, label: str, argv: list[str]) -> None:
         cmd = [sys.executable, "-m", "vivla_ros.bringup", *argv]
         env = dict(os.environ if self.env is None else self.env)
+        use_profiles(env)
         env["PYTHONPATH"] = os.pathsep.join(
             [str(REPO_ROOT)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p]
         )

@@ -12,6 +12,8 @@ import importlib
 import os
 import sys
 
+from vivla_ros.dds import use_profiles
+
 # (group, name or None) -> (module path, one-line help)
 COMMANDS: dict[tuple[str, str | None], tuple[str, str]] = {
     ("node", "sim"): ("sim_bridge.node", "MuJoCo simulated Franka node"),
@@ -32,6 +34,10 @@ COMMANDS: dict[tuple[str, str | None], tuple[str, str]] = {
     ("bench", "soak"): ("vivla_ros.bench.soak", "the main job in a loop with hostile input: memory, cycles (JSON)"),
     ("bench", "a3c"): ("vivla_ros.bench.a3c", "does A3C make latent actions agree across embodiments? (JSON)"),
     ("bench", "reliability"): ("vivla_ros.bench.reliability", "fault injection and hostile inputs (JSON)"),
+    ("bench", "latched"): (
+        "vivla_ros.bench.latched",
+        "late latched messages after a lost DDS sample, per profile (JSON)",
+    ),
     ("datagen", None): ("vivla_ros.datagen_cli", "generate expert-agent pairs in sim"),
     ("train", "lat"): ("models.train_lat", "train the latent action tokenizer"),
     ("train", "mae"): ("models.train_mae", "MAE pre-training of the ViSA-Flow vision encoder"),
@@ -103,6 +109,7 @@ def headless_default() -> None:
 
 def main(argv: list[str] | None = None) -> int:
     headless_default()
+    use_profiles()  # before any rclpy.init of this process and of the children it starts
     argv = list(sys.argv[1:] if argv is None else argv)
     # ROS arguments (`--ros-args -p name:=value ...`) pass through untouched to the node: everything from
     # the first `--ros-args` on is handed over, without that flag, as ``args.ros_args`` (a list, [] when absent)
