@@ -131,7 +131,9 @@ def run_profile(profile: str, cfg: LatchedBenchConfig) -> dict:
     if profile == "vivla":
         env[PROFILES_ENV] = str(PROFILES_FILE)
     me = [sys.executable, "-m", "vivla_ros.bench.latched"]
-    span = cfg.settle_s + cfg.bursts * cfg.gap_s + 4.0
+    # the readers outlive the last burst by 7 s: a sample resent on the default 3 s heartbeat still counts as late,
+    # not as missing (the writer starts 1 s after them and takes about 1 s to come up)
+    span = cfg.settle_s + cfg.bursts * cfg.gap_s + 7.0
     hogs = [subprocess.Popen(me + ["_hog", str(span + 2.0)]) for _ in range(cfg.hogs)]
     try:
         return _measure(me, env, span, cfg)
