@@ -22,7 +22,7 @@ vivla_policy:
     require_demo: true
     # frame rate of the processed demo (the ingest node's fps) [0.1, 240.0]
     demo_fps: 10.0
-    # token policy: while a node publishes /demo/semantic_flow, a processed demo waits at most this long (wall s) for its flow before the policy builds the flow from the demo's frames itself (a lost DDS sample of the flow is resent after ~3 s) [0.0, 60.0]
+    # token policy: while a node publishes /demo/semantic_flow, a processed demo waits at most this long (wall s) for its flow before the policy builds the flow from the demo's frames itself (a lost DDS sample of the flow is resent after ~0.1 s with the stack's DDS profile, ~3 s with Fast DDS's defaults) [0.0, 60.0]
     flow_wait_s: 5.0
     # torch CPU threads for inference (0 = torch's default) [0, 256]
     threads: 1

@@ -573,10 +573,7 @@ class FrankaSim:
         grip_step = C.GRIPPER_SPEED_MAX * m.opt.timestep
         for _ in range(int(n)):
             step1(m, d)
-            if self._queue:  # (an empty queue holds: _consume_command only sets the zero velocity)
-                self._consume_command()
-            else:
-                self._dq_cmd = _ZERO_ARM
+            self._consume_command()
             tau = kp * (self._q_cmd - q) + kd * (self._dq_cmd - dq) + bias
             tau = np.minimum(np.maximum(tau, NEG_TAU_MAX), TAU_MAX)
             applied[:] = tau

@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import os
-from pathlib import Path
+
+import pytest
+
+from vivla_ros.dds import use_profiles
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
@@ -11,12 +14,8 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 # test runs on one host never see each other's topics; discovery stays on this host
 os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-# the DDS profile the stack ships with (vivla_ros/dds.py), so that the tests' nodes run what `vivla` runs
-os.environ.setdefault(
-    "FASTRTPS_DEFAULT_PROFILES_FILE", str(Path(__file__).parents[1] / "vivla_ros" / "fastdds_profiles.xml")
-)
-
-import pytest
+# the DDS profile the stack ships with, so that the tests' nodes run what `vivla` runs
+use_profiles()
 
 
 @pytest.fixture

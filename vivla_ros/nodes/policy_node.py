@@ -105,7 +105,7 @@ POLICY_PARAMS = ParamTable(
             5.0,
             "token policy: while a node publishes /demo/semantic_flow, a processed demo waits at most this long "
             "(wall s) for its flow before the policy builds the flow from the demo's frames itself (a lost DDS "
-            "sample of the flow is resent after ~3 s)",
+            "sample of the flow is resent after ~0.1 s with the stack's DDS profile, ~3 s with Fast DDS's defaults)",
             lo=0.0,
             hi=60.0,
         ),
